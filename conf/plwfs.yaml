@@ -32,7 +32,7 @@ optics:
     shape: [40, 40]             # pixels (rows, cols) of the WFS camera window
     spot_pitch_px: 7.0          # px between neighbouring output spots (hexagonal grid)
     spot_sigma_px: 0.8          # px, Gaussian sigma of each output spot
-    flux_photons: 2.0e5         # photons per frame, all ports together, flat wavefront, source on
+    flux_photons: 2.0e+5        # photons per frame, all ports together, flat wavefront, source on
     read_noise_e: 0.6           # e- RMS per pixel per frame
     dark_e: 20.0                # e- per pixel per frame (dark current + bias)
     noise: true                 # false: noiseless frames (tests, model checks)

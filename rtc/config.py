@@ -1,0 +1,376 @@
+"""Loop configuration: the YAML schema, its validation, and the read-only conf object.
+
+The schema below is the one declaration of every conf key: type, limits, unit and a line of doc.
+`load` checks a file against it completely before anything starts, and a bad file stops with a
+single line naming the file, the line, the key, the value and what is allowed::
+
+    conf/plwfs.yaml, line 14: control.gain = 7.0 is out of range; allowed 0 <= gain <= 2
+
+The result is a tree of frozen `Section` objects with attribute access that mirrors the YAML
+(``conf.optics.dm.actuators``), plus ``conf.path`` (the file) and ``conf.root`` (the folder that
+relative paths are resolved against).
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rtc.errors import ConfigError
+
+__all__ = ["load", "loads", "section_hash", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
+
+
+@dataclass(frozen=True)
+class Key:
+    """One conf value: its type and what it may be."""
+
+    type: str  # "int", "float", "bool", "str", "path", "existing", "list[float]", "list[int]", "streams"
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+    length: int | None = None
+    pattern: str | None = None
+    doc: str = ""
+
+
+_STREAM_MODES = ("batch", "decimate")
+
+SCHEMA: dict[str, Any] = {
+    "loop": {
+        "name": Key("str", pattern=r"[a-z][a-z0-9_]{0,15}", doc="loop name, prefix of streams and keys"),
+        "dm_index": Key("int", 0, 99, doc="DM number NN in dm{NN}disp"),
+        "rate_hz": Key("float", 1.0, 20000.0, doc="camera frame rate, Hz"),
+        "readout_latency_frames": Key("float", 0.0, 20.0, doc="frames from DM sample to frame release"),
+        "seed": Key("int", 0, 2**63 - 1, doc="master seed"),
+        "run_dir": Key("path", doc="pid files, logs, recordings"),
+        "calib_dir": Key("path", doc="calibration products"),
+        "cache_dir": Key("path", doc="optical-model cache"),
+    },
+    "optics": {
+        "wavelength_um": Key("float", 0.3, 5.0, doc="um"),
+        "pupil_samples": Key("int", 32, 512, doc="pupil samples across the diameter"),
+        "pupil_diameter_m": Key("float", 0.01, 50.0, doc="m"),
+        "dm": {
+            "actuators": Key("int", 4, 128, doc="actuators across"),
+            "actuators_across_pupil": Key("float", 2.0, 128.0, doc="actuators across the pupil"),
+            "coupling": Key("float", 0.01, 0.6, doc="influence at the neighbouring actuator"),
+            "stroke_um": Key("float", 0.01, 10.0, doc="um, largest |surface|"),
+        },
+        "lantern": {
+            "ports": Key("int", 19, 19, doc="single-mode outputs"),
+            "core_na": Key("float", 0.01, 1.0, doc="numerical aperture"),
+            "f_number": Key("float", 0.5, 100.0, doc="injection focal ratio"),
+            "offset_lambda_over_d": Key("list[float]", -5.0, 5.0, length=2, doc="lambda/D"),
+            "transfer": Key("str", doc='"haar" or a path to a .npy 19x19 complex unitary'),
+        },
+        "detector": {
+            "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
+            "spot_pitch_px": Key("float", 2.0, 100.0, doc="px"),
+            "spot_sigma_px": Key("float", 0.2, 20.0, doc="px"),
+            "flux_photons": Key("float", 0.0, 1e12, doc="photons per frame"),
+            "read_noise_e": Key("float", 0.0, 1000.0, doc="e- RMS"),
+            "dark_e": Key("float", 0.0, 1e6, doc="e- per pixel per frame"),
+            "noise": Key("bool", doc="photon and read noise on"),
+            "dtype": Key("str", choices=("float32", "uint16"), doc="frame dtype"),
+        },
+    },
+    "control": {
+        "basis": Key("str", choices=("zernike", "lwe", "hadamard"), doc="modal basis"),
+        "nmodes": Key("int", 1, 2500, doc="modes of the basis"),
+        "svd_modes": Key("int", 0, 2500, doc="0: pseudo-inverse; N: keep N SVD modes"),
+        "regularisation": Key("float", 0.0, 10.0, doc="relative Tikhonov regularisation"),
+        "gain": Key("float", 0.0, 2.0, doc="integrator gain"),
+        "leak": Key("float", 0.0, 1.0, doc="integrator leak"),
+        "divergence_rad": Key("float", 0.01, 100.0, doc="watchdog threshold, rad RMS"),
+    },
+    "calibration": {
+        "amplitude_rad": Key("float", 1e-4, 2.0, doc="rad RMS per probe"),
+        "cycles": Key("int", 1, 1000, doc="push-pull cycles"),
+        "settle_frames": Key("int", 0, 1000, doc="frames dropped after a probe change"),
+        "average_frames": Key("int", 1, 100000, doc="frames averaged per push or pull"),
+        "dark_frames": Key("int", 1, 1000000, doc="frames for the dark"),
+        "ref_frames": Key("int", 1, 1000000, doc="frames for the reference"),
+    },
+    "psfcam": {
+        "rate_hz": Key("float", 0.1, 1000.0, doc="Hz"),
+        "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
+        "pixels_per_lambda_over_d": Key("float", 0.5, 32.0, doc="sampling"),
+    },
+    "zenoh": {
+        "listen": Key("str", pattern=r"(tcp|udp)/[^\s]+:\d+", doc="zenoh endpoint"),
+        "connect": Key("list[str]", doc="endpoints to connect to"),
+        "telemetry_hz": Key("float", 0.1, 100.0, doc="Hz"),
+        "streams": Key("streams", doc="streams to republish"),
+    },
+}
+
+
+class Section:
+    """A read-only conf section with attribute access (``conf.control.gain``)."""
+
+    __slots__ = ("_d", "_name")
+
+    def __init__(self, name: str, values: dict[str, Any]):
+        object.__setattr__(self, "_name", name)
+        object.__setattr__(self, "_d", dict(values))
+
+    def __getattr__(self, key: str) -> Any:
+        try:
+            return self._d[key]
+        except KeyError:
+            raise AttributeError(f"conf section '{self._name}' has no key '{key}'") from None
+
+    def __setattr__(self, key: str, value: Any) -> None:
+        raise AttributeError(f"conf is read-only (tried to set {self._name}.{key})")
+
+    def __getitem__(self, key: str) -> Any:
+        return self._d[key]
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._d
+
+    def keys(self):
+        return self._d.keys()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict/list copy (JSON- and YAML-ready)."""
+        return {k: _plain(v) for k, v in self._d.items()}
+
+    def __repr__(self) -> str:
+        return f"Section({self._name!r}, {self.to_dict()!r})"
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, Section):
+        return v.to_dict()
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+class _Where:
+    """Line numbers of keys, read from the YAML node tree, for error messages."""
+
+    def __init__(self, source: str, node: yaml.Node | None):
+        self.source = source
+        self.lines: dict[str, int] = {}
+        if node is not None:
+            self._walk(node, "")
+
+    def _walk(self, node: yaml.Node, prefix: str) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for knode, vnode in node.value:
+                dotted = f"{prefix}{knode.value}"
+                self.lines[dotted] = knode.start_mark.line + 1
+                self._walk(vnode, dotted + ".")
+
+    def error(self, dotted: str, message: str) -> ConfigError:
+        line = self.lines.get(dotted) or self.lines.get(dotted.rsplit(".", 1)[0])
+        at = f"{self.source}, line {line}" if line else self.source
+        return ConfigError(f"{at}: {message}")
+
+
+def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -> float | int:
+    leaf = dotted.rsplit(".", 1)[-1]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        hint = ""
+        if isinstance(value, str) and re.fullmatch(r"[-+]?[0-9.]+[eE][0-9]+", value):
+            hint = " (YAML reads 2e5 as text: write 2.0e+5)"
+        raise where.error(dotted, f"{dotted} = {value!r} is not a number; expected {kind}{hint}")
+    if kind == "int" and not isinstance(value, int):
+        if float(value).is_integer():
+            value = int(value)
+        else:
+            raise where.error(dotted, f"{dotted} = {value!r} is not an integer")
+    if kind == "float":
+        value = float(value)
+        if not math.isfinite(value):
+            raise where.error(dotted, f"{dotted} = {value!r} is not finite")
+    if (key.min is not None and value < key.min) or (key.max is not None and value > key.max):
+        raise where.error(
+            dotted, f"{dotted} = {value!r} is out of range; allowed {key.min:g} <= {leaf} <= {key.max:g}"
+        )
+    return value
+
+
+def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -> Any:
+    t = key.type
+    if t in ("int", "float"):
+        return _check_number(key, dotted, value, where, t)
+    if t == "bool":
+        if not isinstance(value, bool):
+            raise where.error(dotted, f"{dotted} = {value!r} is not a boolean; expected true or false")
+        return value
+    if t in ("str", "path"):
+        if not isinstance(value, str) or not value:
+            raise where.error(dotted, f"{dotted} = {value!r} is not a non-empty string")
+        if key.choices and value not in key.choices:
+            raise where.error(dotted, f"{dotted} = {value!r} is not allowed; choose one of {', '.join(key.choices)}")
+        if key.pattern and not re.fullmatch(key.pattern, value):
+            raise where.error(dotted, f"{dotted} = {value!r} does not match the pattern {key.pattern}")
+        if t == "path":
+            p = Path(value)
+            return p if p.is_absolute() else (root / p)
+        return value
+    if t.startswith("list["):
+        inner = t[5:-1]
+        if not isinstance(value, list):
+            raise where.error(dotted, f"{dotted} = {value!r} is not a list")
+        if key.length is not None and len(value) != key.length:
+            raise where.error(dotted, f"{dotted} = {value!r} has {len(value)} items; expected {key.length}")
+        if inner == "str":
+            bad = [v for v in value if not isinstance(v, str)]
+            if bad:
+                raise where.error(dotted, f"{dotted} item {bad[0]!r} is not a string")
+            return tuple(value)
+        item_key = Key(inner, key.min, key.max)
+        return tuple(_check_number(item_key, f"{dotted}[{i}]", v, where, inner) for i, v in enumerate(value))
+    if t == "streams":
+        return _check_streams(dotted, value, where)
+    raise AssertionError(f"schema type {t!r} unknown")  # a bug in SCHEMA, not in the file
+
+
+def _check_streams(dotted: str, value: Any, where: _Where) -> tuple[Section, ...]:
+    if not isinstance(value, list):
+        raise where.error(dotted, f"{dotted} must be a list of {{name, mode, ...}} entries")
+    out = []
+    for i, item in enumerate(value):
+        at = f"{dotted}[{i}]"
+        if not isinstance(item, dict) or not isinstance(item.get("name"), str):
+            raise where.error(dotted, f"{at} = {item!r} needs a string 'name'")
+        mode = item.get("mode")
+        if mode not in _STREAM_MODES:
+            raise where.error(dotted, f"{at}.mode = {mode!r}; choose one of {', '.join(_STREAM_MODES)}")
+        size_key = "batch" if mode == "batch" else "every"
+        allowed = {"name", "mode", size_key}
+        extra = sorted(set(item) - allowed)
+        if extra:
+            raise where.error(dotted, f"{at} has unknown key '{extra[0]}'; allowed {', '.join(sorted(allowed))}")
+        size = item.get(size_key)
+        if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 100000:
+            raise where.error(dotted, f"{at}.{size_key} = {size!r}; expected an integer in 1..100000")
+        out.append(Section(f"{at}", {"name": item["name"], "mode": mode, size_key: size}))
+    return tuple(out)
+
+
+def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> Section:
+    name = prefix.rstrip(".") or "conf"
+    if not isinstance(data, dict):
+        raise where.error(name, f"section '{name}' must be a mapping of keys, got {data!r}")
+    unknown = sorted(set(data) - set(schema))
+    if unknown:
+        close = difflib.get_close_matches(str(unknown[0]), list(schema), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise where.error(
+            f"{prefix}{unknown[0]}",
+            f"unknown key '{prefix}{unknown[0]}'{hint}; allowed in '{name}': {', '.join(schema)}",
+        )
+    values = {}
+    for k, spec in schema.items():
+        dotted = f"{prefix}{k}"
+        if k not in data:
+            raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
+        if isinstance(spec, dict):
+            values[k] = _build(spec, data[k], dotted + ".", where, root)
+        else:
+            values[k] = _check_value(spec, dotted, data[k], where, root)
+    return Section(name, values)
+
+
+def _cross_checks(conf: Section, where: _Where) -> None:
+    c = conf.control
+    if c.svd_modes > c.nmodes:
+        raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}")
+    if c.basis == "lwe" and c.nmodes > 12:
+        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} but the lwe basis has 12 modes")
+    dm = conf.optics.dm
+    if c.basis == "hadamard" and c.nmodes > dm.actuators**2:
+        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} exceeds the {dm.actuators**2} actuators")
+    if dm.actuators_across_pupil > dm.actuators:
+        raise where.error(
+            "optics.dm.actuators_across_pupil",
+            f"optics.dm.actuators_across_pupil = {dm.actuators_across_pupil} exceeds optics.dm.actuators = {dm.actuators}",
+        )
+    transfer = conf.optics.lantern.transfer
+    if transfer != "haar":
+        p = Path(transfer)
+        p = p if p.is_absolute() else PROJECT_ROOT / p
+        if not p.is_file():
+            raise where.error(
+                "optics.lantern.transfer",
+                f"optics.lantern.transfer = {transfer!r}: no such file ({p}); use \"haar\" or a path to a .npy file",
+            )
+
+
+def loads(text: str, source: str = "<string>") -> Section:
+    """Validate YAML text against the schema and return the conf tree.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the source, line, key, value and what is allowed.
+    """
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f", line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{source}{at}: not valid YAML ({problem})") from None
+    where = _Where(source, node)
+    if data is None:
+        raise ConfigError(f"{source}: empty conf; expected the sections {', '.join(SCHEMA)}")
+    conf = _build(SCHEMA, data, "", where, PROJECT_ROOT)
+    _cross_checks(conf, where)
+    return conf
+
+
+def load(path: str | Path | None = None) -> Section:
+    """Load and validate a loop conf file (default `conf/plwfs.yaml`).
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The YAML file. Relative paths inside it are resolved against the project root.
+    """
+    p = Path(path) if path is not None else DEFAULT_CONF
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such conf file") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read conf file ({exc.strerror})") from None
+    conf = loads(text, str(p))
+    object.__getattribute__(conf, "_d")["path"] = p.resolve()
+    return conf
+
+
+def section_hash(conf: Section, *sections: str) -> str:
+    """A short hash of the named sections (dotted names allowed) plus loop.seed.
+
+    Calibration products and the optical-model cache record it, so a product made for another
+    conf is refused.
+    """
+    parts = {"loop.seed": conf.loop.seed}
+    for name in sections or ("optics",):
+        node: Any = conf
+        for piece in name.split("."):
+            node = node[piece]
+        parts[name] = _plain(node)
+    blob = json.dumps(parts, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,0 +1,15 @@
+"""The errors of the rtc package, in one place, so callers catch what they can handle."""
+
+__all__ = ["RTCError", "ConfigError", "CalibrationError"]
+
+
+class RTCError(Exception):
+    """Base of every error the rtc package raises on bad input or state."""
+
+
+class ConfigError(RTCError, ValueError):
+    """A conf file is unreadable or does not fit the schema (the message names file, line, key)."""
+
+
+class CalibrationError(RTCError):
+    """A calibration product does not fit the loop (shape, conf hash) or is unreadable."""
