@@ -1,0 +1,15 @@
+"""Parameter and status blocks: what each RT process publishes in shared memory.
+
+A process declares its parameters once, as a table of ``Param`` rows, creates a
+``ParamBlock`` and a ``StatusBlock``, and reads ``pb.values()`` whenever ``pb.version``
+changes. Any other process (the zenoh gateway, the CLI, tests) opens them by
+``(loop, proc)`` alone.
+"""
+
+from rtc.params.errors import ParamError
+from rtc.params.param import Param
+from rtc.params.block import ParamBlock
+from rtc.params.status import StatusBlock, STATES
+from rtc.params.segment import list_processes, remove_blocks
+
+__all__ = ["Param", "ParamBlock", "StatusBlock", "ParamError", "STATES", "list_processes", "remove_blocks"]

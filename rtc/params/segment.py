@@ -1,0 +1,170 @@
+"""Shared-memory segment plumbing common to parameter and status blocks.
+
+A block is a file in ``/dev/shm`` named ``{loop}.{proc}.{kind}`` (kind ``params`` or
+``status``), mapped by every process that uses it. ``create_segment`` fills a block
+under a temporary name and renames it into place, so an opener never sees a
+half-initialised block. Each block records its owner's pid and the pid's start time
+(from ``/proc``), so a reused pid is not mistaken for the owner.
+"""
+
+from __future__ import annotations
+
+import json
+import mmap
+import os
+import re
+import struct
+from collections.abc import Callable
+
+from rtc.params.errors import ParamError
+
+__all__ = ["SHM_DIR", "block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
+           "pid_alive", "list_processes", "remove_blocks", "read_owner", "pack_json", "KINDS"]
+
+SHM_DIR = "/dev/shm"
+KINDS = ("params", "status")
+_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+# every block starts with: magic (8 s), format version (u32), json length (u32), owner pid (i64),
+# owner start ticks (u64), created CLOCK_MONOTONIC ns (u64)
+OWNER = struct.Struct("<8sIIqQQ")
+
+
+def check_name(what: str, name: str) -> str:
+    """Refuse a loop or process name that could not be part of a ``/dev/shm`` file name."""
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ParamError(f"{what} name {name!r} is invalid: use letters, digits, '_' or '-' (no dots)")
+    return name
+
+
+def block_path(loop: str, proc: str, kind: str) -> str:
+    """Path of the ``kind`` block of ``loop.proc`` in ``/dev/shm``."""
+    return os.path.join(SHM_DIR, f"{check_name('loop', loop)}.{check_name('process', proc)}.{kind}")
+
+
+def pack_json(obj: object) -> bytes:
+    """Compact JSON, utf-8, zero-padded to a multiple of 8 bytes."""
+    raw = json.dumps(obj, separators=(",", ":")).encode()
+    return raw + b"\0" * (-len(raw) % 8)
+
+
+def pid_start_ticks(pid: int) -> int:
+    """Start time of ``pid`` in clock ticks since boot (``/proc/PID/stat`` field 22), 0 if gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+    except OSError:
+        return 0
+    fields = stat[stat.rindex(b")") + 2:].split()
+    if fields[0] in (b"Z", b"X"):  # a zombie is dead, even before its parent reaps it
+        return 0
+    return int(fields[19])
+
+
+def pid_alive(pid: int, start_ticks: int) -> bool:
+    """True if process ``pid`` exists, is not a zombie, and started at ``start_ticks``."""
+    if pid <= 0:
+        return False
+    now = pid_start_ticks(pid)
+    return now != 0 and (start_ticks == 0 or now == start_ticks)
+
+
+def read_owner(path: str) -> tuple[bytes, int, int, int] | None:
+    """(magic, format, pid, start ticks) of the block at ``path``, None if absent or too short."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(OWNER.size)
+    except FileNotFoundError:
+        return None
+    if len(head) < OWNER.size:
+        return None
+    magic, fmt, _, pid, ticks, _ = OWNER.unpack(head)
+    return magic, fmt, pid, ticks
+
+
+def create_segment(path: str, size: int, fill: Callable[[mmap.mmap], None], what: str) -> tuple[int, mmap.mmap]:
+    """Create the block at ``path``: map a new file of ``size`` bytes, ``fill`` it, rename it into place.
+
+    A block left by a dead process is replaced; a block owned by another live process is not.
+
+    Returns
+    -------
+    fd, mmap
+        The open file (kept for locking and identity checks) and its read-write mapping.
+    """
+    owner = read_owner(path)
+    if owner is not None and owner[2] != os.getpid() and pid_alive(owner[2], owner[3]):
+        raise ParamError(f"{what} already exists and belongs to live pid {owner[2]} ({path}); "
+                         f"stop that process or remove the block first")
+    tmp = f"{path}.tmp{os.getpid()}"
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        os.ftruncate(fd, size)
+        mm = mmap.mmap(fd, size)
+        fill(mm)
+        os.rename(tmp, path)
+    except BaseException:
+        os.close(fd)
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return fd, mm
+
+
+def open_segment(path: str, magic: bytes, fmt: int, loop: str, proc: str, kind: str) -> tuple[int, mmap.mmap]:
+    """Open and map an existing block, checking its magic and format version."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        running = ", ".join(list_processes(loop)) or "none"
+        raise ParamError(f"no process '{proc}' in loop '{loop}' (running: {running}; no {path})") from None
+    try:
+        size = os.fstat(fd).st_size
+        if size < OWNER.size:
+            raise ParamError(f"{path} is not a {kind} block (only {size} bytes)")
+        mm = mmap.mmap(fd, size)
+        got, got_fmt = OWNER.unpack_from(mm)[:2]
+        if got != magic:
+            mm.close()
+            raise ParamError(f"{path} is not a {kind} block (magic {got!r}, expected {magic!r})")
+        if got_fmt != fmt:
+            mm.close()
+            raise ParamError(f"{path} has {kind} format {got_fmt}, this code reads only format {fmt}")
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, mm
+
+
+def _blocks(loop: str) -> list[tuple[str, str]]:
+    """(proc, kind) of every block of ``loop`` in ``/dev/shm``."""
+    check_name("loop", loop)
+    out = []
+    for entry in os.listdir(SHM_DIR):
+        parts = entry.split(".")
+        if len(parts) == 3 and parts[0] == loop and parts[2] in KINDS:
+            out.append((parts[1], parts[2]))
+    return out
+
+
+def list_processes(loop: str) -> list[str]:
+    """Sorted names of the processes of ``loop`` that have a status or parameter block."""
+    return sorted({proc for proc, _ in _blocks(loop)})
+
+
+def remove_blocks(loop: str, proc: str | None = None) -> list[str]:
+    """Unlink the blocks of ``loop`` (only those of ``proc`` if given); return the removed paths.
+
+    For stop scripts and tests; processes that still map a block keep their mapping.
+    """
+    removed = []
+    for name, kind in _blocks(loop):
+        if proc is None or name == proc:
+            path = block_path(loop, name, kind)
+            try:
+                os.unlink(path)
+                removed.append(path)
+            except FileNotFoundError:
+                pass
+    return removed

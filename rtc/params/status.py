@@ -1,0 +1,234 @@
+"""A process's status block: state, counters, recent iteration times and heartbeat in shared memory.
+
+Layout of ``/dev/shm/{loop}.{proc}.status`` (little-endian, offsets in bytes)::
+
+    0    8s   magic b"RTCSTATE"
+    8    u32  format version (1)
+    12   u32  schema length S (JSON list of extra names, zero-padded to a multiple of 8)
+    16   i64  owner pid
+    24   u64  owner start time (clock ticks since boot)
+    32   u64  started, CLOCK_MONOTONIC ns
+    40   u64  loop_count: frames processed
+    48   u64  missed_frames
+    56   u64  heartbeat, CLOCK_MONOTONIC ns
+    64   u64  state seqlock sequence (odd while state/reason are being written)
+    72   u32  state code (index in STATES)
+    76   u32  reason length in bytes
+    80   240s reason, utf-8
+    320  S    schema (extra names)
+    320+S     float64[n_extra] extra values, then u64[1024] iteration times (ns) and u64[1024]
+              tick times (CLOCK_MONOTONIC ns), both indexed by loop_count % 1024
+
+One writer (the owning process); readers take no lock. Counters and rings are read without
+a seqlock: a snapshot may mix a tick with the next one, which statistics do not notice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+
+import numpy as np
+
+from rtc.params.errors import ParamError
+from rtc.params import segment as seg
+
+__all__ = ["StatusBlock", "STATES", "RING"]
+
+MAGIC = b"RTCSTATE"
+FORMAT = 1
+STATES = ("starting", "waiting", "running", "open", "stopped", "error")
+RING = 1024
+HEADER = 320
+REASON_MAX = 240
+_LOOP, _MISSED, _BEAT, _SSEQ = 5, 6, 7, 8  # u64 indices
+_STATE = struct.Struct("<II")  # at 72: code, reason length
+_now = time.monotonic_ns
+
+
+class StatusBlock:
+    """Status of one process, written by it once per frame and read by anyone."""
+
+    def __init__(self, loop: str, proc: str, path: str, fd: int, mm, extra: tuple[str, ...], owner: bool):
+        self.loop, self.proc, self.path = loop, proc, path
+        self.extra = extra
+        self._fd, self._mm, self._owner = fd, mm, owner
+        schema_len = struct.unpack_from("<I", mm, 12)[0]
+        off = HEADER + schema_len
+        n = len(extra)
+        # memoryviews for the per-frame path (item stores cost ~50 ns, no allocation)
+        self._q = memoryview(mm)[:HEADER].cast("Q")
+        self._ex = memoryview(mm)[off:off + 8 * n].cast("d")
+        self._ri = memoryview(mm)[off + 8 * n:off + 8 * (n + RING)].cast("Q")
+        self._rt = memoryview(mm)[off + 8 * (n + RING):off + 8 * (n + 2 * RING)].cast("Q")
+        self._exi = {name: i for i, name in enumerate(extra)}
+        self._inode = os.fstat(fd).st_ino
+
+    # ------------------------------------------------------------------ life cycle
+    @classmethod
+    def create(cls, loop: str, proc: str, extra: tuple[str, ...] | list[str] = ()) -> "StatusBlock":
+        """Create (or replace a dead process's) status block for ``loop.proc``, in state "starting".
+
+        Parameters
+        ----------
+        loop, proc : str
+            Loop and process names.
+        extra : sequence of str
+            Names of process-specific float values (``set_extra``), e.g. ``("residual_rms",)``.
+        """
+        extra = tuple(extra)
+        if len(set(extra)) != len(extra) or not all(isinstance(e, str) and e for e in extra):
+            raise ParamError(f"{loop}.{proc}: status extra names must be distinct non-empty strings, got {extra!r}")
+        path = seg.block_path(loop, proc, "status")
+        schema = seg.pack_json(list(extra))
+        size = HEADER + len(schema) + 8 * (len(extra) + 2 * RING)
+
+        def fill(mm):
+            pid = os.getpid()
+            seg.OWNER.pack_into(mm, 0, MAGIC, FORMAT, len(schema), pid, seg.pid_start_ticks(pid), _now())
+            struct.pack_into("<Q", mm, 8 * _BEAT, _now())
+            mm[HEADER:HEADER + len(schema)] = schema
+
+        fd, mm = seg.create_segment(path, size, fill, f"status block {loop}.{proc}")
+        return cls(loop, proc, path, fd, mm, extra, owner=True)
+
+    @classmethod
+    def open(cls, loop: str, proc: str) -> "StatusBlock":
+        """Open the status block of ``loop.proc``; ParamError naming the running processes if absent."""
+        path = seg.block_path(loop, proc, "status")
+        fd, mm = seg.open_segment(path, MAGIC, FORMAT, loop, proc, "status")
+        schema_len = struct.unpack_from("<I", mm, 12)[0]
+        extra = tuple(json.loads(bytes(mm[HEADER:HEADER + schema_len]).rstrip(b"\0")))
+        return cls(loop, proc, path, fd, mm, extra, owner=False)
+
+    def close(self) -> None:
+        """Unmap the block."""
+        if self._mm is None:
+            return
+        for view in (self._q, self._ex, self._ri, self._rt):
+            view.release()
+        self._mm.close()
+        os.close(self._fd)
+        self._mm = None
+
+    def unlink(self) -> None:
+        """Remove the block from ``/dev/shm`` if it is still this one."""
+        if self.is_current():
+            os.unlink(self.path)
+
+    def is_current(self) -> bool:
+        """True while ``/dev/shm`` still holds the block this object maps."""
+        try:
+            return os.stat(self.path).st_ino == self._inode
+        except FileNotFoundError:
+            return False
+
+    def __enter__(self) -> "StatusBlock":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ writing (owner)
+    def tick(self, iteration_ns: int, missed: int = 0) -> None:
+        """Record one processed frame: its iteration time (ns) and frames missed before it.
+
+        Cheap (a few plain stores into the mapped block; no allocation): call it every frame.
+        """
+        now = _now()
+        q = self._q
+        n = q[_LOOP]
+        i = n & (RING - 1)
+        self._ri[i] = iteration_ns
+        self._rt[i] = now
+        q[_LOOP] = n + 1
+        if missed:
+            q[_MISSED] += missed
+        q[_BEAT] = now
+
+    def heartbeat(self) -> None:
+        """Refresh the heartbeat while blocked with no frames (so the process is seen alive)."""
+        self._q[_BEAT] = _now()
+
+    def set_extra(self, name: str, value: float) -> None:
+        """Store a process-specific value declared in ``extra`` (e.g. residual RMS)."""
+        try:
+            self._ex[self._exi[name]] = float(value)
+        except KeyError:
+            raise ParamError(f"{self.loop}.{self.proc} status has no extra {name!r} "
+                             f"(declared: {', '.join(self.extra) or 'none'})") from None
+
+    def set_state(self, state: str, reason: str = "") -> None:
+        """Set the process state (one of ``STATES``) and a one-line reason (truncated to 240 bytes)."""
+        if state not in STATES:
+            raise ParamError(f"{self.loop}.{self.proc}: state {state!r} is not one of {', '.join(STATES)}")
+        raw = str(reason).encode()[:REASON_MAX].decode(errors="ignore").encode()
+        q = self._q
+        q[_SSEQ] += 1
+        _STATE.pack_into(self._mm, 72, STATES.index(state), len(raw))
+        self._mm[80:80 + len(raw)] = raw
+        q[_SSEQ] += 1
+        q[_BEAT] = _now()
+
+    # ------------------------------------------------------------------ reading (anyone)
+    def _state(self) -> tuple[str, str]:
+        q = self._q
+        for attempt in range(1000):
+            s1 = q[_SSEQ]
+            if not s1 & 1:
+                code, n = _STATE.unpack_from(self._mm, 72)
+                reason = bytes(self._mm[80:80 + min(n, REASON_MAX)])
+                if q[_SSEQ] == s1:
+                    break
+            time.sleep(0)
+        else:  # the owner died inside set_state
+            code, reason = STATES.index("error"), b"status block left mid-update"
+        state = STATES[code] if code < len(STATES) else "error"
+        return state, reason.decode(errors="replace")
+
+    @property
+    def loop_count(self) -> int:
+        """Frames processed so far."""
+        return self._q[_LOOP]
+
+    def snapshot(self) -> dict:
+        """JSON-ready status, as the gateway publishes it.
+
+        Returns
+        -------
+        dict
+            ``pid``, ``alive`` (the owner still runs), ``state``, ``reason``, ``loop_count``,
+            ``missed_frames``, ``heartbeat_age_s`` (s), ``rate_hz`` (frames over the last ~1 s;
+            the ring's span when it covers less), ``iter_us_median``, ``iter_us_p99``,
+            ``iter_us_max`` (us, over the last up to 1024 frames; None before any),
+            ``extra`` {name: value}, ``started_ns`` (CLOCK_MONOTONIC ns), ``uptime_s`` (s).
+        """
+        pid, ticks, started = struct.unpack_from("<qQQ", self._mm, 16)
+        state, reason = self._state()
+        q = self._q
+        n, missed, beat = q[_LOOP], q[_MISSED], q[_BEAT]
+        now = _now()
+        k = min(n, RING)
+        iters = np.array(self._ri[:k], dtype=np.float64) / 1e3 if k else np.zeros(0)
+        times = np.array(self._rt[:k], dtype=np.int64) if k else np.zeros(0, np.int64)
+        start = max(now - 1_000_000_000, int(times.min()) if n > RING else started)
+        span = now - start
+        rate = float(np.count_nonzero(times > start)) * 1e9 / span if span > 0 and k else 0.0
+        return {
+            "pid": pid,
+            "alive": seg.pid_alive(pid, ticks),
+            "state": state,
+            "reason": reason,
+            "loop_count": n,
+            "missed_frames": missed,
+            "heartbeat_age_s": max(now - beat, 0) / 1e9,
+            "rate_hz": rate,
+            "iter_us_median": float(np.median(iters)) if k else None,
+            "iter_us_p99": float(np.percentile(iters, 99)) if k else None,
+            "iter_us_max": float(iters.max()) if k else None,
+            "extra": {name: float(self._ex[i]) for i, name in enumerate(self.extra)},
+            "started_ns": started,
+            "uptime_s": (now - started) / 1e9,
+        }

@@ -1,0 +1,101 @@
+"""Status blocks in one process: counters, iteration statistics, state, extras."""
+
+import itertools
+import json
+import os
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from rtc.params import STATES, ParamError, StatusBlock, remove_blocks
+from rtc.params.status import RING
+
+_count = itertools.count()
+
+
+@pytest.fixture
+def loop():
+    name = f"ts{os.getpid()}x{next(_count)}"
+    yield name
+    remove_blocks(name)
+
+
+def test_a_new_block_is_starting_alive_and_has_no_iteration_statistics(loop):
+    st = StatusBlock.create(loop, "ctrl", extra=("residual_rms",))
+    snap = StatusBlock.open(loop, "ctrl").snapshot()
+    assert snap["pid"] == os.getpid() and snap["alive"] is True
+    assert snap["state"] == "starting" and snap["loop_count"] == 0 and snap["missed_frames"] == 0
+    assert snap["iter_us_median"] is None and snap["rate_hz"] == 0.0
+    assert snap["extra"] == {"residual_rms": 0.0}
+    json.dumps(snap, allow_nan=False)
+    st.close()
+
+
+def test_ticks_count_frames_and_missed_frames_and_give_iteration_percentiles(loop):
+    st = StatusBlock.create(loop, "mvm")
+    iters_ns = np.arange(1, 201) * 1000  # 1..200 us
+    for i, t in enumerate(iters_ns):
+        st.tick(int(t), missed=1 if i % 50 == 0 else 0)
+    snap = StatusBlock.open(loop, "mvm").snapshot()
+    assert snap["loop_count"] == 200 and snap["missed_frames"] == 4
+    assert snap["iter_us_median"] == pytest.approx(100.5)
+    assert snap["iter_us_p99"] == pytest.approx(np.percentile(np.arange(1, 201), 99))
+    assert snap["iter_us_max"] == 200.0
+    assert snap["rate_hz"] > 0.0
+    st.close()
+
+
+def test_the_iteration_ring_keeps_only_the_last_1024_frames(loop):
+    st = StatusBlock.create(loop, "mvm")
+    for _ in range(RING):
+        st.tick(10_000_000)  # 10 ms each: pushed out below
+    for _ in range(RING):
+        st.tick(5_000)
+    snap = st.snapshot()
+    assert snap["loop_count"] == 2 * RING
+    assert snap["iter_us_max"] == 5.0 and snap["iter_us_median"] == 5.0
+    st.close()
+
+
+@pytest.mark.parametrize("state", STATES)
+def test_state_and_reason_are_seen_by_a_reader(loop, state):
+    st = StatusBlock.create(loop, "ctrl")
+    st.set_state(state, f"because {state} é")
+    snap = StatusBlock.open(loop, "ctrl").snapshot()
+    assert (snap["state"], snap["reason"]) == (state, f"because {state} é")
+    st.close()
+
+
+def test_a_long_reason_is_truncated_not_refused(loop):
+    st = StatusBlock.create(loop, "ctrl")
+    st.set_state("error", "é" * 500)
+    reason = st.snapshot()["reason"]
+    assert 0 < len(reason.encode()) <= 240 and set(reason) == {"é"}
+    st.close()
+
+
+def test_an_unknown_state_or_extra_is_refused_by_name(loop):
+    st = StatusBlock.create(loop, "ctrl", extra=("flux",))
+    with pytest.raises(ParamError, match=rf"{loop}.ctrl: state 'closed' is not one of starting"):
+        st.set_state("closed")
+    with pytest.raises(ParamError, match="no extra 'rms' .*declared: flux"):
+        st.set_extra("rms", 1.0)
+    st.set_extra("flux", 1.5e5)
+    assert st.snapshot()["extra"] == {"flux": 1.5e5}
+    st.close()
+
+
+def test_duplicate_extra_names_are_refused(loop):
+    with pytest.raises(ParamError, match="distinct"):
+        StatusBlock.create(loop, "ctrl", extra=("a", "a"))
+
+
+def test_a_heartbeat_refreshes_the_age_without_counting_a_frame(loop):
+    st = StatusBlock.create(loop, "ctrl")
+    t0 = time.monotonic_ns()
+    st.heartbeat()
+    assert struct.unpack_from("<Q", st._mm, 56)[0] >= t0  # heartbeat_ns, offset 56
+    assert st.snapshot()["loop_count"] == 0
+    st.close()
