@@ -26,7 +26,7 @@ import yaml
 
 from rtc.errors import ConfigError
 
-__all__ = ["load", "loads", "section_hash", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
+__all__ = ["load", "loads", "section_hash", "controlled_modes", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
@@ -374,3 +374,8 @@ def section_hash(conf: Section, *sections: str) -> str:
         parts[name] = _plain(node)
     blob = json.dumps(parts, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def controlled_modes(conf: Section) -> int:
+    """Modes the loop controls: the SVD control modes if `control.svd_modes` is set, else the basis count."""
+    return conf.control.svd_modes or conf.control.nmodes

@@ -1,0 +1,110 @@
+"""camsim: the simulated bench and the loop's clock.
+
+Every frame period it samples the latest ``dm{NN}disp``, runs the optical kernel (DM surface ->
+pupil phase -> lantern ports -> detector frame) and, ``readout_latency_frames`` later, writes the
+frame to ``{loop}_wfsim``. Deadlines are absolute (t0 + k/rate), so a late wake-up does not push
+the grid; a deadline missed by more than a period counts as missed frames and is skipped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+import streams
+from rtc import optics
+from rtc.params import Param
+from rtc.proc import RTProcess, dm_output, run_main, stream_name
+
+PARAMS = (
+    Param("source", True, doc="light source on (false for darks)"),
+    Param("flux_scale", 1.0, min=0.0, max=100.0, doc="multiplier of the conf's photons per frame"),
+    Param("rate_hz", 1000.0, min=1.0, max=20000.0, doc="frame rate, Hz (takes effect at once)"),
+    Param(
+        "latency_frames", 2.2, min=0.0, max=20.0, doc="frames from the DM sample to the frame's release"
+    ),
+)
+
+
+def _initial(conf):
+    return {"rate_hz": conf.loop.rate_hz, "latency_frames": conf.loop.readout_latency_frames}
+
+
+def main(argv=None) -> int:
+    rt = RTProcess("camsim", PARAMS, argv, extra=("flux", "late_us"), initial=_initial,
+                   description=__doc__.splitlines()[0])
+    conf, log = rt.conf, rt.log
+    model = optics.load_model(conf)
+    kern = optics.CameraKernel(model, conf)
+    kern.warmup()
+    shape = tuple(conf.optics.detector.shape)
+    dtype = np.dtype(conf.optics.detector.dtype)
+    dm = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
+    out = streams.create(stream_name(conf, "wfsim"), shape, dtype)
+    log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, shape, dtype)
+
+    # Frames rendered and waiting for their release time: a ring of buffers, deepest latency + 2.
+    nbuf = int(math.ceil(PARAMS[3].max)) + 2
+    bufs = [np.zeros(shape, dtype) for _ in range(nbuf)]
+    pending: deque[tuple[int, int]] = deque()  # (release time ns, buffer index)
+    surface = np.zeros(model.dm_shape, np.float32)
+
+    p = rt.params.values()
+    version = rt.params.version
+    period = int(round(1e9 / p.rate_hz))
+    k = 0
+    t_next = time.monotonic_ns() + period
+    ibuf = 0
+    rt.running_now()
+    while rt.alive:
+        if rt.params.version != version:
+            version = rt.params.version
+            p = rt.params.values()
+            new_period = int(round(1e9 / p.rate_hz))
+            if new_period != period:
+                period = new_period
+                t_next = time.monotonic_ns() + period
+                pending.clear()
+        latency_ns = int(p.latency_frames * period)
+
+        # Sleep to whichever comes first: the next DM sample or the next release.
+        t_rel = pending[0][0] if pending else None
+        t_wake = t_next if t_rel is None or t_next <= t_rel else t_rel
+        now = time.monotonic_ns()
+        if t_wake > now:
+            time.sleep((t_wake - now) * 1e-9)
+        now = time.monotonic_ns()
+
+        if pending and pending[0][0] <= now:
+            t_r, ib = pending.popleft()
+            out.write(bufs[ib])
+            rt.status.set_extra("late_us", (now - t_r) * 1e-3)
+            continue
+
+        if now >= t_next:
+            t0 = now
+            late = (now - t_next) // period  # whole periods overslept: frames the bench lost
+            if late:
+                t_next += late * period
+            dm.read_into(surface)
+            kern.render(surface, bufs[ibuf], source_on=bool(p.source), flux_scale=p.flux_scale)
+            pending.append((t_next + latency_ns, ibuf))
+            ibuf = (ibuf + 1) % nbuf
+            if len(pending) >= nbuf:  # latency longer than the ring: release the oldest now
+                pending[0] = (now, pending[0][1])
+            t_next += period
+            k += 1
+            rt.status.tick(time.monotonic_ns() - t0, missed=int(late))
+            if k % 100 == 0:
+                rt.status.set_extra("flux", float(kern.port_flux.sum()))
+    out.close()
+    dm.close()
+    rt.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main, "camsim"))

@@ -1,0 +1,141 @@
+"""ctrl: the leaky integrator, ``cmd = leak * cmd - gain * modeval`` per mode, onto the DM.
+
+Writes the integrator state to ``{loop}_modecmd`` and the DM map (cmd x control modes, clipped to
+the stroke) to the loop channel ``dm{NN}disp01``. Non-finite measurements and a diverging command
+open the loop (the watchdog says why in the status block); nothing non-finite or beyond the stroke
+is ever written. On start it takes up the command the last run left in ``modecmd``, so a restarted
+ctrl holds the DM where it was.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+import streams
+from rtc.config import controlled_modes
+from rtc.control.integrator import LeakyIntegrator
+from rtc.params import Param
+from rtc.proc import RTProcess, dm_channel, run_main, stream_name
+
+MAX_MODES = 2500
+
+
+def make_params(conf):
+    """The parameter table; vector lengths and the stroke ceiling come from the conf."""
+    n = controlled_modes(conf)
+    stroke = conf.optics.dm.stroke_um
+    return (
+        Param("loop", False, doc="loop closed (true) or open: the command is held"),
+        Param("gain", conf.control.gain, min=0.0, max=2.0, doc="integrator gain"),
+        Param("leak", conf.control.leak, min=0.0, max=1.0, doc="integrator leak (1 = pure integrator)"),
+        Param("mode_gain", 1.0, min=0.0, max=10.0, size=n, doc="per-mode gain multiplier"),
+        Param("mode_leak", 1.0, min=0.0, max=1.0, size=n, doc="per-mode leak multiplier"),
+        Param("zero", False, doc="true: zero the command once (reset to false by ctrl)"),
+        Param("stroke_um", stroke, min=0.0, max=stroke, unit="um", doc="largest |surface| sent to the DM"),
+        Param("divergence_rad", conf.control.divergence_rad, min=0.01, max=100.0, unit="rad",
+              doc="command RMS above which the watchdog opens the loop"),
+    )
+
+
+def main(argv=None) -> int:
+    from rtc import config  # the table depends on the conf: read it first
+
+    conf = config.load(_conf_arg(argv))
+    rt = RTProcess("ctrl", make_params(conf), argv,
+                   extra=("residual_rms", "cmd_rms", "clipped", "watchdog_trips"),
+                   description=__doc__.splitlines()[0])
+    n = controlled_modes(conf)
+    dmshape = (conf.optics.dm.actuators,) * 2
+    modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
+    dmmodes_s = rt.open_or_create(stream_name(conf, "dmmodes"), (n, *dmshape), np.float32)
+    dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
+    cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
+    reader = streams.Reader(modeval_s)
+
+    integ = LeakyIntegrator(n)
+    cmd_s.read_into(integ.cmd)  # take up where the last run left the DM
+    if not np.isfinite(integ.cmd).all():
+        integ.cmd[:] = 0.0
+    modeval = np.zeros(n, np.float32)
+    dmmodes = np.zeros((n, *dmshape), np.float32)
+    dmmap = np.zeros(dmshape, np.float32)
+    dmmodes_cnt = -1
+    p = rt.params.values()
+    version = rt.params.version
+    trips = 0
+    integ.warmup(dmmodes)
+
+    rt.running_now()
+    rt.status.set_state("running" if p.loop else "open", "")
+    while rt.alive:
+        res = reader.wait(0.2)
+        if res.status != streams.OK:  # input missing: hold the last command, say so
+            rt.status.heartbeat()
+            if res.status == streams.RECREATED:
+                reader.close()
+                modeval_s = rt.open_input(modeval_s.name, (n,), np.float32)
+                reader = streams.Reader(modeval_s)
+            continue
+        t0 = time.monotonic_ns()
+        if rt.params.version != version:
+            version = rt.params.version
+            p = rt.params.values()
+            if p.zero:
+                integ.zero()
+                rt.params.set_internal("zero", False)
+            rt.status.set_state("running" if p.loop else "open", "")
+        if dmmodes_s.cnt != dmmodes_cnt:
+            dmmodes_cnt = dmmodes_s.cnt
+            dmmodes_s.read_into(dmmodes)
+        stamp = modeval_s.read_into(modeval)
+        verdict = integ.step(modeval, p.gain if p.loop else 0.0, p.leak if p.loop else 1.0,
+                             p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap,
+                             divergence=p.divergence_rad)
+        if verdict.opened and p.loop:  # watchdog: open the loop and say why
+            trips += 1
+            rt.params.set_internal("loop", False)
+            version = rt.params.version
+            p = rt.params.values()
+            rt.status.set_state("open", verdict.reason)
+            rt.status.set_extra("watchdog_trips", trips)
+            rt.log.error("watchdog opened the loop: %s", verdict.reason)
+        cmd_s.write(integ.cmd, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
+        dm.write(dmmap, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
+        rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
+        rt.status.set_extra("residual_rms", verdict.residual_rms)
+        rt.status.set_extra("cmd_rms", verdict.cmd_rms)
+        rt.status.set_extra("clipped", verdict.clipped)
+    reader.close()
+    cmd_s.close()
+    dm.close()
+    rt.close()
+    return 0
+
+
+def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
+    """The integrator-state stream: kept across restarts if its shape still fits."""
+    try:
+        old = streams.open(name, shape=(n,), dtype=np.float32)
+        state = old.read().data
+        old.close()
+    except streams.StreamError:
+        state = np.zeros(n, np.float32)
+    s = streams.create(name, (n,), np.float32)
+    s.write(state)
+    return s
+
+
+def _conf_arg(argv):
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    return ap.parse_known_args(argv)[0].conf
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_main(main, "ctrl"))

@@ -1,0 +1,190 @@
+"""The life of a real-time process: arguments, logging, signals, parameter and status blocks.
+
+Every process in `processes/` reads top to bottom the same way::
+
+    rt = RTProcess("mvm", PARAMS, argv, extra=("residual_rms",))
+    ... open streams, warm up kernels ...
+    rt.running_now()
+    while rt.alive:
+        wait, work, post
+        rt.status.tick(...)
+    rt.close()
+
+`RTProcess` owns what is common: ``--conf`` parsing and validation (a bad conf stops here, before
+any segment exists), a log file in the run folder, SIGTERM/SIGINT turned into a clean stop, the
+parameter block (declared once, as a table, in the process module) and the status block, waiting
+for input streams that another process has not created yet, and the real-time settings of the
+interpreter (timer slack, no cyclic GC in the loop).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import gc
+import logging
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+import streams
+from rtc import config
+from rtc.errors import RTCError
+from rtc.params import ParamBlock, StatusBlock
+
+__all__ = ["RTProcess", "stream_name", "dm_channel", "dm_output", "NCHANNELS"]
+
+NCHANNELS = 8  # dm{NN}disp00 .. 07
+
+_PR_SET_TIMERSLACK = 29
+
+
+def stream_name(conf: config.Section, short: str) -> str:
+    """The loop's name for a stream: ``{loop}_{short}`` (e.g. ``pl0_wfsim``)."""
+    return f"{conf.loop.name}_{short}"
+
+
+def dm_output(conf: config.Section) -> str:
+    """The combined DM stream, ``dm{NN}disp``."""
+    return f"dm{conf.loop.dm_index:02d}disp"
+
+
+def dm_channel(conf: config.Section, channel: int) -> str:
+    """A DM channel stream, ``dm{NN}disp{CC}``."""
+    if not 0 <= channel < NCHANNELS:
+        raise ValueError(f"DM channel {channel} does not exist; channels are 0..{NCHANNELS - 1}")
+    return f"dm{conf.loop.dm_index:02d}disp{channel:02d}"
+
+
+def _set_timer_slack(ns: int = 1) -> None:
+    """Ask the kernel for tight sleeps (default slack is 50 us, a visible jitter at 1 kHz)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+class RTProcess:
+    """Common plumbing of one loop process.
+
+    Parameters
+    ----------
+    name : str
+        Process name (``camsim``, ``wfsproc``, ...): names its blocks, log and zenoh keys.
+    params : sequence of rtc.params.Param
+        The process's parameter table.
+    argv : list of str, optional
+        Command line (default ``sys.argv[1:]``): ``--conf FILE``.
+    extra : tuple of str
+        Process-specific status values (published in telemetry).
+    initial : dict, optional
+        Initial parameter values overriding the table's defaults (usually from the conf).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        params: Sequence,
+        argv: Sequence[str] | None = None,
+        extra: tuple[str, ...] = (),
+        initial=None,
+        description: str = "",
+    ):
+        ap = argparse.ArgumentParser(prog=f"python -m processes.{name}", description=description)
+        ap.add_argument("--conf", default=str(config.DEFAULT_CONF), help="loop conf (YAML)")
+        self.args = ap.parse_args(argv)
+        self.name = name
+        self.conf = config.load(self.args.conf)  # ConfigError: caught by run_main
+        self.loop = self.conf.loop.name
+        self.alive = True
+        self._log_setup()
+        init = initial(self.conf) if callable(initial) else (initial or {})
+        self.params = ParamBlock.create(self.loop, name, params, initial=init)
+        self.status = StatusBlock.create(self.loop, name, extra=extra)
+        self.status.set_state("starting")
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+        _set_timer_slack()
+        self.log.info("pid %d, conf %s, loop %s", os.getpid(), self.conf.path, self.loop)
+
+    # ----------------------------------------------------------------- set-up
+    def _log_setup(self) -> None:
+        logdir = Path(self.conf.loop.run_dir) / "logs"
+        logdir.mkdir(parents=True, exist_ok=True)
+        self.log = logging.getLogger(self.name)
+        self.log.setLevel(logging.INFO)
+        fmt = logging.Formatter(f"%(asctime)s {self.name}[%(process)d] %(levelname)s %(message)s")
+        fh = logging.FileHandler(logdir / f"{self.name}.log")
+        fh.setFormatter(fmt)
+        sh = logging.StreamHandler(sys.stderr)
+        sh.setFormatter(fmt)
+        self.log.handlers[:] = [fh, sh]
+        self.log.propagate = False
+
+    def _on_signal(self, signum, frame) -> None:
+        self.alive = False
+
+    def open_input(self, name: str, shape=None, dtype=None, timeout: float = 60.0) -> streams.Stream:
+        """Open a stream another process writes, waiting (heartbeat on) until it exists."""
+        deadline = time.monotonic() + timeout
+        self.status.set_state("waiting", f"for stream {name}")
+        while True:
+            try:
+                return streams.open(name, shape=shape, dtype=dtype)
+            except streams.StreamNotFoundError:
+                if not self.alive or time.monotonic() > deadline:
+                    raise RTCError(f"{self.name}: input stream '{name}' did not appear within {timeout:.0f} s") from None
+                self.status.heartbeat()
+                time.sleep(0.05)
+
+    def open_or_create(self, name: str, shape, dtype, fill: float = 0.0) -> streams.Stream:
+        """Open a stream (e.g. a DM channel, a calibration product) or create it, zero-filled.
+
+        Used for streams that another tool writes later: whoever comes first creates them, and
+        what is already there (a held DM command, a loaded calibration) is kept.
+        """
+        try:
+            return streams.open(name, shape=shape, dtype=dtype)
+        except streams.StreamNotFoundError:
+            s = streams.create(name, shape, dtype, replace=False)
+            s.write(np.full(shape, fill, dtype=dtype))
+            return s
+        except streams.StreamExistsError:  # lost a creation race: the other one wins
+            return streams.open(name, shape=shape, dtype=dtype)
+
+    def running_now(self) -> None:
+        """Mark the end of set-up: state running, and no cyclic GC pauses inside the loop."""
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.status.set_state("running")
+        self.log.info("running")
+
+    # ---------------------------------------------------------------- tear-down
+    def close(self) -> None:
+        self.status.set_state("stopped")
+        self.log.info("stopped")
+        self.params.close()
+        self.status.close()
+        self.params.unlink()
+        self.status.unlink()
+
+
+def run_main(body, name: str) -> int:
+    """Run a process body, turning expected errors into one log line and exit code 2."""
+    try:
+        return body() or 0
+    except RTCError as exc:  # ConfigError, CalibrationError, ...
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    except streams.StreamError as exc:
+        print(f"{name}: stream error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0

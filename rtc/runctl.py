@@ -1,0 +1,275 @@
+"""Start, stop and report the processes of a loop (behind scripts/start.sh, stop.sh, status.sh).
+
+Each process runs as ``python -m processes.NAME --conf FILE`` in its own session, with its pid in
+``{run_dir}/pids/NAME.pid`` and its output in ``{run_dir}/logs/NAME.out``. `stop` leaves nothing
+behind: no process, no stream segment, no semaphore, no parameter or status block of the loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import streams
+from rtc import config
+from rtc.errors import RTCError
+from rtc.params import StatusBlock, list_processes, remove_blocks
+
+__all__ = ["LOOP_PROCS", "start", "stop", "status_rows", "main", "loop_streams", "loop_pids"]
+
+# Start order: each process finds the streams it reads already there, or waits for them.
+LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
+HELPER_PROCS = ("disturb", "psfcam", "logger")
+READY_STATES = ("running", "open")
+
+
+def _pid_dir(conf) -> Path:
+    return Path(conf.loop.run_dir) / "pids"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie is dead for our purposes
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
+    except OSError:
+        return []
+
+
+def loop_pids(conf) -> dict[str, int]:
+    """Live processes of this loop: from the pid files, and from /proc for any pid file lost."""
+    found: dict[str, int] = {}
+    conf_path = str(conf.path)
+    for pid_s in os.listdir("/proc"):
+        if not pid_s.isdigit():
+            continue
+        args = _cmdline(int(pid_s))
+        if "-m" in args and "--conf" in args:
+            mod = args[args.index("-m") + 1] if args.index("-m") + 1 < len(args) else ""
+            cpath = args[args.index("--conf") + 1] if args.index("--conf") + 1 < len(args) else ""
+            if mod.startswith("processes.") and _same_file(cpath, conf_path) and _alive(int(pid_s)):
+                found[mod.split(".", 1)[1]] = int(pid_s)
+    return found
+
+
+def _same_file(a: str, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def loop_streams(conf) -> list[str]:
+    """Stream names that belong to this loop: ``{loop}_*`` and its DM's ``dm{NN}disp*``."""
+    prefix = f"{conf.loop.name}_"
+    dm = f"dm{conf.loop.dm_index:02d}disp"
+    return [i.name for i in streams.list_streams() if i.name.startswith(prefix) or i.name.startswith(dm)]
+
+
+def clean(conf, quiet: bool = False) -> list[str]:
+    """Remove every stream, semaphore and block of the loop and the stale pid files."""
+    removed = []
+    for name in loop_streams(conf):
+        try:
+            streams.remove(name)
+            removed.append(f"stream {name}")
+        except streams.StreamError:
+            pass
+    for proc in list_processes(conf.loop.name):
+        remove_blocks(conf.loop.name, proc)
+        removed.append(f"blocks {conf.loop.name}.{proc}")
+    pdir = _pid_dir(conf)
+    if pdir.is_dir():
+        for f in pdir.glob("*.pid"):
+            f.unlink(missing_ok=True)
+    if removed and not quiet:
+        print(f"removed what was left of loop {conf.loop.name}: " + ", ".join(removed))
+    return removed
+
+
+def ensure_model(conf) -> None:
+    """Build the optical-model cache if this conf has none (the camera never builds it)."""
+    from rtc import optics
+
+    try:
+        optics.load_model(conf)
+    except optics.ModelCacheError:
+        print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
+        optics.build_model(conf)
+
+
+def spawn(conf, proc: str) -> int:
+    """Start one process in the background; return its pid."""
+    if importlib.util.find_spec(f"processes.{proc}") is None:
+        raise RTCError(f"no process module processes.{proc}")
+    logdir = Path(conf.loop.run_dir) / "logs"
+    logdir.mkdir(parents=True, exist_ok=True)
+    _pid_dir(conf).mkdir(parents=True, exist_ok=True)
+    out = open(logdir / f"{proc}.out", "ab")
+    p = subprocess.Popen(
+        [sys.executable, "-m", f"processes.{proc}", "--conf", str(conf.path)],
+        stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        start_new_session=True, cwd=str(config.PROJECT_ROOT),
+    )
+    (_pid_dir(conf) / f"{proc}.pid").write_text(f"{p.pid}\n")
+    return p.pid
+
+
+def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
+    """Wait until every process's status says running (or open), or fail naming the one that did not."""
+    deadline = time.monotonic() + timeout
+    pending = dict(procs)
+    while pending:
+        for proc, pid in list(pending.items()):
+            if not _alive(pid):
+                log = Path(conf.loop.run_dir) / "logs" / f"{proc}.out"
+                tail = log.read_text(errors="replace").strip().splitlines()[-5:] if log.exists() else []
+                raise RTCError(f"{proc} (pid {pid}) died while starting; last lines of {log}:\n  " + "\n  ".join(tail))
+            try:
+                snap = StatusBlock.open(conf.loop.name, proc).snapshot()
+            except Exception:
+                continue
+            if snap["pid"] == pid and snap["state"] in READY_STATES:
+                del pending[proc]
+        if pending and time.monotonic() > deadline:
+            raise RTCError(f"not ready after {timeout:.0f} s: {', '.join(pending)} (see {conf.loop.run_dir}/logs)")
+        time.sleep(0.05)
+
+
+def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
+    """Start the loop's processes; refuse if any is already running; clean a crashed run first."""
+    running = loop_pids(conf)
+    clash = {p: pid for p, pid in running.items() if p in procs}
+    if clash:
+        raise RTCError(
+            f"loop {conf.loop.name} is already running ({', '.join(f'{p} pid {pid}' for p, pid in clash.items())}); "
+            f"stop it first with scripts/stop.sh {conf.path}"
+        )
+    if not running:
+        clean(conf)
+    ensure_model(conf)
+    started = {}
+    try:
+        for proc in procs:
+            started[proc] = spawn(conf, proc)
+        wait_ready(conf, started, timeout)
+    except BaseException:
+        stop(conf, quiet=True)
+        raise
+    return started
+
+
+def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]:
+    """Stop the loop's processes (SIGTERM, then SIGKILL after `grace` s) and clean up after them."""
+    running = loop_pids(conf)
+    if procs is not None:
+        running = {p: pid for p, pid in running.items() if p in procs}
+    for pid in running.values():
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + grace
+    while any(_alive(pid) for pid in running.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for proc, pid in running.items():
+        if _alive(pid):
+            print(f"{proc} (pid {pid}) ignored SIGTERM for {grace:.0f} s: killing it", file=sys.stderr)
+            os.kill(pid, signal.SIGKILL)
+    while any(_alive(pid) for pid in running.values()):
+        time.sleep(0.02)
+    if procs is None:
+        clean(conf, quiet=True)
+    else:
+        for proc in running:
+            remove_blocks(conf.loop.name, proc)
+            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    return list(running)
+
+
+def status_rows(conf) -> list[dict]:
+    """One row per known process of the loop, from its status block."""
+    rows = []
+    pids = loop_pids(conf)
+    names = list(dict.fromkeys([*LOOP_PROCS, *HELPER_PROCS, *list_processes(conf.loop.name)]))
+    for proc in names:
+        try:
+            snap = StatusBlock.open(conf.loop.name, proc).snapshot()
+        except Exception:
+            if proc in pids:
+                rows.append({"proc": proc, "pid": pids[proc], "alive": True, "state": "no status"})
+            continue
+        snap["proc"] = proc
+        rows.append(snap)
+    return rows
+
+
+# ---------------------------------------------------------------------------- command line
+def _cmd_start(conf, args) -> int:
+    procs = tuple(args.procs) if args.procs else LOOP_PROCS
+    t0 = time.monotonic()
+    pids = start(conf, procs)
+    print(f"loop {conf.loop.name} running ({time.monotonic() - t0:.1f} s): "
+          + ", ".join(f"{p} {pid}" for p, pid in pids.items()))
+    print(f"logs in {conf.loop.run_dir}/logs; status: scripts/status.sh; stop: scripts/stop.sh")
+    return 0
+
+
+def _cmd_stop(conf, args) -> int:
+    stopped = stop(conf, tuple(args.procs) if args.procs else None)
+    if stopped:
+        print(f"loop {conf.loop.name}: stopped {', '.join(stopped)}; no segment or semaphore left")
+    else:
+        print(f"loop {conf.loop.name} is not running (nothing to stop)")
+    return 0
+
+
+def _cmd_status(conf, args) -> int:
+    from rtc.statusview import print_status
+
+    rows = status_rows(conf)
+    print_status(conf, rows, as_json=args.json)
+    return 0 if rows else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rtc.runctl", description=__doc__.splitlines()[0])
+    ap.add_argument("command", choices=("start", "stop", "status", "clean"))
+    ap.add_argument("procs", nargs="*", help="only these processes (default: the whole loop)")
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        conf = config.load(args.conf)
+        if args.command == "clean":
+            clean(conf)
+            return 0
+        return {"start": _cmd_start, "stop": _cmd_stop, "status": _cmd_status}[args.command](conf, args)
+    except RTCError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,88 @@
+"""Frame processing of the PLWFS: the math of the wfsproc process.
+
+``signal_i = (sum_px w_i(px) (frame(px) - dark(px))) / (sum_j flux_j) - ref_i``
+
+The 19 weighted photometry masks are stored sparse (pixel index, weight) so the per-frame cost is
+the spot footprints, not the whole frame.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["Photometry", "extract_ports"]
+
+
+@numba.njit(nogil=True, cache=True)
+def _extract(frame, dark, start, index, weight, ref, out):
+    flat = frame.ravel()
+    dflat = dark.ravel()
+    n = out.shape[0]
+    total = 0.0
+    for i in range(n):
+        s = 0.0
+        for j in range(start[i], start[i + 1]):
+            px = index[j]
+            s += weight[j] * (np.float64(flat[px]) - dflat[px])
+        out[i] = s
+        total += s
+    if total > 0.0 and np.isfinite(total):
+        inv = 1.0 / total
+        for i in range(n):
+            out[i] = out[i] * inv - ref[i]
+    else:  # no light (or a corrupt frame): a zero signal, never NaN
+        for i in range(n):
+            out[i] = 0.0
+    return total
+
+
+class Photometry:
+    """Extracts the port fluxes from detector frames with fixed weighted masks.
+
+    Parameters
+    ----------
+    masks : ndarray, (nports, H, W)
+        Photometry weights per port (e.g. `rtc.optics.spot_masks`). Weights below
+        ``threshold`` times a mask's peak are dropped.
+    """
+
+    def __init__(self, masks: np.ndarray, threshold: float = 1e-3):
+        masks = np.asarray(masks, np.float64)
+        self.nports = masks.shape[0]
+        self.frame_shape = masks.shape[1:]
+        start = [0]
+        index, weight = [], []
+        for m in masks.reshape(self.nports, -1):
+            keep = np.flatnonzero(m > threshold * m.max())
+            index.append(keep)
+            weight.append(m[keep])
+            start.append(start[-1] + keep.size)
+        self._start = np.asarray(start, np.int64)
+        self._index = np.concatenate(index).astype(np.int64)
+        self._weight = np.concatenate(weight).astype(np.float64)
+
+    def compute_into(self, frame: np.ndarray, dark: np.ndarray, ref: np.ndarray, out: np.ndarray) -> float:
+        """Write the normalised, reference-subtracted signal into `out`; return the total flux.
+
+        Parameters
+        ----------
+        frame : ndarray (H, W), uint16 or float32, ADU
+        dark : ndarray (H, W) float32, ADU
+        ref : ndarray (nports,) float32, normalised flux of the reference
+        out : ndarray (nports,) float32, written in place
+        """
+        return _extract(frame, dark, self._start, self._index, self._weight, ref, out)
+
+    def warmup(self, dtype) -> None:
+        """Compile the kernel for this frame dtype before the loop starts."""
+        f = np.zeros(self.frame_shape, dtype)
+        d = np.zeros(self.frame_shape, np.float32)
+        r = np.zeros(self.nports, np.float32)
+        self.compute_into(f, d, r, np.zeros(self.nports, np.float32))
+
+
+def extract_ports(masks: np.ndarray, frame: np.ndarray, dark: np.ndarray | None = None) -> np.ndarray:
+    """Plain-numpy port fluxes (no normalisation): the independent answer tests compare with."""
+    f = np.asarray(frame, np.float64) - (0.0 if dark is None else dark)
+    return np.tensordot(np.asarray(masks, np.float64), f, axes=([1, 2], [0, 1]))
