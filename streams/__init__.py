@@ -1,0 +1,29 @@
+"""Shared-memory streams: one writer, many readers, per-reader semaphores, in /dev/shm.
+
+The public package surface is intentionally small::
+
+    s = streams.create("pl0_wfssig", (19,), "float32")   # writer
+    s.write(x, source_cnt=c, source_time_ns=t)
+    r = streams.open("pl0_wfssig", (19,), "float32")      # reader
+    with streams.Reader(r) as rd:
+        res = rd.wait(1.0)
+        if res.status is streams.OK:
+            stamp = r.read_into(buf)
+
+The byte layout is documented in docs/streams.md; the CLI is ``python -m streams``.
+"""
+
+from .admin import ReaderInfo, StreamInfo, list_streams, remove, remove_stale
+from .errors import (StreamClosedError, StreamError, StreamExistsError, StreamFormatError,
+                     StreamMismatchError, StreamNotFoundError)
+from .reader import OK, RECREATED, TIMEOUT, WRITER_DEAD, Reader, Status, WaitResult
+from .segment import Frame, Stamp, Stream, create
+from .segment import open_stream as open  # noqa: A001 - streams.open is the documented name
+
+__all__ = [
+    "create", "open", "remove", "remove_stale", "list_streams",
+    "Stream", "Reader", "Frame", "Stamp", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
+    "OK", "TIMEOUT", "WRITER_DEAD", "RECREATED",
+    "StreamError", "StreamNotFoundError", "StreamExistsError", "StreamMismatchError",
+    "StreamFormatError", "StreamClosedError",
+]

@@ -1,0 +1,139 @@
+"""Byte layout of a stream segment (the single source of truth; docs/streams.md describes it).
+
+A stream is one file, ``/dev/shm/<name>.stream``: a 4096-byte header followed by the payload.
+Every integer is little-endian. The header's word fields are all 8-byte aligned so that the
+Python side can see the header as an array of uint64 words (``WORD_*`` indices below).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+
+from .errors import StreamError
+
+__all__ = [
+    "SHM_DIR", "MAGIC", "VERSION", "HEADER_BYTES", "SLOT_COUNT", "SLOT_BYTES", "MAX_NDIM",
+    "stream_path", "check_name", "encode_dtype", "decode_dtype", "check_shape",
+]
+
+SHM_DIR = "/dev/shm"
+SUFFIX = ".stream"
+MAGIC = b"PLWFSSTM"
+VERSION = 1
+HEADER_BYTES = 4096
+MAX_NDIM = 8
+NAME_BYTES = 64
+DTYPE_BYTES = 8
+SLOT_COUNT = 32
+SLOT_BYTES = 64
+SEM_NAME_BYTES = 40
+
+# byte offsets of the static part (written once at creation)
+OFF_MAGIC = 0          # char[8]
+OFF_VERSION = 8        # u32
+OFF_HEADER_BYTES = 12  # u32
+OFF_NAME = 16          # char[64], NUL padded
+OFF_DTYPE = 80         # char[8], numpy typestr ("<f4"), NUL padded
+OFF_NDIM = 88          # u32
+OFF_ITEMSIZE = 92      # u32, bytes per element
+OFF_SHAPE = 96         # u64[8], unused dimensions are 0
+OFF_DATA_BYTES = 160   # u64
+OFF_CREATION_ID = 168  # u64
+OFF_FLAGS = 176        # u64
+OFF_SLOT_COUNT = 184   # u32
+OFF_SLOT_BYTES = 188   # u32
+# the dynamic part, starting on its own 64-byte cache line
+OFF_SEQ = 192             # u64, seqlock: odd while a write is in progress
+OFF_FRAMES_WRITTEN = 200  # u64, CACAO's cnt0
+OFF_WRITE_TIME = 208      # u64, CLOCK_MONOTONIC ns of the last commit
+OFF_SOURCE_CNT = 216      # u64, origin frame counter carried forward
+OFF_SOURCE_TIME = 224     # u64, CLOCK_MONOTONIC ns of the origin frame
+OFF_WRITER_PID = 232      # u64
+OFF_WRITER_START = 240    # u64, field 22 of /proc/<pid>/stat (detects pid reuse), 0 if unknown
+OFF_SLOTS_VERSION = 248   # u64, bumped by every slot registration or release
+OFF_SLOTS = 256           # SLOT_COUNT slots of SLOT_BYTES each
+# inside a slot
+SLOT_GEN = 0       # u64, odd = active, even = free
+SLOT_PID = 8       # u64, reader pid
+SLOT_LAST_CNT = 16 # u64, frames_written the reader last consumed (informational)
+SLOT_SEM = 24      # char[40], POSIX semaphore name with its leading '/', NUL padded
+
+FLAG_OBSOLETE = 1  # the segment was re-created or removed: readers must re-attach
+
+# the same offsets as indices into the header seen as uint64 words
+WORD_FLAGS = OFF_FLAGS // 8
+WORD_SEQ = OFF_SEQ // 8
+WORD_FRAMES_WRITTEN = OFF_FRAMES_WRITTEN // 8
+WORD_WRITE_TIME = OFF_WRITE_TIME // 8
+WORD_SOURCE_CNT = OFF_SOURCE_CNT // 8
+WORD_SOURCE_TIME = OFF_SOURCE_TIME // 8
+WORD_WRITER_PID = OFF_WRITER_PID // 8
+WORD_WRITER_START = OFF_WRITER_START // 8
+WORD_SLOTS_VERSION = OFF_SLOTS_VERSION // 8
+
+
+def slot_word(slot: int, field: int) -> int:
+    """Index, in the header as uint64 words, of ``field`` (a SLOT_* offset) of reader slot ``slot``."""
+    return (OFF_SLOTS + slot * SLOT_BYTES + field) // 8
+
+
+def slot_offset(slot: int, field: int) -> int:
+    """Byte offset in the header of ``field`` (a SLOT_* offset) of reader slot ``slot``."""
+    return OFF_SLOTS + slot * SLOT_BYTES + field
+
+
+assert OFF_SLOTS + SLOT_COUNT * SLOT_BYTES <= HEADER_BYTES
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
+_KINDS = "biufc"  # bool, signed, unsigned, float, complex
+
+
+def stream_path(name: str) -> str:
+    """Path of the segment file of stream ``name``."""
+    return os.path.join(SHM_DIR, name + SUFFIX)
+
+
+def check_name(name: str) -> str:
+    """Return ``name`` if it is a valid stream name, else raise StreamError saying why."""
+    if not isinstance(name, str) or not _NAME_RE.match(name) or len(name) >= NAME_BYTES:
+        raise StreamError(
+            f"invalid stream name {name!r}: use 1 to {NAME_BYTES - 1} characters from "
+            "A-Z a-z 0-9 _ . - (not starting with . or -)")
+    return name
+
+
+def check_shape(shape) -> tuple[int, ...]:
+    """Return ``shape`` as a tuple of positive ints, or raise StreamError naming the bad value."""
+    if isinstance(shape, (int, np.integer)):
+        shape = (int(shape),)
+    try:
+        dims = tuple(int(d) for d in shape)
+    except TypeError:
+        raise StreamError(f"invalid stream shape {shape!r}: expected a tuple of positive ints") from None
+    if len(dims) > MAX_NDIM or any(d <= 0 for d in dims) or any(int(d) != d for d in shape):
+        raise StreamError(
+            f"invalid stream shape {shape!r}: expected 0 to {MAX_NDIM} dimensions, each >= 1")
+    return dims
+
+
+def encode_dtype(dtype) -> tuple[np.dtype, bytes]:
+    """Return the numpy dtype and its 8-byte typestr field; raise StreamError if unsupported."""
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise StreamError(f"invalid stream dtype {dtype!r}: not a numpy dtype") from None
+    if dt.kind not in _KINDS or dt.fields is not None or dt.subdtype is not None:
+        raise StreamError(
+            f"invalid stream dtype {dt}: only plain bool, integer, float and complex dtypes are allowed")
+    if dt.byteorder == ">" or (dt.byteorder == "=" and np.little_endian is False):
+        raise StreamError(f"invalid stream dtype {dt}: streams are little-endian")
+    dt = dt.newbyteorder("<") if dt.itemsize > 1 else dt
+    return dt, dt.str.encode().ljust(DTYPE_BYTES, b"\0")
+
+
+def decode_dtype(field: bytes) -> np.dtype:
+    """Inverse of encode_dtype: numpy dtype from the 8-byte typestr field."""
+    return np.dtype(field.rstrip(b"\0").decode("ascii"))

@@ -1,0 +1,189 @@
+"""Segment files: create one atomically, map one and check its header, retire an old one."""
+
+from __future__ import annotations
+
+import mmap
+import os
+import struct
+
+import numpy as np
+import posix_ipc
+
+from . import layout as L
+from .errors import StreamExistsError, StreamFormatError, StreamNotFoundError
+from .liveness import process_start
+from .slots import active_slots
+
+__all__ = ["Mapping", "create_segment", "map_segment", "retire", "read_static"]
+
+
+class Mapping:
+    """An open, mapped segment file and the views the Stream uses on it."""
+
+    def __init__(self, fd: int, mm: mmap.mmap, static: dict, inode: int):
+        self.fd = fd
+        self.mm = mm
+        self.inode = inode
+        self.name = static["name"]
+        self.shape = static["shape"]
+        self.dtype = static["dtype"]
+        self.creation_id = static["creation_id"]
+        self.path = L.stream_path(self.name)
+        self.words = memoryview(mm)[:L.HEADER_BYTES].cast("Q")
+        count = int(np.prod(self.shape, dtype=np.int64))
+        self.data = np.frombuffer(mm, self.dtype, count, L.HEADER_BYTES).reshape(self.shape)
+
+    def close(self) -> None:
+        """Release the views and unmap; an outside view of ``data`` keeps the memory alive."""
+        if self.mm is None:
+            return
+        self.words.release()
+        self.data = None
+        try:
+            self.mm.close()
+        except BufferError:
+            pass  # someone still holds a view of the payload: the GC unmaps it later
+        os.close(self.fd)
+        self.mm = None
+
+
+def read_static(buf, path: str) -> dict:
+    """Check magic, version and sizes of a header; return name, shape, dtype, sizes, ids."""
+    if len(buf) < L.HEADER_BYTES or bytes(buf[0:8]) != L.MAGIC:
+        raise StreamFormatError(f"{path} is not a stream segment (bad magic or too short)")
+    version, header_bytes = struct.unpack_from("<II", buf, L.OFF_VERSION)
+    if version != L.VERSION:
+        raise StreamFormatError(f"{path} has stream format version {version}; "
+                                f"this code reads version {L.VERSION} only")
+    name = bytes(buf[L.OFF_NAME:L.OFF_NAME + L.NAME_BYTES]).split(b"\0", 1)[0].decode("ascii")
+    dtype = L.decode_dtype(bytes(buf[L.OFF_DTYPE:L.OFF_DTYPE + L.DTYPE_BYTES]))
+    ndim, itemsize = struct.unpack_from("<II", buf, L.OFF_NDIM)
+    shape = struct.unpack_from(f"<{L.MAX_NDIM}Q", buf, L.OFF_SHAPE)[:ndim]
+    data_bytes, creation_id = struct.unpack_from("<QQ", buf, L.OFF_DATA_BYTES)
+    expected = int(np.prod(shape, dtype=np.int64)) * itemsize
+    if (header_bytes != L.HEADER_BYTES or ndim > L.MAX_NDIM or itemsize != dtype.itemsize
+            or data_bytes != expected or len(buf) < header_bytes + data_bytes):
+        raise StreamFormatError(f"{path} has an inconsistent header (header_bytes {header_bytes}, "
+                                f"shape {shape}, itemsize {itemsize}, data_bytes {data_bytes}, "
+                                f"file {len(buf)} bytes)")
+    return {"name": name, "shape": tuple(int(d) for d in shape), "dtype": dtype,
+            "data_bytes": data_bytes, "creation_id": creation_id}
+
+
+def map_segment(name: str) -> Mapping:
+    """Open and map stream ``name``'s segment; raise StreamNotFoundError if there is none."""
+    path = L.stream_path(L.check_name(name))
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        raise StreamNotFoundError(
+            f"stream {name!r} does not exist (no {path}); create it with "
+            f"streams.create({name!r}, shape, dtype) first") from None
+    try:
+        st = os.fstat(fd)
+        if st.st_size < L.HEADER_BYTES:
+            raise StreamFormatError(f"{path} is not a stream segment ({st.st_size} bytes)")
+        mm = mmap.mmap(fd, st.st_size)
+        try:
+            static = read_static(mm, path)
+        except BaseException:
+            mm.close()
+            raise
+    except BaseException:
+        os.close(fd)
+        raise
+    return Mapping(fd, mm, static, st.st_ino)
+
+
+def _write_header(mm: mmap.mmap, name: str, shape: tuple, dt: np.dtype, dtype_field: bytes,
+                  data_bytes: int) -> None:
+    mm[0:8] = L.MAGIC
+    struct.pack_into("<II", mm, L.OFF_VERSION, L.VERSION, L.HEADER_BYTES)
+    mm[L.OFF_NAME:L.OFF_NAME + L.NAME_BYTES] = name.encode("ascii").ljust(L.NAME_BYTES, b"\0")
+    mm[L.OFF_DTYPE:L.OFF_DTYPE + L.DTYPE_BYTES] = dtype_field
+    struct.pack_into("<II", mm, L.OFF_NDIM, len(shape), dt.itemsize)
+    struct.pack_into(f"<{L.MAX_NDIM}Q", mm, L.OFF_SHAPE, *(shape + (0,) * (L.MAX_NDIM - len(shape))))
+    creation_id = int.from_bytes(os.urandom(8), "little")
+    struct.pack_into("<QQQ", mm, L.OFF_DATA_BYTES, data_bytes, creation_id, 0)
+    struct.pack_into("<II", mm, L.OFF_SLOT_COUNT, L.SLOT_COUNT, L.SLOT_BYTES)
+    struct.pack_into("<QQ", mm, L.OFF_WRITER_PID, os.getpid(), process_start())
+
+
+def create_segment(name: str, shape, dtype, *, replace: bool) -> Mapping:
+    """Write a new segment under a temporary name, then rename it into place (atomic)."""
+    path = L.stream_path(L.check_name(name))
+    shape = L.check_shape(shape)
+    dt, dtype_field = L.encode_dtype(dtype)
+    if not replace and os.path.exists(path):
+        raise StreamExistsError(f"stream {name!r} already exists ({path}); "
+                                "pass replace=True to re-create it, or streams.remove it first")
+    data_bytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    tmp = os.path.join(L.SHM_DIR, f".{name}.stream.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        os.ftruncate(fd, L.HEADER_BYTES + data_bytes)
+        mm = mmap.mmap(fd, L.HEADER_BYTES + data_bytes)
+        _write_header(mm, name, shape, dt, dtype_field, data_bytes)
+        old = _open_old(path) if replace else None
+        if replace:
+            os.rename(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)  # fails if someone created it meanwhile
+            except FileExistsError:
+                raise StreamExistsError(f"stream {name!r} already exists ({path})") from None
+            finally:
+                os.unlink(tmp)
+        if old is not None:
+            retire(*old)
+        static = read_static(mm, path)
+    except BaseException:
+        os.close(fd)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return Mapping(fd, mm, static, os.fstat(fd).st_ino)
+
+
+def _open_old(path: str):
+    """Map an existing segment to retire it after the rename; None if absent or not a stream."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except FileNotFoundError:
+        return None
+    try:
+        size = os.fstat(fd).st_size
+        if size < L.HEADER_BYTES:
+            return None
+        mm = mmap.mmap(fd, L.HEADER_BYTES)
+        if bytes(mm[0:8]) != L.MAGIC:
+            mm.close()
+            return None
+        return mm, None
+    finally:
+        os.close(fd)
+
+
+def retire(mm: mmap.mmap, _unused=None, *, unlink_sems: bool = False) -> None:
+    """Mark a segment obsolete and post all its readers, so their waits return RECREATED.
+
+    With ``unlink_sems`` also unlink the readers' semaphores (used by streams.remove).
+    """
+    words = memoryview(mm)[:L.HEADER_BYTES].cast("Q")
+    try:
+        words[L.WORD_FLAGS] |= L.FLAG_OBSOLETE
+        for info in active_slots(mm, words):
+            try:
+                sem = posix_ipc.Semaphore(info.sem_name)
+            except (posix_ipc.ExistentialError, ValueError):
+                continue
+            sem.release()
+            sem.close()
+            if unlink_sems:
+                try:
+                    sem.unlink()
+                except posix_ipc.ExistentialError:
+                    pass
+    finally:
+        words.release()
+        mm.close()

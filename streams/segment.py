@@ -1,0 +1,336 @@
+"""A stream handle: map a segment, write frames (seqlock + semaphore posts), read them untorn."""
+
+from __future__ import annotations
+
+import contextlib
+import mmap
+import os
+import time
+from typing import Iterator, NamedTuple
+
+import numpy as np
+
+from . import layout as L
+from .errors import StreamClosedError, StreamError, StreamMismatchError
+from .liveness import pid_alive, process_start
+from .mapping import Mapping, create_segment, map_segment
+from .slots import Poster, active_slots, reclaim_dead
+
+__all__ = ["Stream", "Frame", "Stamp", "create", "open_stream"]
+
+_SEQ = L.WORD_SEQ
+_FW = L.WORD_FRAMES_WRITTEN
+_WT = L.WORD_WRITE_TIME
+_SC = L.WORD_SOURCE_CNT
+_ST = L.WORD_SOURCE_TIME
+_FLAGS = L.WORD_FLAGS
+_RECLAIM_PERIOD_NS = 1_000_000_000  # how often a writer looks for dead readers' slots
+
+
+class Stamp(NamedTuple):
+    """What identifies a frame: its counter, write time and origin (CLOCK_MONOTONIC ns)."""
+
+    cnt: int
+    write_time_ns: int
+    source_cnt: int
+    source_time_ns: int
+
+
+class Frame(NamedTuple):
+    """A copy of one frame with its stamp."""
+
+    data: np.ndarray
+    cnt: int
+    write_time_ns: int
+    source_cnt: int
+    source_time_ns: int
+
+
+def _mismatch(name: str, shape, dtype, exp_shape, exp_dtype) -> None:
+    bad_shape = exp_shape is not None and tuple(exp_shape) != shape
+    bad_dtype = exp_dtype is not None and np.dtype(exp_dtype) != dtype
+    if bad_shape or bad_dtype:
+        want_shape = shape if exp_shape is None else tuple(exp_shape)
+        want_dtype = dtype if exp_dtype is None else np.dtype(exp_dtype)
+        raise StreamMismatchError(
+            f"stream {name!r} has shape {shape} dtype {dtype}, "
+            f"expected shape {want_shape} dtype {want_dtype}")
+
+
+class Stream:
+    """One process's handle on a stream; get one from streams.create or streams.open.
+
+    Attributes
+    ----------
+    name : str
+    shape : tuple of int
+    dtype : numpy.dtype
+    data : ndarray
+        Zero-copy view of the payload (plain, C-contiguous, writable; numba kernels take it).
+        Reading it directly may see a frame being written: use read/read_into for untorn copies.
+    """
+
+    def __init__(self, m: Mapping, expect_shape=None, expect_dtype=None, owner: bool = False):
+        self._attach(m)
+        self._expect = (expect_shape, expect_dtype)
+        self._owner = owner  # created by this handle (reattach makes no sense then)
+        self._poster = Poster()
+        self._pid = os.getpid()
+        self._claimed = owner  # writer_pid already names this process
+        self._next_reclaim = 0
+        # per-handle consumption accounting, used by Reader.wait (see reader.py)
+        self._accounted = 0
+        self._announced = 0
+        self._pending = 0
+        self._read_since_wait = True
+
+    def _attach(self, m: Mapping) -> None:
+        self._m = m
+        self.name = m.name
+        self.shape = m.shape
+        self.dtype = m.dtype
+        self.path = m.path
+        self.inode = m.inode
+        self.creation_id = m.creation_id
+        self._h = m.words
+        self.data = m.data
+
+    # ---- header fields -------------------------------------------------------------------
+    @property
+    def cnt(self) -> int:
+        """Frames written so far (CACAO's cnt0); 0 before the first write."""
+        return self._h[_FW]
+
+    frames_written = cnt
+
+    @property
+    def write_time_ns(self) -> int:
+        """CLOCK_MONOTONIC time of the last commit, ns (0 before the first write)."""
+        return self._h[_WT]
+
+    @property
+    def source_cnt(self) -> int:
+        """Origin frame counter of the last frame."""
+        return self._h[_SC]
+
+    @property
+    def source_time_ns(self) -> int:
+        """Origin time of the last frame, CLOCK_MONOTONIC ns."""
+        return self._h[_ST]
+
+    @property
+    def writer_pid(self) -> int:
+        """Pid of the process that created the stream or last started writing it."""
+        return self._h[L.WORD_WRITER_PID]
+
+    @property
+    def obsolete(self) -> bool:
+        """True once the segment was re-created or removed (re-attach to see the new one)."""
+        return bool(self._h[_FLAGS] & L.FLAG_OBSOLETE)
+
+    def writer_alive(self) -> bool:
+        """True if the writer process is alive (zombies and recycled pids count as dead)."""
+        return pid_alive(self._h[L.WORD_WRITER_PID], self._h[L.WORD_WRITER_START])
+
+    def readers(self) -> list:
+        """Active reader slots: SlotInfo(slot, gen, pid, sem_name, last_cnt)."""
+        return active_slots(self._m.mm, self._h)
+
+    def reclaim_dead_readers(self) -> int:
+        """Free the slots of dead readers (and unlink their semaphores); return how many."""
+        return reclaim_dead(self._m.fd, self._m.mm, self._h)
+
+    # ---- writing -------------------------------------------------------------------------
+    def _claim(self) -> None:
+        self._h[L.WORD_WRITER_PID] = self._pid
+        self._h[L.WORD_WRITER_START] = process_start()
+        self._claimed = True
+
+    def _commit(self, seq: int, source_cnt, source_time_ns) -> int:
+        h = self._h
+        t = time.monotonic_ns()
+        n = h[_FW] + 1
+        h[_FW] = n
+        h[_WT] = t
+        h[_SC] = n if source_cnt is None else source_cnt
+        h[_ST] = t if source_time_ns is None else source_time_ns
+        h[_SEQ] = seq + 2
+        if h[L.WORD_SLOTS_VERSION] != self._poster.version:
+            self._poster.refresh(self._m.mm, h)
+        for post in self._poster.posts:
+            post()
+        if t > self._next_reclaim:  # housekeeping after the posts, so no reader waits for it
+            self._next_reclaim = t + _RECLAIM_PERIOD_NS
+            if any(not pid_alive(s.pid) for s in active_slots(self._m.mm, h)):
+                reclaim_dead(self._m.fd, self._m.mm, h, block=False)
+        return n
+
+    def write(self, array, *, source_cnt: int | None = None,
+              source_time_ns: int | None = None) -> int:
+        """Copy ``array`` in, commit it, and wake every registered reader.
+
+        Parameters
+        ----------
+        array : array_like
+            The frame; broadcast to the stream's shape and cast to its dtype (same-kind casts
+            only: float64 into float32 is fine, float into an integer stream raises TypeError).
+        source_cnt, source_time_ns : int, optional
+            Origin stamp to carry forward (frame counter, CLOCK_MONOTONIC ns). If None the
+            frame is its own origin: the new frames_written and the write time.
+
+        Returns
+        -------
+        int
+            The new frames_written.
+        """
+        if not self._claimed:
+            self._claim()
+        h = self._h
+        seq = h[_SEQ]
+        h[_SEQ] = seq + 1
+        try:
+            np.copyto(self.data, array, casting="same_kind")
+        except BaseException:
+            h[_SEQ] = seq + 2  # the payload may be partly overwritten, but the stamp is unchanged
+            raise
+        return self._commit(seq, source_cnt, source_time_ns)
+
+    @contextlib.contextmanager
+    def writing(self, source_cnt: int | None = None,
+                source_time_ns: int | None = None) -> Iterator[np.ndarray]:
+        """Fill the payload in place: ``with s.writing() as buf: buf[...] = x``.
+
+        The frame is committed and readers are woken when the block exits. If the block raises,
+        nothing is committed (the payload may be partly modified; the stamp is unchanged).
+        """
+        if not self._claimed:
+            self._claim()
+        h = self._h
+        seq = h[_SEQ]
+        h[_SEQ] = seq + 1
+        try:
+            yield self.data
+        except BaseException:
+            h[_SEQ] = seq + 2
+            raise
+        self._commit(seq, source_cnt, source_time_ns)
+
+    # ---- reading -------------------------------------------------------------------------
+    def _wait_even(self, seq: int, spins: int) -> None:
+        if spins < 100:
+            os.sched_yield()
+            return
+        time.sleep(1e-4)
+        if spins > 20000 and not self.writer_alive():
+            raise StreamError(f"stream {self.name!r}: its writer (pid {self.writer_pid}) died "
+                              "in the middle of a write; the last frame is lost")
+
+    def read_into(self, out: np.ndarray) -> Stamp:
+        """Copy the latest frame into ``out`` (no allocation), never torn; return its Stamp."""
+        h = self._h
+        data = self.data
+        spins = 0
+        while True:
+            seq = h[_SEQ]
+            if seq & 1:
+                spins += 1
+                self._wait_even(seq, spins)
+                continue
+            np.copyto(out, data)
+            c = h[_FW]
+            stamp = Stamp(c, h[_WT], h[_SC], h[_ST])
+            if h[_SEQ] == seq:
+                break
+            spins += 1
+        if c > self._accounted:
+            self._pending += c - self._accounted - 1
+            self._accounted = c
+        self._read_since_wait = True
+        return stamp
+
+    def read(self) -> Frame:
+        """A copy of the latest frame with its stamp, never torn."""
+        out = np.empty(self.shape, self.dtype)
+        return Frame(out, *self.read_into(out))
+
+    # ---- life cycle ----------------------------------------------------------------------
+    def reattach(self) -> None:
+        """Map the stream's current segment after a re-creation (same name, maybe a new shape).
+
+        The shape and dtype given to streams.open are checked again (StreamMismatchError).
+        Views of the old ``data`` stay valid but show the old, dead segment.
+        """
+        if self._m is None:
+            raise StreamClosedError(f"stream {self.name!r} is closed")
+        new = map_segment(self.name)
+        try:
+            _mismatch(self.name, new.shape, new.dtype, *self._expect)
+        except StreamMismatchError:
+            new.close()
+            raise
+        old = self._m
+        self._poster.close()
+        self._attach(new)
+        old.close()
+        self._owner = False
+        self._claimed = False
+        c = self._h[_FW]
+        self._accounted = self._announced = c
+        self._pending = 0
+        self._read_since_wait = True
+
+    def close(self) -> None:
+        """Unmap the segment (the stream itself lives on; streams.remove deletes it)."""
+        if self._m is not None:
+            self._poster.close()
+            self._h = None
+            self.data = None
+            self._m.close()
+            self._m = None
+
+    @property
+    def closed(self) -> bool:
+        return self._m is None
+
+    def __enter__(self) -> "Stream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._m is None else f"cnt={self.cnt}"
+        return f"<Stream {self.name!r} shape={self.shape} dtype={self.dtype} {state}>"
+
+
+def create(name: str, shape, dtype, *, replace: bool = True) -> Stream:
+    """Create stream ``name`` in /dev/shm and return its handle (this process is its writer).
+
+    Parameters
+    ----------
+    name : str
+        Stream name (A-Z a-z 0-9 _ . -); the segment is /dev/shm/<name>.stream.
+    shape : tuple of int
+    dtype : numpy dtype
+    replace : bool
+        If a stream of that name exists: True re-creates it (its readers are woken and see
+        RECREATED); False raises StreamExistsError.
+    """
+    return Stream(create_segment(name, shape, dtype, replace=replace), owner=True)
+
+
+def open_stream(name: str, shape=None, dtype=None) -> Stream:
+    """Open existing stream ``name``; check ``shape`` and ``dtype`` if given.
+
+    Raises StreamNotFoundError (naming the stream and how to create it) or StreamMismatchError
+    (naming the stream and both the expected and actual shape and dtype).
+    """
+    m = map_segment(name)
+    try:
+        _mismatch(name, m.shape, m.dtype, shape, dtype)
+    except StreamMismatchError:
+        m.close()
+        raise
+    s = Stream(m, shape, dtype)
+    s._accounted = s._announced = s.cnt
+    return s
