@@ -1,0 +1,110 @@
+"""Grouping a stream's frames into messages: every N-th frame, or batches of B consecutive frames.
+
+Pure logic (no zenoh, no shared memory), fed one frame at a time by the stream publisher.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtc.gateway import streamcodec
+from rtc.gateway.settings import StreamSpec
+
+__all__ = ["Batcher"]
+
+
+class Batcher:
+    """Turns frames into encoded messages (see `rtc.gateway.streamcodec` for the layout).
+
+    Parameters
+    ----------
+    spec : StreamSpec
+        Mode and size (decimation factor, or frames per batch).
+    stream : str
+        Shared-memory stream name, recorded in each header.
+    shape : tuple of int
+        Shape of one frame.
+    dtype : numpy dtype
+        dtype of the frames.
+    """
+
+    def __init__(self, spec: StreamSpec, stream: str, shape: tuple[int, ...], dtype: np.dtype):
+        self.spec = spec
+        self.stream = stream
+        self.seq = 0
+        self._n = spec.size if spec.mode == "batch" else 1
+        self._buf = np.zeros((self._n, *shape), dtype=dtype)
+        self._fill = 0
+        self._first = (0, 0, 0)  # cnt, time_ns, source_cnt of the buffer's first frame
+        self._last_cnt = -1  # last frame put into the buffer
+        self._last_sent = None  # last frame counter sent (None: nothing sent yet)
+        self._last_time = 0
+        self.frames_sent = 0
+        self.gaps = 0  # frames of the stream skipped (not sent in batch mode)
+
+    @property
+    def row(self) -> np.ndarray:
+        """The buffer row the next frame is to be read into (no allocation)."""
+        return self._buf[self._fill]
+
+    def wants(self, cnt: int) -> bool:
+        """Decimate mode: True when frame `cnt` is one to send (cnt a multiple of N, or overdue)."""
+        if self.spec.mode == "batch":
+            return True
+        if self._last_sent is None:
+            return True
+        return cnt >= self._last_sent - self._last_sent % self.spec.size + self.spec.size
+
+    def push(self, cnt: int, time_ns: int, source_cnt: int) -> list[bytes]:
+        """Account for the frame just read into `row`; return the messages now complete.
+
+        Frames older than or equal to the last one are ignored (a spurious wake-up reads the same
+        frame again). In batch mode, a frame that does not follow the previous one ends the batch.
+        """
+        out: list[bytes] = []
+        if cnt <= self._last_cnt:
+            return out
+        if self.spec.mode == "batch" and self._fill and cnt != self._last_cnt + 1:
+            row = self._buf[self._fill].copy()  # the new frame sits in the next row: keep it
+            out.append(self._flush())
+            self._buf[0] = row
+        if self._fill == 0:
+            self._first = (cnt, time_ns, source_cnt)
+        self._fill += 1
+        self._last_cnt, self._last_time = cnt, time_ns
+        if self._fill == self._n:
+            out.append(self._flush())
+        return out
+
+    def flush(self) -> list[bytes]:
+        """Send whatever is buffered (stream ending, gateway stopping)."""
+        return [self._flush()] if self._fill else []
+
+    def _gap(self, first_cnt: int) -> int | None:
+        if self._last_sent is None:
+            return None
+        step = 1 if self.spec.mode == "batch" else self.spec.size
+        expected = self._last_sent - self._last_sent % step + step if step > 1 else self._last_sent + 1
+        return max(0, (first_cnt - expected) // step if step > 1 else first_cnt - expected)
+
+    def _flush(self) -> bytes:
+        cnt, t0, src = self._first
+        gap = self._gap(cnt)
+        header = {
+            "stream": self.stream, "name": self.spec.name, "mode": self.spec.mode, "seq": self.seq,
+            "first_cnt": cnt, "step": 1, "first_time_ns": t0, "last_time_ns": self._last_time,
+            "first_source_cnt": src, "gap": gap,
+        }
+        msg = streamcodec.encode(header, self._buf[:self._fill])
+        self.seq += 1
+        self.frames_sent += self._fill
+        self.gaps += gap or 0
+        self._last_sent = self._last_cnt
+        self._fill = 0
+        return msg
+
+    def reset(self) -> None:
+        """Forget the stream's counters (the stream was re-created: its counter restarts)."""
+        self._fill = 0
+        self._last_cnt = -1
+        self._last_sent = None

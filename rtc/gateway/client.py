@@ -1,0 +1,177 @@
+"""A client of the gateway: read and set parameters, read status, follow telemetry and streams.
+
+The client opens its own zenoh session in client mode, connected to the gateway's endpoint
+(the conf's ``zenoh.listen``, loopback by default) or to a router, and listens nowhere.
+
+>>> with Client("pl0", ["tcp/127.0.0.1:7447"]) as c:
+...     c.set("ctrl", "gain", 0.05)["value"]
+0.05
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from rtc.gateway import streamcodec, telemetry
+from rtc.gateway.errors import GatewayError, NoAnswerError, RefusedError, UnreachableError
+from rtc.gateway.keys import liveliness_key, param_key, split_proc_key, stream_key, telemetry_key
+from rtc.gateway.session import client_config, zenoh_message
+
+__all__ = ["Client"]
+
+
+def _error_text(payload: bytes) -> str:
+    try:
+        obj = json.loads(payload)
+        return str(obj["error"]) if isinstance(obj, dict) and "error" in obj else str(obj)
+    except (ValueError, TypeError):
+        return payload.decode(errors="replace")
+
+
+class Client:
+    """A zenoh client session to one loop's gateway.
+
+    Parameters
+    ----------
+    loop : str
+        Loop name (conf.loop.name).
+    connect : sequence of str
+        Endpoints: the gateway's listen endpoint, or a router's.
+    timeout : float
+        s, how long a query waits for its answers.
+
+    Raises
+    ------
+    UnreachableError
+        Nothing listens at `connect`.
+    """
+
+    def __init__(self, loop: str, connect: Sequence[str], timeout: float = 2.0):
+        self.loop = loop
+        self.connect = list(connect)
+        self.timeout = float(timeout)
+        try:
+            self.session = zenoh.open(client_config(self.connect))
+        except zenoh.ZError as exc:
+            raise UnreachableError(
+                f"cannot reach the gateway of loop {loop!r} at {', '.join(self.connect)} "
+                f"({zenoh_message(exc)}); is the loop running (scripts/start.sh)?") from None
+        self._subs: list[Any] = []
+
+    def close(self) -> None:
+        """Undeclare subscribers and close the session (zenoh hangs at exit otherwise)."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ queries
+    def query(self, selector: str, payload: bytes | None = None) -> list[tuple[str, bytes]]:
+        """All answers to a get, as [(key, payload)].
+
+        Raises
+        ------
+        RefusedError
+            The gateway answered with an error (its message is the exception's).
+        NoAnswerError
+            Nothing answered within the timeout.
+        """
+        replies = self.session.get(selector, payload=payload, timeout=self.timeout,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        out, errors = [], []
+        for r in replies:
+            if r.ok is not None:
+                out.append((str(r.ok.key_expr), r.ok.payload.to_bytes()))
+            else:
+                errors.append(_error_text(r.err.payload.to_bytes()))
+        if errors:
+            raise RefusedError(errors[0])
+        if not out:
+            raise NoAnswerError(
+                f"no answer for {selector} within {self.timeout:g} s from {', '.join(self.connect)}; "
+                f"is processes.gateway running for loop {self.loop!r}?")
+        return out
+
+    def get(self, proc: str, name: str) -> dict:
+        """The record of one parameter: name, value, min, max, doc, unit, type, readonly, size."""
+        return json.loads(self.query(param_key(self.loop, proc, name))[0][1])
+
+    def set(self, proc: str, name: str, value: Any) -> dict:
+        """Validate and set one parameter; return the applied record.
+
+        Raises
+        ------
+        RefusedError
+            Unknown process or parameter, wrong type, not finite, out of range, read-only.
+        """
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        try:
+            body = json.dumps({"value": value}, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise RefusedError(f"{proc}.{name} = {value!r} cannot be sent: {exc}") from None
+        return json.loads(self.query(param_key(self.loop, proc, name), body.encode())[0][1])
+
+    def params(self, proc: str) -> list[dict]:
+        """Every parameter record of `proc`, sorted by name."""
+        return sorted((json.loads(p) for _, p in self.query(param_key(self.loop, proc, "*"))),
+                      key=lambda r: r["name"])
+
+    def live(self) -> list[str]:
+        """Names of the processes holding a liveliness token, sorted."""
+        replies = self.session.liveliness().get(liveliness_key(self.loop, "*"), timeout=self.timeout)
+        return sorted({split_proc_key(str(r.ok.key_expr))[1] for r in replies if r.ok is not None})
+
+    def status(self) -> dict[str, dict]:
+        """{proc: telemetry record} of every process the gateway knows, fresh."""
+        return {split_proc_key(k)[1]: telemetry.decode(p)
+                for k, p in self.query(telemetry_key(self.loop, "*"))}
+
+    # ------------------------------------------------------------------ subscriptions
+    def recv_telemetry(self, sub: Any, timeout: float) -> dict | None:
+        """One telemetry record from a subscriber made by `subscribe_telemetry`, or None after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            sample = sub.try_recv()
+            if sample is not None:
+                return telemetry.decode(sample.payload.to_bytes())
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.02)
+
+    def subscribe_telemetry(self, proc: str = "*", capacity: int = 64) -> Any:
+        """A RingChannel subscriber on telemetry (use `recv_telemetry`); closed with the client."""
+        sub = self.session.declare_subscriber(telemetry_key(self.loop, proc), zenoh.handlers.RingChannel(capacity))
+        self._subs.append(sub)
+        return sub
+
+    def subscribe_stream(self, name: str, capacity: int = 1024) -> Any:
+        """A FIFO subscriber on ``rtc/{loop}/stream/{name}``; decode its samples with `decode_stream`."""
+        sub = self.session.declare_subscriber(stream_key(self.loop, name), zenoh.handlers.FifoChannel(capacity))
+        self._subs.append(sub)
+        return sub
+
+    @staticmethod
+    def decode_stream(sample: Any) -> tuple[dict, np.ndarray]:
+        """A stream sample -> (header, frames (count, *shape))."""
+        return streamcodec.decode(sample.payload.to_bytes())
+
+    def live_subscriber(self, capacity: int = 256) -> Any:
+        """A subscriber on liveliness changes (history: current tokens first); closed with the client."""
+        sub = self.session.liveliness().declare_subscriber(
+            liveliness_key(self.loop, "*"), zenoh.handlers.FifoChannel(capacity), history=True)
+        self._subs.append(sub)
+        return sub

@@ -1,0 +1,97 @@
+"""The zenoh key expressions of a loop (DESIGN.md, "Parameters, state and the zenoh gateway").
+
+Every key the gateway and its clients use is built here, so the naming lives in one file:
+
+===============================  ==========================================================
+``rtc/{loop}/{proc}/telemetry``  status JSON, published at conf.zenoh.telemetry_hz
+``rtc/{loop}/{proc}/param/{n}``  queryable: get = read, get with ``{"value": V}`` = set
+``rtc/{loop}/{proc}``            liveliness token while the process lives
+``rtc/{loop}/stream/{name}``     a republished stream (decimated or full-rate batches)
+===============================  ==========================================================
+
+``stream`` is therefore not a valid process name (it would collide with the stream keys).
+"""
+
+from __future__ import annotations
+
+import re
+
+from rtc.gateway.errors import GatewayError
+
+__all__ = [
+    "telemetry_key",
+    "param_key",
+    "liveliness_key",
+    "stream_key",
+    "split_param_key",
+    "split_proc_key",
+    "check_chunk",
+]
+
+ROOT = "rtc"
+# A chunk is one '/'-separated piece of a key; zenoh reserves * $ # ? and '/' splits chunks.
+_CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
+def check_chunk(what: str, value: str, *, wildcard: bool = False) -> str:
+    """Return `value` if it is a valid key chunk, else raise GatewayError naming `what`.
+
+    Parameters
+    ----------
+    what : str
+        What the chunk is ("loop", "process", "parameter"), for the error message.
+    value : str
+        The chunk.
+    wildcard : bool
+        Accept ``*`` and ``**`` as well.
+    """
+    if wildcard and value in ("*", "**"):
+        return value
+    if not isinstance(value, str) or not _CHUNK.fullmatch(value):
+        raise GatewayError(f"{what} {value!r} is not a valid key chunk (letters, digits, _ . - only)")
+    return value
+
+
+def telemetry_key(loop: str, proc: str = "*") -> str:
+    """``rtc/{loop}/{proc}/telemetry``; ``proc='*'`` subscribes to every process."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/{check_chunk('process', proc, wildcard=True)}/telemetry"
+
+
+def param_key(loop: str, proc: str, name: str = "*") -> str:
+    """``rtc/{loop}/{proc}/param/{name}``; ``name='*'`` lists a process's parameters."""
+    return (
+        f"{ROOT}/{check_chunk('loop', loop)}/{check_chunk('process', proc, wildcard=True)}"
+        f"/param/{check_chunk('parameter', name, wildcard=True)}"
+    )
+
+
+def liveliness_key(loop: str, proc: str = "*") -> str:
+    """``rtc/{loop}/{proc}``: the liveliness token of a live process."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/{check_chunk('process', proc, wildcard=True)}"
+
+
+def stream_key(loop: str, name: str = "*") -> str:
+    """``rtc/{loop}/stream/{name}``: a republished stream."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/stream/{check_chunk('stream', name, wildcard=True)}"
+
+
+def split_param_key(key: str) -> tuple[str, str, str]:
+    """Split ``rtc/{loop}/{proc}/param/{name}`` into (loop, proc, name); chunks may be wildcards.
+
+    Raises
+    ------
+    GatewayError
+        If `key` is not a parameter key.
+    """
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[3] == "param":
+        return parts[1], parts[2], parts[4]
+    raise GatewayError(f"{key!r} is not a parameter key; expected {ROOT}/LOOP/PROC/param/NAME")
+
+
+def split_proc_key(key: str) -> tuple[str, str]:
+    """Split ``rtc/{loop}/{proc}`` or ``rtc/{loop}/{proc}/...`` into (loop, proc)."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise GatewayError(f"{key!r} is not a key of a loop process; expected {ROOT}/LOOP/PROC[/...]")
+    return parts[1], parts[2]
