@@ -72,12 +72,9 @@ def main(argv=None) -> int:
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:  # input missing: hold the last command, say so
-            rt.status.heartbeat()
-            if res.status == streams.RECREATED:
-                reader.close()
-                modeval_s = rt.open_input(modeval_s.name, (n,), np.float32)
-                reader = streams.Reader(modeval_s)
+            rt.input_gap(reader, res)
             continue
+        rt.input_back("running" if p.loop else "open")
         t0 = time.monotonic_ns()
         if rt.params.version != version:
             version = rt.params.version

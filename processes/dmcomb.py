@@ -48,12 +48,10 @@ def main(argv=None) -> int:
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:
-            rt.status.heartbeat()
             if res.status == streams.RECREATED:  # a channel writer re-created its stream
-                reader.close()
-                chans = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
-                reader = streams.Reader(chans)
+                rt.input_gap(reader, res)
                 loop_cnt = chans[LOOP_CHANNEL].cnt
+            rt.status.heartbeat()
             continue
         t0 = time.monotonic_ns()
         if rt.params.version != version:
@@ -61,7 +59,7 @@ def main(argv=None) -> int:
             p = rt.params.values()
         total = comb.combine(chans, p.enabled)
         src = chans[LOOP_CHANNEL]
-        loop_written = any(s is src for s in res.streams)
+        loop_written = any(s is src for s in res.stream)
         missed = 0
         if loop_written:
             missed = max(0, src.cnt - loop_cnt - 1)  # loop frames this sum never saw

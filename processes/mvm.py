@@ -46,13 +46,9 @@ def main(argv=None) -> int:
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:
-            rt.status.heartbeat()
-            if res.status == streams.RECREATED:
-                reader.close()
-                wfssig = rt.open_input(wfssig.name, (NPORTS,), np.float32)
-                reader = streams.Reader(wfssig)
-                rt.status.set_state("running")
+            rt.input_gap(reader, res)
             continue
+        rt.input_back()
         t0 = time.monotonic_ns()
         if cmat_s.cnt != cmat_cnt:  # between frames: take the new matrix whole, or not at all
             cmat_cnt = cmat_s.cnt

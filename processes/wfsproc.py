@@ -57,13 +57,9 @@ def main(argv=None) -> int:
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:
-            rt.status.heartbeat()
-            if res.status == streams.RECREATED:
-                reader.close()
-                wfsim = rt.open_input(wfsim.name, shape, dtype)
-                reader = streams.Reader(wfsim)
-                rt.status.set_state("running")
+            rt.input_gap(reader, res)
             continue
+        rt.input_back()
         t0 = time.monotonic_ns()
         if rt.params.version != version:
             version = rt.params.version

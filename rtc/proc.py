@@ -103,6 +103,7 @@ class RTProcess:
         self.conf = config.load(self.args.conf)  # ConfigError: caught by run_main
         self.loop = self.conf.loop.name
         self.alive = True
+        self._in_gap = False
         self._log_setup()
         init = initial(self.conf) if callable(initial) else (initial or {})
         self.params = ParamBlock.create(self.loop, name, params, initial=init)
@@ -157,6 +158,37 @@ class RTProcess:
             return s
         except streams.StreamExistsError:  # lost a creation race: the other one wins
             return streams.open(name, shape=shape, dtype=dtype)
+
+    def input_gap(self, reader: streams.Reader, res: streams.WaitResult) -> None:
+        """Handle a wait that brought no frame: say so in the status, re-attach re-created inputs.
+
+        The process holds its last output meanwhile; `input_back` clears the state on the next frame.
+        """
+        self.status.heartbeat()
+        if res.status == streams.RECREATED:
+            try:
+                reader.reattach()
+                self.log.info("input re-created: re-attached")
+            except streams.StreamError as exc:  # removed, not yet back: retry on the next wait
+                self._gap("waiting", f"input gone ({exc})")
+                time.sleep(0.05)
+        elif res.status == streams.WRITER_DEAD:
+            self._gap("waiting", "input writer dead; holding the last output")
+        elif res.status == streams.TIMEOUT:
+            self._gap("waiting", "no input frame; holding the last output")
+
+    def _gap(self, state: str, reason: str) -> None:
+        if not self._in_gap:
+            self.log.warning(reason)
+        self._in_gap = True
+        self.status.set_state(state, reason)
+
+    def input_back(self, state: str = "running") -> None:
+        """After a gap: back to `state` (cheap no-op when there was no gap)."""
+        if self._in_gap:
+            self._in_gap = False
+            self.status.set_state(state, "")
+            self.log.info("input back")
 
     def running_now(self) -> None:
         """Mark the end of set-up: state running, and no cyclic GC pauses inside the loop."""
