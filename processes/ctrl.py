@@ -40,12 +40,10 @@ def make_params(conf):
 
 
 def main(argv=None) -> int:
-    from rtc import config  # the table depends on the conf: read it first
-
-    conf = config.load(_conf_arg(argv))
-    rt = RTProcess("ctrl", make_params(conf), argv,
-                   extra=("residual_rms", "cmd_rms", "clipped", "watchdog_trips"),
+    rt = RTProcess("ctrl", make_params, argv,
+                   extra=("residual_rms", "watchdog_trips"),
                    description=__doc__.splitlines()[0])
+    conf = rt.conf
     n = controlled_modes(conf)
     dmshape = (conf.optics.dm.actuators,) * 2
     modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
@@ -54,18 +52,19 @@ def main(argv=None) -> int:
     cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
     reader = streams.Reader(modeval_s)
 
-    integ = LeakyIntegrator(n)
-    cmd_s.read_into(integ.cmd)  # take up where the last run left the DM
-    if not np.isfinite(integ.cmd).all():
-        integ.cmd[:] = 0.0
+    p = rt.params.values()
+    version = rt.params.version
+    integ = LeakyIntegrator(n, divergence=p.divergence_rad)
+    state = np.zeros(n, np.float32)
+    cmd_s.read_into(state)  # take up where the last run left the DM
+    integ.cmd[:] = state if np.isfinite(state).all() else 0.0
     modeval = np.zeros(n, np.float32)
     dmmodes = np.zeros((n, *dmshape), np.float32)
     dmmap = np.zeros(dmshape, np.float32)
-    dmmodes_cnt = -1
-    p = rt.params.values()
-    version = rt.params.version
+    dmmodes_s.read_into(dmmodes)
+    dmmodes_cnt = dmmodes_s.cnt
     trips = 0
-    integ.warmup(dmmodes)
+    _warmup(n, dmshape)
 
     rt.running_now()
     rt.status.set_state("running" if p.loop else "open", "")
@@ -79,36 +78,50 @@ def main(argv=None) -> int:
         if rt.params.version != version:
             version = rt.params.version
             p = rt.params.values()
+            integ.divergence = p.divergence_rad
             if p.zero:
                 integ.zero()
                 rt.params.set_internal("zero", False)
             rt.status.set_state("running" if p.loop else "open", "")
-        if dmmodes_s.cnt != dmmodes_cnt:
+        if dmmodes_s.cnt != dmmodes_cnt:  # new control modes: taken between frames
             dmmodes_cnt = dmmodes_s.cnt
             dmmodes_s.read_into(dmmodes)
         stamp = modeval_s.read_into(modeval)
-        verdict = integ.step(modeval, p.gain if p.loop else 0.0, p.leak if p.loop else 1.0,
-                             p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap,
-                             divergence=p.divergence_rad)
-        if verdict.opened and p.loop:  # watchdog: open the loop and say why
-            trips += 1
-            rt.params.set_internal("loop", False)
-            version = rt.params.version
-            p = rt.params.values()
-            rt.status.set_state("open", verdict.reason)
-            rt.status.set_extra("watchdog_trips", trips)
-            rt.log.error("watchdog opened the loop: %s", verdict.reason)
+        if p.loop:
+            verdict = integ.step(modeval, p.gain, p.leak, p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap)
+            if verdict in ("nonfinite", "diverged"):  # watchdog: open the loop and say why
+                trips += 1
+                why = ("non-finite measurement or DM map" if verdict == "nonfinite"
+                       else f"command RMS beyond {p.divergence_rad} rad")
+                if verdict == "diverged":
+                    integ.zero()  # a diverged command is no shape to hold on the DM
+                    integ.hold(dmmodes, p.stroke_um, dmmap)
+                rt.params.set_internal("loop", False)
+                version = rt.params.version
+                p = rt.params.values()
+                rt.status.set_state("open", f"watchdog: {verdict}: {why}")
+                rt.status.set_extra("watchdog_trips", trips)
+                rt.log.error("watchdog opened the loop: %s", why)
+        else:
+            integ.hold(dmmodes, p.stroke_um, dmmap)
         cmd_s.write(integ.cmd, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
         dm.write(dmmap, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
         rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
-        rt.status.set_extra("residual_rms", verdict.residual_rms)
-        rt.status.set_extra("cmd_rms", verdict.cmd_rms)
-        rt.status.set_extra("clipped", verdict.clipped)
+        rt.status.set_extra("residual_rms", float(np.sqrt(np.dot(modeval, modeval) / n)))
     reader.close()
     cmd_s.close()
     dm.close()
     rt.close()
     return 0
+
+
+def _warmup(n: int, dmshape) -> None:
+    """Compile the integrator kernels before joining the loop."""
+    w = LeakyIntegrator(n)
+    out = np.zeros(dmshape, np.float32)
+    ones = np.ones(n)
+    w.step(np.zeros(n, np.float32), 0.1, 0.99, ones, ones, np.zeros((n, *dmshape), np.float32), 1.0, out)
+    w.hold(np.zeros((n, *dmshape), np.float32), 1.0, out)
 
 
 def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
@@ -122,16 +135,6 @@ def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
     s = streams.create(name, (n,), np.float32)
     s.write(state)
     return s
-
-
-def _conf_arg(argv):
-    import argparse
-
-    from rtc import config
-
-    ap = argparse.ArgumentParser(add_help=False)
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    return ap.parse_known_args(argv)[0].conf
 
 
 if __name__ == "__main__":

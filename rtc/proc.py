@@ -77,8 +77,8 @@ class RTProcess:
     ----------
     name : str
         Process name (``camsim``, ``wfsproc``, ...): names its blocks, log and zenoh keys.
-    params : sequence of rtc.params.Param
-        The process's parameter table.
+    params : sequence of rtc.params.Param, or a callable conf -> sequence
+        The process's parameter table (a callable when limits or sizes come from the conf).
     argv : list of str, optional
         Command line (default ``sys.argv[1:]``): ``--conf FILE``.
     extra : tuple of str
@@ -106,7 +106,8 @@ class RTProcess:
         self._in_gap = False
         self._log_setup()
         init = initial(self.conf) if callable(initial) else (initial or {})
-        self.params = ParamBlock.create(self.loop, name, params, initial=init)
+        table = params(self.conf) if callable(params) else params
+        self.params = ParamBlock.create(self.loop, name, table, initial=init)
         self.status = StatusBlock.create(self.loop, name, extra=extra)
         self.status.set_state("starting")
         signal.signal(signal.SIGTERM, self._on_signal)
