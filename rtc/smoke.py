@@ -51,7 +51,6 @@ def run_smoke(conf, seconds: float = 20.0, warmup: float = 3.0, amplitude: float
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
     from rtc.inject import modal_surface, write_channel
-    from rtc.truth import ResidualMeter
 
     procs = tuple(p for p in runctl.LOOP_PROCS if p != "gateway")
     runctl.start(conf, procs)
@@ -61,10 +60,9 @@ def run_smoke(conf, seconds: float = 20.0, warmup: float = 3.0, amplitude: float
         zern = optics.modes.zernike(model, 3)  # Noll 2, 3, 4: tilt, tip, defocus
         inj = {2: amplitude / np.sqrt(2), 4: amplitude / np.sqrt(2)}
         write_channel(conf, 2, modal_surface(zern, inj, first_index=2))
-        meter = ResidualMeter(model)
         dm = streams.open(dm_output(conf))
         time.sleep(0.5)
-        injected = meter.rms_rad(dm.read().data)
+        injected = model.phase_rms(dm.read().data)
         ctrl = ParamBlock.open(conf.loop.name, "ctrl")
         ctrl.set("loop", True)
         time.sleep(warmup)
@@ -73,7 +71,7 @@ def run_smoke(conf, seconds: float = 20.0, warmup: float = 3.0, amplitude: float
         while time.monotonic() - t0 < seconds:
             time.sleep(0.1)
             if time.monotonic() - t0 > seconds - 2.0:
-                resid.append(meter.rms_rad(dm.read().data))
+                resid.append(model.phase_rms(dm.read().data))
         s1, t1 = _snap(conf), time.monotonic()
         dm.close()
         ctrl.close()
