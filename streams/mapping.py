@@ -181,7 +181,7 @@ def retire(mm: mmap.mmap, _unused=None, *, unlink_sems: bool = False) -> None:
             sem.close()
             if unlink_sems:
                 try:
-                    sem.unlink()
+                    posix_ipc.unlink_semaphore(info.sem_name)
                 except posix_ipc.ExistentialError:
                     pass
     finally:

@@ -1,0 +1,119 @@
+"""Shared fixtures. Others may append fixtures below; keep each one self-contained."""
+
+from __future__ import annotations
+
+import gc
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHM = Path("/dev/shm")
+_names = itertools.count()
+
+
+def _shm_entries(pids: set[int], prefixes: set[str]) -> set[str]:
+    """Entries of /dev/shm that belong to ``pids`` (reader semaphores) or start with ``prefixes``."""
+    out = set()
+    for entry in os.listdir(SHM):
+        if any(entry.startswith(p) or entry.startswith("." + p) for p in prefixes):
+            out.add(entry)
+        elif entry.startswith("sem.plwfs.r."):
+            try:
+                if int(entry.split(".")[3]) in pids:
+                    out.add(entry)
+            except (IndexError, ValueError):
+                pass
+    return out
+
+
+class ShmSandbox:
+    """Unique stream names and worker processes for one test, all cleaned up at its end.
+
+    ``name(tag)`` gives a stream name no other test uses; ``spawn(role, **kw)`` starts
+    ``tests/streams_workers.py ROLE JSON`` as a real process. At teardown every worker is
+    killed, every stream named here is removed, and the test fails if anything of its own is
+    still left in /dev/shm afterwards (segments, reader semaphores of its processes).
+    """
+
+    def __init__(self) -> None:
+        self.prefix = f"tst{os.getpid()}x{next(_names)}_"
+        self.procs: list[subprocess.Popen] = []
+        self.before = _shm_entries({os.getpid()}, set())
+
+    def name(self, tag: str = "s") -> str:
+        return f"{self.prefix}{tag}"
+
+    def spawn(self, role: str, **kwargs) -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, str(REPO / "tests" / "streams_workers.py"), role,
+                              json.dumps(kwargs)], cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        return p
+
+    @staticmethod
+    def expect_line(p: subprocess.Popen, word: str, timeout: float = 20.0) -> dict:
+        """Read the worker's stdout until a JSON line with "event" == word; return it."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            line = p.stdout.readline()
+            if not line:
+                raise AssertionError(f"worker exited (rc {p.wait()}) before '{word}': "
+                                     f"{p.stderr.read()}")
+            msg = json.loads(line)
+            if msg.get("event") == word:
+                return msg
+        raise AssertionError(f"no '{word}' from worker within {timeout} s")
+
+    @staticmethod
+    def result(p: subprocess.Popen, timeout: float = 60.0) -> dict:
+        """Wait for the worker to finish; return its last JSON line (fails on a non-zero exit)."""
+        out, err = p.communicate(timeout=timeout)
+        assert p.returncode == 0, f"worker failed (rc {p.returncode}): {err}"
+        return json.loads(out.strip().splitlines()[-1])
+
+    def cleanup(self) -> set[str]:
+        """Kill workers, remove this test's streams and its workers' semaphores; return what of
+        this process or this test's names is still left (a leak)."""
+        import streams
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGKILL)
+            try:
+                p.communicate(timeout=10)
+            except (subprocess.TimeoutExpired, ValueError):
+                pass
+        gc.collect()  # run the finalizers of readers the test dropped without closing
+        workers = {p.pid for p in self.procs}
+        for entry in _shm_entries(workers, {self.prefix}):
+            if entry.endswith(".stream") and not entry.startswith("."):
+                streams.remove(entry[:-len(".stream")], missing_ok=True)
+            elif entry.startswith("sem."):  # a killed worker's semaphore: expected garbage
+                _unlink(entry)
+        leftovers = _shm_entries({os.getpid()}, {self.prefix}) - self.before
+        for entry in leftovers:
+            _unlink(entry)
+        return leftovers
+
+
+def _unlink(entry: str) -> None:
+    try:
+        (SHM / entry).unlink()
+    except FileNotFoundError:
+        pass
+
+
+@pytest.fixture
+def shm():
+    """A ShmSandbox; the test errors at teardown if it leaked anything into /dev/shm."""
+    box = ShmSandbox()
+    yield box
+    leftovers = box.cleanup()
+    assert not leftovers, f"test left behind in /dev/shm: {sorted(leftovers)}"
