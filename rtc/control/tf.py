@@ -1,0 +1,96 @@
+"""The modelled rejection transfer function of a leaky-integrator AO loop (Lin et al., appendix B).
+
+    h_rej(f) = [1 + g sinc(Te f) exp(-i pi f (Te + 2 tau)) / (1 - l exp(-2 i pi Te f))]^-1
+
+with ``sinc(x) = sin(pi x) / (pi x)``, ``g`` the modal gain, ``l`` the modal leak (1: pure
+integrator), ``Te`` the detector integration time and ``tau`` the loop latency. The
+sinc(Te f) exp(-i pi f Te) factor is the detector's integration over one frame; exp(-2 i pi f tau)
+the latency. The measured rejection is the ratio of closed- to open-loop PSDs, |h_rej|^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import brentq
+
+__all__ = ["rejection", "static_rejection", "zero_db_frequency"]
+
+
+def _check(gain: float, leak: float, Te: float | None = None, tau: float | None = None) -> None:
+    if not (np.isfinite(gain) and gain > 0):
+        raise ValueError(f"gain {gain!r} must be a finite number > 0")
+    if not (np.isfinite(leak) and 0 <= leak <= 1):
+        raise ValueError(f"leak {leak!r} must be in [0, 1]")
+    if Te is not None and not (np.isfinite(Te) and Te > 0):
+        raise ValueError(f"integration time Te={Te!r} s must be > 0")
+    if tau is not None and not (np.isfinite(tau) and tau >= 0):
+        raise ValueError(f"latency tau={tau!r} s must be >= 0")
+
+
+def rejection(f: float | np.ndarray, gain: float, leak: float, Te: float, tau: float) -> complex | np.ndarray:
+    """Complex rejection transfer function h_rej(f).
+
+    Parameters
+    ----------
+    f : float or ndarray
+        Temporal frequency, Hz.
+    gain : float
+        Modal loop gain g.
+    leak : float
+        Modal leak l (1 = pure integrator).
+    Te : float
+        Detector integration time, s (1/frame rate; 1e-3 for the paper).
+    tau : float
+        Loop latency, s (2.7e-3 in the paper).
+
+    Returns
+    -------
+    complex or ndarray of complex
+        h_rej(f); |h_rej| < 1 means the loop rejects, > 1 amplifies. For l = 1 at f = 0
+        the value is 0 (a pure integrator rejects static errors completely).
+    """
+    _check(gain, leak, Te, tau)
+    f = np.asarray(f, dtype=np.float64)
+    z = np.exp(-2j * np.pi * Te * f)
+    num = gain * np.sinc(Te * f) * np.exp(-1j * np.pi * f * (Te + 2 * tau))
+    den = 1 - leak * z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h = den / (den + num)  # = 1 / (1 + num/den), finite where den = 0 (f = 0, l = 1)
+    return complex(h) if h.ndim == 0 else h
+
+
+def static_rejection(gain: float, leak: float) -> float:
+    """h_rej(0) = (1 - l) / (1 - l + g): the fraction of a static error left by the loop."""
+    _check(gain, leak)
+    return (1 - leak) / (1 - leak + gain)
+
+
+def zero_db_frequency(gain: float, leak: float, Te: float, tau: float) -> float:
+    """Lowest frequency where |h_rej| = 1 (0 dB): below it the loop rejects, above it amplifies.
+
+    Found by scanning up to the Nyquist frequency 1/(2 Te) and refining with Brent's method.
+
+    Returns
+    -------
+    float
+        Hz.
+
+    Raises
+    ------
+    ValueError
+        If |h_rej| never reaches 1 below Nyquist.
+    """
+    _check(gain, leak, Te, tau)
+
+    def excess(f: float) -> float:
+        return abs(rejection(f, gain, leak, Te, tau)) - 1.0
+
+    grid = np.linspace(0.0, 0.5 / Te, 2001)[1:]
+    vals = np.abs(rejection(grid, gain, leak, Te, tau)) - 1.0
+    above = np.nonzero(vals >= 0)[0]
+    if len(above) == 0:
+        raise ValueError(f"|h_rej| stays below 1 up to Nyquist ({0.5 / Te:g} Hz) for gain {gain}, leak {leak}")
+    i = above[0]
+    if i == 0:
+        return float(brentq(excess, 1e-9 / Te, grid[0]))
+    return float(brentq(excess, grid[i - 1], grid[i], xtol=1e-9))

@@ -1,0 +1,83 @@
+"""The rejection transfer-function model against its static limit, a time-domain loop and the paper."""
+
+import numpy as np
+import pytest
+
+from rtc.control import rejection, static_rejection, zero_db_frequency
+
+TE = 1e-3  # s, 1 kHz frames
+
+
+@pytest.mark.parametrize("gain,leak", [(0.2, 0.99), (0.03, 0.99), (0.5, 0.9), (0.1, 1.0)])
+def test_at_zero_frequency_it_is_the_static_rejection(gain, leak):
+    assert rejection(0.0, gain, leak, TE, 2.7e-3) == pytest.approx((1 - leak) / (1 - leak + gain), abs=1e-15)
+    assert static_rejection(gain, leak) == pytest.approx((1 - leak) / (1 - leak + gain))
+
+
+def test_the_papers_loop_leaves_under_five_percent_of_a_static_error():
+    assert 1 - static_rejection(0.2, 0.99) == pytest.approx(0.952, abs=1e-3)  # ~95% correction
+
+
+def simulate_rejection(f, gain, leak, delay_frames, nframes=20000):
+    """Steady-state |residual / disturbance| of the discrete loop driven by a sinusoid of f Hz.
+
+    Frame n: the sensor sees s_n = d_n + c_{n - delay}; the controller sets
+    c_n = leak c_{n-1} - gain s_n. The amplitudes are fitted on the last half of the run.
+    """
+    n = np.arange(nframes)
+    d = np.cos(2 * np.pi * f * n * TE)
+    c = np.zeros(nframes)
+    s = np.zeros(nframes)
+    for k in range(nframes):
+        s[k] = d[k] + (c[k - delay_frames] if k >= delay_frames else 0.0)
+        c[k] = leak * (c[k - 1] if k else 0.0) - gain * s[k]
+    tail = slice(nframes // 2, None)
+    phasor = np.exp(-2j * np.pi * f * n[tail] * TE)
+    return abs(np.sum(s[tail] * phasor)) / abs(np.sum(d[tail] * phasor))
+
+
+@pytest.mark.parametrize("f", [2.0, 10.0, 25.0, 40.0, 80.0])
+@pytest.mark.parametrize("gain,delay", [(0.2, 3), (0.1, 2)])
+def test_the_model_matches_a_time_domain_simulation_of_the_discrete_loop(f, gain, delay):
+    # a c_n applied `delay` frames later, seen through a frame-integrating detector, is the model's
+    # exp(-i pi f (Te + 2 tau)) with Te/2 + tau = delay * Te. The model's sinc(f Te) (<= 0.3 % off 1
+    # up to 80 Hz) is the only difference, so the two agree to 1 %.
+    tau = (delay - 0.5) * TE
+    model = abs(rejection(f, gain, 0.99, TE, tau))
+    assert simulate_rejection(f, gain, 0.99, delay) == pytest.approx(model, rel=0.01)
+
+
+def test_the_time_domain_check_would_catch_a_model_without_latency():
+    wrong = abs(rejection(40.0, 0.2, 0.99, TE, 0.0))
+    assert simulate_rejection(40.0, 0.2, 0.99, 3) != pytest.approx(wrong, rel=0.05)
+
+
+@pytest.mark.parametrize("gain,paper_hz", [(0.03, 15.0), (0.1, 23.0), (0.2, 32.0)])
+def test_zero_db_frequencies_match_the_papers_measurements(gain, paper_hz):
+    # Lin et al.: 0 dB at 15, 23 and 32 Hz (leak 0.99, Te = 1 ms, latency 2.7 ms)
+    f0 = zero_db_frequency(gain, 0.99, TE, 2.7e-3)
+    assert f0 == pytest.approx(paper_hz, rel=0.05)
+    assert abs(rejection(f0, gain, 0.99, TE, 2.7e-3)) == pytest.approx(1.0, abs=1e-9)
+    assert abs(rejection(0.5 * f0, gain, 0.99, TE, 2.7e-3)) < 1.0
+
+
+def test_more_gain_pushes_the_zero_db_frequency_up():
+    f = [zero_db_frequency(g, 0.99, TE, 2.7e-3) for g in (0.03, 0.1, 0.2, 0.4)]
+    assert f == sorted(f)
+
+
+def test_rejection_is_vectorised_over_frequency():
+    f = np.array([0.0, 1.0, 10.0])
+    h = rejection(f, 0.2, 0.99, TE, 2.7e-3)
+    assert h.shape == (3,) and h[1] == rejection(1.0, 0.2, 0.99, TE, 2.7e-3)
+
+
+@pytest.mark.parametrize("args,expect", [
+    ((0.0, 0.99, TE, 0.0), "gain 0.0"),
+    ((0.2, 1.2, TE, 0.0), "leak 1.2"),
+    ((0.2, 0.99, 0.0, 0.0), "Te=0.0"),
+    ((0.2, 0.99, TE, -1.0), "tau=-1.0"),
+])
+def test_bad_loop_parameters_are_refused(args, expect):
+    with pytest.raises(ValueError, match=expect):
+        rejection(1.0, *args)
