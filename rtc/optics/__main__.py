@@ -1,0 +1,7 @@
+"""``python -m rtc.optics build --conf FILE``."""
+
+import sys
+
+from rtc.optics.cli import main
+
+sys.exit(main())

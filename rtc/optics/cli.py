@@ -1,0 +1,60 @@
+"""``rtc model build --conf FILE``: build the optical-model cache of a conf (uses hcipy).
+
+Also runnable as ``python -m rtc.optics build --conf FILE``. `main(argv)` parses the words after
+``model``; the rtc console script hands them over.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+__all__ = ["main"]
+
+
+def _build(args: argparse.Namespace) -> int:
+    from rtc import config
+    from rtc.optics import build_model, cache_path, load_model, ModelCacheError
+
+    conf = config.load(args.conf)
+    path = cache_path(conf, args.cache_dir)
+    if path.is_file() and not args.force:
+        try:
+            model = load_model(conf, cache_dir=args.cache_dir)
+            print(f"up to date: {path}  ({model})")
+            return 0
+        except ModelCacheError:
+            pass
+    t0 = time.perf_counter()
+    model = build_model(conf, cache_dir=args.cache_dir)
+    m = model.meta
+    print(f"built {path} in {time.perf_counter() - t0:.1f} s")
+    print(f"  lantern: V = {m['v_number']:.3f} (19 LP modes for {m['v_interval'][0]:.3f} < V < "
+          f"{m['v_interval'][1]:.3f}), core radius {m['core_radius_um']:.2f} um = "
+          f"{m['core_radius_um'] / m['lambda_over_d_um']:.2f} lambda/D at F/{m['f_number']:g}")
+    print(f"  flat-wavefront coupling efficiency: {model.coupling_efficiency:.4f}")
+    if args.json:
+        print(json.dumps({"path": str(path), "coupling_efficiency": model.coupling_efficiency, **m}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: ``build --conf FILE [--cache-dir DIR] [--force] [--json]``."""
+    parser = argparse.ArgumentParser(prog="rtc model", description="the optical model's cache")
+    sub = parser.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("build", help="build the optical-model cache of a conf (hcipy)")
+    b.add_argument("--conf", default=None, help="loop conf (default conf/plwfs.yaml)")
+    b.add_argument("--cache-dir", default=None, help="override loop.cache_dir")
+    b.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
+    b.add_argument("--json", action="store_true", help="also print the model's parameters as JSON")
+    b.set_defaults(func=_build)
+    args = parser.parse_args(argv)
+    from rtc.errors import RTCError
+
+    try:
+        return args.func(args)
+    except (RTCError, ValueError) as exc:
+        print(f"rtc model {args.command}: {exc}", file=sys.stderr)
+        return 2
