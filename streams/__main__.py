@@ -4,7 +4,7 @@
     python -m streams show NAME            header fields and a summary of the latest frame
     python -m streams watch NAME [-n S]    live rate and latency, one line a second
     python -m streams rm NAME [NAME ...]   delete streams (segment and reader semaphores)
-    python -m streams rm --stale           delete every stream whose writer is dead
+    python -m streams rm --stale [--prefix P]  delete every stream whose writer is dead
 """
 
 from __future__ import annotations
@@ -135,7 +135,7 @@ def cmd_rm(args: argparse.Namespace) -> int:
         print("error: give stream names or --stale (not both)", file=sys.stderr)
         return 2
     if args.stale:
-        for entry in admin.remove_stale():
+        for entry in admin.remove_stale(args.prefix):
             print(f"removed {entry}")
         return 0
     for name in args.names:
@@ -160,6 +160,7 @@ def _parser() -> argparse.ArgumentParser:
     q = sub.add_parser("rm", help="remove streams (segment and semaphores)")
     q.add_argument("names", nargs="*")
     q.add_argument("--stale", action="store_true", help="remove every stream whose writer is dead")
+    q.add_argument("--prefix", default="", help="with --stale: only streams whose name starts so")
     q.set_defaults(func=cmd_rm)
     return p
 

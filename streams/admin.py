@@ -117,8 +117,14 @@ def _pid_of(regex: re.Pattern, filename: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def remove_stale() -> list[str]:
+def remove_stale(prefix: str = "") -> list[str]:
     """Remove every stream whose writer is dead, and orphaned reader semaphores and temp files.
+
+    Parameters
+    ----------
+    prefix : str
+        Only streams whose name starts with this (e.g. "pl0_"); semaphores and temp files of
+        dead processes are removed whatever their stream.
 
     Returns
     -------
@@ -127,7 +133,7 @@ def remove_stale() -> list[str]:
     """
     removed = []
     for info in list_streams():
-        if info.error is None and not info.writer_alive:
+        if info.name.startswith(prefix) and info.error is None and not info.writer_alive:
             remove(info.name, missing_ok=True)
             removed.append(info.name)
     for entry in sorted(os.listdir(L.SHM_DIR)):

@@ -117,14 +117,16 @@ class Reader:
             raise
         self._acquire = self._sem.acquire
 
-    def _register(self, s: Stream) -> None:
+    def _register(self, s: Stream, fresh: bool = False) -> None:
         if s.closed:
             raise StreamClosedError(f"stream {s.name!r} is closed")
         m = s._m
         slot, gen = register(m.fd, m.mm, m.words, s.name, self.sem_name, os.getpid(), s.cnt)
         self._regs.append((s, slot, gen))
         s._slot_last = L.slot_word(slot, L.SLOT_LAST_CNT)
-        s._accounted = s._announced = s.cnt
+        # frames written before a reader registers are not news to it (but after a reattach,
+        # the new segment's frames are)
+        s._accounted = s._announced = 0 if fresh else s.cnt
         s._pending = 0
         s._read_since_wait = True
 
@@ -230,7 +232,8 @@ class Reader:
             m = s._m
             release(m.fd, m.mm, m.words, slot, gen)  # the old writer may still be posting
             s.reattach()
-            self._register(s)
+            self._register(s, fresh=True)
+            self._sem.release()  # the next wait looks at the new segment at once
 
     def close(self) -> None:
         """Release every slot of this reader and unlink its semaphore."""

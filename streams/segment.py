@@ -274,8 +274,7 @@ class Stream:
         old.close()
         self._owner = False
         self._claimed = False
-        c = self._h[_FW]
-        self._accounted = self._announced = c
+        self._accounted = self._announced = 0  # every frame of the new segment is new
         self._pending = 0
         self._read_since_wait = True
 
