@@ -15,6 +15,8 @@ from rtc.config import load
 from rtc.errors import RTCError
 from rtc.gateway import Gateway, GatewaySettings
 
+SWITCH_INTERVAL_S = 0.0002  # s, GIL hand-over interval (Python's default is 0.005)
+
 
 def main(argv: list[str] | None = None) -> int:
     """Serve the loop of ``--conf`` until SIGTERM/SIGINT; return the exit code."""
@@ -26,6 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     except RTCError as exc:
         print(f"gateway: {exc}", file=sys.stderr)
         return 2
+    # The stream threads must get the GIL within a frame of their semaphore firing; the default
+    # 5 ms switch interval lets the telemetry thread hold it for 5 frames at 1 kHz.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

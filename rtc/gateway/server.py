@@ -119,9 +119,7 @@ class Gateway:
                 for p in pubs:
                     p.start()
                 status.set_state("running")
-                if on_ready is not None:
-                    on_ready(session)
-                self._run(session, registry, status, pubs, dm, stop)
+                self._run(session, registry, status, pubs, dm, stop, lambda: on_ready and on_ready(session))
             finally:
                 stop.set()
                 for p in pubs:
@@ -134,7 +132,7 @@ class Gateway:
                 status.unlink()
                 status.close()
 
-    def _run(self, session, registry, status, pubs, dm, stop: threading.Event) -> None:
+    def _run(self, session, registry, status, pubs, dm, stop: threading.Event, ready: Callable) -> None:
         period = 1.0 / self.settings.telemetry_hz
         cpu = _Cpu()
         next_tick = time.monotonic()
@@ -153,6 +151,8 @@ class Gateway:
             if errors:
                 status.set_state("error", "; ".join(errors)[:200])
             status.tick(time.monotonic_ns() - t0)
+            if self.ticks == 0:
+                ready()  # after the first scan: tokens and telemetry of running processes exist
             self.ticks += 1
             next_tick += period
             delay = next_tick - time.monotonic()

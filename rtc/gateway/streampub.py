@@ -33,11 +33,6 @@ def resolve_stream(loop: str, name: str) -> "streams.Stream | None":
     return None
 
 
-def _status(res) -> str:
-    s = res.status
-    return str(getattr(s, "name", s)).upper()
-
-
 class StreamPublisher(threading.Thread):
     """Publishes one stream per its `StreamSpec` until `stop` is set.
 
@@ -75,6 +70,7 @@ class StreamPublisher(threading.Thread):
                     self._pump(stream)
                 finally:
                     stream.close()
+                self._stop.wait(_RETRY_S)  # writer dead or stream re-created: give it time to come back
         except Exception as exc:  # keep the gateway serving params and telemetry; report it in status
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
@@ -93,11 +89,10 @@ class StreamPublisher(threading.Thread):
         try:
             while not self._stop.is_set():
                 res = reader.wait(_WAIT_S)
-                status = _status(res)
-                if status == "TIMEOUT":
+                if res.status is streams.TIMEOUT:
                     self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
                     continue
-                if status != "OK":  # writer dead or stream re-created: re-open from scratch
+                if res.status is not streams.OK:  # writer dead or stream re-created: re-open from scratch
                     break
                 if not batcher.wants(stream.cnt):
                     continue

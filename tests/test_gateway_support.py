@@ -1,0 +1,155 @@
+"""Helpers and fixtures shared by the gateway and CLI tests (no tests here).
+
+Each test gets a unique loop name, free TCP ports on 127.0.0.1, a conf file written from
+conf/plwfs.yaml with those, and real child processes (the stand-in loop process and
+``processes.gateway``) that are killed, reaped and cleaned up (blocks, streams) at teardown.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+import streams
+from rtc.config import loads
+from rtc.params import remove_blocks
+
+ROOT = Path(__file__).resolve().parent.parent
+STANDIN = ROOT / "tests" / "test_gateway_standin.py"
+_count = itertools.count()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout: float, what: str, every: float = 0.05):
+    """Return cond()'s first truthy value; fail naming `what` after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(every)
+
+
+def write_conf(path: Path, loop: str, port: int, connect: list[str] | None = None,
+               stream_specs: list[dict] | None = None, telemetry_hz: float = 10.0) -> Path:
+    """conf/plwfs.yaml with this loop name, listen port, connect list and streams; validated."""
+    data = yaml.safe_load((ROOT / "conf" / "plwfs.yaml").read_text())
+    data["loop"]["name"] = loop
+    data["loop"]["run_dir"] = str(path.parent / "run")
+    data["loop"]["calib_dir"] = str(path.parent / "run" / "calib")
+    z = data["zenoh"]
+    z["listen"] = f"tcp/127.0.0.1:{port}"
+    z["connect"] = connect or []
+    z["telemetry_hz"] = telemetry_hz
+    z["streams"] = stream_specs if stream_specs is not None else []
+    text = yaml.safe_dump(data, sort_keys=False)
+    loads(text, str(path))  # fail here, clearly, if the test's conf is invalid
+    path.write_text(text)
+    return path
+
+
+class Children:
+    """Child processes of a test: started with pipes, killed and reaped at teardown."""
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONPATH=str(ROOT))  # scripts in tests/ import the project too
+        p = subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, env=env)
+        self.procs.append(p)
+        return p
+
+    @staticmethod
+    def wait_line(p: subprocess.Popen, prefix: str, timeout: float = 20.0) -> str:
+        """The first stdout line of `p` starting with `prefix`; fail (with its stderr) otherwise."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([p.stdout], [], [], 0.2)
+            if ready:
+                line = p.stdout.readline()
+                if line.startswith(prefix):
+                    return line
+                if line == "":  # exited
+                    break
+        err = p.stderr.read() if p.poll() is not None else "(still running)"
+        pytest.fail(f"{p.args!r} printed no {prefix!r} line: {err[-2000:]}")
+
+    def stop(self, p: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        if p.poll() is None:
+            p.send_signal(sig)
+        try:
+            return p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait(5)
+
+    def close(self) -> None:
+        for p in self.procs:
+            self.stop(p)
+            p.stdout.close()
+            p.stderr.close()
+
+
+class LoopEnv:
+    """A unique loop on loopback: its name, gateway port, conf, children."""
+
+    def __init__(self, tmp: Path):
+        self.loop = f"gw{os.getpid() % 100000}x{next(_count)}"
+        self.port = free_port()
+        self.tmp = tmp
+        self.children = Children()
+        self.conf = write_conf(tmp / "conf.yaml", self.loop, self.port)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def reconf(self, **kw) -> Path:
+        self.conf = write_conf(self.tmp / "conf.yaml", self.loop, self.port, **kw)
+        return self.conf
+
+    def start_standin(self, proc: str = "ctrl", rate_hz: float = 200.0) -> subprocess.Popen:
+        p = self.children.start(str(STANDIN), self.loop, proc, str(rate_hz))
+        self.children.wait_line(p, "ready")
+        return p
+
+    def start_gateway(self) -> subprocess.Popen:
+        p = self.children.start("-m", "processes.gateway", "--conf", str(self.conf))
+        self.children.wait_line(p, "gateway: loop")
+        return p
+
+    def close(self) -> None:
+        self.children.close()
+        remove_blocks(self.loop)
+        for info in streams.list_streams():
+            name = getattr(info, "name", None)
+            if name and name.startswith(self.loop + "_"):
+                streams.remove(name)
+
+
+@pytest.fixture
+def env(tmp_path):
+    """A LoopEnv, cleaned up (children killed, blocks and streams removed) even on failure."""
+    e = LoopEnv(tmp_path)
+    yield e
+    e.close()
