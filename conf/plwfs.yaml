@@ -9,6 +9,8 @@ loop:
   readout_latency_frames: 2.2   # frames between the DM sample and the frame's release; with the mean
                                 # half-frame wait of a poke for the next sample, the loop latency is ~2.7 ms
   seed: 20240601                # master seed (lantern unitary, photon/read noise, disturbances)
+  rt_priority: 20               # SCHED_FIFO priority (1-99) of the real-time processes; 0 = ordinary
+                                # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs on
   run_dir: run/pl0              # pid files, logs, recordings; relative paths are from the repo root
   calib_dir: run/pl0/calib      # calibration products (FITS)
   cache_dir: cache              # optical-model cache, keyed by the hash of the optics section

@@ -19,13 +19,12 @@ from rtc import optics
 from rtc.params import Param
 from rtc.proc import RTProcess, dm_output, run_main, stream_name
 
+LATENCY_MAX = 20.0
+
 PARAMS = (
     Param("source", True, doc="light source on (false for darks)"),
-    Param("flux_scale", 1.0, min=0.0, max=100.0, doc="multiplier of the conf's photons per frame"),
     Param("rate_hz", 1000.0, min=1.0, max=20000.0, doc="frame rate, Hz (takes effect at once)"),
-    Param(
-        "latency_frames", 2.2, min=0.0, max=20.0, doc="frames from the DM sample to the frame's release"
-    ),
+    Param("latency_frames", 2.2, min=0.0, max=LATENCY_MAX, doc="frames from the DM sample to the frame's release"),
 )
 
 
@@ -47,7 +46,7 @@ def main(argv=None) -> int:
     log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, shape, dtype)
 
     # Frames rendered and waiting for their release time: a ring of buffers, deepest latency + 2.
-    nbuf = int(math.ceil(PARAMS[3].max)) + 2
+    nbuf = int(math.ceil(LATENCY_MAX)) + 2
     bufs = [np.zeros(shape, dtype) for _ in range(nbuf)]
     pending: deque[tuple[int, int]] = deque()  # (release time ns, buffer index)
     surface = np.zeros(model.dm_shape, np.float32)
@@ -90,7 +89,7 @@ def main(argv=None) -> int:
             if late:
                 t_next += late * period
             dm.read_into(surface)
-            kern.render(surface, bufs[ibuf], source_on=bool(p.source), flux_scale=p.flux_scale)
+            kern.render(surface, bufs[ibuf], source_on=bool(p.source))
             pending.append((t_next + latency_ns, ibuf))
             ibuf = (ibuf + 1) % nbuf
             if len(pending) >= nbuf:  # latency longer than the ring: release the oldest now

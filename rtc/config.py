@@ -54,6 +54,7 @@ SCHEMA: dict[str, Any] = {
         "rate_hz": Key("float", 1.0, 20000.0, doc="camera frame rate, Hz"),
         "readout_latency_frames": Key("float", 0.0, 20.0, doc="frames from DM sample to frame release"),
         "seed": Key("int", 0, 2**63 - 1, doc="master seed"),
+        "rt_priority": Key("int", 0, 99, doc="SCHED_FIFO priority of the RT processes; 0 = time-sharing"),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),

@@ -192,7 +192,13 @@ class RTProcess:
             self.log.info("input back")
 
     def running_now(self) -> None:
-        """Mark the end of set-up: state running, and no cyclic GC pauses inside the loop."""
+        """Mark the end of set-up: real-time priority, no cyclic GC pauses, state running."""
+        prio = self.conf.loop.rt_priority
+        if prio:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (PermissionError, OSError) as exc:
+                self.log.warning("cannot take SCHED_FIFO priority %d (%s): running time-shared", prio, exc)
         gc.collect()
         gc.freeze()
         gc.disable()

@@ -257,7 +257,7 @@ def main(argv=None) -> int:
     ap.add_argument("procs", nargs="*", help="only these processes (default: the whole loop)")
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
     ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
+    args = ap.parse_intermixed_args(argv)
     try:
         conf = config.load(args.conf)
         if args.command == "clean":
