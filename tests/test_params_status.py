@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rtc.params import STATES, ParamError, StatusBlock, remove_blocks
-from rtc.params.status import RING
+from rtc.params.status import RING, frame_rate
 
 _count = itertools.count()
 
@@ -99,3 +99,38 @@ def test_a_heartbeat_refreshes_the_age_without_counting_a_frame(loop):
     assert struct.unpack_from("<Q", st._mm, 56)[0] >= t0  # heartbeat_ns, offset 56
     assert st.snapshot()["loop_count"] == 0
     st.close()
+
+
+S = 1_000_000_000  # ns
+
+
+def test_the_rate_counts_ticks_of_the_last_second():
+    now = 100 * S
+    times = now - np.arange(1000) * (S // 500)  # 500 Hz for the last 2 s (ring not full)
+    assert frame_rate(times, 1000, started_ns=0, now_ns=now) == pytest.approx(500.0, abs=1.0)
+
+
+def test_the_rate_of_a_full_ring_faster_than_1024_hz_uses_the_ring_span():
+    now = 100 * S
+    times = now - np.arange(RING) * 100_000  # 10 kHz: the ring spans 0.1 s
+    assert frame_rate(times, 50_000, started_ns=0, now_ns=now) == pytest.approx(1e4, rel=0.01)
+
+
+def test_the_rate_of_a_young_block_counts_from_its_birth():
+    now = 100 * S
+    times = now - np.arange(50) * 1_000_000  # 50 ticks at 1 kHz, block born 50 ms ago
+    assert frame_rate(times, 50, started_ns=now - 50_000_000, now_ns=now) == pytest.approx(1000.0, rel=0.03)
+
+
+def test_the_rate_falls_to_zero_when_ticks_stop():
+    now = 100 * S
+    times = now - 2 * S - np.arange(RING) * 1_000_000  # last tick 2 s ago
+    assert frame_rate(times, 10_000, started_ns=0, now_ns=now) == 0.0
+    assert frame_rate(np.zeros(0, np.int64), 0, started_ns=0, now_ns=now) == 0.0
+
+
+def test_remove_blocks_also_removes_what_a_crashed_creation_left(loop):
+    leftover = f"/dev/shm/{loop}.ctrl.params.tmp12345"
+    open(leftover, "wb").close()
+    assert remove_blocks(loop) == [leftover]
+    assert not os.path.exists(leftover)

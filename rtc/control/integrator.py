@@ -29,17 +29,17 @@ def integrate(cmd, modeval, gain, leak, mode_gain, mode_leak):
 @njit(nogil=True, cache=True)
 def modes_to_dm(cmd, dmmodes, out):
     """``out[:, :] = sum_k cmd[k] * dmmodes[k]`` (DM surface from modal command)."""
-    ny, nx = out.shape
-    for y in range(ny):
-        for x in range(nx):
-            out[y, x] = 0.0
+    npix = out.shape[0] * out.shape[1]
+    flat = out.reshape(npix)  # C-contiguous arrays (streams, np.zeros): the inner loop vectorises
+    modes = dmmodes.reshape(dmmodes.shape[0], npix)
+    flat[:] = 0.0
     for k in range(cmd.shape[0]):
         c = cmd[k]
         if c == 0.0:
             continue
-        for y in range(ny):
-            for x in range(nx):
-                out[y, x] += c * dmmodes[k, y, x]
+        row = modes[k]
+        for p in range(npix):
+            flat[p] += c * row[p]
 
 
 @njit(nogil=True, cache=True)

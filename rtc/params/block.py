@@ -66,7 +66,7 @@ class ParamBlock:
             self._slot[p.name] = slice(i, i + p.nvalues)
             i += p.nvalues
         self._fd, self._mm, self._owner = fd, mm, owner
-        self._hdr = np.frombuffer(mm, dtype="<u8", count=HEADER // 8)
+        self._hdr = memoryview(mm)[:HEADER].cast("Q")  # item reads/stores ~50 ns (numpy: ~200)
         schema_len = struct.unpack_from("<I", mm, 12)[0]
         self._vals = np.frombuffer(mm, dtype="<f8", count=i, offset=HEADER + schema_len)
         self._inode = os.fstat(fd).st_ino
@@ -143,6 +143,7 @@ class ParamBlock:
         """Unmap the block (other processes keep theirs)."""
         if self._mm is None:
             return
+        self._hdr.release()
         self._hdr = self._vals = None
         try:
             self._mm.close()
@@ -185,7 +186,7 @@ class ParamBlock:
     @property
     def version(self) -> int:
         """Number of sets since creation (one shared-memory read)."""
-        return int(self._hdr[_VERSION])
+        return self._hdr[_VERSION]
 
     @property
     def names(self) -> list[str]:

@@ -137,7 +137,7 @@ def open_segment(path: str, magic: bytes, fmt: int, loop: str, proc: str, kind: 
     return fd, mm
 
 
-def _blocks(loop: str) -> list[tuple[str, str]]:
+def _blocks(loop: str, with_tmp: bool = False) -> list[tuple[str, str]]:
     """(proc, kind) of every block of ``loop`` in ``/dev/shm``."""
     check_name("loop", loop)
     out = []
@@ -145,6 +145,8 @@ def _blocks(loop: str) -> list[tuple[str, str]]:
         parts = entry.split(".")
         if len(parts) == 3 and parts[0] == loop and parts[2] in KINDS:
             out.append((parts[1], parts[2]))
+        elif with_tmp and len(parts) == 4 and parts[0] == loop and parts[2] in KINDS and parts[3].startswith("tmp"):
+            out.append((parts[1], f"{parts[2]}.{parts[3]}"))  # left by a creation that crashed
     return out
 
 
@@ -159,9 +161,9 @@ def remove_blocks(loop: str, proc: str | None = None) -> list[str]:
     For stop scripts and tests; processes that still map a block keep their mapping.
     """
     removed = []
-    for name, kind in _blocks(loop):
+    for name, kind in _blocks(loop, with_tmp=True):
         if proc is None or name == proc:
-            path = block_path(loop, name, kind)
+            path = os.path.join(SHM_DIR, f"{loop}.{name}.{kind}")
             try:
                 os.unlink(path)
                 removed.append(path)

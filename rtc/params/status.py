@@ -35,7 +35,7 @@ import numpy as np
 from rtc.params.errors import ParamError
 from rtc.params import segment as seg
 
-__all__ = ["StatusBlock", "STATES", "RING"]
+__all__ = ["StatusBlock", "STATES", "RING", "frame_rate"]
 
 MAGIC = b"RTCSTATE"
 FORMAT = 1
@@ -46,6 +46,32 @@ REASON_MAX = 240
 _LOOP, _MISSED, _BEAT, _SSEQ = 5, 6, 7, 8  # u64 indices
 _STATE = struct.Struct("<II")  # at 72: code, reason length
 _now = time.monotonic_ns
+
+
+def frame_rate(times: np.ndarray, n: int, started_ns: int, now_ns: int, window_ns: int = 1_000_000_000) -> float:
+    """Frames per second over the last ``window_ns`` (or the span of a full ring, if shorter).
+
+    Parameters
+    ----------
+    times : ndarray of int64
+        Tick times held in the ring (CLOCK_MONOTONIC ns), any order.
+    n : int
+        Ticks since creation (the ring holds the last ``min(n, RING)``).
+    started_ns, now_ns : int
+        Creation time of the block and the time of the reading, ns.
+
+    Returns
+    -------
+    float
+        Hz; falls to 0 within one window once the ticks stop.
+    """
+    if len(times) == 0:
+        return 0.0
+    start = now_ns - window_ns
+    # a full ring may span less than the window: count from its oldest tick; a young block from its birth
+    start = max(start, int(times.min()) if n > len(times) else started_ns)
+    span = now_ns - start
+    return float(np.count_nonzero(times > start)) * 1e9 / span if span > 0 else 0.0
 
 
 class StatusBlock:
@@ -213,9 +239,7 @@ class StatusBlock:
         k = min(n, RING)
         iters = np.array(self._ri[:k], dtype=np.float64) / 1e3 if k else np.zeros(0)
         times = np.array(self._rt[:k], dtype=np.int64) if k else np.zeros(0, np.int64)
-        start = max(now - 1_000_000_000, int(times.min()) if n > RING else started)
-        span = now - start
-        rate = float(np.count_nonzero(times > start)) * 1e9 / span if span > 0 and k else 0.0
+        rate = frame_rate(times, n, started, now)
         return {
             "pid": pid,
             "alive": seg.pid_alive(pid, ticks),
