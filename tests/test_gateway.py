@@ -1,0 +1,211 @@
+"""The gateway process with a real stand-in loop process, over real zenoh sessions on loopback."""
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from rtc.gateway import Client, RefusedError
+from rtc.gateway.session import client_config, open_session
+from rtc.params import StatusBlock, list_processes
+from test_gateway_support import env, wait_for  # noqa: F401  (env is a fixture)
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(90)]
+
+
+def _live_changes(sub) -> list[tuple[str, str]]:
+    out = []
+    while (s := sub.try_recv()) is not None:
+        out.append((str(s.key_expr).rsplit("/", 1)[1], "PUT" if s.kind == zenoh.SampleKind.PUT else "DELETE"))
+    return out
+
+
+def test_the_gateway_holds_a_token_for_each_live_process(env):
+    env.start_standin("ctrl")
+    env.start_standin("wfsproc")
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        assert c.live() == ["ctrl", "gateway", "wfsproc"]
+
+
+def test_a_get_answers_the_record_from_the_process_block(env):
+    env.start_standin()
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        rec = c.get("ctrl", "gain")
+        assert {k: rec[k] for k in ("name", "value", "min", "max", "doc")} == {
+            "name": "gain", "value": 0.2, "min": 0.0, "max": 2.0, "doc": "leaky-integrator gain"}
+        assert [r["name"] for r in c.params("ctrl")] == ["gain", "leak", "loop", "mode_gain", "nmodes"]
+
+
+def test_a_set_is_used_by_the_process_on_a_later_frame(env):
+    env.start_standin(rate_hz=200)
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 10}])
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.subscribe_stream("modeval")
+        before = StatusBlock.open(env.loop, "ctrl")
+        frame_at_set = before.loop_count
+        assert c.set("ctrl", "gain", 0.05)["value"] == 0.05
+        # the stand-in writes [frame counter, gain in use] each frame: find the first frame using 0.05
+        def first_new():
+            s = sub.try_recv()
+            while s is not None:
+                _, frames = c.decode_stream(s)
+                hit = frames[np.isclose(frames[:, 1], 0.05)]
+                if len(hit):
+                    return int(hit[0, 0])
+                s = sub.try_recv()
+            return None
+        first = wait_for(first_new, 10, "a stream frame made with gain 0.05")
+        assert first > frame_at_set
+        assert before.snapshot()["extra"]["gain_used"] == pytest.approx(0.05)
+        before.close()
+
+
+@pytest.mark.parametrize("proc,name,value,match", [
+    ("ctrl", "gain", 5.0, "out of range"),
+    ("ctrl", "gain", "high", "string"),
+    ("ctrl", "nmodes", 3, "read-only"),
+    ("ctrl", "gian", 0.1, "no parameter 'gian'"),
+    ("camsim", "gain", 0.1, "no process 'camsim'"),
+])
+def test_a_refused_set_leaves_the_running_process_unchanged(env, proc, name, value, match):
+    env.start_standin()
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        before = c.params("ctrl")
+        with pytest.raises(RefusedError, match=match):
+            c.set(proc, name, value)
+        assert c.params("ctrl") == before
+        st = StatusBlock.open(env.loop, "ctrl")
+        assert st.snapshot()["extra"]["gain_used"] == pytest.approx(0.2) and st.snapshot()["state"] == "running"
+        st.close()
+
+
+@pytest.mark.parametrize("payload", [b'{"value": NaN}', b'{"value": -Infinity}', b'{"value": 1e400}'])
+def test_a_raw_non_finite_set_is_refused_with_an_error_reply(env, payload):
+    env.start_standin()
+    env.start_gateway()
+    with open_session(client_config([env.endpoint])) as s:
+        replies = list(s.get(f"rtc/{env.loop}/ctrl/param/gain", payload=payload, timeout=3.0))
+        assert len(replies) == 1 and replies[0].ok is None
+        assert "not finite" in json.loads(replies[0].err.payload.to_bytes())["error"]
+        [r] = s.get(f"rtc/{env.loop}/ctrl/param/gain", timeout=3.0)
+        assert json.loads(r.ok.payload.to_bytes())["value"] == 0.2
+
+
+def test_telemetry_carries_the_status_of_each_process_with_rising_sequence_numbers(env):
+    env.start_standin()
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.subscribe_telemetry("ctrl")
+        msgs = [wait_for(lambda: c.recv_telemetry(sub, 0.5), 10, "ctrl telemetry") for _ in range(3)]
+    seqs = [m["seq"] for m in msgs]
+    assert seqs == sorted(seqs) and len(set(seqs)) == 3
+    for key in ("state", "loop_count", "rate_hz", "iter_us_median", "iter_us_p99", "iter_us_max", "missed_frames"):
+        assert key in msgs[-1]
+    assert msgs[-1]["state"] == "running" and msgs[-1]["alive"] is True
+    assert msgs[-1]["loop_count"] > msgs[0]["loop_count"]
+    assert msgs[-1]["extra"]["residual_rms"] == pytest.approx(0.01 * 0.2)
+
+
+def test_a_killed_process_loses_its_token(env):
+    victim = env.start_standin("wfsproc")
+    env.start_standin("ctrl")
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.live_subscriber()
+        wait_for(lambda: ("wfsproc", "PUT") in _live_changes(sub), 10, "the wfsproc token")
+        victim.send_signal(signal.SIGKILL)
+        victim.wait(5)
+        wait_for(lambda: ("wfsproc", "DELETE") in _live_changes(sub), 10, "the wfsproc token to go")
+        assert c.live() == ["ctrl", "gateway"]
+        assert c.status()["wfsproc"]["alive"] is False
+
+
+def test_a_killed_gateway_leaves_the_loop_running_and_a_restarted_one_serves_again(env):
+    env.start_standin()
+    gw = env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        assert c.set("ctrl", "gain", 0.1)["value"] == 0.1
+    st = StatusBlock.open(env.loop, "ctrl")
+    gw.send_signal(signal.SIGKILL)
+    gw.wait(5)
+    n0 = st.loop_count
+    wait_for(lambda: st.loop_count > n0 + 50, 10, "the stand-in to keep ticking")
+    assert st.snapshot()["state"] == "running" and st.snapshot()["extra"]["gain_used"] == pytest.approx(0.1)
+    st.close()
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        assert c.get("ctrl", "gain")["value"] == 0.1
+        assert c.set("ctrl", "gain", 0.3)["value"] == 0.3
+        assert "ctrl" in c.live()
+
+
+def test_a_stopped_gateway_withdraws_its_tokens_and_removes_its_block(env):
+    env.start_standin()
+    gw = env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        assert "gateway" in list_processes(env.loop)
+        sub = c.live_subscriber()
+        wait_for(lambda: ("ctrl", "PUT") in _live_changes(sub), 10, "the ctrl token")
+        assert env.children.stop(gw) == 0
+        wait_for(lambda: ("ctrl", "DELETE") in _live_changes(sub), 10, "the ctrl token to go with the gateway")
+    assert "gateway" not in list_processes(env.loop) and "ctrl" in list_processes(env.loop)
+
+
+def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env):
+    env.start_standin(rate_hz=500)
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.subscribe_stream("modeval")
+        msgs = []
+
+        def enough():
+            while (s := sub.try_recv()) is not None:
+                msgs.append(c.decode_stream(s))
+            return len(msgs) >= 12
+        wait_for(enough, 20, "12 stream messages")
+    for (h0, f0), (h1, f1) in zip(msgs, msgs[1:]):
+        assert h1["seq"] == h0["seq"] + 1
+        assert h1["first_cnt"] == h0["first_cnt"] + h0["count"] + h1["gap"]
+    for h, frames in msgs:
+        assert h["name"] == "modeval" and h["stream"] == f"{env.loop}_modeval" and h["shape"] == [5]
+        # the stand-in's payload is its own frame counter: data and header agree, frame by frame
+        np.testing.assert_array_equal(frames[:, 0], h["first_cnt"] + np.arange(h["count"]))
+        assert 1 <= h["count"] <= 25
+
+
+def test_a_decimated_stream_sends_one_frame_in_n(env):
+    env.start_standin(rate_hz=500)
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "decimate", "every": 20}])
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.subscribe_stream("modeval")
+        msgs = []
+
+        def enough():
+            while (s := sub.try_recv()) is not None:
+                msgs.append(c.decode_stream(s))
+            return len(msgs) >= 6
+        wait_for(enough, 20, "6 decimated messages")
+    cnts = [int(f[0, 0]) for _, f in msgs]
+    assert all(h["count"] == 1 and h["first_cnt"] == n for (h, _), n in zip(msgs, cnts))
+    slots = [n // 20 for n in cnts]
+    # each message is the first frame the gateway read in its slot of 20 frames
+    for (h, _), s0, s1 in zip(msgs[1:], slots, slots[1:]):
+        assert s1 == s0 + 1 + h["gap"]
+
+
+def test_a_second_gateway_on_a_taken_port_exits_with_a_clear_error(env):
+    env.start_gateway()
+    p = env.children.start("-m", "processes.gateway", "--conf", str(env.conf))
+    assert p.wait(20) == 1
+    err = p.stderr.read()
+    assert "cannot open the gateway session" in err and "Address already in use" in err
+    assert "Traceback" not in err
