@@ -29,6 +29,8 @@ COMMANDS: dict[str, str] = {
     "set": "rtc.cli.params:register_set",
     "params": "rtc.cli.params:register_params",
     "watch": "rtc.cli.watch:register",
+    "model": "rtc.cli.model:register",
+    "calib": "rtc.cli.calib:register",
 }
 
 
