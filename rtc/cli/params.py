@@ -7,6 +7,7 @@ import json
 import math
 from typing import Any
 
+from rtc.cli.table import console
 from rtc.cli.common import add_common, open_client, print_json, split_target
 
 __all__ = ["register_get", "register_set", "register_params", "parse_value", "format_value"]
@@ -81,7 +82,6 @@ def _params(args: argparse.Namespace) -> int:
     if args.json:
         print_json(recs)
         return 0
-    from rich.console import Console
     from rich.table import Table
 
     table = Table(title=f"{client.loop}.{args.proc} parameters", title_justify="left")
@@ -90,7 +90,7 @@ def _params(args: argparse.Namespace) -> int:
     for r in recs:
         doc = r.get("doc", "") + (" (read-only)" if r.get("readonly") else "")
         table.add_row(r["name"], format_value(r["value"]), r.get("unit") or "", _range(r), doc)
-    Console().print(table)
+    console().print(table)
     return 0
 
 

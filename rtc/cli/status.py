@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rtc.cli.common import add_common, open_client, print_json
-from rtc.cli.table import status_table
+from rtc.cli.table import console, status_table
 
 __all__ = ["register"]
 
@@ -19,9 +19,7 @@ def _status(args: argparse.Namespace) -> int:
     if args.json:
         print_json(records)
         return 0
-    from rich.console import Console
-
-    Console().print(status_table(records, live, title=f"loop {client.loop}"))
+    console().print(status_table(records, live, title=f"loop {client.loop}"))
     return 0
 
 

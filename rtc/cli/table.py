@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["COLUMNS", "rows", "status_table"]
+__all__ = ["COLUMNS", "rows", "status_table", "console"]
 
-COLUMNS = ("proc", "alive", "state", "rate Hz", "iter us med/p99/max", "latency ms", "missed", "frames", "extra")
+COLUMNS = ("proc", "alive", "state", "Hz", "iter us med/p99/max", "lat ms", "missed", "frames", "extra")
+_RIGHT = ("Hz", "lat ms", "missed", "frames")
 
 
 def _num(v: Any, fmt: str = ".1f") -> str:
@@ -53,8 +54,17 @@ def status_table(records: dict[str, dict], live: list[str] | None = None, title:
 
     table = Table(title=title or None, title_justify="left")
     for col in COLUMNS:
-        table.add_column(col, justify="right" if col in ("rate Hz", "latency ms", "missed", "frames") else "left")
+        table.add_column(col, justify="right" if col in _RIGHT else "left", no_wrap=col != "extra")
     for row in rows(records, live):
         style = None if row[1] == "yes" else "red"
         table.add_row(*row, style=style)
     return table
+
+
+def console() -> Any:
+    """A rich Console: the terminal's width, or 160 columns when writing to a pipe or a file."""
+    import sys
+
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=160)

@@ -8,7 +8,7 @@ import sys
 import time
 
 from rtc.cli.common import add_common, open_client
-from rtc.cli.table import status_table
+from rtc.cli.table import console, status_table
 
 __all__ = ["register"]
 
@@ -21,11 +21,10 @@ def _watch(args: argparse.Namespace) -> int:
         sub = client.subscribe_telemetry(args.proc or "*")
         if args.json:
             return _watch_json(client, sub, deadline, args.count)
-        from rich.console import Console
-        from rich.live import Live
+            from rich.live import Live
 
         title = f"loop {client.loop} (Ctrl-C to stop)"
-        with Live(status_table(records, title=title), console=Console(), refresh_per_second=4) as live:
+        with Live(status_table(records, title=title), console=console(), refresh_per_second=4) as live:
             while time.monotonic() < deadline:
                 rec = client.recv_telemetry(sub, timeout=min(0.5, max(deadline - time.monotonic(), 0)))
                 if rec is not None:
