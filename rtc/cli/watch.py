@@ -21,7 +21,7 @@ def _watch(args: argparse.Namespace) -> int:
         sub = client.subscribe_telemetry(args.proc or "*")
         if args.json:
             return _watch_json(client, sub, deadline, args.count)
-            from rich.live import Live
+        from rich.live import Live
 
         title = f"loop {client.loop} (Ctrl-C to stop)"
         with Live(status_table(records, title=title), console=console(), refresh_per_second=4) as live:
