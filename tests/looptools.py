@@ -1,0 +1,75 @@
+"""Running a real loop from a test: a private conf, start, wait for conditions, stop and clean.
+
+Every test loop gets its own loop name, DM index, run folder and zenoh port, so tests (and
+people) running loops at the same time never touch each other's streams or semaphores::
+
+    with running_loop(tmp_path, "t1", procs=("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")) as conf:
+        ...
+
+The loop is stopped, and its segments, semaphores and blocks removed, even if the test fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import time
+from pathlib import Path
+
+import yaml
+
+from rtc import config, runctl
+
+_counter = itertools.count()
+
+RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
+
+
+def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None) -> config.Section:
+    """Write a copy of conf/plwfs.yaml with a private loop name, DM, run folder and port; load it.
+
+    `overrides` maps dotted keys to values, e.g. ``{"optics.detector.noise": False}``.
+    """
+    n = next(_counter)
+    name = name or f"t{os.getpid() % 10000}x{n}"
+    data = yaml.safe_load(config.DEFAULT_CONF.read_text())
+    data["loop"]["name"] = name
+    data["loop"]["dm_index"] = 10 + (os.getpid() + n) % 90
+    data["loop"]["run_dir"] = str(tmp / name)
+    data["loop"]["calib_dir"] = str(tmp / name / "calib")
+    data["loop"]["cache_dir"] = str(config.PROJECT_ROOT / "cache")  # the model cache is shared
+    data["zenoh"]["listen"] = f"tcp/127.0.0.1:{20000 + (os.getpid() * 7 + n * 13) % 20000}"
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for k in parents:
+            node = node[k]
+        node[leaf] = value
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(path)
+
+
+@contextlib.contextmanager
+def running_loop(tmp: Path, name: str | None = None, procs=RT_PROCS, overrides: dict | None = None,
+                 conf: config.Section | None = None):
+    """Start the loop's processes on a private conf; always stop and clean up after."""
+    conf = conf or make_conf(Path(tmp), name, overrides)
+    try:
+        runctl.start(conf, procs, timeout=180.0)
+        yield conf
+    finally:
+        runctl.stop(conf, quiet=True)
+
+
+def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
+    """Poll `predicate` until it returns a truthy value (returned) or fail naming `what`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+        time.sleep(period)

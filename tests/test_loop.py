@@ -1,0 +1,76 @@
+"""The running loop: start, close on a static aberration, stop, with real processes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import streams
+from looptools import RT_PROCS, make_conf, running_loop, wait_for
+from rtc import optics, runctl
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.inject import modal_surface, write_channel
+from rtc.params import ParamBlock, StatusBlock
+from rtc.proc import dm_output
+from rtc.smoke import leftovers
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
+
+
+def test_start_reports_every_process_running_and_stop_leaves_nothing(tmp_path):
+    conf = make_conf(tmp_path)
+    with running_loop(tmp_path, conf=conf):
+        for proc in RT_PROCS:
+            snap = StatusBlock.open(conf.loop.name, proc).snapshot()
+            assert snap["alive"] and snap["state"] in ("running", "open"), (proc, snap)
+        cam = StatusBlock.open(conf.loop.name, "camsim")
+        n0 = cam.loop_count
+        wait_for(lambda: cam.loop_count > n0 + 200, 10, "camsim to render 200 frames")
+    assert leftovers(conf) == []
+
+
+def test_starting_a_running_loop_is_refused(tmp_path):
+    with running_loop(tmp_path) as conf:
+        with pytest.raises(Exception, match="already running"):
+            runctl.start(conf, RT_PROCS)
+
+
+def test_stop_on_a_loop_that_is_not_running_says_so_and_exits_0(tmp_path):
+    conf = make_conf(tmp_path)
+    out = subprocess.run([sys.executable, "-m", "rtc.runctl", "stop", "--conf", str(conf.path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "is not running" in out.stdout
+
+
+def test_the_loop_corrects_a_static_tilt_to_the_leaky_integrator_fraction(tmp_path):
+    with running_loop(tmp_path) as conf:
+        model = optics.load_model(conf)
+        load_into_loop(conf, synthetic_calibration(conf, model))
+        zern = optics.modes.zernike(model, 3)
+        write_channel(conf, 2, modal_surface(zern, {2: 0.2}, first_index=2))
+        dm = streams.open(dm_output(conf))
+        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        before = model.phase_rms(dm.read().data)
+        ctrl.set("loop", True)
+        # 1 - l + g = 0.21 per frame: 1 s is ~200 e-foldings of the integrator
+        wait_for(lambda: model.phase_rms(dm.read().data) < 0.1 * before, 10, "the loop to converge")
+        residual = np.mean([model.phase_rms(dm.read().data) for _ in range(20)])
+        expected = (1 - conf.control.leak) / (1 - conf.control.leak + conf.control.gain)
+        assert residual / before == pytest.approx(expected, abs=0.02)
+        ctrl.set("loop", False)
+        dm.close()
+        ctrl.close()
+
+
+@pytest.mark.slow
+def test_smoke_script_passes_and_prints_its_figures(tmp_path):
+    conf = make_conf(tmp_path)
+    out = subprocess.run(["bash", "scripts/smoke.sh", "--conf", str(conf.path), "--seconds", "20"],
+                         capture_output=True, text=True, timeout=240)
+    print(out.stdout, out.stderr)
+    res = json.loads((tmp_path / conf.loop.name / "smoke.json").read_text())
+    assert out.returncode == 0, res["checks"]
+    assert "missed" in out.stdout and "residual" in out.stdout
