@@ -216,3 +216,18 @@ def test_remove_blocks_removes_only_the_named_process(loop):
     assert list_processes(loop) == ["b"]
     a.close()
     b.close()
+
+
+def test_numpy_typed_declarations_survive_the_json_schema(loop):
+    table = (Param("g", np.float32(0.5), min=np.float32(0.0), max=np.float64(1.0)),
+             Param("n", np.int64(3), min=np.int32(1), max=np.int64(9)),
+             Param("v", np.array([0.5, 0.25], np.float32), min=0.0, max=1.0, size=2),
+             Param("b", np.bool_(True)))
+    pb = ParamBlock.create(loop, "x", table)
+    other = ParamBlock.open(loop, "x")
+    assert [p.type for p in other.params] == ["float", "int", "float", "bool"]
+    assert other.get("n") == 3 and other.get("b") is True
+    np.testing.assert_array_equal(other.get("v"), [0.5, 0.25])
+    json.dumps(other.records(), allow_nan=False)
+    pb.close()
+    other.close()

@@ -80,6 +80,10 @@ class Param:
         if kind not in TYPES:
             raise ParamError(f"parameter {self.name!r}: type {kind!r} is not one of {TYPES}")
         object.__setattr__(self, "type", kind)
+        for attr in ("min", "max", "default"):  # numpy scalars (e.g. from a conf array) -> Python, for JSON
+            v = getattr(self, attr)
+            if isinstance(v, np.generic):
+                object.__setattr__(self, attr, v.item())
         if self.size is not None and (isinstance(self.size, bool) or not isinstance(self.size, int) or self.size < 1):
             raise ParamError(f"parameter {self.name!r}: size {self.size!r} must be None or an int >= 1")
         if kind == "bool" and (self.min is not None or self.max is not None):
@@ -203,10 +207,9 @@ class Param:
 
     def schema(self) -> dict:
         """The JSON-ready declaration stored in the block, from which ``Param`` is rebuilt by ``open``."""
-        default = self.default.tolist() if isinstance(self.default, np.ndarray) else (
-            list(self.default) if isinstance(self.default, tuple) else self.default)
-        if isinstance(default, np.generic):
-            default = default.item()
+        default = self.default
+        if isinstance(default, (list, tuple, np.ndarray)):
+            default = np.asarray(default).tolist()
         return {"name": self.name, "type": self.type, "default": default, "min": self.min, "max": self.max,
                 "unit": self.unit, "doc": self.doc, "readonly": self.readonly, "size": self.size}
 
