@@ -29,6 +29,7 @@ def loop():
     name = f"tp{os.getpid()}x{next(_count)}"
     yield name
     remove_blocks(name)
+    assert not [e for e in os.listdir("/dev/shm") if e.startswith(name + ".")], "blocks left behind"
 
 
 @pytest.fixture

@@ -20,6 +20,7 @@ def loop():
     name = f"ts{os.getpid()}x{next(_count)}"
     yield name
     remove_blocks(name)
+    assert not [e for e in os.listdir("/dev/shm") if e.startswith(name + ".")], "blocks left behind"
 
 
 def test_a_new_block_is_starting_alive_and_has_no_iteration_statistics(loop):
@@ -134,3 +135,12 @@ def test_remove_blocks_also_removes_what_a_crashed_creation_left(loop):
     open(leftover, "wb").close()
     assert remove_blocks(loop) == [leftover]
     assert not os.path.exists(leftover)
+
+
+def test_a_reused_pid_is_not_mistaken_for_the_owner(loop):
+    st = StatusBlock.create(loop, "ctrl")
+    assert st.snapshot()["alive"] is True
+    start = struct.unpack_from("<Q", st._mm, 24)[0]  # owner start time, clock ticks since boot
+    struct.pack_into("<Q", st._mm, 24, start + 1)  # same pid, another process's start time
+    assert StatusBlock.open(loop, "ctrl").snapshot()["alive"] is False
+    st.close()
