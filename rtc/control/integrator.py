@@ -123,7 +123,6 @@ class LeakyIntegrator:
         self.divergence = float(divergence)
         self.cmd = np.zeros(self.nmodes)  # float64: the state must not lose precision at leak 0.99
         self._trial = np.zeros(self.nmodes)
-        self.n_clipped = 0
 
     def _check(self, dmmodes: np.ndarray, out: np.ndarray, *vectors: np.ndarray) -> None:
         for v in vectors:  # the kernels do not bounds-check
