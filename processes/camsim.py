@@ -16,6 +16,7 @@ import numpy as np
 
 import streams
 from rtc import optics
+from rtc.drift import drifted_transfer
 from rtc.params import Param
 from rtc.proc import RTProcess, dm_output, run_main, stream_name
 
@@ -24,6 +25,8 @@ LATENCY_MAX = 20.0
 PARAMS = (
     Param("source", True, doc="light source on (false for darks)"),
     Param("rate_hz", 1000.0, min=1.0, max=20000.0, doc="frame rate, Hz (takes effect at once)"),
+    Param("drift_days", 0.0, min=0.0, max=10000.0, unit="day",
+          doc="simulated time of the lantern's drift (changes the transfer matrix; ~10 ms, frames skipped)"),
     Param("latency_frames", 2.2, min=0.0, max=LATENCY_MAX, doc="frames from the DM sample to the frame's release"),
 )
 
@@ -50,6 +53,8 @@ def main(argv=None) -> int:
     bufs = [np.zeros(shape, dtype) for _ in range(nbuf)]
     pending: deque[tuple[int, int]] = deque()  # (release time ns, buffer index)
     surface = np.zeros(model.dm_shape, np.float32)
+    u0 = model.transfer.copy()
+    drift_days = 0.0
 
     p = rt.params.values()
     version = rt.params.version
@@ -67,6 +72,11 @@ def main(argv=None) -> int:
                 period = new_period
                 t_next = time.monotonic_ns() + period
                 pending.clear()
+            if p.drift_days != drift_days:
+                drift_days = p.drift_days
+                kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, drift_days, conf.loop.seed))
+                t_next = time.monotonic_ns() + period  # the change took several periods: restart the grid
+                log.info("lantern drifted to %.3f days", drift_days)
         latency_ns = int(p.latency_frames * period)
 
         # Sleep to whichever comes first: the next DM sample or the next release.

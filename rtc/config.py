@@ -75,6 +75,7 @@ SCHEMA: dict[str, Any] = {
             "f_number": Key("float", 0.5, 100.0, doc="injection focal ratio"),
             "offset_lambda_over_d": Key("list[float]", -5.0, 5.0, length=2, doc="lambda/D"),
             "transfer": Key("str", doc='"haar" or a path to a .npy 19x19 complex unitary'),
+            "drift_per_day": Key("float", 0.0, 10.0, doc="rad/day, norm of the drift generator"),
         },
         "detector": {
             "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
