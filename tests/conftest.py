@@ -117,3 +117,18 @@ def shm():
     yield box
     leftovers = box.cleanup()
     assert not leftovers, f"test left behind in /dev/shm: {sorted(leftovers)}"
+
+
+# --- optics (rtc/optics): one model build per test session, in a temporary cache -------------
+@pytest.fixture(scope="session")
+def optics_cache(tmp_path_factory):
+    """A temporary optical-model cache folder shared by the optics tests."""
+    return tmp_path_factory.mktemp("optics_cache")
+
+
+@pytest.fixture(scope="session")
+def optics_model(optics_cache):
+    """The default conf's optical model, built once (hcipy) into ``optics_cache``."""
+    from rtc import config, optics
+
+    return optics.build_model(config.load(), cache_dir=optics_cache)

@@ -26,7 +26,7 @@ from rtc.optics.model import OpticalModel
 __all__ = ["build_model", "build_arrays", "FOCAL_Q", "FOCAL_MARGIN"]
 
 FOCAL_Q = 8          # focal-plane samples per lambda/D for the LP-mode overlap
-FOCAL_MARGIN = 3.0   # focal field computed out to this many core radii around the lantern
+FOCAL_MARGIN = 4.0   # focal field computed out to this many core radii around the lantern
 
 
 def _focal_grid(conf: Any, core_radius_m: float):

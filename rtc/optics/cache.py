@@ -29,7 +29,11 @@ KEY_SECTIONS = (
     "optics.pupil_samples",
     "optics.pupil_diameter_m",
     "optics.dm",
-    "optics.lantern",
+    "optics.lantern.ports",
+    "optics.lantern.core_na",
+    "optics.lantern.f_number",
+    "optics.lantern.offset_lambda_over_d",
+    "optics.lantern.transfer",
     "psfcam.shape",
     "psfcam.pixels_per_lambda_over_d",
 )
@@ -54,7 +58,9 @@ def cache_key(conf: Any) -> str:
     """A 16-hex-digit key of everything the cached model depends on."""
     from rtc.config import section_hash
 
-    parts = [section_hash(conf, *KEY_SECTIONS), f"v{MODEL_VERSION}"]
+    from rtc.optics.build import FOCAL_MARGIN, FOCAL_Q  # numerical choices of the build
+
+    parts = [section_hash(conf, *KEY_SECTIONS), f"v{MODEL_VERSION}", f"q{FOCAL_Q}", f"m{FOCAL_MARGIN}"]
     tp = transfer_path(conf)
     if tp is not None:
         try:

@@ -103,11 +103,11 @@ def _frame(port_flux, windows, origins, dark, read_noise, noise, is_int, state, 
 
 
 @nb.njit(nogil=True, cache=True)
-def _render(surface, b, bt, tmp, phase, index, buf, er, ei, mr, mi, amps, scale, port_flux,
+def _render(surface, b, bt, tmp, phase, phase_flat, index, buf, er, ei, mr, mi, amps, scale, port_flux,
             windows, origins, dark, read_noise, noise, is_int, state, lam, out):
     np.dot(surface, bt, tmp)
     np.dot(b, tmp, phase)
-    _gather(phase.ravel(), index, buf)
+    _gather(phase_flat, index, buf)  # phase_flat: 1-D view of phase (ravel() would copy in numba)
     _sincos(buf, er, ei)
     _ports(mr, mi, er, ei, amps)
     for k in range(port_flux.size):
@@ -148,6 +148,7 @@ class CameraKernel:
         self._surface = np.zeros((nact, nact), dtype=np.float32)
         self._tmp = np.empty((nact, n), dtype=np.float32)
         self._phase = np.empty((n, n), dtype=np.float32)
+        self._phase_flat = self._phase.reshape(-1)
         self._index = np.ascontiguousarray(model.pupil_index, dtype=np.int64)
         npup = self._index.size
         self._buf = np.empty(npup, dtype=np.float32)
@@ -166,6 +167,7 @@ class CameraKernel:
         self._mr[...] = self.model.matrix.real
         self._mi[...] = self.model.matrix.imag
         self._scale = self.flux_photons / self.model.coupling_efficiency
+        self._args_on, self._args_off = self.kernel_args(True), self.kernel_args(False)
 
     def warmup(self) -> None:
         """Compile (or load from numba's cache) the kernels, and run them once."""
@@ -190,7 +192,11 @@ class CameraKernel:
             raise ValueError(f"surface must be float32 {self._surface.shape}; got {surface_um.dtype} {surface_um.shape}")
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
-        _render(surface_um, self._b, self._bt, self._tmp, self._phase, self._index, self._buf, self._er,
+        _render(surface_um, *(self._args_on if source_on else self._args_off), out)
+
+    def kernel_args(self, source_on: bool = True) -> tuple:
+        """The arguments of the numba kernel after the surface and before the frame (for tests)."""
+        return (self._b, self._bt, self._tmp, self._phase, self._phase_flat, self._index, self._buf, self._er,
                 self._ei, self._mr, self._mi, self._amps, self._scale if source_on else 0.0, self.port_flux,
                 self._windows, self._origins, self.dark_e, self.read_noise_e, self.noise,
-                self.dtype == np.uint16, self._state, self._lam, out)
+                self.dtype == np.uint16, self._state, self._lam)
