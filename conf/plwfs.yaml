@@ -59,6 +59,19 @@ calibration:
   dark_frames: 500              # frames averaged for the dark
   ref_frames: 500               # frames averaged for the reference
 
+disturb:                        # processes.disturb: writes dm{NN}disp03, one step per camera frame
+  basis: zernike                # zernike (Noll 2..) | lwe | hadamard
+  nmodes: 20                    # modes of the basis it can drive (length of its amplitude/static params)
+  modes: 7                      # the first N of them get amplitude_rad at start (the paper: 7 Zernikes)
+  tc_frames: 1000.0             # frames, AR(1) decorrelation time t_c (the paper: 1000 frames = 1 s)
+  amplitude_rad: 0.05           # rad RMS per driven mode (the paper: 0.05)
+  enabled: true                 # start writing at once (false: the channel stays flat until the param `on` is set)
+
+logger:                         # processes.logger: full-rate recordings under {run_dir}/rec/
+  streams: [wfssig, modeval, modecmd]  # short names ({loop}_NAME) or full names (dm00disp)
+  seconds: 10.0                 # s per recording (0: use frames)
+  frames: 0                     # frames of the first stream per recording (0: use seconds)
+
 psfcam:
   rate_hz: 50.0                 # Hz, focal-plane monitoring camera rate
   shape: [64, 64]               # pixels

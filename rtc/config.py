@@ -105,6 +105,19 @@ SCHEMA: dict[str, Any] = {
         "dark_frames": Key("int", 1, 1000000, doc="frames for the dark"),
         "ref_frames": Key("int", 1, 1000000, doc="frames for the reference"),
     },
+    "disturb": {
+        "basis": Key("str", choices=("zernike", "lwe", "hadamard"), doc="modal basis of the disturbance"),
+        "nmodes": Key("int", 1, 2500, doc="modes of the basis the disturber can drive"),
+        "modes": Key("int", 0, 2500, doc="the first N of them driven at start"),
+        "tc_frames": Key("float", 1.0, 1e9, doc="AR(1) decorrelation time, frames"),
+        "amplitude_rad": Key("float", 0.0, 10.0, doc="rad RMS per driven mode"),
+        "enabled": Key("bool", doc="write the disturbance from the start (process param `on`)"),
+    },
+    "logger": {
+        "streams": Key("list[str]", doc="streams recorded ({loop}_NAME short names or full names)"),
+        "seconds": Key("float", 0.0, 1e6, doc="s per recording (0: use frames)"),
+        "frames": Key("int", 0, 2**31, doc="frames of the first stream per recording (0: use seconds)"),
+    },
     "psfcam": {
         "rate_hz": Key("float", 0.1, 1000.0, doc="Hz"),
         "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
@@ -299,6 +312,16 @@ def _cross_checks(conf: Section, where: _Where) -> None:
         raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}")
     if c.basis == "lwe" and c.nmodes > 12:
         raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} but the lwe basis has 12 modes")
+    d = conf.disturb
+    if d.modes > d.nmodes:
+        raise where.error("disturb.modes", f"disturb.modes = {d.modes} exceeds disturb.nmodes = {d.nmodes}")
+    if d.basis == "lwe" and d.nmodes > 12:
+        raise where.error("disturb.nmodes", f"disturb.nmodes = {d.nmodes} but the lwe basis has 12 modes")
+    lg = conf.logger
+    if not lg.streams:
+        raise where.error("logger.streams", "logger.streams is empty; name at least one stream (e.g. [wfssig])")
+    if lg.seconds == 0 and lg.frames == 0:
+        raise where.error("logger.seconds", "logger.seconds and logger.frames are both 0; set one of them")
     dm = conf.optics.dm
     if c.basis == "hadamard" and c.nmodes > dm.actuators**2:
         raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} exceeds the {dm.actuators**2} actuators")
