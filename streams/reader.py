@@ -28,6 +28,7 @@ SEM_PREFIX = "/plwfs.r."   # reader semaphores: /dev/shm/sem.plwfs.r.<pid>.<n>
 SLICE_S = 0.15             # s, a wait re-checks writer and segment at least this often
 _counter = itertools.count()
 _FW = L.WORD_FRAMES_WRITTEN
+_tnew = tuple.__new__
 _FLAGS = L.WORD_FLAGS
 
 
@@ -116,6 +117,7 @@ class Reader:
             self.close()
             raise
         self._acquire = self._sem.acquire
+        self._s0 = self.streams[0]
 
     def _register(self, s: Stream, fresh: bool = False) -> None:
         if s.closed:
@@ -160,22 +162,31 @@ class Reader:
         -------
         WaitResult
         """
-        streams = self.streams
-        deadline = None if timeout is None else time.monotonic() + timeout
         step = SLICE_S if timeout is None or timeout > SLICE_S else max(timeout, 0.0)
+        deadline = None
         while True:
             try:
                 self._acquire(step)
                 woke = True
             except posix_ipc.BusyError:
                 woke = False
-            if self._single:
-                s = streams[0]
-                if s._h[_FLAGS]:
-                    return WaitResult(RECREATED, s, 0)
-                missed = self._new_frames(s)
-                if missed >= 0:
-                    return WaitResult(OK, s, missed)
+            if self._single:  # _new_frames inlined: this is the hot path of every process
+                s = self._s0
+                h = s._h
+                if h[_FLAGS]:
+                    return _tnew(WaitResult, (RECREATED, s, 0))
+                c = h[_FW]
+                acc = s._accounted
+                if not s._read_since_wait and s._announced > acc:
+                    acc = s._accounted = s._announced  # announced, never read: consumed
+                if c > acc and c > s._announced:
+                    missed = s._pending + c - acc - 1
+                    s._pending = 0
+                    s._accounted = c - 1
+                    s._announced = c
+                    s._read_since_wait = False
+                    h[s._slot_last] = c
+                    return _tnew(WaitResult, (OK, s, missed))
             else:
                 res = self._scan()
                 if res is not None:
@@ -184,8 +195,11 @@ class Reader:
                 res = self._check_idle()
                 if res is not None:
                     return res
-                if deadline is not None:
-                    left = deadline - time.monotonic()
+                if timeout is not None:
+                    now = time.monotonic()
+                    if deadline is None:
+                        deadline = now - step + timeout
+                    left = deadline - now
                     if left <= 0:
                         return WaitResult(TIMEOUT, None if self._single else [], 0)
                     step = min(SLICE_S, left)

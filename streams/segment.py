@@ -57,6 +57,19 @@ def _mismatch(name: str, shape, dtype, exp_shape, exp_dtype) -> None:
             f"expected shape {want_shape} dtype {want_dtype}")
 
 
+def _byte_view(arr: np.ndarray) -> memoryview | None:
+    """The bytes of a C-contiguous array as a flat memoryview, or None if that is impossible."""
+    if not arr.flags.c_contiguous or arr.ndim == 0:
+        return None
+    try:
+        return memoryview(arr).cast("B")
+    except (TypeError, ValueError):
+        return None
+
+
+_tnew = tuple.__new__
+
+
 class Stream:
     """One process's handle on a stream; get one from streams.create or streams.open.
 
@@ -94,6 +107,17 @@ class Stream:
         self.creation_id = m.creation_id
         self._h = m.words
         self.data = m.data
+        # byte views for the hot path: memoryview slice copies cost far less than np.copyto
+        self._payload = _byte_view(m.data)
+        self._out_obj = self._in_obj = None
+        self._out_mv = self._in_mv = None
+
+    def _bind(self, arr, writable: bool):
+        """A byte view of ``arr`` if it matches the stream exactly (else None: use np.copyto)."""
+        if (self._payload is None or type(arr) is not np.ndarray or arr.dtype != self.dtype
+                or arr.shape != self.shape or (writable and not arr.flags.writeable)):
+            return None
+        return _byte_view(arr)
 
     # ---- header fields -------------------------------------------------------------------
     @property
@@ -185,11 +209,16 @@ class Stream:
         """
         if not self._claimed:
             self._claim()
+        if array is not self._in_obj:
+            self._in_obj, self._in_mv = array, self._bind(array, False)
         h = self._h
         seq = h[_SEQ]
         h[_SEQ] = seq + 1
         try:
-            np.copyto(self.data, array, casting="same_kind")
+            if self._in_mv is not None:
+                self._payload[:] = self._in_mv
+            else:
+                np.copyto(self.data, array, casting="same_kind")
         except BaseException:
             h[_SEQ] = seq + 2  # the payload may be partly overwritten, but the stamp is unchanged
             raise
@@ -227,8 +256,10 @@ class Stream:
 
     def read_into(self, out: np.ndarray) -> Stamp:
         """Copy the latest frame into ``out`` (no allocation), never torn; return its Stamp."""
+        if out is not self._out_obj:
+            self._out_obj, self._out_mv = out, self._bind(out, True)
+        dst = self._out_mv
         h = self._h
-        data = self.data
         spins = 0
         while True:
             seq = h[_SEQ]
@@ -236,17 +267,20 @@ class Stream:
                 spins += 1
                 self._wait_even(seq, spins)
                 continue
-            np.copyto(out, data)
-            c = h[_FW]
-            stamp = Stamp(c, h[_WT], h[_SC], h[_ST])
+            if dst is not None:
+                dst[:] = self._payload
+            else:
+                np.copyto(out, self.data)
+            stamp = h[_FW:_ST + 1].tolist()  # cnt, write time, source cnt, source time
             if h[_SEQ] == seq:
                 break
             spins += 1
+        c = stamp[0]
         if c > self._accounted:
             self._pending += c - self._accounted - 1
             self._accounted = c
         self._read_since_wait = True
-        return stamp
+        return _tnew(Stamp, stamp)
 
     def read(self) -> Frame:
         """A copy of the latest frame with its stamp, never torn."""
@@ -270,6 +304,7 @@ class Stream:
             raise
         old = self._m
         self._poster.close()
+        self._release_views()
         self._attach(new)
         old.close()
         self._owner = False
@@ -282,10 +317,18 @@ class Stream:
         """Unmap the segment (the stream itself lives on; streams.remove deletes it)."""
         if self._m is not None:
             self._poster.close()
+            self._release_views()
             self._h = None
             self.data = None
             self._m.close()
             self._m = None
+
+    def _release_views(self) -> None:
+        for mv in (self._payload, self._out_mv, self._in_mv):
+            if mv is not None:
+                mv.release()
+        self._payload = self._out_mv = self._in_mv = None
+        self._out_obj = self._in_obj = None
 
     @property
     def closed(self) -> bool:
