@@ -1,0 +1,270 @@
+"""Loop benchmark: latency, jitter, missed frames, CPU and headroom of the real processes.
+
+Runs the loop's five RT processes on CONF with the loop closed, and reads everything off the
+streams' source stamps (no instrumentation inside the processes):
+
+- end-to-end latency: camsim writes frame k -> dmcomb writes the DM map derived from frame k
+  (``dm{NN}disp`` write time minus its source time), median, p99, p99.9, max;
+- per hop (wfsim -> wfssig -> modeval -> dm{NN}disp01 -> dm{NN}disp), joined on the camera
+  frame counter each stream carries;
+- the C relay of the same number of hops at the same rate, before and after, and the ratios;
+- camsim's frame-period jitter (deviation of the wfsim write times from the frame grid);
+- missed frames per process; CPU per process (from /proc) and in total;
+- the highest camera rate the loop sustains for 10 s with no missed frame (a search).
+
+A recorder process (this one, at a lower real-time priority than the loop) holds one semaphore
+on the five streams and keeps each frame's stamps. Run it through scripts/bench.sh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+import streams  # noqa: E402
+from bench_streams import run_c  # noqa: E402
+from rtc import config, runctl  # noqa: E402
+from rtc.calib.products import load_into_loop  # noqa: E402
+from rtc.calib.synthetic import synthetic_calibration  # noqa: E402
+from rtc.params import ParamBlock, StatusBlock  # noqa: E402
+from rtc.proc import dm_channel, dm_output, stream_name  # noqa: E402
+
+RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
+HOPS = ("wfsim", "wfssig", "modeval", "loopch", "dm")
+
+
+def pct(x_us: np.ndarray) -> dict:
+    """Median, p99, p99.9, max of a sample (us)."""
+    if x_us.size == 0:
+        return {"n": 0, "median_us": float("nan"), "p99_us": float("nan"), "p999_us": float("nan"),
+                "max_us": float("nan")}
+    return {"n": int(x_us.size), "median_us": float(np.median(x_us)), "p99_us": float(np.percentile(x_us, 99)),
+            "p999_us": float(np.percentile(x_us, 99.9)), "max_us": float(x_us.max())}
+
+
+class StampRecorder:
+    """Keeps (source_cnt, write_time_ns, source_time_ns) of every frame of several streams."""
+
+    def __init__(self, names: dict[str, str], capacity: int):
+        self.handles = {k: streams.open(n) for k, n in names.items()}
+        self.rec = {k: np.zeros((capacity, 3), np.int64) for k in names}
+        self.n = {k: 0 for k in names}
+        self.lost = {k: 0 for k in names}
+        self.stop = threading.Event()
+        self.reader = streams.Reader(list(self.handles.values()))
+        self._key = {id(s): k for k, s in self.handles.items()}
+
+    def run(self, prio: int = 0) -> None:
+        if prio:  # below the loop's priority: it never delays the loop, and keeps up with it
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        cap = next(iter(self.rec.values())).shape[0]
+        while not self.stop.is_set():
+            res = self.reader.wait(0.2)
+            if res.status != streams.OK:
+                continue
+            for s in res.stream:
+                k = self._key[id(s)]
+                i = self.n[k]
+                c = s.cnt
+                stamp = (s.source_cnt, s.write_time_ns, s.source_time_ns)
+                if s.cnt != c:  # written again while we read its header: count it lost
+                    self.lost[k] += 1
+                    continue
+                if i < cap:
+                    self.rec[k][i] = stamp
+                    self.n[k] = i + 1
+            if res.missed:
+                self.lost["missed_by_recorder"] = self.lost.get("missed_by_recorder", 0) + res.missed
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: v[: self.n[k]] for k, v in self.rec.items()}
+
+    def close(self) -> None:
+        self.reader.close()
+        for s in self.handles.values():
+            s.close()
+
+
+def cpu_ticks(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+def hop_latencies(rec: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per-hop latency (us), joined on the camera frame counter carried by every stream."""
+    t = {}
+    for k, a in rec.items():
+        t[k] = dict(zip(a[:, 0].tolist(), a[:, 1].tolist()))
+    out = {}
+    for a, b in zip(HOPS[:-1], HOPS[1:]):
+        common = sorted(set(t[a]) & set(t[b]))
+        out[f"{a}->{b}"] = np.array([t[b][c] - t[a][c] for c in common], np.float64) / 1e3
+    return out
+
+
+def jitter_us(wfsim: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Deviation of camsim's frame periods from the nominal period (us), consecutive frames only."""
+    k = wfsim[:, 0]
+    t = wfsim[:, 1].astype(np.float64)
+    consecutive = np.diff(k) == 1
+    return (np.diff(t)[consecutive] - 1e9 / rate_hz) / 1e3
+
+
+def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
+    """One run of the closed loop: stamps, missed frames and CPU over `seconds`."""
+    names = {"wfsim": stream_name(conf, "wfsim"), "wfssig": stream_name(conf, "wfssig"),
+             "modeval": stream_name(conf, "modeval"), "loopch": dm_channel(conf, 1), "dm": dm_output(conf)}
+    pids = runctl.loop_pids(conf)
+    if rate_hz is not None:
+        cam = ParamBlock.open(conf.loop.name, "camsim")
+        cam.set("rate_hz", rate_hz)
+        cam.close()
+        time.sleep(1.0)
+    rate = rate_hz or conf.loop.rate_hz
+    rec = StampRecorder(names, int(rate * seconds * 1.2) + 1000)
+    th = threading.Thread(target=rec.run, args=(max(conf.loop.rt_priority - 5, 0),), daemon=True)
+    s0 = {p: StatusBlock.open(conf.loop.name, p).snapshot() for p in RT}
+    c0 = {p: cpu_ticks(pids[p]) for p in RT}
+    t0 = time.monotonic()
+    th.start()
+    time.sleep(seconds)
+    rec.stop.set()
+    th.join()
+    dt = time.monotonic() - t0
+    c1 = {p: cpu_ticks(pids[p]) for p in RT}
+    s1 = {p: StatusBlock.open(conf.loop.name, p).snapshot() for p in RT}
+    arr = rec.arrays()
+    rec.close()
+    hz = os.sysconf("SC_CLK_TCK")
+    dm = arr["dm"]
+    e2e = (dm[:, 1] - dm[:, 2]) / 1e3
+    return {
+        "rate_hz": rate,
+        "seconds": dt,
+        "frames": int(s1["camsim"]["loop_count"] - s0["camsim"]["loop_count"]),
+        "missed": {p: int(s1[p]["missed_frames"] - s0[p]["missed_frames"]) for p in RT},
+        "cpu_percent": {p: 100.0 * (c1[p] - c0[p]) / hz / dt for p in RT},
+        "e2e": pct(e2e),
+        "hops": {k: pct(v) for k, v in hop_latencies(arr).items()},
+        "jitter": pct(np.abs(jitter_us(arr["wfsim"], rate))),
+        "recorded": {k: int(v.shape[0]) for k, v in arr.items()},
+        "recorder_lost": dict(rec.lost),
+    }
+
+
+def max_rate(conf, start: float, seconds: float, ceiling: float = 20000.0) -> dict:
+    """Highest camera rate with no missed frame over `seconds` (doubling, then bisection)."""
+    tried = []
+
+    def clean_at(rate: float) -> bool:
+        r = measure(conf, seconds, rate)
+        ok = sum(r["missed"].values()) == 0 and r["frames"] >= 0.99 * rate * seconds
+        tried.append({"rate_hz": rate, "ok": ok, "missed": r["missed"], "frames": r["frames"]})
+        print(f"  {rate:7.0f} Hz: {'clean' if ok else 'missed ' + str(sum(r['missed'].values()))}", flush=True)
+        return ok
+
+    lo, hi = 0.0, start
+    while hi <= ceiling and clean_at(hi):
+        lo, hi = hi, hi * 2
+    for _ in range(3):
+        mid = round((lo + hi) / 2, -1)
+        if mid <= lo or mid >= hi:
+            break
+        lo, hi = (mid, hi) if clean_at(mid) else (lo, mid)
+    return {"max_clean_rate_hz": lo, "tried": tried}
+
+
+def c_relay(exe: str, rate: float, frames: int, fifo: int) -> dict:
+    lat = run_c(exe, 4, 19, frames, rate) if not fifo else _run_c_fifo(exe, rate, frames, fifo)
+    got = lat[200:]
+    return {**pct(got[got >= 0] / 1e3), "missed": int((got < 0).sum())}
+
+
+def _run_c_fifo(exe: str, rate: float, frames: int, prio: int) -> np.ndarray:
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "lat.bin")
+        subprocess.run(["chrt", "-f", str(prio), exe, "4", "19", str(frames), str(rate), out], check=True,
+                       timeout=60 + frames / 100)
+        return np.fromfile(out, np.int64)
+
+
+def row(label: str, s: dict) -> str:
+    return f"  {label:24s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['p999_us']:9.1f} {s['max_us']:9.1f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap.add_argument("--c-relay", required=True)
+    ap.add_argument("--seconds", type=float, default=60.0, help="s of the 1 kHz measurement")
+    ap.add_argument("--search-seconds", type=float, default=10.0, help="s per rate in the max-rate search")
+    ap.add_argument("--no-search", action="store_true")
+    ap.add_argument("--out", default=None, help="JSON (default {run_dir}/bench/loop.json)")
+    a = ap.parse_args(argv)
+    conf = config.load(a.conf)
+    prio = conf.loop.rt_priority
+    rate = conf.loop.rate_hz
+    frames = int(rate * min(a.seconds, 20.0))
+    print(f"C relay, 4 hops, {rate:.0f} Hz, {frames} frames (before) ...", flush=True)
+    c_before = c_relay(a.c_relay, rate, frames, prio)
+    runctl.start(conf, RT)
+    try:
+        load_into_loop(conf, synthetic_calibration(conf))
+        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        ctrl.set("loop", True)
+        ctrl.close()
+        time.sleep(2.0)  # past warm-up
+        print(f"loop, closed, {a.seconds:.0f} s at {rate:.0f} Hz ...", flush=True)
+        main_run = measure(conf, a.seconds)
+        search = None if a.no_search else (print("max-rate search:"), max_rate(conf, 2 * rate, a.search_seconds))[1]
+    finally:
+        runctl.stop(conf, quiet=True)
+    print(f"C relay (after) ...", flush=True)
+    c_after = c_relay(a.c_relay, rate, frames, prio)
+    c_mid = {k: (c_before[k] + c_after[k]) / 2 for k in ("median_us", "p99_us", "p999_us", "max_us")}
+    e2e = main_run["e2e"]
+    ratios = {"median": e2e["median_us"] / c_mid["median_us"], "p99": e2e["p99_us"] / c_mid["p99_us"]}
+
+    print(f"\nlatency at {rate:.0f} Hz        median       p99     p99.9       max   (us)")
+    print(row("C relay, before", c_before))
+    print(row("C relay, after", c_after))
+    print(row("loop end to end", e2e))
+    for k, v in main_run["hops"].items():
+        print(row(f"  {k}", v))
+    print(row("camsim |period - 1/rate|", main_run["jitter"]))
+    print(f"  loop / C                 {ratios['median']:9.2f} {ratios['p99']:9.2f}")
+    print("\nprocess   missed   CPU %")
+    for p in RT:
+        print(f"  {p:8s} {main_run['missed'][p]:6d} {main_run['cpu_percent'][p]:7.1f}")
+    print(f"  total    {sum(main_run['missed'].values()):6d} {sum(main_run['cpu_percent'].values()):7.1f}")
+    if search:
+        print(f"\nhighest clean rate: {search['max_clean_rate_hz']:.0f} Hz ({a.search_seconds:.0f} s per rate)")
+    record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
+              "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
+              "c_relay_before": c_before, "c_relay_after": c_after, "loop": main_run,
+              "ratio_loop_over_c": ratios, "max_rate": search}
+    out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
