@@ -142,6 +142,7 @@ PARAMS = (
 def registry():
     loop = f"gu{os.getpid() % 100000}x{next(_count)}"
     pb = ParamBlock.create(loop, "ctrl", PARAMS)
+    other = ParamBlock.create(loop, "camsim", (Param("rate_hz", 1000.0, min=1.0, max=5000.0, doc="frame rate"),))
     try:
         with open_session(peer_config([])) as session:  # listens nowhere: only for the tokens
             reg = Registry(loop, session)
@@ -150,6 +151,7 @@ def registry():
             reg.close()
     finally:
         pb.close()
+        other.close()
         remove_blocks(loop)
 
 
@@ -158,6 +160,14 @@ def test_a_read_answers_the_record(registry):
     assert key == f"rtc/{registry.loop}/ctrl/param/gain"
     assert {k: rec[k] for k in ("name", "value", "min", "max", "doc")} == {
         "name": "gain", "value": 0.2, "min": 0.0, "max": 2.0, "doc": "leaky-integrator gain"}
+
+
+def test_a_read_of_one_process_is_not_confused_by_another(registry):
+    [(_, rec)] = answer(registry, f"rtc/{registry.loop}/camsim/param/rate_hz", None)
+    assert rec["value"] == 1000.0
+    replies = answer(registry, f"rtc/{registry.loop}/*/param/*", None)
+    assert sorted(k.split("/")[2] + "." + r["name"] for k, r in replies) == [
+        "camsim.rate_hz", "ctrl.gain", "ctrl.loop", "ctrl.mode_gain", "ctrl.nmodes"]
 
 
 @pytest.mark.parametrize("pattern", ["*", "**"])

@@ -93,7 +93,7 @@ def answer(registry: Registry, key: str, payload: bytes | None) -> list[tuple[st
         if not _is_wild(proc) and proc not in known:
             raise GatewayError(f"no process {proc!r} with parameters in loop {loop!r} "
                                f"(running: {', '.join(known) or 'none'})")
-        for p in known:
+        for p in known if _is_wild(proc) else [proc]:
             pb = entries[p].params
             if not _is_wild(name) and not _is_wild(proc) and name not in pb.names:
                 raise GatewayError(f"{loop}.{p} has no parameter {name!r} (known: {', '.join(pb.names)})")
