@@ -2,11 +2,16 @@
 
 ``synthetic`` computes them from the optical model; ``load DIR`` puts a folder of FITS products
 into the running loop after checking every file against the conf (nothing is loaded if one is bad).
+``dark``, ``ref``, ``rm``, ``cm`` measure them on the running loop (rtc.calib.measured), ``all``
+runs the four in order (scripts/calibrate.sh). An interrupted step (Ctrl-C, SIGTERM) leaves the
+probe channel flat, the parameters it changed restored and the loop's calibration as it was
+(exit code 130).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 __all__ = ["register"]
 
@@ -52,9 +57,142 @@ def _load(args: argparse.Namespace) -> int:
     return 0
 
 
+def _settings(conf, args):
+    from rtc.calib.acquire import Settings
+
+    return Settings.from_conf(conf, amplitude_rad=args.amplitude, cycles=args.cycles,
+                              settle_frames=args.settle, average_frames=args.frames)
+
+
+def _quiet(args) -> bool:
+    return args.quiet or not sys.stderr.isatty()
+
+
+def _interrupted(step: str, exc: BaseException) -> int:
+    print(f"rtc calib {step}: {exc or 'interrupted'}; probe channel flat, loop parameters restored, "
+          "the loop's calibration unchanged", file=sys.stderr)
+    return 130
+
+
+def _step(name: str, body):
+    """Run one measured step; turn an interruption into one line and exit code 130."""
+    def run(args: argparse.Namespace) -> int:
+        from rtc import config
+        from rtc.calib.session import Interrupted
+
+        conf = config.load(args.conf)
+        try:
+            return body(conf, args)
+        except (Interrupted, KeyboardInterrupt) as exc:
+            return _interrupted(name, exc)
+    return run
+
+
+def _dark(conf, args) -> int:
+    from rtc.calib.measured import run_dark
+
+    cal = run_dark(conf, args.dir, args.frames)
+    d = cal.dark
+    print(f"dark: {cal.meta['nframes']} frames in {cal.meta['seconds']:.2f} s, mean {d.mean():.3f} ADU, "
+          f"range {d.min():.3f}..{d.max():.3f}; loaded into {conf.loop.name}_wfsdark")
+    return 0
+
+
+def _ref(conf, args) -> int:
+    from rtc.calib.measured import run_ref
+
+    cal = run_ref(conf, args.dir, args.frames)
+    print(f"reference: {cal.meta['nframes']} frames in {cal.meta['seconds']:.2f} s, sum {cal.ref.sum():.4f}, "
+          f"ports {cal.ref.min():.4f}..{cal.ref.max():.4f}; loaded into {conf.loop.name}_wfsref")
+    return 0
+
+
+def _rm(conf, args) -> int:
+    from rtc.calib.measured import run_rm
+
+    st = _settings(conf, args)
+    cal = run_rm(conf, st, args.dir, quiet=_quiet(args))
+    sv = cal.sv
+    print(f"response matrix: {conf.control.basis} {cal.rm.shape[1]} modes, +-{st.amplitude_rad} rad, "
+          f"{st.cycles} cycles x {st.average_frames} frames (settle {st.settle_frames}), "
+          f"{cal.meta['seconds']:.2f} s; singular values {sv.max():.3g}..{sv.min():.3g}")
+    return 0
+
+
+def _cm(conf, args) -> int:
+    from rtc.calib.measured import run_cm
+
+    running = loop_running(conf)
+    cal = run_cm(conf, args.dir, load=running)
+    c = conf.control
+    how = f"{c.svd_modes} SVD control modes" if c.svd_modes else f"Tikhonov {c.regularisation} (relative)"
+    where = (f"loaded into {conf.loop.name}_cmat, {conf.loop.name}_dmmodes" if running
+             else "loop not running: nothing loaded")
+    sv = cal.sv
+    print(f"control matrix: {cal.cmat.shape[0]} modes of {c.basis} {c.nmodes}, {how}; singular values "
+          f"{sv.max():.3g}..{sv.min():.3g}, {int((sv >= 0.1 * sv.max()).sum())} above 0.1 of the largest; {where}")
+    return 0
+
+
+def _all(conf, args) -> int:
+    import time
+
+    t0 = time.monotonic()
+    for step in (_dark_all, _ref_all, _rm, _cm):
+        step(conf, args)
+    print(f"calibration of loop {conf.loop.name} done in {time.monotonic() - t0:.1f} s "
+          f"(at {conf.loop.rate_hz:.0f} Hz); FITS in {args.dir or conf.loop.calib_dir}")
+    return 0
+
+
+def _dark_all(conf, args) -> int:
+    return _dark(conf, argparse.Namespace(**{**vars(args), "frames": args.dark_frames}))
+
+
+def _ref_all(conf, args) -> int:
+    return _ref(conf, argparse.Namespace(**{**vars(args), "frames": args.ref_frames}))
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--conf", default=None)
+    p.add_argument("--dir", default=None, help="calibration folder (default the conf's calib_dir)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _pushpull_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--amplitude", type=float, default=None, help="rad RMS per probe (calibration.amplitude_rad)")
+    p.add_argument("--cycles", type=int, default=None, help="push-pull cycles (calibration.cycles)")
+    p.add_argument("--settle", type=int, default=None, help="frames dropped after each probe (calibration.settle_frames)")
+    p.add_argument("--frames", type=int, default=None, help="frames averaged per push or pull (calibration.average_frames)")
+
+
+def _register_measured(csub) -> None:
+    d = csub.add_parser("dark", help="source off, average frames -> wfsdark, dark.fits")
+    _common(d)
+    d.add_argument("--frames", type=int, default=None, help="frames averaged (calibration.dark_frames)")
+    d.set_defaults(func=_step("dark", _dark))
+    r = csub.add_parser("ref", help="flat DM, loop open, average signals -> wfsref, ref.fits")
+    _common(r)
+    r.add_argument("--frames", type=int, default=None, help="frames averaged (calibration.ref_frames)")
+    r.set_defaults(func=_step("ref", _ref))
+    m = csub.add_parser("rm", help="push-pull response matrix of the conf's basis through dm{NN}disp04 -> rm.fits")
+    _common(m)
+    _pushpull_flags(m)
+    m.set_defaults(func=_step("rm", _rm))
+    c = csub.add_parser("cm", help="control matrix and modes from rm.fits -> cmat, dmmodes streams and FITS")
+    _common(c)
+    c.set_defaults(func=_step("cm", _cm))
+    a = csub.add_parser("all", help="dark, ref, rm, cm in order on the running loop")
+    _common(a)
+    _pushpull_flags(a)
+    a.add_argument("--dark-frames", type=int, default=None, help="frames for the dark (calibration.dark_frames)")
+    a.add_argument("--ref-frames", type=int, default=None, help="frames for the reference (calibration.ref_frames)")
+    a.set_defaults(func=_step("all", _all))
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    """``rtc calib synthetic|load``."""
-    p = sub.add_parser("calib", help="calibration: synthetic, load (and the measured steps)")
+    """``rtc calib synthetic|load|dark|ref|rm|cm|all``."""
+    p = sub.add_parser("calib", help="calibration: synthetic, load, dark, ref, rm, cm, all")
     csub = p.add_subparsers(dest="calib_command", metavar="STEP")
     s = csub.add_parser("synthetic", help="calibration from the optical model's Jacobian")
     s.add_argument("--conf", default=None)
@@ -65,3 +203,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     ld.add_argument("folder")
     ld.add_argument("--conf", default=None)
     ld.set_defaults(func=_load)
+    _register_measured(csub)

@@ -1,0 +1,190 @@
+"""A calibration session on a running loop: parameters, the probe channel, stamp-aligned averages.
+
+Everything a measured calibration does goes through the loop's own processes::
+
+    with LoopSession(conf) as s:
+        s.set("ctrl", "loop", False)          # remembered, restored on exit
+        c = s.probe(surface)                  # DM channel 04; c = last camera frame released
+        sig = s.average("wfssig", 10, after=c + settle)
+
+On exit, whatever happened (an exception, Ctrl-C, SIGTERM), the probe channel is written flat
+and every parameter the session changed is put back; SIGTERM is turned into `Interrupted` for
+the duration of the session so that a ``kill`` runs the same clean-up as a Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import signal
+from typing import Any
+
+import numpy as np
+
+import streams
+from rtc.config import Section
+from rtc.errors import CalibrationError
+from rtc.params import ParamBlock
+from rtc.proc import dm_channel, stream_name
+
+__all__ = ["LoopSession", "Interrupted", "PROBE_CHANNEL"]
+
+PROBE_CHANNEL = 4  # dm{NN}disp04: the calibration probe
+WAIT_S = 2.0  # s without a frame before the session gives up (the loop is not running)
+
+
+class Interrupted(KeyboardInterrupt):
+    """The acquisition was interrupted by a signal (SIGTERM, SIGINT)."""
+
+
+def _raise_interrupted(signum, frame):
+    raise Interrupted(f"interrupted by {signal.Signals(signum).name}")
+
+
+class LoopSession:
+    """Drive a running loop for a calibration; restore it on exit.
+
+    Parameters
+    ----------
+    conf : rtc.config.Section
+        The running loop's conf.
+    """
+
+    def __init__(self, conf: Section):
+        self.conf = conf
+        self.loop = conf.loop.name
+        self._blocks: dict[str, ParamBlock] = {}
+        self._saved: list[tuple[str, str, Any]] = []
+        self._streams: dict[str, streams.Stream] = {}
+        self._readers: dict[str, streams.Reader] = {}
+        self._buf: dict[str, np.ndarray] = {}
+        self._old_handlers: dict[int, Any] = {}
+        self._probe: streams.Stream | None = None
+        self._last_cnt: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ life cycle
+    def __enter__(self) -> "LoopSession":
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._old_handlers[sig] = signal.signal(sig, _raise_interrupted)
+        try:
+            shape = (self.conf.optics.dm.actuators,) * 2
+            name = dm_channel(self.conf, PROBE_CHANNEL)
+            try:
+                self._probe = streams.open(name, shape=shape, dtype=np.float32)
+            except streams.StreamNotFoundError:
+                raise CalibrationError(f"loop {self.loop} is not running: DM channel {name} does not exist "
+                                       f"(start the loop with scripts/start.sh {self.conf.path})") from None
+            self._flat = np.zeros(shape, np.float32)
+            self._open_input("wfssig", (19,), np.float32)
+            self._open_input("wfsim", tuple(self.conf.optics.detector.shape),
+                             np.dtype(self.conf.optics.detector.dtype))
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        # No second signal may cut the clean-up short: ignore them until the loop is restored.
+        for sig in self._old_handlers:
+            signal.signal(sig, signal.SIG_IGN)
+        try:
+            if self._probe is not None:
+                self._probe.write(self._flat)
+                self._probe.close()
+                self._probe = None
+            for proc, name, value in reversed(self._saved):
+                self._blocks[proc].set(name, value)
+            self._saved.clear()
+            for r in self._readers.values():
+                r.close()
+            for s in self._streams.values():
+                s.close()
+            for b in self._blocks.values():
+                b.close()
+            self._readers.clear()
+            self._streams.clear()
+            self._blocks.clear()
+        finally:
+            for sig, handler in self._old_handlers.items():
+                signal.signal(sig, handler)
+            self._old_handlers.clear()
+
+    def _open_input(self, short: str, shape, dtype) -> None:
+        name = stream_name(self.conf, short)
+        try:
+            s = streams.open(name, shape=shape, dtype=dtype)
+        except streams.StreamNotFoundError:
+            raise CalibrationError(f"loop {self.loop} is not running: stream {name} does not exist") from None
+        self._streams[short] = s
+        self._readers[short] = streams.Reader(s)
+        self._buf[short] = np.zeros(shape, dtype)
+
+    # ------------------------------------------------------------------ parameters
+    def block(self, proc: str) -> ParamBlock:
+        """The parameter block of one of the loop's processes (opened once)."""
+        if proc not in self._blocks:
+            try:
+                self._blocks[proc] = ParamBlock.open(self.loop, proc)
+            except Exception as exc:
+                raise CalibrationError(f"loop {self.loop}: process {proc} is not running ({exc})") from None
+        return self._blocks[proc]
+
+    def set(self, proc: str, name: str, value: Any) -> None:
+        """Set a parameter, remembering its old value (the first time) to restore on exit."""
+        b = self.block(proc)
+        if not any(p == proc and n == name for p, n, _ in self._saved):
+            old = b.get(name)
+            if name != "zero":  # a one-shot: nothing to restore
+                self._saved.append((proc, name, old))
+        b.set(name, value)
+
+    # ------------------------------------------------------------------ probes and frames
+    def camera_frame(self) -> int:
+        """Counter of the latest camera frame released (wfsim's frames written)."""
+        return self._streams["wfsim"].cnt
+
+    def probe(self, surface: np.ndarray) -> int:
+        """Write a probe surface (um) to the probe channel; return the camera frame at the write.
+
+        Frames with ``source_cnt <= returned + settle`` may still show the previous probe.
+        """
+        surface = np.asarray(surface, np.float32)
+        stroke = self.conf.optics.dm.stroke_um
+        if not np.isfinite(surface).all():
+            raise CalibrationError("probe surface holds non-finite values; nothing was written")
+        peak = float(np.abs(surface).max(initial=0.0))
+        if peak > stroke:
+            raise CalibrationError(f"probe reaches {peak:.3f} um, beyond the stroke {stroke} um: "
+                                   "lower calibration.amplitude_rad")
+        c = self.camera_frame()
+        self._probe.write(surface)
+        return c
+
+    def flat(self) -> int:
+        """Zero the probe channel; return the camera frame at the write."""
+        return self.probe(self._flat)
+
+    def average(self, short: str, nframes: int, after: int) -> np.ndarray:
+        """Mean of the next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after`.
+
+        Frames are taken as the stream's semaphore delivers them (never polled); each is used once.
+
+        Returns
+        -------
+        ndarray, float64, the stream's shape
+        """
+        reader, s, buf = self._readers[short], self._streams[short], self._buf[short]
+        acc = np.zeros(buf.shape, np.float64)
+        got = 0
+        last = self._last_cnt.get(short, -1)
+        while got < nframes:
+            res = reader.wait(WAIT_S)
+            if res.status != streams.OK:
+                raise CalibrationError(f"no frame on {s.name} for {WAIT_S:.0f} s ({res.status.name}): "
+                                       f"is loop {self.loop} running?")
+            stamp = s.read_into(buf)
+            if stamp.source_cnt <= after or stamp.cnt == last:
+                continue
+            last = stamp.cnt
+            acc += buf
+            got += 1
+        self._last_cnt[short] = last
+        return acc / nframes
