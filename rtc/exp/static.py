@@ -1,0 +1,198 @@
+"""Static scan (Lin et al., Fig. 2): closed-loop correction of static Zernikes vs injected amplitude.
+
+For each of Noll 2..6, each amplitude from -2 to +2 rad RMS is injected on DM channel 02; the
+integrator is zeroed and the loop closed, left to settle, and the correction it applies (channel
+01, projected by least squares on the 5 Zernike shapes, sign flipped) is sampled 20 times over
+2 s. Reported: the correction fraction in the linear range (|a| <= 0.5 rad) beside
+g / (1 - l + g), the amplitude range over which the loop stays stable, and the cross-talk into
+the pair mode (tilt pair 2/3, astigmatism pair 5/6).
+
+A point is unstable if the watchdog opened the loop, or the mean correction is off the line
+y = f x by more than 25% of |x| + 0.05 rad.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from rtc.config import Section
+from rtc.exp.common import ExperimentError, Loop, expected_fraction, load_calibration, out_dir, project, \
+    write_result, zero_channel
+
+__all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES"]
+
+FULL_AMPLITUDES = tuple(np.round(np.linspace(-2.0, 2.0, 21), 3))
+QUICK_AMPLITUDES = (-0.3, -0.15, 0.15, 0.3)
+PAIRS = {2: 3, 3: 2, 5: 6, 6: 5}
+LINEAR_RAD = 0.5
+OFF_LINE = 0.25
+
+
+def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray, settle_s: float,
+               samples: int, sample_s: float, model) -> dict:
+    """Inject `surface` on channel 02, close the loop from zero, settle, sample the correction."""
+    from rtc.inject import write_channel
+
+    loop.open_loop(zero=True)
+    write_channel(conf, 2, surface)
+    loop.frames(10)
+    trips0 = loop.watchdog_trips()
+    loop.close_loop(zero=False)
+    time.sleep(settle_s)
+    corr, resid = [], []
+    for _ in range(samples):
+        time.sleep(sample_s / samples)
+        corr.append(-project(loop.correction(), basis))
+        resid.append(model.phase_rms(loop.dm.read().data))
+    tripped = loop.watchdog_trips() > trips0 or not loop.is_closed()
+    loop.open_loop(zero=True)
+    corr = np.array(corr)
+    return {"mean": corr.mean(0), "std": corr.std(0), "residual_rad": float(np.mean(resid)), "tripped": tripped}
+
+
+def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES, settle_s: float = 1.0,
+               samples: int = 20, sample_s: float = 2.0, calib: str = "auto") -> dict:
+    """Run the scan on the running loop of `conf`; return the raw points and the analysis."""
+    from rtc import optics
+    from rtc.inject import modal_surface
+
+    if conf.control.basis != "zernike":
+        raise ExperimentError(f"static scan: control.basis is {conf.control.basis!r}; it needs a zernike loop")
+    model = optics.load_model(conf)
+    basis = optics.modes.zernike(model, max(5, max(modes) - 1))
+    cal = load_calibration(conf, model, calib)
+    loop = Loop(conf)
+    gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
+    points = []
+    try:
+        zero_channel(conf, 3)
+        for noll in modes:
+            for amp in amplitudes:
+                surf = modal_surface(basis, {noll: float(amp)}, first_index=2)
+                if np.abs(surf).max() > conf.optics.dm.stroke_um:
+                    points.append({"noll": noll, "amp": float(amp), "skipped": "beyond the DM stroke"})
+                    continue
+                p = scan_point(loop, conf, surf, basis, settle_s, samples, sample_s, model)
+                points.append({"noll": noll, "amp": float(amp), **p})
+                print(f"static: Noll {noll} {amp:+.2f} rad -> correction {p['mean'][noll - 2]:+.3f} "
+                      f"+- {p['std'][noll - 2]:.3f}{'  (watchdog)' if p['tripped'] else ''}", flush=True)
+    finally:
+        zero_channel(conf, 2)
+        loop.open_loop(zero=True)
+        loop.close()
+    res = {"gain": gain, "leak": leak, "expected_fraction": expected_fraction(gain, leak),
+           "calibration": cal.meta.get("source"), "modes": list(modes), "amplitudes": list(amplitudes),
+           "settle_s": settle_s, "samples": samples, "sample_s": sample_s, "points": points}
+    res.update(analyse(res))
+    return res
+
+
+def _stable(p: dict, frac: float) -> bool:
+    if "skipped" in p or p["tripped"]:
+        return False
+    x, y = p["amp"], p["mean"][p["noll"] - 2]
+    return abs(y - frac * x) <= OFF_LINE * abs(x) + 0.05
+
+
+def analyse(res: dict) -> dict:
+    """Correction fraction (linear range), stable range and pair cross-talk per mode."""
+    frac = res["expected_fraction"]
+    per_mode = {}
+    for noll in res["modes"]:
+        pts = sorted((p for p in res["points"] if p["noll"] == noll), key=lambda p: p["amp"])
+        lin = [p for p in pts if "skipped" not in p and abs(p["amp"]) <= LINEAR_RAD and not p["tripped"]]
+        x = np.array([p["amp"] for p in lin])
+        out = {}
+        if len(x):
+            y = np.array([p["mean"][noll - 2] for p in lin])
+            out["fraction"] = float(x @ y / (x @ x))
+            if noll in PAIRS and PAIRS[noll] - 2 < len(lin[0]["mean"]):
+                yp = np.array([p["mean"][PAIRS[noll] - 2] for p in lin])
+                out["crosstalk_into"] = PAIRS[noll]
+                out["crosstalk"] = float(x @ yp / (x @ x))
+        ok = [_stable(p, frac) for p in pts]
+        amps = [p["amp"] for p in pts]
+        if ok and any(ok):
+            i0 = int(np.argmin(np.abs(amps)))
+            lo = hi = i0
+            while lo > 0 and ok[lo - 1]:
+                lo -= 1
+            while hi < len(ok) - 1 and ok[hi + 1]:
+                hi += 1
+            out["stable_range_rad"] = [amps[lo], amps[hi]] if ok[i0] else None
+        out["unstable_amplitudes"] = [a for a, s in zip(amps, ok) if not s]
+        per_mode[str(noll)] = out
+    fr = [m["fraction"] for m in per_mode.values() if "fraction" in m]
+    return {"per_mode": per_mode, "mean_fraction": float(np.mean(fr)) if fr else float("nan")}
+
+
+def plot(res: dict, path) -> None:
+    """Correction vs injection per mode, the line y = f x, unstable points hatched."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = res["modes"]
+    names = {2: "tilt (Z2)", 3: "tip (Z3)", 4: "defocus (Z4)", 5: "astig. (Z5)", 6: "astig. (Z6)"}
+    fig, axes = plt.subplots(1, len(modes), figsize=(3.2 * len(modes), 3.4), sharey=True, squeeze=False)
+    frac = res["expected_fraction"]
+    for ax, noll in zip(axes[0], modes):
+        pts = [p for p in res["points"] if p["noll"] == noll and "skipped" not in p]
+        x = np.array([p["amp"] for p in pts])
+        y = np.array([p["mean"][noll - 2] for p in pts])
+        e = np.array([p["std"][noll - 2] for p in pts])
+        lim = max(2.0, float(np.abs(x).max(initial=0)))
+        ax.plot([-lim, lim], [-frac * lim, frac * lim], "--", color="grey", label=f"y = {frac:.3f} x")
+        ax.errorbar(x, y, e, fmt="o", ms=3, label="measured")
+        if noll in PAIRS and len(pts) and PAIRS[noll] - 2 < len(pts[0]["mean"]):
+            yp = np.array([p["mean"][PAIRS[noll] - 2] for p in pts])
+            ax.plot(x, yp, "x", ms=4, color="C3", label=f"into Z{PAIRS[noll]}")
+        for a in res["per_mode"][str(noll)]["unstable_amplitudes"]:
+            ax.axvspan(a - 0.1, a + 0.1, facecolor="none", hatch="//", edgecolor="0.6", lw=0)
+        ax.set_title(names.get(noll, f"Z{noll}"))
+        ax.set_xlabel("injected, rad RMS")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("correction applied (sign flipped), rad RMS")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary(res: dict) -> str:
+    lines = [f"static scan: gain {res['gain']}, leak {res['leak']}: expected fraction {res['expected_fraction']:.4f}"]
+    for noll, m in res["per_mode"].items():
+        ct = f", cross-talk into Z{m['crosstalk_into']} {m['crosstalk']:+.3f}" if "crosstalk" in m else ""
+        lines.append(f"  Z{noll}: fraction {m.get('fraction', float('nan')):.4f}, stable {m.get('stable_range_rad')}{ct}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``rtc exp static --conf FILE [--quick] [--calib auto|synthetic|DIR]``."""
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(prog="rtc exp static", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap.add_argument("--quick", action="store_true", help="tilt only, 4 small amplitudes, short samples (tests)")
+    ap.add_argument("--calib", default="auto", help="auto | synthetic | a calibration folder")
+    args = ap.parse_args(argv)
+    conf = config.load(args.conf)
+    if args.quick:
+        res = run_static(conf, modes=(2,), amplitudes=QUICK_AMPLITUDES, settle_s=0.4, samples=10,
+                         sample_s=0.5, calib=args.calib)
+    else:
+        res = run_static(conf, calib=args.calib)
+    path = write_result(conf, "static", res)
+    plot(res, out_dir(conf, "static") / "static.png")
+    print(summary(res))
+    print(f"numbers in {path}, figure in {path.parent / 'static.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
