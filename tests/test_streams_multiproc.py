@@ -104,3 +104,22 @@ def test_a_writer_that_finished_leaves_a_stream_rm_stale_removes(shm):
     assert info.frames_written == 3 and not info.writer_alive
     assert streams.remove_stale(prefix=shm.prefix) == [name]
     assert not os.path.exists(f"/dev/shm/{name}.stream")
+
+
+def test_the_sandbox_leaves_nothing_behind_even_when_the_test_fails():
+    from conftest import ShmSandbox, _shm_entries
+
+    box = ShmSandbox()
+    try:
+        with pytest.raises(RuntimeError):
+            name = box.name()
+            w = streams.create(name, (19,), np.float32)
+            p = box.spawn("idle_reader", name=name)
+            box.expect_line(p, "ready")
+            streams.Reader(w)                # left open, as a failing test would
+            os.kill(p.pid, signal.SIGKILL)   # and a worker killed with its semaphore
+            raise RuntimeError("the test body fails here")
+    finally:
+        leaked = box.cleanup()
+    assert leaked == set()  # the dropped reader's finalizer ran; the worker's semaphore was removed
+    assert _shm_entries({p.pid, os.getpid()}, {box.prefix}) - box.before == set()
