@@ -8,7 +8,6 @@ its numbers (``result.json``) and figure (``NAME.png``) under ``{run_dir}/exp/NA
 from __future__ import annotations
 
 import json
-import threading
 import time
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
 from rtc.proc import dm_channel, dm_output, stream_name
 
-__all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "Recorder", "project",
+__all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "regular_series", "project",
            "load_calibration", "zero_channel", "expected_fraction"]
 
 
@@ -79,7 +78,9 @@ def load_calibration(conf: Section, model, source: str = "auto"):
     source : str
         ``"synthetic"``: the model's Jacobian (rtc.calib.synthetic); a folder path: FITS products
         made for this conf (e.g. a measured ``rtc calib rm/cm``); ``"auto"``: the conf's
-        ``calib_dir`` if it holds a control matrix for this loop, else synthetic.
+        ``calib_dir`` if it holds a control matrix for this loop, else synthetic; ``"measured"``:
+        measure dark, reference, response and control matrix on the loop now (rtc.calib.measured,
+        the conf's calibration section), written to ``calib_dir``.
     """
     from rtc.calib.products import load_into_loop, read_products
     from rtc.calib.synthetic import synthetic_calibration
@@ -89,6 +90,15 @@ def load_calibration(conf: Section, model, source: str = "auto"):
         source = str(folder) if (folder / "cmat.fits").exists() else "synthetic"
     if source == "synthetic":
         cal = synthetic_calibration(conf, model)
+    elif source == "measured":
+        from rtc.calib import acquire, measured
+
+        measured.run_dark(conf)
+        measured.run_ref(conf)
+        measured.run_rm(conf, acquire.Settings.from_conf(conf), model=model, quiet=True)
+        cal = measured.run_cm(conf, model=model, load=False)
+        cal.rm = measured.read_rm(conf)[0]
+        cal.meta["kind"] = "measured"
     else:
         cal = read_products(source, conf, keys=("dark", "ref", "rm", "cmat", "dmmodes", "sv"))
         if cal.cmat is None or cal.dmmodes is None:
@@ -165,70 +175,16 @@ def project(surface: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return coef
 
 
-class Recorder:
-    """Records every frame of a stream (data, source_cnt, source_time_ns) in a background thread.
+def regular_series(rec) -> tuple[np.ndarray, int]:
+    """A `rtc.record.Recording` on a regular frame grid, and the number of frames filled in.
 
-    Blocks on the stream's semaphore (never polls). Frames the thread could not take are counted
-    in ``missed`` and show as gaps in ``source_cnt``.
+    Gaps (frames the recorder could not take, ``diff(cnt) > 1``) are filled by linear
+    interpolation along the stream's frame counter, so a Welch PSD sees a regular series.
     """
-
-    def __init__(self, name: str, nframes: int):
-        self.stream = streams.open(name)
-        self.n = int(nframes)
-        self.data = np.zeros((self.n, *self.stream.shape), self.stream.dtype)
-        self.cnt = np.zeros(self.n, np.int64)
-        self.time_ns = np.zeros(self.n, np.int64)
-        self.count = 0
-        self.missed = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def start(self) -> "Recorder":
-        self._reader = streams.Reader(self.stream)
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        rd = self._reader
-        while self.count < self.n and not self._stop.is_set():
-            res = rd.wait(0.5)
-            if res.status != streams.OK:
-                continue
-            if self.count:
-                self.missed += res.missed
-            st = self.stream.read_into(self.data[self.count])
-            self.cnt[self.count] = st.source_cnt
-            self.time_ns[self.count] = st.source_time_ns
-            self.count += 1
-
-    def wait(self, timeout: float) -> None:
-        """Wait until the recording is full (or the timeout); then stop and close."""
-        self._thread.join(timeout)
-        self._stop.set()
-        self._thread.join(2.0)
-        self._reader.close()
-        self.stream.close()
-        if self.count < self.n:
-            raise ExperimentError(f"recording of {self.stream.name} got {self.count} of {self.n} frames "
-                                  f"in {timeout:.0f} s: is the loop running?")
-
-    def series(self) -> tuple[np.ndarray, np.ndarray, int]:
-        """(data on a regular frame grid, source counters, frames filled in).
-
-        Gaps (frames the recorder missed) are filled by linear interpolation along the frame
-        counter, so a Welch PSD sees a regular series; the number filled is returned.
-        """
-        cnt = self.cnt[: self.count]
-        grid = np.arange(cnt[0], cnt[-1] + 1)
-        d = self.data[: self.count].reshape(self.count, -1).astype(np.float64)
-        if len(grid) == len(cnt):
-            return d.reshape(self.count, *self.data.shape[1:]), grid, 0
-        out = np.stack([np.interp(grid, cnt, d[:, j]) for j in range(d.shape[1])], axis=1)
-        return out.reshape(len(grid), *self.data.shape[1:]), grid, int(len(grid) - len(cnt))
-
-
-def record(conf: Section, short: str, nframes: int, rate_hz: float) -> Recorder:
-    """Record ``nframes`` of ``{loop}_{short}`` (blocking); returns the full Recorder."""
-    rec = Recorder(stream_name(conf, short), nframes).start()
-    rec.wait(timeout=3.0 * nframes / rate_hz + 10.0)
-    return rec
+    cnt = np.asarray(rec.cnt, np.int64)
+    d = np.asarray(rec.data, np.float64).reshape(len(cnt), -1)
+    grid = np.arange(cnt[0], cnt[-1] + 1)
+    if len(grid) == len(cnt):
+        return d, 0
+    out = np.stack([np.interp(grid, cnt, d[:, j]) for j in range(d.shape[1])], axis=1)
+    return out, int(len(grid) - len(cnt))

@@ -1,0 +1,239 @@
+"""Dynamic aberrations (Lin et al., Fig. 3): the rejection transfer function from open/closed PSDs.
+
+The loop controls 12 SVD control modes of 20 Zernikes (conf/dynamic.yaml). An AR(1) disturbance
+(appendix A: t_c = 1000 frames, 0.05 rad RMS on each of Noll 2..8) runs on DM channel 03, through
+``processes.disturb`` when it is running beside the loop, else through an in-process writer
+(rtc.exp.ar1writer). ``{loop}_modeval`` is recorded at full rate with the loop open (the
+disturbance as the sensor sees it) and closed at each gain; |h|^2 = PSD_closed / PSD_open (Welch)
+is compared with the model of appendix B at Te = 1 / frame rate and tau = the loop's measured
+latency ({run_dir}/exp/latency/latency.json; if absent, the conf's readout latency plus half a
+frame, the mean wait of a poke for the next DM sample, and the result says so).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtc.config import Section
+from rtc.control.psd import psd
+from rtc.control.tf import rejection, zero_db_frequency
+from rtc.exp.common import ExperimentError, Loop, load_calibration, out_dir, regular_series, write_result
+
+__all__ = ["run_dynamic", "analyse", "plot", "loop_latency", "log_bins", "zero_db_crossing"]
+
+GAINS = (0.03, 0.1, 0.2)
+DIST_MODES = 7          # Noll 2..8
+TC_FRAMES = 1000.0
+AMPLITUDE_RAD = 0.05
+
+
+def loop_latency(conf: Section) -> tuple[float, str]:
+    """The loop latency tau, s, and where it came from (the latency experiment, or the conf)."""
+    path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
+    if path.exists():
+        data = json.loads(path.read_text())
+        for key in ("latency_ms", "mean_ms", "median_ms"):
+            if isinstance(data.get(key), (int, float)):
+                return float(data[key]) * 1e-3, f"{path} ({key})"
+    tau = (conf.loop.readout_latency_frames + 0.5) / conf.loop.rate_hz
+    return tau, "conf: (loop.readout_latency_frames + 0.5) / rate_hz (no latency.json)"
+
+
+def log_bins(f: np.ndarray, p: np.ndarray, nbins: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Average a PSD (rows = frequency) in logarithmic frequency bins; returns (centres, means)."""
+    edges = np.geomspace(f[0], f[-1] * 1.0001, nbins + 1)
+    idx = np.digitize(f, edges) - 1
+    fc, pc = [], []
+    for b in range(nbins):
+        sel = idx == b
+        if sel.any():
+            fc.append(f[sel].mean())
+            pc.append(p[sel].mean(axis=0))
+    return np.array(fc), np.array(pc)
+
+
+def zero_db_crossing(f: np.ndarray, ratio: np.ndarray, fmin: float = 1.0) -> float:
+    """First frequency above `fmin` where a (smoothed) |h|^2 goes from below 1 to >= 1 (log interpolation)."""
+    lr = np.log(ratio)
+    for i in range(1, len(f)):
+        if f[i] > fmin and lr[i - 1] < 0 <= lr[i]:
+            t = -lr[i - 1] / (lr[i] - lr[i - 1])
+            return float(np.exp(np.log(f[i - 1]) + t * (np.log(f[i]) - np.log(f[i - 1]))))
+    return float("nan")
+
+
+def _disturbance(conf: Section, model):
+    """Start the AR(1) disturbance; returns (how, stop function)."""
+    from rtc import optics
+    from rtc.exp.ar1writer import AR1Writer
+    from rtc.params import ParamBlock
+
+    try:
+        pb = ParamBlock.open(conf.loop.name, "disturb")
+        alive = pb.owner_alive()
+    except Exception:
+        alive = False
+    if alive:
+        n = conf.disturb.nmodes
+        amp = np.zeros(n)
+        amp[:DIST_MODES] = AMPLITUDE_RAD
+        pb.set("tc_frames", TC_FRAMES)
+        pb.set("amplitude", amp)
+        pb.set("static", np.zeros(n))
+        pb.set("on", True)
+
+        def stop():
+            pb.set("on", False)
+            pb.close()
+        return "processes.disturb", stop
+    zern = optics.modes.zernike(model, DIST_MODES)
+    w = AR1Writer(conf, zern, TC_FRAMES, AMPLITUDE_RAD, seed=conf.loop.seed + 3).start()
+    return "rtc.exp.ar1writer (processes.disturb not running)", w.stop
+
+
+def _record(conf: Section, frames: int) -> tuple[np.ndarray, int]:
+    from rtc.record import record
+
+    rec = record(conf, ["modeval"], frames=frames)[f"{conf.loop.name}_modeval"]
+    return regular_series(rec)
+
+
+def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int = 4096,
+                settle_s: float = 2.0, calib: str = "auto") -> dict:
+    """Open- and closed-loop modal telemetry under the AR(1) disturbance; returns raw PSDs and analysis."""
+    from rtc import optics
+
+    model = optics.load_model(conf)
+    cal = load_calibration(conf, model, calib)
+    loop = Loop(conf)
+    rate = loop.rate_hz
+    leak = float(loop.ctrl.get("leak"))
+    frames = int(seconds * rate)
+    if frames < 2 * nperseg:
+        raise ExperimentError(f"dynamic: {seconds} s is {frames} frames, fewer than 2 Welch segments of {nperseg}")
+    series, filled = {}, {}
+    how, stop = _disturbance(conf, model)
+    try:
+        loop.open_loop(zero=True)
+        time.sleep(settle_s)
+        print(f"dynamic: disturbance by {how}; recording {seconds:g} s open loop", flush=True)
+        series["open"], filled["open"] = _record(conf, frames)
+        for g in gains:
+            loop.close_loop(gain=g, leak=leak, zero=True)
+            time.sleep(settle_s)
+            print(f"dynamic: recording {seconds:g} s closed loop, gain {g}", flush=True)
+            series[g], filled[g] = _record(conf, frames)
+            if not loop.is_closed():
+                raise ExperimentError(f"dynamic: the watchdog opened the loop at gain {g}")
+            loop.open_loop(zero=True)
+    finally:
+        stop()
+        loop.ctrl.set("gain", conf.control.gain)
+        loop.open_loop(zero=True)
+        loop.close()
+    tau, tau_from = loop_latency(conf)
+    res = {"rate_hz": rate, "Te_s": 1.0 / rate, "tau_s": tau, "tau_from": tau_from, "leak": leak,
+           "gains": list(gains), "seconds": seconds, "nperseg": nperseg, "disturbance": how,
+           "calibration": cal.meta.get("source"), "nmodes": int(series["open"].shape[1]),
+           "filled_frames": {str(k): v for k, v in filled.items()},
+           "open_rms_rad": np.sqrt(np.mean(series["open"] ** 2, axis=0))}
+    f, p_open = psd(series["open"], rate, nperseg)
+    res["f_hz"] = f[1:]
+    res["psd_open"] = p_open[1:]
+    res["psd_closed"] = {str(g): psd(series[g], rate, nperseg)[1][1:] for g in gains}
+    res.update(analyse(res))
+    return res
+
+
+def analyse(res: dict) -> dict:
+    """Measured |h|^2 (first control mode, and all modes' summed PSDs), 0 dB, 1 Hz rejection, model."""
+    f = np.asarray(res["f_hz"])
+    p_open = np.asarray(res["psd_open"])
+    out = {"per_gain": {}}
+    for g in res["gains"]:
+        pc = np.asarray(res["psd_closed"][str(g)])
+        fb, ob = log_bins(f, p_open)
+        _, cb = log_bins(f, pc)
+        ratio_first = cb[:, 0] / ob[:, 0]
+        ratio_all = cb.sum(1) / ob.sum(1)
+        model = np.abs(rejection(fb, g, res["leak"], res["Te_s"], res["tau_s"])) ** 2
+        r1 = float(np.exp(np.interp(0.0, np.log(fb), np.log(ratio_first))))
+        out["per_gain"][str(g)] = {
+            "f_hz": fb, "ratio_first_mode": ratio_first, "ratio_all_modes": ratio_all, "model": model,
+            "zero_db_hz": zero_db_crossing(fb, ratio_first),
+            "zero_db_hz_all_modes": zero_db_crossing(fb, ratio_all),
+            "zero_db_hz_model": zero_db_frequency(g, res["leak"], res["Te_s"], res["tau_s"]),
+            "rejection_1hz_power": 1.0 / r1,
+            "rejection_1hz_amplitude": 1.0 / np.sqrt(r1),
+            "rejection_1hz_model_amplitude": 1.0 / abs(rejection(1.0, g, res["leak"], res["Te_s"], res["tau_s"])),
+        }
+    return out
+
+
+def plot(res: dict, path) -> None:
+    """|h|^2 measured (first control mode) per gain, with the appendix-B model dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    f = np.geomspace(0.1, res["rate_hz"] / 2, 500)
+    for i, g in enumerate(res["gains"]):
+        pg = res["per_gain"][str(g)]
+        ax.loglog(pg["f_hz"], pg["ratio_first_mode"], "-", color=f"C{i}",
+                  label=f"g = {g}: 0 dB at {pg['zero_db_hz']:.1f} Hz")
+        ax.loglog(f, np.abs(rejection(f, g, res["leak"], res["Te_s"], res["tau_s"])) ** 2, "--", color="k", lw=0.8)
+    ax.axhline(1.0, color="grey", lw=0.5)
+    ax.set_xlabel("frequency, Hz")
+    ax.set_ylabel("|h_rej|^2 = PSD closed / PSD open")
+    ax.set_title(f"first control mode; model (dashed): Te = {1e3 * res['Te_s']:.2f} ms, "
+                 f"tau = {1e3 * res['tau_s']:.2f} ms, leak {res['leak']}", fontsize=8)
+    ax.set_xlim(0.2, res["rate_hz"] / 2)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary(res: dict) -> str:
+    lines = [f"dynamic: tau {1e3 * res['tau_s']:.2f} ms ({res['tau_from']}), disturbance by {res['disturbance']}"]
+    for g in res["gains"]:
+        pg = res["per_gain"][str(g)]
+        lines.append(f"  gain {g}: 0 dB {pg['zero_db_hz']:.1f} Hz (model {pg['zero_db_hz_model']:.1f}), "
+                     f"1 Hz rejection x{pg['rejection_1hz_amplitude']:.1f} amplitude "
+                     f"(model x{pg['rejection_1hz_model_amplitude']:.1f}), x{pg['rejection_1hz_power']:.0f} power")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``rtc exp dynamic --conf conf/dynamic.yaml [--quick] [--seconds S] [--calib ...]``."""
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(prog="rtc exp dynamic", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default="conf/dynamic.yaml")
+    ap.add_argument("--quick", action="store_true", help="gain 0.2 only, 20 s, 2048-frame segments (tests)")
+    ap.add_argument("--seconds", type=float, default=60.0, help="s of recording per loop state")
+    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    args = ap.parse_args(argv)
+    conf = config.load(args.conf)
+    if args.quick:
+        res = run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib=args.calib)
+    else:
+        res = run_dynamic(conf, seconds=args.seconds, calib=args.calib)
+    path = write_result(conf, "dynamic", res)
+    plot(res, out_dir(conf, "dynamic") / "dynamic.png")
+    print(summary(res))
+    print(f"numbers in {path}, figure in {path.parent / 'dynamic.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

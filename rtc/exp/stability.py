@@ -1,0 +1,255 @@
+"""Stability (Lin et al., section 3.3): selfRM in the closed loop after a drift of the lantern.
+
+A0 is the loop's response matrix at t = 0 and A0+ its control matrix (11 SVD control modes of 20
+Zernikes, conf/stability.yaml). The lantern then drifts (camsim ``drift_days``: U(t) = U0 expm(i r t
+H), rtc/drift.py), and selfRM measures A0+ An with the loop closed on the old calibration: each
+control mode in turn is injected as a square wave of +-a on the probe channel 04, and the loop's
+telemetry is recorded at full rate, the measured residual ``modeval`` (m) and the applied
+correction ``modecmd`` (c), aligned by camera frame. Every frame obeys
+m[k] = A0+ An (p[k] + c[k - L]) + b, with p the probe in the sample of frame k and L the loop's
+delay in frames (fitted); the correction's transient after each switch of the probe excites every
+direction, so A0+ An follows by least squares. Frames whose sample may straddle a switch are left out.
+
+Reported: err = |A0+ An - I|_F beside the same quantity computed from the model at the drifted
+transfer matrix (model.set_transfer, and the Jacobian at the loop's operating point and at flat).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from rtc.config import Section
+from rtc.exp.common import ExperimentError, Loop, load_calibration, out_dir, write_result, zero_channel
+
+__all__ = ["run_stability", "selfrm", "fit_selfrm", "model_selfrm", "numerical_jacobian"]
+
+
+def numerical_jacobian(model, modes: np.ndarray, surface: np.ndarray, step: float = 1e-3) -> np.ndarray:
+    """d(normalised port flux)/d(mode amplitude, rad) at a DM surface, by central differences (19, n)."""
+    def norm(s):
+        p = model.ports(s)
+        return p / p.sum()
+    cols = [(norm(surface + step * m) - norm(surface - step * m)) / (2 * step) for m in modes]
+    return np.stack(cols, axis=1)
+
+
+def model_selfrm(model, cmat: np.ndarray, dmmodes: np.ndarray, transfer: np.ndarray,
+                 surface: np.ndarray | None = None) -> np.ndarray:
+    """A0+ An from the model: the control matrix times the drifted response (at flat or at `surface`)."""
+    u_old = model.transfer
+    model.set_transfer(transfer)
+    try:
+        if surface is None:
+            jac = model.jacobian(dmmodes)
+        else:
+            jac = numerical_jacobian(model, dmmodes, np.asarray(surface, np.float64))
+    finally:
+        model.set_transfer(u_old)
+    return np.asarray(cmat, np.float64) @ jac
+
+
+def fit_selfrm(m: np.ndarray, c: np.ndarray, p: np.ndarray, valid: np.ndarray, lags=range(1, 7)) -> dict:
+    """Least-squares A0+ An from aligned telemetry, m = M (p + c[k - L]) + b; the best lag L is chosen.
+
+    Parameters
+    ----------
+    m, c, p : ndarray (nframes, n)
+        Measured residual, applied correction (integrator state after frame k) and probe, per
+        consecutive camera frame, control-mode amplitudes (rad).
+    valid : ndarray of bool (nframes,)
+        Frames to use (a frame and the correction it needs both recorded, the probe known).
+    """
+    best = None
+    for lag in lags:
+        ok = valid[lag:] & valid[:-lag]
+        r = p[lag:][ok] + c[:-lag][ok]
+        y = m[lag:][ok]
+        x = np.hstack([r, np.ones((len(r), 1))])
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        rms = float(np.sqrt(np.mean((y - x @ coef) ** 2)))
+        if best is None or rms < best["residual_rms"]:
+            best = {"M": coef[:-1].T, "offset": coef[-1], "lag": lag, "residual_rms": rms, "frames": int(ok.sum())}
+    return best
+
+
+def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, half_period: int,
+           cycles: int) -> dict:
+    """Inject each control mode in turn (square wave +-amplitude on channel 04) in the closed loop; fit A0+ An."""
+    from rtc.inject import write_channel
+    from rtc.record import record
+
+    n = len(dmmodes)
+    rate = loop.rate_hz
+    switches = []  # (monotonic ns of the write, probe vector)
+    total_s = n * cycles * 2 * half_period / rate + 1.0
+    stop = threading.Event()
+    box = {}
+
+    def rec():
+        try:
+            box["recs"] = record(conf, ["modeval", "modecmd"], seconds=total_s + 2.0, stop=stop)
+        except Exception as exc:  # reported below, in the caller's thread
+            box["error"] = exc
+
+    th = threading.Thread(target=rec, daemon=True)
+    th.start()
+    time.sleep(0.3)
+    try:
+        for i in range(n):
+            for k in range(2 * cycles):
+                vec = np.zeros(n)
+                vec[i] = amplitude if k % 2 == 0 else -amplitude
+                write_channel(conf, 4, (vec[i] * dmmodes[i]).astype(np.float32))
+                switches.append((time.monotonic_ns(), vec))
+                loop.frames(half_period)
+        zero_channel(conf, 4)
+        switches.append((time.monotonic_ns(), np.zeros(n)))
+        time.sleep(0.3)
+    finally:
+        zero_channel(conf, 4)
+        stop.set()
+        th.join(total_s + 30)
+    if "error" in box:
+        raise ExperimentError(f"selfRM recording failed: {box['error']}")
+    recs = box["recs"]
+    mv, mc = recs[f"{conf.loop.name}_modeval"], recs[f"{conf.loop.name}_modecmd"]
+    # index both by camera frame (source_cnt): the command row of frame k is the state after frame k
+    k0 = int(max(mv.source_cnt.min(), mc.source_cnt.min()))
+    k1 = int(min(mv.source_cnt.max(), mc.source_cnt.max()))
+    nf = k1 - k0 + 1
+    m = np.zeros((nf, n))
+    c = np.zeros((nf, n))
+    t = np.zeros(nf, np.int64)
+    have = np.zeros(nf, bool)
+    have_c = np.zeros(nf, bool)
+    sel = (mv.source_cnt >= k0) & (mv.source_cnt <= k1)
+    idx = mv.source_cnt[sel] - k0
+    m[idx], t[idx], have[idx] = mv.data[sel], mv.source_time_ns[sel], True
+    sel = (mc.source_cnt >= k0) & (mc.source_cnt <= k1)
+    c[mc.source_cnt[sel] - k0], have_c[mc.source_cnt[sel] - k0] = mc.data[sel], True
+    # the probe in each frame's sample: the camera samples latency_frames before it writes the frame
+    period = 1e9 / rate
+    t_sample = t - float(loop.cam.get("latency_frames")) * period
+    sw_t = np.array([s[0] for s in switches], np.float64)
+    sw_p = np.array([s[1] for s in switches])
+    j = np.searchsorted(sw_t, t_sample) - 1
+    p = np.where(j[:, None] >= 0, sw_p[np.clip(j, 0, None)], 0.0)
+    near = np.zeros(nf, bool)
+    for ts in sw_t:  # the sample may straddle the write, or dmcomb may not have combined it yet
+        near |= (t_sample > ts - 0.3 * period) & (t_sample < ts + 1.5 * period)
+    valid = have & have_c & ~near & (t_sample > sw_t[0] - 10 * period)
+    fit = fit_selfrm(m, c, p, valid)
+    fit["gaps"] = {"modeval": mv.gaps, "modecmd": mc.gaps}
+    fit["operating_point"] = np.mean(c[have_c], axis=0)  # the loop's mean correction, control-mode rad
+    return fit
+
+
+def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0.05, half_period: int = 50,
+                  cycles: int = 4, settle_s: float = 1.0, calib: str = "auto") -> dict:
+    """selfRM at each simulated drift time; measured and modelled err = |A0+ An - I|_F."""
+    from rtc import optics
+    from rtc.drift import drifted_transfer
+
+    model = optics.load_model(conf)
+    cal = load_calibration(conf, model, calib)
+    loop = Loop(conf)
+    cmat, dmmodes = np.asarray(cal.cmat, np.float64), np.asarray(cal.dmmodes, np.float64)
+    n = len(cmat)
+    u0 = model.transfer
+    rate_per_day = conf.optics.lantern.drift_per_day
+    rows = []
+    try:
+        for d in days:
+            loop.open_loop(zero=True)
+            loop.cam.set("drift_days", float(d))
+            time.sleep(0.3)
+            loop.close_loop(zero=True)
+            time.sleep(settle_s)
+            fit = selfrm(conf, loop, dmmodes, amplitude, half_period, cycles)
+            if not loop.is_closed():
+                raise ExperimentError(f"stability: the watchdog opened the loop at {d} days")
+            u = drifted_transfer(u0, rate_per_day, d, conf.loop.seed)
+            surf = np.tensordot(fit["operating_point"], dmmodes, axes=1)
+            m_flat = model_selfrm(model, cmat, dmmodes, u)
+            m_op = model_selfrm(model, cmat, dmmodes, u, surf)
+            eye = np.eye(n)
+            row = {"days": float(d), "err_measured": float(np.linalg.norm(fit["M"] - eye)),
+                   "err_model": float(np.linalg.norm(m_op - eye)),
+                   "err_model_flat": float(np.linalg.norm(m_flat - eye)),
+                   "diff_measured_model": float(np.linalg.norm(fit["M"] - m_op)),
+                   "lag_frames": fit["lag"], "fit_residual_rms": fit["residual_rms"], "frames": fit["frames"],
+                   "gaps": fit["gaps"], "M_measured": fit["M"], "M_model": m_op,
+                   "operating_point_rms": float(np.sqrt(np.mean(fit["operating_point"] ** 2)))}
+            rows.append(row)
+            print(f"stability: {d:g} days: err measured {row['err_measured']:.3f}, model {row['err_model']:.3f} "
+                  f"(at flat {row['err_model_flat']:.3f}), lag {fit['lag']} frames", flush=True)
+    finally:
+        zero_channel(conf, 4)
+        loop.open_loop(zero=True)
+        loop.cam.set("drift_days", 0.0)
+        loop.close()
+    return {"nmodes": n, "calibration": cal.meta.get("source"), "drift_per_day": rate_per_day,
+            "amplitude_rad": amplitude, "half_period_frames": half_period, "cycles": cycles,
+            "gain": conf.control.gain, "leak": conf.control.leak, "rows": rows}
+
+
+def plot(res: dict, path) -> None:
+    """err vs simulated days (measured and model), and A0+ An - I at the longest drift."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = res["rows"]
+    fig, ax = plt.subplots(1, 3, figsize=(11, 3.5))
+    d = [r["days"] for r in rows]
+    ax[0].plot(d, [r["err_model"] for r in rows], "s--", label="model (operating point)")
+    ax[0].plot(d, [r["err_model_flat"] for r in rows], ":", color="grey", label="model (flat DM)")
+    ax[0].plot(d, [r["err_measured"] for r in rows], "o", label="selfRM, closed loop")
+    ax[0].set_xlabel("simulated drift, days")
+    ax[0].set_ylabel("err = |A0+ An - I|_F")
+    ax[0].legend(fontsize=7)
+    ax[0].grid(alpha=0.3)
+    last = rows[-1]
+    eye = np.eye(res["nmodes"])
+    lim = max(np.abs(np.asarray(last["M_model"]) - eye).max(), 1e-3)
+    for a, key, title in ((ax[1], "M_measured", "selfRM"), (ax[2], "M_model", "model")):
+        im = a.imshow(np.asarray(last[key]) - eye, cmap="RdBu_r", vmin=-lim, vmax=lim)
+        a.set_title(f"A0+ An - I, {title}, {last['days']:g} days", fontsize=9)
+        a.set_xlabel("injected control mode")
+    ax[1].set_ylabel("measured control mode")
+    fig.colorbar(im, ax=ax[1:], shrink=0.8)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    """``rtc exp stability --conf conf/stability.yaml [--quick] [--days 0,1,3,7] [--calib ...]``."""
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(prog="rtc exp stability", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default="conf/stability.yaml")
+    ap.add_argument("--quick", action="store_true", help="7 days only, 2 probe cycles (tests)")
+    ap.add_argument("--days", default="0,1,3,7", help="simulated drift times, days, comma separated")
+    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    args = ap.parse_args(argv)
+    conf = config.load(args.conf)
+    if args.quick:
+        res = run_stability(conf, days=(7.0,), cycles=2, calib=args.calib)
+    else:
+        res = run_stability(conf, days=tuple(float(x) for x in args.days.split(",")), calib=args.calib)
+    path = write_result(conf, "stability", res)
+    plot(res, out_dir(conf, "stability") / "stability.png")
+    for r in res["rows"]:
+        print(f"  {r['days']:g} days: err selfRM {r['err_measured']:.3f}, model {r['err_model']:.3f}")
+    print(f"numbers in {path}, figure in {path.parent / 'stability.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

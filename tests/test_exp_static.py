@@ -1,0 +1,51 @@
+"""The static scan: correction fraction, stable range and cross-talk, on a real loop and on made-up points."""
+
+import numpy as np
+import pytest
+
+from looptools import running_loop
+from rtc.exp import static
+from rtc.exp.common import expected_fraction
+
+
+def _point(noll, amp, corr, tripped=False, nmodes=5):
+    mean = np.zeros(nmodes)
+    mean[noll - 2] = corr
+    return {"noll": noll, "amp": amp, "mean": mean, "std": np.zeros(nmodes), "tripped": tripped}
+
+
+def test_analysis_finds_the_fraction_and_cuts_the_stable_range_at_the_first_bad_point():
+    f = expected_fraction(0.2, 0.99)
+    amps = [-1.0, -0.5, -0.25, 0.25, 0.5, 1.0, 1.5]
+    pts = [_point(2, a, 0.9 * a) for a in amps[:-2]]
+    pts.append(_point(2, 1.0, -0.3))                 # converged to the wrong point: off the line
+    pts.append(_point(2, 1.5, 1.4, tripped=True))    # watchdog
+    res = {"expected_fraction": f, "modes": [2], "points": pts}
+    out = static.analyse(res)["per_mode"]["2"]
+    assert out["fraction"] == pytest.approx(0.9)
+    assert out["stable_range_rad"] == [-1.0, 0.5]
+    assert out["unstable_amplitudes"] == [1.0, 1.5]
+
+
+def test_analysis_measures_cross_talk_into_the_pair_mode():
+    pts = []
+    for a in (-0.4, -0.2, 0.2, 0.4):
+        p = _point(5, a, 0.95 * a)
+        p["mean"][4] = 0.1 * a                       # 10% leaks into Z6
+        pts.append(p)
+    out = static.analyse({"expected_fraction": 0.95, "modes": [5], "points": pts})["per_mode"]["5"]
+    assert out["crosstalk_into"] == 6 and out["crosstalk"] == pytest.approx(0.1)
+
+
+@pytest.mark.multiproc
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_loop_corrects_static_tilt_by_the_leaky_integrator_fraction(tmp_path):
+    with running_loop(tmp_path) as conf:
+        res = static.run_static(conf, modes=(2,), amplitudes=static.QUICK_AMPLITUDES, settle_s=0.4,
+                                samples=10, sample_s=0.5, calib="synthetic")
+    m = res["per_mode"]["2"]
+    expected = expected_fraction(conf.control.gain, conf.control.leak)
+    assert m["fraction"] == pytest.approx(expected, rel=0.02)
+    assert m["stable_range_rad"] == [min(static.QUICK_AMPLITUDES), max(static.QUICK_AMPLITUDES)]
+    assert abs(m["crosstalk"]) < 0.05
