@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import fcntl
 import mmap
+from typing import NamedTuple
 
 import posix_ipc
 
@@ -20,19 +21,14 @@ from .liveness import pid_alive
 __all__ = ["SlotInfo", "active_slots", "register", "release", "reclaim_dead", "Poster"]
 
 
-class SlotInfo(tuple):
-    """(slot, gen, pid, sem_name, last_cnt) of one active reader slot."""
+class SlotInfo(NamedTuple):
+    """One active reader slot: index, generation, reader pid, semaphore name, last consumed cnt."""
 
-    __slots__ = ()
-
-    def __new__(cls, slot, gen, pid, sem_name, last_cnt):
-        return tuple.__new__(cls, (slot, gen, pid, sem_name, last_cnt))
-
-    slot = property(lambda s: s[0])
-    gen = property(lambda s: s[1])
-    pid = property(lambda s: s[2])
-    sem_name = property(lambda s: s[3])
-    last_cnt = property(lambda s: s[4])
+    slot: int
+    gen: int
+    pid: int
+    sem_name: str
+    last_cnt: int
 
 
 def _sem_name(mm: mmap.mmap, slot: int) -> str:
