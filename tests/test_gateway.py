@@ -148,12 +148,14 @@ def test_a_killed_gateway_leaves_the_loop_running_and_a_restarted_one_serves_aga
 
 def test_a_stopped_gateway_withdraws_its_tokens_and_removes_its_block(env):
     env.start_standin()
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 10},
+                             {"name": "wfssig", "mode": "decimate", "every": 5}])  # one live, one absent
     gw = env.start_gateway()
     with Client(env.loop, [env.endpoint]) as c:
         assert "gateway" in list_processes(env.loop)
         sub = c.live_subscriber()
         wait_for(lambda: ("ctrl", "PUT") in _live_changes(sub), 10, "the ctrl token")
-        assert env.children.stop(gw) == 0
+        assert env.children.stop(gw) == 0, gw.stderr.read()
         wait_for(lambda: ("ctrl", "DELETE") in _live_changes(sub), 10, "the ctrl token to go with the gateway")
     assert "gateway" not in list_processes(env.loop) and "ctrl" in list_processes(env.loop)
 

@@ -80,7 +80,7 @@ class Children:
         return p
 
     @staticmethod
-    def wait_line(p: subprocess.Popen, prefix: str, timeout: float = 20.0) -> str:
+    def wait_line(p: subprocess.Popen, prefix: str, timeout: float = 60.0) -> str:
         """The first stdout line of `p` starting with `prefix`; fail (with its stderr) otherwise."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -120,17 +121,15 @@ class Gateway:
                     p.start()
                 status.set_state("running")
                 self._run(session, registry, status, pubs, dm, stop, lambda: on_ready and on_ready(session))
-            finally:
+            finally:  # every step, even if one fails: the session must close (zenoh hangs otherwise)
                 stop.set()
-                for p in pubs:
-                    p.join(timeout=2.0)
-                for d in declared:
-                    d.undeclare()
-                registry.close()
-                dm.close()
-                status.set_state("stopped")
-                status.unlink()
-                status.close()
+                steps = [*(lambda p=p: p.join(timeout=2.0) for p in pubs), *(d.undeclare for d in declared),
+                         registry.close, dm.close, lambda: status.set_state("stopped"), status.unlink, status.close]
+                for step in steps:
+                    try:
+                        step()
+                    except Exception as exc:
+                        print(f"gateway: clean-up step failed: {type(exc).__name__}: {exc}", file=sys.stderr)
 
     def _run(self, session, registry, status, pubs, dm, stop: threading.Event, ready: Callable) -> None:
         period = 1.0 / self.settings.telemetry_hz

@@ -52,7 +52,7 @@ class StreamPublisher(threading.Thread):
         super().__init__(name=f"stream-{spec.name}", daemon=True)
         self.spec = spec
         self.loop = loop
-        self._stop = stop
+        self._halt = stop
         self._pub = session.declare_publisher(stream_key(loop, spec.name))
         self.messages = 0
         self.frames_sent = 0
@@ -61,16 +61,16 @@ class StreamPublisher(threading.Thread):
 
     def run(self) -> None:
         try:
-            while not self._stop.is_set():
+            while not self._halt.is_set():
                 stream = resolve_stream(self.loop, self.spec.name)
                 if stream is None:
-                    self._stop.wait(_RETRY_S)
+                    self._halt.wait(_RETRY_S)
                     continue
                 try:
                     self._pump(stream)
                 finally:
                     stream.close()
-                self._stop.wait(_RETRY_S)  # writer dead or stream re-created: give it time to come back
+                self._halt.wait(_RETRY_S)  # writer dead or stream re-created: give it time to come back
         except Exception as exc:  # keep the gateway serving params and telemetry; report it in status
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
@@ -87,7 +87,7 @@ class StreamPublisher(threading.Thread):
         batcher = Batcher(self.spec, stream.name, tuple(stream.shape), stream.dtype)
         reader = streams.Reader(stream)
         try:
-            while not self._stop.is_set():
+            while not self._halt.is_set():
                 res = reader.wait(_WAIT_S)
                 if res.status is streams.TIMEOUT:
                     self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
