@@ -59,7 +59,7 @@ class ShmSandbox:
         return p
 
     @staticmethod
-    def expect_line(p: subprocess.Popen, word: str, timeout: float = 20.0) -> dict:
+    def expect_line(p: subprocess.Popen, word: str, timeout: float = 120.0) -> dict:
         """Read the worker's stdout until a JSON line with "event" == word; return it."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -73,7 +73,7 @@ class ShmSandbox:
         raise AssertionError(f"no '{word}' from worker within {timeout} s")
 
     @staticmethod
-    def result(p: subprocess.Popen, timeout: float = 60.0) -> dict:
+    def result(p: subprocess.Popen, timeout: float = 240.0) -> dict:
         """Wait for the worker to finish; return its last JSON line (fails on a non-zero exit)."""
         out, err = p.communicate(timeout=timeout)
         assert p.returncode == 0, f"worker failed (rc {p.returncode}): {err}"

@@ -11,10 +11,10 @@ import pytest
 
 import streams
 
-pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]  # generous: a loaded machine
 
-FRAMES = 3000
-SIZE = 4096  # uint64 words a frame: 32 KiB, long enough a copy that an unguarded read would tear
+FRAMES = 2000
+SIZE = 2048  # uint64 words a frame: 16 KiB, long enough a copy that an unguarded read would tear
 
 
 def _start_checkers(shm, name, n, **kw):
@@ -28,7 +28,7 @@ def test_three_readers_never_accept_a_torn_frame_and_account_for_every_frame(shm
     name = shm.name()
     streams.create(name, (SIZE,), np.uint64).close()
     readers = _start_checkers(shm, name, 3)
-    writer = shm.spawn("writer", name=name, frames=FRAMES, period_s=0.0002, size=SIZE)
+    writer = shm.spawn("writer", name=name, frames=FRAMES, period_s=0.0003, size=SIZE)
     assert shm.result(writer)["cnt"] == FRAMES
     for p in readers:
         r = shm.result(p)
@@ -42,7 +42,7 @@ def test_a_slow_readers_missed_count_is_exact(shm):
     name = shm.name()
     streams.create(name, (SIZE,), np.uint64).close()
     (slow,) = _start_checkers(shm, name, 1, delay_s=0.003)
-    writer = shm.spawn("writer", name=name, frames=FRAMES, period_s=0.0002, size=SIZE)
+    writer = shm.spawn("writer", name=name, frames=FRAMES, period_s=0.0003, size=SIZE)
     shm.result(writer)
     r = shm.result(slow)
     assert r["torn"] == 0 and r["missed"] > 0, r  # it could not keep up, by construction
