@@ -1,0 +1,237 @@
+"""Gateway benchmark on the real loop: set-to-frame latency, gateway CPU, missed frames with and without it.
+
+``python -m rtc.gateway.bench [--seconds 10] [--sets 20]`` runs a private copy of conf/plwfs.yaml
+(own loop name, DM, port, run folder), calibrated with the synthetic calibration and closed on a
+static tilt, and measures, in one invocation:
+
+1. missed frames of every loop process per phase of `--seconds`: no gateway (baseline), a
+   gateway publishing telemetry only, a gateway also republishing the conf's streams with a
+   client subscribed to everything, and the phase after that gateway is killed with SIGKILL;
+2. the gateway's CPU use (utime + stime from /proc, % of one core) in each gateway phase;
+3. for `--sets` sets of ``ctrl.gain`` (alternating 0.2 and 0.15), the time from the client's
+   call to the ``modecmd`` frame in which ctrl first used the new gain, found from the
+   integrator's own equation ``cmd_n = leak cmd_(n-1) - g modeval_n`` on consecutive frames
+   (median, p99, max, in ms and in frames).
+
+Figures are printed and written to ``run/bench/gateway.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+import streams
+from rtc import config, runctl
+from rtc.gateway.client import Client
+from rtc.gateway.settings import client_endpoint
+from rtc.params import StatusBlock
+
+RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
+
+
+def private_conf(tmp: Path, streams_conf: list | None = None, tag: str = "") -> config.Section:
+    """conf/plwfs.yaml with a loop name, DM index, port and run folder of this process."""
+    data = yaml.safe_load(config.DEFAULT_CONF.read_text())
+    name = f"gb{os.getpid() % 100000}"
+    data["loop"].update(name=name, dm_index=10 + os.getpid() % 90, run_dir=str(tmp / name),
+                        calib_dir=str(tmp / name / "calib"), cache_dir=str(config.PROJECT_ROOT / "cache"))
+    data["zenoh"]["listen"] = f"tcp/127.0.0.1:{21000 + os.getpid() % 9000}"
+    if streams_conf is not None:
+        data["zenoh"]["streams"] = streams_conf
+    path = tmp / f"{name}{tag}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(path)
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) used so far by `pid`."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def missed(conf) -> dict[str, int]:
+    return {p: StatusBlock.open(conf.loop.name, p).snapshot()["missed_frames"] for p in RT_PROCS}
+
+
+def phase(conf, seconds: float, pid: int | None = None) -> dict:
+    """Missed frames per loop process (and the gateway's CPU) over `seconds`."""
+    m0, t0 = missed(conf), time.monotonic()
+    c0 = cpu_s(pid) if pid else 0.0
+    time.sleep(seconds)
+    m1, dt = missed(conf), time.monotonic() - t0
+    out = {"seconds": round(dt, 2), "missed": {p: m1[p] - m0[p] for p in m0}}
+    out["missed_total"] = sum(out["missed"].values())
+    if pid:
+        out["gateway_cpu_pct"] = round(100 * (cpu_s(pid) - c0) / dt, 2)
+    return out
+
+
+def start_gateway(conf) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "processes.gateway", "--conf", str(conf.path)],
+                         cwd=str(config.PROJECT_ROOT), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    line = p.stdout.readline()
+    if not line.startswith("gateway: loop"):
+        raise RuntimeError(f"gateway did not start: {line}{p.stdout.read() if p.poll() is not None else ''}")
+    return p
+
+
+def stop_gateway(p: subprocess.Popen, sig=signal.SIGTERM) -> None:
+    p.send_signal(sig)
+    p.wait(20)
+    p.stdout.close()
+
+
+def first_use(conf, client: Client, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
+    """Set ctrl.gain from `old` to `new`; return the latency to the first modecmd frame computed with it.
+
+    Each modecmd frame n whose predecessor was also read, and whose modeval (same source stamp)
+    was read too, gives the gain ctrl used: g = (leak cmd_(n-1) - cmd_n) / modeval_n, on the
+    mode with the largest modeval. None if the switch fell where this reader missed a frame.
+    """
+    cmd_s = streams.open(f"{conf.loop.name}_modecmd")
+    val_s = streams.open(f"{conf.loop.name}_modeval")
+    reader = streams.Reader(cmd_s)
+    buf, val = np.zeros(cmd_s.shape, np.float32), np.zeros(val_s.shape, np.float32)
+    prev = None  # (frame counter, cmd, used the new gain: True / False / None unknown)
+    try:
+        acked: list[int] = []
+        setter = threading.Thread(target=lambda: (client.set("ctrl", "gain", new), acked.append(time.monotonic_ns())))
+        cnt_at_set = cmd_s.cnt
+        t_call = time.monotonic_ns()
+        setter.start()  # in a thread: this one keeps reading every frame around the switch
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if reader.wait(0.2).status is not streams.OK:
+                continue
+            st = cmd_s.read_into(buf)
+            if prev is not None and st.cnt == prev[0]:
+                continue  # woken twice for one frame (two posts while we were late)
+            vs = val_s.read_into(val)
+            cmd = buf.astype(np.float64)
+            used_new = None
+            if vs.source_cnt == st.source_cnt and prev is not None and st.cnt == prev[0] + 1:
+                k = int(np.argmax(np.abs(val)))
+                g = (leak * prev[1][k] - cmd[k]) / float(val[k])
+                used_new = abs(g - new) < abs(g - old)
+                if used_new:
+                    if prev[2] is not False:
+                        return None  # the frame before is unknown: the switch is not pinned down
+                    setter.join(timeout)
+                    return {"ms": (st.write_time_ns - t_call) / 1e6, "ack_ms": (acked[0] - t_call) / 1e6,
+                            "frames": st.cnt - cnt_at_set}
+            prev = (st.cnt, cmd, used_new)
+        return None
+    finally:
+        setter.join(timeout)
+        reader.close()
+        cmd_s.close()
+        val_s.close()
+
+
+def stats(xs: list[float]) -> dict:
+    a = np.asarray(xs, float)
+    if not len(a):
+        return {"n": 0}
+    return {"n": len(a), "median": round(float(np.median(a)), 3), "p99": round(float(np.percentile(a, 99)), 3),
+            "max": round(float(a.max()), 3)}
+
+
+def run(seconds: float, nsets: int) -> dict:
+    from rtc import optics
+    from rtc.calib.products import load_into_loop
+    from rtc.calib.synthetic import synthetic_calibration
+    from rtc.inject import modal_surface, write_channel
+    from rtc.params import ParamBlock
+
+    tmp = Path(tempfile.mkdtemp(prefix="gwbench"))
+    conf = private_conf(tmp)
+    conf_tel = private_conf(tmp, streams_conf=[], tag="_telemetry")
+    res: dict = {"conf": str(conf.path), "rate_hz": conf.loop.rate_hz}
+    try:
+        runctl.start(conf, RT_PROCS, timeout=180)
+        model = optics.load_model(conf)
+        load_into_loop(conf, synthetic_calibration(conf, model))
+        write_channel(conf, 2, modal_surface(optics.modes.zernike(model, 3), {2: 0.2}, first_index=2))
+        ParamBlock.open(conf.loop.name, "ctrl").set("loop", True)
+        time.sleep(2.0)  # settle (the integrator's e-folding time is ~5 frames)
+        res["no_gateway"] = phase(conf, seconds)
+        gw = start_gateway(conf_tel)
+        res["gateway_telemetry_only"] = phase(conf, seconds, gw.pid)
+        stop_gateway(gw)
+        gw = start_gateway(conf)
+        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as c:
+            c.subscribe_telemetry("*")
+            for s in conf.zenoh.streams:
+                c.subscribe_stream(s.name)
+            res["gateway_streams_and_client"] = phase(conf, seconds, gw.pid)
+            gsnap = c.status()["gateway"]["extra"]
+            res["stream_gaps"] = {"frames": gsnap["stream_frames"], "gaps": gsnap["stream_gaps"]}
+            lat, skipped, leak = [], 0, conf.control.leak
+            for i in range(nsets):
+                new, old = (0.15, 0.2) if i % 2 == 0 else (0.2, 0.15)
+                r = first_use(conf, c, new, old, leak)
+                if r is None:
+                    skipped += 1
+                else:
+                    lat.append(r)
+                time.sleep(0.2)
+        res["set_to_frame_ms"] = stats([r["ms"] for r in lat])
+        res["set_to_frame_frames"] = stats([r["frames"] for r in lat])
+        res["set_reply_ms"] = stats([r["ack_ms"] for r in lat])
+        res["sets_not_measurable"] = skipped
+        stop_gateway(gw, signal.SIGKILL)
+        res["after_gateway_killed"] = phase(conf, seconds)
+    finally:
+        runctl.stop(conf, quiet=True)
+    return res
+
+
+def report(res: dict) -> None:
+    print(f"gateway benchmark, loop at {res['rate_hz']:g} Hz, conf {res['conf']}")
+    print(f"{'phase':34s} {'s':>6s} {'missed':>7s}  per process                                  gateway CPU")
+    for key in ("no_gateway", "gateway_telemetry_only", "gateway_streams_and_client", "after_gateway_killed"):
+        ph = res[key]
+        per = " ".join(f"{p}={n}" for p, n in ph["missed"].items())
+        cpu = f"{ph['gateway_cpu_pct']:.1f}% of a core" if "gateway_cpu_pct" in ph else "-"
+        print(f"{key:34s} {ph['seconds']:6.1f} {ph['missed_total']:7d}  {per:44s} {cpu}")
+    base = max(res["no_gateway"]["missed_total"], 1)
+    print(f"missed frames with gateway+streams / without: {res['gateway_streams_and_client']['missed_total'] / base:.2f}"
+          f" (baseline {res['no_gateway']['missed_total']} in {res['no_gateway']['seconds']} s)")
+    g = res["stream_gaps"]
+    print(f"stream republishing: {g['gaps']:.0f} frames missed by the gateway of {g['frames'] + g['gaps']:.0f}")
+    for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"), ("set_reply_ms", "ms")):
+        s = res[key]
+        if s["n"]:
+            print(f"{key:22s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f} {unit}  (n={s['n']})")
+    print(f"sets whose switch frame fell in a reader gap (not measured): {res['sets_not_measurable']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rtc.gateway.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="s per phase")
+    ap.add_argument("--sets", type=int, default=20, help="gain sets to time")
+    ap.add_argument("--out", default=str(config.PROJECT_ROOT / "run" / "bench" / "gateway.json"))
+    args = ap.parse_args(argv)
+    res = run(args.seconds, args.sets)
+    report(res)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    print(f"written {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
