@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "watch": "rtc.cli.watch:register",
     "model": "rtc.cli.model:register",
     "calib": "rtc.cli.calib:register",
+    "exp": "rtc.cli.exp:register",
 }
 
 

@@ -1,0 +1,39 @@
+"""``rtc exp NAME --conf FILE [options]``: run one of the paper's experiments on a running loop.
+
+The experiments are a table, ``name -> ("module:function", one-line help)``; adding one is one
+row. The function is the experiment's ``main(argv) -> int``, which parses its own options
+(``rtc exp NAME --help`` shows them) and writes its numbers (JSON) and figure (PNG) under
+``{run_dir}/exp/NAME/``. Only the module of the experiment being run is imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+__all__ = ["register", "EXPERIMENTS"]
+
+EXPERIMENTS: dict[str, tuple[str, str]] = {
+    "latency": ("rtc.exp.latency:main", "DM poke to WFS response, in frames and ms (the paper: 2.7 ms)"),
+}
+
+
+def _runner(target: str):
+    module, _, func = target.partition(":")
+
+    def run(args: argparse.Namespace) -> int:
+        return int(getattr(importlib.import_module(module), func)(list(args.exp_args)) or 0)
+
+    return run
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """``rtc exp NAME ...``, one sub-command per row of `EXPERIMENTS`."""
+    p = sub.add_parser("exp", help="run an experiment of the paper on the running loop (JSON + PNG)",
+                       description=__doc__.splitlines()[0])
+    esub = p.add_subparsers(dest="experiment", metavar="NAME", parser_class=argparse.ArgumentParser)
+    for name, (target, help_) in EXPERIMENTS.items():
+        # every argument, --help included, goes to the experiment's own parser: this one knows no options
+        e = esub.add_parser(name, help=help_, add_help=False, prefix_chars="\0")
+        e.add_argument("exp_args", nargs="*")
+        e.set_defaults(func=_runner(target))
