@@ -5,13 +5,19 @@ Zernikes, conf/stability.yaml). The lantern then drifts (camsim ``drift_days``: 
 H), rtc/drift.py), and selfRM measures A0+ An with the loop closed on the old calibration: each
 control mode in turn is injected as a square wave of +-a on the probe channel 04, and the loop's
 telemetry is recorded at full rate, the measured residual ``modeval`` (m) and the applied
-correction ``modecmd`` (c), aligned by camera frame. Every frame obeys
-m[k] = A0+ An (p[k] + c[k - L]) + b, with p the probe in the sample of frame k and L the loop's
-delay in frames (fitted); the correction's transient after each switch of the probe excites every
-direction, so A0+ An follows by least squares. Frames whose sample may straddle a switch are left out.
+correction ``modecmd`` (c), aligned by camera frame. Once the loop has settled on each half-period,
+every frame obeys m[k] = A0+ An (p + c[k - L]) + b (p the probe, L the loop's delay, b the
+offset a drifted reference leaves), so A0+ An follows by least squares over the settled frames.
+The loop runs with a lower leak during selfRM (0.6 by default, gain unchanged): with the paper's
+leak 0.99 the settled residual p + c is only (1 - l) / (1 - l + g) = 5% of the probe, and the fit
+would amplify the sensor noise twenty-fold; at leak 0.6 it is 2/3 of it.
 
 Reported: err = |A0+ An - I|_F beside the same quantity computed from the model at the drifted
-transfer matrix (model.set_transfer, and the Jacobian at the loop's operating point and at flat).
+transfer matrix (model.set_transfer; A0 the model's Jacobian of the loop's control modes at t = 0,
+An its Jacobian at the drifted matrix, at the loop's operating point and at a flat DM), and the
+model's An against the loop's own control matrix (which differs when the loop was calibrated on
+the bench, whose camera and photometry the Jacobian leaves out). Use a measured calibration
+(``--calib measured``) for the paper's procedure: then A0+ A0 = I on the bench itself.
 """
 
 from __future__ import annotations
@@ -36,23 +42,33 @@ def numerical_jacobian(model, modes: np.ndarray, surface: np.ndarray, step: floa
     return np.stack(cols, axis=1)
 
 
-def model_selfrm(model, cmat: np.ndarray, dmmodes: np.ndarray, transfer: np.ndarray,
-                 surface: np.ndarray | None = None) -> np.ndarray:
-    """A0+ An from the model: the control matrix times the drifted response (at flat or at `surface`)."""
+def model_selfrm(model, dmmodes: np.ndarray, transfer: np.ndarray, surface: np.ndarray | None = None,
+                 cmat: np.ndarray | None = None) -> np.ndarray:
+    """A0+ An from the model alone.
+
+    A0 is the model's response of the control modes at t = 0 (its Jacobian at a flat DM, the
+    transfer matrix the model was built with) and A0+ its pseudo-inverse, or `cmat` if given (the
+    loop's own control matrix); An is the response at `transfer`, at a flat DM or at `surface`
+    (the loop's operating point, um).
+    """
     u_old = model.transfer
+    a0 = model.jacobian(dmmodes)
     model.set_transfer(transfer)
     try:
         if surface is None:
-            jac = model.jacobian(dmmodes)
+            an = model.jacobian(dmmodes)
         else:
-            jac = numerical_jacobian(model, dmmodes, np.asarray(surface, np.float64))
+            an = numerical_jacobian(model, dmmodes, np.asarray(surface, np.float64))
     finally:
         model.set_transfer(u_old)
-    return np.asarray(cmat, np.float64) @ jac
+    a0p = np.linalg.pinv(a0) if cmat is None else np.asarray(cmat, np.float64)
+    return a0p @ an
 
 
-def fit_selfrm(m: np.ndarray, c: np.ndarray, p: np.ndarray, valid: np.ndarray, lags=range(1, 7)) -> dict:
-    """Least-squares A0+ An from aligned telemetry, m = M (p + c[k - L]) + b; the best lag L is chosen.
+def fit_selfrm(m: np.ndarray, c: np.ndarray, p: np.ndarray, valid: np.ndarray, lags=(3,)) -> dict:
+    """Least-squares A0+ An from aligned telemetry, m = M (p + c[k - L]) + b (best of `lags`).
+
+    L >= 1: the command after frame k holds frame k's noise, so c[k] itself would bias the fit.
 
     Parameters
     ----------
@@ -76,14 +92,14 @@ def fit_selfrm(m: np.ndarray, c: np.ndarray, p: np.ndarray, valid: np.ndarray, l
 
 
 def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, half_period: int,
-           cycles: int) -> dict:
+           cycles: int, settle_frames: int = 20) -> dict:
     """Inject each control mode in turn (square wave +-amplitude on channel 04) in the closed loop; fit A0+ An."""
     from rtc.inject import write_channel
     from rtc.record import record
 
     n = len(dmmodes)
     rate = loop.rate_hz
-    switches = []  # (monotonic ns of the write, probe vector)
+    switches = []  # (monotonic ns just before and just after the write, probe vector)
     total_s = n * cycles * 2 * half_period / rate + 1.0
     stop = threading.Event()
     box = {}
@@ -102,11 +118,13 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
             for k in range(2 * cycles):
                 vec = np.zeros(n)
                 vec[i] = amplitude if k % 2 == 0 else -amplitude
+                t_before = time.monotonic_ns()
                 write_channel(conf, 4, (vec[i] * dmmodes[i]).astype(np.float32))
-                switches.append((time.monotonic_ns(), vec))
+                switches.append((t_before, time.monotonic_ns(), vec))
                 loop.frames(half_period)
+        t_before = time.monotonic_ns()
         zero_channel(conf, 4)
-        switches.append((time.monotonic_ns(), np.zeros(n)))
+        switches.append((t_before, time.monotonic_ns(), np.zeros(n)))
         time.sleep(0.3)
     finally:
         zero_channel(conf, 4)
@@ -134,21 +152,23 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
     period = 1e9 / rate
     t_sample = t - float(loop.cam.get("latency_frames")) * period
     sw_t = np.array([s[0] for s in switches], np.float64)
-    sw_p = np.array([s[1] for s in switches])
+    sw_t1 = np.array([s[1] for s in switches], np.float64)
+    sw_p = np.array([s[2] for s in switches])
     j = np.searchsorted(sw_t, t_sample) - 1
     p = np.where(j[:, None] >= 0, sw_p[np.clip(j, 0, None)], 0.0)
     near = np.zeros(nf, bool)
-    for ts in sw_t:  # the sample may straddle the write, or dmcomb may not have combined it yet
-        near |= (t_sample > ts - 0.3 * period) & (t_sample < ts + 1.5 * period)
-    valid = have & have_c & ~near & (t_sample > sw_t[0] - 10 * period)
-    fit = fit_selfrm(m, c, p, valid)
+    for ts, ts1 in zip(sw_t, sw_t1):  # the write's time is known within [ts, ts1]; then the loop settles
+        near |= (t_sample > ts - period) & (t_sample < ts1 + settle_frames * period)
+    valid = have & have_c & ~near & (t_sample > sw_t[0]) & (t_sample < sw_t[-1])
+    lag = int(np.floor(float(loop.cam.get("latency_frames")))) + 1
+    fit = fit_selfrm(m, c, p, valid, lags=(lag,))
     fit["gaps"] = {"modeval": mv.gaps, "modecmd": mc.gaps}
     fit["operating_point"] = np.mean(c[have_c], axis=0)  # the loop's mean correction, control-mode rad
     return fit
 
 
-def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0.05, half_period: int = 50,
-                  cycles: int = 4, settle_s: float = 1.0, calib: str = "auto") -> dict:
+def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0.1, half_period: int = 50,
+                  cycles: int = 4, settle_s: float = 1.0, selfrm_leak: float = 0.6, calib: str = "auto") -> dict:
     """selfRM at each simulated drift time; measured and modelled err = |A0+ An - I|_F."""
     from rtc import optics
     from rtc.drift import drifted_transfer
@@ -166,19 +186,21 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
             loop.open_loop(zero=True)
             loop.cam.set("drift_days", float(d))
             time.sleep(0.3)
-            loop.close_loop(zero=True)
+            loop.close_loop(leak=selfrm_leak, zero=True)
             time.sleep(settle_s)
             fit = selfrm(conf, loop, dmmodes, amplitude, half_period, cycles)
             if not loop.is_closed():
                 raise ExperimentError(f"stability: the watchdog opened the loop at {d} days")
             u = drifted_transfer(u0, rate_per_day, d, conf.loop.seed)
             surf = np.tensordot(fit["operating_point"], dmmodes, axes=1)
-            m_flat = model_selfrm(model, cmat, dmmodes, u)
-            m_op = model_selfrm(model, cmat, dmmodes, u, surf)
+            m_flat = model_selfrm(model, dmmodes, u)
+            m_op = model_selfrm(model, dmmodes, u, surf)
+            m_cmat = model_selfrm(model, dmmodes, u, surf, cmat=cmat)
             eye = np.eye(n)
             row = {"days": float(d), "err_measured": float(np.linalg.norm(fit["M"] - eye)),
                    "err_model": float(np.linalg.norm(m_op - eye)),
                    "err_model_flat": float(np.linalg.norm(m_flat - eye)),
+                   "err_model_loop_cmat": float(np.linalg.norm(m_cmat - eye)),
                    "diff_measured_model": float(np.linalg.norm(fit["M"] - m_op)),
                    "lag_frames": fit["lag"], "fit_residual_rms": fit["residual_rms"], "frames": fit["frames"],
                    "gaps": fit["gaps"], "M_measured": fit["M"], "M_model": m_op,
@@ -190,10 +212,11 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
         zero_channel(conf, 4)
         loop.open_loop(zero=True)
         loop.cam.set("drift_days", 0.0)
+        loop.ctrl.set("leak", conf.control.leak)
         loop.close()
     return {"nmodes": n, "calibration": cal.meta.get("source"), "drift_per_day": rate_per_day,
             "amplitude_rad": amplitude, "half_period_frames": half_period, "cycles": cycles,
-            "gain": conf.control.gain, "leak": conf.control.leak, "rows": rows}
+            "gain": conf.control.gain, "selfrm_leak": selfrm_leak, "rows": rows}
 
 
 def plot(res: dict, path) -> None:
