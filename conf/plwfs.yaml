@@ -11,6 +11,8 @@ loop:
   seed: 20240601                # master seed (lantern unitary, photon/read noise, disturbances)
   rt_priority: 20               # SCHED_FIFO priority (1-99) of the real-time processes; 0 = ordinary
                                 # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs on
+  fast_path: true               # true: wfsproc, mvm, ctrl, dmcomb run their wait-work-post loop compiled (numba,
+                                # rtc/fast; docs/performance.md); false: the plain-Python loop (same outputs)
   run_dir: run/pl0              # pid files, logs, recordings; relative paths are from the repo root
   calib_dir: run/pl0/calib      # calibration products (FITS)
   cache_dir: cache              # optical-model cache, keyed by the hash of the optics section

@@ -66,8 +66,45 @@ def main(argv=None) -> int:
     trips = 0
     _warmup(n, dmshape)
 
-    rt.running_now()
-    rt.status.set_state("running" if p.loop else "open", "")
+    def on_params():  # a parameter set: re-read the block, apply the one-shot zero
+        nonlocal p
+        p = rt.params.values()
+        integ.divergence = p.divergence_rad
+        if p.zero:
+            integ.zero()
+            rt.params.set_internal("zero", False)
+        rt.status.set_state("running" if p.loop else "open", "")
+        return p
+
+    def watchdog(verdict):  # a refused step: open the loop and say why
+        nonlocal trips, p
+        trips += 1
+        why = ("non-finite measurement or DM map" if verdict == "nonfinite"
+               else f"command RMS beyond {p.divergence_rad} rad")
+        if verdict == "diverged":
+            integ.zero()  # a diverged command is no shape to hold on the DM
+            integ.hold(dmmodes, p.stroke_um, dmmap)
+        rt.params.set_internal("loop", False)
+        p = rt.params.values()
+        rt.status.set_state("open", f"watchdog: {verdict}: {why}")
+        rt.status.set_extra("watchdog_trips", trips)
+        rt.log.error("watchdog opened the loop: %s", why)
+
+    def on_watchdog_fast(verdict, stamp, t0, missed):  # the compiled loop hands the frame back
+        watchdog(verdict)
+        cmd_s.write(integ.cmd, source_cnt=stamp[2], source_time_ns=stamp[3])
+        dm.write(dmmap, source_cnt=stamp[2], source_time_ns=stamp[3])
+        rt.status.tick(time.monotonic_ns() - t0, missed=missed)
+        rt.status.set_extra("residual_rms", float(np.sqrt(np.dot(modeval, modeval) / n)))
+
+    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/ctrl.py)
+        from rtc.fast import ctrl as fast
+
+        fast.run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dmmap, on_params,
+                 on_watchdog_fast)
+    else:
+        rt.running_now()
+        rt.status.set_state("running" if p.loop else "open", "")
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:  # input missing: hold the last command, say so
@@ -77,31 +114,16 @@ def main(argv=None) -> int:
         t0 = time.monotonic_ns()
         if rt.params.version != version:
             version = rt.params.version
-            p = rt.params.values()
-            integ.divergence = p.divergence_rad
-            if p.zero:
-                integ.zero()
-                rt.params.set_internal("zero", False)
-            rt.status.set_state("running" if p.loop else "open", "")
+            on_params()
         if dmmodes_s.cnt != dmmodes_cnt:  # new control modes: taken between frames
             dmmodes_cnt = dmmodes_s.cnt
             dmmodes_s.read_into(dmmodes)
         stamp = modeval_s.read_into(modeval)
         if p.loop:
             verdict = integ.step(modeval, p.gain, p.leak, p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap)
-            if verdict in ("nonfinite", "diverged"):  # watchdog: open the loop and say why
-                trips += 1
-                why = ("non-finite measurement or DM map" if verdict == "nonfinite"
-                       else f"command RMS beyond {p.divergence_rad} rad")
-                if verdict == "diverged":
-                    integ.zero()  # a diverged command is no shape to hold on the DM
-                    integ.hold(dmmodes, p.stroke_um, dmmap)
-                rt.params.set_internal("loop", False)
+            if verdict in ("nonfinite", "diverged"):
+                watchdog(verdict)
                 version = rt.params.version
-                p = rt.params.values()
-                rt.status.set_state("open", f"watchdog: {verdict}: {why}")
-                rt.status.set_extra("watchdog_trips", trips)
-                rt.log.error("watchdog opened the loop: %s", why)
         else:
             integ.hold(dmmodes, p.stroke_um, dmmap)
         cmd_s.write(integ.cmd, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)

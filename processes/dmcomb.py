@@ -44,7 +44,12 @@ def main(argv=None) -> int:
     version = rt.params.version
     out.write(comb.combine(chans, p.enabled))
 
-    rt.running_now()
+    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/dmcomb.py)
+        from rtc.fast import dmcomb as fast
+
+        fast.run(rt, reader, chans, out, comb)
+    else:
+        rt.running_now()
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:

@@ -39,10 +39,26 @@ def main(argv=None) -> int:
     incoming = np.zeros_like(cmat)
     modeval = np.zeros(n, np.float32)
     cmat_cnt = -1
-    updates = rejected = 0
+    counts = {"updates": 0, "rejected": 0}
     np.dot(cmat, sig, out=modeval)  # warm-up
 
-    rt.running_now()
+    def take_cmat():  # between frames: take the new matrix whole, or not at all
+        stamp = cmat_s.read_into(incoming)
+        if np.isfinite(incoming).all():
+            cmat[...] = incoming
+            counts["updates"] += 1
+            rt.params.set_internal("cmat_updates", counts["updates"])
+        else:
+            counts["rejected"] += 1
+            rt.status.set_extra("cmat_rejected", counts["rejected"])
+            rt.log.error("refused control matrix #%d: it holds non-finite values; keeping the old one", stamp.cnt)
+
+    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/mvm.py)
+        from rtc.fast import mvm as fast
+
+        fast.run(rt, reader, wfssig, cmat_s, out, sig, cmat, modeval, take_cmat)
+    else:
+        rt.running_now()
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:
@@ -50,17 +66,9 @@ def main(argv=None) -> int:
             continue
         rt.input_back()
         t0 = time.monotonic_ns()
-        if cmat_s.cnt != cmat_cnt:  # between frames: take the new matrix whole, or not at all
+        if cmat_s.cnt != cmat_cnt:
             cmat_cnt = cmat_s.cnt
-            cmat_s.read_into(incoming)
-            if np.isfinite(incoming).all():
-                cmat[...] = incoming
-                updates += 1
-                rt.params.set_internal("cmat_updates", updates)
-            else:
-                rejected += 1
-                rt.status.set_extra("cmat_rejected", rejected)
-                rt.log.error("refused control matrix #%d: it holds non-finite values; keeping the old one", cmat_cnt)
+            take_cmat()
         stamp = wfssig.read_into(sig)
         np.dot(cmat, sig, out=modeval)
         out.write(modeval, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)

@@ -53,7 +53,12 @@ def main(argv=None) -> int:
     version = rt.params.version
     dark_frames = 0
 
-    rt.running_now()
+    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/wfsproc.py)
+        from rtc.fast import wfsproc as fast
+
+        fast.run(rt, reader, wfsim, dark_s, ref_s, out, phot, frame, dark, ref, sig)
+    else:
+        rt.running_now()
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:

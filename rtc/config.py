@@ -43,6 +43,7 @@ class Key:
     length: int | None = None
     pattern: str | None = None
     doc: str = ""
+    default: Any = None  # if not None, the value of an absent key (keys added after confs were written)
 
 
 _STREAM_MODES = ("batch", "decimate")
@@ -55,6 +56,7 @@ SCHEMA: dict[str, Any] = {
         "readout_latency_frames": Key("float", 0.0, 20.0, doc="frames from DM sample to frame release"),
         "seed": Key("int", 0, 2**63 - 1, doc="master seed"),
         "rt_priority": Key("int", 0, 99, doc="SCHED_FIFO priority of the RT processes; 0 = time-sharing"),
+        "fast_path": Key("bool", doc="RT processes run their wait-work-post loop compiled (rtc/fast)", default=True),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),
@@ -297,6 +299,9 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
     values = {}
     for k, spec in schema.items():
         dotted = f"{prefix}{k}"
+        if k not in data and isinstance(spec, Key) and spec.default is not None:
+            values[k] = spec.default
+            continue
         if k not in data:
             raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
         if isinstance(spec, dict):

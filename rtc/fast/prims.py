@@ -1,0 +1,172 @@
+"""Compiled building blocks of a wait-work-post loop: clock, semaphores, seqlock read and write, status.
+
+Everything here is ``numba.njit(nogil=True, cache=True)`` and callable from another njit
+function. libc is reached through `numba.types.ExternalFunction` (a symbol the JIT links
+against the process's libc, so the functions cache; ctypes pointers would not).
+
+Stream headers are numpy uint64 views of the mapped 4096-byte header (docs/streams.md), the
+payloads flat numpy views of the mapped data.
+
+Memory ordering
+---------------
+x86-64 keeps stores in program order and loads in program order (TSO), which is all the
+seqlock needs from the CPU. From the compiler it needs that loads and stores of the mapped
+header are neither cached in registers nor moved across each other. Two things provide it:
+every libc call (``sem_clockwait``, ``sem_post``, ``clock_gettime``) is opaque, and `fence`
+emits an LLVM ``fence acq_rel`` (no instruction on x86-64, but no memory access is moved
+across it) between the steps of a read and of a write. Arrays passed in are not ``noalias``
+for numba, so the compiler must also assume any store may change the header.
+"""
+
+from __future__ import annotations
+
+import numba
+from numba import types
+from numba.extending import intrinsic
+
+from streams import layout as L
+
+__all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "tick",
+           "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "FLAGS", "SLOTS_VERSION"]
+
+SEQ = L.WORD_SEQ
+FW = L.WORD_FRAMES_WRITTEN
+WT = L.WORD_WRITE_TIME
+SC = L.WORD_SOURCE_CNT
+ST = L.WORD_SOURCE_TIME
+FLAGS = L.WORD_FLAGS
+SLOTS_VERSION = L.WORD_SLOTS_VERSION
+
+POSTED, TIMED_OUT, INTERRUPTED = 0, 1, 2
+_CLOCK_MONOTONIC = 1
+_SPIN_YIELD = 100        # seqlock spins before yielding the CPU
+_SPIN_GIVE_UP = 20000    # then sleeps of 100 us: ~2 s before a read gives up (writer died mid-write)
+
+# status block u64 words (rtc/params/status.py layout)
+_LOOP, _MISSED, _BEAT = 5, 6, 7
+_RING_MASK = 1023
+
+_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
+_sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))
+_sem_clockwait = types.ExternalFunction("sem_clockwait", types.int32(types.intp, types.int32, types.intp))
+_sigpending = types.ExternalFunction("sigpending", types.int32(types.intp))
+_sched_yield = types.ExternalFunction("sched_yield", types.int32())
+_usleep = types.ExternalFunction("usleep", types.int32(types.uint32))
+
+
+@intrinsic
+def fence(typingctx):
+    """Compiler barrier: no load or store is moved across it (``fence acq_rel``; free on x86-64)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.fence("acq_rel")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(nogil=True, cache=True)
+def now_ns(ts):
+    """CLOCK_MONOTONIC in ns; ``ts`` is an int64[2] scratch timespec."""
+    _clock_gettime(_CLOCK_MONOTONIC, ts.ctypes.data)
+    return ts[0] * 1_000_000_000 + ts[1]
+
+
+@numba.njit(nogil=True, cache=True)
+def wait_sem(sem, timeout_ns, ts):
+    """Wait on ``sem_t *sem`` at most ``timeout_ns``: POSTED, TIMED_OUT or INTERRUPTED (a signal)."""
+    deadline = now_ns(ts) + timeout_ns
+    ts[0] = deadline // 1_000_000_000
+    ts[1] = deadline % 1_000_000_000
+    if _sem_clockwait(sem, _CLOCK_MONOTONIC, ts.ctypes.data) == 0:
+        return POSTED
+    if now_ns(ts) >= deadline:
+        return TIMED_OUT
+    return INTERRUPTED
+
+
+@numba.njit(nogil=True, cache=True)
+def stop_pending(sigset, mask):
+    """True if a signal of ``mask`` (bit s-1 for signal s; blocked by the caller) is pending."""
+    _sigpending(sigset.ctypes.data)
+    return (sigset[0] & mask) != 0
+
+
+@numba.njit(nogil=True, cache=True)
+def read_frame(hdr, src, dst, stamp):
+    """Seqlock read: copy payload ``src`` into ``dst`` (flat, same size) untorn.
+
+    ``stamp`` (int64[4]) gets frames_written, write_time_ns, source_cnt, source_time_ns of the
+    copied frame. Returns False if the writer stayed mid-write for ~2 s (it probably died).
+    """
+    spins = 0
+    n = dst.shape[0]
+    while True:
+        s1 = hdr[SEQ]
+        if s1 & 1:
+            spins += 1
+            if spins > _SPIN_GIVE_UP:
+                return False
+            if spins > _SPIN_YIELD:
+                _usleep(100)
+            else:
+                _sched_yield()
+            continue
+        fence()
+        for i in range(n):
+            dst[i] = src[i]
+        stamp[0] = hdr[FW]
+        stamp[1] = hdr[WT]
+        stamp[2] = hdr[SC]
+        stamp[3] = hdr[ST]
+        fence()
+        if hdr[SEQ] == s1:
+            return True
+        spins += 1
+
+
+@numba.njit(nogil=True, cache=True)
+def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts):
+    """Seqlock write of ``src`` into payload ``dst`` (flat; cast to its dtype), then post ``sems[:nsems]``.
+
+    A negative ``source_cnt`` / ``source_time_ns`` makes the frame its own origin (the new
+    frames_written / the write time), like ``Stream.write`` without a stamp. Returns the new
+    frames_written.
+    """
+    seq = hdr[SEQ]
+    hdr[SEQ] = seq + 1
+    fence()
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+    fence()
+    t = now_ns(ts)
+    n = hdr[FW] + 1
+    hdr[FW] = n
+    hdr[WT] = t
+    hdr[SC] = n if source_cnt < 0 else source_cnt
+    hdr[ST] = t if source_time_ns < 0 else source_time_ns
+    fence()
+    hdr[SEQ] = seq + 2
+    for i in range(nsems):
+        _sem_post(sems[i])
+    return n
+
+
+@numba.njit(nogil=True, cache=True)
+def tick(q, ring_iter, ring_time, iteration_ns, missed, now):
+    """StatusBlock.tick in compiled code: one processed frame, its iteration time and the frames missed."""
+    n = q[_LOOP]
+    i = n & _RING_MASK
+    ring_iter[i] = iteration_ns
+    ring_time[i] = now
+    q[_LOOP] = n + 1
+    if missed > 0:
+        q[_MISSED] += missed
+    q[_BEAT] = now
+
+
+@numba.njit(nogil=True, cache=True)
+def heartbeat(q, now):
+    """StatusBlock.heartbeat in compiled code."""
+    q[_BEAT] = now
