@@ -32,21 +32,28 @@ def test_the_pupil_actuators_are_the_ones_over_the_pupil_and_its_edge(model):
     px = pupil_coordinates(model.pupil_samples, model.meta["pupil_diameter_m"])
     col = np.abs(px[None, :] - x.ravel()[:, None]).argmin(axis=1)
     row = np.abs(px[None, :] - y.ravel()[:, None]).argmin(axis=1)
-    lit = model.amplitude[row, col] > 0.5  # the actuator's centre is on a transmitting pupil pixel
+    on_grid = (np.abs(x.ravel()) <= px[-1]) & (np.abs(y.ravel()) <= px[-1])
+    lit = on_grid & (model.amplitude[row, col] > 0.5)  # the actuator's centre is on a lit pupil pixel
     assert set(np.flatnonzero(lit)) <= set(acts)  # every actuator over the pupil is probed
     r = np.hypot(x, y).ravel() / (model.meta["pupil_diameter_m"] / 2)
     pitch = 2 / model.actuators_across_pupil  # in pupil radii
     assert r[acts].max() < 1 + 3 * pitch  # none far outside
 
 
+@pytest.fixture(scope="module")
+def probe_response(model, plan):
+    """The Hadamard probes' response, computed as the model's (linear) Jacobian."""
+    return model.jacobian(plan.surfaces())
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("basis", ["zernike", "lwe", "hadamard"])
-def test_hadamard_probes_decode_to_the_response_of_any_basis(model, plan, basis):
-    # The probes' response, computed as the model's Jacobian (linear), decoded and projected on a
-    # basis, must give that basis's own Jacobian (an independent computation).
+def test_hadamard_probes_decode_to_the_response_of_any_basis(model, plan, probe_response, basis):
+    # decoded and projected on a basis, the probes' response must give that basis's own
+    # Jacobian (an independent computation)
     n = {"zernike": 20, "lwe": 12, "hadamard": 8}[basis]
     modes = optics.modes.basis(model, basis, n)
-    rm_probes = model.jacobian(plan.surfaces())
-    got = plan.basis_rm(plan.zonal(rm_probes), modes)
+    got = plan.basis_rm(plan.zonal(probe_response), modes)
     want = model.jacobian(modes)
     err = np.linalg.norm(got - want) / np.linalg.norm(want)
     assert err < 0.015, err
