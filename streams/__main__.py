@@ -92,6 +92,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
         out = np.empty(s.shape, s.dtype)
         print(f"watching {s.name} {s.shape} {s.dtype} (Ctrl-C to stop)")
         got, missed, lat, src = 0, 0, [], []
+        said_dead = False
         t_line = time.monotonic()
         try:
             while end is None or time.monotonic() < end:
@@ -106,8 +107,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
                     print(f"{s.name} was re-created or removed; re-attaching")
                     rd.reattach()
                     out = np.empty(s.shape, s.dtype)
-                elif res.status is WRITER_DEAD:
-                    print(f"{s.name}: writer pid {s.writer_pid} is dead")
+                elif res.status is WRITER_DEAD and not said_dead:
+                    print(f"{s.name}: writer pid {s.writer_pid} is dead (still watching)")
+                said_dead = res.status is WRITER_DEAD or (said_dead and res.status is TIMEOUT)
                 t = time.monotonic()
                 if t - t_line >= 1.0:
                     _watch_line(got, missed, t - t_line, lat, src)
