@@ -1,13 +1,14 @@
 """Dynamic aberrations (Lin et al., Fig. 3): the rejection transfer function from open/closed PSDs.
 
 The loop controls 12 SVD control modes of 20 Zernikes (conf/dynamic.yaml). An AR(1) disturbance
-(appendix A: t_c = 1000 frames, 0.05 rad RMS on each of Noll 2..8) runs on DM channel 03, through
-``processes.disturb`` when it is running beside the loop, else through an in-process writer
-(rtc.exp.ar1writer). ``{loop}_modeval`` is recorded at full rate with the loop open (the
+(appendix A: t_c = 1000 frames, 0.05 rad RMS on each of Noll 2..8) runs on DM channel 03, written
+by ``processes.disturb`` (started for the experiment and stopped after, if it was not running). ``{loop}_modeval`` is recorded at full rate with the loop open (the
 disturbance as the sensor sees it) and closed at each gain; |h|^2 = PSD_closed / PSD_open (Welch)
 is compared with the model of appendix B at Te = 1 / frame rate and tau = the loop's measured
-latency ({run_dir}/exp/latency/latency.json; if absent, the conf's readout latency plus half a
-frame, the mean wait of a poke for the next DM sample, and the result says so).
+latency: ``model_tau_ms`` of {run_dir}/exp/latency/latency.json (the latency experiment's loop delay
+D frames as the model's tau = (D - 1/2) Te), else its mean poke-to-WFS delay; if that file is
+absent, the conf's readout latency plus half a frame (the mean wait of a poke for the next DM
+sample), and the result says so.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def loop_latency(conf: Section) -> tuple[float, str]:
     path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
     if path.exists():
         data = json.loads(path.read_text())
-        for key in ("latency_ms", "mean_ms", "median_ms"):
+        for key in ("model_tau_ms", "latency_ms"):
             if isinstance(data.get(key), (int, float)):
                 return float(data[key]) * 1e-3, f"{path} ({key})"
     tau = (conf.loop.readout_latency_frames + 0.5) / conf.loop.rate_hz
@@ -66,39 +67,39 @@ def zero_db_crossing(f: np.ndarray, ratio: np.ndarray, fmin: float = 1.0) -> flo
     return float("nan")
 
 
-def _disturbance(conf: Section, model):
-    """Start the AR(1) disturbance; returns (how, stop function)."""
-    from rtc import optics
-    from rtc.exp.ar1writer import AR1Writer
+def _disturbance(conf: Section):
+    """Drive processes.disturb (started here if it is not running); returns (how, stop function)."""
+    from rtc import runctl
     from rtc.params import ParamBlock
 
-    try:
-        pb = ParamBlock.open(conf.loop.name, "disturb")
-        alive = pb.owner_alive()
-    except Exception:
-        alive = False
-    if alive:
-        n = conf.disturb.nmodes
-        amp = np.zeros(n)
-        amp[:DIST_MODES] = AMPLITUDE_RAD
-        pb.set("tc_frames", TC_FRAMES)
-        pb.set("amplitude", amp)
-        pb.set("static", np.zeros(n))
-        pb.set("on", True)
+    started = ()
+    if "disturb" not in runctl.loop_pids(conf):
+        started = tuple(runctl.start(conf, ("disturb",)))
+    pb = ParamBlock.open(conf.loop.name, "disturb")
+    n = conf.disturb.nmodes
+    if conf.disturb.basis != "zernike" or n < DIST_MODES:
+        raise ExperimentError(f"dynamic: disturb must drive >= {DIST_MODES} Zernikes (conf disturb.basis "
+                              f"{conf.disturb.basis!r}, nmodes {n})")
+    amp = np.zeros(n)
+    amp[:DIST_MODES] = AMPLITUDE_RAD
+    pb.set("tc_frames", TC_FRAMES)
+    pb.set("amplitude", amp)
+    pb.set("static", np.zeros(n))
+    pb.set("on", True)
 
-        def stop():
-            pb.set("on", False)
-            pb.close()
-        return "processes.disturb", stop
-    zern = optics.modes.zernike(model, DIST_MODES)
-    w = AR1Writer(conf, zern, TC_FRAMES, AMPLITUDE_RAD, seed=conf.loop.seed + 3).start()
-    return "rtc.exp.ar1writer (processes.disturb not running)", w.stop
+    def stop():
+        pb.set("on", False)
+        pb.close()
+        if started:
+            runctl.stop(conf, procs=started, quiet=True)
+    return "processes.disturb" + (" (started by the experiment)" if started else ""), stop
 
 
-def _record(conf: Section, frames: int) -> tuple[np.ndarray, int]:
+def _record(conf: Section, seconds: float) -> tuple[np.ndarray, int]:
+    """Every modeval frame written during `seconds`, on a regular frame grid (gaps filled, counted)."""
     from rtc.record import record
 
-    rec = record(conf, ["modeval"], frames=frames)[f"{conf.loop.name}_modeval"]
+    rec = record(conf, ["modeval"], seconds=seconds)[f"{conf.loop.name}_modeval"]
     return regular_series(rec)
 
 
@@ -116,17 +117,17 @@ def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int 
     if frames < 2 * nperseg:
         raise ExperimentError(f"dynamic: {seconds} s is {frames} frames, fewer than 2 Welch segments of {nperseg}")
     series, filled = {}, {}
-    how, stop = _disturbance(conf, model)
+    how, stop = _disturbance(conf)
     try:
         loop.open_loop(zero=True)
         time.sleep(settle_s)
         print(f"dynamic: disturbance by {how}; recording {seconds:g} s open loop", flush=True)
-        series["open"], filled["open"] = _record(conf, frames)
+        series["open"], filled["open"] = _record(conf, seconds)
         for g in gains:
             loop.close_loop(gain=g, leak=leak, zero=True)
             time.sleep(settle_s)
             print(f"dynamic: recording {seconds:g} s closed loop, gain {g}", flush=True)
-            series[g], filled[g] = _record(conf, frames)
+            series[g], filled[g] = _record(conf, seconds)
             if not loop.is_closed():
                 raise ExperimentError(f"dynamic: the watchdog opened the loop at gain {g}")
             loop.open_loop(zero=True)
@@ -222,9 +223,15 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="gain 0.2 only, 20 s, 2048-frame segments (tests)")
     ap.add_argument("--seconds", type=float, default=60.0, help="s of recording per loop state")
     ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    ap.add_argument("--reanalyse", action="store_true",
+                    help="no new recording: redo the analysis of the last result.json (e.g. with a new latency.json)")
     args = ap.parse_args(argv)
     conf = config.load(args.conf)
-    if args.quick:
+    if args.reanalyse:
+        res = json.loads((out_dir(conf, "dynamic") / "result.json").read_text())
+        res["tau_s"], res["tau_from"] = loop_latency(conf)
+        res.update(analyse(res))
+    elif args.quick:
         res = run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib=args.calib)
     else:
         res = run_dynamic(conf, seconds=args.seconds, calib=args.calib)

@@ -31,8 +31,13 @@ OFF_LINE = 0.25
 
 
 def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray, settle_s: float,
-               samples: int, sample_s: float, model) -> dict:
-    """Inject `surface` on channel 02, close the loop from zero, settle, sample the correction."""
+               samples: int, sample_s: float, model, measure=None) -> dict:
+    """Inject `surface` on channel 02, close the loop from zero, settle, sample the correction.
+
+    `measure(correction_surface) -> coefficients` (default: least squares on `basis` over the
+    actuators); the sign is flipped, so a perfect loop gives the injected amplitude.
+    """
+    measure = measure or (lambda s: project(s, basis))
     from rtc.inject import write_channel
 
     loop.open_loop(zero=True)
@@ -44,7 +49,7 @@ def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray
     corr, resid = [], []
     for _ in range(samples):
         time.sleep(sample_s / samples)
-        corr.append(-project(loop.correction(), basis))
+        corr.append(-np.atleast_1d(measure(loop.correction())))
         resid.append(model.phase_rms(loop.dm.read().data))
     tripped = loop.watchdog_trips() > trips0 or not loop.is_closed()
     loop.open_loop(zero=True)

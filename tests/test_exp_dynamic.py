@@ -1,0 +1,42 @@
+"""The dynamic experiment: the measured rejection transfer function against the appendix-B model."""
+
+import numpy as np
+import pytest
+
+from looptools import running_loop
+from rtc.control.tf import rejection
+from rtc.exp import dynamic
+
+
+def test_log_binned_zero_db_crossing_of_the_model_is_the_models_zero_db_frequency():
+    f = np.linspace(0.05, 500, 20000)
+    ratio = np.abs(rejection(f, 0.2, 0.99, 1e-3, 2.5e-3)) ** 2
+    fb, rb = dynamic.log_bins(f, ratio, nbins=200)
+    from rtc.control.tf import zero_db_frequency
+    assert dynamic.zero_db_crossing(fb, rb) == pytest.approx(zero_db_frequency(0.2, 0.99, 1e-3, 2.5e-3), rel=0.03)
+
+
+def test_a_ratio_that_never_reaches_one_has_no_zero_db_frequency():
+    f = np.geomspace(0.1, 500, 50)
+    assert np.isnan(dynamic.zero_db_crossing(f, np.full_like(f, 0.5)))
+
+
+def test_without_a_latency_measurement_tau_comes_from_the_conf_and_says_so(tmp_path):
+    from looptools import make_conf
+    conf = make_conf(tmp_path)
+    tau, src = dynamic.loop_latency(conf)
+    assert tau == pytest.approx((conf.loop.readout_latency_frames + 0.5) / conf.loop.rate_hz)
+    assert "conf" in src
+
+
+@pytest.mark.multiproc
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_measured_zero_db_frequency_is_within_15_percent_of_the_model(tmp_path):
+    with running_loop(tmp_path, overrides={"control.nmodes": 20, "control.svd_modes": 12}) as conf:
+        res = dynamic.run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib="synthetic")
+    pg = res["per_gain"]["0.2"]
+    assert pg["zero_db_hz"] == pytest.approx(pg["zero_db_hz_model"], rel=0.15)
+    # the loop rejects the slow disturbance: at 1 Hz at least half the model's amplitude rejection
+    assert pg["rejection_1hz_amplitude"] > 0.5 * pg["rejection_1hz_model_amplitude"]
+    assert res["filled_frames"]["open"] < 0.05 * res["seconds"] * res["rate_hz"]

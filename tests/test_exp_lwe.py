@@ -1,0 +1,41 @@
+"""The LWE experiment: degrees of freedom sensed and the closed-loop correction of a segment piston."""
+
+import numpy as np
+import pytest
+
+from looptools import make_conf, running_loop
+from rtc.exp import lwe
+
+
+def test_dof_criterion_counts_singular_values_above_the_threshold():
+    rm = np.diag([1.0, 0.5, 0.11, 0.09, 0.0])
+    assert lwe.dof_sensed(rm, 0.1)[0] == 3
+    assert lwe.dof_sensed(rm, 0.01)[0] == 4
+
+
+def test_phase_projection_returns_the_amplitude_of_a_piston_and_ignores_global_piston(tmp_path):
+    from rtc import optics
+    conf = make_conf(tmp_path)
+    model = optics.load_model(conf)
+    b = optics.modes.lwe(model)
+    glob = b[0] + b[3] + b[6] + b[9]
+    assert lwe.phase_projection(model, 0.7 * b[3] + 0.2 * glob, b[3]) == pytest.approx(0.7, rel=0.02)
+
+
+def test_an_lwe_experiment_on_a_zernike_loop_is_refused(tmp_path):
+    with pytest.raises(Exception, match="12 LWE modes"):
+        lwe.run_lwe(make_conf(tmp_path))
+
+
+@pytest.mark.multiproc
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_lwe_loop_corrects_a_segment_piston_and_senses_the_11_dof_of_the_model(tmp_path):
+    over = {"control.basis": "lwe", "control.nmodes": 12}
+    with running_loop(tmp_path, overrides=over) as conf:
+        res = lwe.run_lwe(conf, pistons=(0,), amplitudes=lwe.QUICK_AMPLITUDES, settle_s=0.4, samples=10,
+                          sample_s=0.5, calib="synthetic")
+    seg = res["per_segment"]["1"]
+    assert seg["all_stable"]
+    assert seg["fraction"] == pytest.approx(res["expected_fraction"], rel=0.1)
+    assert res["dof_sensed"] == res["dof_sensed_model"] <= 11
