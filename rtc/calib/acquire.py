@@ -18,7 +18,6 @@ flat and the parameters restored).
 from __future__ import annotations
 
 import sys
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,9 +108,3 @@ def measure_rm(s: LoopSession, probes: np.ndarray, settings: Settings, quiet: bo
     s.flat()
     return response_matrix(plus, minus, a)
 
-
-def timed(fn, *args, **kwargs):
-    """(result, seconds) of a call."""
-    t0 = time.monotonic()
-    out = fn(*args, **kwargs)
-    return out, time.monotonic() - t0

@@ -45,8 +45,11 @@ def run_dark(conf: Section, folder=None, nframes: int | None = None, load: bool 
     n = nframes or conf.calibration.dark_frames
     t0 = time.monotonic()
     with LoopSession(conf) as s:
+        f0 = s.camera_frame()
         dark = acquire.measure_dark(s, n, conf.calibration.settle_frames)
-    cal = Calibration(dark=dark, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3)})
+        frames = s.camera_frame() - f0
+    cal = Calibration(dark=dark, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3),
+                                       "frames": frames})
     write_products(conf, cal, _folder(conf, folder))
     if load:
         load_into_loop(conf, cal)
@@ -58,8 +61,11 @@ def run_ref(conf: Section, folder=None, nframes: int | None = None, load: bool =
     n = nframes or conf.calibration.ref_frames
     t0 = time.monotonic()
     with LoopSession(conf) as s:
+        f0 = s.camera_frame()
         ref = acquire.measure_ref(s, n, conf.calibration.settle_frames)
-    cal = Calibration(ref=ref, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3)})
+        frames = s.camera_frame() - f0
+    cal = Calibration(ref=ref, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3),
+                                     "frames": frames})
     write_products(conf, cal, _folder(conf, folder))
     if load:
         load_into_loop(conf, cal)
@@ -81,19 +87,21 @@ def run_rm(conf: Section, settings: acquire.Settings, folder=None, model=None, q
     t0 = time.monotonic()
     plan = None
     with LoopSession(conf) as s:
+        f0 = s.camera_frame()
         if basis == "hadamard":
             plan = HadamardPlan(model)
             rm_probes = acquire.measure_rm(s, plan.surfaces(), settings, quiet,
                                            label=f"Hadamard {plan.nprobes} probes")
         else:
             rm = acquire.measure_rm(s, modes, settings, quiet, label=f"{basis} {modes.shape[0]} modes")
+        frames = s.camera_frame() - f0
     if plan is not None:
         zonal = plan.zonal(rm_probes)
         rm = plan.basis_rm(zonal, modes)
     seconds = time.monotonic() - t0
     meta = {"kind": "measured", "basis": basis, "nbasis": int(modes.shape[0]), "amplrad": settings.amplitude_rad,
             "cycles": settings.cycles, "settle": settings.settle_frames, "avgframe": settings.average_frames,
-            "seconds": round(seconds, 3)}
+            "seconds": round(seconds, 3), "frames": frames}
     cal = Calibration(rm=rm.astype(np.float32), sv=np.linalg.svd(rm, compute_uv=False).astype(np.float32),
                       meta=meta)
     out = write_products(conf, cal, _folder(conf, folder))

@@ -41,9 +41,13 @@ def _frames(conf) -> int:
 
 
 def _timed(conf, fn, *args, **kw):
+    """Run a step; its wall time and camera frames, and those of its acquisition alone (meta)."""
     f0, t0 = _frames(conf), time.monotonic()
     out = fn(*args, **kw)
-    return out, {"seconds": time.monotonic() - t0, "frames": _frames(conf) - f0}
+    t = {"seconds": time.monotonic() - t0, "frames": _frames(conf) - f0}
+    if "frames" in out.meta:
+        t.update(acq_seconds=out.meta["seconds"], acq_frames=out.meta["frames"])
+    return out, t
 
 
 def run(tmp: Path, hadamard: bool = False) -> dict:
@@ -84,7 +88,9 @@ def run(tmp: Path, hadamard: bool = False) -> dict:
             res[key]["above_0.05"] = int((sv >= 0.05 * sv[0]).sum())
     z = res["zernike20"]["steps"]
     res["full_calibration"] = {"seconds": sum(v["seconds"] for v in z.values()),
-                               "frames": sum(v["frames"] for v in z.values())}
+                               "frames": sum(v["frames"] for v in z.values()),
+                               "acq_seconds": sum(v.get("acq_seconds", 0) for v in z.values()),
+                               "acq_frames": sum(v.get("acq_frames", 0) for v in z.values())}
     return res
 
 
@@ -129,12 +135,14 @@ def main(argv=None) -> int:
     figure(res, out / "calib_sv.png")
     (out / "calib.json").write_text(json.dumps(res, indent=1))
     fc = res["full_calibration"]
-    print(f"full calibration (20 Zernikes): {fc['seconds']:.1f} s, {fc['frames']} camera frames "
-          f"(= {fc['frames'] / res['rate_hz']:.1f} s at {res['rate_hz']:.0f} Hz)")
+    print(f"full calibration (20 Zernikes): {fc['seconds']:.1f} s wall, {fc['frames']} camera frames; "
+          f"acquisitions {fc['acq_seconds']:.1f} s, {fc['acq_frames']} frames")
     for key in ("zernike20", "lwe", "hadamard"):
         if key in res:
             r = res[key]
-            print(f"{key}: rm {r['steps']['rm']['seconds']:.1f} s / {r['steps']['rm']['frames']} frames; "
+            rm = r["steps"]["rm"]
+            print(f"{key}: rm {rm['seconds']:.1f} s / {rm['frames']} frames (acquisition {rm['acq_seconds']:.1f} s / "
+                  f"{rm['acq_frames']} frames); "
                   f"sv >= 0.1 max: {r['above_0.1']}, >= 0.05 max: {r['above_0.05']}")
     print(f"figure {out / 'calib_sv.png'}, figures {out / 'calib.json'}")
     return 0

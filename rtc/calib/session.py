@@ -10,10 +10,16 @@ Everything a measured calibration does goes through the loop's own processes::
 On exit, whatever happened (an exception, Ctrl-C, SIGTERM), the probe channel is written flat
 and every parameter the session changed is put back; SIGTERM is turned into `Interrupted` for
 the duration of the session so that a ``kill`` runs the same clean-up as a Ctrl-C.
+
+For the session the process takes SCHED_FIFO priority one below the loop's (``loop.rt_priority``;
+without the right it runs time-shared): it only ever blocks on the loop's semaphores, and
+time-shared it would lag behind the real-time processes on a loaded machine, making the
+acquisition take several times the camera frames it needs.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 from typing import Any
 
@@ -59,11 +65,13 @@ class LoopSession:
         self._old_handlers: dict[int, Any] = {}
         self._probe: streams.Stream | None = None
         self._last_cnt: dict[str, int] = {}
+        self._old_sched = None
 
     # ------------------------------------------------------------------ life cycle
     def __enter__(self) -> "LoopSession":
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._old_handlers[sig] = signal.signal(sig, _raise_interrupted)
+        self._raise_priority()
         try:
             shape = (self.conf.optics.dm.actuators,) * 2
             name = dm_channel(self.conf, PROBE_CHANNEL)
@@ -103,9 +111,23 @@ class LoopSession:
             self._streams.clear()
             self._blocks.clear()
         finally:
+            if self._old_sched is not None:
+                os.sched_setscheduler(0, *self._old_sched)
+                self._old_sched = None
             for sig, handler in self._old_handlers.items():
                 signal.signal(sig, handler)
             self._old_handlers.clear()
+
+    def _raise_priority(self) -> None:
+        prio = self.conf.loop.rt_priority
+        if not prio:
+            return
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+            self._old_sched = old
+        except (PermissionError, OSError):
+            pass
 
     def _open_input(self, short: str, shape, dtype) -> None:
         name = stream_name(self.conf, short)
