@@ -220,3 +220,12 @@ def test_the_set_payload_must_be_an_object_with_one_finite_value():
         with pytest.raises(GatewayError):
             parse_set_payload(bad)
     assert math.isfinite(parse_set_payload(b'{"value": 1e308}'))
+
+
+def test_the_public_surface_of_rtc_gateway_is_what_the_docs_name():
+    import rtc.gateway
+
+    assert sorted(rtc.gateway.__all__) == sorted([
+        "Gateway", "GatewaySettings", "StreamSpec", "Client", "client_endpoint", "GATEWAY_PROC",
+        "GatewayError", "UnreachableError", "RefusedError", "NoAnswerError"])
+    assert all(hasattr(rtc.gateway, n) for n in rtc.gateway.__all__)

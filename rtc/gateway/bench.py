@@ -95,20 +95,22 @@ def stop_gateway(p: subprocess.Popen, sig=signal.SIGTERM) -> None:
 
 
 def first_use(conf, client: Client, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
-    """Set ctrl.gain from `old` to `new`; return the latency to the first modecmd frame computed with it.
+    """Set ctrl.gain from `old` to `new`; time the first modecmd frame computed with it.
 
     Each modecmd frame n whose predecessor was also read, and whose modeval (same source stamp)
     was read too, gives the gain ctrl used: g = (leak cmd_(n-1) - cmd_n) / modeval_n, on the
-    mode with the largest modeval. None if the switch fell where this reader missed a frame.
+    mode with the largest modeval. The first frame found with the new gain bounds the latency
+    from above; it is exact when the frame just before it was found with the old gain (this
+    reader missed no frame at the switch). None if no frame with the new gain was found.
     """
     cmd_s = streams.open(f"{conf.loop.name}_modecmd")
     val_s = streams.open(f"{conf.loop.name}_modeval")
     reader = streams.Reader(cmd_s)
     buf, val = np.zeros(cmd_s.shape, np.float32), np.zeros(val_s.shape, np.float32)
     prev = None  # (frame counter, cmd, used the new gain: True / False / None unknown)
+    acked: list[int] = []
+    setter = threading.Thread(target=lambda: (client.set("ctrl", "gain", new), acked.append(time.monotonic_ns())))
     try:
-        acked: list[int] = []
-        setter = threading.Thread(target=lambda: (client.set("ctrl", "gain", new), acked.append(time.monotonic_ns())))
         cnt_at_set = cmd_s.cnt
         t_call = time.monotonic_ns()
         setter.start()  # in a thread: this one keeps reading every frame around the switch
@@ -127,18 +129,34 @@ def first_use(conf, client: Client, new: float, old: float, leak: float, timeout
                 g = (leak * prev[1][k] - cmd[k]) / float(val[k])
                 used_new = abs(g - new) < abs(g - old)
                 if used_new:
-                    if prev[2] is not False:
-                        return None  # the frame before is unknown: the switch is not pinned down
                     setter.join(timeout)
                     return {"ms": (st.write_time_ns - t_call) / 1e6, "ack_ms": (acked[0] - t_call) / 1e6,
-                            "frames": st.cnt - cnt_at_set}
+                            "frames": st.cnt - cnt_at_set, "exact": prev[2] is False}
             prev = (st.cnt, cmd, used_new)
         return None
     finally:
-        setter.join(timeout)
+        if setter.ident is not None:
+            setter.join(timeout)
         reader.close()
         cmd_s.close()
         val_s.close()
+
+
+def token_withdrawal_ms(conf, client: Client, proc: str, pid: int, timeout: float = 10.0) -> float | None:
+    """Kill `proc` with SIGKILL; ms until its liveliness token's DELETE reaches `client`."""
+    import zenoh
+
+    sub = client.live_subscriber()
+    t0 = time.monotonic_ns()
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.002)
+        elif str(s.key_expr).endswith("/" + proc) and s.kind == zenoh.SampleKind.DELETE:
+            return (time.monotonic_ns() - t0) / 1e6
+    return None
 
 
 def stats(xs: list[float]) -> dict:
@@ -188,12 +206,18 @@ def run(seconds: float, nsets: int) -> dict:
                 else:
                     lat.append(r)
                 time.sleep(0.2)
-        res["set_to_frame_ms"] = stats([r["ms"] for r in lat])
-        res["set_to_frame_frames"] = stats([r["frames"] for r in lat])
+        exact = [r for r in lat if r["exact"]]
+        res["set_to_frame_ms"] = stats([r["ms"] for r in exact])
+        res["set_to_frame_frames"] = stats([r["frames"] for r in exact])
+        res["set_to_frame_ms_upper_bound"] = stats([r["ms"] for r in lat])
         res["set_reply_ms"] = stats([r["ack_ms"] for r in lat])
-        res["sets_not_measurable"] = skipped
+        res["sets_not_found"] = skipped
         stop_gateway(gw, signal.SIGKILL)
         res["after_gateway_killed"] = phase(conf, seconds)
+        gw = start_gateway(conf)  # a restarted gateway: time a killed process's token withdrawal
+        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as c:
+            res["token_withdrawn_ms"] = token_withdrawal_ms(conf, c, "ctrl", runctl.loop_pids(conf)["ctrl"])
+        stop_gateway(gw)
     finally:
         runctl.stop(conf, quiet=True)
     return res
@@ -212,11 +236,13 @@ def report(res: dict) -> None:
           f" (baseline {res['no_gateway']['missed_total']} in {res['no_gateway']['seconds']} s)")
     g = res["stream_gaps"]
     print(f"stream republishing: {g['gaps']:.0f} frames missed by the gateway of {g['frames'] + g['gaps']:.0f}")
-    for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"), ("set_reply_ms", "ms")):
+    for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"),
+                      ("set_to_frame_ms_upper_bound", "ms"), ("set_reply_ms", "ms")):
         s = res[key]
         if s["n"]:
-            print(f"{key:22s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f} {unit}  (n={s['n']})")
-    print(f"sets whose switch frame fell in a reader gap (not measured): {res['sets_not_measurable']}")
+            print(f"{key:28s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f} {unit}  (n={s['n']})")
+    print(f"sets with no frame found using the new gain: {res['sets_not_found']}")
+    print(f"liveliness token of a SIGKILLed ctrl withdrawn after {res['token_withdrawn_ms']} ms")
 
 
 def main(argv: list[str] | None = None) -> int:
