@@ -23,9 +23,10 @@ import numpy as np
 from rtc.optics import cache, dm, lantern, pupil
 from rtc.optics.model import OpticalModel
 
-__all__ = ["build_model", "build_arrays", "FOCAL_Q", "FOCAL_MARGIN"]
+__all__ = ["build_model", "build_arrays", "FOCAL_Q", "FOCAL_MARGIN", "CACHED_ZERNIKES"]
 
 FOCAL_Q = 8          # focal-plane samples per lambda/D for the LP-mode overlap
+CACHED_ZERNIKES = 100  # Noll 2..101 sampled on the actuators, so modes.zernike needs no hcipy
 FOCAL_MARGIN = 4.0   # focal field computed out to this many core radii around the lantern
 
 
@@ -82,7 +83,9 @@ def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise RuntimeError(f"hcipy found {len(modes)} LP modes at V = {v:.4f}, expected {ports}")
     lp_modes = np.asarray(modes.transformation_matrix).T  # (ports, focal samples), real
 
-    flat = amplitude.ravel() / np.sqrt(np.sum(amplitude.ravel() ** 2) * grid.weights)
+    # unit power in the pupil: a grey pixel (area fraction A) carries field A and power A, so the
+    # power is the open area sum(A) w, not sum(A^2) w (which would bias the coupling by O(1/N))
+    flat = amplitude.ravel() / np.sqrt(np.sum(amplitude.ravel()) * grid.weights)
     prop = hcipy.FraunhoferPropagator(grid, fgrid, focal_length=o.lantern.f_number * d)
     index = np.flatnonzero(amplitude.ravel() > 0)
     lp_matrix = np.empty((ports, index.size), dtype=np.complex128)
@@ -92,6 +95,9 @@ def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
 
     tp = cache.transfer_path(conf)
     transfer = lantern.haar_unitary(ports, conf.loop.seed) if tp is None else lantern.load_unitary(tp, ports)
+    from rtc.optics.modes import zernike_on_actuators
+
+    zern = zernike_on_actuators(o.dm.actuators, o.dm.actuators_across_pupil, d, CACHED_ZERNIKES)
     my, mx = psf_matrices(n, tuple(conf.psfcam.shape), conf.psfcam.pixels_per_lambda_over_d)
 
     arrays = {
@@ -104,6 +110,7 @@ def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         "lp_modes": lp_modes.astype(np.float32),
         "psf_my": my.astype(np.complex64),
         "psf_mx": mx.astype(np.complex64),
+        "zernike_actuators": zern,
     }
     meta = {
         "version": cache.MODEL_VERSION,

@@ -50,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
     b.add_argument("--json", action="store_true", help="also print the model's parameters as JSON")
     b.set_defaults(func=_build)
+    f = sub.add_parser("figures", help="draw the figures of docs/model.md and print its numbers")
+    f.add_argument("--conf", default=None, help="loop conf (default conf/plwfs.yaml)")
+    f.add_argument("--out", default="docs/figures", help="folder for the PNG files")
+    f.set_defaults(func=lambda a: __import__("rtc.optics.figures", fromlist=["main"]).main(a.conf, a.out))
     args = parser.parse_args(argv)
     from rtc.errors import RTCError
 

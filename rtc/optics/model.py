@@ -36,14 +36,15 @@ class OpticalModel:
         self.lp_modes = np.asarray(arrays["lp_modes"])                       # (ports, focal samples)
         self.psf_my = np.asarray(arrays["psf_my"])
         self.psf_mx = np.asarray(arrays["psf_mx"])
+        self.zernike_actuators = np.asarray(arrays["zernike_actuators"])   # (nz, 50, 50) raw Noll 2..
         self.wavelength_um = float(meta["wavelength_um"])
         self.nports = int(meta["ports"])
         self.dm_shape = (int(meta["actuators"]),) * 2
         self.stroke_um = float(meta["stroke_um"])
         self.actuators_across_pupil = float(meta["actuators_across_pupil"])
         self.pupil_samples = int(meta["pupil_samples"])
-        w = self.amplitude.ravel()[self.pupil_index] ** 2
-        self.pupil_weight = w / w.sum()  # intensity weights of pupil pixels, for RMS over the pupil
+        w = self.amplitude.ravel()[self.pupil_index]
+        self.pupil_weight = w / w.sum()  # open-area weights of pupil pixels, for RMS over the pupil
         self._flat_psf_peak = float(np.abs(self.amplitude.sum()) ** 2)
         self.set_transfer(arrays["transfer"])
 
@@ -84,7 +85,7 @@ class OpticalModel:
         return self.phase_from_surface(surface_um).ravel()[self.pupil_index]
 
     def phase_rms(self, surface_um: np.ndarray) -> float:
-        """RMS phase over the pupil, rad (intensity-weighted, piston removed)."""
+        """RMS phase over the pupil, rad (weighted by open area, piston removed)."""
         ph = self.pupil_phase(surface_um)
         mean = np.sum(self.pupil_weight * ph)
         return float(np.sqrt(np.sum(self.pupil_weight * (ph - mean) ** 2)))

@@ -10,7 +10,7 @@
 - Hadamard: rows 1..n of the Sylvester-Hadamard matrix of order 4096, H[i, j] = (-1)^popcount(i & j),
   on the 2500 actuators (row 0, a piston, is skipped), each +-c with c setting 1 rad RMS.
 
-The RMS is intensity-weighted over the pupil pixels with the mean (piston) removed, computed on
+The RMS is weighted by the open area of each pupil pixel with the mean (piston) removed, computed on
 the model's own phase (influence functions included), so "1 rad" is what the lantern sees.
 """
 
@@ -22,7 +22,7 @@ import numpy as np
 
 from rtc.optics import dm as _dm
 
-__all__ = ["zernike", "lwe", "hadamard", "basis", "normalise", "actuator_grid", "BASES"]
+__all__ = ["zernike", "zernike_on_actuators", "lwe", "hadamard", "basis", "normalise", "actuator_grid", "BASES"]
 
 BASES = ("zernike", "lwe", "hadamard")
 
@@ -52,15 +52,29 @@ def _check_count(n: int, most: int, name: str) -> int:
     return int(n)
 
 
-def zernike(model: Any, n: int) -> np.ndarray:
-    """The first ``n`` non-piston Zernikes (Noll 2 .. n+1) as DM surfaces, (n, 50, 50) um."""
+def zernike_on_actuators(actuators: int, actuators_across_pupil: float, diameter_m: float, n: int) -> np.ndarray:
+    """hcipy's Zernikes Noll 2 .. n+1 (no radial cutoff) at the actuator centres, (n, a, a)."""
     import hcipy
 
-    n = _check_count(n, 1000, "zernike")
-    x, y = actuator_grid(model)
+    a = _dm.actuator_coordinates(actuators, actuators_across_pupil, diameter_m)
+    x, y = np.meshgrid(a, a)
     grid = hcipy.CartesianGrid(hcipy.UnstructuredCoords([x.ravel(), y.ravel()]))
-    zb = hcipy.make_zernike_basis(n, model.meta["pupil_diameter_m"], grid, starting_mode=2, radial_cutoff=False)
-    shapes = np.asarray(zb.transformation_matrix).T.reshape(n, *model.dm_shape)
+    zb = hcipy.make_zernike_basis(n, diameter_m, grid, starting_mode=2, radial_cutoff=False)
+    return np.asarray(zb.transformation_matrix).T.reshape(n, actuators, actuators)
+
+
+def zernike(model: Any, n: int) -> np.ndarray:
+    """The first ``n`` non-piston Zernikes (Noll 2 .. n+1) as DM surfaces, (n, 50, 50) um.
+
+    Up to the model's cached count (100) this uses numpy only; beyond, hcipy is imported.
+    """
+    n = _check_count(n, 1000, "zernike")
+    cached = model.zernike_actuators
+    if n <= cached.shape[0]:
+        shapes = cached[:n].astype(np.float64)
+    else:
+        m = model.meta
+        shapes = zernike_on_actuators(m["actuators"], model.actuators_across_pupil, m["pupil_diameter_m"], n)
     return normalise(model, shapes)
 
 
