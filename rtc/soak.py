@@ -1,0 +1,141 @@
+"""The soak (scripts/soak.sh): the loop closed for a long time, watched every minute.
+
+Starts the loop with the gateway (telemetry on) and the AR(1) disturbance (processes.disturb, the
+conf's disturb section), loads the synthetic calibration, closes the loop, and every
+``--every`` seconds samples per process: resident memory (VmRSS), missed frames, frames written by
+its output stream. It fails (exit 1) if memory grows, a stream counter stops, or missed frames
+exceed the allowed fraction; figures go to ``{run_dir}/soak.json`` (docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import streams
+from rtc import config, runctl
+from rtc.errors import RTCError
+from rtc.params import ParamBlock, StatusBlock
+from rtc.proc import dm_output, stream_name
+
+__all__ = ["main", "run_soak"]
+
+PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway", "disturb")
+RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb", "disturb")
+
+
+def rss_kib(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+def _outputs(conf) -> dict[str, str]:
+    return {"camsim": stream_name(conf, "wfsim"), "wfsproc": stream_name(conf, "wfssig"),
+            "mvm": stream_name(conf, "modeval"), "ctrl": stream_name(conf, "modecmd"),
+            "dmcomb": dm_output(conf), "disturb": f"dm{conf.loop.dm_index:02d}disp03"}
+
+
+def sample(conf, pids: dict[str, int], outs: dict[str, streams.Stream]) -> dict:
+    row = {"t": time.monotonic()}
+    for p in PROCS:
+        snap = StatusBlock.open(conf.loop.name, p).snapshot()
+        row[p] = {"rss_kib": rss_kib(pids[p]), "missed": snap["missed_frames"],
+                  "loop_count": snap["loop_count"], "alive": snap["alive"],
+                  "written": outs[p].cnt if p in outs else None}
+    return row
+
+
+def run_soak(conf, minutes: float, every: float) -> dict:
+    from rtc.calib.products import load_into_loop
+    from rtc.calib.synthetic import synthetic_calibration
+
+    runctl.start(conf, PROCS)
+    rows = []
+    try:
+        load_into_loop(conf, synthetic_calibration(conf))
+        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        ctrl.set("loop", True)
+        ctrl.close()
+        pids = runctl.loop_pids(conf)
+        outs = {p: streams.open(n) for p, n in _outputs(conf).items()}
+        time.sleep(min(every, 30.0))  # settle before the first sample
+        t_end = time.monotonic() + minutes * 60
+        while True:
+            rows.append(sample(conf, pids, outs))
+            r = rows[-1]
+            print(f"{(r['t'] - rows[0]['t']) / 60:6.1f} min  " + "  ".join(
+                f"{p} {r[p]['rss_kib'] / 1024:.0f}MiB m{r[p]['missed']}" for p in PROCS), flush=True)
+            if time.monotonic() >= t_end:
+                break
+            time.sleep(min(every, max(t_end - time.monotonic(), 0.0)))
+        for s in outs.values():
+            s.close()
+    finally:
+        runctl.stop(conf, quiet=True)
+    return summarise(conf, rows, minutes)
+
+
+def summarise(conf, rows: list[dict], minutes: float) -> dict:
+    first, last = rows[0], rows[-1]
+    dt = last["t"] - first["t"]
+    frames = max(last["camsim"]["loop_count"] - first["camsim"]["loop_count"], 1)
+    out = {"minutes": dt / 60, "rate_hz": frames / dt if dt > 0 else 0.0, "samples": len(rows), "per_process": {}}
+    ok_mem = ok_count = ok_missed = True
+    for p in PROCS:
+        rss = np.array([r[p]["rss_kib"] for r in rows], float)
+        growth = (rss[-1] - rss[min(1, len(rss) - 1)]) / 1024  # after the first minute's warm-up
+        missed = last[p]["missed"] - first[p]["missed"]
+        stalled = [i for i in range(1, len(rows))
+                   if rows[i][p]["written"] is not None and rows[i][p]["written"] == rows[i - 1][p]["written"]]
+        out["per_process"][p] = {"rss_mib_first": rss[0] / 1024, "rss_mib_last": rss[-1] / 1024,
+                                 "rss_growth_mib": growth, "missed": missed,
+                                 "missed_fraction": missed / frames if p in RT else None,
+                                 "stalled_samples": stalled, "alive": last[p]["alive"]}
+        ok_mem &= growth < 5.0
+        ok_count &= not stalled and last[p]["alive"]
+        if p in RT:
+            ok_missed &= missed / frames < 1e-3
+    out["checks"] = {"no memory growth (< 5 MiB)": bool(ok_mem), "no stream counter stopped": bool(ok_count),
+                     "missed frames < 0.1%": bool(ok_missed)}
+    out["passed"] = all(out["checks"].values())
+    out["rows"] = rows
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/soak.sh", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--every", type=float, default=60.0, help="s between samples")
+    ap.add_argument("--json", default=None, help="default {run_dir}/soak.json")
+    a = ap.parse_args(argv)
+    try:
+        conf = config.load(a.conf)
+        res = run_soak(conf, a.minutes, a.every)
+    except RTCError as exc:
+        print(f"soak: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"\n{res['minutes']:.1f} min at {res['rate_hz']:.1f} Hz, {res['samples']} samples")
+    for p, v in res["per_process"].items():
+        frac = f" ({100 * v['missed_fraction']:.4f}%)" if v["missed_fraction"] is not None else ""
+        print(f"  {p:8s} RSS {v['rss_mib_first']:6.1f} -> {v['rss_mib_last']:6.1f} MiB (growth "
+              f"{v['rss_growth_mib']:+.2f}), missed {v['missed']}{frac}, stalled samples {len(v['stalled_samples'])}")
+    for name, ok in res["checks"].items():
+        print(f"{'PASS' if ok else 'FAIL'}  {name}")
+    path = Path(a.json) if a.json else Path(conf.loop.run_dir) / "soak.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=1, default=float))
+    print(f"figures in {path}")
+    return 0 if res["passed"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
