@@ -3,7 +3,7 @@
 Paced by the camera: it waits on ``{loop}_wfsim`` and writes one step of `rtc.disturb` (static
 offsets plus the AR(1) process of Lin et al., appendix A) to ``dm{NN}disp03`` after each frame,
 so the process advances exactly one step per frame (a frame it missed still advances the process,
-so t_c stays in camera frames). The true modal coefficients of each step go to
+so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal coefficients of each step go to
 ``{loop}_distmodes`` (nmodes,) float32, rad, with the same source stamp as the DM write: the
 camera frame after which the step was written. With the camera's readout latency L (frames), the
 step written after frame k is first seen by frame k + floor(L) + 1.
@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import posix_ipc
 
 import streams
 from rtc import optics
@@ -72,13 +73,17 @@ def main(argv=None) -> int:
     flat = np.zeros(shape, np.float32)
     version = rt.params.version
     steps = clipped = 0
+    last_cnt = None
     written_flat = False
     rt.log.info("basis %s, %d modes, %d driven at %.3g rad, t_c %.0f frames", d.basis, d.nmodes,
                 int(np.count_nonzero(p.amplitude)), float(np.max(p.amplitude, initial=0)), p.tc_frames)
 
     rt.running_now()
     while rt.alive:
-        res = reader.wait(0.2)
+        try:
+            res = reader.wait(0.2)
+        except posix_ipc.SignalError:  # SIGTERM during the semaphore wait: rt.alive says what to do
+            continue
         if res.status != streams.OK:
             rt.input_gap(reader, res)
             continue
@@ -91,10 +96,15 @@ def main(argv=None) -> int:
             dist.set_static(p.static)
             if p.restart:
                 dist.restart()
+                last_cnt = None
                 rt.params.set_internal("restart", False)
         src_cnt, src_t = wfsim.cnt, wfsim.write_time_ns
+        advance = 1 if last_cnt is None else src_cnt - last_cnt  # camera frames since the last step
+        if advance < 1:  # a frame already taken (its wake-up came after we read it): nothing new
+            continue
+        last_cnt = src_cnt
         if p.on:
-            for _ in range(res.missed):  # frames this process did not see still advance the process
+            for _ in range(advance - 1):  # frames this process did not see still advance the process
                 dist.step(coeffs, surface)
             dist.step(coeffs, surface)
             if np.abs(surface).max() > stroke:

@@ -1,0 +1,111 @@
+"""rtc.record, the logger's recorder: every frame with its stamps, gaps counted, the npy layout."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import streams
+from looptools import make_conf
+from rtc import record as rec
+from rtc.errors import RTCError
+
+
+def _paced_writer(s, n, first_source=1000, timeout=30.0):
+    """Write n frames (payload = frame index), each once the recorder has taken the previous one."""
+    def body():
+        deadline = time.monotonic() + timeout
+        while not s.readers() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        for i in range(n):
+            s.write(np.full(s.shape, i, s.dtype), source_cnt=first_source + i, source_time_ns=10 * i)
+            while s.readers() and s.readers()[0].last_cnt < s.cnt and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            time.sleep(0.002)  # the recorder reads right after its wait returns
+    th = threading.Thread(target=body, daemon=True)
+    th.start()
+    return th
+
+
+def test_a_recording_holds_every_frame_in_order_with_its_counter_and_stamps(tmp_path, shm):
+    conf = make_conf(tmp_path)
+    name = shm.name("sig")
+    s = streams.create(name, (4,), np.float32)
+    th = _paced_writer(s, 300)
+    recs = rec.record(conf, [name], frames=300, timeout=60)
+    th.join()
+    r = recs[name]
+    assert len(r) == 300 and r.gaps == 0
+    np.testing.assert_array_equal(r.data[:, 0], np.arange(300))
+    np.testing.assert_array_equal(np.diff(r.cnt), 1)
+    np.testing.assert_array_equal(r.source_cnt, 1000 + np.arange(300))
+    np.testing.assert_array_equal(r.source_time_ns, 10 * np.arange(300))
+    assert np.all(np.diff(r.write_time_ns) > 0)
+    s.close()
+
+
+def test_a_recording_folder_opens_with_numpy_alone_and_loads_back_the_same(tmp_path, shm):
+    conf = make_conf(tmp_path)
+    a, b = shm.name("a"), shm.name("b")
+    sa = streams.create(a, (3, 2), np.float32)
+    sb = streams.create(b, (5,), np.uint16)
+    folder = tmp_path / "rec"
+    stop = threading.Event()
+
+    def writes():
+        while not (sa.readers() and sb.readers()):
+            time.sleep(0.001)
+        for i in range(50):
+            sa.write(np.full((3, 2), i, np.float32))
+            sb.write(np.full(5, 2 * i, np.uint16))
+            time.sleep(0.003)
+        stop.set()
+    th = threading.Thread(target=writes, daemon=True)
+    th.start()
+    recs = rec.record(conf, [a, b], seconds=30.0, folder=folder, stop=stop)
+    th.join()
+    meta = json.loads((folder / "meta.json").read_text())
+    assert set(meta["streams"]) == {a, b}
+    data = np.load(folder / f"{b}.npy")
+    stamps = np.load(folder / f"{b}_stamps.npy")
+    assert data.dtype == np.uint16 and data.shape == (len(stamps), 5) and stamps.shape[1] == 4
+    # each frame's payload is the one written with its counter (cnt i+1 carries 2 i)
+    np.testing.assert_array_equal(data[:, 0], 2 * (stamps[:, 0] - 1))
+    assert meta["streams"][b]["frames"] + meta["streams"][b]["gaps"] == stamps[-1, 0] - stamps[0, 0] + 1
+    back = rec.load(folder)
+    for n in (a, b):
+        np.testing.assert_array_equal(back[n].data, recs[n].data)
+        np.testing.assert_array_equal(back[n].stamps, recs[n].stamps)
+    sa.close()
+    sb.close()
+
+
+def test_gaps_are_counted_and_listed_from_the_frame_counters():
+    stamps = np.zeros((5, 4), np.int64)
+    stamps[:, 0] = [1, 2, 5, 6, 9]
+    r = rec.Recording("x", np.zeros((5, 1)), stamps)
+    assert r.gaps == 4
+    assert r.gap_list() == [(2, 2), (6, 2)]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({}, "exactly one of"),
+    ({"frames": 10, "seconds": 1.0}, "exactly one of"),
+    ({"frames": 0}, "frames=0"),
+    ({"seconds": -1.0}, "seconds=-1.0"),
+])
+def test_bad_recording_requests_are_refused(tmp_path, shm, kwargs, match):
+    conf = make_conf(tmp_path)
+    name = shm.name("s")
+    s = streams.create(name, (2,), np.float32)
+    with pytest.raises(RTCError, match=match):
+        rec.record(conf, [name], **kwargs)
+    s.close()
+
+
+def test_an_unknown_stream_is_refused_naming_it(tmp_path):
+    conf = make_conf(tmp_path)
+    with pytest.raises(RTCError, match="'nosuchstream'.*does not exist"):
+        rec.record(conf, ["nosuchstream"], frames=1)
