@@ -75,11 +75,15 @@ def role_checker(name: str, last: int, delay_s: float = 0.0) -> None:
     with streams.Reader(s) as rd:
         start = s.cnt
         say(event="ready", pid=os.getpid(), sem=rd.sem_name)
+        idle_since = time.monotonic()
         while True:
             res = rd.wait(10.0)
+            if res.status is streams.TIMEOUT and time.monotonic() - idle_since < 200:
+                continue  # a loaded machine can take long to start the writer
             if res.status is not streams.OK:
                 say(event="result", error=f"wait returned {res.status.name}")
                 return
+            idle_since = time.monotonic()
             missed += res.missed
             stamp = s.read_into(out)
             reads += 1

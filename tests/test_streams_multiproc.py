@@ -32,7 +32,7 @@ def test_three_readers_never_accept_a_torn_frame_and_account_for_every_frame(shm
     assert shm.result(writer)["cnt"] == FRAMES
     for p in readers:
         r = shm.result(p)
-        assert r["torn"] == 0, r
+        assert "error" not in r and r["torn"] == 0, r
         assert r["good"] == r["reads"] == r["distinct"] > 0, r
         # every frame after registration was either read or reported missed, exactly once
         assert r["reads"] + r["missed"] == r["last"] - r["start"], r
@@ -45,7 +45,7 @@ def test_a_slow_readers_missed_count_is_exact(shm):
     writer = shm.spawn("writer", name=name, frames=FRAMES, period_s=0.0003, size=SIZE)
     shm.result(writer)
     r = shm.result(slow)
-    assert r["torn"] == 0 and r["missed"] > 0, r  # it could not keep up, by construction
+    assert "error" not in r and r["torn"] == 0 and r["missed"] > 0, r  # it could not keep up, by construction
     assert r["reads"] + r["missed"] == r["last"] - r["start"] == FRAMES, r
 
 
