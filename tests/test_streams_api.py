@@ -6,6 +6,7 @@ import os
 import struct
 import threading
 
+import numba
 import numpy as np
 import pytest
 
@@ -114,24 +115,22 @@ def test_writing_in_place_commits_at_exit_and_not_on_error(shm):
         assert w.cnt == 1 and w._h[L.WORD_SEQ] % 2 == 0
 
 
-def test_the_data_view_is_a_plain_array_a_nogil_numba_kernel_takes():
-    numba = pytest.importorskip("numba")
+@numba.njit(nogil=True, cache=True)
+def _scale_into(src, dst, k):
+    for i in range(src.size):
+        dst[i] = k * src[i]
 
-    @numba.njit(nogil=True, cache=False)
-    def scale_into(src, dst, k):
-        for i in range(src.size):
-            dst[i] = k * src[i]
 
-    name = f"tst{os.getpid()}_numba"
-    try:
-        with streams.create(name, (19,), np.float32) as w:
-            assert type(w.data) is np.ndarray and w.data.flags.c_contiguous
-            src = np.arange(19, dtype=np.float32)
-            with w.writing() as buf:
-                scale_into(src, buf, np.float32(2.0))
-            assert np.array_equal(w.read().data, 2 * src)
-    finally:
-        streams.remove(name, missing_ok=True)
+def test_the_data_view_is_a_plain_array_a_nogil_numba_kernel_takes(shm):
+    name = shm.name()
+    with streams.create(name, (19,), np.float32) as w, streams.open(name) as r:
+        assert type(w.data) is np.ndarray and w.data.flags.c_contiguous
+        src = np.arange(19, dtype=np.float32)
+        with w.writing() as buf:
+            _scale_into(src, buf, np.float32(2.0))
+        assert np.array_equal(r.read().data, 2 * src)
+        _scale_into(r.data, w.data, np.float32(0.5))  # a reader's view goes in as well
+        assert np.array_equal(w.data, src)
 
 
 def test_a_slow_reader_is_told_exactly_how_many_frames_it_missed(shm):
