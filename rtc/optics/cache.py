@@ -21,7 +21,7 @@ from rtc.errors import RTCError
 __all__ = ["ModelCacheError", "MODEL_VERSION", "cache_key", "cache_path", "save_arrays", "load_arrays",
            "transfer_path", "KEY_SECTIONS"]
 
-MODEL_VERSION = 2  # bump when the cache's content or meaning changes
+MODEL_VERSION = 3  # bump when the cache's content or meaning changes
 
 # The conf values the cached matrices depend on (dotted names for rtc.config.section_hash).
 KEY_SECTIONS = (
