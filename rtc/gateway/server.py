@@ -123,7 +123,7 @@ class Gateway:
                 self._run(session, registry, status, pubs, dm, stop, lambda: on_ready and on_ready(session))
             finally:  # every step, even if one fails: the session must close (zenoh hangs otherwise)
                 stop.set()
-                steps = [*(lambda p=p: p.join(timeout=2.0) for p in pubs), *(d.undeclare for d in declared),
+                steps = [*(lambda p=p: p.join(timeout=0.5) for p in pubs), *(d.undeclare for d in declared),
                          registry.close, dm.close, lambda: status.set_state("stopped"), status.unlink, status.close]
                 for step in steps:
                     try:
