@@ -382,7 +382,7 @@ def figure(result: dict):
     ax1.axvline(result["paper_ms"], color="C3", ls=":", label=f"SCExAO (paper): {result['paper_ms']} ms")
     ax1.set_xlabel("DM poke -> WFS signal (ms)")
     ax1.set_ylabel("pokes")
-    ax1.legend(fontsize=8)
+    ax1.legend(fontsize=8, loc="upper left")
     ax1.set_title(f"Latency at {result['rate_hz']:.0f} Hz")
     ph = np.linspace(0, 1, 400)
     hop = result["dm_hop_us"]["median"] * 1e-3 / T if np.isfinite(result["dm_hop_us"]["median"] or np.nan) else 0.0
@@ -392,7 +392,7 @@ def figure(result: dict):
              label=f"model ((1 - phase) + L) T, +T if the DM update ({1e3 * hop * T:.0f} us) misses the sample")
     ax2.set_xlabel("poke phase within the camera's sampling period")
     ax2.set_ylabel("delay (ms)")
-    ax2.legend(fontsize=8)
+    ax2.legend(fontsize=8, loc="upper right")
     ax2.set_title("Delay vs when the poke lands")
     fig.tight_layout()
     return fig
