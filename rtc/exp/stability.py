@@ -91,41 +91,42 @@ def fit_selfrm(m: np.ndarray, c: np.ndarray, p: np.ndarray, valid: np.ndarray, l
     return best
 
 
-def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, half_period: int,
-           cycles: int, settle_frames: int = 20) -> dict:
-    """Inject each control mode in turn (square wave +-amplitude on channel 04) in the closed loop; fit A0+ An."""
+def _probe_mode(conf: Section, loop: Loop, dmmodes: np.ndarray, i: int, amplitude: float, half_period: int,
+                cycles: int, settle_frames: int) -> dict:
+    """Square-wave probe of control mode i on channel 04 while modeval and modecmd are recorded.
+
+    Returns the telemetry on a camera-frame grid: m, c, p (frames, n), valid (frames,), gaps.
+    """
     from rtc.inject import write_channel
     from rtc.record import record
 
     n = len(dmmodes)
     rate = loop.rate_hz
     switches = []  # (monotonic ns just before and just after the write, probe vector)
-    total_s = n * cycles * 2 * half_period / rate + 1.0
+    total_s = cycles * 2 * half_period / rate + 0.4
     stop = threading.Event()
     box = {}
 
     def rec():
         try:
-            box["recs"] = record(conf, ["modeval", "modecmd"], seconds=total_s + 2.0, stop=stop)
+            box["recs"] = record(conf, ["modeval", "modecmd"], seconds=total_s + 1.0, stop=stop)
         except Exception as exc:  # reported below, in the caller's thread
             box["error"] = exc
 
     th = threading.Thread(target=rec, daemon=True)
     th.start()
-    time.sleep(0.3)
+    time.sleep(0.2)
     try:
-        for i in range(n):
-            for k in range(2 * cycles):
-                vec = np.zeros(n)
+        for k in range(2 * cycles + 1):
+            vec = np.zeros(n)
+            if k < 2 * cycles:
                 vec[i] = amplitude if k % 2 == 0 else -amplitude
-                t_before = time.monotonic_ns()
-                write_channel(conf, 4, (vec[i] * dmmodes[i]).astype(np.float32))
-                switches.append((t_before, time.monotonic_ns(), vec))
+            t_before = time.monotonic_ns()
+            write_channel(conf, 4, (vec[i] * dmmodes[i]).astype(np.float32))
+            switches.append((t_before, time.monotonic_ns(), vec))
+            if k < 2 * cycles:
                 loop.frames(half_period)
-        t_before = time.monotonic_ns()
-        zero_channel(conf, 4)
-        switches.append((t_before, time.monotonic_ns(), np.zeros(n)))
-        time.sleep(0.3)
+        time.sleep(0.1)
     finally:
         zero_channel(conf, 4)
         stop.set()
@@ -138,11 +139,9 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
     k0 = int(max(mv.source_cnt.min(), mc.source_cnt.min()))
     k1 = int(min(mv.source_cnt.max(), mc.source_cnt.max()))
     nf = k1 - k0 + 1
-    m = np.zeros((nf, n))
-    c = np.zeros((nf, n))
+    m, c = np.zeros((nf, n)), np.zeros((nf, n))
     t = np.zeros(nf, np.int64)
-    have = np.zeros(nf, bool)
-    have_c = np.zeros(nf, bool)
+    have, have_c = np.zeros(nf, bool), np.zeros(nf, bool)
     sel = (mv.source_cnt >= k0) & (mv.source_cnt <= k1)
     idx = mv.source_cnt[sel] - k0
     m[idx], t[idx], have[idx] = mv.data[sel], mv.source_time_ns[sel], True
@@ -151,19 +150,42 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
     # the probe in each frame's sample: the camera samples latency_frames before it writes the frame
     period = 1e9 / rate
     t_sample = t - float(loop.cam.get("latency_frames")) * period
-    sw_t = np.array([s[0] for s in switches], np.float64)
-    sw_t1 = np.array([s[1] for s in switches], np.float64)
-    sw_p = np.array([s[2] for s in switches])
+    sw_t = np.array([s_[0] for s_ in switches], np.float64)
+    sw_t1 = np.array([s_[1] for s_ in switches], np.float64)
+    sw_p = np.array([s_[2] for s_ in switches])
     j = np.searchsorted(sw_t, t_sample) - 1
     p = np.where(j[:, None] >= 0, sw_p[np.clip(j, 0, None)], 0.0)
     near = np.zeros(nf, bool)
     for ts, ts1 in zip(sw_t, sw_t1):  # the write's time is known within [ts, ts1]; then the loop settles
         near |= (t_sample > ts - period) & (t_sample < ts1 + settle_frames * period)
     valid = have & have_c & ~near & (t_sample > sw_t[0]) & (t_sample < sw_t[-1])
+    return {"m": m, "c": c, "p": p, "valid": valid, "gaps": mv.gaps + mc.gaps, "frames": nf}
+
+
+def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, half_period: int,
+           cycles: int, settle_frames: int = 20, max_gap_fraction: float = 0.05, tries: int = 3) -> dict:
+    """Inject each control mode in turn in the closed loop; fit A0+ An from all the settled frames.
+
+    A mode whose recording lost more than `max_gap_fraction` of its frames (the recorder starved on
+    a loaded machine) is probed again, up to `tries` times.
+    """
+    chunks, retried, gaps = [], 0, 0
+    for i in range(len(dmmodes)):
+        for attempt in range(tries):
+            ch = _probe_mode(conf, loop, dmmodes, i, amplitude, half_period, cycles, settle_frames)
+            if ch["gaps"] <= max_gap_fraction * 2 * ch["frames"]:
+                break
+            retried += 1
+        gaps += ch["gaps"]
+        chunks.append(ch)
     lag = int(np.floor(float(loop.cam.get("latency_frames")))) + 1
-    fit = fit_selfrm(m, c, p, valid, lags=(lag,))
-    fit["gaps"] = {"modeval": mv.gaps, "modecmd": mc.gaps}
-    fit["operating_point"] = np.mean(c[have_c], axis=0)  # the loop's mean correction, control-mode rad
+    for ch in chunks:  # no frame may reach back into the previous chunk
+        ch["valid"][:lag] = False
+    cat = {k: np.concatenate([ch[k] for ch in chunks]) for k in ("m", "c", "p", "valid")}
+    fit = fit_selfrm(cat["m"], cat["c"], cat["p"], cat["valid"], lags=(lag,))
+    fit["gaps"] = gaps
+    fit["retried_modes"] = retried
+    fit["operating_point"] = cat["c"].mean(axis=0)  # the loop's mean correction, control-mode rad
     return fit
 
 
@@ -182,6 +204,9 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
     rate_per_day = conf.optics.lantern.drift_per_day
     rows = []
     try:
+        from rtc.record import record
+
+        record(conf, ["modeval", "modecmd"], seconds=1.0)  # warm-up: the first recording of a process misses frames
         for d in days:
             loop.open_loop(zero=True)
             loop.cam.set("drift_days", float(d))
