@@ -34,6 +34,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 import streams  # noqa: E402
+import yaml  # noqa: E402
+from streams import layout as L  # noqa: E402
 from bench_streams import run_c  # noqa: E402
 from rtc import config, runctl  # noqa: E402
 from rtc.calib.products import load_into_loop  # noqa: E402
@@ -42,6 +44,7 @@ from rtc.params import ParamBlock, StatusBlock  # noqa: E402
 from rtc.proc import dm_channel, dm_output, stream_name  # noqa: E402
 
 RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
+_SEQ, _WT, _SC, _ST = L.WORD_SEQ, L.WORD_WRITE_TIME, L.WORD_SOURCE_CNT, L.WORD_SOURCE_TIME
 HOPS = ("wfsim", "wfssig", "modeval", "loopch", "dm")
 
 
@@ -77,9 +80,10 @@ class StampRecorder:
             for s in res.stream:
                 k = self._key[id(s)]
                 i = self.n[k]
-                c = s.cnt
-                stamp = (s.source_cnt, s.write_time_ns, s.source_time_ns)
-                if s.cnt != c:  # written again while we read its header: count it lost
+                h = s._h
+                seq = h[_SEQ]
+                stamp = (h[_SC], h[_WT], h[_ST])
+                if seq & 1 or h[_SEQ] != seq:  # written again while we read its header: count it lost
                     self.lost[k] += 1
                     continue
                 if i < cap:
@@ -116,11 +120,18 @@ def hop_latencies(rec: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def jitter_us(wfsim: np.ndarray, rate_hz: float) -> np.ndarray:
-    """Deviation of camsim's frame periods from the nominal period (us), consecutive frames only."""
-    k = wfsim[:, 0]
+    """Deviation of camsim's frame write times from the 1/rate grid (us), signed.
+
+    The grid's phase is the median phase of the run: a frame on time has deviation ~0 whatever
+    frames were skipped before it (a skipped slot does not move the grid).
+    """
+    period = 1e9 / rate_hz
     t = wfsim[:, 1].astype(np.float64)
-    consecutive = np.diff(k) == 1
-    return (np.diff(t)[consecutive] - 1e9 / rate_hz) / 1e3
+    if t.size == 0:
+        return t
+    phase = np.mod(t - t[0], period)
+    ref = np.median(phase)
+    return (np.mod(phase - ref + period / 2, period) - period / 2) / 1e3
 
 
 def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
@@ -160,6 +171,8 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
         "e2e": pct(e2e),
         "hops": {k: pct(v) for k, v in hop_latencies(arr).items()},
         "jitter": pct(np.abs(jitter_us(arr["wfsim"], rate))),
+        "period_jitter": pct(np.abs(np.diff(arr["wfsim"][:, 1]).astype(np.float64)[np.diff(arr["wfsim"][:, 0]) == 1]
+                                    - 1e9 / rate) / 1e3),
         "recorded": {k: int(v.shape[0]) for k, v in arr.items()},
         "recorder_lost": dict(rec.lost),
     }
@@ -208,6 +221,36 @@ def row(label: str, s: dict) -> str:
     return f"  {label:24s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['p999_us']:9.1f} {s['max_us']:9.1f}"
 
 
+def path_conf(conf, fast: bool) -> config.Section:
+    """A copy of the conf with loop.fast_path set (written next to the run folder)."""
+    data = yaml.safe_load(Path(conf.path).read_text())
+    data["loop"]["fast_path"] = fast
+    out = Path(conf.loop.run_dir) / "bench" / f"conf_{'fast' if fast else 'python'}.yaml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(out)
+
+
+def run_path(conf, seconds: float, search: bool, search_seconds: float) -> dict:
+    """Start the loop on `conf`, close it, measure at the conf rate, optionally search the rate, stop."""
+    runctl.start(conf, RT, timeout=300.0)
+    try:
+        load_into_loop(conf, synthetic_calibration(conf))
+        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        ctrl.set("loop", True)
+        ctrl.close()
+        time.sleep(2.0)  # past warm-up
+        print(f"loop (fast_path {conf.loop.fast_path}), closed, {seconds:.0f} s at {conf.loop.rate_hz:.0f} Hz ...",
+              flush=True)
+        res = measure(conf, seconds)
+        if search:
+            print("max-rate search:", flush=True)
+            res["max_rate"] = max_rate(conf, 2 * conf.loop.rate_hz, search_seconds)
+    finally:
+        runctl.stop(conf, quiet=True)
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
@@ -215,50 +258,60 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="s of the 1 kHz measurement")
     ap.add_argument("--search-seconds", type=float, default=10.0, help="s per rate in the max-rate search")
     ap.add_argument("--no-search", action="store_true")
+    ap.add_argument("--paths", default="fast,python",
+                    help="loop paths to measure, in order (fast: compiled loops; python: plain Python)")
+    ap.add_argument("--search-paths", default="fast", help="paths whose highest clean rate is searched")
     ap.add_argument("--out", default=None, help="JSON (default {run_dir}/bench/loop.json)")
     a = ap.parse_args(argv)
     conf = config.load(a.conf)
+    paths = [x for x in a.paths.split(",") if x]
+    bad = [x for x in paths if x not in ("fast", "python")]
+    if bad:
+        ap.error(f"--paths: unknown path {bad[0]!r}; allowed fast, python")
     prio = conf.loop.rt_priority
     rate = conf.loop.rate_hz
     frames = int(rate * min(a.seconds, 20.0))
+    if "fast" in paths:
+        from rtc.fast.warm import warm
+
+        print("compiling the fast loops (numba cache) ...", flush=True)
+        warm(conf)
     print(f"C relay, 4 hops, {rate:.0f} Hz, {frames} frames (before) ...", flush=True)
     c_before = c_relay(a.c_relay, rate, frames, prio)
-    runctl.start(conf, RT)
-    try:
-        load_into_loop(conf, synthetic_calibration(conf))
-        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
-        ctrl.set("loop", True)
-        ctrl.close()
-        time.sleep(2.0)  # past warm-up
-        print(f"loop, closed, {a.seconds:.0f} s at {rate:.0f} Hz ...", flush=True)
-        main_run = measure(conf, a.seconds)
-        search = None if a.no_search else (print("max-rate search:"), max_rate(conf, 2 * rate, a.search_seconds))[1]
-    finally:
-        runctl.stop(conf, quiet=True)
-    print(f"C relay (after) ...", flush=True)
+    runs = {}
+    for path in paths:
+        pc = path_conf(conf, path == "fast")
+        runs[path] = run_path(pc, a.seconds, not a.no_search and path in a.search_paths.split(","),
+                              a.search_seconds)
+    print("C relay (after) ...", flush=True)
     c_after = c_relay(a.c_relay, rate, frames, prio)
     c_mid = {k: (c_before[k] + c_after[k]) / 2 for k in ("median_us", "p99_us", "p999_us", "max_us")}
-    e2e = main_run["e2e"]
-    ratios = {"median": e2e["median_us"] / c_mid["median_us"], "p99": e2e["p99_us"] / c_mid["p99_us"]}
+    ratios = {p: {"median": r["e2e"]["median_us"] / c_mid["median_us"], "p99": r["e2e"]["p99_us"] / c_mid["p99_us"]}
+              for p, r in runs.items()}
 
-    print(f"\nlatency at {rate:.0f} Hz        median       p99     p99.9       max   (us)")
+    print(f"\nlatency at {rate:.0f} Hz           median       p99     p99.9       max   (us)")
     print(row("C relay, before", c_before))
     print(row("C relay, after", c_after))
-    print(row("loop end to end", e2e))
-    for k, v in main_run["hops"].items():
-        print(row(f"  {k}", v))
-    print(row("camsim |period - 1/rate|", main_run["jitter"]))
-    print(f"  loop / C                 {ratios['median']:9.2f} {ratios['p99']:9.2f}")
-    print("\nprocess   missed   CPU %")
-    for p in RT:
-        print(f"  {p:8s} {main_run['missed'][p]:6d} {main_run['cpu_percent'][p]:7.1f}")
-    print(f"  total    {sum(main_run['missed'].values()):6d} {sum(main_run['cpu_percent'].values()):7.1f}")
-    if search:
-        print(f"\nhighest clean rate: {search['max_clean_rate_hz']:.0f} Hz ({a.search_seconds:.0f} s per rate)")
+    for path, r in runs.items():
+        print(row(f"loop ({path}) end to end", r["e2e"]))
+        for k, v in r["hops"].items():
+            print(row(f"  {k}", v))
+        print(row("  camsim |t - grid|", r["jitter"]))
+        print(row("  camsim |period - 1/rate|", r["period_jitter"]))
+        print(f"  loop / C (mean of before, after) {ratios[path]['median']:6.2f} {ratios[path]['p99']:9.2f}")
+    print("\nprocess   " + "".join(f"{p + ' missed':>14s} {p + ' CPU %':>12s}" for p in runs))
+    for proc in RT:
+        print(f"  {proc:8s}" + "".join(f"{r['missed'][proc]:14d} {r['cpu_percent'][proc]:12.1f}" for r in runs.values()))
+    print("  total   " + "".join(f"{sum(r['missed'].values()):14d} {sum(r['cpu_percent'].values()):12.1f}"
+                            for r in runs.values()))
+    for path, r in runs.items():
+        if r.get("max_rate"):
+            print(f"\nhighest clean rate ({path}): {r['max_rate']['max_clean_rate_hz']:.0f} Hz "
+                  f"({a.search_seconds:.0f} s per rate)")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
-              "c_relay_before": c_before, "c_relay_after": c_after, "loop": main_run,
-              "ratio_loop_over_c": ratios, "max_rate": search}
+              "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
+              "ratio_loop_over_c": ratios}
     out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(record, indent=1) + "\n")

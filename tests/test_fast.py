@@ -1,0 +1,187 @@
+"""The compiled loops (conf loop.fast_path) with real processes: same outputs as the Python loops,
+exact missed-frame counts, gaps and re-created inputs handled, clean stop on SIGTERM.
+
+The test plays the camera: it owns ``{loop}_wfsim`` and feeds seeded frames one at a time,
+waiting for the DM output derived from each, so both paths see exactly the same inputs.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import streams
+from looptools import make_conf, running_loop, wait_for
+from rtc import runctl
+from rtc.config import controlled_modes
+from rtc.fast.warm import warm
+from rtc.params import ParamBlock, StatusBlock
+from rtc.proc import dm_channel, dm_output, stream_name
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
+
+PROCS = ("wfsproc", "mvm", "ctrl", "dmcomb")
+NFRAMES = 25
+
+
+class Camera:
+    """The test's stand-in for camsim: writes frames to wfsim and waits for their DM map."""
+
+    def __init__(self, conf):
+        self.conf = conf
+        self.shape = tuple(conf.optics.detector.shape)
+        self.wfsim = streams.create(stream_name(conf, "wfsim"), self.shape, np.float32)
+        self.rng = np.random.default_rng(7)
+
+    def attach(self):
+        """Open the outputs (once the loop runs) and load a seeded calibration."""
+        c = self.conf
+        n = controlled_modes(c)
+        na = c.optics.dm.actuators
+        self.outs = {k: streams.open(name) for k, name in (
+            ("wfssig", stream_name(c, "wfssig")), ("modeval", stream_name(c, "modeval")),
+            ("modecmd", stream_name(c, "modecmd")), ("dm01", dm_channel(c, 1)), ("dm", dm_output(c)))}
+        self.dm_reader = streams.Reader(self.outs["dm"])
+        rng = np.random.default_rng(11)
+        streams.open(stream_name(c, "cmat")).write(rng.normal(0, 0.5, (n, 19)).astype(np.float32))
+        streams.open(stream_name(c, "dmmodes")).write(rng.normal(0, 0.1, (n, na, na)).astype(np.float32))
+        streams.open(stream_name(c, "wfsref")).write(np.full(19, 1 / 19, np.float32))
+        ParamBlock.open(c.loop.name, "ctrl").set("loop", True)
+
+    def frame(self, settle: bool = True) -> int:
+        k = self.wfsim.write(self.rng.uniform(0, 100, self.shape).astype(np.float32))
+        if settle:
+            self.wait_dm(k)
+        return k
+
+    def wait_dm(self, k: int, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while self.outs["dm"].source_cnt != k or self.outs["dm"].cnt == 0:
+            assert time.monotonic() < deadline, f"no DM map for frame {k} within {timeout} s"
+            self.dm_reader.wait(0.2)
+
+    def record(self) -> dict:
+        return {k: s.read().data.copy() for k, s in self.outs.items()}
+
+    def close(self):
+        if hasattr(self, "dm_reader"):
+            self.dm_reader.close()
+            for s in self.outs.values():
+                s.close()
+        self.wfsim.close()
+
+
+def _run(tmp: Path, fast: bool, body):
+    """Run ``body(conf, camera)`` on a private loop of PROCS fed by the test's camera."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    conf = make_conf(tmp, overrides={"loop.fast_path": fast})
+    cam = None
+    try:
+        # dmcomb first: the first start of a loop clears its leftovers, which would take wfsim too
+        with running_loop(tmp, procs=("dmcomb",), conf=conf):
+            cam = Camera(conf)
+            runctl.start(conf, PROCS[:-1], timeout=300.0)
+            cam.attach()
+            return body(conf, cam)
+    finally:
+        if cam is not None:
+            name = cam.wfsim.name
+            cam.close()
+            try:
+                streams.remove(name)
+            except streams.StreamError:
+                pass  # the loop's stop already removed it
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled(tmp_path_factory):
+    """Fill numba's cache first: four processes compiling at once on two cores take minutes."""
+    warm(make_conf(tmp_path_factory.mktemp("warm")))
+
+
+def _feed(conf, cam) -> list[dict]:
+    return [(cam.frame(), cam.record())[1] for _ in range(NFRAMES)]
+
+
+def test_the_fast_path_writes_the_python_paths_outputs_frame_for_frame(tmp_path):
+    fast = _run(tmp_path / "f", True, _feed)
+    slow = _run(tmp_path / "p", False, _feed)
+    assert np.ptp(np.array([r["dm"] for r in slow])) > 0  # the loop moved: the comparison can fail
+    for k, (a, b) in enumerate(zip(fast, slow)):
+        for name in a:
+            np.testing.assert_allclose(a[name], b[name], rtol=2e-5, atol=1e-6, err_msg=f"frame {k} {name}")
+
+
+def _stall_and_resume(conf, cam):
+    cam.frame()
+    pid = runctl.loop_pids(conf)["wfsproc"]
+    st = StatusBlock.open(conf.loop.name, "wfsproc")
+    before = st.snapshot()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        for _ in range(5):
+            k = cam.frame(settle=False)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    cam.wait_dm(k)
+    after = st.snapshot()
+    return after["loop_count"] - before["loop_count"], after["missed_frames"] - before["missed_frames"]
+
+
+def test_frames_overwritten_while_wfsproc_is_stopped_count_as_missed_exactly(tmp_path):
+    for fast in (True, False):
+        done, missed = _run(tmp_path / str(fast), fast, _stall_and_resume)
+        assert (done, missed) == (1, 4), f"fast_path {fast}: processed {done}, missed {missed}"
+
+
+def _gap_then_back(conf, cam):
+    cam.frame()
+    st = StatusBlock.open(conf.loop.name, "wfsproc")
+    wait_for(lambda: st.snapshot()["state"] == "waiting", 10, "wfsproc to report the gap")
+    reason = st.snapshot()["reason"]
+    cam.frame()
+    wait_for(lambda: st.snapshot()["state"] == "running", 10, "wfsproc to report frames are back")
+    # re-created input: the camera replaces its stream; wfsproc re-attaches and goes on
+    old = cam.wfsim
+    cam.wfsim = streams.create(old.name, cam.shape, np.float32)
+    old.close()
+    k = cam.frame()
+    return reason, k, st.snapshot()
+
+
+def test_the_fast_path_reports_a_gap_and_follows_a_re_created_input(tmp_path):
+    reason, k, snap = _run(tmp_path, True, _gap_then_back)
+    assert "no input frame" in reason
+    assert k == 1 and snap["state"] == "running"  # frame 1 of the new segment reached the DM
+
+
+def _sigterm(conf, cam):
+    cam.frame()
+    pids = runctl.loop_pids(conf)
+    for proc in PROCS:
+        os.kill(pids[proc], signal.SIGTERM)
+    for proc in PROCS:
+        wait_for(lambda: not os.path.exists(f"/proc/{pids[proc]}") or _zombie(pids[proc]), 5.0,
+                              f"{proc} to exit on SIGTERM")
+    logs = {p: (Path(conf.loop.run_dir) / "logs" / f"{p}.log").read_text() for p in PROCS}
+    return logs
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in "ZX"
+    except FileNotFoundError:
+        return True
+
+
+def test_every_fast_process_stops_cleanly_on_sigterm(tmp_path):
+    logs = _run(tmp_path, True, _sigterm)
+    for proc, text in logs.items():
+        assert text.rstrip().endswith("stopped"), f"{proc} log ends: {text[-300:]}"
+        assert "ignored SIGTERM" not in text and "Traceback" not in text
