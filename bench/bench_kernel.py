@@ -3,8 +3,9 @@ version of the same computation (rtc.optics.reference.NumpyCamera), in the same 
 
     .venv/bin/python bench/bench_kernel.py [--conf FILE] [--frames N] [--json OUT]
 
-Prints median, p99 and max per frame (us) for both, the ratio numpy/kernel, and the 150 us
-target. The DM surface changes every frame (a slow random walk of 20 Zernikes), as in the loop.
+Prints median, p99 and max per frame (us) for both, wall clock and thread CPU time (the CPU
+time is what the frame costs, whatever else the machine runs), the ratios numpy/kernel, and the
+150 us target. The DM surface changes every frame (a slow random walk of 20 Zernikes), as in the loop.
 """
 
 from __future__ import annotations
@@ -34,13 +35,17 @@ def _surfaces(model, n: int, seed: int) -> np.ndarray:
     return (coeffs @ z).reshape(n, *model.dm_shape).astype(np.float32)
 
 
-def _time(render, surfaces, out) -> np.ndarray:
-    ts = np.empty(len(surfaces))
+def _time(render, surfaces, out) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-clock and thread-CPU time per frame, us (CPU time excludes preemption by other processes)."""
+    wall = np.empty(len(surfaces))
+    cpu = np.empty(len(surfaces))
     for i, s in enumerate(surfaces):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         render(s, out)
-        ts[i] = time.perf_counter_ns() - t0
-    return ts / 1e3
+        wall[i] = time.perf_counter_ns() - t0
+        cpu[i] = time.thread_time_ns() - c0
+    return wall / 1e3, cpu / 1e3
 
 
 def _stats(ts: np.ndarray) -> dict:
@@ -63,25 +68,35 @@ def main(argv: list[str] | None = None) -> int:
     _time(kern.render, surfaces[:200], out)
     _time(ref.render, surfaces[:200], out)
     # interleave blocks so both see the same machine load
-    tk, tn = [], []
+    tk, tn, ck, cn = [], [], [], []
     for block in np.array_split(np.arange(args.frames), 10):
-        tk.append(_time(kern.render, surfaces[block], out))
-        tn.append(_time(ref.render, surfaces[block], out))
-    tk, tn = np.concatenate(tk), np.concatenate(tn)
+        w, c = _time(kern.render, surfaces[block], out)
+        tk.append(w)
+        ck.append(c)
+        w, c = _time(ref.render, surfaces[block], out)
+        tn.append(w)
+        cn.append(c)
+    tk, tn, ck, cn = (np.concatenate(x) for x in (tk, tn, ck, cn))
     res = {"frames": args.frames, "kernel": _stats(tk), "numpy": _stats(tn),
+           "kernel_cpu": _stats(ck), "numpy_cpu": _stats(cn),
            "ratio_numpy_over_kernel_median": float(np.median(tn) / np.median(tk)),
+           "ratio_numpy_over_kernel_cpu_median": float(np.median(cn) / np.median(ck)),
            "target_us": TARGET_US, "pupil_pixels": int(model.pupil_index.size),
            "detector_shape": list(kern.shape), "cpu_count": os.cpu_count(),
            "load_average": list(os.getloadavg())}
     print(f"camera kernel, {args.frames} frames, pupil {model.pupil_samples}^2 ({res['pupil_pixels']} pupil px), "
-          f"detector {kern.shape[0]}x{kern.shape[1]}, load average {res['load_average'][0]:.2f}")
-    print(f"{'':10s} {'median':>9s} {'p99':>9s} {'max':>9s}   (us per frame)")
-    for name in ("kernel", "numpy"):
+          f"detector {kern.shape[0]}x{kern.shape[1]}, load average {res['load_average'][0]:.2f} "
+          f"on {os.cpu_count()} CPUs")
+    print(f"{'':12s} {'median':>9s} {'p99':>9s} {'max':>9s}   (us per frame)")
+    for name, label in (("kernel", "kernel wall"), ("numpy", "numpy wall"), ("kernel_cpu", "kernel CPU"),
+                        ("numpy_cpu", "numpy CPU")):
         s = res[name]
-        print(f"{name:10s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['max_us']:9.1f}")
+        print(f"{label:12s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['max_us']:9.1f}")
     ok = res["kernel"]["median_us"] <= TARGET_US
-    print(f"numpy / kernel (median): {res['ratio_numpy_over_kernel_median']:.1f}x;  target {TARGET_US:g} us: "
-          f"{'met' if ok else 'NOT met'}")
+    print(f"numpy / kernel (median): wall {res['ratio_numpy_over_kernel_median']:.1f}x, CPU "
+          f"{res['ratio_numpy_over_kernel_cpu_median']:.1f}x;  target {TARGET_US:g} us (wall median): "
+          f"{'met' if ok else 'NOT met'}" + ("" if res["load_average"][0] < os.cpu_count() else
+                                               "  [machine overloaded: wall times include preemption]"))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     return 0
