@@ -52,7 +52,8 @@ def test_every_poke_is_answered_one_or_two_frames_after_the_frames_already_in_fl
 @pytest.mark.parametrize("L", [2.2, 0.6])
 def test_the_delay_spreads_over_one_frame_above_the_readout_latency(results, L):
     f = results[L]["delay_frames"]
-    assert L <= f["min"] and f["median"] <= L + 1.3
+    # (a camera that wakes late for its sample catches a poke a little early: hence L - 0.3)
+    assert L - 0.3 <= f["min"] and f["median"] <= L + 1.3
     assert 0.5 < f["max"] - f["min"] < 1.6     # uniform poke phases: the spread of one frame
 
 

@@ -392,7 +392,7 @@ def figure(result: dict):
              label=f"model ((1 - phase) + L) T, +T if the DM update ({1e3 * hop * T:.0f} us) misses the sample")
     ax2.set_xlabel("poke phase within the camera's sampling period")
     ax2.set_ylabel("delay (ms)")
-    ax2.legend(fontsize=8, loc="upper right")
+    ax2.legend(fontsize=8, loc="lower left")
     ax2.set_title("Delay vs when the poke lands")
     fig.tight_layout()
     return fig
