@@ -44,7 +44,7 @@ def to_json_ready(value: Any) -> Any:
 
 
 def telemetry_message(loop: str, proc: str, snapshot: dict, seq: int, latency_ms: float | None = None) -> dict:
-    """The telemetry record of one process.
+    """The telemetry record of one process (`encode` makes it JSON-ready).
 
     Parameters
     ----------
@@ -62,7 +62,7 @@ def telemetry_message(loop: str, proc: str, snapshot: dict, seq: int, latency_ms
     msg["extra"] = dict(snapshot.get("extra") or {})
     if latency_ms is not None:
         msg["latency_ms"] = latency_ms
-    return to_json_ready(msg)
+    return msg
 
 
 def encode(msg: dict) -> bytes:
