@@ -34,6 +34,14 @@ def _conf_variant(conf, tmp: Path, name: str, control: dict):
     return config.load(path)
 
 
+def _free_dm() -> int:
+    """A DM index no stream in /dev/shm uses (other loops may run on this machine)."""
+    import streams
+
+    used = {i.name[2:4] for i in streams.list_streams() if i.name.startswith("dm")}
+    return next(k for k in range(99, 0, -1) if f"{k:02d}" not in used)
+
+
 def _frames(conf) -> int:
     from rtc.params import StatusBlock
 
@@ -59,7 +67,7 @@ def run(tmp: Path, hadamard: bool = False) -> dict:
     from rtc.calib import measured
     from rtc.calib.acquire import Settings
 
-    conf = make_conf(tmp, "calrep", {"control.nmodes": 20, "control.svd_modes": 12})
+    conf = make_conf(tmp, "calrep", {"control.nmodes": 20, "control.svd_modes": 12, "loop.dm_index": _free_dm()})
     res: dict = {"rate_hz": conf.loop.rate_hz, "calibration": conf.calibration.to_dict()}
     with running_loop(tmp, conf=conf, procs=("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")):
         model = optics.load_model(conf)
@@ -113,6 +121,9 @@ def figure(res: dict, path: Path) -> None:
     ax.axvline(kept + 0.5, color="0.5", lw=0.8)
     ax.text(kept + 0.7, 0.3, f"{kept} control modes kept", color="0.3", fontsize=8)
     ax.axhline(0.1, color="0.5", lw=0.8, ls="--")
+    ax.set_ylim(1e-4, 1.5)
+    ax.text(1, 1.5e-4, "the 19th singular value (off the scale) is null: the normalised fluxes sum to 1",
+            fontsize=7, color="0.3")
     ax.set_xlabel("singular value index")
     ax.set_ylabel("singular value / largest")
     ax.set_title("Measured push-pull response matrices (1 kHz loop)")
@@ -128,10 +139,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rtc.calib.report", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs/figures", help="folder for calib_sv.png and calib.json")
     ap.add_argument("--hadamard", action="store_true", help="also measure the Hadamard (zonal) matrix (~2048 probes)")
+    ap.add_argument("--replot", action="store_true", help="only redraw the figure from OUT/calib.json")
     args = ap.parse_args(argv)
+    out = Path(args.out)
+    if args.replot:
+        figure(json.loads((out / "calib.json").read_text()), out / "calib_sv.png")
+        return 0
     with tempfile.TemporaryDirectory(prefix="calrep") as tmp:
         res = run(Path(tmp), args.hadamard)
-    out = Path(args.out)
     figure(res, out / "calib_sv.png")
     (out / "calib.json").write_text(json.dumps(res, indent=1))
     fc = res["full_calibration"]
