@@ -228,7 +228,7 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
                    "err_model_loop_cmat": float(np.linalg.norm(m_cmat - eye)),
                    "diff_measured_model": float(np.linalg.norm(fit["M"] - m_op)),
                    "lag_frames": fit["lag"], "fit_residual_rms": fit["residual_rms"], "frames": fit["frames"],
-                   "gaps": fit["gaps"], "M_measured": fit["M"], "M_model": m_op,
+                   "gaps": fit["gaps"], "retried_modes": fit["retried_modes"], "M_measured": fit["M"], "M_model": m_op,
                    "operating_point_rms": float(np.sqrt(np.mean(fit["operating_point"] ** 2)))}
             rows.append(row)
             print(f"stability: {d:g} days: err measured {row['err_measured']:.3f}, model {row['err_model']:.3f} "
@@ -256,6 +256,9 @@ def plot(res: dict, path) -> None:
     d = [r["days"] for r in rows]
     ax[0].plot(d, [r["err_model"] for r in rows], "s--", label="model (operating point)")
     ax[0].plot(d, [r["err_model_flat"] for r in rows], ":", color="grey", label="model (flat DM)")
+    if "err_model_loop_cmat" in rows[0]:
+        ax[0].plot(d, [r["err_model_loop_cmat"] for r in rows], "^:", color="C2", ms=4,
+                   label="model An, the loop's A0+")
     ax[0].plot(d, [r["err_measured"] for r in rows], "o", label="selfRM, closed loop")
     ax[0].set_xlabel("simulated drift, days")
     ax[0].set_ylabel("err = |A0+ An - I|_F")
