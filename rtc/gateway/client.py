@@ -19,19 +19,20 @@ import numpy as np
 import zenoh
 
 from rtc.gateway import streamcodec, telemetry
-from rtc.gateway.errors import GatewayError, NoAnswerError, RefusedError, UnreachableError
+from rtc.gateway.errors import NoAnswerError, RefusedError, UnreachableError
 from rtc.gateway.keys import liveliness_key, param_key, split_proc_key, stream_key, telemetry_key
 from rtc.gateway.session import client_config, zenoh_message
 
 __all__ = ["Client"]
 
 
-def _error_text(payload: bytes) -> str:
+def _gateway_error(payload: bytes) -> str | None:
+    """The message of a gateway error reply ``{"error": ...}``; None for zenoh's own (e.g. "Timeout")."""
     try:
         obj = json.loads(payload)
-        return str(obj["error"]) if isinstance(obj, dict) and "error" in obj else str(obj)
     except (ValueError, TypeError):
-        return payload.decode(errors="replace")
+        return None
+    return str(obj["error"]) if isinstance(obj, dict) and "error" in obj else None
 
 
 class Client:
@@ -96,14 +97,16 @@ class Client:
             if r.ok is not None:
                 out.append((str(r.ok.key_expr), r.ok.payload.to_bytes()))
             else:
-                errors.append(_error_text(r.err.payload.to_bytes()))
-        if errors:
-            raise RefusedError(errors[0])
-        if not out:
+                errors.append(_gateway_error(r.err.payload.to_bytes()))
+        refused = [e for e in errors if e is not None]
+        if refused:
+            raise RefusedError(refused[0])
+        if not out:  # nothing, or only zenoh's own errors (a timeout)
+            maybe = " (a set may still have been applied: check with a get)" if payload else ""
             raise NoAnswerError(
-                f"no answer for {selector} within {self.timeout:g} s from {', '.join(self.connect)}; "
+                f"no answer for {selector} within {self.timeout:g} s from {', '.join(self.connect)}{maybe}; "
                 f"is processes.gateway running for loop {self.loop!r}?")
-        return out
+        return out  # the answers that came; a timeout after them only means no more would
 
     def get(self, proc: str, name: str) -> dict:
         """The record of one parameter: name, value, min, max, doc, unit, type, readonly, size."""
