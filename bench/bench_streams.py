@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tempfile
@@ -102,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="skip the third variant (Python relays without the package's logic)")
     ap.add_argument("--out", default=str(REPO / "run" / "bench" / "streams.json"))
     a = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # so the finally blocks clean up
+    for entry in streams.remove_stale(prefix="bench"):  # what a killed earlier run left
+        print(f"removed stale {entry}")
     print(f"relay: {a.hops} hops of {a.nelem} float32 between {a.hops + 1} processes, "
           f"{a.rounds} x {a.frames} frames a run, first {a.warmup} of each left out")
     results = {}
