@@ -166,6 +166,7 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
         "rate_hz": rate,
         "seconds": dt,
         "frames": int(s1["camsim"]["loop_count"] - s0["camsim"]["loop_count"]),
+        "processed": {p: int(s1[p]["loop_count"] - s0[p]["loop_count"]) for p in RT},
         "missed": {p: int(s1[p]["missed_frames"] - s0[p]["missed_frames"]) for p in RT},
         "cpu_percent": {p: 100.0 * (c1[p] - c0[p]) / hz / dt for p in RT},
         "e2e": pct(e2e),
@@ -178,26 +179,36 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
     }
 
 
-def max_rate(conf, start: float, seconds: float, ceiling: float = 20000.0) -> dict:
-    """Highest camera rate with no missed frame over `seconds` (doubling, then bisection)."""
+SWEEP_HZ = (1000.0, 2000.0, 3000.0, 4000.0, 5000.0, 6000.0, 8000.0, 10000.0)
+
+
+def max_rate(conf, seconds: float, rates=SWEEP_HZ) -> dict:
+    """Highest camera rate with no missed frame over `seconds`, by a sweep of `rates`.
+
+    A sweep rather than a bisection: on a shared machine a rate can miss a frame by bad luck
+    while a higher one does not, and the sweep shows it. Also reported: the highest rate whose
+    missed fraction (all processes) stays under 0.1 %, and whether the loop kept up at all
+    (dmcomb summed >= 99 % of camsim's frames, camsim made >= 98 % of its rate). The sweep stops after two rates that did not keep up.
+    """
     tried = []
-
-    def clean_at(rate: float) -> bool:
+    behind = 0
+    for rate in rates:
         r = measure(conf, seconds, rate)
-        ok = sum(r["missed"].values()) == 0 and r["frames"] >= 0.99 * rate * seconds
-        tried.append({"rate_hz": rate, "ok": ok, "missed": r["missed"], "frames": r["frames"]})
-        print(f"  {rate:7.0f} Hz: {'clean' if ok else 'missed ' + str(sum(r['missed'].values()))}", flush=True)
-        return ok
-
-    lo, hi = 0.0, start
-    while hi <= ceiling and clean_at(hi):
-        lo, hi = hi, hi * 2
-    for _ in range(3):
-        mid = round((lo + hi) / 2, -1)
-        if mid <= lo or mid >= hi:
+        missed = sum(r["missed"].values())
+        frames = max(r["frames"], 1)
+        kept_up = r["processed"]["dmcomb"] >= 0.99 * r["frames"] and r["frames"] >= 0.98 * rate * r["seconds"]
+        tried.append({"rate_hz": rate, "clean": missed == 0 and kept_up, "missed": r["missed"],
+                      "missed_fraction": missed / frames, "frames": r["frames"], "kept_up": kept_up,
+                      "e2e": r["e2e"], "cpu_total_percent": sum(r["cpu_percent"].values())})
+        print(f"  {rate:7.0f} Hz: missed {missed:5d} ({100 * missed / frames:.3f} %), "
+              f"e2e median {r['e2e']['median_us']:.0f} us, {'kept up' if kept_up else 'fell behind'}", flush=True)
+        behind = 0 if kept_up else behind + 1
+        if behind >= 2:
             break
-        lo, hi = (mid, hi) if clean_at(mid) else (lo, mid)
-    return {"max_clean_rate_hz": lo, "tried": tried}
+    clean = [t["rate_hz"] for t in tried if t["clean"]]
+    low = [t["rate_hz"] for t in tried if t["kept_up"] and t["missed_fraction"] < 1e-3]
+    return {"max_clean_rate_hz": max(clean, default=0.0), "max_rate_missed_under_0.1pct_hz": max(low, default=0.0),
+            "tried": tried}
 
 
 def c_relay(exe: str, rate: float, frames: int, fifo: int) -> dict:
@@ -245,7 +256,7 @@ def run_path(conf, seconds: float, search: bool, search_seconds: float) -> dict:
         res = measure(conf, seconds)
         if search:
             print("max-rate search:", flush=True)
-            res["max_rate"] = max_rate(conf, 2 * conf.loop.rate_hz, search_seconds)
+            res["max_rate"] = max_rate(conf, search_seconds)
     finally:
         runctl.stop(conf, quiet=True)
     return res
@@ -306,8 +317,9 @@ def main(argv=None) -> int:
                             for r in runs.values()))
     for path, r in runs.items():
         if r.get("max_rate"):
-            print(f"\nhighest clean rate ({path}): {r['max_rate']['max_clean_rate_hz']:.0f} Hz "
-                  f"({a.search_seconds:.0f} s per rate)")
+            m = r["max_rate"]
+            print(f"\nhighest rate ({path}, {a.search_seconds:.0f} s per rate): no missed frame "
+                  f"{m['max_clean_rate_hz']:.0f} Hz; under 0.1 % missed {m['max_rate_missed_under_0.1pct_hz']:.0f} Hz")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
               "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,

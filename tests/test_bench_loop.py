@@ -1,0 +1,49 @@
+"""The loop benchmark's arithmetic (bench/bench_loop.py): grid jitter, per-hop join, percentiles."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+from bench_loop import hop_latencies, jitter_us, pct  # noqa: E402
+
+
+def _stamps(cnt, t_ns):
+    """(source_cnt, write_time_ns, source_time_ns) rows as the recorder keeps them."""
+    cnt = np.asarray(cnt, np.int64)
+    t = np.asarray(t_ns, np.int64)
+    return np.stack([cnt, t, t], axis=1)
+
+
+def test_grid_jitter_is_the_offset_from_the_frame_grid_even_after_a_skipped_slot():
+    rng = np.random.default_rng(3)
+    slots = np.array([0, 1, 2, 4, 5, 6, 9, 10])  # slots 3, 7, 8 skipped by the camera
+    offsets_us = rng.uniform(-200, 200, slots.size)
+    offsets_us -= np.median(offsets_us)
+    t = 5_000_000_000 + slots * 1_000_000 + np.round(offsets_us * 1e3).astype(np.int64)
+    dev = jitter_us(_stamps(np.arange(1, slots.size + 1), t), 1000.0)
+    np.testing.assert_allclose(dev - np.median(dev), offsets_us - np.median(offsets_us), atol=1e-3)
+
+
+def test_hops_are_joined_on_the_camera_frame_counter_and_skip_frames_a_stage_missed():
+    t0 = 1_000_000
+    rec = {
+        "wfsim": _stamps([1, 2, 3, 4], [t0, t0 + 1000_000, t0 + 2000_000, t0 + 3000_000]),
+        "wfssig": _stamps([1, 2, 4], [t0 + 10_000, t0 + 1020_000, t0 + 3030_000]),  # frame 3 missed
+        "modeval": _stamps([1, 2, 4], [t0 + 15_000, t0 + 1025_000, t0 + 3040_000]),
+        "loopch": _stamps([1, 2, 4], [t0 + 20_000, t0 + 1030_000, t0 + 3050_000]),
+        "dm": _stamps([1, 2, 4], [t0 + 30_000, t0 + 1040_000, t0 + 3060_000]),
+    }
+    hops = hop_latencies(rec)
+    np.testing.assert_allclose(hops["wfsim->wfssig"], [10.0, 20.0, 30.0])
+    np.testing.assert_allclose(hops["wfssig->modeval"], [5.0, 5.0, 10.0])
+    np.testing.assert_allclose(hops["loopch->dm"], [10.0, 10.0, 10.0])
+
+
+def test_percentiles_of_an_empty_sample_are_nan_not_an_error():
+    s = pct(np.zeros(0))
+    assert s["n"] == 0 and np.isnan(s["median_us"])
+    s = pct(np.arange(1001, dtype=float))
+    assert (s["median_us"], s["p99_us"], s["max_us"]) == (500.0, 990.0, 1000.0)
