@@ -116,3 +116,10 @@ def test_control_products_from_a_stored_response_matrix_carry_its_header(tmp_pat
     from astropy.io import fits
     h = fits.getheader(tmp_path / "cmat.fits")
     assert h["BASIS"] == "zernike" and h["AMPLRAD"] == 0.05 and h["NMODES"] == 12 and "DATE" in h and "CONFHASH" in h
+
+
+@pytest.mark.parametrize("step", ["run_dark", "run_ref"])
+def test_averaging_no_frame_is_refused_before_touching_the_loop(tmp_path, step):
+    conf = make_conf(tmp_path)
+    with pytest.raises(CalibrationError, match="0 frames"):
+        getattr(measured, step)(conf, nframes=0)

@@ -33,6 +33,14 @@ def _folder(conf: Section, folder) -> Path:
     return Path(folder) if folder is not None else Path(conf.loop.calib_dir)
 
 
+def _nframes(value, default: int, what: str) -> int:
+    if value is None:
+        return int(default)
+    if value < 1:
+        raise CalibrationError(f"{what}: {value} frames; average at least 1")
+    return int(value)
+
+
 def basis_modes(conf: Section, model) -> np.ndarray:
     """The conf's control basis as DM surfaces, (nmodes, 50, 50) um per rad RMS."""
     from rtc import optics
@@ -42,7 +50,7 @@ def basis_modes(conf: Section, model) -> np.ndarray:
 
 def run_dark(conf: Section, folder=None, nframes: int | None = None, load: bool = True) -> Calibration:
     """Measure the dark, write dark.fits, load it into ``{loop}_wfsdark``."""
-    n = nframes or conf.calibration.dark_frames
+    n = _nframes(nframes, conf.calibration.dark_frames, "dark")
     t0 = time.monotonic()
     with LoopSession(conf) as s:
         f0 = s.camera_frame()
@@ -58,7 +66,7 @@ def run_dark(conf: Section, folder=None, nframes: int | None = None, load: bool 
 
 def run_ref(conf: Section, folder=None, nframes: int | None = None, load: bool = True) -> Calibration:
     """Measure the reference (flat DM, loop open), write ref.fits, load it into ``{loop}_wfsref``."""
-    n = nframes or conf.calibration.ref_frames
+    n = _nframes(nframes, conf.calibration.ref_frames, "reference")
     t0 = time.monotonic()
     with LoopSession(conf) as s:
         f0 = s.camera_frame()
