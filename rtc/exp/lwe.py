@@ -31,6 +31,7 @@ __all__ = ["run_lwe", "dof_sensed", "phase_projection", "PISTONS"]
 PISTONS = (0, 3, 6, 9)     # rows of the piston of segments 1..4 in the LWE basis
 FULL_AMPLITUDES = tuple(np.round(np.linspace(-2.0, 2.0, 17), 3))
 QUICK_AMPLITUDES = (-0.3, -0.15, 0.15, 0.3)
+MAP_RAD = 0.5
 
 
 def dof_sensed(rm: np.ndarray, threshold: float = 0.1) -> tuple[int, np.ndarray]:
@@ -84,8 +85,9 @@ def run_lwe(conf: Section, pistons=PISTONS, amplitudes=FULL_AMPLITUDES, threshol
                 points.append({"mode": row, "segment": row // 3 + 1, "amp": float(amp), "mean": float(p["mean"][0]),
                                "std": float(p["std"][0]), "tripped": p["tripped"], "stable": ok})
                 print(f"lwe: segment {row // 3 + 1} piston {amp:+.2f} rad -> correction {p['mean'][0]:+.3f}", flush=True)
-        # the paper's right panel: an injected piston and the correction the loop applies
-        write_channel(conf, 2, (1.0 * basis[pistons[0]]).astype(np.float32))
+        # the paper's right panel: an injected piston and the correction the loop applies (0.5 rad:
+        # inside the stable range of every segment on this bench)
+        write_channel(conf, 2, (MAP_RAD * basis[pistons[0]]).astype(np.float32))
         loop.close_loop(zero=True)
         time.sleep(settle_s)
         maps = {"injected": model.phase_from_surface(basis[pistons[0]]),
@@ -119,7 +121,8 @@ def plot(res: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 4, figsize=(14, 3.4))
+    maps = {k: np.asarray(v, float) for k, v in (res.get("maps") or {}).items()}
+    fig, ax = plt.subplots(1, 4 if maps else 2, figsize=(14 if maps else 7.5, 3.4))
     frac = res["expected_fraction"]
     ax[0].plot([-2, 2], [-2 * frac, 2 * frac], "--", color="grey", label=f"y = {frac:.3f} x")
     for seg in res["per_segment"]:
@@ -137,12 +140,11 @@ def plot(res: dict, path) -> None:
     ax[1].set_title(f"{res['dof_sensed']} of 11 DOF above {res['threshold']} s_max", fontsize=9)
     ax[1].set_xlabel("singular value #")
     ax[1].legend(fontsize=7)
-    maps = res["maps"]
     if maps:
         lim = np.nanmax(np.abs(maps["injected"]))
         for a, key in ((ax[2], "injected"), (ax[3], "correction")):
             im = a.imshow(maps[key], origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim)
-            a.set_title(f"{key} (sign flipped)" if key == "correction" else "injected: segment 1 piston, 1 rad",
+            a.set_title(f"{key} (sign flipped)" if key == "correction" else f"injected: segment 1 piston, {MAP_RAD} rad",
                         fontsize=9)
             a.set_xticks([])
             a.set_yticks([])
