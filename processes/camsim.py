@@ -9,6 +9,7 @@ the grid; a deadline missed by more than a period counts as missed frames and is
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 
@@ -90,6 +91,9 @@ def main(argv=None) -> int:
         if pending and pending[0][0] <= now:
             t_r, ib = pending.popleft()
             out.write(bufs[ib])
+            # a reader woken on this CPU has our priority and would wait for our next sleep
+            # (~20 us of Python): let it run first (returns at once if nobody is waiting)
+            os.sched_yield()
             rt.status.set_extra("late_us", (now - t_r) * 1e-3)
             continue
 

@@ -2,9 +2,10 @@
 
 One semaphore on all eight channels, as on the Python path. A channel is copied (seqlock) only
 when its counter moved since the copy held, so a frame costs one 10 kB copy (the loop channel)
-instead of eight; the sum itself is `rtc.dm.combine_into`. The output carries the loop
-channel's source stamp when that channel brought the update; loop frames the sum never saw are
-the missed frames. Latency statistics over the last 1000 loop frames are Python's, every
+instead of eight, and is classified once per copy (all zero, finite, non-finite), so the sum
+(`sum_channels`, the arithmetic of `rtc.dm.combine_into`) skips idle channels and re-checks none.
+The output carries the loop channel's source stamp when that channel brought the update; loop
+frames the sum never saw are the missed frames. Latency statistics over the last 1000 loop frames are Python's, every
 housekeeping return.
 """
 
@@ -14,7 +15,6 @@ import numba
 import numpy as np
 
 import streams
-from rtc.dm import combine_into
 from rtc.fast import core
 from rtc.fast.bind import PARAM_VERSION, header, payload
 from rtc.fast.core import C_DRY, C_PVER, C_SLOTS, C_STAMP, C_USER, R_DRY, R_FRAME, R_PARAMS, R_SLOTS, R_TORN
@@ -29,6 +29,8 @@ C_ACC8 = C_USER        # 8 words: frames_written consumed, per channel
 C_HAVE8 = C_USER + 8   # 8 words: frames_written of the copy held, per channel (-1: none)
 C_LOOPCNT = C_USER + 16  # loop-channel frames_written last summed
 C_NLAT = C_USER + 17     # loop frames whose latency is in the ring
+C_KIND8 = C_USER + 18    # 8 words: what the copy held of each channel is (ZERO, NONZERO, NONFINITE)
+ZERO, NONZERO, NONFINITE = 0, 1, 2
 NLAT = 1000
 
 
@@ -52,6 +54,49 @@ def next_any(ctl, ts, sigset, sem, hdrs):
                 new = new or hdrs[c][FW] > ctl[C_ACC8 + c] or hdrs[c][FLAGS] != 0
             if not new:
                 return core.R_TIMEOUT
+
+
+@numba.njit(nogil=True, cache=True)
+def kind_of(x):
+    """ZERO (all zeros), NONZERO (finite) or NONFINITE (a NaN or inf somewhere)."""
+    k = ZERO
+    for i in range(x.shape[0]):
+        v = x[i]
+        if not np.isfinite(v):
+            return NONFINITE
+        if v != 0.0:
+            k = NONZERO
+    return k
+
+
+@numba.njit(nogil=True, cache=True)
+def sum_channels(ctl, buf, enabled, stroke, out):
+    """`rtc.dm.combine_into` on the channel copies, skipping all-zero ones (kinds from ``ctl``).
+
+    Returns (bit mask of the enabled channels left out as non-finite, actuators clipped).
+    """
+    out[:] = 0.0
+    bad = 0
+    for c in range(buf.shape[0]):
+        if not (enabled >> c) & 1:
+            continue
+        kind = ctl[C_KIND8 + c]
+        if kind == NONFINITE:
+            bad |= 1 << c
+        elif kind == NONZERO:
+            row = buf[c]
+            for i in range(out.shape[0]):
+                out[i] += row[i]
+    clipped = 0
+    for i in range(out.shape[0]):
+        v = out[i]
+        if v > stroke:
+            out[i] = stroke
+            clipped += 1
+        elif v < -stroke:
+            out[i] = -stroke
+            clipped += 1
+    return bad, clipped
 
 
 @numba.njit(nogil=True, cache=True)
@@ -79,12 +124,13 @@ def dmcomb_loop(ctl, ts, sigset, sem, hdrs, pays, buf, buf3, out, outflat, pv, o
                 if not read_frame(h, pays[c], buf[c], stamp):
                     return R_TORN
                 ctl[C_HAVE8 + c] = stamp[0]
+                ctl[C_KIND8 + c] = kind_of(buf[c])
                 if c == LOOP_CHANNEL:
                     src_cnt = stamp[2]
                     src_time = stamp[3]
             if ctl[C_HAVE8 + c] > ctl[C_ACC8 + c]:
                 ctl[C_ACC8 + c] = ctl[C_HAVE8 + c]
-        bad, clipped = combine_into(buf3, np.int64(pv[0]), pv[1], out)
+        bad, clipped = sum_channels(ctl, buf, np.int64(pv[0]), pv[1], outflat)
         missed = 0
         have = ctl[C_HAVE8 + LOOP_CHANNEL]
         if have > ctl[C_LOOPCNT]:  # the loop channel brought this update
