@@ -80,18 +80,25 @@ def phase(conf, seconds: float, pid: int | None = None) -> dict:
 
 
 def start_gateway(conf) -> subprocess.Popen:
+    """Start processes.gateway, its output to ``{run_dir}/logs/gateway-bench-N.out``; wait until it serves."""
+    logs = Path(conf.loop.run_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    log = logs / f"gateway-bench-{len(list(logs.glob('gateway-bench-*.out')))}.out"
+    out = open(log, "w")
     p = subprocess.Popen([sys.executable, "-m", "processes.gateway", "--conf", str(conf.path)],
-                         cwd=str(config.PROJECT_ROOT), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    line = p.stdout.readline()
-    if not line.startswith("gateway: loop"):
-        raise RuntimeError(f"gateway did not start: {line}{p.stdout.read() if p.poll() is not None else ''}")
+                         cwd=str(config.PROJECT_ROOT), stdout=out, stderr=subprocess.STDOUT, text=True)
+    out.close()
+    deadline = time.monotonic() + 120
+    while "gateway: loop" not in log.read_text():
+        if p.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"gateway did not start: {log.read_text()[-2000:]}")
+        time.sleep(0.05)
     return p
 
 
 def stop_gateway(p: subprocess.Popen, sig=signal.SIGTERM) -> None:
     p.send_signal(sig)
     p.wait(20)
-    p.stdout.close()
 
 
 def first_use(conf, client: Client, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
@@ -251,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sets", type=int, default=20, help="gain sets to time")
     ap.add_argument("--out", default=str(config.PROJECT_ROOT / "run" / "bench" / "gateway.json"))
     args = ap.parse_args(argv)
+    # the frame reader and the setter thread share the GIL: hand it over within a fraction of a
+    # frame, or the reader misses the very frames around the switch (Python's default is 5 ms)
+    sys.setswitchinterval(0.0002)
     res = run(args.seconds, args.sets)
     report(res)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
