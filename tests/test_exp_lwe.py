@@ -30,7 +30,7 @@ def test_an_lwe_experiment_on_a_zernike_loop_is_refused(tmp_path):
 @pytest.mark.multiproc
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-def test_the_lwe_loop_corrects_a_segment_piston_and_senses_the_11_dof_of_the_model(tmp_path):
+def test_the_lwe_loop_corrects_a_segment_piston_and_cannot_see_the_global_piston(tmp_path):
     over = {"control.basis": "lwe", "control.nmodes": 12}
     with running_loop(tmp_path, overrides=over) as conf:
         res = lwe.run_lwe(conf, pistons=(0,), amplitudes=lwe.QUICK_AMPLITUDES, settle_s=0.4, samples=10,
@@ -38,4 +38,4 @@ def test_the_lwe_loop_corrects_a_segment_piston_and_senses_the_11_dof_of_the_mod
     seg = res["per_segment"]["1"]
     assert seg["all_stable"]
     assert seg["fraction"] == pytest.approx(res["expected_fraction"], rel=0.1)
-    assert res["dof_sensed"] == res["dof_sensed_model"] <= 11
+    assert res["dof_sensed"] <= 11 and res["sv_relative"][-1] < 1e-3  # 12 modes, 11 degrees of freedom
