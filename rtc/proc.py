@@ -104,9 +104,11 @@ class RTProcess:
         self.loop = self.conf.loop.name
         self.alive = True
         self._in_gap = False
+        self.log_pending = ""
         self._log_setup()
         init = initial(self.conf) if callable(initial) else (initial or {})
         table = params(self.conf) if callable(params) else params
+        init.update(self._inherited(table))
         self.params = ParamBlock.create(self.loop, name, table, initial=init)
         self.status = StatusBlock.create(self.loop, name, extra=extra)
         self.status.set_state("starting")
@@ -114,6 +116,8 @@ class RTProcess:
         signal.signal(signal.SIGINT, self._on_signal)
         _set_timer_slack()
         self.log.info("pid %d, conf %s, loop %s", os.getpid(), self.conf.path, self.loop)
+        if self.log_pending:
+            self.log.warning(self.log_pending)
 
     # ----------------------------------------------------------------- set-up
     def _log_setup(self) -> None:
@@ -128,6 +132,37 @@ class RTProcess:
         sh.setFormatter(fmt)
         self.log.handlers[:] = [fh, sh]
         self.log.propagate = False
+
+    def _inherited(self, table) -> dict:
+        """Values a crashed predecessor left in its parameter block (a restart keeps the tuning).
+
+        Only a block whose owner is dead is taken up (a clean stop removes its block, so a fresh
+        start gets the conf's values); each value is checked against this table and dropped if
+        it does not fit (a parameter renamed, resized or out of the new range).
+        """
+        try:
+            old = ParamBlock.open(self.loop, self.name)
+        except Exception:  # no block, or an unreadable one: nothing to inherit
+            return {}
+        try:
+            if old.owner_alive():
+                return {}
+            values = old.values()
+        finally:
+            old.close()
+        kept = {}
+        for p in table:
+            if p.readonly or not hasattr(values, p.name):
+                continue
+            v = getattr(values, p.name)
+            try:
+                p.validate(v, f"{self.loop}.{self.name}.{p.name}")
+            except Exception:
+                continue
+            kept[p.name] = v
+        if kept:
+            self.log_pending = f"took up the parameters of a crashed predecessor: {', '.join(sorted(kept))}"
+        return kept
 
     def _on_signal(self, signum, frame) -> None:
         self.alive = False

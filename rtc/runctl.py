@@ -85,10 +85,24 @@ def loop_streams(conf) -> list[str]:
     return [i.name for i in streams.list_streams() if i.name.startswith(prefix) or i.name.startswith(dm)]
 
 
+def dm_users(conf) -> dict[str, int]:
+    """Streams of this loop's DM whose writer is alive but not a process of this loop.
+
+    Two loops must not share a DM index: this is what start refuses on.
+    """
+    ours = set(loop_pids(conf).values())
+    dm = f"dm{conf.loop.dm_index:02d}disp"
+    return {i.name: i.writer_pid for i in streams.list_streams()
+            if i.name.startswith(dm) and i.writer_alive and i.writer_pid not in ours and i.writer_pid != os.getpid()}
+
+
 def clean(conf, quiet: bool = False) -> list[str]:
     """Remove every stream, semaphore and block of the loop and the stale pid files."""
     removed = []
+    busy = dm_users(conf)
     for name in loop_streams(conf):
+        if name in busy:  # another loop's live DM stream: not ours to remove
+            continue
         try:
             streams.remove(name)
             removed.append(f"stream {name}")
@@ -163,6 +177,13 @@ def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
         raise RTCError(
             f"loop {conf.loop.name} is already running ({', '.join(f'{p} pid {pid}' for p, pid in clash.items())}); "
             f"stop it first with scripts/stop.sh {conf.path}"
+        )
+    busy = dm_users(conf)
+    if busy:
+        name, pid = next(iter(busy.items()))
+        raise RTCError(
+            f"DM {conf.loop.dm_index:02d} is in use by another loop ({name} written by pid {pid}); "
+            f"give loop {conf.loop.name} its own loop.dm_index in {conf.path}"
         )
     if not running:
         clean(conf)

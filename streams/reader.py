@@ -156,7 +156,9 @@ class Reader:
         ----------
         timeout : float or None
             Seconds to wait at most (None: no limit). The semaphore wait is sliced every
-            0.15 s to check the writers' pids and the segments.
+            0.15 s to check the writers' pids and the segments. A signal that interrupts the
+            wait (after its Python handler ran) returns TIMEOUT at once, so a process's stop
+            flag is seen without a traceback.
 
         Returns
         -------
@@ -170,6 +172,10 @@ class Reader:
                 woke = True
             except posix_ipc.BusyError:
                 woke = False
+            except posix_ipc.SignalError:
+                # a signal (SIGTERM from stop.sh) interrupted the wait: its Python handler has
+                # run by now; return so the caller sees its stop flag instead of a traceback
+                return WaitResult(TIMEOUT, None if self._single else [], 0)
             if self._single:  # _new_frames inlined: this is the hot path of every process
                 s = self._s0
                 h = s._h

@@ -26,6 +26,16 @@ _counter = itertools.count()
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 
 
+def _free_dm_index(start: int) -> int:
+    """A DM index (10..99) no stream in /dev/shm uses, so concurrent test loops never share a DM."""
+    used = {f[2:4] for f in os.listdir("/dev/shm") if f.startswith("dm") and f[2:4].isdigit()}
+    for k in range(90):
+        idx = 10 + (start + k) % 90
+        if f"{idx:02d}" not in used:
+            return idx
+    raise RuntimeError("every DM index 10..99 is in use in /dev/shm")
+
+
 def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None) -> config.Section:
     """Write a copy of conf/plwfs.yaml with a private loop name, DM, run folder and port; load it.
 
@@ -35,7 +45,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None)
     name = name or f"t{os.getpid() % 10000}x{n}"
     data = yaml.safe_load(config.DEFAULT_CONF.read_text())
     data["loop"]["name"] = name
-    data["loop"]["dm_index"] = 10 + (os.getpid() + n) % 90
+    data["loop"]["dm_index"] = _free_dm_index(os.getpid() + n)
     data["loop"]["run_dir"] = str(tmp / name)
     data["loop"]["calib_dir"] = str(tmp / name / "calib")
     data["loop"]["cache_dir"] = str(config.PROJECT_ROOT / "cache")  # the model cache is shared
@@ -46,6 +56,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None)
         for k in parents:
             node = node[k]
         node[leaf] = value
+    tmp.mkdir(parents=True, exist_ok=True)
     path = tmp / f"{name}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return config.load(path)
