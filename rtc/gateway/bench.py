@@ -25,7 +25,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -101,8 +100,23 @@ def stop_gateway(p: subprocess.Popen, sig=signal.SIGTERM) -> None:
     p.wait(20)
 
 
-def first_use(conf, client: Client, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
-    """Set ctrl.gain from `old` to `new`; time the first modecmd frame computed with it.
+SETTER = """
+import sys, time
+from rtc.gateway import Client
+with Client(sys.argv[1], [sys.argv[2]], timeout=5.0) as c:
+    print("ready", flush=True)
+    for line in sys.stdin:
+        t = time.monotonic_ns()
+        c.set("ctrl", "gain", float(line))
+        print(t, time.monotonic_ns(), flush=True)
+"""
+
+
+def first_use(conf, client: subprocess.Popen, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
+    """Have the setter process `client` set ctrl.gain from `old` to `new`; time the first modecmd frame using it.
+
+    The set is made by another process (SETTER, a gateway Client), as ``rtc set`` would, so that
+    this reader does not share a GIL with it and reads every frame it can around the switch.
 
     Each modecmd frame n whose predecessor was also read, and whose modeval (same source stamp)
     was read too, gives the gain ctrl used: g = (leak cmd_(n-1) - cmd_n) / modeval_n, on the
@@ -115,12 +129,10 @@ def first_use(conf, client: Client, new: float, old: float, leak: float, timeout
     reader = streams.Reader(cmd_s)
     buf, val = np.zeros(cmd_s.shape, np.float32), np.zeros(val_s.shape, np.float32)
     prev = None  # (frame counter, cmd, used the new gain: True / False / None unknown)
-    acked: list[int] = []
-    setter = threading.Thread(target=lambda: (client.set("ctrl", "gain", new), acked.append(time.monotonic_ns())))
     try:
         cnt_at_set = cmd_s.cnt
-        t_call = time.monotonic_ns()
-        setter.start()  # in a thread: this one keeps reading every frame around the switch
+        client.stdin.write(f"{new}\n")  # the setter process times its own call (CLOCK_MONOTONIC is system-wide)
+        client.stdin.flush()
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if reader.wait(0.2).status is not streams.OK:
@@ -136,14 +148,13 @@ def first_use(conf, client: Client, new: float, old: float, leak: float, timeout
                 g = (leak * prev[1][k] - cmd[k]) / float(val[k])
                 used_new = abs(g - new) < abs(g - old)
                 if used_new:
-                    setter.join(timeout)
-                    return {"ms": (st.write_time_ns - t_call) / 1e6, "ack_ms": (acked[0] - t_call) / 1e6,
+                    t_call, t_ack = (int(x) for x in client.stdout.readline().split())
+                    return {"ms": (st.write_time_ns - t_call) / 1e6, "ack_ms": (t_ack - t_call) / 1e6,
                             "frames": st.cnt - cnt_at_set, "exact": prev[2] is False}
             prev = (st.cnt, cmd, used_new)
+        client.stdout.readline()
         return None
     finally:
-        if setter.ident is not None:
-            setter.join(timeout)
         reader.close()
         cmd_s.close()
         val_s.close()
@@ -205,18 +216,27 @@ def run(seconds: float, nsets: int) -> dict:
             gsnap = c.status()["gateway"]["extra"]
             res["stream_gaps"] = {"frames": gsnap["stream_frames"], "gaps": gsnap["stream_gaps"]}
             lat, skipped, leak = [], 0, conf.control.leak
-            for i in range(nsets):
-                new, old = (0.15, 0.2) if i % 2 == 0 else (0.2, 0.15)
-                r = first_use(conf, c, new, old, leak)
-                if r is None:
-                    skipped += 1
-                else:
-                    lat.append(r)
-                time.sleep(0.2)
+            setter = subprocess.Popen([sys.executable, "-c", SETTER, conf.loop.name, client_endpoint(conf.zenoh.listen)],
+                                      cwd=str(config.PROJECT_ROOT), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      text=True)
+            try:
+                assert setter.stdout.readline().strip() == "ready"
+                for i in range(nsets):
+                    new, old = (0.15, 0.2) if i % 2 == 0 else (0.2, 0.15)
+                    r = first_use(conf, setter, new, old, leak)
+                    if r is None:
+                        skipped += 1
+                    else:
+                        lat.append(r)
+                    time.sleep(0.2)
+            finally:
+                setter.stdin.close()
+                setter.wait(20)
         exact = [r for r in lat if r["exact"]]
         res["set_to_frame_ms"] = stats([r["ms"] for r in exact])
         res["set_to_frame_frames"] = stats([r["frames"] for r in exact])
         res["set_to_frame_ms_upper_bound"] = stats([r["ms"] for r in lat])
+        res["set_to_frame_frames_upper_bound"] = stats([r["frames"] for r in lat])
         res["set_reply_ms"] = stats([r["ack_ms"] for r in lat])
         res["sets_not_found"] = skipped
         stop_gateway(gw, signal.SIGKILL)
@@ -244,7 +264,8 @@ def report(res: dict) -> None:
     g = res["stream_gaps"]
     print(f"stream republishing: {g['gaps']:.0f} frames missed by the gateway of {g['frames'] + g['gaps']:.0f}")
     for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"),
-                      ("set_to_frame_ms_upper_bound", "ms"), ("set_reply_ms", "ms")):
+                      ("set_to_frame_ms_upper_bound", "ms"), ("set_to_frame_frames_upper_bound", "frames"),
+                      ("set_reply_ms", "ms")):
         s = res[key]
         if s["n"]:
             print(f"{key:28s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f} {unit}  (n={s['n']})")
