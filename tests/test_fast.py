@@ -60,8 +60,12 @@ class Camera:
         return k
 
     def wait_dm(self, k: int, timeout: float = 20.0) -> None:
+        """Until dm{NN}disp holds the map derived from wfsim frame k (source count *and* time:
+        dmcomb's first write, of its own, also has source count 1)."""
+        t = self.wfsim.write_time_ns
         deadline = time.monotonic() + timeout
-        while self.outs["dm"].source_cnt != k or self.outs["dm"].cnt == 0:
+        dm = self.outs["dm"]
+        while dm.source_cnt != k or dm.source_time_ns != t:
             assert time.monotonic() < deadline, f"no DM map for frame {k} within {timeout} s"
             self.dm_reader.wait(0.2)
 

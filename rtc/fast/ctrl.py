@@ -118,8 +118,8 @@ def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dm
     pv[:] = 0.0
     load_calib()
     run_.compile(ctrl_loop, args())
-    ctl[C_PVER] = -1  # the first frame loads the parameters (and sets the state)
     rt.running_now()
+    load_params()  # and the state, "running" or "open", as on the Python path
     try:
         while rt.alive:
             code = run_.call(ctrl_loop, args())
