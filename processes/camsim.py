@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     k = 0
     t_next = time.monotonic_ns() + period
     ibuf = 0
-    rt.running_now()
+    rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
     while rt.alive:
         if rt.params.version != version:
             version = rt.params.version

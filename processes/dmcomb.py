@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     shape = (conf.optics.dm.actuators,) * 2
     stroke = conf.optics.dm.stroke_um
     chans = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
-    out = streams.create(dm_output(conf), shape, np.float32)
+    out = rt.open_or_create(dm_output(conf), shape, np.float32)  # readers keep their handles across a restart
     reader = streams.Reader(chans)
     comb = ChannelSum(NCHANNELS, shape, stroke)
     comb.warmup()

@@ -61,6 +61,20 @@ def dm_channel(conf: config.Section, channel: int) -> str:
     return f"dm{conf.loop.dm_index:02d}disp{channel:02d}"
 
 
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def _lock_memory() -> str:
+    """Lock the process's pages in RAM (no page fault, swap-in or compaction stall in the loop)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+            return os.strerror(ctypes.get_errno())
+    except (OSError, AttributeError) as exc:
+        return str(exc)
+    return ""
+
+
 def _set_timer_slack(ns: int = 1) -> None:
     """Ask the kernel for tight sleeps (default slack is 50 us, a visible jitter at 1 kHz)."""
     try:
@@ -226,14 +240,22 @@ class RTProcess:
             self.status.set_state(state, "")
             self.log.info("input back")
 
-    def running_now(self) -> None:
-        """Mark the end of set-up: real-time priority, no cyclic GC pauses, state running."""
+    def running_now(self, priority_offset: int = 0) -> None:
+        """Mark the end of set-up: real-time priority, no cyclic GC pauses, state running.
+
+        `priority_offset` raises this process above the conf's priority (camsim, the clock, takes
+        +1 so that no step of the chain it drives can delay a frame's sample or release).
+        """
         prio = self.conf.loop.rt_priority
         if prio:
+            prio = min(prio + priority_offset, 99)
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
             except (PermissionError, OSError) as exc:
                 self.log.warning("cannot take SCHED_FIFO priority %d (%s): running time-shared", prio, exc)
+            err = _lock_memory()
+            if err:
+                self.log.warning("cannot lock memory (%s): page faults may stall the loop", err)
         gc.collect()
         gc.freeze()
         gc.disable()

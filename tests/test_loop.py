@@ -66,11 +66,22 @@ def test_the_loop_corrects_a_static_tilt_to_the_leaky_integrator_fraction(tmp_pa
 
 
 @pytest.mark.slow
-def test_smoke_script_passes_and_prints_its_figures(tmp_path):
+def test_smoke_script_closes_the_loop_and_prints_its_figures(tmp_path):
+    """scripts/smoke.sh end to end: the physics and the clean stop are asserted here.
+
+    Its timing checks (camera within 1% of the rate, missed frames under 0.5%) decide the
+    script's own exit status and are printed, but this test does not assert them: on a shared
+    machine they are measurements (house rule: no timed assertions in tests), and
+    scripts/bench.sh is where speed is judged.
+    """
     conf = make_conf(tmp_path)
     out = subprocess.run(["bash", "scripts/smoke.sh", "--conf", str(conf.path), "--seconds", "20"],
                          capture_output=True, text=True, timeout=240)
     print(out.stdout, out.stderr)
     res = json.loads((tmp_path / conf.loop.name / "smoke.json").read_text())
-    assert out.returncode == 0, res["checks"]
+    assert res["checks"]["residual under 10%"], res["residual_fraction"]
+    assert res["checks"]["nothing left behind"], res["leftovers"]
+    assert res["frames"]["camsim"] > 0.5 * 20 * conf.loop.rate_hz  # the loop ran, at about its rate
+    timing_ok = res["checks"]["rate within 1%"] and res["checks"]["missed under 0.5%"]
+    assert out.returncode == (0 if timing_ok else 1)  # the exit status follows every check
     assert "missed" in out.stdout and "residual" in out.stdout

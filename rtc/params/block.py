@@ -152,6 +152,14 @@ class ParamBlock:
         os.close(self._fd)
         self._mm = None
 
+    def __del__(self) -> None:
+        # a block opened for one look (``StatusBlock.open(...).snapshot()``) must not keep its
+        # file descriptor: a long-lived tool polling status would run out of them
+        try:
+            self.close()
+        except Exception:
+            pass
+
     def unlink(self) -> None:
         """Remove the block from ``/dev/shm`` if it is still this one (not a newer process's)."""
         if self.is_current():

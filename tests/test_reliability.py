@@ -1,0 +1,193 @@
+"""Faults in a running, closed loop: killed processes, bad values upstream, stale state.
+
+Each test runs its own private loop (tests/looptools.py) and leaves nothing behind.
+"""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+import streams
+from looptools import RT_PROCS, make_conf, running_loop, wait_for
+from rtc import optics, runctl
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.inject import modal_surface, write_channel
+from rtc.params import ParamBlock, StatusBlock
+from rtc.proc import dm_channel, dm_output, stream_name
+from rtc.smoke import leftovers
+from streams.liveness import pid_alive
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
+
+TILT = 0.2  # rad RMS injected on channel 02
+CHAIN = ("camsim", "wfsproc", "mvm", "ctrl")  # each feeds the next
+
+
+class ClosedLoop:
+    """A private loop, calibrated, with a static tilt injected and the loop closed."""
+
+    def __init__(self, conf):
+        self.conf = conf
+        self.model = optics.load_model(conf)
+        load_into_loop(conf, synthetic_calibration(conf, self.model))
+        zern = optics.modes.zernike(self.model, 1)
+        write_channel(conf, 2, modal_surface(zern, {2: TILT}, first_index=2))
+        self.dm = streams.open(dm_output(conf))
+        self.ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        self.ctrl.set("loop", True)
+        self.wait_converged(10)
+
+    def residual(self) -> float:
+        return self.model.phase_rms(self.dm.read().data)
+
+    def converged(self) -> bool:
+        return self.residual() < 0.1 * TILT
+
+    def wait_converged(self, timeout: float) -> float:
+        t0 = time.monotonic()
+        wait_for(self.converged, timeout, "the loop to correct the tilt")
+        return time.monotonic() - t0
+
+    def close(self):
+        self.dm.close()
+        self.ctrl.close()
+
+
+def _state(conf, proc):
+    return StatusBlock.open(conf.loop.name, proc).snapshot()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["camsim", "wfsproc", "mvm", "ctrl", "dmcomb"])
+def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        held = streams.open(dm_channel(conf, 1))
+        before = held.read().data
+        pid = runctl.loop_pids(conf)[victim]
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: victim not in runctl.loop_pids(conf), 5, f"{victim} to die")
+        time.sleep(0.5)
+        # the others keep running, and the correction on the DM is held, not zeroed or jumped
+        for proc in RT_PROCS:
+            if proc != victim:
+                assert _state(conf, proc)["alive"], f"{proc} died with {victim}"
+        h1 = held.read().data
+        time.sleep(0.3)
+        h2 = held.read().data
+        assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
+        if victim != "dmcomb":  # (a dead dmcomb is not noticed by ctrl: docs/reliability.md, weak)
+            np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
+            np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
+        if victim in CHAIN:  # downstream of the victim, each process says it is starved
+            for proc in CHAIN[CHAIN.index(victim) + 1:]:
+                snap = _state(conf, proc)
+                assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
+        runctl.start(conf, (victim,))
+        took = loop.wait_converged(5)
+        print(f"{victim}: loop closed again {took:.2f} s after the restart was ready")
+        assert _state(conf, "ctrl")["state"] == "running"
+        assert loop.converged()
+        held.close()
+        loop.close()
+
+
+def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        cmat = streams.open(stream_name(conf, "cmat"))
+        cmat.write(np.full(cmat.shape, np.nan, np.float32))
+        mvm = StatusBlock.open(conf.loop.name, "mvm")
+        wait_for(lambda: mvm.snapshot()["extra"].get("cmat_rejected", 0) >= 1, 5, "mvm to refuse the matrix")
+        time.sleep(0.5)
+        assert loop.converged() and np.isfinite(loop.dm.read().data).all()
+        cmat.close()
+        loop.close()
+
+
+def test_a_diverging_gain_opens_the_loop_and_the_dm_stays_within_the_stroke(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        stroke = conf.optics.dm.stroke_um
+        loop.ctrl.set("gain", 2.0)  # the largest allowed: far beyond stability with 2-3 frames of delay
+        worst = 0.0
+        deadline = time.monotonic() + 10
+        while loop.ctrl.get("loop") and time.monotonic() < deadline:
+            frame = loop.dm.read().data
+            assert np.isfinite(frame).all()
+            worst = max(worst, float(np.abs(frame).max()))
+            time.sleep(0.002)
+        assert not loop.ctrl.get("loop"), "the watchdog did not open the loop"
+        snap = _state(conf, "ctrl")
+        assert snap["state"] == "open" and "watchdog" in snap["reason"], snap
+        assert worst <= stroke
+        loop.close()
+
+
+def test_a_wild_or_nan_channel_never_reaches_the_dm(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        stroke = conf.optics.dm.stroke_um
+        wild = streams.open(dm_channel(conf, 5))
+        wild.write(np.full(wild.shape, 1e6, np.float32))
+        time.sleep(0.2)
+        assert np.abs(loop.dm.read().data).max() <= stroke
+        bad = np.zeros(wild.shape, np.float32)
+        bad[10, 10] = np.nan
+        wild.write(bad)
+        dmcomb = StatusBlock.open(conf.loop.name, "dmcomb")
+        wait_for(lambda: int(dmcomb.snapshot()["extra"].get("bad_channels", 0)) & (1 << 5), 5,
+                 "dmcomb to report channel 5")
+        assert np.isfinite(loop.dm.read().data).all()
+        wild.write(np.zeros(wild.shape, np.float32))
+        loop.wait_converged(5)
+        wild.close()
+        loop.close()
+
+
+def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        dark = streams.open(stream_name(conf, "wfsdark"))
+        dark.write(np.full(dark.shape, np.nan, np.float32))
+        sig = streams.open(stream_name(conf, "wfssig"))
+        time.sleep(0.3)
+        assert np.isfinite(sig.read().data).all()
+        assert np.isfinite(loop.dm.read().data).all()
+        sig.close()
+        dark.close()
+        loop.close()
+
+
+def test_start_after_every_process_was_killed_cleans_up_and_runs(tmp_path):
+    conf = make_conf(tmp_path)
+    with running_loop(tmp_path, conf=conf):
+        pids = runctl.loop_pids(conf)
+        for pid in pids.values():
+            os.kill(pid, signal.SIGKILL)
+        # a dying process loses its command line before it is gone: wait on the pids themselves
+        wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 5, "every process to die")
+        assert runctl.loop_streams(conf), "a crashed loop should have left its streams"
+        runctl.start(conf, RT_PROCS)
+        cam = StatusBlock.open(conf.loop.name, "camsim")
+        n0 = cam.loop_count
+        wait_for(lambda: cam.loop_count > n0 + 100, 10, "the restarted camera to run")
+    assert leftovers(conf) == []
+
+
+def test_two_loops_run_side_by_side_without_touching_each_other(tmp_path):
+    a = make_conf(tmp_path / "a")
+    b = make_conf(tmp_path / "b")
+    assert a.loop.dm_index != b.loop.dm_index
+    with running_loop(tmp_path, conf=a), running_loop(tmp_path, conf=b):
+        assert set(runctl.loop_streams(a)).isdisjoint(runctl.loop_streams(b))
+        runctl.stop(a, quiet=True)
+        cam_b = StatusBlock.open(b.loop.name, "camsim")
+        n0 = cam_b.loop_count
+        wait_for(lambda: cam_b.loop_count > n0 + 100, 10, "loop b to keep running after a stopped")
+        assert runctl.loop_streams(a) == []
+    assert leftovers(a) == [] and leftovers(b) == []
