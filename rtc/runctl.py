@@ -131,6 +131,33 @@ def ensure_model(conf) -> None:
         optics.build_model(conf)
 
 
+def warm_kernels(conf) -> None:
+    """Compile every numba kernel of the loop into numba's cache, one after the other.
+
+    On a fresh clone six processes compiling at once on two cores take minutes to get ready;
+    compiled once here (seconds when the cache is already there), each process only loads them.
+    """
+    import numpy as np
+
+    from rtc import optics
+    from rtc.control.integrator import LeakyIntegrator
+    from rtc.dm import ChannelSum
+    from rtc.wfs import Photometry
+
+    model = optics.load_model(conf)
+    optics.CameraKernel(model, conf).warmup()
+    Photometry(optics.spot_masks(conf)).warmup(np.dtype(conf.optics.detector.dtype))
+    ChannelSum(8, model.dm_shape, conf.optics.dm.stroke_um).warmup()
+    n = config.controlled_modes(conf)
+    ones = np.ones(n)
+    LeakyIntegrator(n).step(np.zeros(n, np.float32), 0.1, 0.99, ones, ones,
+                            np.zeros((n, *model.dm_shape), np.float32), 1.0, np.zeros(model.dm_shape, np.float32))
+    if conf.loop.fast_path:
+        from rtc.fast.warm import warm
+
+        warm(conf)
+
+
 def spawn(conf, proc: str) -> int:
     """Start one process in the background; return its pid."""
     if importlib.util.find_spec(f"processes.{proc}") is None:
@@ -188,6 +215,7 @@ def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
     if not running:
         clean(conf)
     ensure_model(conf)
+    warm_kernels(conf)
     started = {}
     try:
         for proc in procs:
