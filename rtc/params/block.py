@@ -50,6 +50,32 @@ _COUNTS = struct.Struct("<II")  # at 56: nvalues, reserved
 _SPIN = 200  # lock-free read attempts before a reader falls back to the lock
 
 
+class _BlockLock:
+    """The writers' lock of a block: this process's threads, then every process (flock).
+
+    A module-level class, not one defined per call: a class made per set is cyclic garbage,
+    and the RT processes run with the cyclic collector off.
+    """
+
+    __slots__ = ("block",)
+
+    def __init__(self, block: "ParamBlock"):
+        self.block = block
+
+    def __enter__(self) -> None:
+        b = self.block
+        b._tlock.acquire()
+        fcntl.flock(b._fd, fcntl.LOCK_EX)
+        if b._hdr[_SEQ] & 1:  # the last writer died mid-write (we hold its lock now):
+            b._hdr[_VERSION] += 1  # its value may be half-written; mark the block changed
+            b._hdr[_SEQ] += 1  # and readable again
+
+    def __exit__(self, *exc) -> None:
+        b = self.block
+        fcntl.flock(b._fd, fcntl.LOCK_UN)
+        b._tlock.release()
+
+
 class ParamBlock:
     """Named, typed, bounded parameters of one process, readable and settable by any process.
 
@@ -251,22 +277,8 @@ class ParamBlock:
         return [self.record(n) for n in self._by_name]
 
     # ------------------------------------------------------------------ writing
-    def _locked(self):
-        block = self
-
-        class _Lock:
-            def __enter__(self):
-                block._tlock.acquire()
-                fcntl.flock(block._fd, fcntl.LOCK_EX)
-                if block._hdr[_SEQ] & 1:  # the last writer died mid-write (we hold its lock now):
-                    block._hdr[_VERSION] += 1  # its value may be half-written; mark the block changed
-                    block._hdr[_SEQ] += 1  # and readable again
-
-            def __exit__(self, *exc):
-                fcntl.flock(block._fd, fcntl.LOCK_UN)
-                block._tlock.release()
-
-        return _Lock()
+    def _locked(self) -> "_BlockLock":
+        return _BlockLock(self)
 
     def _write(self, name: str, value: Any, internal: bool) -> Any:
         p = self._param(name)
