@@ -18,7 +18,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import posix_ipc
 
 import streams
 from rtc import optics
@@ -80,10 +79,7 @@ def main(argv=None) -> int:
 
     rt.running_now()
     while rt.alive:
-        try:
-            res = reader.wait(0.2)
-        except posix_ipc.SignalError:  # SIGTERM during the semaphore wait: rt.alive says what to do
-            continue
+        res = reader.wait(0.2)  # SIGTERM during the wait returns TIMEOUT; rt.alive says what to do
         if res.status != streams.OK:
             rt.input_gap(reader, res)
             continue

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import posix_ipc
 
 import streams
 from rtc.errors import RTCError
@@ -266,10 +265,7 @@ class _Recorder(threading.Thread):
             for t in tracks:  # a stream that stopped writing past its end
                 if not t.done and t.t_stop is not None and now > t.t_stop + 200_000_000:
                     t.done = True
-            try:
-                res = rd.wait(0.05)
-            except posix_ipc.SignalError:  # a signal for the process landed on this thread's wait
-                continue
+            res = rd.wait(0.05)  # a signal landing on this wait returns TIMEOUT (streams.Reader)
             if res.status == streams.TIMEOUT:
                 continue
             if res.status != streams.OK:
