@@ -4,7 +4,13 @@ Writes the integrator state to ``{loop}_modecmd`` and the DM map (cmd x control 
 the stroke) to the loop channel ``dm{NN}disp01``. Non-finite measurements and a diverging command
 open the loop (the watchdog says why in the status block); nothing non-finite or beyond the stroke
 is ever written. On start it takes up the command the last run left in ``modecmd``, so a restarted
-ctrl holds the DM where it was.
+ctrl holds the DM where it was. When the DM itself stops moving (``dm{NN}disp`` not rewritten for
+``dm_stall_frames`` frames: dmcomb dead or stalled), the command is held, state ``held``, rather
+than integrating a residual the DM no longer answers; it resumes when the DM does.
+
+Status extras ``param_version``, ``param_frame`` and ``param_ns`` say which parameter-block
+version ctrl runs with, the camera frame (source counter) of the first frame processed with it,
+and when (CLOCK_MONOTONIC ns): the exact time from a set to its first use.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import streams
 from rtc.config import controlled_modes
 from rtc.control.integrator import LeakyIntegrator
 from rtc.params import Param
-from rtc.proc import RTProcess, dm_channel, run_main, stream_name
+from rtc.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
 
 MAX_MODES = 2500
 
@@ -36,12 +42,14 @@ def make_params(conf):
         Param("stroke_um", stroke, min=0.0, max=stroke, unit="um", doc="largest |surface| sent to the DM"),
         Param("divergence_rad", conf.control.divergence_rad, min=0.01, max=100.0, unit="rad",
               doc="command RMS above which the watchdog opens the loop"),
+        Param("dm_stall_frames", 5, min=1, max=1_000_000, unit="frame",
+              doc="frames without a new DM map (dmcomb down) after which the command is held"),
     )
 
 
 def main(argv=None) -> int:
     rt = RTProcess("ctrl", make_params, argv,
-                   extra=("residual_rms", "watchdog_trips"),
+                   extra=("residual_rms", "watchdog_trips", "param_version", "param_frame", "param_ns"),
                    description=__doc__.splitlines()[0])
     conf = rt.conf
     n = controlled_modes(conf)
@@ -49,6 +57,7 @@ def main(argv=None) -> int:
     modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
     dmmodes_s = rt.open_or_create(stream_name(conf, "dmmodes"), (n, *dmshape), np.float32)
     dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
+    dmo = DMWatch(rt.open_or_create(dm_output(conf), dmshape, np.float32))  # is the DM moving?
     cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
     reader = streams.Reader(modeval_s)
 
@@ -66,6 +75,11 @@ def main(argv=None) -> int:
     trips = 0
     _warmup(n, dmshape)
 
+    held = False  # the DM stopped updating: the command is held
+
+    def loop_state():
+        return "held" if held else "running" if p.loop else "open"
+
     def on_params():  # a parameter set: re-read the block, apply the one-shot zero
         nonlocal p
         p = rt.params.values()
@@ -73,8 +87,22 @@ def main(argv=None) -> int:
         if p.zero:
             integ.zero()
             rt.params.set_internal("zero", False)
-        rt.status.set_state("running" if p.loop else "open", "")
+        if held:
+            rt.status.set_state("held", rt.status.snapshot()["reason"])
+        else:
+            rt.status.set_state(loop_state(), "")
         return p
+
+    def on_held(now_held: bool, frames: int):  # the DM stopped (or resumed) updating
+        nonlocal held
+        held = now_held
+        if held:
+            why = f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held"
+            rt.status.set_state("held", why)
+            rt.log.error(why)
+        else:
+            rt.status.set_state(loop_state(), "")
+            rt.log.info("%s updating again: command released", dmo.name)
 
     def watchdog(verdict):  # a refused step: open the loop and say why
         nonlocal trips, p
@@ -100,30 +128,45 @@ def main(argv=None) -> int:
     if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/ctrl.py)
         from rtc.fast import ctrl as fast
 
-        fast.run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dmmap, on_params,
-                 on_watchdog_fast)
+        fast.run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, dmo, integ, modeval, dmmodes, dmmap, on_params,
+                 on_watchdog_fast, on_held)
     else:
         rt.running_now()
-        rt.status.set_state("running" if p.loop else "open", "")
+        rt.status.set_state(loop_state(), "")
+    pnew = True  # stamp the next frame as the first of this parameter version
+    dmo_fw, still = dmo.cnt, 0
     while rt.alive:
         res = reader.wait(0.2)
         if res.status != streams.OK:  # input missing: hold the last command, say so
             rt.input_gap(reader, res)
+            if held and dmo.follow():
+                dmo_fw = dmo.cnt
             continue
-        rt.input_back("running" if p.loop else "open")
+        rt.input_back(loop_state())
         t0 = time.monotonic_ns()
         if rt.params.version != version:
             version = rt.params.version
             on_params()
+            pnew = True
         if dmmodes_s.cnt != dmmodes_cnt:  # new control modes: taken between frames
             dmmodes_cnt = dmmodes_s.cnt
             dmmodes_s.read_into(dmmodes)
         stamp = modeval_s.read_into(modeval)
-        if p.loop:
+        if pnew:
+            pnew = False
+            rt.status.set_extra("param_version", version)
+            rt.status.set_extra("param_frame", stamp.source_cnt)
+            rt.status.set_extra("param_ns", t0)
+        fw = dmo.cnt
+        dmo_fw, still = (fw, 0) if fw != dmo_fw else (dmo_fw, still + 1)
+        if (still >= p.dm_stall_frames) != held:
+            on_held(not held, still)
+        if p.loop and not held:
             verdict = integ.step(modeval, p.gain, p.leak, p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap)
             if verdict in ("nonfinite", "diverged"):
                 watchdog(verdict)
                 version = rt.params.version
+                pnew = True
         else:
             integ.hold(dmmodes, p.stroke_um, dmmap)
         cmd_s.write(integ.cmd, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
@@ -133,8 +176,39 @@ def main(argv=None) -> int:
     reader.close()
     cmd_s.close()
     dm.close()
+    dmo.close()
     rt.close()
     return 0
+
+
+class DMWatch:
+    """The DM output, watched (never read): has it been rewritten since the last frame?"""
+
+    def __init__(self, stream: streams.Stream):
+        self.stream = stream
+
+    @property
+    def name(self) -> str:
+        return self.stream.name
+
+    @property
+    def cnt(self) -> int:
+        return self.stream.cnt
+
+    def follow(self) -> bool:
+        """Re-open the stream if its segment was re-created; True if it did."""
+        if not self.stream.obsolete:
+            return False
+        try:
+            new = streams.open(self.stream.name, shape=self.stream.shape, dtype=self.stream.dtype)
+        except streams.StreamError:  # not back yet: retry later
+            return False
+        self.stream.close()
+        self.stream = new
+        return True
+
+    def close(self) -> None:
+        self.stream.close()
 
 
 def _warmup(n: int, dmshape) -> None:

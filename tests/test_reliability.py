@@ -80,9 +80,11 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
         time.sleep(0.3)
         h2 = held.read().data
         assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
-        if victim != "dmcomb":  # (a dead dmcomb is not noticed by ctrl: docs/reliability.md, weak)
-            np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
-            np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
+        np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
+        np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
+        if victim == "dmcomb":  # the DM stopped answering: ctrl holds its command and says why
+            snap = _state(conf, "ctrl")
+            assert snap["state"] == "held" and "dmcomb" in snap["reason"], (snap["state"], snap["reason"])
         if victim in CHAIN:  # downstream of the victim, each process says it is starved
             for proc in CHAIN[CHAIN.index(victim) + 1:]:
                 snap = _state(conf, proc)

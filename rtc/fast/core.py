@@ -19,7 +19,7 @@ from rtc.fast.prims import FLAGS, FW, TIMED_OUT, now_ns, stop_pending, wait_sem
 
 __all__ = ["new_ctl", "next_input", "frame_end", "missed_before",
            "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
-           "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "REASONS"]
+           "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "R_EVENT", "REASONS"]
 
 # return codes
 R_FRAME = 0       # internal to next_input: a new frame is there
@@ -34,8 +34,9 @@ R_WATCHDOG = 8    # ctrl: the integrator refused a step; the frame is Python's t
 R_TORN = 9        # an input's writer stayed mid-write (died?): the frame is dropped
 R_DONE = 10       # one frame done and ctl[C_ONE] was set (Python wanted to see it: end of a gap)
 R_DRY = 11        # ctl[C_DRY] was set: returned at once (compiles the loop before it is needed)
+R_EVENT = 12      # process-specific, after a frame's post (ctrl: the DM stopped or resumed updating)
 REASONS = ("frame", "stop", "timeout", "recreated", "params", "slots", "calib", "housekeep",
-           "watchdog", "torn", "done", "dry")
+           "watchdog", "torn", "done", "dry", "event")
 
 # ctl indices
 C_ACC = 0          # frames_written of the input last consumed (single-input loops)

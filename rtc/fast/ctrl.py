@@ -14,25 +14,36 @@ import math
 import numba
 import numpy as np
 
+
 from rtc.control import integrator as ig
 from rtc.fast import core
 from rtc.fast.bind import PARAM_VERSION, header, payload
 from rtc.fast.core import (C_CAL, C_DRY, C_MISSED, C_PVER, C_SLOTS, C_STAMP, C_T0, C_USER, R_CALIB, R_DRY,
-                           R_FRAME, R_PARAMS, R_SLOTS, R_TORN, R_WATCHDOG)
+                           R_EVENT, R_FRAME, R_HOUSEKEEP, R_PARAMS, R_SLOTS, R_TORN, R_WATCHDOG)
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, SLOTS_VERSION, now_ns, read_frame, tick, write_frame
 
 __all__ = ["run", "ctrl_loop"]
 
-# pv: loop closed, gain, leak, stroke_um, divergence_rad
-P_LOOP, P_GAIN, P_LEAK, P_STROKE, P_DIV = range(5)
+# pv: loop closed, gain, leak, stroke_um, divergence_rad, dm_stall_frames
+P_LOOP, P_GAIN, P_LEAK, P_STROKE, P_DIV, P_STALL = range(6)
+# ctl words of ctrl's own (C_USER: the integrator's verdict on a refused step)
+C_PNEW = C_USER + 1     # 1: the parameters were just (re)loaded; stamp the next frame in the extras
+C_DMO_FW = C_USER + 2   # frames_written of dm{NN}disp at the last frame
+C_DMO_STILL = C_USER + 3  # frames in a row with no new DM map
+C_HELD = C_USER + 4     # 1: the command is held because the DM stopped updating
+# extras: residual_rms, watchdog_trips, param_version, param_frame, param_ns
+X_RMS, X_TRIPS, X_PVER, X_PFRAME, X_PNS = range(5)
 
 
 @numba.njit(nogil=True, cache=True)
 def ctrl_loop(ctl, ts, sigset, sem, in_hdr, in_pay, modeval, dmm_hdr, dmmodes, cmd, trial, pv, mode_gain,
               mode_leak, dmmap, dmflat, cmd_hdr, cmd_pay, sems0, n0, dm_hdr, dm_pay, sems1, n1, par_hdr,
-              q, ring_i, ring_t, ex):
-    """Frames until Python must act; returns a `rtc.fast.core` code (ctl[C_USER] = integrator code)."""
+              q, ring_i, ring_t, ex, dmo_hdr):
+    """Frames until Python must act; returns a `rtc.fast.core` code (ctl[C_USER] = integrator code).
+
+    R_EVENT: the DM stopped (or resumed) updating; ctl[C_HELD] says which.
+    """
     if ctl[C_DRY] != 0:
         return R_DRY
     stamp = ctl[C_STAMP:C_STAMP + 4]
@@ -51,7 +62,19 @@ def ctrl_loop(ctl, ts, sigset, sem, in_hdr, in_pay, modeval, dmm_hdr, dmmodes, c
         if not read_frame(in_hdr, in_pay, modeval, stamp):
             return R_TORN
         missed = core.missed_before(ctl, stamp[0])
-        if pv[P_LOOP] != 0.0:
+        if ctl[C_PNEW] != 0:  # the first frame processed with the parameters of version C_PVER
+            ctl[C_PNEW] = 0
+            ex[X_PVER] = ctl[C_PVER]
+            ex[X_PFRAME] = stamp[2]
+            ex[X_PNS] = t0
+        fw = dmo_hdr[FW]  # has dmcomb turned our last map (or anyone's) into a DM frame since?
+        if fw != ctl[C_DMO_FW]:
+            ctl[C_DMO_FW] = fw
+            ctl[C_DMO_STILL] = 0
+        else:
+            ctl[C_DMO_STILL] += 1
+        held = 1 if ctl[C_DMO_STILL] >= pv[P_STALL] else 0
+        if pv[P_LOOP] != 0.0 and held == 0:
             code = ig.control_step(cmd, trial, modeval, pv[P_GAIN], pv[P_LEAK], mode_gain, mode_leak, dmmodes,
                                    pv[P_STROKE], pv[P_DIV], dmmap)
             if code == ig.NONFINITE or code == ig.DIVERGED:
@@ -72,33 +95,41 @@ def ctrl_loop(ctl, ts, sigset, sem, in_hdr, in_pay, modeval, dmm_hdr, dmmodes, c
         ss = 0.0
         for i in range(n):
             ss += np.float64(modeval[i]) * modeval[i]
-        ex[0] = math.sqrt(ss / n)
+        ex[X_RMS] = math.sqrt(ss / n)
+        if held != ctl[C_HELD]:
+            ctl[C_HELD] = held
+            return R_EVENT
         r = core.frame_end(ctl, now)
         if r != R_FRAME:
             return r
 
 
-def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dmmap, on_params, on_watchdog) -> None:
+def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, dmo, integ, modeval, dmmodes, dmmap, on_params, on_watchdog,
+        on_held) -> None:
     """Run ctrl's loop compiled until the process is asked to stop.
 
     ``on_params() -> p`` is ctrl's own parameter handler (re-reads the block, applies ``zero``,
     sets the state) and returns the values; ``on_watchdog(verdict, stamp, t0_ns, missed)`` is its
-    own handler of a refused step, which writes that frame and ticks.
+    own handler of a refused step, which writes that frame and ticks; ``on_held(held, frames)``
+    says that the DM output stopped (True) or resumed (False) updating; ``dmo`` watches it
+    (``processes.ctrl.DMWatch``).
     """
     run_ = Runner(rt, reader, [cmd_s, dm])
     ctl = run_.ctl
     n = integ.nmodes
-    pv = np.zeros(5, np.float64)
+    pv = np.zeros(6, np.float64)
     mode_gain = np.ones(n, np.float64)
     mode_leak = np.ones(n, np.float64)
     dmflat = dmmap.reshape(-1)
     state = {"loop": False}
-    run_.back_state = lambda: "running" if state["loop"] else "open"
+    run_.back_state = lambda: "held" if ctl[C_HELD] else "running" if state["loop"] else "open"
+    ctl[C_DMO_FW] = dmo.cnt
 
     def load_params(apply: bool = True):
         ctl[C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
         p = on_params() if apply else rt.params.values()
-        pv[:] = (float(p.loop), p.gain, p.leak, p.stroke_um, p.divergence_rad)
+        pv[:] = (float(p.loop), p.gain, p.leak, p.stroke_um, p.divergence_rad, p.dm_stall_frames)
+        ctl[C_PNEW] = 1
         mode_gain[:] = p.mode_gain
         mode_leak[:] = p.mode_leak
         state["loop"] = bool(p.loop)
@@ -112,7 +143,7 @@ def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dm
         return (ctl, run_.ts, run_.sigset, run_.sem, header(modeval_s), payload(modeval_s), modeval, header(dmmodes_s),
                 dmmodes, integ.cmd, integ._trial, pv, mode_gain, mode_leak, dmmap, dmflat, header(cmd_s),
                 payload(cmd_s), t0.ptrs, t0.n, header(dm), payload(dm), t1.ptrs, t1.n, run_.par_hdr, run_.q,
-                run_.ri, run_.rt_ring, run_.ex)
+                run_.ri, run_.rt_ring, run_.ex, header(dmo.stream))
 
     ctl[C_PVER] = rt.params.version
     pv[:] = 0.0
@@ -123,12 +154,21 @@ def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dm
     try:
         while rt.alive:
             code = run_.call(ctrl_loop, args())
-            if run_.handle(code):
+            if code != R_HOUSEKEEP and run_.handle(code):
                 continue
             if code == R_PARAMS:
                 load_params()
             elif code == R_CALIB:
                 load_calib()
+            elif code == R_EVENT:
+                on_held(bool(ctl[C_HELD]), int(ctl[C_DMO_STILL]))
+                if ctl[core.C_ONE]:  # the frame ended a gap too (frame_end did not run for it)
+                    ctl[core.C_ONE] = 0
+                    rt.input_back(run_.back_state())
+            elif code == R_HOUSEKEEP:
+                run_.housekeep()
+                if ctl[C_HELD] and dmo.follow():  # the DM stream was re-created: watch the new one
+                    ctl[C_DMO_FW] = dmo.cnt
             elif code == R_WATCHDOG:
                 verdict = ig.STATUS[int(ctl[C_USER])]
                 on_watchdog(verdict, tuple(int(v) for v in ctl[C_STAMP:C_STAMP + 4]), int(ctl[C_T0]),
@@ -138,3 +178,4 @@ def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, integ, modeval, dmmodes, dm
                 raise AssertionError(f"ctrl fast loop returned {core.REASONS[code]}")
     finally:
         run_.release()
+

@@ -1,4 +1,4 @@
-"""Compile the four loops into numba's cache ahead of time: ``python -m rtc.fast.warm [--conf FILE]``.
+"""Compile the five loops into numba's cache ahead of time: ``python -m rtc.fast.warm [--conf FILE]``.
 
 A process compiles its loop before it joins the loop (``Runner.compile``) and numba caches it
 (``cache=True``), so only the first start after a code change pays; on a busy two-core
@@ -26,7 +26,7 @@ def _z(n, dtype=np.int64):
 
 def warm(conf) -> dict:
     """Compile (or load) every compiled loop for ``conf``'s frame dtype; return seconds per loop."""
-    from rtc.fast import ctrl, dmcomb, mvm, wfsproc
+    from rtc.fast import camsim, ctrl, dmcomb, mvm, wfsproc
 
     n = config.controlled_modes(conf)
     na = conf.optics.dm.actuators
@@ -46,9 +46,9 @@ def warm(conf) -> dict:
         "mvm": (mvm.mvm_loop, (ctl, ts, sig, 0, hdr, _z(19, f32), _z(19, f32), hdr, np.zeros((n, 19), f32),
                                _z(n, f32), hdr, _z(n, f32), sems, 0, q, ring, ring)),
         "ctrl": (ctrl.ctrl_loop, (ctl, ts, sig, 0, hdr, _z(n, f32), _z(n, f32), hdr, np.zeros((n, na, na), f32),
-                                  _z(n, f64), _z(n, f64), _z(5, f64), _z(n, f64), _z(n, f64), np.zeros((na, na), f32),
+                                  _z(n, f64), _z(n, f64), _z(6, f64), _z(n, f64), _z(n, f64), np.zeros((na, na), f32),
                                   _z(na * na, f32), hdr, _z(n, f32), sems, 0, hdr, _z(na * na, f32), sems, 0, _z(8),
-                                  q, ring, ring, ex)),
+                                  q, ring, ring, ex, hdr)),
         "dmcomb": (dmcomb.dmcomb_loop, (ctl, ts, sig, 0, (hdr,) * 8, (_z(na * na, f32),) * 8,
                                         np.zeros((8, na * na), f32), np.zeros((8, na, na), f32),
                                         np.zeros((na, na), f32), _z(na * na, f32), _z(2, f64), hdr, _z(na * na, f32),
@@ -60,6 +60,7 @@ def warm(conf) -> dict:
         code = fn(*args)
         assert code == core.R_DRY, (name, code)
         took[name] = time.monotonic() - t0
+    took["camsim"] = camsim.warm(conf)  # builds its own arguments (the optical kernel's buffers)
     return took
 
 

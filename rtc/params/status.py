@@ -39,7 +39,7 @@ __all__ = ["StatusBlock", "STATES", "RING", "frame_rate"]
 
 MAGIC = b"RTCSTATE"
 FORMAT = 1
-STATES = ("starting", "waiting", "running", "open", "stopped", "error")
+STATES = ("starting", "waiting", "running", "open", "stopped", "error", "held")  # append only: codes are stored
 RING = 1024
 HEADER = 320
 REASON_MAX = 240
