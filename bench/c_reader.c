@@ -3,7 +3,10 @@
  *   c_reader NAME            print the header and the latest frame as one JSON object
  *   c_reader NAME --wait S   register a reader semaphore, wait up to S seconds for the next
  *                            frame, print it, unregister
+ *   c_reader NAME --history K  print the header and the last K frames kept in the history
+ *                            ring (docs/streams.md "History ring"), oldest first, with stamps
  *
+ * Reads format version 2 (version 1 segments, and any other, are refused).
  * Build: cc -O2 -o c_reader c_reader.c -pthread
  * Exit status: 0 ok, 1 usage or format error, 2 timeout, 3 writer dead.
  */
@@ -50,6 +53,18 @@ static void read_frame(unsigned char *out, uint64_t nbytes, uint64_t stamp[4]) {
         BARRIER();
         if (*u64at(192) == s1) return;
     }
+}
+
+/* one history entry, docs/streams.md "Reading the history": 1 if it held frame `cnt` untorn */
+static int read_entry(size_t entry_off, uint64_t cnt, unsigned char *out, uint64_t nbytes,
+                      uint64_t stamp[4]) {
+    if (*u64at(entry_off) != cnt) return 0;
+    BARRIER();
+    memcpy(out, base + entry_off + 32, nbytes);
+    for (int i = 1; i < 4; i++) stamp[i] = *u64at(entry_off + 8 * i);
+    BARRIER();
+    stamp[0] = *u64at(entry_off);
+    return stamp[0] == cnt;
 }
 
 static void print_elem(const char *dt, const unsigned char *p) {
@@ -110,8 +125,8 @@ static void release_slot(int fd, int slot) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 2 && !(argc == 4 && !strcmp(argv[2], "--wait")))
-        return die("usage: c_reader NAME [--wait SECONDS]");
+    if (argc != 2 && !(argc == 4 && (!strcmp(argv[2], "--wait") || !strcmp(argv[2], "--history"))))
+        return die("usage: c_reader NAME [--wait SECONDS | --history K]");
     char path[256];
     snprintf(path, sizeof path, "/dev/shm/%s.stream", argv[1]);
     int fd = open(path, O_RDWR);
@@ -124,7 +139,7 @@ int main(int argc, char **argv) {
     if (base == MAP_FAILED) return die("mmap failed");
 
     if (memcmp(base, "PLWFSSTM", 8)) return die("bad magic");
-    if (u32at(8) != 1) return die("unknown format version");
+    if (u32at(8) != 2) return die("unknown format version (this reader knows version 2)");
     if (u32at(12) != HEADER_BYTES) return die("header_bytes is not 4096");
     char name[65] = {0}, dtype[9] = {0};
     memcpy(name, base + 16, 64);
@@ -136,8 +151,41 @@ int main(int argc, char **argv) {
     uint64_t data_bytes = *u64at(160);
     if (data_bytes != count * itemsize || (uint64_t)st.st_size < HEADER_BYTES + data_bytes)
         return die("inconsistent sizes");
+    uint64_t depth = *u64at(2304), ring_off = *u64at(2312), entry_bytes = *u64at(2320);
+    if (depth && (ring_off < HEADER_BYTES + data_bytes || ring_off % 64 || entry_bytes < 32 + data_bytes
+                  || entry_bytes % 64 || (uint64_t)st.st_size < ring_off + depth * entry_bytes))
+        return die("inconsistent history ring");
 
     int rc = 0;
+    if (argc == 4 && !strcmp(argv[2], "--history")) {
+        uint64_t want = strtoull(argv[3], NULL, 10), n = *u64at(200);
+        uint64_t kept = n < depth ? n : depth;
+        if (want > kept) want = kept;
+        unsigned char *frame = malloc(data_bytes ? data_bytes : 1);
+        printf("{\"name\": \"%s\", \"history\": %llu, \"frames_written\": %llu, \"frames\": [",
+               name, (unsigned long long)depth, (unsigned long long)n);
+        int first = 1;
+        for (uint64_t c = n - want + 1; c <= n; c++) {
+            uint64_t stamp[4];
+            if (!read_entry(ring_off + ((c - 1) % depth) * entry_bytes, c, frame, data_bytes, stamp))
+                continue;                       /* overwritten meanwhile: lost */
+            printf("%s{\"cnt\": %llu, \"write_time_ns\": %llu, \"source_cnt\": %llu, "
+                   "\"source_time_ns\": %llu, \"data\": [", first ? "" : ", ",
+                   (unsigned long long)stamp[0], (unsigned long long)stamp[1],
+                   (unsigned long long)stamp[2], (unsigned long long)stamp[3]);
+            for (uint64_t i = 0; i < count; i++) {
+                if (i) printf(", ");
+                print_elem(dtype, frame + i * itemsize);
+            }
+            printf("]}");
+            first = 0;
+        }
+        printf("]}\n");
+        free(frame);
+        munmap(base, map_len);
+        close(fd);
+        return 0;
+    }
     if (argc == 4) {
         double timeout = atof(argv[3]);
         char sem_name[40];
@@ -179,10 +227,11 @@ int main(int argc, char **argv) {
     printf("{\"name\": \"%s\", \"dtype\": \"%s\", \"shape\": [", name, dtype);
     for (uint32_t i = 0; i < ndim; i++) printf("%s%llu", i ? ", " : "", (unsigned long long)shape[i]);
     printf("], \"frames_written\": %llu, \"write_time_ns\": %llu, \"source_cnt\": %llu, "
-           "\"source_time_ns\": %llu, \"writer_pid\": %llu, \"writer_alive\": %s, \"data\": [",
+           "\"source_time_ns\": %llu, \"writer_pid\": %llu, \"writer_alive\": %s, \"history\": %llu, "
+           "\"data\": [",
            (unsigned long long)stamp[0], (unsigned long long)stamp[1], (unsigned long long)stamp[2],
            (unsigned long long)stamp[3], (unsigned long long)*u64at(232),
-           writer_alive() ? "true" : "false");
+           writer_alive() ? "true" : "false", (unsigned long long)depth);
     for (uint64_t i = 0; i < count; i++) {
         if (i) printf(", ");
         print_elem(dtype, frame + i * itemsize);

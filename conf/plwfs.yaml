@@ -84,5 +84,5 @@ zenoh:
   connect: []                   # endpoints to connect to (a router, for remote clients)
   telemetry_hz: 10.0            # Hz, status publication rate
   streams:                      # streams the gateway republishes on rtc/{loop}/stream/{name}
-    - {name: modeval, mode: batch, batch: 100}   # full rate, 100 frames a message
+    - {name: modeval, mode: batch, batch: 100, history: 2000}  # every frame, 100 a message; history: frames kept in the stream for the gateway (2 s at 1 kHz)
     - {name: wfssig, mode: decimate, every: 50}  # one frame in 50

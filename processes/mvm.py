@@ -31,7 +31,8 @@ def main(argv=None) -> int:
     n = controlled_modes(conf)
     wfssig = rt.open_input(stream_name(conf, "wfssig"), (NPORTS,), np.float32)
     cmat_s = rt.open_or_create(stream_name(conf, "cmat"), (n, NPORTS), np.float32)
-    out = streams.create(stream_name(conf, "modeval"), (n,), np.float32)
+    out = streams.create(stream_name(conf, "modeval"), (n,), np.float32,
+                         history=rt.history(stream_name(conf, "modeval")))
     reader = streams.Reader(wfssig)
 
     sig = np.zeros(NPORTS, np.float32)

@@ -39,7 +39,8 @@ def main(argv=None) -> int:
     wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype)
     dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
     ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (NPORTS,), np.float32)
-    out = streams.create(stream_name(conf, "wfssig"), (NPORTS,), np.float32)
+    out = streams.create(stream_name(conf, "wfssig"), (NPORTS,), np.float32,
+                         history=rt.history(stream_name(conf, "wfssig")))
     reader = streams.Reader(wfsim)
 
     frame = np.zeros(shape, dtype)

@@ -47,6 +47,7 @@ class Key:
 
 
 _STREAM_MODES = ("batch", "decimate")
+STREAM_HISTORY_BATCHES = 20  # default zenoh.streams[].history of a batch stream: this many batches, frames
 
 SCHEMA: dict[str, Any] = {
     "loop": {
@@ -273,14 +274,20 @@ def _check_streams(dotted: str, value: Any, where: _Where) -> tuple[Section, ...
         if mode not in _STREAM_MODES:
             raise where.error(dotted, f"{at}.mode = {mode!r}; choose one of {', '.join(_STREAM_MODES)}")
         size_key = "batch" if mode == "batch" else "every"
-        allowed = {"name", "mode", size_key}
+        allowed = {"name", "mode", size_key} | ({"history"} if mode == "batch" else set())
         extra = sorted(set(item) - allowed)
         if extra:
             raise where.error(dotted, f"{at} has unknown key '{extra[0]}'; allowed {', '.join(sorted(allowed))}")
         size = item.get(size_key)
         if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 100000:
             raise where.error(dotted, f"{at}.{size_key} = {size!r}; expected an integer in 1..100000")
-        out.append(Section(f"{at}", {"name": item["name"], "mode": mode, size_key: size}))
+        entry = {"name": item["name"], "mode": mode, size_key: size}
+        if mode == "batch":  # frames the stream keeps in its history ring for the gateway
+            hist = item.get("history", STREAM_HISTORY_BATCHES * size)
+            if isinstance(hist, bool) or not isinstance(hist, int) or not 1 <= hist <= 1_000_000:
+                raise where.error(dotted, f"{at}.history = {hist!r} frames; expected an integer in 1..1000000")
+            entry["history"] = hist
+        out.append(Section(f"{at}", entry))
     return tuple(out)
 
 

@@ -37,7 +37,7 @@ from rtc import config
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
 
-__all__ = ["RTProcess", "stream_name", "dm_channel", "dm_output", "NCHANNELS"]
+__all__ = ["RTProcess", "stream_name", "stream_history", "dm_channel", "dm_output", "NCHANNELS"]
 
 NCHANNELS = 8  # dm{NN}disp00 .. 07
 
@@ -47,6 +47,19 @@ _PR_SET_TIMERSLACK = 29
 def stream_name(conf: config.Section, short: str) -> str:
     """The loop's name for a stream: ``{loop}_{short}`` (e.g. ``pl0_wfsim``)."""
     return f"{conf.loop.name}_{short}"
+
+
+def stream_history(conf: config.Section, name: str) -> int:
+    """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches.
+
+    ``zenoh.streams`` entries in batch mode name ``{loop}_NAME`` by its short name, or a full name
+    (``dm00disp``); their ``history`` (frames) is returned, 0 for any other stream.
+    """
+    depth = 0
+    for s in conf.zenoh.streams:
+        if s.mode == "batch" and name in (stream_name(conf, s.name), s.name):
+            depth = max(depth, s.history)
+    return depth
 
 
 def dm_output(conf: config.Section) -> str:
@@ -194,16 +207,21 @@ class RTProcess:
                 self.status.heartbeat()
                 time.sleep(0.05)
 
+    def history(self, name: str) -> int:
+        """Frames of history to create stream ``name`` with (`stream_history` of this conf)."""
+        return stream_history(self.conf, name)
+
     def open_or_create(self, name: str, shape, dtype, fill: float = 0.0) -> streams.Stream:
         """Open a stream (e.g. a DM channel, a calibration product) or create it, zero-filled.
 
         Used for streams that another tool writes later: whoever comes first creates them, and
-        what is already there (a held DM command, a loaded calibration) is kept.
+        what is already there (a held DM command, a loaded calibration) is kept. A stream created
+        here gets the history the conf asks for (`stream_history`).
         """
         try:
             return streams.open(name, shape=shape, dtype=dtype)
         except streams.StreamNotFoundError:
-            s = streams.create(name, shape, dtype, replace=False)
+            s = streams.create(name, shape, dtype, replace=False, history=self.history(name))
             s.write(np.full(shape, fill, dtype=dtype))
             return s
         except streams.StreamExistsError:  # lost a creation race: the other one wins

@@ -9,6 +9,8 @@ The public package surface is intentionally small::
         res = rd.wait(1.0)
         if res.status is streams.OK:
             stamp = r.read_into(buf)
+    h = streams.create("pl0_modeval", (12,), "float32", history=2000)  # keeps its last 2000 frames
+    got = h.read_history(after, frames, stamps)        # every frame since `after`, and how many were lost
 
 The byte layout is documented in docs/streams.md; the CLI is ``python -m streams``.
 """
@@ -17,12 +19,12 @@ from .admin import ReaderInfo, StreamInfo, list_streams, remove, remove_stale
 from .errors import (StreamClosedError, StreamError, StreamExistsError, StreamFormatError,
                      StreamMismatchError, StreamNotFoundError)
 from .reader import OK, RECREATED, TIMEOUT, WRITER_DEAD, Reader, Status, WaitResult
-from .segment import Frame, Stamp, Stream, create
+from .segment import Frame, History, Stamp, Stream, create
 from .segment import open_stream as open  # noqa: A001 - streams.open is the documented name
 
 __all__ = [
     "create", "open", "remove", "remove_stale", "list_streams",
-    "Stream", "Reader", "Frame", "Stamp", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
+    "Stream", "Reader", "Frame", "Stamp", "History", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
     "OK", "TIMEOUT", "WRITER_DEAD", "RECREATED",
     "StreamError", "StreamNotFoundError", "StreamExistsError", "StreamMismatchError",
     "StreamFormatError", "StreamClosedError",

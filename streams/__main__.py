@@ -75,6 +75,12 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(f"frames_written  {i.frames_written}\nwrite_time_ns   {i.write_time_ns} ({age})")
     print(f"source          cnt {i.source_cnt}, time_ns {i.source_time_ns}")
     print(f"writer          {_writer(i.writer_pid, i.writer_alive)}")
+    if i.history:
+        kept = min(i.history, i.frames_written)
+        span = f": cnt {i.frames_written - kept + 1}..{i.frames_written}" if kept else ""
+        print(f"history         {i.history} frames ({kept} kept{span})")
+    else:
+        print("history         none (latest frame only)")
     print(f"readers         {len(i.readers)}")
     for r in i.readers:
         state = "alive" if r.alive else "dead"

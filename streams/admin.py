@@ -50,6 +50,7 @@ class StreamInfo:
     writer_alive: bool = False
     readers: list = field(default_factory=list)
     size_bytes: int = 0
+    history: int = 0
     error: str | None = None
 
 
@@ -66,8 +67,7 @@ def _snapshot(path: str) -> StreamInfo:
     finally:
         mm.close()
     try:
-        static = read_static(buf + b"\0" * (size - len(buf)), path) if size >= L.HEADER_BYTES \
-            else read_static(buf, path)
+        static = read_static(buf, path, size)
     except StreamError as exc:
         return StreamInfo(name, path, size_bytes=size, error=str(exc))
     words = memoryview(buf).cast("Q")
@@ -78,7 +78,8 @@ def _snapshot(path: str) -> StreamInfo:
         name=static["name"], path=path, shape=static["shape"], dtype=str(static["dtype"]),
         frames_written=words[L.WORD_FRAMES_WRITTEN], write_time_ns=words[L.WORD_WRITE_TIME],
         source_cnt=words[L.WORD_SOURCE_CNT], source_time_ns=words[L.WORD_SOURCE_TIME],
-        writer_pid=wpid, writer_alive=pid_alive(wpid, wstart), readers=readers, size_bytes=size)
+        writer_pid=wpid, writer_alive=pid_alive(wpid, wstart), readers=readers, size_bytes=size,
+        history=static["history"])
 
 
 def list_streams() -> list[StreamInfo]:

@@ -3,6 +3,10 @@
 A stream is one file, ``/dev/shm/<name>.stream``: a 4096-byte header followed by the payload.
 Every integer is little-endian. The header's word fields are all 8-byte aligned so that the
 Python side can see the header as an array of uint64 words (``WORD_*`` indices below).
+
+A stream created with a *history* of N frames also keeps its last N frames, each with its
+stamp, in a ring after the payload (``history_geometry``); with N = 0 (the default) the file
+is the header and the payload only.
 """
 
 from __future__ import annotations
@@ -16,13 +20,14 @@ from .errors import StreamError
 
 __all__ = [
     "SHM_DIR", "MAGIC", "VERSION", "HEADER_BYTES", "SLOT_COUNT", "SLOT_BYTES", "MAX_NDIM",
-    "stream_path", "check_name", "encode_dtype", "decode_dtype", "check_shape",
+    "MAX_HISTORY", "HIST_STAMP_BYTES", "stream_path", "check_name", "encode_dtype", "decode_dtype",
+    "check_shape", "check_history", "history_geometry",
 ]
 
 SHM_DIR = "/dev/shm"
 SUFFIX = ".stream"
 MAGIC = b"PLWFSSTM"
-VERSION = 1
+VERSION = 2  # 2: history ring (version 1 had no OFF_HIST_* fields)
 HEADER_BYTES = 4096
 MAX_NDIM = 8
 NAME_BYTES = 64
@@ -60,6 +65,20 @@ SLOT_GEN = 0       # u64, odd = active, even = free
 SLOT_PID = 8       # u64, reader pid
 SLOT_LAST_CNT = 16 # u64, frames_written the reader last consumed (informational)
 SLOT_SEM = 24      # char[40], POSIX semaphore name with its leading '/', NUL padded
+# the history ring's geometry, static (written once at creation; all 0 when the stream has none)
+OFF_HIST_DEPTH = 2304   # u64, frames the ring keeps (N)
+OFF_HIST_OFFSET = 2312  # u64, byte offset of the ring from the start of the file (64-byte aligned)
+OFF_HIST_ENTRY = 2320   # u64, bytes per ring entry (a multiple of 64)
+OFF_RESERVED = 2328     # zero up to HEADER_BYTES
+# inside a ring entry: four u64 stamp words, then the frame's payload
+HIST_CNT = 0            # u64, frames_written of the frame held; 0 = empty or being rewritten
+HIST_WRITE_TIME = 8     # u64, its write_time_ns
+HIST_SOURCE_CNT = 16    # u64, its source_cnt
+HIST_SOURCE_TIME = 24   # u64, its source_time_ns
+HIST_STAMP_BYTES = 32   # the payload starts here
+HIST_ALIGN = 64
+MAX_HISTORY = 1 << 20         # frames
+MAX_HISTORY_BYTES = 1 << 30   # bytes of ring per stream
 
 FLAG_OBSOLETE = 1  # the segment was re-created or removed: readers must re-attach
 
@@ -73,6 +92,9 @@ WORD_SOURCE_TIME = OFF_SOURCE_TIME // 8
 WORD_WRITER_PID = OFF_WRITER_PID // 8
 WORD_WRITER_START = OFF_WRITER_START // 8
 WORD_SLOTS_VERSION = OFF_SLOTS_VERSION // 8
+WORD_HIST_DEPTH = OFF_HIST_DEPTH // 8
+WORD_HIST_OFFSET = OFF_HIST_OFFSET // 8
+WORD_HIST_ENTRY = OFF_HIST_ENTRY // 8
 
 
 def slot_word(slot: int, field: int) -> int:
@@ -85,7 +107,37 @@ def slot_offset(slot: int, field: int) -> int:
     return OFF_SLOTS + slot * SLOT_BYTES + field
 
 
-assert OFF_SLOTS + SLOT_COUNT * SLOT_BYTES <= HEADER_BYTES
+assert OFF_SLOTS + SLOT_COUNT * SLOT_BYTES <= OFF_HIST_DEPTH < OFF_RESERVED <= HEADER_BYTES
+
+
+def _align(n: int) -> int:
+    return -(-n // HIST_ALIGN) * HIST_ALIGN
+
+
+def history_geometry(data_bytes: int, depth: int) -> tuple[int, int, int]:
+    """(ring offset, entry bytes, file bytes) of a segment with ``depth`` frames of history.
+
+    With ``depth`` 0 the ring offset and entry size are 0 and the file is header + payload.
+    """
+    if depth == 0:
+        return 0, 0, HEADER_BYTES + data_bytes
+    offset = _align(HEADER_BYTES + data_bytes)
+    entry = _align(HIST_STAMP_BYTES + data_bytes)
+    return offset, entry, offset + depth * entry
+
+
+def check_history(name: str, history, data_bytes: int) -> int:
+    """Return ``history`` (frames) as an int, or raise StreamError naming the bad value."""
+    if isinstance(history, bool) or not isinstance(history, (int, np.integer)) \
+            or not 0 <= history <= MAX_HISTORY:
+        raise StreamError(f"stream {name!r}: history={history!r} frames; expected an integer "
+                          f"in 0..{MAX_HISTORY} (0: no history)")
+    history = int(history)
+    ring = history * _align(HIST_STAMP_BYTES + data_bytes)
+    if ring > MAX_HISTORY_BYTES:
+        raise StreamError(f"stream {name!r}: history={history} frames of {data_bytes} bytes needs a "
+                          f"{ring / 2**20:.0f} MiB ring; at most {MAX_HISTORY_BYTES >> 20} MiB per stream")
+    return history
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")
 _KINDS = "biufc"  # bool, signed, unsigned, float, complex

@@ -28,17 +28,26 @@ class Mapping:
         self.shape = static["shape"]
         self.dtype = static["dtype"]
         self.creation_id = static["creation_id"]
+        self.history = static["history"]
         self.path = L.stream_path(self.name)
         self.words = memoryview(mm)[:L.HEADER_BYTES].cast("Q")
         count = int(np.prod(self.shape, dtype=np.int64))
         self.data = np.frombuffer(mm, self.dtype, count, L.HEADER_BYTES).reshape(self.shape)
+        self.ring = self.ring_stamps = self.ring_data = None
+        if self.history:
+            off, entry, _ = L.history_geometry(static["data_bytes"], self.history)
+            #: the ring as (depth, entry bytes), its stamp words (depth, 4) and its frames (depth, *shape)
+            self.ring = np.frombuffer(mm, np.uint8, self.history * entry, off).reshape(self.history, entry)
+            self.ring_stamps = self.ring.view(np.uint64)[:, :L.HIST_STAMP_BYTES // 8]
+            payload = self.ring[:, L.HIST_STAMP_BYTES:L.HIST_STAMP_BYTES + static["data_bytes"]]
+            self.ring_data = payload.view(self.dtype).reshape(self.history, *self.shape)
 
     def close(self) -> None:
         """Release the views and unmap; an outside view of ``data`` keeps the memory alive."""
         if self.mm is None:
             return
         self.words.release()
-        self.data = None
+        self.data = self.ring = self.ring_stamps = self.ring_data = None
         try:
             self.mm.close()
         except BufferError:
@@ -47,8 +56,12 @@ class Mapping:
         self.mm = None
 
 
-def read_static(buf, path: str) -> dict:
-    """Check magic, version and sizes of a header; return name, shape, dtype, sizes, ids."""
+def read_static(buf, path: str, file_size: int | None = None) -> dict:
+    """Check magic, version and sizes of a header; return name, shape, dtype, sizes, ids, history.
+
+    ``file_size`` is the segment file's size if ``buf`` holds only its header (default len(buf)).
+    """
+    size = len(buf) if file_size is None else file_size
     if len(buf) < L.HEADER_BYTES or bytes(buf[0:8]) != L.MAGIC:
         raise StreamFormatError(f"{path} is not a stream segment (bad magic or too short)")
     version, header_bytes = struct.unpack_from("<II", buf, L.OFF_VERSION)
@@ -60,14 +73,18 @@ def read_static(buf, path: str) -> dict:
     ndim, itemsize = struct.unpack_from("<II", buf, L.OFF_NDIM)
     shape = struct.unpack_from(f"<{L.MAX_NDIM}Q", buf, L.OFF_SHAPE)[:ndim]
     data_bytes, creation_id = struct.unpack_from("<QQ", buf, L.OFF_DATA_BYTES)
+    depth, hist_off, hist_entry = struct.unpack_from("<QQQ", buf, L.OFF_HIST_DEPTH)
     expected = int(np.prod(shape, dtype=np.int64)) * itemsize
+    want_off, want_entry, want_size = L.history_geometry(data_bytes, depth) if depth <= L.MAX_HISTORY \
+        else (-1, -1, -1)
     if (header_bytes != L.HEADER_BYTES or ndim > L.MAX_NDIM or itemsize != dtype.itemsize
-            or data_bytes != expected or len(buf) < header_bytes + data_bytes):
+            or data_bytes != expected or size < header_bytes + data_bytes
+            or (hist_off, hist_entry) != (want_off, want_entry) or size < want_size):
         raise StreamFormatError(f"{path} has an inconsistent header (header_bytes {header_bytes}, "
-                                f"shape {shape}, itemsize {itemsize}, data_bytes {data_bytes}, "
-                                f"file {len(buf)} bytes)")
+                                f"shape {shape}, itemsize {itemsize}, data_bytes {data_bytes}, history "
+                                f"{depth} x {hist_entry} bytes at {hist_off}, file {size} bytes)")
     return {"name": name, "shape": tuple(int(d) for d in shape), "dtype": dtype,
-            "data_bytes": data_bytes, "creation_id": creation_id}
+            "data_bytes": data_bytes, "creation_id": creation_id, "history": int(depth)}
 
 
 def map_segment(name: str) -> Mapping:
@@ -96,7 +113,7 @@ def map_segment(name: str) -> Mapping:
 
 
 def _write_header(mm: mmap.mmap, name: str, shape: tuple, dt: np.dtype, dtype_field: bytes,
-                  data_bytes: int) -> None:
+                  data_bytes: int, history: int) -> None:
     mm[0:8] = L.MAGIC
     struct.pack_into("<II", mm, L.OFF_VERSION, L.VERSION, L.HEADER_BYTES)
     mm[L.OFF_NAME:L.OFF_NAME + L.NAME_BYTES] = name.encode("ascii").ljust(L.NAME_BYTES, b"\0")
@@ -107,23 +124,27 @@ def _write_header(mm: mmap.mmap, name: str, shape: tuple, dt: np.dtype, dtype_fi
     struct.pack_into("<QQQ", mm, L.OFF_DATA_BYTES, data_bytes, creation_id, 0)
     struct.pack_into("<II", mm, L.OFF_SLOT_COUNT, L.SLOT_COUNT, L.SLOT_BYTES)
     struct.pack_into("<QQ", mm, L.OFF_WRITER_PID, os.getpid(), process_start())
+    off, entry, _ = L.history_geometry(data_bytes, history)
+    struct.pack_into("<QQQ", mm, L.OFF_HIST_DEPTH, history, off, entry)
 
 
-def create_segment(name: str, shape, dtype, *, replace: bool) -> Mapping:
+def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) -> Mapping:
     """Write a new segment under a temporary name, then rename it into place (atomic)."""
     path = L.stream_path(L.check_name(name))
     shape = L.check_shape(shape)
     dt, dtype_field = L.encode_dtype(dtype)
+    data_bytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    history = L.check_history(name, history, data_bytes)
     if not replace and os.path.exists(path):
         raise StreamExistsError(f"stream {name!r} already exists ({path}); "
                                 "pass replace=True to re-create it, or streams.remove it first")
-    data_bytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    size = L.history_geometry(data_bytes, history)[2]
     tmp = os.path.join(L.SHM_DIR, f".{name}.stream.{os.getpid()}.tmp")
     fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
     try:
-        os.ftruncate(fd, L.HEADER_BYTES + data_bytes)
-        mm = mmap.mmap(fd, L.HEADER_BYTES + data_bytes)
-        _write_header(mm, name, shape, dt, dtype_field, data_bytes)
+        os.ftruncate(fd, size)
+        mm = mmap.mmap(fd, size)
+        _write_header(mm, name, shape, dt, dtype_field, data_bytes, history)
         old = _open_old(path) if replace else None
         if replace:
             os.rename(tmp, path)

@@ -15,7 +15,7 @@ from .liveness import pid_alive, process_start
 from .mapping import Mapping, create_segment, map_segment
 from .slots import Poster, active_slots, reclaim_dead
 
-__all__ = ["Stream", "Frame", "Stamp", "create", "open_stream"]
+__all__ = ["Stream", "Frame", "Stamp", "History", "create", "open_stream"]
 
 _SEQ = L.WORD_SEQ
 _FW = L.WORD_FRAMES_WRITTEN
@@ -66,6 +66,22 @@ def _byte_view(arr: np.ndarray) -> memoryview | None:
         return None
 
 
+class History(NamedTuple):
+    """What Stream.read_history copied: frames ``first .. first + count - 1`` into ``out[:count]``.
+
+    ``lost`` frames (those after the caller's ``after`` and before ``first``) were overwritten
+    before they could be read; ``last`` (= first + count - 1) is the ``after`` of the next call.
+    """
+
+    first: int
+    count: int
+    lost: int
+
+    @property
+    def last(self) -> int:
+        return self.first + self.count - 1
+
+
 _tnew = tuple.__new__
 
 
@@ -110,6 +126,14 @@ class Stream:
         self._payload = _byte_view(m.data)
         self._out_obj = self._in_obj = None
         self._out_mv = self._in_mv = None
+        self.history = m.history  # frames kept in the ring (0: the latest frame only)
+        self._ring_b = self._ring_w = None
+        if m.history:
+            self._ring_b = memoryview(m.ring.reshape(-1))  # bytes of the ring, for the writer
+            self._ring_w = self._ring_b.cast("Q")
+            self._entry_b = m.ring.shape[1]
+            self._entry_w = self._entry_b // 8
+            self._nbytes = m.data.nbytes
 
     def _bind(self, arr, writable: bool):
         """A byte view of ``arr`` if it matches the stream exactly (else None: use np.copyto)."""
@@ -169,14 +193,33 @@ class Stream:
         self._h[L.WORD_WRITER_START] = process_start()
         self._claimed = True
 
+    def _keep(self, n: int, t: int, sc: int, st: int) -> None:
+        """Copy the payload just written, with its stamp, into ring entry (n - 1) mod depth."""
+        i = (n - 1) % self.history
+        w, e = self._ring_w, i * self._entry_w
+        w[e] = 0  # the entry is being rewritten: a reader copying it now sees its cnt change
+        if self._payload is not None:
+            off = i * self._entry_b + L.HIST_STAMP_BYTES
+            self._ring_b[off:off + self._nbytes] = self._payload
+        else:
+            self._m.ring_data[i] = self.data
+        w[e + 1] = t
+        w[e + 2] = sc
+        w[e + 3] = st
+        w[e] = n  # published last
+
     def _commit(self, seq: int, source_cnt, source_time_ns) -> int:
         h = self._h
         t = time.monotonic_ns()
         n = h[_FW] + 1
+        sc = n if source_cnt is None else source_cnt
+        st = t if source_time_ns is None else source_time_ns
+        if self._ring_w is not None:  # the one cost of the ring for a stream without one
+            self._keep(n, t, sc, st)
         h[_FW] = n
         h[_WT] = t
-        h[_SC] = n if source_cnt is None else source_cnt
-        h[_ST] = t if source_time_ns is None else source_time_ns
+        h[_SC] = sc
+        h[_ST] = st
         h[_SEQ] = seq + 2
         if h[L.WORD_SLOTS_VERSION] != self._poster.version:
             self._poster.refresh(self._m.mm, h)
@@ -286,6 +329,79 @@ class Stream:
         out = np.empty(self.shape, self.dtype)
         return Frame(out, *self.read_into(out))
 
+    def read_history(self, after: int, out: np.ndarray, stamps: np.ndarray | None = None) -> History:
+        """Copy the frames written after frame ``after``, oldest first, into ``out`` (no allocation).
+
+        Parameters
+        ----------
+        after : int
+            The last frame counter (frames_written) the caller has; 0 for all that are kept.
+        out : ndarray, shape (k, *shape)
+            Receives up to k consecutive frames, the oldest available first.
+        stamps : ndarray of int64 or uint64, shape (k, 4), optional
+            Receives each frame's cnt, write_time_ns, source_cnt, source_time_ns.
+
+        Returns
+        -------
+        History
+            ``first``, ``count`` (frames copied into ``out[:count]``, consecutive) and ``lost``
+            (frames after ``after`` that the ring no longer held). A stream with no history is a
+            ring of one: only its latest frame is returned, the frames before it count as lost.
+            Never a torn frame: a ring entry rewritten while it was copied is dropped (lost if
+            it was the oldest asked for; otherwise the next call gets the rest).
+
+        Raises
+        ------
+        StreamError
+            ``after`` is negative or beyond frames_written (a counter of an older segment: start
+            from 0 after a re-attach), or ``out`` does not hold frames of this stream.
+        """
+        m = self._m
+        n = self._h[_FW]
+        cap = len(out)
+        if not 0 <= after <= n:
+            raise StreamError(f"stream {self.name!r}: read_history(after={after}) but frames_written "
+                              f"is {n}; after a re-attach start again from 0")
+        if out.shape[1:] != self.shape or cap == 0 or (stamps is not None and len(stamps) < cap):
+            raise StreamError(f"stream {self.name!r}: read_history needs out of shape (k >= 1, "
+                              f"*{self.shape}) and stamps of (k, 4); got {out.shape} and "
+                              f"{None if stamps is None else stamps.shape}")
+        if n == after:
+            return _tnew(History, (after + 1, 0, 0))
+        if not self.history:
+            st = self.read_into(out[0])
+            if stamps is not None:
+                stamps[0] = st
+            return _tnew(History, (st.cnt, 1, st.cnt - after - 1))
+        oldest = max(after + 1, n - self.history + 1)
+        k = min(n - oldest + 1, cap)
+        cnts = np.arange(oldest, oldest + k, dtype=np.uint64)
+        idx = ((cnts - np.uint64(1)) % np.uint64(self.history)).astype(np.intp)
+        rs = m.ring_stamps
+        before = rs[idx, 0]  # each entry's cnt, then its frame and stamp, then its cnt again
+        np.take(m.ring_data, idx, axis=0, out=out[:k])
+        if stamps is not None:
+            stamps[:k] = rs[idx]
+        ok = (before == cnts) & (rs[idx, 0] == cnts)
+        f, run = 0, k
+        if not ok.all():  # overwritten while (or before) we copied: keep the first untorn run
+            f = int(np.argmax(ok)) if ok.any() else k
+            run = int(np.argmin(ok[f:])) if f < k and not ok[f:].all() else k - f
+            if f and run:
+                out[:run] = out[f:f + run]
+                if stamps is not None:
+                    stamps[:run] = stamps[f:f + run]
+        first = oldest + f
+        if run:
+            last = first + run - 1
+            if not self._read_since_wait and self._announced > self._accounted:
+                self._accounted = self._announced  # announced by the last wait: consumed by it
+            if last > self._accounted:  # Reader.wait's accounting: these are consumed
+                self._pending += max(0, first - 1 - self._accounted)
+                self._accounted = last
+            self._read_since_wait = True
+        return _tnew(History, (first, run, first - after - 1))
+
     # ---- life cycle ----------------------------------------------------------------------
     def reattach(self) -> None:
         """Map the stream's current segment after a re-creation (same name, maybe a new shape).
@@ -323,10 +439,10 @@ class Stream:
             self._m = None
 
     def _release_views(self) -> None:
-        for mv in (self._payload, self._out_mv, self._in_mv):
+        for mv in (self._payload, self._out_mv, self._in_mv, self._ring_w, self._ring_b):
             if mv is not None:
                 mv.release()
-        self._payload = self._out_mv = self._in_mv = None
+        self._payload = self._out_mv = self._in_mv = self._ring_w = self._ring_b = None
         self._out_obj = self._in_obj = None
 
     @property
@@ -344,7 +460,7 @@ class Stream:
         return f"<Stream {self.name!r} shape={self.shape} dtype={self.dtype} {state}>"
 
 
-def create(name: str, shape, dtype, *, replace: bool = True) -> Stream:
+def create(name: str, shape, dtype, *, replace: bool = True, history: int = 0) -> Stream:
     """Create stream ``name`` in /dev/shm and return its handle (this process is its writer).
 
     Parameters
@@ -356,8 +472,12 @@ def create(name: str, shape, dtype, *, replace: bool = True) -> Stream:
     replace : bool
         If a stream of that name exists: True re-creates it (its readers are woken and see
         RECREATED); False raises StreamExistsError.
+    history : int
+        Frames to keep, with their stamps, in a ring after the payload, so that a reader can
+        fetch every frame since the last it saw (`Stream.read_history`); 0 (default): only the
+        latest frame, and no cost to the writer beyond one test.
     """
-    return Stream(create_segment(name, shape, dtype, replace=replace), owner=True)
+    return Stream(create_segment(name, shape, dtype, replace=replace, history=history), owner=True)
 
 
 def open_stream(name: str, shape=None, dtype=None) -> Stream:

@@ -15,7 +15,7 @@ from streams import layout as L
 
 EXPORTED = sorted([
     "create", "open", "remove", "remove_stale", "list_streams",
-    "Stream", "Reader", "Frame", "Stamp", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
+    "Stream", "Reader", "Frame", "Stamp", "History", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
     "OK", "TIMEOUT", "WRITER_DEAD", "RECREATED",
     "StreamError", "StreamNotFoundError", "StreamExistsError", "StreamMismatchError",
     "StreamFormatError", "StreamClosedError",

@@ -40,7 +40,41 @@ def test_the_c_reader_reads_header_and_frame(shm, c_reader, dtype):
         assert (out["source_cnt"], out["source_time_ns"]) == (12345, 987654321)
         assert out["write_time_ns"] == w.write_time_ns
         assert out["writer_pid"] == w.writer_pid and out["writer_alive"] is True
+        assert out["history"] == 0
         assert np.array_equal(np.array(out["data"], dtype=dtype), x.ravel())
+
+
+@pytest.mark.parametrize("dtype", ["float32", "uint16"])
+def test_the_c_reader_reads_the_history_ring_as_docs_describe_it(shm, c_reader, dtype):
+    name = shm.name()
+    rng = np.random.default_rng(11)
+    frames = rng.uniform(0, 200, size=(9, 5)).astype(dtype)
+    with streams.create(name, (5,), dtype, history=4) as w:
+        for i, x in enumerate(frames):
+            w.write(x, source_cnt=500 + i, source_time_ns=7000 + i)
+        out = json.loads(subprocess.run([c_reader, name, "--history", "6"], check=True, capture_output=True,
+                                        text=True, timeout=30).stdout)
+        assert out["history"] == 4 and out["frames_written"] == 9
+        kept = np.zeros((4, 5), dtype)
+        st = np.zeros((4, 4), np.int64)
+        got = w.read_history(0, kept, st)
+        assert (got.first, got.count, got.lost) == (6, 4, 5)
+        assert [f["cnt"] for f in out["frames"]] == [6, 7, 8, 9]  # 6 asked, 4 kept
+        for f, row, stamp in zip(out["frames"], kept, st):
+            assert [f["cnt"], f["write_time_ns"], f["source_cnt"], f["source_time_ns"]] == stamp.tolist()
+            assert np.array_equal(np.array(f["data"], dtype=dtype), row)
+        assert np.array_equal(kept, frames[5:])
+
+
+def test_the_c_reader_refuses_a_version_it_does_not_know(shm, c_reader):
+    name = shm.name()
+    with streams.create(name, (3,), np.float32) as w:
+        w.write(np.ones(3))
+        with open(f"/dev/shm/{name}.stream", "r+b") as f:
+            f.seek(8)
+            f.write((1).to_bytes(4, "little"))  # what a version-1 segment says
+        p = subprocess.run([c_reader, name], capture_output=True, text=True, timeout=30)
+        assert p.returncode == 1 and "unknown format version" in p.stderr
 
 
 @pytest.mark.multiproc

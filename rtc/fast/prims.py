@@ -26,8 +26,9 @@ from numba.extending import intrinsic
 
 from streams import layout as L
 
-__all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "tick",
-           "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "FLAGS", "SLOTS_VERSION"]
+__all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "keep_frame", "tick",
+           "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "FLAGS", "SLOTS_VERSION",
+           "HIST_DEPTH"]
 
 SEQ = L.WORD_SEQ
 FW = L.WORD_FRAMES_WRITTEN
@@ -36,6 +37,10 @@ SC = L.WORD_SOURCE_CNT
 ST = L.WORD_SOURCE_TIME
 FLAGS = L.WORD_FLAGS
 SLOTS_VERSION = L.WORD_SLOTS_VERSION
+HIST_DEPTH = L.WORD_HIST_DEPTH
+_HIST_OFFSET = L.WORD_HIST_OFFSET
+_HIST_ENTRY = L.WORD_HIST_ENTRY
+_HIST_STAMP = L.HIST_STAMP_BYTES
 
 POSTED, TIMED_OUT, INTERRUPTED = 0, 1, 2
 _CLOCK_MONOTONIC = 1
@@ -52,6 +57,7 @@ _sem_clockwait = types.ExternalFunction("sem_clockwait", types.int32(types.intp,
 _sigpending = types.ExternalFunction("sigpending", types.int32(types.intp))
 _sched_yield = types.ExternalFunction("sched_yield", types.int32())
 _usleep = types.ExternalFunction("usleep", types.int32(types.uint32))
+_memcpy = types.ExternalFunction("memcpy", types.intp(types.intp, types.intp, types.intp))
 
 
 @intrinsic
@@ -62,6 +68,17 @@ def fence(typingctx):
     def codegen(context, builder, signature, args):
         builder.fence("acq_rel")
         return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _as_pointer(typingctx, addr):
+    """The integer address ``addr`` as a ``void *`` (for numba.carray)."""
+    sig = types.voidptr(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
 
     return sig, codegen
 
@@ -142,15 +159,40 @@ def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts):
     fence()
     t = now_ns(ts)
     n = hdr[FW] + 1
+    sc = n if source_cnt < 0 else source_cnt
+    st = t if source_time_ns < 0 else source_time_ns
+    if hdr[HIST_DEPTH] > 0:  # the one cost of the history ring for a stream without one
+        keep_frame(hdr, dst, n, t, sc, st)
     hdr[FW] = n
     hdr[WT] = t
-    hdr[SC] = n if source_cnt < 0 else source_cnt
-    hdr[ST] = t if source_time_ns < 0 else source_time_ns
+    hdr[SC] = sc
+    hdr[ST] = st
     fence()
     hdr[SEQ] = seq + 2
     for i in range(nsems):
         _sem_post(sems[i])
     return n
+
+
+@numba.njit(nogil=True, cache=True)
+def keep_frame(hdr, dst, n, t, sc, st):
+    """Copy payload ``dst`` (just written) and its stamp into history entry (n - 1) mod depth.
+
+    ``hdr`` must be the view of a mapped header whose segment holds the ring (the ring's offset
+    and entry size are header fields, checked when the segment was mapped); docs/streams.md
+    "History ring" gives the entry layout and the order of the stores, which readers rely on.
+    """
+    depth = hdr[HIST_DEPTH]
+    addr = hdr.ctypes.data + hdr[_HIST_OFFSET] + ((n - 1) % depth) * hdr[_HIST_ENTRY]
+    words = numba.carray(_as_pointer(addr), 4, numba.int64)
+    words[0] = 0  # being rewritten
+    fence()
+    _memcpy(addr + _HIST_STAMP, dst.ctypes.data, dst.size * dst.itemsize)
+    words[1] = t
+    words[2] = sc
+    words[3] = st
+    fence()
+    words[0] = n
 
 
 @numba.njit(nogil=True, cache=True)
