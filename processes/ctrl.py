@@ -228,7 +228,7 @@ def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
         old.close()
     except streams.StreamError:
         state = np.zeros(n, np.float32)
-    s = streams.create(name, (n,), np.float32)
+    s = streams.create(name, (n,), np.float32, history=rt.history(name))
     s.write(state)
     return s
 
