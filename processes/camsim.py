@@ -57,13 +57,22 @@ def main(argv=None) -> int:
     u0 = model.transfer.copy()
     drift_days = 0.0
 
+    def set_drift(days: float) -> None:
+        kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, days, conf.loop.seed))
+        log.info("lantern drifted to %.3f days", days)
+
+    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/camsim.py)
+        from rtc.fast import camsim as fast
+
+        fast.run(rt, kern, dm, out, set_drift, LATENCY_MAX)
     p = rt.params.values()
-    version = rt.params.version
+    version = -1  # the first pass takes the initial values as a change (an inherited drift too)
     period = int(round(1e9 / p.rate_hz))
     k = 0
-    t_next = time.monotonic_ns() + period
     ibuf = 0
-    rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
+    if rt.alive:
+        rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
+    t_next = time.monotonic_ns() + period  # after running_now: locking memory takes tens of ms
     while rt.alive:
         if rt.params.version != version:
             version = rt.params.version
@@ -75,9 +84,8 @@ def main(argv=None) -> int:
                 pending.clear()
             if p.drift_days != drift_days:
                 drift_days = p.drift_days
-                kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, drift_days, conf.loop.seed))
+                set_drift(drift_days)
                 t_next = time.monotonic_ns() + period  # the change took several periods: restart the grid
-                log.info("lantern drifted to %.3f days", drift_days)
         latency_ns = int(p.latency_frames * period)
 
         # Sleep to whichever comes first: the next DM sample or the next release.

@@ -1,0 +1,159 @@
+"""camsim's compiled loop (conf loop.fast_path) beside its Python loop, with real processes:
+the same frames bit for bit, every grid slot made or counted missed, the parameters, a clean stop.
+
+dmcomb runs first (the first start of a loop clears its leftovers); the test writes a seeded
+surface into a DM channel, so camsim samples the same non-zero DM map on both paths.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import streams
+from looptools import make_conf, wait_for
+from rtc import runctl
+from rtc.fast.warm import warm
+from rtc.params import ParamBlock, StatusBlock
+from rtc.proc import dm_channel, dm_output, stream_name
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]
+
+RATE = 200.0  # Hz: slow enough for the test's Python reader to see every frame
+NFRAMES = 30
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled(tmp_path_factory):
+    """Fill numba's cache first (a compile inside a starting process can overrun its ready wait)."""
+    warm(make_conf(tmp_path_factory.mktemp("warm")))
+
+
+class CamLoop:
+    """dmcomb and camsim on a private conf, a seeded DM surface, and a reader of wfsim."""
+
+    def __init__(self, tmp: Path, fast: bool, rate: float = RATE):
+        tmp.mkdir(parents=True, exist_ok=True)
+        self.conf = make_conf(tmp, overrides={"loop.fast_path": fast, "loop.rate_hz": rate})
+        self.reader = self.wfsim = None
+
+    def __enter__(self):
+        c = self.conf
+        try:
+            runctl.start(c, ("dmcomb",), timeout=300.0)
+            ch = streams.open(dm_channel(c, 0))
+            surface = np.random.default_rng(5).normal(0, 0.05, ch.shape).astype(np.float32)
+            ch.write(surface)
+            ch.close()
+            dm = streams.open(dm_output(c))
+            wait_for(lambda: np.array_equal(dm.read().data, surface), 10, "dmcomb to sum the seeded surface")
+            dm.close()
+            runctl.start(c, ("camsim",), timeout=300.0)
+            self.wfsim = streams.open(stream_name(c, "wfsim"))
+            self.reader = streams.Reader(self.wfsim)
+            self.status = StatusBlock.open(c.loop.name, "camsim")
+            self.params = ParamBlock.open(c.loop.name, "camsim")
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def frames(self, n: int) -> dict[int, np.ndarray]:
+        """The next `n` frames, by frame counter."""
+        got = {}
+        deadline = time.monotonic() + 30
+        while len(got) < n:
+            assert time.monotonic() < deadline, f"camsim made {len(got)} of {n} frames in 30 s"
+            if self.reader.wait(1.0).status == streams.OK:
+                f = self.wfsim.read()
+                got[f.cnt] = f.data.copy()
+        return got
+
+    def __exit__(self, *exc):
+        if self.reader is not None:
+            self.reader.close()
+            self.wfsim.close()
+            self.status.close()
+            self.params.close()
+        runctl.stop(self.conf, quiet=True)
+
+
+def test_the_fast_camsim_writes_the_python_camsims_frames_bit_for_bit(tmp_path):
+    runs = {}
+    for fast in (True, False):
+        with CamLoop(tmp_path / str(fast), fast) as loop:
+            runs[fast] = loop.frames(NFRAMES)
+    common = sorted(set(runs[True]) & set(runs[False]))
+    assert len(common) >= NFRAMES // 2, f"too few frames in common: {common}"
+    frames = np.array([runs[True][k] for k in common])
+    assert np.ptp(frames.mean(axis=(1, 2))) > 0  # noisy frames that differ: the comparison can fail
+    for k in common:
+        assert np.array_equal(runs[True][k], runs[False][k]), f"frame {k} differs between the paths"
+
+
+def _stall(loop: CamLoop, seconds: float) -> tuple[int, int, float]:
+    """SIGSTOP camsim for `seconds`; return (frames made, frames missed, grid slots) over the span."""
+    pid = runctl.loop_pids(loop.conf)["camsim"]
+    s0, t0 = loop.status.snapshot(), time.monotonic()
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    os.kill(pid, signal.SIGCONT)
+    time.sleep(0.2)
+    s1, t1 = loop.status.snapshot(), time.monotonic()
+    made = s1["loop_count"] - s0["loop_count"]
+    missed = s1["missed_frames"] - s0["missed_frames"]
+    return made, missed, (t1 - t0) * RATE
+
+
+def test_every_grid_slot_is_made_or_counted_missed_on_both_paths(tmp_path):
+    for fast in (True, False):
+        with CamLoop(tmp_path / str(fast), fast) as loop:
+            loop.frames(5)
+            made, missed, slots = _stall(loop, 0.5)
+            assert missed >= 0.4 * RATE, f"fast_path {fast}: stopped 0.5 s, only {missed} missed"
+            assert abs(made + missed - slots) <= 3, f"fast_path {fast}: {made} made + {missed} missed != {slots:.1f}"
+
+
+def test_the_fast_camsim_follows_its_parameters(tmp_path):
+    with CamLoop(tmp_path, True) as loop:
+        lit = np.mean([f.mean() for f in loop.frames(5).values()])
+        loop.params.set("source", False)
+        wait_for(lambda: loop.wfsim.read().data.mean() < 0.5 * lit, 10, "dark frames after source off")
+        dark = loop.conf.optics.detector.dark_e
+        assert abs(np.mean([f.mean() for f in loop.frames(5).values()]) - dark) < 1.0  # the dark level, no light
+        loop.params.set("source", True)
+        loop.params.set("drift_days", 100.0)
+        log = Path(loop.conf.loop.run_dir) / "logs" / "camsim.log"
+        wait_for(lambda: "lantern drifted to 100.000 days" in log.read_text(), 10, "the drift to be applied")
+        loop.params.set("rate_hz", 100.0)
+        loop.frames(3)
+        s0, t0 = loop.status.snapshot(), time.monotonic()
+        loop.frames(10)
+        s1, t1 = loop.status.snapshot(), time.monotonic()
+        slots = (t1 - t0) * 100.0
+        done = s1["loop_count"] - s0["loop_count"] + s1["missed_frames"] - s0["missed_frames"]
+        assert abs(done - slots) <= 3, f"at 100 Hz: {done} grid slots in {t1 - t0:.2f} s"
+
+
+def test_the_fast_camsim_stops_cleanly_on_sigterm(tmp_path):
+    with CamLoop(tmp_path, True) as loop:
+        loop.frames(3)
+        pid = runctl.loop_pids(loop.conf)["camsim"]
+        os.kill(pid, signal.SIGTERM)
+        wait_for(lambda: _gone(pid), 5.0, "camsim to exit on SIGTERM")
+        text = (Path(loop.conf.loop.run_dir) / "logs" / "camsim.log").read_text()
+    assert text.rstrip().endswith("stopped"), f"camsim log ends: {text[-300:]}"
+    assert "Traceback" not in text
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in "ZX"
+    except FileNotFoundError:
+        return True
