@@ -210,6 +210,20 @@ class Reader:
                         return WaitResult(TIMEOUT, None if self._single else [], 0)
                     step = min(SLICE_S, left)
 
+    def drain(self) -> int:
+        """Take every post pending on this reader's semaphore; return how many there were.
+
+        For a reader that sleeps between waits and then reads many frames at once (from the
+        history): the writer posts once a frame, and posts nobody takes would pile up.
+        """
+        n = 0
+        while True:
+            try:
+                self._acquire(0)
+            except posix_ipc.BusyError:
+                return n
+            n += 1
+
     def _scan(self) -> WaitResult | None:
         gone = [s for s in self.streams if s._h[_FLAGS]]
         if gone:

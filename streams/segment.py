@@ -383,6 +383,11 @@ class Stream:
         if stamps is not None:
             stamps[:k] = rs[idx]
         ok = (before == cnts) & (rs[idx, 0] == cnts)
+        newest = int(rs[(n - 1) % self.history, 0])
+        if newest < n and self._h[_FW] < n + self.history - 1:  # neither n nor rewritten for n + depth
+            raise StreamError(f"stream {self.name!r}: its writer (pid {self.writer_pid}) does not fill the "
+                              f"history ring (frame {n} is not in it): it predates the ring, or runs stale "
+                              "compiled code (clear rtc/fast/__pycache__)")
         f, run = 0, k
         if not ok.all():  # overwritten while (or before) we copied: keep the first untorn run
             f = int(np.argmax(ok)) if ok.any() else k

@@ -160,8 +160,9 @@ def test_a_stopped_gateway_withdraws_its_tokens_and_removes_its_block(env):
     assert "gateway" not in list_processes(env.loop) and "ctrl" in list_processes(env.loop)
 
 
-def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env):
-    env.start_standin(rate_hz=500)
+@pytest.mark.parametrize("history", [0, 1000])
+def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env, history):
+    env.start_standin(rate_hz=500, history=history)
     env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
     env.start_gateway()
     with Client(env.loop, [env.endpoint]) as c:
@@ -181,6 +182,8 @@ def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env)
         # the stand-in's payload is its own frame counter: data and header agree, frame by frame
         np.testing.assert_array_equal(frames[:, 0], h["first_cnt"] + np.arange(h["count"]))
         assert 1 <= h["count"] <= 25
+    if history:  # read from the history: every frame, full batches, no gap
+        assert all(h["gap"] == 0 and h["count"] == 25 for h, _ in msgs[1:])
 
 
 def test_a_decimated_stream_sends_one_frame_in_n(env):

@@ -1,7 +1,8 @@
 """A stand-in loop process for the gateway tests (no tests here; run as a script).
 
-``python tests/test_gateway_standin.py LOOP PROC RATE_HZ`` creates a real ParamBlock and
-StatusBlock for ``LOOP.PROC`` and a stream ``{LOOP}_modeval`` (5 float32), then ticks at
+``python tests/test_gateway_standin.py LOOP PROC RATE_HZ [HISTORY]`` creates a real ParamBlock and
+StatusBlock for ``LOOP.PROC`` and a stream ``{LOOP}_modeval`` (5 float32, with HISTORY frames
+of history, default 0), then ticks at
 RATE_HZ like ctrl does: it picks up its parameters when their version changes, and writes
 each frame ``[frame counter, gain in use, 0, 0, 0]``, so a test can read off the stream (and
 off the status extras ``gain_used``, ``param_frame``, ``param_time_ns``) which frame first used
@@ -28,12 +29,12 @@ PARAMS = (
 )
 
 
-def main(loop: str, proc: str, rate_hz: float) -> int:
+def main(loop: str, proc: str, rate_hz: float, history: int = 0) -> int:
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     pb = ParamBlock.create(loop, proc, PARAMS)
     st = StatusBlock.create(loop, proc, extra=("residual_rms", "gain_used", "param_frame", "param_time_ns"))
-    out = streams.create(f"{loop}_modeval", (5,), "float32")
+    out = streams.create(f"{loop}_modeval", (5,), "float32", history=history)
     frame = np.zeros(5, np.float32)
     period = 1.0 / rate_hz
     last_version, p = -1, None
@@ -70,4 +71,4 @@ def main(loop: str, proc: str, rate_hz: float) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1], sys.argv[2], float(sys.argv[3])))
+    sys.exit(main(sys.argv[1], sys.argv[2], float(sys.argv[3]), *(int(a) for a in sys.argv[4:5])))

@@ -128,8 +128,8 @@ class LoopEnv:
         self.conf = write_conf(self.tmp / "conf.yaml", self.loop, self.port, **kw)
         return self.conf
 
-    def start_standin(self, proc: str = "ctrl", rate_hz: float = 200.0) -> subprocess.Popen:
-        p = self.children.start(str(STANDIN), self.loop, proc, str(rate_hz))
+    def start_standin(self, proc: str = "ctrl", rate_hz: float = 200.0, history: int = 0) -> subprocess.Popen:
+        p = self.children.start(str(STANDIN), self.loop, proc, str(rate_hz), str(history))
         self.children.wait_line(p, "ready")
         return p
 

@@ -304,3 +304,11 @@ def test_an_entry_being_rewritten_is_never_returned(shm):
         assert (got.first, got.count, got.lost) == (2, 2, 0)
         got, data, _ = fetch(w, got.last)
         assert (got.first, got.count, got.lost) == (5, 2, 1) and data[:, 0].tolist() == [5, 6]
+
+
+def test_a_writer_that_does_not_fill_the_ring_is_named_not_taken_for_losses(shm):
+    with streams.create(shm.name(), (6,), np.float32, history=6) as w:
+        w.write(frame(1))
+        w._h[L.WORD_FRAMES_WRITTEN] += 1  # a frame committed without its ring entry (an old writer)
+        with pytest.raises(streams.StreamError, match="does not fill the history ring"):
+            w.read_history(0, np.zeros((6, 6), np.float32))

@@ -2,8 +2,15 @@
 
 The thread blocks on its own stream reader's semaphore (posix_ipc waits release the GIL), reads
 the frames it needs and hands them to a `Batcher`. It opens the stream when it appears,
-re-opens it when its writer dies or re-creates it, and never touches the loop's processes: a
-slow gateway only makes the gateway miss frames, which the messages' counters then show.
+re-opens it when its writer dies or re-creates it, and never touches the loop's processes.
+
+In batch mode it reads the stream's history (`streams.Stream.read_history`): every frame since
+the last one it published, so a late gateway loses nothing unless it falls more than the
+history's depth behind (the loss is then exact, in the messages' ``gap`` and the gateway's
+``stream_gaps``). With a history it also paces itself: after a read it sleeps until about
+`PACE_MAX_S` of frames (at most a quarter of the history) have piled up, instead of waking at
+every frame. A stream created without history is read as before (the latest frame at each
+wake-up; frames overwritten meanwhile are gaps).
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ __all__ = ["StreamPublisher", "resolve_stream"]
 
 _WAIT_S = 0.2  # s, longest block on the semaphore, so stop requests are seen quickly
 _RETRY_S = 0.5  # s, between attempts to open a stream that does not exist yet
+PACE_MAX_S = 0.02  # s, longest sleep between two history reads of a batch stream
+_PACE_MIN_S = 0.002  # s, shorter sleeps are not worth it: wait for the next frame instead
 
 
 def resolve_stream(loop: str, name: str) -> "streams.Stream | None":
@@ -58,6 +67,7 @@ class StreamPublisher(threading.Thread):
         self.frames_sent = 0
         self.gaps = 0
         self.error: str | None = None
+        self._from_start = False  # the stream was re-created: every frame of the new one is news
 
     def run(self) -> None:
         try:
@@ -84,20 +94,69 @@ class StreamPublisher(threading.Thread):
 
     def _pump(self, stream: "streams.Stream") -> None:
         self._base_frames, self._base_gaps = self.frames_sent, self.gaps
-        batcher = Batcher(self.spec, stream.name, tuple(stream.shape), stream.dtype)
+        batcher = Batcher(self.spec, stream.name, tuple(stream.shape), stream.dtype, seq=self.messages)
         reader = streams.Reader(stream)
         try:
-            while not self._halt.is_set():
-                res = reader.wait(_WAIT_S)
-                if res.status is streams.TIMEOUT:
-                    self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
-                    continue
-                if res.status is not streams.OK:  # writer dead or stream re-created: re-open from scratch
-                    break
-                if not batcher.wants(stream.cnt):
-                    continue
-                stamp = stream.read_into(batcher.row)
-                self._send(batcher.push(stamp.cnt, stamp.write_time_ns, stamp.source_cnt), batcher)
+            if self.spec.mode == "batch":
+                self._pump_batches(stream, reader, batcher)
+            else:
+                self._pump_decimated(stream, reader, batcher)
             self._send(batcher.flush(), batcher)
         finally:
             reader.close()
+
+    def _pump_decimated(self, stream: "streams.Stream", reader: "streams.Reader", batcher: Batcher) -> None:
+        while not self._halt.is_set():
+            res = reader.wait(_WAIT_S)
+            if res.status is streams.TIMEOUT:
+                self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
+                continue
+            if res.status is not streams.OK:  # writer dead or stream re-created: re-open from scratch
+                return
+            if not batcher.wants(stream.cnt):
+                continue
+            stamp = stream.read_into(batcher.row)
+            self._send(batcher.push(stamp.cnt, stamp.write_time_ns, stamp.source_cnt), batcher)
+
+    def _pump_batches(self, stream: "streams.Stream", reader: "streams.Reader", batcher: Batcher) -> None:
+        # frames written before the gateway came are not its to send; a re-created stream's are
+        self._after = 0 if self._from_start else stream.cnt
+        self._from_start = False
+        self._last = (0, self._after)  # write time (ns) and counter of the newest frame read
+        self._period = 0.0  # s between frames, estimated from their write times
+        while not self._halt.is_set():
+            res = reader.wait(_WAIT_S)
+            if res.status is streams.TIMEOUT:
+                self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
+                continue
+            if res.status is streams.WRITER_DEAD:  # its history stays; a new writer may go on with it
+                self._read_all(stream, batcher)
+                self._send(batcher.flush(), batcher)
+                continue
+            if res.status is not streams.OK:  # re-created or removed: the rest of the old one, then re-open
+                self._read_all(stream, batcher)
+                self._from_start = True
+                return
+            reader.drain()  # the posts of the frames read below
+            self._read_all(stream, batcher)
+            if stream.history and self._period > 0:
+                frames = max(batcher.spec.size - batcher.filled, 1)
+                pace = min(PACE_MAX_S, frames * self._period, stream.history * self._period / 4)
+                if pace >= _PACE_MIN_S:
+                    self._halt.wait(pace)
+
+    def _read_all(self, stream: "streams.Stream", batcher: Batcher) -> None:
+        """Every frame since the last one read, a batch's worth at a time, into messages."""
+        while True:
+            room = len(batcher.free_rows)
+            got = stream.read_history(self._after, batcher.free_rows, batcher.free_stamps)
+            if got.count:
+                t = int(batcher.free_stamps[got.count - 1, 1])  # write time of the newest
+                t0, c0 = self._last
+                if t0 and got.last > c0:
+                    self._period = (t - t0) / (got.last - c0) / 1e9
+                self._last = (t, got.last)
+                self._send(batcher.commit(got.first, got.count), batcher)
+            self._after = got.last
+            if got.count < room:
+                return
