@@ -284,8 +284,9 @@ def _check_streams(dotted: str, value: Any, where: _Where) -> tuple[Section, ...
         entry = {"name": item["name"], "mode": mode, size_key: size}
         if mode == "batch":  # frames the stream keeps in its history ring for the gateway
             hist = item.get("history", STREAM_HISTORY_BATCHES * size)
-            if isinstance(hist, bool) or not isinstance(hist, int) or not 1 <= hist <= 1_000_000:
-                raise where.error(dotted, f"{at}.history = {hist!r} frames; expected an integer in 1..1000000")
+            if isinstance(hist, bool) or not isinstance(hist, int) or not 0 <= hist <= 1_000_000:
+                raise where.error(dotted, f"{at}.history = {hist!r} frames; expected an integer in 0..1000000 "
+                                          "(0: no history, the gateway may then miss frames)")
             entry["history"] = hist
         out.append(Section(f"{at}", entry))
     return tuple(out)

@@ -5,11 +5,14 @@ import json
 import math
 import os
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
-from rtc.config import load
+from rtc.config import STREAM_HISTORY_BATCHES, load, loads
+from rtc.errors import ConfigError
 from rtc.gateway import GatewayError, GatewaySettings, StreamSpec, client_endpoint
 from rtc.gateway import keys, streamcodec, telemetry
 from rtc.gateway.batcher import Batcher
@@ -17,8 +20,10 @@ from rtc.gateway.paramquery import answer, parse_set_payload
 from rtc.gateway.registry import Registry
 from rtc.gateway.session import open_session, peer_config
 from rtc.params import Param, ParamBlock, remove_blocks
+from rtc.proc import stream_history
 
 _count = itertools.count()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 # ---------------------------------------------------------------- keys and settings
@@ -58,6 +63,33 @@ def test_a_wildcard_listen_host_is_reached_on_loopback():
 def test_a_bad_stream_spec_is_refused(mode, size, match):
     with pytest.raises(GatewayError, match=match):
         StreamSpec("modeval", mode, size)
+
+
+def _streams_conf(entries):
+    text = (ROOT / "conf" / "plwfs.yaml").read_text()
+    data = yaml.safe_load(text)
+    data["zenoh"]["streams"] = entries
+    return loads(yaml.safe_dump(data, sort_keys=False), "test.yaml")
+
+
+def test_a_batched_stream_gets_the_history_the_conf_asks_for_and_only_it():
+    conf = load()
+    assert stream_history(conf, "pl0_modeval") == 2000  # conf/plwfs.yaml: 2 s at 1 kHz
+    assert stream_history(conf, "pl0_wfssig") == 0 and stream_history(conf, "pl0_modecmd") == 0  # decimated, absent
+    conf = _streams_conf([{"name": "modecmd", "mode": "batch", "batch": 50},
+                          {"name": "dm00disp", "mode": "batch", "batch": 10, "history": 0}])
+    assert stream_history(conf, "pl0_modecmd") == 50 * STREAM_HISTORY_BATCHES  # the default
+    assert stream_history(conf, "dm00disp") == 0 and stream_history(conf, "pl0_dm00disp") == 0
+
+
+@pytest.mark.parametrize("entry,match", [
+    ({"name": "modeval", "mode": "batch", "batch": 100, "history": -1}, "history = -1 frames"),
+    ({"name": "modeval", "mode": "batch", "batch": 100, "history": 2.5}, "history = 2.5 frames"),
+    ({"name": "wfssig", "mode": "decimate", "every": 10, "history": 100}, "unknown key 'history'"),
+])
+def test_a_bad_history_in_the_conf_is_refused_naming_it(entry, match):
+    with pytest.raises(ConfigError, match=match):
+        _streams_conf([entry])
 
 
 # ---------------------------------------------------------------- stream messages

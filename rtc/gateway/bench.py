@@ -1,17 +1,21 @@
-"""Gateway benchmark on the real loop: set-to-frame latency, gateway CPU, missed frames with and without it.
+"""Gateway benchmark on the real loop: set-to-frame time, stream gaps, gateway CPU, missed frames.
 
-``python -m rtc.gateway.bench [--seconds 10] [--sets 20]`` runs a private copy of conf/plwfs.yaml
-(own loop name, DM, port, run folder), calibrated with the synthetic calibration and closed on a
-static tilt, and measures, in one invocation:
+``python -m rtc.gateway.bench [--seconds 10] [--sets 20] [--stall 1.0]`` runs a private copy of
+conf/plwfs.yaml (own loop name, DM, port, run folder), calibrated with the synthetic calibration
+and closed on a static tilt, and measures, in one invocation:
 
 1. missed frames of every loop process per phase of `--seconds`: no gateway (baseline), a
-   gateway publishing telemetry only, a gateway also republishing the conf's streams with a
-   client subscribed to everything, and the phase after that gateway is killed with SIGKILL;
+   gateway publishing telemetry only, a gateway also republishing `BENCH_STREAMS` with a client
+   subscribed to everything, and the phase after that gateway is killed with SIGKILL;
 2. the gateway's CPU use (utime + stime from /proc, % of one core) in each gateway phase;
-3. for `--sets` sets of ``ctrl.gain`` (alternating 0.2 and 0.15), the time from the client's
-   call to the ``modecmd`` frame in which ctrl first used the new gain, found from the
-   integrator's own equation ``cmd_n = leak cmd_(n-1) - g modeval_n`` on consecutive frames
-   (median, p99, max, in ms and in frames).
+3. per batch stream, what the client received in the streams phase: frames, gaps reported,
+   counters missing; ``modeval`` has a history of 2000 frames, ``modecmd`` none, so the two are
+   the same gateway with and without the history;
+4. the same tally around one gateway stall (SIGSTOP for `--stall` s, then SIGCONT);
+5. for `--sets` sets of ``ctrl.gain`` (alternating 0.15 and 0.2) by a separate client process,
+   the exact time and number of camera frames from the set call to the first frame ctrl
+   processed with it (ctrl's ``param_*`` status extras; `rtc.gateway.bench_set`), and the set's
+   reply round trip (median, p99, max).
 
 Figures are printed and written to ``run/bench/gateway.json``.
 """
@@ -31,13 +35,19 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-import streams
 from rtc import config, runctl
+from rtc.gateway.bench_set import start_setter, time_set
+from rtc.gateway.bench_stall import Tally, stall
 from rtc.gateway.client import Client
 from rtc.gateway.settings import client_endpoint
 from rtc.params import StatusBlock
 
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
+BENCH_STREAMS = [  # the same gateway with (modeval) and without (modecmd) a history
+    {"name": "modeval", "mode": "batch", "batch": 100, "history": 2000},
+    {"name": "modecmd", "mode": "batch", "batch": 100, "history": 0},
+    {"name": "wfssig", "mode": "decimate", "every": 50},
+]
 
 
 def private_conf(tmp: Path, streams_conf: list | None = None, tag: str = "") -> config.Section:
@@ -100,66 +110,6 @@ def stop_gateway(p: subprocess.Popen, sig=signal.SIGTERM) -> None:
     p.wait(20)
 
 
-SETTER = """
-import sys, time
-from rtc.gateway import Client
-with Client(sys.argv[1], [sys.argv[2]], timeout=5.0) as c:
-    print("ready", flush=True)
-    for line in sys.stdin:
-        t = time.monotonic_ns()
-        c.set("ctrl", "gain", float(line))
-        print(t, time.monotonic_ns(), flush=True)
-"""
-
-
-def first_use(conf, client: subprocess.Popen, new: float, old: float, leak: float, timeout: float = 5.0) -> dict | None:
-    """Have the setter process `client` set ctrl.gain from `old` to `new`; time the first modecmd frame using it.
-
-    The set is made by another process (SETTER, a gateway Client), as ``rtc set`` would, so that
-    this reader does not share a GIL with it and reads every frame it can around the switch.
-
-    Each modecmd frame n whose predecessor was also read, and whose modeval (same source stamp)
-    was read too, gives the gain ctrl used: g = (leak cmd_(n-1) - cmd_n) / modeval_n, on the
-    mode with the largest modeval. The first frame found with the new gain bounds the latency
-    from above; it is exact when the frame just before it was found with the old gain (this
-    reader missed no frame at the switch). None if no frame with the new gain was found.
-    """
-    cmd_s = streams.open(f"{conf.loop.name}_modecmd")
-    val_s = streams.open(f"{conf.loop.name}_modeval")
-    reader = streams.Reader(cmd_s)
-    buf, val = np.zeros(cmd_s.shape, np.float32), np.zeros(val_s.shape, np.float32)
-    prev = None  # (frame counter, cmd, used the new gain: True / False / None unknown)
-    try:
-        cnt_at_set = cmd_s.cnt
-        client.stdin.write(f"{new}\n")  # the setter process times its own call (CLOCK_MONOTONIC is system-wide)
-        client.stdin.flush()
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if reader.wait(0.2).status is not streams.OK:
-                continue
-            st = cmd_s.read_into(buf)
-            if prev is not None and st.cnt == prev[0]:
-                continue  # woken twice for one frame (two posts while we were late)
-            vs = val_s.read_into(val)
-            cmd = buf.astype(np.float64)
-            used_new = None
-            if vs.source_cnt == st.source_cnt and prev is not None and st.cnt == prev[0] + 1:
-                k = int(np.argmax(np.abs(val)))
-                g = (leak * prev[1][k] - cmd[k]) / float(val[k])
-                used_new = abs(g - new) < abs(g - old)
-                if used_new:
-                    t_call, t_ack = (int(x) for x in client.stdout.readline().split())
-                    return {"ms": (st.write_time_ns - t_call) / 1e6, "ack_ms": (t_ack - t_call) / 1e6,
-                            "frames": st.cnt - cnt_at_set, "exact": prev[2] is False}
-            prev = (st.cnt, cmd, used_new)
-        client.stdout.readline()
-        return None
-    finally:
-        reader.close()
-        cmd_s.close()
-        val_s.close()
-
-
 def token_withdrawal_ms(conf, client: Client, proc: str, pid: int, timeout: float = 10.0) -> float | None:
     """Kill `proc` with SIGKILL; ms until its liveliness token's DELETE reaches `client`."""
     import zenoh
@@ -185,7 +135,7 @@ def stats(xs: list[float]) -> dict:
             "max": round(float(a.max()), 3)}
 
 
-def run(seconds: float, nsets: int) -> dict:
+def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
     from rtc import optics
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
@@ -193,7 +143,7 @@ def run(seconds: float, nsets: int) -> dict:
     from rtc.params import ParamBlock
 
     tmp = Path(tempfile.mkdtemp(prefix="gwbench"))
-    conf = private_conf(tmp)
+    conf = private_conf(tmp, streams_conf=BENCH_STREAMS)
     conf_tel = private_conf(tmp, streams_conf=[], tag="_telemetry")
     res: dict = {"conf": str(conf.path), "rate_hz": conf.loop.rate_hz}
     try:
@@ -208,37 +158,34 @@ def run(seconds: float, nsets: int) -> dict:
         res["gateway_telemetry_only"] = phase(conf, seconds, gw.pid)
         stop_gateway(gw)
         gw = start_gateway(conf)
-        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as c:
+        endpoint = client_endpoint(conf.zenoh.listen)
+        with Client(conf.loop.name, [endpoint], timeout=5.0) as c:
             c.subscribe_telemetry("*")
-            for s in conf.zenoh.streams:
-                c.subscribe_stream(s.name)
+            subs = {s.name: c.subscribe_stream(s.name, capacity=4096) for s in conf.zenoh.streams}
+            tally = Tally(c, {n: sub for n, sub in subs.items() if n in ("modeval", "modecmd")})
             res["gateway_streams_and_client"] = phase(conf, seconds, gw.pid)
+            tally.collect(0.5)
+            res["streams_phase"] = tally.counts()
             gsnap = c.status()["gateway"]["extra"]
             res["stream_gaps"] = {"frames": gsnap["stream_frames"], "gaps": gsnap["stream_gaps"]}
-            lat, skipped, leak = [], 0, conf.control.leak
-            setter = subprocess.Popen([sys.executable, "-c", SETTER, conf.loop.name, client_endpoint(conf.zenoh.listen)],
-                                      cwd=str(config.PROJECT_ROOT), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      text=True)
+            res["stall"] = stall(tally, gw.pid, stall_s)
+            sets, skipped = [], 0
+            setter = start_setter(conf, endpoint)
             try:
-                assert setter.stdout.readline().strip() == "ready"
                 for i in range(nsets):
-                    new, old = (0.15, 0.2) if i % 2 == 0 else (0.2, 0.15)
-                    r = first_use(conf, setter, new, old, leak)
+                    r = time_set(conf, setter, 0.15 if i % 2 == 0 else 0.2)
                     if r is None:
                         skipped += 1
                     else:
-                        lat.append(r)
+                        sets.append(r)
                     time.sleep(0.2)
             finally:
                 setter.stdin.close()
                 setter.wait(20)
-        exact = [r for r in lat if r["exact"]]
-        res["set_to_frame_ms"] = stats([r["ms"] for r in exact])
-        res["set_to_frame_frames"] = stats([r["frames"] for r in exact])
-        res["set_to_frame_ms_upper_bound"] = stats([r["ms"] for r in lat])
-        res["set_to_frame_frames_upper_bound"] = stats([r["frames"] for r in lat])
-        res["set_reply_ms"] = stats([r["ack_ms"] for r in lat])
-        res["sets_not_found"] = skipped
+        res["set_to_frame_ms"] = stats([r["ms"] for r in sets])
+        res["set_to_frame_frames"] = stats([r["frames"] for r in sets])
+        res["set_reply_ms"] = stats([r["ack_ms"] for r in sets])
+        res["sets_not_timed"] = skipped
         stop_gateway(gw, signal.SIGKILL)
         res["after_gateway_killed"] = phase(conf, seconds)
         gw = start_gateway(conf)  # a restarted gateway: time a killed process's token withdrawal
@@ -262,14 +209,18 @@ def report(res: dict) -> None:
     print(f"missed frames with gateway+streams / without: {res['gateway_streams_and_client']['missed_total'] / base:.2f}"
           f" (baseline {res['no_gateway']['missed_total']} in {res['no_gateway']['seconds']} s)")
     g = res["stream_gaps"]
-    print(f"stream republishing: {g['gaps']:.0f} frames missed by the gateway of {g['frames'] + g['gaps']:.0f}")
-    for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"),
-                      ("set_to_frame_ms_upper_bound", "ms"), ("set_to_frame_frames_upper_bound", "frames"),
-                      ("set_reply_ms", "ms")):
+    print(f"stream republishing (gateway telemetry): {g['gaps']:.0f} frames lost of {g['frames'] + g['gaps']:.0f}")
+    hist = {s["name"]: s.get("history", 0) for s in BENCH_STREAMS}
+    for title, tally in (("streams phase", res["streams_phase"]),
+                         (f"gateway stalled {res['stall']['stall_s']:g} s", res["stall"]["streams"])):
+        for name, t in tally.items():
+            print(f"{title:24s} {name:8s} history {hist[name]:5d}: {t['frames']:6d} frames received, "
+                  f"gaps {t['gaps']:5d}, counters missing {t['missing']:5d}, in order {t.get('in_order')}")
+    for key, unit in (("set_to_frame_ms", "ms"), ("set_to_frame_frames", "frames"), ("set_reply_ms", "ms")):
         s = res[key]
         if s["n"]:
             print(f"{key:28s} median {s['median']:8.3f}  p99 {s['p99']:8.3f}  max {s['max']:8.3f} {unit}  (n={s['n']})")
-    print(f"sets with no frame found using the new gain: {res['sets_not_found']}")
+    print(f"sets not timed: {res['sets_not_timed']}")
     print(f"liveliness token of a SIGKILLed ctrl withdrawn after {res['token_withdrawn_ms']} ms")
 
 
@@ -277,12 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rtc.gateway.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="s per phase")
     ap.add_argument("--sets", type=int, default=20, help="gain sets to time")
+    ap.add_argument("--stall", type=float, default=1.0, help="s the gateway is stopped (SIGSTOP) in the stall test")
     ap.add_argument("--out", default=str(config.PROJECT_ROOT / "run" / "bench" / "gateway.json"))
     args = ap.parse_args(argv)
-    # the frame reader and the setter thread share the GIL: hand it over within a fraction of a
-    # frame, or the reader misses the very frames around the switch (Python's default is 5 ms)
-    sys.setswitchinterval(0.0002)
-    res = run(args.seconds, args.sets)
+    res = run(args.seconds, args.sets, args.stall)
     report(res)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
