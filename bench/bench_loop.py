@@ -134,6 +134,21 @@ def jitter_us(wfsim: np.ndarray, rate_hz: float) -> np.ndarray:
     return (np.mod(phase - ref + period / 2, period) - period / 2) / 1e3
 
 
+def miss_causes(rec: dict[str, np.ndarray], rate_hz: float) -> dict:
+    """Where wfsproc's missed frames come from: wfsim frames that never reached wfssig, split by
+    whether camsim wrote the next frame within a quarter period (a back-to-back release after a
+    late camsim wake: no reader can keep up with that) or later (wfsproc itself woke too late)."""
+    wfsim, sig = rec["wfsim"], rec["wfssig"]
+    if wfsim.shape[0] < 2:
+        return {"lost": 0, "back_to_back": 0, "reader_late": 0}
+    seen = set(sig[:, 0].tolist())
+    cnt, t = wfsim[:, 0], wfsim[:, 1]
+    lo, hi = (sig[0, 0], sig[-1, 0]) if sig.shape[0] else (0, -1)
+    lost = [i for i in range(cnt.size - 1) if lo <= cnt[i] <= hi and cnt[i] not in seen]
+    b2b = sum(1 for i in lost if t[i + 1] - t[i] < 0.25e9 / rate_hz)
+    return {"lost": len(lost), "back_to_back": b2b, "reader_late": len(lost) - b2b}
+
+
 def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
     """One run of the closed loop: stamps, missed frames and CPU over `seconds`."""
     names = {"wfsim": stream_name(conf, "wfsim"), "wfssig": stream_name(conf, "wfssig"),
@@ -174,6 +189,7 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
         "jitter": pct(np.abs(jitter_us(arr["wfsim"], rate))),
         "period_jitter": pct(np.abs(np.diff(arr["wfsim"][:, 1]).astype(np.float64)[np.diff(arr["wfsim"][:, 0]) == 1]
                                     - 1e9 / rate) / 1e3),
+        "wfsproc_misses": miss_causes(arr, rate),
         "recorded": {k: int(v.shape[0]) for k, v in arr.items()},
         "recorder_lost": dict(rec.lost),
     }
@@ -273,7 +289,12 @@ def main(argv=None) -> int:
                     help="loop paths to measure, in order (fast: compiled loops; python: plain Python)")
     ap.add_argument("--search-paths", default="fast", help="paths whose highest clean rate is searched")
     ap.add_argument("--out", default=None, help="JSON (default {run_dir}/bench/loop.json)")
+    ap.add_argument("--camsim", default="", choices=("", "ahead", "inline", "python"),
+                    help="camsim's loop on every path (default: the path's own; inline: compiled, render at the "
+                         "sample; for A/B runs of camsim alone)")
     a = ap.parse_args(argv)
+    if a.camsim:
+        os.environ["PLWFS_CAMSIM"] = a.camsim  # read by processes/camsim.py, inherited by the spawned processes
     conf = config.load(a.conf)
     paths = [x for x in a.paths.split(",") if x]
     bad = [x for x in paths if x not in ("fast", "python")]
@@ -310,6 +331,9 @@ def main(argv=None) -> int:
         print(row("  camsim |t - grid|", r["jitter"]))
         print(row("  camsim |period - 1/rate|", r["period_jitter"]))
         print(f"  loop / C (mean of before, after) {ratios[path]['median']:6.2f} {ratios[path]['p99']:9.2f}")
+        w = r["wfsproc_misses"]
+        print(f"  wfsim frames wfssig never carried: {w['lost']} ({w['back_to_back']} released within a quarter "
+              f"period of the next, {w['reader_late']} not)")
     print("\nprocess   " + "".join(f"{p + ' missed':>14s} {p + ' CPU %':>12s}" for p in runs))
     for proc in RT:
         print(f"  {proc:8s}" + "".join(f"{r['missed'][proc]:14d} {r['cpu_percent'][proc]:12.1f}" for r in runs.values()))
@@ -322,7 +346,7 @@ def main(argv=None) -> int:
                   f"{m['max_clean_rate_hz']:.0f} Hz; under 0.1 % missed {m['max_rate_missed_under_0.1pct_hz']:.0f} Hz")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
-              "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
+              "camsim_path": a.camsim or "per path", "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
               "ratio_loop_over_c": ratios}
     out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -4,6 +4,7 @@ Every frame period it samples the latest ``dm{NN}disp``, runs the optical kernel
 pupil phase -> lantern ports -> detector frame) and, ``readout_latency_frames`` later, writes the
 frame to ``{loop}_wfsim``. Deadlines are absolute (t0 + k/rate), so a late wake-up does not push
 the grid; a deadline missed by more than a period counts as missed frames and is skipped.
+With conf ``loop.fast_path`` the same loop runs compiled (`rtc.fast.camsim`; same frames).
 """
 
 from __future__ import annotations
@@ -18,10 +19,13 @@ import numpy as np
 import streams
 from rtc import optics
 from rtc.drift import drifted_transfer
+from rtc.errors import RTCError
 from rtc.params import Param
 from rtc.proc import RTProcess, dm_output, run_main, stream_name
 
 LATENCY_MAX = 20.0
+PATH_ENV = "PLWFS_CAMSIM"
+PATHS = ("ahead", "inline", "python")
 
 PARAMS = (
     Param("source", True, doc="light source on (false for darks)"),
@@ -34,6 +38,16 @@ PARAMS = (
 
 def _initial(conf):
     return {"rate_hz": conf.loop.rate_hz, "latency_frames": conf.loop.readout_latency_frames}
+
+
+def _path(conf) -> str:
+    """Which loop runs: "ahead" (compiled, renders ahead of releases), "inline" (compiled, render
+    at the sample) or "python". conf loop.fast_path chooses "ahead" or "python"; the environment
+    variable PLWFS_CAMSIM (ahead, inline, python) overrides it, for A/B benchmark runs."""
+    env = os.environ.get(PATH_ENV, "")
+    if env and env not in PATHS:
+        raise RTCError(f"{PATH_ENV}={env!r}: allowed {', '.join(PATHS)}")
+    return env or ("ahead" if conf.loop.fast_path else "python")
 
 
 def main(argv=None) -> int:
@@ -61,10 +75,11 @@ def main(argv=None) -> int:
         kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, days, conf.loop.seed))
         log.info("lantern drifted to %.3f days", days)
 
-    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/camsim.py)
+    path = _path(conf)
+    if path != "python":  # the same loop, compiled (rtc/fast/camsim.py)
         from rtc.fast import camsim as fast
 
-        fast.run(rt, kern, dm, out, set_drift, LATENCY_MAX)
+        fast.run(rt, kern, dm, out, set_drift, LATENCY_MAX, render_ahead=path == "ahead")
     p = rt.params.values()
     version = -1  # the first pass takes the initial values as a change (an inherited drift too)
     period = int(round(1e9 / p.rate_hz))

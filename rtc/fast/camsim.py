@@ -10,14 +10,14 @@ Same kernel, same noise state, same order of renders: the same frames bit for bi
 seed and DM input. Parameters (rate, latency, source, drift) are Python's, when the parameter
 block's version moves, with the Python loop's rules (a new rate or drift restarts the grid).
 
-Render order (``RENDER_AHEAD``)
+Render order (``render_ahead``)
 -------------------------------
 The Python loop renders at the sample, so a sample that wakes late pushes its render into the
 next release. Here the sample only copies the DM (a few us); the render of each sampled frame
 runs in sample order whenever no release is due within the time of a render (the longest of
 the recent ones), and in any case before its own release. Samples and releases are then on the
-grid whenever the CPU is there at all. ``RENDER_AHEAD = False`` renders at the sample, exactly
-as the Python loop (for A/B runs; docs/performance.md).
+grid whenever the CPU is there at all. ``render_ahead=False`` renders at the sample, exactly as
+the Python loop (A/B runs: environment PLWFS_CAMSIM=inline; docs/performance.md).
 """
 
 from __future__ import annotations
@@ -183,7 +183,8 @@ class _Ring:
         self.rtimes = np.zeros(RENDER_WINDOW, np.int64)
 
 
-def run(rt, kern, dm: streams.Stream, out: streams.Stream, set_drift, latency_max: float) -> None:
+def run(rt, kern, dm: streams.Stream, out: streams.Stream, set_drift, latency_max: float,
+        render_ahead: bool = RENDER_AHEAD) -> None:
     """Run camsim's loop compiled until the process is asked to stop.
 
     Parameters
@@ -197,6 +198,8 @@ def run(rt, kern, dm: streams.Stream, out: streams.Stream, set_drift, latency_ma
         camsim's handler of a new ``drift_days`` (changes the kernel's transfer matrix).
     latency_max : float
         frames, the largest ``latency_frames`` (sizes the ring, as the Python loop).
+    render_ahead : bool
+        Render ahead of the releases (default) or at the sample, as the Python loop.
     """
     ctl = core.new_ctl(MAX_SLEEP_NS * 1e-9, SIGMASK)
     ts = np.zeros(2, np.int64)
@@ -211,7 +214,7 @@ def run(rt, kern, dm: streams.Stream, out: streams.Stream, set_drift, latency_ma
     pv = np.zeros(2, np.float64)  # source on, photon scale
     ka = kern.kernel_args(True)
     kargs = ka[:12] + ka[14:]  # without the scale (pv[1]) and port_flux (passed on its own)
-    ctl[C_AHEAD] = int(RENDER_AHEAD)
+    ctl[C_AHEAD] = int(render_ahead)
     state = {"period": 0, "drift": 0.0}
 
     def refresh_slots():
