@@ -186,6 +186,7 @@ def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
         res["set_to_frame_frames"] = stats([r["frames"] for r in sets])
         res["set_reply_ms"] = stats([r["ack_ms"] for r in sets])
         res["sets_not_timed"] = skipped
+        res["sets"] = sets  # every timed set: ms, frames, ack_ms, version
         stop_gateway(gw, signal.SIGKILL)
         res["after_gateway_killed"] = phase(conf, seconds)
         gw = start_gateway(conf)  # a restarted gateway: time a killed process's token withdrawal
