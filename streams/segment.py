@@ -376,13 +376,21 @@ class Stream:
         oldest = max(after + 1, n - self.history + 1)
         k = min(n - oldest + 1, cap)
         cnts = np.arange(oldest, oldest + k, dtype=np.uint64)
-        idx = ((cnts - np.uint64(1)) % np.uint64(self.history)).astype(np.intp)
+        i0 = (oldest - 1) % self.history
+        k1 = min(k, self.history - i0)  # entries i0 .. i0 + k1 - 1, then (wrapped) 0 .. k - k1 - 1
+        segs = ((i0, 0, k1), (0, k1, k - k1)) if k > k1 else ((i0, 0, k),)
         rs = m.ring_stamps
-        before = rs[idx, 0]  # each entry's cnt, then its frame and stamp, then its cnt again
-        np.take(m.ring_data, idx, axis=0, out=out[:k])
+        before = np.empty(k, np.uint64)  # each entry's cnt, then its frame and stamp, then its cnt again
+        for src, dst, n_ in segs:
+            before[dst:dst + n_] = rs[src:src + n_, 0]
+        for src, dst, n_ in segs:
+            out[dst:dst + n_] = m.ring_data[src:src + n_]
         if stamps is not None:
-            stamps[:k] = rs[idx]
-        ok = (before == cnts) & (rs[idx, 0] == cnts)
+            for src, dst, n_ in segs:
+                stamps[dst:dst + n_] = rs[src:src + n_]
+        ok = before == cnts
+        for src, dst, n_ in segs:
+            ok[dst:dst + n_] &= rs[src:src + n_, 0] == cnts[dst:dst + n_]
         newest = int(rs[(n - 1) % self.history, 0])
         if newest < n and self._h[_FW] < n + self.history - 1:  # neither n nor rewritten for n + depth
             raise StreamError(f"stream {self.name!r}: its writer (pid {self.writer_pid}) does not fill the "
