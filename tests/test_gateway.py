@@ -214,3 +214,32 @@ def test_a_second_gateway_on_a_taken_port_exits_with_a_clear_error(env):
     err = p.stderr.read()
     assert "cannot open the gateway session" in err and "Address already in use" in err
     assert "Traceback" not in err
+
+
+def test_a_recreated_batch_stream_is_republished_from_its_first_frame(env):
+    p = env.start_standin(rate_hz=500, history=5000)  # 10 s: the gateway re-opens it well within
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
+    env.start_gateway()
+    with Client(env.loop, [env.endpoint]) as c:
+        sub = c.subscribe_stream("modeval")
+        msgs = []
+
+        def take(n):
+            def enough():
+                while (s := sub.try_recv()) is not None:
+                    msgs.append(c.decode_stream(s))
+                return len(msgs) >= n
+            return enough
+        wait_for(take(3), 20, "3 stream messages")
+        env.children.stop(p)  # the stand-in removes its stream on SIGTERM
+        env.start_standin(rate_hz=500, history=5000)  # and a new one creates it again: counters from 1
+        wait_for(lambda: take(len(msgs) + 1)() and any(
+            h1["first_cnt"] < h0["first_cnt"] for (h0, _), (h1, _) in zip(msgs, msgs[1:])), 30,
+            "a message of the re-created stream")
+        wait_for(take(len(msgs) + 3), 20, "3 more messages")
+    heads = [h for h, _ in msgs]
+    k = next(i for i in range(1, len(heads)) if heads[i]["first_cnt"] < heads[i - 1]["first_cnt"])
+    assert heads[k]["first_cnt"] == 1 and heads[k]["gap"] is None  # the new stream, from its first frame
+    assert [h["seq"] for h in heads] == list(range(heads[0]["seq"], heads[0]["seq"] + len(heads)))
+    new = np.concatenate([f[:, 0] for _, f in msgs[k:]])
+    np.testing.assert_array_equal(new, np.arange(1, len(new) + 1))  # every frame of it, in order
