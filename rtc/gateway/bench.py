@@ -7,7 +7,9 @@ and closed on a static tilt, and measures, in one invocation:
 1. missed frames of every loop process per phase of `--seconds`: no gateway (baseline), a
    gateway publishing telemetry only, a gateway also republishing `BENCH_STREAMS` with a client
    subscribed to everything, and the phase after that gateway is killed with SIGKILL;
-2. the gateway's CPU use (utime + stime from /proc, % of one core) in each gateway phase;
+2. the gateway's CPU use (utime + stime from /proc, % of one core) in each gateway phase, and
+   in two more: a gateway republishing one batch stream, read from its history (modeval) or,
+   without one, at every frame (modecmd);
 3. per batch stream, what the client received in the streams phase: frames, gaps reported,
    counters missing; ``modeval`` has a history of 2000 frames, ``modecmd`` none, so the two are
    the same gateway with and without the history;
@@ -48,6 +50,8 @@ BENCH_STREAMS = [  # the same gateway with (modeval) and without (modecmd) a his
     {"name": "modecmd", "mode": "batch", "batch": 100, "history": 0},
     {"name": "wfssig", "mode": "decimate", "every": 50},
 ]
+ONE_STREAM = {"gateway_one_batch_stream_with_history": BENCH_STREAMS[0],
+              "gateway_one_batch_stream_without_history": BENCH_STREAMS[1]}
 
 
 def private_conf(tmp: Path, streams_conf: list | None = None, tag: str = "") -> config.Section:
@@ -157,6 +161,13 @@ def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
         gw = start_gateway(conf_tel)
         res["gateway_telemetry_only"] = phase(conf, seconds, gw.pid)
         stop_gateway(gw)
+        for key, spec in ONE_STREAM.items():  # the CPU of one batch stream, read with and without its history
+            one = private_conf(tmp, streams_conf=[spec], tag=f"_{spec['name']}")
+            gw = start_gateway(one)
+            with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as c:
+                c.subscribe_stream(spec["name"], capacity=4096)
+                res[key] = phase(conf, seconds, gw.pid)
+            stop_gateway(gw)
         gw = start_gateway(conf)
         endpoint = client_endpoint(conf.zenoh.listen)
         with Client(conf.loop.name, [endpoint], timeout=5.0) as c:
@@ -200,12 +211,13 @@ def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
 
 def report(res: dict) -> None:
     print(f"gateway benchmark, loop at {res['rate_hz']:g} Hz, conf {res['conf']}")
-    print(f"{'phase':34s} {'s':>6s} {'missed':>7s}  per process                                  gateway CPU")
-    for key in ("no_gateway", "gateway_telemetry_only", "gateway_streams_and_client", "after_gateway_killed"):
+    print(f"{'phase':40s} {'s':>6s} {'missed':>7s}  per process                                  gateway CPU")
+    for key in ("no_gateway", "gateway_telemetry_only", *ONE_STREAM, "gateway_streams_and_client",
+                "after_gateway_killed"):
         ph = res[key]
         per = " ".join(f"{p}={n}" for p, n in ph["missed"].items())
         cpu = f"{ph['gateway_cpu_pct']:.1f}% of a core" if "gateway_cpu_pct" in ph else "-"
-        print(f"{key:34s} {ph['seconds']:6.1f} {ph['missed_total']:7d}  {per:44s} {cpu}")
+        print(f"{key:40s} {ph['seconds']:6.1f} {ph['missed_total']:7d}  {per:44s} {cpu}")
     base = max(res["no_gateway"]["missed_total"], 1)
     print(f"missed frames with gateway+streams / without: {res['gateway_streams_and_client']['missed_total'] / base:.2f}"
           f" (baseline {res['no_gateway']['missed_total']} in {res['no_gateway']['seconds']} s)")
