@@ -139,11 +139,13 @@ def warm_kernels(conf) -> None:
     """
     import numpy as np
 
-    from rtc import optics
+    from rtc import kernelcache, optics
     from rtc.control.integrator import LeakyIntegrator
     from rtc.dm import ChannelSum
     from rtc.wfs import Photometry
 
+    if kernelcache.ensure_fresh():
+        print("kernel sources changed: numba's cache cleared, compiling (once) ...", flush=True)
     model = optics.load_model(conf)
     optics.CameraKernel(model, conf).warmup()
     Photometry(optics.spot_masks(conf)).warmup(np.dtype(conf.optics.detector.dtype))
