@@ -258,10 +258,31 @@ def path_conf(conf, fast: bool) -> config.Section:
     return config.load(out)
 
 
-def run_path(conf, seconds: float, search: bool, search_seconds: float) -> dict:
+def parse_pin(text: str) -> dict[str, int]:
+    """``camsim=0,wfsproc=1`` -> {process: cpu}; names must be loop processes, cpus online ones."""
+    pins = {}
+    for item in filter(None, text.split(",")):
+        proc, _, cpu = item.partition("=")
+        if proc not in RT or not cpu.isdigit() or int(cpu) >= (os.cpu_count() or 1):
+            raise ValueError(f"--pin {item!r}: want PROC=CPU, PROC one of {', '.join(RT)}, "
+                             f"CPU 0..{(os.cpu_count() or 1) - 1}")
+        pins[proc] = int(cpu)
+    return pins
+
+
+def pin(conf, pins: dict[str, int]) -> None:
+    """Bind every thread of each named process to one CPU (sched_setaffinity)."""
+    pids = runctl.loop_pids(conf)
+    for proc, cpu in pins.items():
+        for tid in os.listdir(f"/proc/{pids[proc]}/task"):
+            os.sched_setaffinity(int(tid), {cpu})
+
+
+def run_path(conf, seconds: float, search: bool, search_seconds: float, pins=None) -> dict:
     """Start the loop on `conf`, close it, measure at the conf rate, optionally search the rate, stop."""
     runctl.start(conf, RT, timeout=300.0)
     try:
+        pin(conf, pins or {})
         load_into_loop(conf, synthetic_calibration(conf))
         ctrl = ParamBlock.open(conf.loop.name, "ctrl")
         ctrl.set("loop", True)
@@ -292,7 +313,12 @@ def main(argv=None) -> int:
     ap.add_argument("--camsim", default="", choices=("", "ahead", "inline", "python"),
                     help="camsim's loop on every path (default: the path's own; inline: compiled, render at the "
                          "sample; for A/B runs of camsim alone)")
+    ap.add_argument("--pin", default="", help="bind processes to CPUs, e.g. camsim=0,wfsproc=1 (default: none)")
     a = ap.parse_args(argv)
+    try:
+        pins = parse_pin(a.pin)
+    except ValueError as exc:
+        ap.error(str(exc))
     if a.camsim:
         os.environ["PLWFS_CAMSIM"] = a.camsim  # read by processes/camsim.py, inherited by the spawned processes
     conf = config.load(a.conf)
@@ -314,7 +340,7 @@ def main(argv=None) -> int:
     for path in paths:
         pc = path_conf(conf, path == "fast")
         runs[path] = run_path(pc, a.seconds, not a.no_search and path in a.search_paths.split(","),
-                              a.search_seconds)
+                              a.search_seconds, pins)
     print("C relay (after) ...", flush=True)
     c_after = c_relay(a.c_relay, rate, frames, prio)
     c_mid = {k: (c_before[k] + c_after[k]) / 2 for k in ("median_us", "p99_us", "p999_us", "max_us")}
@@ -346,7 +372,7 @@ def main(argv=None) -> int:
                   f"{m['max_clean_rate_hz']:.0f} Hz; under 0.1 % missed {m['max_rate_missed_under_0.1pct_hz']:.0f} Hz")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
-              "camsim_path": a.camsim or "per path", "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
+              "camsim_path": a.camsim or "per path", "pins": pins, "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
               "ratio_loop_over_c": ratios}
     out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)

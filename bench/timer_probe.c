@@ -11,7 +11,7 @@
  *
  *   timer_probe SECONDS PERIOD_US WORK_US OUT.bin      (run under chrt -f PRIO)
  *
- * OUT.bin: int64 pairs (lateness ns, run-queue delay ns), one per wake. Built by bench.sh's cc
+ * OUT.bin: int64 triples (deadline ns CLOCK_MONOTONIC, lateness ns, run-queue delay ns), one per wake. Built by bench.sh's cc
  * line or by hand: cc -O2 -o build/timer_probe bench/timer_probe.c
  */
 #define _GNU_SOURCE
@@ -64,7 +64,7 @@ int main(int argc, char **argv) {
         return 2;
     }
     int64_t n = (int64_t)(seconds * 1e9 / period);
-    int64_t *rec = calloc((size_t)n * 2, sizeof *rec);
+    int64_t *rec = calloc((size_t)n * 3, sizeof *rec);
     if (!rec) return 1;
     prctl(PR_SET_TIMERSLACK, 1UL, 0, 0, 0);
     mlockall(MCL_CURRENT | MCL_FUTURE);
@@ -76,8 +76,9 @@ int main(int argc, char **argv) {
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) != 0) {}
         int64_t late = now_ns() - t;
         int64_t rd = run_delay(fd);
-        rec[2 * k] = late;
-        rec[2 * k + 1] = rd - rd0;
+        rec[3 * k] = t;
+        rec[3 * k + 1] = late;
+        rec[3 * k + 2] = rd - rd0;
         rd0 = rd;
         if (work_us) work(work_us);
         t += period;
@@ -85,7 +86,7 @@ int main(int argc, char **argv) {
         if (now > t) t += ((now - t) / period + 1) * period;  /* skip missed slots, as camsim */
     }
     FILE *f = fopen(argv[4], "wb");
-    if (!f || fwrite(rec, sizeof *rec, (size_t)n * 2, f) != (size_t)n * 2) {
+    if (!f || fwrite(rec, sizeof *rec, (size_t)n * 3, f) != (size_t)n * 3) {
         perror(argv[4]);
         return 1;
     }

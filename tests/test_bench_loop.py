@@ -7,7 +7,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
-from bench_loop import hop_latencies, jitter_us, pct  # noqa: E402
+import pytest  # noqa: E402
+
+from bench_loop import hop_latencies, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
 
 
 def _stamps(cnt, t_ns):
@@ -47,3 +49,22 @@ def test_percentiles_of_an_empty_sample_are_nan_not_an_error():
     assert s["n"] == 0 and np.isnan(s["median_us"])
     s = pct(np.arange(1001, dtype=float))
     assert (s["median_us"], s["p99_us"], s["max_us"]) == (500.0, 990.0, 1000.0)
+
+
+def test_lost_frames_are_split_into_back_to_back_releases_and_late_reader_wakes():
+    ms = 1_000_000
+    rec = {
+        # frame 3 is followed 0.1 ms later by frame 4 (a back-to-back release); frame 6 by frame 7 1 ms later
+        "wfsim": _stamps([1, 2, 3, 4, 5, 6, 7, 8], [0, ms, 2 * ms, 2 * ms + ms // 10, 4 * ms, 5 * ms, 6 * ms, 7 * ms]),
+        "wfssig": _stamps([1, 2, 4, 5, 7, 8], [50_000, ms + 50_000, 3 * ms, 4 * ms + 50_000, 6 * ms + 50_000,
+                                               7 * ms + 50_000]),
+    }
+    assert miss_causes(rec, 1000.0) == {"lost": 2, "back_to_back": 1, "reader_late": 1}
+
+
+def test_pins_name_loop_processes_and_online_cpus_or_the_option_is_refused():
+    assert parse_pin("camsim=0,wfsproc=0") == {"camsim": 0, "wfsproc": 0}
+    assert parse_pin("") == {}
+    for bad in ("camsim", "nosuch=0", "camsim=x", "camsim=4096"):
+        with pytest.raises(ValueError, match="--pin"):
+            parse_pin(bad)
