@@ -73,6 +73,7 @@ logger:                         # processes.logger: full-rate recordings under {
   streams: [wfssig, modeval, modecmd]  # short names ({loop}_NAME) or full names (dm00disp)
   seconds: 10.0                 # s per recording (0: use frames)
   frames: 0                     # frames of the first stream per recording (0: use seconds)
+  history: 500                  # frames kept in each logged stream's history ring (lossless recording; 0: none)
 
 psfcam:
   rate_hz: 50.0                 # Hz, focal-plane monitoring camera rate

@@ -120,6 +120,9 @@ SCHEMA: dict[str, Any] = {
         "streams": Key("list[str]", doc="streams recorded ({loop}_NAME short names or full names)"),
         "seconds": Key("float", 0.0, 1e6, doc="s per recording (0: use frames)"),
         "frames": Key("int", 0, 2**31, doc="frames of the first stream per recording (0: use seconds)"),
+        "history": Key("int", 0, 1_000_000, default=500,
+                       doc="frames kept in each logged stream's history ring: recordings lose no frame "
+                           "unless the recorder falls this far behind (0: no ring)"),
     },
     "psfcam": {
         "rate_hz": Key("float", 0.1, 1000.0, doc="Hz"),

@@ -50,15 +50,19 @@ def stream_name(conf: config.Section, short: str) -> str:
 
 
 def stream_history(conf: config.Section, name: str) -> int:
-    """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches.
+    """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches,
+    or the logger records it (``rtc.record`` reads the ring: recordings without gaps).
 
-    ``zenoh.streams`` entries in batch mode name ``{loop}_NAME`` by its short name, or a full name
-    (``dm00disp``); their ``history`` (frames) is returned, 0 for any other stream.
+    ``zenoh.streams`` entries in batch mode and ``logger.streams`` name ``{loop}_NAME`` by its
+    short name, or a full name (``dm00disp``); the largest ``history`` (frames) asked for is
+    returned, 0 for any other stream.
     """
     depth = 0
     for s in conf.zenoh.streams:
         if s.mode == "batch" and name in (stream_name(conf, s.name), s.name):
             depth = max(depth, s.history)
+    if any(name in (stream_name(conf, n), n) for n in conf.logger.streams):
+        depth = max(depth, conf.logger.history)
     return depth
 
 

@@ -11,10 +11,12 @@ NAME is the full stream name (``pl0_wfssig``, ``dm00disp``). Frames are in the o
 ``diff(cnt) - 1`` is the number of frames the recorder could not take between two rows (a gap),
 which ``meta.json`` also lists. `load` gives the same `Recording` objects `record` returns.
 
-`record` runs in the caller's process, one thread per stream, each with its own `streams.Reader`
-(it blocks on the stream's semaphore, never polls). It is what ``processes.logger`` runs, and what
-experiments call to take telemetry. With a folder, frames go to disk as they come (a writer
-thread per stream), so a recording is not limited by memory.
+`record` runs in the caller's process: one recorder thread with one `streams.Reader` on every
+stream (it blocks on the semaphore, never polls), and with a folder a disk-writer thread per
+stream, so a recording is not limited by memory. A stream with a history ring (conf
+``logger.history``) is drained from the ring at each wake: recorded without gaps unless the
+recorder falls the ring's depth behind. It is what ``processes.logger`` runs, and what
+experiments call to take telemetry.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ VERSION = 1
 CHUNK = 1024          # frames per buffer handed to the writer
 HEADER_BYTES = 256    # fixed .npy header size, rewritten with the final shape at the end
 GAP_LIST_MAX = 100    # gaps itemised in meta.json (all are counted)
+HISTORY_CHUNK = 256   # frames fetched from a history ring per call
 
 
 @dataclass
@@ -179,7 +182,13 @@ class _MemSink:
 
 
 class _Track:
-    """One stream of a recording: its handle, buffer, sink and stamps."""
+    """One stream of a recording: its handle, buffer, sink and stamps.
+
+    A stream with a history ring (``streams.create(..., history=N)``; conf ``logger.history``)
+    is read from the ring: every frame since the last one taken, so a late wake-up loses
+    nothing unless the recorder falls N frames behind. Without a ring, each wake takes the
+    latest frame, and frames overwritten meanwhile are gaps.
+    """
 
     def __init__(self, name: str, sink_dir: Path | None, priority: int):
         self.stream = s = streams.open(name)
@@ -191,16 +200,36 @@ class _Track:
         self.t_stop: int | None = None
         self.frames: int | None = None
         self.done = False
+        self.last = s.cnt  # frames written before the recording are not wanted
+        if s.history:
+            k = min(s.history, HISTORY_CHUNK)
+            self.hbuf = np.empty((k, *s.shape), s.dtype)
+            self.hstamps = np.empty((k, 4), np.int64)
 
     def take(self, t_start: int) -> None:
-        """Read the stream's latest frame into the buffer, if it falls in the recording window."""
-        st = self.stream.read_into(self.buf[self.i])
-        if st.write_time_ns < t_start:
+        """Take what the stream wrote since the last call (the latest frame, without a ring)."""
+        if not self.stream.history:
+            self._keep(tuple(self.stream.read_into(self.buf[self.i])), t_start)
             return
-        if self.t_stop is not None and st.write_time_ns >= self.t_stop:
+        while not self.done:
+            h = self.stream.read_history(self.last, self.hbuf, self.hstamps)
+            self.last = max(self.last, h.last)
+            for j in range(h.count):
+                self.buf[self.i] = self.hbuf[j]
+                self._keep(tuple(int(v) for v in self.hstamps[j]), t_start)
+                if self.done:
+                    break
+            if h.count < len(self.hbuf):
+                return
+
+    def _keep(self, stamp: tuple, t_start: int) -> None:
+        """Keep the frame in ``buf[i]`` (stamps ``stamp``) if it falls in the recording window."""
+        if stamp[1] < t_start:
+            return
+        if self.t_stop is not None and stamp[1] >= self.t_stop:
             self.done = True
             return
-        self.stamps.append(tuple(st))
+        self.stamps.append(stamp)
         self.i += 1
         if self.i == CHUNK:
             self.sink.put(self.buf)

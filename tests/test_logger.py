@@ -109,3 +109,50 @@ def test_an_unknown_stream_is_refused_naming_it(tmp_path):
     conf = make_conf(tmp_path)
     with pytest.raises(RTCError, match="'nosuchstream'.*does not exist"):
         rec.record(conf, ["nosuchstream"], frames=1)
+
+
+def _burst_writer(s, n):
+    """Write n frames back to back (payload = frame index) once the recorder has registered."""
+    def body():
+        deadline = time.monotonic() + 30
+        while not s.readers() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        time.sleep(0.05)  # the recording window opens just after the reader registers
+        for i in range(n):
+            s.write(np.full(s.shape, i, s.dtype), source_cnt=i + 1)
+    th = threading.Thread(target=body, daemon=True)
+    th.start()
+    return th
+
+
+def test_a_stream_with_a_history_is_recorded_without_gaps_even_in_a_burst(tmp_path, shm):
+    conf = make_conf(tmp_path)
+    name = shm.name("hist")
+    s = streams.create(name, (50, 50), np.float32, history=1000)  # a DM map, 10 kB a frame
+    th = _burst_writer(s, 700)  # far faster than one wake-up per frame: the ring holds them
+    r = rec.record(conf, [name], frames=700, timeout=60)[name]
+    th.join()
+    assert len(r) == 700 and r.gaps == 0
+    np.testing.assert_array_equal(r.data[:, 0, 0], np.arange(700))
+    np.testing.assert_array_equal(r.source_cnt, np.arange(1, 701))
+    s.close()
+
+
+def test_a_burst_without_a_history_shows_as_counted_gaps(tmp_path, shm):
+    conf = make_conf(tmp_path)
+    name = shm.name("nohist")
+    s = streams.create(name, (50, 50), np.float32)
+    th = _burst_writer(s, 3000)
+    r = rec.record(conf, [name], seconds=1.0, timeout=60)[name]
+    th.join()
+    assert 0 < len(r) < 3000 and r.gaps > 0  # the recorder took some of the burst, and says it lost the rest
+    np.testing.assert_array_equal(r.data[:, 0, 0], r.cnt - 1)  # each frame is the one its counter says
+    s.close()
+
+
+def test_logged_streams_are_created_with_the_confs_history(tmp_path):
+    from rtc.proc import stream_history, stream_name
+
+    conf = make_conf(tmp_path, overrides={"logger.history": 321})
+    assert stream_history(conf, stream_name(conf, "wfssig")) == 321
+    assert stream_history(conf, stream_name(conf, "wfsim")) == 0  # not logged, not batched
