@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Loop benchmark: scripts/bench.sh [CONF] [--seconds 60] [--no-search] [--paths fast,python]
+#                 [--camsim ahead|inline|python] [--pin camsim=0,wfsproc=1,...]   (A/B options)
 # End-to-end and per-hop latency off the source stamps, beside the C relay of the same hops
 # (built here with cc) before and after, camsim jitter, missed frames, CPU per process, and the
 # highest clean camera rate; the compiled (fast) and plain-Python loops in the same run.

@@ -17,7 +17,10 @@ import pytest
 
 import streams
 from looptools import make_conf, wait_for
+from processes.camsim import PATH_ENV
+from processes.camsim import _path as camsim_path
 from rtc import runctl
+from rtc.errors import RTCError
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
 from rtc.proc import dm_channel, dm_output, stream_name
@@ -83,17 +86,25 @@ class CamLoop:
         runctl.stop(self.conf, quiet=True)
 
 
-def test_the_fast_camsim_writes_the_python_camsims_frames_bit_for_bit(tmp_path):
+def test_the_fast_camsim_writes_the_python_camsims_frames_bit_for_bit(tmp_path, monkeypatch):
     runs = {}
-    for fast in (True, False):
-        with CamLoop(tmp_path / str(fast), fast) as loop:
-            runs[fast] = loop.frames(NFRAMES)
-    common = sorted(set(runs[True]) & set(runs[False]))
+    for path in ("ahead", "inline", "python"):  # the fast path's default, its A/B variant, the Python loop
+        monkeypatch.setenv(PATH_ENV, path)  # inherited by the spawned camsim
+        with CamLoop(tmp_path / path, path != "python") as loop:
+            runs[path] = loop.frames(NFRAMES)
+    common = sorted(set.intersection(*(set(r) for r in runs.values())))
     assert len(common) >= NFRAMES // 2, f"too few frames in common: {common}"
-    frames = np.array([runs[True][k] for k in common])
+    frames = np.array([runs["python"][k] for k in common])
     assert np.ptp(frames.mean(axis=(1, 2))) > 0  # noisy frames that differ: the comparison can fail
-    for k in common:
-        assert np.array_equal(runs[True][k], runs[False][k]), f"frame {k} differs between the paths"
+    for path in ("ahead", "inline"):
+        for k in common:
+            assert np.array_equal(runs[path][k], runs["python"][k]), f"frame {k} differs: {path} vs python"
+
+
+def test_an_unknown_camsim_loop_in_the_environment_is_refused_by_name(tmp_path, monkeypatch):
+    monkeypatch.setenv(PATH_ENV, "turbo")
+    with pytest.raises(RTCError, match=f"{PATH_ENV}='turbo': allowed ahead, inline, python"):
+        camsim_path(make_conf(tmp_path))
 
 
 def _stall(loop: CamLoop, seconds: float) -> tuple[int, int, float]:
