@@ -17,6 +17,7 @@ import difflib
 import hashlib
 import json
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +59,9 @@ SCHEMA: dict[str, Any] = {
         "seed": Key("int", 0, 2**63 - 1, doc="master seed"),
         "rt_priority": Key("int", 0, 99, doc="SCHED_FIFO priority of the RT processes; 0 = time-sharing"),
         "fast_path": Key("bool", doc="RT processes run their wait-work-post loop compiled (rtc/fast)", default=True),
+        "camsim_cpus": Key("list[int]", 0, 4095, doc="CPUs camsim runs on ([]: any)", default=()),
+        "chain_cpus": Key("list[int]", 0, 4095, doc="CPUs the other real-time processes run on ([]: any)",
+                          default=()),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),
@@ -322,7 +326,25 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
     return Section(name, values)
 
 
+def _ranges(cpus: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2,5"``."""
+    out, start = [], None
+    for i, c in enumerate(cpus):
+        if start is None:
+            start = c
+        if i + 1 == len(cpus) or cpus[i + 1] != c + 1:
+            out.append(f"{start}" if start == c else f"{start}-{c}")
+            start = None
+    return ",".join(out)
+
+
 def _cross_checks(conf: Section, where: _Where) -> None:
+    here = sorted(os.sched_getaffinity(0))
+    for key in ("camsim_cpus", "chain_cpus"):
+        bad = [c for c in conf.loop[key] if c not in here]
+        if bad:
+            raise where.error(f"loop.{key}", f"loop.{key} = {list(conf.loop[key])}: CPU {bad[0]} is not available "
+                                             f"here; this process may run on CPUs {_ranges(here)}")
     c = conf.control
     if c.svd_modes > c.nmodes:
         raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}")

@@ -266,8 +266,14 @@ class RTProcess:
         """Mark the end of set-up: real-time priority, no cyclic GC pauses, state running.
 
         `priority_offset` raises this process above the conf's priority (camsim, the clock, takes
-        +1 so that no step of the chain it drives can delay a frame's sample or release).
+        +1 so that no step of the chain it drives can delay a frame's sample or release). The
+        process is pinned to ``loop.camsim_cpus`` (camsim) or ``loop.chain_cpus`` (the others)
+        when the conf names any.
         """
+        cpus = self.conf.loop.camsim_cpus if self.name == "camsim" else self.conf.loop.chain_cpus
+        if cpus:  # checked against this machine's CPUs when the conf was loaded
+            os.sched_setaffinity(0, cpus)
+            self.log.info("pinned to CPUs %s", ",".join(map(str, cpus)))
         prio = self.conf.loop.rt_priority
         if prio:
             prio = min(prio + priority_offset, 99)
