@@ -42,14 +42,14 @@ def make_params(conf):
         Param("stroke_um", stroke, min=0.0, max=stroke, unit="um", doc="largest |surface| sent to the DM"),
         Param("divergence_rad", conf.control.divergence_rad, min=0.01, max=100.0, unit="rad",
               doc="command RMS above which the watchdog opens the loop"),
-        Param("dm_stall_frames", 5, min=1, max=1_000_000, unit="frame",
+        Param("dm_stall_frames", 10, min=1, max=1_000_000, unit="frame",
               doc="frames without a new DM map (dmcomb down) after which the command is held"),
     )
 
 
 def main(argv=None) -> int:
     rt = RTProcess("ctrl", make_params, argv,
-                   extra=("residual_rms", "watchdog_trips", "param_version", "param_frame", "param_ns"),
+                   extra=("residual_rms", "watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds"),
                    description=__doc__.splitlines()[0])
     conf = rt.conf
     n = controlled_modes(conf)
@@ -93,16 +93,27 @@ def main(argv=None) -> int:
             rt.status.set_state(loop_state(), "")
         return p
 
+    holds, quiet_until, unlogged = 0, 0.0, 0
+
     def on_held(now_held: bool, frames: int):  # the DM stopped (or resumed) updating
-        nonlocal held
+        nonlocal held, holds, quiet_until, unlogged
         held = now_held
         if held:
+            holds += 1
             why = f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held"
             rt.status.set_state("held", why)
-            rt.log.error(why)
+            rt.status.set_extra("dm_holds", holds)
+            now = time.monotonic()
+            if now >= quiet_until:  # a host stall can hold for a few ms: one line per 10 s at most
+                more = f" ({unlogged} shorter holds since the last line)" if unlogged else ""
+                rt.log.warning(why + more)
+                quiet_until, unlogged = now + 10.0, 0
+            else:
+                unlogged += 1
         else:
             rt.status.set_state(loop_state(), "")
-            rt.log.info("%s updating again: command released", dmo.name)
+            if not unlogged:
+                rt.log.info("%s updating again: command released", dmo.name)
 
     def watchdog(verdict):  # a refused step: open the loop and say why
         nonlocal trips, p
@@ -139,8 +150,6 @@ def main(argv=None) -> int:
         res = reader.wait(0.2)
         if res.status != streams.OK:  # input missing: hold the last command, say so
             rt.input_gap(reader, res)
-            if held and dmo.follow():
-                dmo_fw = dmo.cnt
             continue
         rt.input_back(loop_state())
         t0 = time.monotonic_ns()
@@ -157,6 +166,8 @@ def main(argv=None) -> int:
             rt.status.set_extra("param_version", version)
             rt.status.set_extra("param_frame", stamp.source_cnt)
             rt.status.set_extra("param_ns", t0)
+        if held and dmo.follow():  # the DM stream was re-created: watch the new one
+            dmo_fw = dmo.cnt
         fw = dmo.cnt
         dmo_fw, still = (fw, 0) if fw != dmo_fw else (dmo_fw, still + 1)
         if (still >= p.dm_stall_frames) != held:

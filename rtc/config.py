@@ -326,6 +326,19 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
     return Section(name, values)
 
 
+def online_cpus() -> list[int]:
+    """The machine's online CPUs (``/sys/devices/system/cpu/online``; else 0..cpu_count-1)."""
+    try:
+        text = Path("/sys/devices/system/cpu/online").read_text().strip()
+        cpus = []
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            cpus.extend(range(int(lo), int(hi or lo) + 1))
+        return cpus
+    except (OSError, ValueError):
+        return list(range(os.cpu_count() or 1))
+
+
 def _ranges(cpus: list[int]) -> str:
     """``[0, 1, 2, 5]`` -> ``"0-2,5"``."""
     out, start = [], None
@@ -339,12 +352,12 @@ def _ranges(cpus: list[int]) -> str:
 
 
 def _cross_checks(conf: Section, where: _Where) -> None:
-    here = sorted(os.sched_getaffinity(0))
+    here = online_cpus()
     for key in ("camsim_cpus", "chain_cpus"):
         bad = [c for c in conf.loop[key] if c not in here]
         if bad:
-            raise where.error(f"loop.{key}", f"loop.{key} = {list(conf.loop[key])}: CPU {bad[0]} is not available "
-                                             f"here; this process may run on CPUs {_ranges(here)}")
+            raise where.error(f"loop.{key}", f"loop.{key} = {list(conf.loop[key])}: CPU {bad[0]} is not online "
+                                             f"on this machine; its CPUs are {_ranges(here)}")
     c = conf.control
     if c.svd_modes > c.nmodes:
         raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}")

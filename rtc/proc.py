@@ -271,9 +271,14 @@ class RTProcess:
         when the conf names any.
         """
         cpus = self.conf.loop.camsim_cpus if self.name == "camsim" else self.conf.loop.chain_cpus
-        if cpus:  # checked against this machine's CPUs when the conf was loaded
-            os.sched_setaffinity(0, cpus)
-            self.log.info("pinned to CPUs %s", ",".join(map(str, cpus)))
+        if cpus:  # checked against this machine's online CPUs when the conf was loaded
+            try:
+                for tid in os.listdir("/proc/self/task"):  # every thread, not only this one
+                    os.sched_setaffinity(int(tid), cpus)
+                self.log.info("pinned to CPUs %s", ",".join(map(str, cpus)))
+            except OSError as exc:  # a cpuset that excludes them
+                self.log.warning("cannot pin to CPUs %s (%s): running on %s", ",".join(map(str, cpus)), exc,
+                                 sorted(os.sched_getaffinity(0)))
         prio = self.conf.loop.rt_priority
         if prio:
             prio = min(prio + priority_offset, 99)

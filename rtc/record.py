@@ -277,6 +277,14 @@ class _Recorder(threading.Thread):
         finally:
             self.reader.close()
 
+    def _end_others(self) -> None:
+        """The first stream took its last frame: the others stop at the same write time."""
+        first = self.tracks[0]
+        end = first.stamps[-1][1] + 1 if first.stamps else time.monotonic_ns()
+        for t in self.tracks[1:]:
+            if t.t_stop is None or t.t_stop > end:
+                t.t_stop = end
+
     def _loop(self) -> None:
         rd, tracks, first = self.reader, self.tracks, self.tracks[0]
         ended = False
@@ -285,12 +293,6 @@ class _Recorder(threading.Thread):
             if self.stop_now.is_set() or (self.stop is not None and self.stop.is_set()) or now > self.deadline_ns:
                 self.ended_early = True
                 break
-            if first.done and first.frames is not None and not ended:  # the others end with the first's last frame
-                ended = True
-                end = first.stamps[-1][1] + 1 if first.stamps else now
-                for t in tracks[1:]:
-                    if t.t_stop is None or t.t_stop > end:
-                        t.t_stop = end
             for t in tracks:  # a stream that stopped writing past its end
                 if not t.done and t.t_stop is not None and now > t.t_stop + 200_000_000:
                     t.done = True
@@ -300,10 +302,13 @@ class _Recorder(threading.Thread):
             if res.status != streams.OK:
                 names = ", ".join(s.name for s in (res.stream or []))
                 raise RTCError(f"stream {names} stopped during the recording ({res.status.name})")
-            for s in res.stream:
-                t = self.by_id[id(s)]
-                if not t.done:
+            woken = {id(s) for s in res.stream}
+            for t in tracks:  # the first first: when it ends, the others end with its last frame
+                if id(t.stream) in woken and not t.done:
                     t.take(self.t_start)
+                    if t is first and first.done and first.frames is not None and not ended:
+                        ended = True
+                        self._end_others()
 
 
 # ----------------------------------------------------------------------------- public

@@ -4,4 +4,7 @@
 # Not run in CI (it takes half an hour); its figures are in docs/reliability.md.
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
+if command -v cc >/dev/null; then  # the bare sleeper that measures the machine's own missed frames
+  mkdir -p build && cc -O2 -o build/timer_probe bench/timer_probe.c
+fi
 exec python -m rtc.soak "$@"

@@ -27,7 +27,7 @@ from rtc.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]
 
-RATE = 200.0  # Hz: slow enough for the test's Python reader to see every frame
+RATE = 200.0  # Hz
 NFRAMES = 30
 
 
@@ -42,7 +42,9 @@ class CamLoop:
 
     def __init__(self, tmp: Path, fast: bool, rate: float = RATE):
         tmp.mkdir(parents=True, exist_ok=True)
-        self.conf = make_conf(tmp, overrides={"loop.fast_path": fast, "loop.rate_hz": rate})
+        # wfsim gets a history ring (as a logged stream): the frames are read from it, none missed
+        self.conf = make_conf(tmp, overrides={"loop.fast_path": fast, "loop.rate_hz": rate,
+                                              "logger.streams": ["wfsim"], "logger.history": 1000})
         self.reader = self.wfsim = None
 
     def __enter__(self):
@@ -66,16 +68,17 @@ class CamLoop:
             raise
         return self
 
-    def frames(self, n: int) -> dict[int, np.ndarray]:
-        """The next `n` frames, by frame counter."""
-        got = {}
+    def frames(self, n: int, first: int | None = None) -> dict[int, np.ndarray]:
+        """`n` frames by frame counter: the next ones, or from frame `first` on (read from wfsim's
+        history ring, so none is lost to a late read)."""
+        after = self.wfsim.cnt if first is None else first - 1
         deadline = time.monotonic() + 30
-        while len(got) < n:
-            assert time.monotonic() < deadline, f"camsim made {len(got)} of {n} frames in 30 s"
-            if self.reader.wait(1.0).status == streams.OK:
-                f = self.wfsim.read()
-                got[f.cnt] = f.data.copy()
-        return got
+        while self.wfsim.cnt < after + n:
+            assert time.monotonic() < deadline, f"camsim made {self.wfsim.cnt - after} of {n} frames in 30 s"
+            self.reader.wait(1.0)
+        out = np.empty((n, *self.wfsim.shape), self.wfsim.dtype)
+        h = self.wfsim.read_history(after, out)
+        return {h.first + i: out[i].copy() for i in range(h.count)}
 
     def __exit__(self, *exc):
         if self.reader is not None:
@@ -91,9 +94,9 @@ def test_the_fast_camsim_writes_the_python_camsims_frames_bit_for_bit(tmp_path, 
     for path in ("ahead", "inline", "python"):  # the fast path's default, its A/B variant, the Python loop
         monkeypatch.setenv(PATH_ENV, path)  # inherited by the spawned camsim
         with CamLoop(tmp_path / path, path != "python") as loop:
-            runs[path] = loop.frames(NFRAMES)
+            runs[path] = loop.frames(NFRAMES, first=1)
     common = sorted(set.intersection(*(set(r) for r in runs.values())))
-    assert len(common) >= NFRAMES // 2, f"too few frames in common: {common}"
+    assert common == list(range(1, NFRAMES + 1)), f"frames in common: {common}"
     frames = np.array([runs["python"][k] for k in common])
     assert np.ptp(frames.mean(axis=(1, 2))) > 0  # noisy frames that differ: the comparison can fail
     for path in ("ahead", "inline"):
@@ -107,18 +110,28 @@ def test_an_unknown_camsim_loop_in_the_environment_is_refused_by_name(tmp_path, 
         camsim_path(make_conf(tmp_path))
 
 
+def _span(loop: CamLoop, rate: float, during) -> tuple[int, int, float]:
+    """(frames made, frames missed, grid slots) while `during()` runs, timed by camsim's own
+    wfsim write times (not this process's clock, which a busy machine can preempt)."""
+    s0, f0 = loop.status.snapshot(), loop.wfsim.read()
+    during()
+    s1, f1 = loop.status.snapshot(), loop.wfsim.read()
+    made = s1["loop_count"] - s0["loop_count"]
+    missed = s1["missed_frames"] - s0["missed_frames"]
+    return made, missed, (f1.write_time_ns - f0.write_time_ns) * 1e-9 * rate
+
+
 def _stall(loop: CamLoop, seconds: float) -> tuple[int, int, float]:
     """SIGSTOP camsim for `seconds`; return (frames made, frames missed, grid slots) over the span."""
     pid = runctl.loop_pids(loop.conf)["camsim"]
-    s0, t0 = loop.status.snapshot(), time.monotonic()
-    os.kill(pid, signal.SIGSTOP)
-    time.sleep(seconds)
-    os.kill(pid, signal.SIGCONT)
-    time.sleep(0.2)
-    s1, t1 = loop.status.snapshot(), time.monotonic()
-    made = s1["loop_count"] - s0["loop_count"]
-    missed = s1["missed_frames"] - s0["missed_frames"]
-    return made, missed, (t1 - t0) * RATE
+
+    def stop_and_go():
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.kill(pid, signal.SIGCONT)
+        loop.frames(20)  # frames after the stall: the span ends on a fresh write
+
+    return _span(loop, RATE, stop_and_go)
 
 
 def test_every_grid_slot_is_made_or_counted_missed_on_both_paths(tmp_path):
@@ -143,12 +156,8 @@ def test_the_fast_camsim_follows_its_parameters(tmp_path):
         wait_for(lambda: "lantern drifted to 100.000 days" in log.read_text(), 10, "the drift to be applied")
         loop.params.set("rate_hz", 100.0)
         loop.frames(3)
-        s0, t0 = loop.status.snapshot(), time.monotonic()
-        loop.frames(10)
-        s1, t1 = loop.status.snapshot(), time.monotonic()
-        slots = (t1 - t0) * 100.0
-        done = s1["loop_count"] - s0["loop_count"] + s1["missed_frames"] - s0["missed_frames"]
-        assert abs(done - slots) <= 3, f"at 100 Hz: {done} grid slots in {t1 - t0:.2f} s"
+        made, missed, slots = _span(loop, 100.0, lambda: loop.frames(10))
+        assert abs(made + missed - slots) <= 3, f"at 100 Hz: {made} made + {missed} missed in {slots:.1f} slots"
 
 
 def test_the_fast_camsim_stops_cleanly_on_sigterm(tmp_path):

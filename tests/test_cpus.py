@@ -22,11 +22,12 @@ def _conf_file(tmp_path, **loop):
 
 
 def test_a_cpu_the_machine_does_not_have_is_refused_naming_the_key_and_the_cpus_there(tmp_path):
-    path = _conf_file(tmp_path, camsim_cpus=[CPUS[-1] + 1])
+    missing = config.online_cpus()[-1] + 1
+    path = _conf_file(tmp_path, camsim_cpus=[missing])
     with pytest.raises(ConfigError) as exc:
         config.load(path)
     msg = str(exc.value)
-    assert "loop.camsim_cpus" in msg and f"CPU {CPUS[-1] + 1}" in msg and str(CPUS[0]) in msg
+    assert "loop.camsim_cpus" in msg and f"CPU {missing}" in msg and "not online" in msg
 
 
 def test_a_negative_cpu_is_refused(tmp_path):

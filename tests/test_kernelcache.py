@@ -7,10 +7,12 @@ def _tree(root):
     (root / "rtc" / "__pycache__").mkdir(parents=True)
     (root / "streams").mkdir()
     (root / "processes").mkdir()
-    (root / "rtc" / "loop.py").write_text("import numba\n@numba.njit\ndef f(): return g()\n")
+    (root / "rtc" / "loop.py").write_text("import numba\nfrom streams import layout as L\n"
+                                         "@numba.njit\ndef f(): return g() + L.WORD\n")
+    (root / "streams" / "layout.py").write_text("WORD = 3\n")
     (root / "rtc" / "prims.py").write_text("import numba\n@numba.njit\ndef g(): return 1\n")
     (root / "rtc" / "plain.py").write_text("x = 1\n")
-    return root / "rtc" / "__pycache__" / "loop.f-3.py311.nbi", root / "rtc" / "__pycache__" / "loop.f-3.py311.1.nbc"
+    return root / "rtc" / "__pycache__" / "loop.f-4.py311.nbi", root / "rtc" / "__pycache__" / "loop.f-4.py311.1.nbc"
 
 
 def _cache(files):
@@ -30,7 +32,17 @@ def test_a_change_in_a_callee_file_clears_the_callers_cache(tmp_path):
     assert not any(f.exists() for f in files)
 
 
-def test_a_file_without_kernels_does_not_clear_the_cache(tmp_path):
+def test_a_change_in_a_module_a_kernel_takes_constants_from_clears_the_cache(tmp_path):
+    files = _tree(tmp_path)
+    stamp = tmp_path / "stamp"
+    kernelcache.ensure_fresh(tmp_path, stamp)
+    _cache(files)
+    (tmp_path / "streams" / "layout.py").write_text("WORD = 4\n")  # no numba in it: folded in all the same
+    assert kernelcache.ensure_fresh(tmp_path, stamp) == 2
+    assert not any(f.exists() for f in files)
+
+
+def test_a_file_no_kernel_imports_does_not_clear_the_cache(tmp_path):
     files = _tree(tmp_path)
     stamp = tmp_path / "stamp"
     kernelcache.ensure_fresh(tmp_path, stamp)
@@ -42,4 +54,4 @@ def test_a_file_without_kernels_does_not_clear_the_cache(tmp_path):
 
 def test_the_project_kernels_are_all_found():
     names = {p.name for p in kernelcache.kernel_sources()}
-    assert {"prims.py", "core.py", "ctrl.py", "kernel.py", "integrator.py", "wfs.py"} <= names
+    assert {"prims.py", "core.py", "ctrl.py", "kernel.py", "integrator.py", "wfs.py", "layout.py", "status.py"} <= names

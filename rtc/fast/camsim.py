@@ -124,7 +124,7 @@ def cam_loop(ctl, ts, sigset, dm_hdr, dm_pay, surfs, surfs_flat, bufs, bufs_flat
             _sched_yield()
             ex[EX_LATE] = (now - rel_t[head]) * 1e-3
             continue
-        if now >= t_next:  # a DM sample is due
+        if now >= t_next and count < nb:  # a DM sample is due (a full ring releases its oldest first)
             t0 = now
             period = ctl[C_PERIOD]
             late = (now - t_next) // period  # whole periods overslept: frames the bench lost
