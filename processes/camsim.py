@@ -60,7 +60,8 @@ def main(argv=None) -> int:
     shape = tuple(conf.optics.detector.shape)
     dtype = np.dtype(conf.optics.detector.dtype)
     dm = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
-    out = streams.create(stream_name(conf, "wfsim"), shape, dtype)
+    wfsim = stream_name(conf, "wfsim")
+    out = streams.create(wfsim, shape, dtype, history=rt.history(wfsim))  # a ring if logged or batched
     log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, shape, dtype)
 
     # Frames rendered and waiting for their release time: a ring of buffers, deepest latency + 2.
