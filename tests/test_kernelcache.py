@@ -32,24 +32,24 @@ def test_a_change_in_a_callee_file_clears_the_callers_cache(tmp_path):
     assert not any(f.exists() for f in files)
 
 
-def test_a_change_in_a_module_a_kernel_takes_constants_from_clears_the_cache(tmp_path):
+def _edit_then_refresh(tmp_path, relpath: str, text: str):
+    """A recorded tree with cached objects; edit one file; (files removed, cache files)."""
     files = _tree(tmp_path)
     stamp = tmp_path / "stamp"
     kernelcache.ensure_fresh(tmp_path, stamp)
     _cache(files)
-    (tmp_path / "streams" / "layout.py").write_text("WORD = 4\n")  # no numba in it: folded in all the same
-    assert kernelcache.ensure_fresh(tmp_path, stamp) == 2
-    assert not any(f.exists() for f in files)
+    (tmp_path / relpath).write_text(text)
+    return kernelcache.ensure_fresh(tmp_path, stamp), files
+
+
+def test_a_change_in_a_module_a_kernel_takes_constants_from_clears_the_cache(tmp_path):
+    removed, files = _edit_then_refresh(tmp_path, "streams/layout.py", "WORD = 4\n")  # no numba in it
+    assert removed == 2 and not any(f.exists() for f in files)
 
 
 def test_a_file_no_kernel_imports_does_not_clear_the_cache(tmp_path):
-    files = _tree(tmp_path)
-    stamp = tmp_path / "stamp"
-    kernelcache.ensure_fresh(tmp_path, stamp)
-    _cache(files)
-    (tmp_path / "rtc" / "plain.py").write_text("x = 2\n")
-    assert kernelcache.ensure_fresh(tmp_path, stamp) == 0
-    assert all(f.exists() for f in files)
+    removed, files = _edit_then_refresh(tmp_path, "rtc/plain.py", "x = 2\n")
+    assert removed == 0 and all(f.exists() for f in files)
 
 
 def test_the_project_kernels_are_all_found():
