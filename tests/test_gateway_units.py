@@ -75,7 +75,9 @@ def _streams_conf(entries):
 def test_a_batched_stream_gets_the_history_the_conf_asks_for_and_only_it():
     conf = load()
     assert stream_history(conf, "pl0_modeval") == 2000  # conf/plwfs.yaml: 2 s at 1 kHz
-    assert stream_history(conf, "pl0_wfssig") == 0 and stream_history(conf, "pl0_modecmd") == 0  # decimated, absent
+    assert stream_history(conf, "pl0_wfsim") == 0  # neither batched nor logged
+    # decimated (wfssig) or not republished (modecmd): only the logger's ring (logger.streams)
+    assert stream_history(conf, "pl0_wfssig") == conf.logger.history == stream_history(conf, "pl0_modecmd")
     conf = _streams_conf([{"name": "modecmd", "mode": "batch", "batch": 50},
                           {"name": "dm00disp", "mode": "batch", "batch": 10, "history": 0}])
     assert stream_history(conf, "pl0_modecmd") == 50 * STREAM_HISTORY_BATCHES  # the default
