@@ -13,8 +13,8 @@ loop:
                                 # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs on
   fast_path: true               # true: wfsproc, mvm, ctrl, dmcomb run their wait-work-post loop compiled (numba,
                                 # rtc/fast; docs/performance.md); false: the plain-Python loop (same outputs)
-  camsim_cpus: []               # CPUs camsim (the clock) is pinned to; [] = any. On a 2-CPU machine [0] with
-  chain_cpus: []                # chain_cpus [1] (the other RT processes) halves the missed frames (docs/performance.md)
+  camsim_cpus: []               # CPUs camsim (the clock) is pinned to; [] = any (e.g. [0] on a 2-CPU machine)
+  chain_cpus: []                # CPUs of the other RT processes; [] = any (e.g. [1]; docs/performance.md measures it)
   run_dir: run/pl0              # pid files, logs, recordings; relative paths are from the repo root
   calib_dir: run/pl0/calib      # calibration products (FITS)
   cache_dir: cache              # optical-model cache, keyed by the hash of the optics section
