@@ -13,20 +13,27 @@ from rtc import record as rec
 from rtc.errors import RTCError
 
 
-def _paced_writer(s, n, first_source=1000, timeout=30.0):
-    """Write n frames (payload = frame index), each once the recorder has taken the previous one."""
+def _writer(s, write_all, timeout=30.0):
+    """A thread that waits for the recorder to register on `s`, then runs ``write_all(deadline)``."""
     def body():
         deadline = time.monotonic() + timeout
         while not s.readers() and time.monotonic() < deadline:
             time.sleep(0.001)
+        write_all(deadline)
+    th = threading.Thread(target=body, daemon=True)
+    th.start()
+    return th
+
+
+def _paced_writer(s, n, first_source=1000, timeout=30.0):
+    """Write n frames (payload = frame index), each once the recorder has taken the previous one."""
+    def write_all(deadline):
         for i in range(n):
             s.write(np.full(s.shape, i, s.dtype), source_cnt=first_source + i, source_time_ns=10 * i)
             while s.readers() and s.readers()[0].last_cnt < s.cnt and time.monotonic() < deadline:
                 time.sleep(0.0002)
             time.sleep(0.002)  # the recorder reads right after its wait returns
-    th = threading.Thread(target=body, daemon=True)
-    th.start()
-    return th
+    return _writer(s, write_all, timeout)
 
 
 def test_a_recording_holds_every_frame_in_order_with_its_counter_and_stamps(tmp_path, shm):
@@ -113,16 +120,11 @@ def test_an_unknown_stream_is_refused_naming_it(tmp_path):
 
 def _burst_writer(s, n):
     """Write n frames back to back (payload = frame index) once the recorder has registered."""
-    def body():
-        deadline = time.monotonic() + 30
-        while not s.readers() and time.monotonic() < deadline:
-            time.sleep(0.001)
+    def write_all(deadline):
         time.sleep(0.05)  # the recording window opens just after the reader registers
         for i in range(n):
             s.write(np.full(s.shape, i, s.dtype), source_cnt=i + 1)
-    th = threading.Thread(target=body, daemon=True)
-    th.start()
-    return th
+    return _writer(s, write_all)
 
 
 def test_a_stream_with_a_history_is_recorded_without_gaps_even_in_a_burst(tmp_path, shm):
