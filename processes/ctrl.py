@@ -75,10 +75,10 @@ def main(argv=None) -> int:
     trips = 0
     _warmup(n, dmshape)
 
-    held = False  # the DM stopped updating: the command is held
+    held_why = ""  # why the command is held (the DM stopped updating); "" when it is not
 
     def loop_state():
-        return "held" if held else "running" if p.loop else "open"
+        return "held" if held_why else "running" if p.loop else "open"
 
     def on_params():  # a parameter set: re-read the block, apply the one-shot zero
         nonlocal p
@@ -87,33 +87,27 @@ def main(argv=None) -> int:
         if p.zero:
             integ.zero()
             rt.params.set_internal("zero", False)
-        if held:
-            rt.status.set_state("held", rt.status.snapshot()["reason"])
-        else:
-            rt.status.set_state(loop_state(), "")
+        rt.status.set_state(loop_state(), held_why)
         return p
 
     holds, quiet_until, unlogged = 0, 0.0, 0
 
     def on_held(now_held: bool, frames: int):  # the DM stopped (or resumed) updating
-        nonlocal held, holds, quiet_until, unlogged
-        held = now_held
-        if held:
+        nonlocal held_why, holds, quiet_until, unlogged
+        held_why = f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held" if now_held else ""
+        rt.status.set_state(loop_state(), held_why)
+        if now_held:
             holds += 1
-            why = f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held"
-            rt.status.set_state("held", why)
             rt.status.set_extra("dm_holds", holds)
             now = time.monotonic()
             if now >= quiet_until:  # a host stall can hold for a few ms: one line per 10 s at most
                 more = f" ({unlogged} shorter holds since the last line)" if unlogged else ""
-                rt.log.warning(why + more)
+                rt.log.warning(held_why + more)
                 quiet_until, unlogged = now + 10.0, 0
             else:
                 unlogged += 1
-        else:
-            rt.status.set_state(loop_state(), "")
-            if not unlogged:
-                rt.log.info("%s updating again: command released", dmo.name)
+        elif not unlogged:
+            rt.log.info("%s updating again: command released", dmo.name)
 
     def watchdog(verdict):  # a refused step: open the loop and say why
         nonlocal trips, p
@@ -166,13 +160,13 @@ def main(argv=None) -> int:
             rt.status.set_extra("param_version", version)
             rt.status.set_extra("param_frame", stamp.source_cnt)
             rt.status.set_extra("param_ns", t0)
-        if held and dmo.follow():  # the DM stream was re-created: watch the new one
+        if held_why and dmo.follow():  # the DM stream was re-created: watch the new one
             dmo_fw = dmo.cnt
         fw = dmo.cnt
         dmo_fw, still = (fw, 0) if fw != dmo_fw else (dmo_fw, still + 1)
-        if (still >= p.dm_stall_frames) != held:
-            on_held(not held, still)
-        if p.loop and not held:
+        if (still >= p.dm_stall_frames) != bool(held_why):
+            on_held(not held_why, still)
+        if p.loop and not held_why:
             verdict = integ.step(modeval, p.gain, p.leak, p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap)
             if verdict in ("nonfinite", "diverged"):
                 watchdog(verdict)

@@ -28,7 +28,7 @@ from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock, list_processes
 from rtc.proc import dm_output
 
-__all__ = ["main", "run_smoke"]
+__all__ = ["main", "run_smoke", "save_figures"]
 
 RT_PROCS = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
 
@@ -122,6 +122,15 @@ def _report(res: dict) -> None:
         print(f"{'PASS' if ok else 'FAIL'}  {name}")
 
 
+def save_figures(res: dict, json_path: str | None, default: Path) -> int:
+    """Write a run's figures as JSON (to `json_path`, else `default`), say where; the exit code."""
+    path = Path(json_path) if json_path else default
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(res, indent=1, default=float))
+    print(f"figures in {path}")
+    return 0 if res["passed"] else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="scripts/smoke.sh", description=__doc__.splitlines()[0])
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
@@ -135,11 +144,7 @@ def main(argv=None) -> int:
         print(f"smoke: error: {exc}", file=sys.stderr)
         return 2
     _report(res)
-    path = Path(args.json) if args.json else Path(conf.loop.run_dir) / "smoke.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=1, default=float))
-    print(f"figures in {path}")
-    return 0 if res["passed"] else 1
+    return save_figures(res, args.json, Path(conf.loop.run_dir) / "smoke.json")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ more than twice the sleeper's fraction; figures go to ``{run_dir}/soak.json`` (d
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from rtc import config, runctl
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
 from rtc.proc import dm_output, stream_name
+from rtc.smoke import save_figures
 
 __all__ = ["main", "run_soak"]
 
@@ -122,8 +122,7 @@ def run_soak(conf, minutes: float, every: float) -> dict:
                 print("soak: timer_probe did not end: no machine-noise figure", file=sys.stderr)
     finally:
         runctl.stop(conf, quiet=True)
-    out = summarise(conf, rows, minutes, noise)
-    return out
+    return summarise(conf, rows, minutes, noise)
 
 
 def summarise(conf, rows: list[dict], minutes: float, noise: dict | None = None) -> dict:
@@ -182,11 +181,7 @@ def main(argv=None) -> int:
               f"p99 {n['late_us_p99']:.0f} us, max {n['late_us_max']:.0f} us")
     for name, ok in res["checks"].items():
         print(f"{'PASS' if ok else 'FAIL'}  {name}")
-    path = Path(a.json) if a.json else Path(conf.loop.run_dir) / "soak.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=1, default=float))
-    print(f"figures in {path}")
-    return 0 if res["passed"] else 1
+    return save_figures(res, a.json, Path(conf.loop.run_dir) / "soak.json")
 
 
 if __name__ == "__main__":

@@ -151,31 +151,22 @@ def run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, dmo, integ, modeval, dmmode
     run_.compile(ctrl_loop, args())
     rt.running_now()
     load_params()  # and the state, "running" or "open", as on the Python path
-    try:
-        while rt.alive:
-            code = run_.call(ctrl_loop, args())
-            if code != R_HOUSEKEEP and run_.handle(code):
-                continue
-            if code == R_PARAMS:
-                load_params()
-            elif code == R_CALIB:
-                load_calib()
-            elif code == R_EVENT:
-                on_held(bool(ctl[C_HELD]), int(ctl[C_DMO_STILL]))
-                if ctl[core.C_ONE]:  # the frame ended a gap too (frame_end did not run for it)
-                    ctl[core.C_ONE] = 0
-                    rt.input_back(run_.back_state())
-            elif code == R_HOUSEKEEP:
-                run_.housekeep()
-                if ctl[C_HELD] and dmo.follow():  # the DM stream was re-created: watch the new one
-                    ctl[C_DMO_FW] = dmo.cnt
-            elif code == R_WATCHDOG:
-                verdict = ig.STATUS[int(ctl[C_USER])]
-                on_watchdog(verdict, tuple(int(v) for v in ctl[C_STAMP:C_STAMP + 4]), int(ctl[C_T0]),
-                            int(ctl[C_MISSED]))
-                load_params(apply=False)  # loop = false now; keep the watchdog's state and reason
-            else:
-                raise AssertionError(f"ctrl fast loop returned {core.REASONS[code]}")
-    finally:
-        run_.release()
+    def housekeep():
+        run_.housekeep()
+        if ctl[C_HELD] and dmo.follow():  # the DM stream was re-created: watch the new one
+            ctl[C_DMO_FW] = dmo.cnt
+
+    def watchdog():
+        on_watchdog(ig.STATUS[int(ctl[C_USER])], tuple(int(v) for v in ctl[C_STAMP:C_STAMP + 4]), int(ctl[C_T0]),
+                    int(ctl[C_MISSED]))
+        load_params(apply=False)  # loop = false now; keep the watchdog's state and reason
+
+    run_.serve("ctrl", ctrl_loop, args, {
+        R_PARAMS: load_params,
+        R_CALIB: load_calib,
+        # a gap that ended on this frame (C_ONE) is still reported: by the next frame's R_DONE
+        R_EVENT: lambda: on_held(bool(ctl[C_HELD]), int(ctl[C_DMO_STILL])),
+        R_HOUSEKEEP: housekeep,
+        R_WATCHDOG: watchdog,
+    })
 

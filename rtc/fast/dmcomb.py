@@ -187,26 +187,22 @@ def run(rt, reader, chans, out, comb) -> None:
     run_.compile(dmcomb_loop, args())
     accounting()
     rt.running_now()
-    try:
-        while rt.alive:
-            code = run_.call(dmcomb_loop, args())
-            if code == core.R_TIMEOUT:  # no channel written: nothing to do (the DM holds)
-                rt.status.heartbeat()
-            elif code == core.R_RECREATED:  # a channel writer re-created its stream
-                gone = [s for s in chans if s.obsolete]
-                rt.input_gap(reader, streams.WaitResult(streams.RECREATED, gone, 0))
-                accounting([s for s in gone if not s.obsolete])
-                rt.status.heartbeat()
-            elif run_.handle(code):
-                if code == core.R_HOUSEKEEP:
-                    _latency_stats(rt, lat, int(ctl[C_NLAT]))
-            elif code == R_PARAMS:
-                load_params()
-            else:
-                raise AssertionError(f"dmcomb fast loop returned {core.REASONS[code]}")
-    finally:
-        run_.release()
+    def recreated():  # a channel writer re-created its stream
+        gone = [s for s in chans if s.obsolete]
+        rt.input_gap(reader, streams.WaitResult(streams.RECREATED, gone, 0))
+        accounting([s for s in gone if not s.obsolete])
+        rt.status.heartbeat()
 
+    def housekeep():
+        run_.housekeep()
+        _latency_stats(rt, lat, int(ctl[C_NLAT]))
+
+    run_.serve("dmcomb", dmcomb_loop, args, {
+        core.R_TIMEOUT: rt.status.heartbeat,  # no channel written: nothing to do (the DM holds)
+        core.R_RECREATED: recreated,
+        core.R_HOUSEKEEP: housekeep,
+        R_PARAMS: load_params,
+    })
 
 def _latency_stats(rt, lat: np.ndarray, nlat: int) -> None:
     if nlat:

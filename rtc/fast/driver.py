@@ -82,6 +82,23 @@ class Runner:
             s._accounted = s._announced = s.cnt
         self.ctl[core.C_ACC] = self.reader.streams[0].cnt
 
+    def serve(self, name: str, kernel, args, on: dict | None = None) -> None:
+        """Run the compiled loop until the process stops, then release; ``args()`` gives its arguments.
+
+        A code in ``on`` runs that handler (the process's own, replacing the shared one for that
+        code); any other goes to `handle`; a code nobody handles is a bug and raises.
+        """
+        on = on or {}
+        try:
+            while self.rt.alive:
+                code = self.call(kernel, args())
+                if code in on:
+                    on[code]()
+                elif not self.handle(code):
+                    raise AssertionError(f"{name} fast loop returned {core.REASONS[code]}")
+        finally:
+            self.release()
+
     # ------------------------------------------------------------------ shared handlers
     def refresh_slots(self) -> None:
         """Re-open the semaphores of every output's readers."""

@@ -79,14 +79,4 @@ def run(rt, reader, wfssig, cmat_s, out, sig, cmat, modeval, take_cmat) -> None:
     load_calib()
     run_.compile(mvm_loop, args())
     rt.running_now()
-    try:
-        while rt.alive:
-            code = run_.call(mvm_loop, args())
-            if run_.handle(code):
-                continue
-            if code == R_CALIB:
-                load_calib()
-            else:
-                raise AssertionError(f"mvm fast loop returned {core.REASONS[code]}")
-    finally:
-        run_.release()
+    run_.serve("mvm", mvm_loop, args, {R_CALIB: load_calib})

@@ -85,16 +85,4 @@ def run(rt, reader, wfsim, dark_s, ref_s, out, phot, frame, dark, ref, sig) -> N
     load_calib()
     run_.compile(wfs_loop, args())
     rt.running_now()
-    try:
-        while rt.alive:
-            code = run_.call(wfs_loop, args())
-            if run_.handle(code):
-                continue
-            if code == R_PARAMS:
-                load_params()
-            elif code == R_CALIB:
-                load_calib()
-            else:
-                raise AssertionError(f"wfsproc fast loop returned {core.REASONS[code]}")
-    finally:
-        run_.release()
+    run_.serve("wfsproc", wfs_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib})
