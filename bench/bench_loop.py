@@ -31,17 +31,17 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
 
 import streams  # noqa: E402
 import yaml  # noqa: E402
 from streams import layout as L  # noqa: E402
-from bench_streams import run_c  # noqa: E402
-from rtc import config, runctl  # noqa: E402
+from bench.bench_streams import run_c  # noqa: E402
+from rtc import config
+from rtc.runtime import runctl  # noqa: E402
 from rtc.calib.products import load_into_loop  # noqa: E402
 from rtc.calib.synthetic import synthetic_calibration  # noqa: E402
 from rtc.params import ParamBlock, StatusBlock  # noqa: E402
-from rtc.proc import dm_channel, dm_output, stream_name  # noqa: E402
+from rtc.runtime.proc import dm_channel, dm_output, stream_name  # noqa: E402
 
 RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
 _SEQ, _WT, _SC, _ST = L.WORD_SEQ, L.WORD_WRITE_TIME, L.WORD_SOURCE_CNT, L.WORD_SOURCE_TIME

@@ -32,7 +32,7 @@ optics:
     offset_lambda_over_d: [0.0, 0.0]  # lantern position in the focal plane, lambda/D (x, y)
     transfer: haar              # "haar": Haar-random 19x19 unitary from the seed, or a path to a .npy file
     drift_per_day: 0.05         # rad/day: Frobenius norm of the Hermitian generator of the lantern's
-                                # slow drift, U(t) = U0 expm(i r t H) (rtc/drift.py; camsim param drift_days)
+                                # slow drift, U(t) = U0 expm(i r t H) (rtc/optics/drift.py; camsim param drift_days)
   detector:
     shape: [40, 40]             # pixels (rows, cols) of the WFS camera window
     spot_pitch_px: 7.0          # px between neighbouring output spots (hexagonal grid)

@@ -18,10 +18,10 @@ import numpy as np
 
 import streams
 from rtc import optics
-from rtc.drift import drifted_transfer
+from rtc.optics.drift import drifted_transfer
 from rtc.errors import RTCError
 from rtc.params import Param
-from rtc.proc import RTProcess, dm_output, run_main, stream_name
+from rtc.runtime.proc import RTProcess, dm_output, run_main, stream_name
 
 LATENCY_MAX = 20.0
 PATH_ENV = "PLWFS_CAMSIM"

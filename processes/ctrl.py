@@ -23,7 +23,7 @@ import streams
 from rtc.config import controlled_modes
 from rtc.control.integrator import LeakyIntegrator
 from rtc.params import Param
-from rtc.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
+from rtc.runtime.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
 
 MAX_MODES = 2500
 

@@ -1,6 +1,6 @@
 """disturb: writes a modal disturbance into DM channel 03, one step per camera frame.
 
-Paced by the camera: it waits on ``{loop}_wfsim`` and writes one step of `rtc.disturb` (static
+Paced by the camera: it waits on ``{loop}_wfsim`` and writes one step of `rtc.control.disturb` (static
 offsets plus the AR(1) process of Lin et al., appendix A) to ``dm{NN}disp03`` after each frame,
 so the process advances exactly one step per frame (a frame it missed still advances the process,
 so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal coefficients of each step go to
@@ -21,9 +21,9 @@ import numpy as np
 
 import streams
 from rtc import optics
-from rtc.disturb import ModalDisturbance
+from rtc.control.disturb import ModalDisturbance
 from rtc.params import Param
-from rtc.proc import RTProcess, dm_channel, run_main, stream_name
+from rtc.runtime.proc import RTProcess, dm_channel, run_main, stream_name
 
 CHANNEL = 3
 AMP_MAX = 10.0  # rad

@@ -14,9 +14,9 @@ import time
 import numpy as np
 
 import streams
-from rtc.dm import ChannelSum
+from rtc.frame.dm import ChannelSum
 from rtc.params import Param
-from rtc.proc import NCHANNELS, RTProcess, dm_channel, dm_output, run_main
+from rtc.runtime.proc import NCHANNELS, RTProcess, dm_channel, dm_output, run_main
 
 LOOP_CHANNEL = 1
 

@@ -3,7 +3,7 @@
 Runs beside the loop (``scripts/start.sh CONF logger``) and waits, idle, until its parameter
 ``record`` is set (``rtc set logger.record true``); it then records the conf's
 ``logger.streams`` for ``seconds`` (or ``frames`` of the first stream) into
-``{run_dir}/rec/YYYYmmdd-HHMMSS/`` in the layout of `rtc.record` (``NAME.npy`` frames,
+``{run_dir}/rec/YYYYmmdd-HHMMSS/`` in the layout of `rtc.ops.record` (``NAME.npy`` frames,
 ``NAME_stamps.npy`` counters and times, ``meta.json``), sets ``record`` back to false and
 reports the frames and the gaps (frames it could not take) in its status. Setting ``record`` to
 false during a recording ends it early and keeps what was taken.
@@ -23,10 +23,10 @@ import threading
 import time
 from pathlib import Path
 
-from rtc import record as rec
+from rtc.ops import record as rec
 from rtc.errors import RTCError
 from rtc.params import Param
-from rtc.proc import RTProcess, run_main
+from rtc.runtime.proc import RTProcess, run_main
 
 PARAMS = (
     Param("record", False, doc="true: start a recording (reset to false when done); false during one: end it"),

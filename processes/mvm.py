@@ -13,7 +13,7 @@ import numpy as np
 import streams
 from rtc.config import controlled_modes
 from rtc.params import Param
-from rtc.proc import RTProcess, run_main, stream_name
+from rtc.runtime.proc import RTProcess, run_main, stream_name
 
 NPORTS = 19
 

@@ -19,7 +19,7 @@ import numpy as np
 import streams
 from rtc import optics
 from rtc.params import Param
-from rtc.proc import RTProcess, dm_output, run_main, stream_name
+from rtc.runtime.proc import RTProcess, dm_output, run_main, stream_name
 
 PARAMS = (
     Param("rate_hz", 50.0, min=0.1, max=1000.0, unit="Hz", doc="image rate"),

@@ -15,8 +15,8 @@ import numpy as np
 import streams
 from rtc import optics
 from rtc.params import Param
-from rtc.proc import RTProcess, run_main, stream_name
-from rtc.wfs import Photometry
+from rtc.runtime.proc import RTProcess, run_main, stream_name
+from rtc.frame.wfs import Photometry
 
 PARAMS = (
     Param("use_dark", True, doc="subtract the dark frame"),

@@ -12,4 +12,4 @@ if [ $# -gt 0 ] && [ "${1#-}" = "$1" ]; then conf="$1"; shift; fi
 command -v cc >/dev/null || { echo "error: bench.sh needs a C compiler (cc)" >&2; exit 1; }
 mkdir -p build
 cc -O2 -o build/c_relay bench/c_relay.c -pthread
-exec python bench/bench_loop.py --conf "$conf" --c-relay build/c_relay "$@"
+exec python -m bench.bench_loop --conf "$conf" --c-relay build/c_relay "$@"

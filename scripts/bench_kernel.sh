@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/_venv.sh
-exec .venv/bin/python bench/bench_kernel.py "$@"
+exec .venv/bin/python -m bench.bench_kernel "$@"

@@ -8,4 +8,4 @@ source "$(dirname "$0")/_venv.sh"
 command -v cc >/dev/null || { echo "error: bench_streams.sh needs a C compiler (cc)" >&2; exit 1; }
 mkdir -p build
 cc -O2 -o build/c_relay bench/c_relay.c -pthread
-python bench/bench_streams.py --c-relay build/c_relay "$@"
+python -m bench.bench_streams --c-relay build/c_relay "$@"

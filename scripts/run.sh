@@ -4,4 +4,4 @@
 #   scripts/run.sh [--conf CONF] [--seconds N] [--inject NOLL:RAD,...]
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
-exec python -m rtc.mainjob "$@"
+exec python -m rtc.ops.mainjob "$@"

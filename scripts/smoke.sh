@@ -3,4 +3,4 @@
 # Exit 0 only if the rate, missed-frame, residual and clean-stop checks all pass.
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
-exec python -m rtc.smoke "$@"
+exec python -m rtc.ops.smoke "$@"

@@ -7,4 +7,4 @@ source "$(dirname "$0")/_venv.sh"
 if command -v cc >/dev/null; then  # the bare sleeper that measures the machine's own missed frames
   mkdir -p build && cc -O2 -o build/timer_probe bench/timer_probe.c
 fi
-exec python -m rtc.soak "$@"
+exec python -m rtc.ops.soak "$@"

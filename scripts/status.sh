@@ -3,4 +3,4 @@
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
 conf="${1:-conf/plwfs.yaml}"; shift || true
-exec python -m rtc.runctl status --conf "$conf" "$@"
+exec python -m rtc.runtime.runctl status --conf "$conf" "$@"

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import yaml
 
-from rtc import config, runctl
+from rtc import config
+from rtc.runtime import runctl
 
 _counter = itertools.count()
 

@@ -5,11 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import pytest  # noqa: E402
 
-from bench_loop import hop_latencies, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
+from bench.bench_loop import hop_latencies, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
 
 
 def _stamps(cnt, t_ns):

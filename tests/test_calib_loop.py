@@ -20,9 +20,9 @@ from rtc.calib.acquire import Settings
 from rtc.calib.products import Calibration, load_into_loop, write_products
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.config import PROJECT_ROOT
-from rtc.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock
-from rtc.proc import dm_channel, dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(600)]
 

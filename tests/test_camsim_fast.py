@@ -19,11 +19,11 @@ import streams
 from looptools import make_conf, wait_for
 from processes.camsim import PATH_ENV
 from processes.camsim import _path as camsim_path
-from rtc import runctl
+from rtc.runtime import runctl
 from rtc.errors import RTCError
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_channel, dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]
 

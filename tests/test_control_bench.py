@@ -2,7 +2,7 @@
 
 import re
 
-from rtc.control import bench
+from bench import control as bench
 
 
 def test_the_benchmark_prints_the_step_and_its_ratio_to_numpy(capsys):

@@ -6,7 +6,8 @@ import pytest
 import yaml
 
 from looptools import make_conf, running_loop
-from rtc import config, runctl
+from rtc import config
+from rtc.runtime import runctl
 from rtc.errors import ConfigError
 
 CPUS = sorted(os.sched_getaffinity(0))

@@ -12,7 +12,7 @@ import pytest
 
 import streams
 from looptools import running_loop, wait_for
-from rtc.proc import dm_channel, stream_name
+from rtc.runtime.proc import dm_channel, stream_name
 from rtc.params import StatusBlock
 from test_reliability import ClosedLoop
 

@@ -1,9 +1,9 @@
-"""The modal disturbance (rtc.disturb): the AR(1) statistics of appendix A, seeding, live re-tuning."""
+"""The modal disturbance (rtc.control.disturb): the AR(1) statistics of appendix A, seeding, live re-tuning."""
 
 import numpy as np
 import pytest
 
-from rtc.disturb import ModalDisturbance
+from rtc.control.disturb import ModalDisturbance
 
 
 def _basis(n=3, shape=(6, 6), seed=1):

@@ -5,11 +5,12 @@ import pytest
 
 import streams
 from looptools import make_conf, running_loop, wait_for
-from rtc import optics, runctl
-from rtc.disturb import ModalDisturbance
+from rtc import optics
+from rtc.runtime import runctl
+from rtc.control.disturb import ModalDisturbance
 from rtc.params import ParamBlock
-from rtc.proc import dm_channel
-from rtc.record import record
+from rtc.runtime.proc import dm_channel
+from rtc.ops.record import record
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 

@@ -17,11 +17,11 @@ import pytest
 
 import streams
 from looptools import make_conf, running_loop, wait_for
-from rtc import runctl
+from rtc.runtime import runctl
 from rtc.config import controlled_modes
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_channel, dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from looptools import RT_PROCS, running_loop, wait_for
-from rtc import runctl
+from rtc.runtime import runctl
 from rtc.gateway import Client, client_endpoint
 from rtc.params import StatusBlock
 

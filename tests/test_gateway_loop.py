@@ -19,9 +19,9 @@ from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.cli import main
 from rtc.gateway import Client, client_endpoint
-from rtc.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_output
+from rtc.runtime.proc import dm_output
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
@@ -112,7 +112,7 @@ def test_a_bad_set_is_refused_and_the_closed_loop_goes_on_unchanged(bench, capsy
 
 
 def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_again(tmp_path, capsys):
-    from rtc import runctl
+    from rtc.runtime import runctl
 
     with running_loop(tmp_path, procs=(*RT_PROCS, "gateway")) as conf:
         b = Bench(conf)
@@ -139,7 +139,7 @@ def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_agai
 
 
 def test_a_killed_loop_process_loses_its_token_and_shows_dead_in_status(tmp_path, capsys):
-    from rtc import runctl
+    from rtc.runtime import runctl
 
     with running_loop(tmp_path, procs=(*RT_PROCS, "gateway")) as conf:
         with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)]) as c:

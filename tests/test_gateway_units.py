@@ -20,7 +20,7 @@ from rtc.gateway.paramquery import answer, parse_set_payload
 from rtc.gateway.registry import Registry
 from rtc.gateway.session import open_session, peer_config
 from rtc.params import Param, ParamBlock, remove_blocks
-from rtc.proc import stream_history
+from rtc.runtime.proc import stream_history
 
 _count = itertools.count()
 ROOT = Path(__file__).resolve().parents[1]

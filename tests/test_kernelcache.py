@@ -1,6 +1,6 @@
 """numba's cache is cleared when any kernel source changes, not only the cached function's own file."""
 
-from rtc import kernelcache
+from rtc.runtime import kernelcache
 
 
 def _tree(root):

@@ -1,4 +1,4 @@
-"""rtc.record, the logger's recorder: every frame with its stamps, gaps counted, the npy layout."""
+"""rtc.ops.record, the logger's recorder: every frame with its stamps, gaps counted, the npy layout."""
 
 import json
 import threading
@@ -9,7 +9,7 @@ import pytest
 
 import streams
 from looptools import make_conf
-from rtc import record as rec
+from rtc.ops import record as rec
 from rtc.errors import RTCError
 
 
@@ -153,7 +153,7 @@ def test_a_burst_without_a_history_shows_as_counted_gaps(tmp_path, shm):
 
 
 def test_logged_streams_are_created_with_the_confs_history(tmp_path):
-    from rtc.proc import stream_history, stream_name
+    from rtc.runtime.proc import stream_history, stream_name
 
     conf = make_conf(tmp_path, overrides={"logger.history": 321})
     assert stream_history(conf, stream_name(conf, "wfssig")) == 321

@@ -6,8 +6,8 @@ import pytest
 from looptools import make_conf, running_loop, wait_for
 from rtc import optics
 from rtc.params import ParamBlock, StatusBlock
-from rtc.record import load
-from rtc.wfs import Photometry
+from rtc.ops.record import load
+from rtc.frame.wfs import Photometry
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 

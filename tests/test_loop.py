@@ -9,13 +9,14 @@ import pytest
 
 import streams
 from looptools import RT_PROCS, make_conf, running_loop, wait_for
-from rtc import optics, runctl
+from rtc import optics
+from rtc.runtime import runctl
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
-from rtc.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_output
-from rtc.smoke import leftovers
+from rtc.runtime.proc import dm_output
+from rtc.ops.smoke import leftovers
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
@@ -40,7 +41,7 @@ def test_starting_a_running_loop_is_refused(tmp_path):
 
 def test_stop_on_a_loop_that_is_not_running_says_so_and_exits_0(tmp_path):
     conf = make_conf(tmp_path)
-    out = subprocess.run([sys.executable, "-m", "rtc.runctl", "stop", "--conf", str(conf.path)],
+    out = subprocess.run([sys.executable, "-m", "rtc.runtime.runctl", "stop", "--conf", str(conf.path)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "is not running" in out.stdout
 

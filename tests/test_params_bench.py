@@ -2,7 +2,7 @@
 
 import re
 
-from rtc.params import bench
+from bench import params as bench
 
 
 def test_the_benchmark_prints_median_p99_max_and_a_ratio_for_each_call(capsys):

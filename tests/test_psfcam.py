@@ -6,9 +6,9 @@ import pytest
 import streams
 from looptools import make_conf, running_loop, wait_for
 from rtc import optics
-from rtc.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface, write_channel
 from rtc.params import StatusBlock
-from rtc.proc import dm_output, stream_name
+from rtc.runtime.proc import dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 

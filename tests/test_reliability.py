@@ -12,13 +12,14 @@ import pytest
 
 import streams
 from looptools import RT_PROCS, make_conf, running_loop, wait_for
-from rtc import optics, runctl
+from rtc import optics
+from rtc.runtime import runctl
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
-from rtc.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_channel, dm_output, stream_name
-from rtc.smoke import leftovers
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
+from rtc.ops.smoke import leftovers
 from streams.liveness import pid_alive
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]

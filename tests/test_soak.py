@@ -1,8 +1,8 @@
-"""The soak's verdicts (rtc.soak): memory, counters, and missed frames against the machine's own noise."""
+"""The soak's verdicts (rtc.ops.soak): memory, counters, and missed frames against the machine's own noise."""
 
 import numpy as np
 
-from rtc import soak
+from rtc.ops import soak
 
 
 def _rows(missed_per_proc: int, frames: int = 100_000):

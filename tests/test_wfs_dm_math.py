@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from rtc.dm import combine_into
-from rtc.inject import modal_surface, parse_modes
-from rtc.wfs import Photometry, extract_ports
+from rtc.frame.dm import combine_into
+from rtc.control.inject import modal_surface, parse_modes
+from rtc.frame.wfs import Photometry, extract_ports
 
 
 def _masks(n=19, shape=(40, 40), sigma=0.8, seed=3):

@@ -29,7 +29,7 @@ import streams
 from rtc.config import Section
 from rtc.errors import CalibrationError
 from rtc.params import ParamBlock
-from rtc.proc import dm_channel, stream_name
+from rtc.runtime.proc import dm_channel, stream_name
 
 __all__ = ["LoopSession", "Interrupted", "PROBE_CHANNEL"]
 

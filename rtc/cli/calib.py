@@ -38,7 +38,7 @@ def _synthetic(args: argparse.Namespace) -> int:
 
 def loop_running(conf) -> bool:
     """True if the loop's reconstructor (mvm) is alive: there is a loop to load into."""
-    from rtc.runctl import loop_pids
+    from rtc.runtime.runctl import loop_pids
 
     return "mvm" in loop_pids(conf)
 

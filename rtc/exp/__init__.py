@@ -3,7 +3,7 @@
 One module per experiment, each with a ``main(argv) -> int`` listed in the table
 `rtc.cli.exp.EXPERIMENTS`, writing its numbers (JSON) and figure (PNG) under
 ``{run_dir}/exp/NAME/``; what they share (driving the loop, projecting DM maps, output) is in
-`rtc.exp.common`; the full-rate recorder they use is `rtc.record`; ``docs/experiments.md`` puts
+`rtc.exp.common`; the full-rate recorder they use is `rtc.ops.record`; ``docs/experiments.md`` puts
 each result beside the paper's.
 
 =========  ==================================================================================

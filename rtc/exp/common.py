@@ -17,7 +17,7 @@ import streams
 from rtc.config import Section
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_channel, dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 __all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "regular_series", "project",
            "load_calibration", "zero_channel", "expected_fraction"]
@@ -64,7 +64,7 @@ def expected_fraction(gain: float, leak: float) -> float:
 
 def zero_channel(conf: Section, channel: int) -> None:
     """Write a flat surface to a DM channel (created if missing)."""
-    from rtc.inject import write_channel
+    from rtc.control.inject import write_channel
 
     a = conf.optics.dm.actuators
     write_channel(conf, channel, np.zeros((a, a), np.float32))
@@ -176,7 +176,7 @@ def project(surface: np.ndarray, basis: np.ndarray) -> np.ndarray:
 
 
 def regular_series(rec) -> tuple[np.ndarray, int]:
-    """A `rtc.record.Recording` on a regular frame grid, and the number of frames filled in.
+    """A `rtc.ops.record.Recording` on a regular frame grid, and the number of frames filled in.
 
     Gaps (frames the recorder could not take, ``diff(cnt) > 1``) are filled by linear
     interpolation along the stream's frame counter, so a Welch PSD sees a regular series.

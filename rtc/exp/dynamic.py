@@ -69,7 +69,7 @@ def zero_db_crossing(f: np.ndarray, ratio: np.ndarray, fmin: float = 1.0) -> flo
 
 def _disturbance(conf: Section):
     """Drive processes.disturb (started here if it is not running); returns (how, stop function)."""
-    from rtc import runctl
+    from rtc.runtime import runctl
     from rtc.params import ParamBlock
 
     started = ()
@@ -97,7 +97,7 @@ def _disturbance(conf: Section):
 
 def _record(conf: Section, seconds: float) -> tuple[np.ndarray, int]:
     """Every modeval frame written during `seconds`, on a regular frame grid (gaps filled, counted)."""
-    from rtc.record import record
+    from rtc.ops.record import record
 
     rec = record(conf, ["modeval"], seconds=seconds)[f"{conf.loop.name}_modeval"]
     return regular_series(rec)

@@ -55,7 +55,7 @@ def run_lwe(conf: Section, pistons=PISTONS, amplitudes=FULL_AMPLITUDES, threshol
             settle_s: float = 1.0, samples: int = 20, sample_s: float = 2.0, calib: str = "auto") -> dict:
     """Sensed DOF and the segment-piston scans on the running LWE loop of `conf`."""
     from rtc import optics
-    from rtc.inject import write_channel
+    from rtc.control.inject import write_channel
 
     if conf.control.basis != "lwe" or conf.control.nmodes != 12:
         raise ExperimentError(f"lwe: the loop must control the 12 LWE modes (control.basis lwe, nmodes 12); "

@@ -2,7 +2,7 @@
 
 A0 is the loop's response matrix at t = 0 and A0+ its control matrix (11 SVD control modes of 20
 Zernikes, conf/stability.yaml). The lantern then drifts (camsim ``drift_days``: U(t) = U0 expm(i r t
-H), rtc/drift.py), and selfRM measures A0+ An with the loop closed on the old calibration: each
+H), rtc/optics/drift.py), and selfRM measures A0+ An with the loop closed on the old calibration: each
 control mode in turn is injected as a square wave of +-a on the probe channel 04, and the loop's
 telemetry is recorded at full rate, the measured residual ``modeval`` (m) and the applied
 correction ``modecmd`` (c), aligned by camera frame. Once the loop has settled on each half-period,
@@ -97,8 +97,8 @@ def _probe_mode(conf: Section, loop: Loop, dmmodes: np.ndarray, i: int, amplitud
 
     Returns the telemetry on a camera-frame grid: m, c, p (frames, n), valid (frames,), gaps.
     """
-    from rtc.inject import write_channel
-    from rtc.record import record
+    from rtc.control.inject import write_channel
+    from rtc.ops.record import record
 
     n = len(dmmodes)
     rate = loop.rate_hz
@@ -193,7 +193,7 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
                   cycles: int = 4, settle_s: float = 1.0, selfrm_leak: float = 0.6, calib: str = "auto") -> dict:
     """selfRM at each simulated drift time; measured and modelled err = |A0+ An - I|_F."""
     from rtc import optics
-    from rtc.drift import drifted_transfer
+    from rtc.optics.drift import drifted_transfer
 
     model = optics.load_model(conf)
     cal = load_calibration(conf, model, calib)
@@ -204,7 +204,7 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
     rate_per_day = conf.optics.lantern.drift_per_day
     rows = []
     try:
-        from rtc.record import record
+        from rtc.ops.record import record
 
         record(conf, ["modeval", "modecmd"], seconds=1.0)  # warm-up: the first recording of a process misses frames
         for d in days:

@@ -38,7 +38,7 @@ def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray
     actuators); the sign is flipped, so a perfect loop gives the injected amplitude.
     """
     measure = measure or (lambda s: project(s, basis))
-    from rtc.inject import write_channel
+    from rtc.control.inject import write_channel
 
     loop.open_loop(zero=True)
     write_channel(conf, 2, surface)
@@ -61,7 +61,7 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
                samples: int = 20, sample_s: float = 2.0, calib: str = "auto") -> dict:
     """Run the scan on the running loop of `conf`; return the raw points and the analysis."""
     from rtc import optics
-    from rtc.inject import modal_surface
+    from rtc.control.inject import modal_surface
 
     if conf.control.basis != "zernike":
         raise ExperimentError(f"static scan: control.basis is {conf.control.basis!r}; it needs a zernike loop")

@@ -189,7 +189,7 @@ def run(rt, kern, dm: streams.Stream, out: streams.Stream, set_drift, latency_ma
 
     Parameters
     ----------
-    rt : rtc.proc.RTProcess
+    rt : rtc.runtime.proc.RTProcess
     kern : rtc.optics.CameraKernel
         The warmed-up kernel; its buffers and noise state are the loop's.
     dm, out : streams.Stream

@@ -3,7 +3,7 @@
 One semaphore on all eight channels, as on the Python path. A channel is copied (seqlock) only
 when its counter moved since the copy held, so a frame costs one 10 kB copy (the loop channel)
 instead of eight, and is classified once per copy (all zero, finite, non-finite), so the sum
-(`sum_channels`, the arithmetic of `rtc.dm.combine_into`) skips idle channels and re-checks none.
+(`sum_channels`, the arithmetic of `rtc.frame.dm.combine_into`) skips idle channels and re-checks none.
 The output carries the loop channel's source stamp when that channel brought the update; loop
 frames the sum never saw are the missed frames. Latency statistics over the last 1000 loop frames are Python's, every
 housekeeping return.
@@ -71,7 +71,7 @@ def kind_of(x):
 
 @numba.njit(nogil=True, cache=True)
 def sum_channels(ctl, buf, enabled, stroke, out):
-    """`rtc.dm.combine_into` on the channel copies, skipping all-zero ones (kinds from ``ctl``).
+    """`rtc.frame.dm.combine_into` on the channel copies, skipping all-zero ones (kinds from ``ctl``).
 
     Returns (bit mask of the enabled channels left out as non-finite, actuators clipped).
     """

@@ -7,7 +7,7 @@ stops as it does on the Python path. A stop takes at most one wait slice (``time
 frame.
 
 `Runner` handles the return codes every process shares (stop, timeout and re-created input:
-the gap handling of `rtc.proc.RTProcess`; output reader tables; housekeeping); a process's
+the gap handling of `rtc.runtime.proc.RTProcess`; output reader tables; housekeeping); a process's
 module handles its own (parameters, calibration, watchdog).
 """
 
@@ -35,7 +35,7 @@ class Runner:
 
     Parameters
     ----------
-    rt : rtc.proc.RTProcess
+    rt : rtc.runtime.proc.RTProcess
     reader : streams.Reader
         The process's input reader (one stream, or several on one semaphore).
     outputs : list of streams.Stream

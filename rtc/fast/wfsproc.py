@@ -1,6 +1,6 @@
 """wfsproc's wait-work-post loop, compiled: frame -> dark, photometry, normalisation, reference -> wfssig.
 
-Same arithmetic as the Python loop (`rtc.wfs` kernel), same stamps, same status. Returns to
+Same arithmetic as the Python loop (`rtc.frame.wfs` kernel), same stamps, same status. Returns to
 Python for parameters (``use_dark``, ``use_ref``, ``min_flux``), a new dark or reference, and
 the shared codes of `rtc.fast.driver`.
 """
@@ -15,7 +15,7 @@ from rtc.fast.bind import PARAM_VERSION, header, payload
 from rtc.fast.core import C_CAL, C_DRY, C_PVER, C_SLOTS, C_STAMP, R_CALIB, R_DRY, R_FRAME, R_PARAMS, R_SLOTS, R_TORN
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, SLOTS_VERSION, now_ns, read_frame, tick, write_frame
-from rtc.wfs import _extract
+from rtc.frame.wfs import _extract
 
 __all__ = ["run"]
 

@@ -8,7 +8,7 @@ import numpy as np
 
 import streams
 from rtc.config import Section
-from rtc.proc import dm_channel
+from rtc.runtime.proc import dm_channel
 
 __all__ = ["modal_surface", "write_channel", "parse_modes"]
 

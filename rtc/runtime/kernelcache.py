@@ -17,7 +17,7 @@ from pathlib import Path
 
 __all__ = ["kernel_sources", "ensure_fresh"]
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("rtc", "streams", "processes")
 STAMP = ROOT / "rtc" / "__pycache__" / "numba-sources.sha256"
 

@@ -1,4 +1,4 @@
-"""Benchmark of the per-frame costs of the blocks: ``python -m rtc.params.bench``.
+"""Benchmark of the per-frame costs of the blocks: ``python -m bench.params``.
 
 Prints median / p99 / max per call (us) of what an RT process does every frame (``st.tick``,
 ``pb.version``, ``st.set_extra``) and when a parameter changed (``pb.values``), plus
@@ -47,7 +47,7 @@ def _line(name: str, t: np.ndarray, base: float | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rtc.params.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.params", description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, default=2000, help="batches of 100 calls per measurement")
     args = ap.parse_args(argv)
     loop = f"bench{os.getpid()}"

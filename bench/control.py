@@ -1,4 +1,4 @@
-"""Benchmark of ctrl's per-frame math: ``python -m rtc.control.bench``.
+"""Benchmark of ctrl's per-frame math: ``python -m bench.control``.
 
 Prints median / p99 / max per call (us) of ``LeakyIntegrator.step`` (guards, integration,
 modes -> DM, stroke clip, fused in one numba call) for the paper's 12 modes on a 50x50 DM,
@@ -32,7 +32,7 @@ def _line(name: str, t: np.ndarray, base: float | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rtc.control.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.control", description=__doc__.splitlines()[0])
     ap.add_argument("--modes", type=int, default=12, help="controlled modes")
     ap.add_argument("--frames", type=int, default=5000, help="calls per measurement")
     args = ap.parse_args(argv)

@@ -139,10 +139,12 @@ def warm_kernels(conf) -> None:
     """
     import numpy as np
 
-    from rtc import kernelcache, optics
+    from rtc import optics
+
+    from rtc.runtime import kernelcache
     from rtc.control.integrator import LeakyIntegrator
-    from rtc.dm import ChannelSum
-    from rtc.wfs import Photometry
+    from rtc.frame.dm import ChannelSum
+    from rtc.frame.wfs import Photometry
 
     if kernelcache.ensure_fresh():
         print("kernel sources changed: numba's cache cleared, compiling (once) ...", flush=True)
@@ -295,7 +297,7 @@ def _cmd_stop(conf, args) -> int:
 
 
 def _cmd_status(conf, args) -> int:
-    from rtc.statusview import print_status
+    from rtc.ops.statusview import print_status
 
     rows = status_rows(conf)
     print_status(conf, rows, as_json=args.json)
@@ -303,7 +305,7 @@ def _cmd_status(conf, args) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rtc.runctl", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m rtc.runtime.runctl", description=__doc__.splitlines()[0])
     ap.add_argument("command", choices=("start", "stop", "status", "clean"))
     ap.add_argument("procs", nargs="*", help="only these processes (default: the whole loop)")
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))

@@ -51,7 +51,7 @@ def stream_name(conf: config.Section, short: str) -> str:
 
 def stream_history(conf: config.Section, name: str) -> int:
     """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches,
-    or the logger records it (``rtc.record`` reads the ring: recordings without gaps).
+    or the logger records it (``rtc.ops.record`` reads the ring: recordings without gaps).
 
     ``zenoh.streams`` entries in batch mode and ``logger.streams`` name ``{loop}_NAME`` by its
     short name, or a full name (``dm00disp``); the largest ``history`` (frames) asked for is

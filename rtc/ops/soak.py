@@ -21,11 +21,12 @@ from pathlib import Path
 import numpy as np
 
 import streams
-from rtc import config, runctl
+from rtc import config
+from rtc.runtime import runctl
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
-from rtc.proc import dm_output, stream_name
-from rtc.smoke import save_figures
+from rtc.runtime.proc import dm_output, stream_name
+from rtc.ops.smoke import save_figures
 
 __all__ = ["main", "run_soak"]
 
@@ -57,7 +58,7 @@ def sample(conf, pids: dict[str, int], outs: dict[str, streams.Stream]) -> dict:
     return row
 
 
-PROBE = Path(__file__).resolve().parent.parent / "build" / "timer_probe"
+PROBE = Path(__file__).resolve().parents[2] / "build" / "timer_probe"
 NOISE_FACTOR = 2.0  # a process may miss up to this many times the bare sleeper's fraction
 
 

@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 import streams
-from rtc import config, runctl
+from rtc import config
+from rtc.runtime import runctl
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock, list_processes
-from rtc.proc import dm_output
+from rtc.runtime.proc import dm_output
 
 __all__ = ["main", "run_smoke", "save_figures"]
 
@@ -50,7 +51,7 @@ def run_smoke(conf, seconds: float = 20.0, warmup: float = 3.0, amplitude: float
     from rtc import optics
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
-    from rtc.inject import modal_surface, write_channel
+    from rtc.control.inject import modal_surface, write_channel
 
     procs = tuple(p for p in runctl.LOOP_PROCS if p != "gateway")
     runctl.start(conf, procs)

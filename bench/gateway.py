@@ -1,6 +1,6 @@
 """Gateway benchmark on the real loop: set-to-frame time, stream gaps, gateway CPU, missed frames.
 
-``python -m rtc.gateway.bench [--seconds 10] [--sets 20] [--stall 1.0]`` runs a private copy of
+``python -m bench.gateway [--seconds 10] [--sets 20] [--stall 1.0]`` runs a private copy of
 conf/plwfs.yaml (own loop name, DM, port, run folder), calibrated with the synthetic calibration
 and closed on a static tilt, and measures, in one invocation:
 
@@ -16,7 +16,7 @@ and closed on a static tilt, and measures, in one invocation:
 4. the same tally around one gateway stall (SIGSTOP for `--stall` s, then SIGCONT);
 5. for `--sets` sets of ``ctrl.gain`` (alternating 0.15 and 0.2) by a separate client process,
    the exact time and number of camera frames from the set call to the first frame ctrl
-   processed with it (ctrl's ``param_*`` status extras; `rtc.gateway.bench_set`), and the set's
+   processed with it (ctrl's ``param_*`` status extras; `bench.gateway_set`), and the set's
    reply round trip (median, p99, max).
 
 Figures are printed and written to ``run/bench/gateway.json``.
@@ -37,9 +37,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rtc import config, runctl
-from rtc.gateway.bench_set import start_setter, time_set
-from rtc.gateway.bench_stall import Tally, stall
+from rtc import config
+from rtc.runtime import runctl
+from bench.gateway_set import start_setter, time_set
+from bench.gateway_stall import Tally, stall
 from rtc.gateway.client import Client
 from rtc.gateway.settings import client_endpoint
 from rtc.params import StatusBlock
@@ -143,7 +144,7 @@ def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
     from rtc import optics
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
-    from rtc.inject import modal_surface, write_channel
+    from rtc.control.inject import modal_surface, write_channel
     from rtc.params import ParamBlock
 
     tmp = Path(tempfile.mkdtemp(prefix="gwbench"))
@@ -238,7 +239,7 @@ def report(res: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m rtc.gateway.bench", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.gateway", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="s per phase")
     ap.add_argument("--sets", type=int, default=20, help="gain sets to time")
     ap.add_argument("--stall", type=float, default=1.0, help="s the gateway is stopped (SIGSTOP) in the stall test")

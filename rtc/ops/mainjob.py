@@ -20,10 +20,11 @@ import time
 import numpy as np
 
 import streams
-from rtc import config, runctl
+from rtc import config
+from rtc.runtime import runctl
 from rtc.errors import CalibrationError, RTCError
 from rtc.params import ParamBlock
-from rtc.proc import dm_output
+from rtc.runtime.proc import dm_output
 
 __all__ = ["main"]
 
@@ -45,7 +46,7 @@ def _panel(conf, before: float, now: float, rows, t_closed: float):
     from rich.console import Group
     from rich.text import Text
 
-    from rtc.statusview import status_table
+    from rtc.ops.statusview import status_table
 
     frac = now / before if before > 0 else float("nan")
     expect = 1 - conf.control.gain / (1 - conf.control.leak + conf.control.gain)
@@ -62,7 +63,7 @@ def run(conf, seconds: float | None, inject: str) -> int:
     from rich.live import Live
 
     from rtc import optics
-    from rtc.inject import modal_surface, parse_modes, write_channel
+    from rtc.control.inject import modal_surface, parse_modes, write_channel
 
     console = Console()
     amps = parse_modes(inject)

@@ -1,0 +1,1 @@
+"""The process runtime: one RT process (proc), starting and stopping a loop (runctl), numba cache hygiene (kernelcache)."""
