@@ -23,7 +23,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import streams  # noqa: E402
-from rtc.fast.bind import header, payload  # noqa: E402
 from rtc.fast.prims import write_frame  # noqa: E402
 
 SHAPES = ((12,), (50, 50))
@@ -46,7 +45,7 @@ def measure(shape, depth: int, rounds: int, calls: int) -> dict[str, np.ndarray]
     w = streams.create(name, shape, "float32", history=depth)
     r = streams.open(name)
     x = np.ones(shape, np.float32)
-    hdr, pay, flat = header(w), payload(w), x.reshape(-1)
+    hdr, pay, flat = w.header_words(), w.payload_flat(), x.reshape(-1)
     sems, ts = np.zeros(32, np.int64), np.zeros(2, np.int64)
     out, st = np.zeros((100, *shape), np.float32), np.zeros((100, 4), np.int64)
     try:

@@ -10,9 +10,8 @@ loop:
                                 # half-frame wait of a poke for the next sample, the loop latency is ~2.7 ms
   seed: 20240601                # master seed (lantern unitary, photon/read noise, disturbances)
   rt_priority: 20               # SCHED_FIFO priority (1-99) of the real-time processes; 0 = ordinary
-                                # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs on
-  fast_path: true               # true: wfsproc, mvm, ctrl, dmcomb run their wait-work-post loop compiled (numba,
-                                # rtc/fast; docs/performance.md); false: the plain-Python loop (same outputs)
+                                # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs
+                                # time-shared
   camsim_cpus: []               # CPUs camsim (the clock) is pinned to; [] = any (e.g. [0] on a 2-CPU machine)
   chain_cpus: []                # CPUs of the other RT processes; [] = any (e.g. [1]; docs/performance.md measures it)
   run_dir: run/pl0              # pid files, logs, recordings; relative paths are from the repo root

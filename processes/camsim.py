@@ -1,31 +1,47 @@
 """camsim: the simulated bench and the loop's clock.
 
 Every frame period it samples the latest ``dm{NN}disp``, runs the optical kernel (DM surface ->
-pupil phase -> lantern ports -> detector frame) and, ``readout_latency_frames`` later, writes the
-frame to ``{loop}_wfsim``. Deadlines are absolute (t0 + k/rate), so a late wake-up does not push
-the grid; a deadline missed by more than a period counts as missed frames and is skipped.
-With conf ``loop.fast_path`` the same loop runs compiled (`rtc.fast.camsim`; same frames).
+pupil phase -> lantern ports -> detector frame, `rtc.optics.kernel.render`) and,
+``latency_frames`` later, writes the frame to ``{loop}_wfsim``. All of it in one compiled loop
+(`cam_loop`): absolute deadlines on a 1/rate grid (libc ``clock_nanosleep(CLOCK_MONOTONIC,
+TIMER_ABSTIME)``), so a late wake-up does not push the grid; a deadline overslept by whole periods
+counts those periods as missed frames and skips them. The DM is sampled with the stream seqlock,
+the frame is rendered into one of a ring of buffers, queued, and written at its release time
+(``sched_yield`` after each release, so that a reader woken on this CPU runs first).
+
+Render order: the sample only copies the DM (a few us); the render of each sampled frame runs in
+sample order whenever no release is due within the time of a render (the longest of the recent
+ones), and in any case before its own release, so samples and releases stay on the grid whenever
+the CPU is there at all. Same kernel, same noise state, same order of renders: the same frames
+bit for bit for the same seed and DM input. Parameters (rate, latency, source, drift) are taken
+when the parameter block's version moves; a new rate or drift restarts the grid.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import time
-from collections import deque
+from typing import NamedTuple
 
+import numba
 import numpy as np
+from numba import types
 
-import streams
 from rtc import optics
+from rtc.fast import core
+from rtc.fast.bind import In, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.core import C_MISSED, C_NEXT_HK, C_STAMP, C_T0, C_USER, R_DRY, R_FRAME, R_HOUSEKEEP, R_PARAMS, \
+    R_STOP, R_TORN
+from rtc.fast.driver import Runner
+from rtc.fast.prims import now_ns, read_frame, stop_pending, write_frame
 from rtc.optics.drift import drifted_transfer
-from rtc.errors import RTCError
+from rtc.optics.kernel import Camera, render
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_output, run_main, stream_name
 
 LATENCY_MAX = 20.0
-PATH_ENV = "PLWFS_CAMSIM"
-PATHS = ("ahead", "inline", "python")
+MAX_SLEEP_NS = 200_000_000  # one sleep at most (a stop is seen within it, even at 1 Hz)
+RENDER_WINDOW = 64          # renders whose longest time is the render estimate
 
 PARAMS = (
     Param("source", True, doc="light source on (false for darks)"),
@@ -34,111 +50,215 @@ PARAMS = (
           doc="simulated time of the lantern's drift (changes the transfer matrix; ~10 ms, frames skipped)"),
     Param("latency_frames", 2.2, min=0.0, max=LATENCY_MAX, doc="frames from the DM sample to the frame's release"),
 )
+EXTRAS = ("flux", "late_us")
+X = slots(EXTRAS)
+
+# ctl words of camsim's own
+C_PERIOD = C_USER          # ns between two samples
+C_LAT = C_USER + 1         # ns from a sample to its release
+C_TNEXT = C_USER + 2       # ns, next sample deadline
+C_HEAD = C_USER + 3        # ring index of the oldest queued frame
+C_COUNT = C_USER + 4       # frames queued (sampled, not yet released)
+C_NREND = C_USER + 5       # of the queued frames, how many are rendered (the oldest ones)
+C_K = C_USER + 6           # samples since the start (the flux extra every 100)
+C_NRT = C_USER + 7         # renders timed so far (index into the render-time ring)
+
+_CLOCK_MONOTONIC = 1
+_TIMER_ABSTIME = 1
+_clock_nanosleep = types.ExternalFunction("clock_nanosleep",
+                                          types.int32(types.int32, types.int32, types.intp, types.intp))
+_sched_yield = types.ExternalFunction("sched_yield", types.int32())
 
 
-def _initial(conf):
-    return {"rate_hz": conf.loop.rate_hz, "latency_frames": conf.loop.readout_latency_frames}
+class Ring(NamedTuple):
+    """The frames camsim holds between their DM sample and their release."""
+
+    surfs: np.ndarray       # float32 (nb, A, A): the DM sample of each queued frame
+    surfs_flat: np.ndarray  # (nb, A * A) view
+    bufs: np.ndarray        # (nb, H, W) of the detector dtype: its frame
+    bufs_flat: np.ndarray   # (nb, H * W) view
+    rel_t: np.ndarray       # int64 (nb,): release time, ns
+    rtimes: np.ndarray      # int64 (RENDER_WINDOW,): recent render times, ns
 
 
-def _path(conf) -> str:
-    """Which loop runs: "ahead" (compiled, renders ahead of releases), "inline" (compiled, render
-    at the sample) or "python". conf loop.fast_path chooses "ahead" or "python"; the environment
-    variable PLWFS_CAMSIM (ahead, inline, python) overrides it, for A/B benchmark runs."""
-    env = os.environ.get(PATH_ENV, "")
-    if env and env not in PATHS:
-        raise RTCError(f"{PATH_ENV}={env!r}: allowed {', '.join(PATHS)}")
-    return env or ("ahead" if conf.loop.fast_path else "python")
+class Render(NamedTuple):
+    """The camera kernel's bundle and what a render takes besides."""
+
+    cam: Camera
+    port_flux: np.ndarray  # float64 (nports,): photons of the last frame rendered
+    pv: np.ndarray         # float64 (2,): source on (0/1), photons per |a|^2
+
+
+def ring_size(latency_max: float) -> int:
+    """Frame buffers in the ring: the deepest latency in frames, rounded up, plus 2."""
+    return int(math.ceil(latency_max)) + 2
+
+
+def ring(nb: int, dm_shape, shape, dtype) -> Ring:
+    surfs = np.zeros((nb, *dm_shape), np.float32)
+    bufs = np.zeros((nb, *shape), dtype)
+    return Ring(surfs, surfs.reshape(nb, -1), bufs, bufs.reshape(nb, -1), np.zeros(nb, np.int64),
+                np.zeros(RENDER_WINDOW, np.int64))
+
+
+@numba.njit(nogil=True, cache=True)
+def sleep_until(t_ns, ts):
+    """clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) to ``t_ns``; an interruption just returns early."""
+    ts[0] = t_ns // 1_000_000_000
+    ts[1] = t_ns % 1_000_000_000
+    _clock_nanosleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, ts.ctypes.data, 0)
+
+
+@numba.njit(nogil=True, cache=True)
+def render_next(ctl, rg, rd, ts):
+    """Render the oldest queued frame not yet rendered (from its own DM sample); time it."""
+    j = (ctl[C_HEAD] + ctl[C_NREND]) % rg.bufs.shape[0]
+    t0 = now_ns(ts)
+    render(rg.surfs[j], rd.cam, rd.pv[0] * rd.pv[1], rd.port_flux, rg.bufs[j])
+    ctl[C_NREND] += 1
+    rg.rtimes[ctl[C_NRT] % rg.rtimes.size] = now_ns(ts) - t0
+    ctl[C_NRT] += 1
+
+
+@numba.njit(nogil=True, cache=True)
+def release_due(ctl, rg, now):
+    """Is the oldest queued frame rendered and due for release?"""
+    return ctl[C_COUNT] > 0 and ctl[C_NREND] > 0 and rg.rel_t[ctl[C_HEAD]] <= now
+
+
+@numba.njit(nogil=True, cache=True)
+def render_fits(ctl, rg, now):
+    """Render a sampled frame now? Yes if one waits and no deadline comes within a render's time."""
+    if ctl[C_NREND] >= ctl[C_COUNT]:
+        return False
+    if ctl[C_NREND] == 0:  # the oldest frame is not rendered: nothing can be released before it is
+        return True
+    est = 0
+    for i in range(min(ctl[C_NRT], rg.rtimes.size)):
+        est = max(est, rg.rtimes[i])
+    return now + est < min(ctl[C_TNEXT], rg.rel_t[ctl[C_HEAD]])
+
+
+@numba.njit(nogil=True, cache=True)
+def cam_loop(drv, dm, outs, cals, rg, rd):
+    """Samples and releases until Python must act; returns a `rtc.fast.core` code."""
+    ctl = drv.ctl
+    if ctl[core.C_DRY] != 0:
+        return R_DRY
+    nb = rg.bufs.shape[0]
+    out = outs[0]
+    while True:
+        r = core.checks(drv, outs, cals)
+        if r != R_FRAME:
+            return r
+        head = ctl[C_HEAD]
+        count = ctl[C_COUNT]
+        now = now_ns(drv.ts)
+        if release_due(ctl, rg, now):
+            ctl[C_HEAD] = (head + 1) % nb
+            ctl[C_COUNT] = count - 1
+            ctl[C_NREND] -= 1
+            write_frame(out.hdr, out.pay, rg.bufs_flat[head], -1, -1, out.sems, out.nsems[0], drv.ts)
+            _sched_yield()  # a reader woken on this CPU with our priority would wait for our next sleep
+            drv.ex[X.late_us] = (now - rg.rel_t[head]) * 1e-3
+            continue
+        t_next = ctl[C_TNEXT]
+        if now >= t_next and count < nb:  # a DM sample is due (a full ring releases its oldest first)
+            period = ctl[C_PERIOD]
+            late = (now - t_next) // period  # whole periods overslept: frames the bench lost
+            t_next += late * period
+            tail = (head + count) % nb
+            if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP + 4]):
+                return R_TORN
+            rg.rel_t[tail] = t_next + ctl[C_LAT]
+            ctl[C_COUNT] = count + 1
+            if count + 1 >= nb:  # latency longer than the ring: release the oldest now
+                rg.rel_t[head] = now
+            ctl[C_TNEXT] = t_next + period
+            ctl[C_K] += 1
+            if ctl[C_K] % 100 == 0:
+                drv.ex[X.flux] = rd.port_flux.sum()
+            # the frame's work is its sample and its render (done later): the last render's time
+            ctl[C_T0] = now - (rg.rtimes[(ctl[C_NRT] - 1) % rg.rtimes.size] if ctl[C_NRT] > 0 else 0)
+            ctl[C_MISSED] = late
+            r = core.finish(drv)
+            if r == R_HOUSEKEEP:
+                return r
+            continue
+        if render_fits(ctl, rg, now):
+            render_next(ctl, rg, rd, drv.ts)
+            continue
+        # sleep to whichever comes first: the next DM sample or the next release
+        t_wake = t_next if count == 0 or t_next <= rg.rel_t[head] else rg.rel_t[head]
+        sleep_until(min(t_wake, now + MAX_SLEEP_NS), drv.ts)
+        if stop_pending(drv.sigset, ctl[core.C_SIGMASK]):
+            return R_STOP
+
+
+def warm(conf) -> None:
+    """Compile `cam_loop` for ``conf``'s model and frame dtype on stand-in bundles (`rtc.fast.warm`)."""
+    kern = optics.CameraKernel(optics.load_model(conf), conf)
+    rg = ring(2, kern.model.dm_shape, kern.shape, kern.dtype)
+    ctl = core.new_ctl(0.2, 0)
+    ctl[core.C_DRY] = 1
+    dm = stand_in_in(kern.model.dm_shape, np.float32)
+    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, (stand_in_out(kern.shape, kern.dtype),), (dm.hdr,), rg,
+                    Render(kern.camera, kern.port_flux, np.zeros(2))) == R_DRY
 
 
 def main(argv=None) -> int:
-    rt = RTProcess("camsim", PARAMS, argv, extra=("flux", "late_us"), initial=_initial,
+    rt = RTProcess("camsim", PARAMS, argv, extra=EXTRAS,
+                   initial=lambda c: {"rate_hz": c.loop.rate_hz, "latency_frames": c.loop.readout_latency_frames},
                    description=__doc__.splitlines()[0])
     conf, log = rt.conf, rt.log
     model = optics.load_model(conf)
     kern = optics.CameraKernel(model, conf)
     kern.warmup()
-    shape = tuple(conf.optics.detector.shape)
-    dtype = np.dtype(conf.optics.detector.dtype)
-    dm = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
-    wfsim = stream_name(conf, "wfsim")
-    out = streams.create(wfsim, shape, dtype, history=rt.history(wfsim))  # a ring if logged or batched
-    log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, shape, dtype)
-
-    # Frames rendered and waiting for their release time: a ring of buffers, deepest latency + 2.
-    nbuf = int(math.ceil(LATENCY_MAX)) + 2
-    bufs = [np.zeros(shape, dtype) for _ in range(nbuf)]
-    pending: deque[tuple[int, int]] = deque()  # (release time ns, buffer index)
-    surface = np.zeros(model.dm_shape, np.float32)
+    dm_s = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
+    out = rt.create_output(stream_name(conf, "wfsim"), kern.shape, kern.dtype)  # a ring if logged or batched
+    log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, kern.shape,
+             kern.dtype)
+    run = Runner(rt, None, [out], timeout=MAX_SLEEP_NS * 1e-9)
+    ctl = run.ctl
+    rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype)
+    rd = Render(kern.camera, kern.port_flux, np.zeros(2))
+    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0])
     u0 = model.transfer.copy()
-    drift_days = 0.0
+    state = {"period": 0, "drift": 0.0}
 
-    def set_drift(days: float) -> None:
-        kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, days, conf.loop.seed))
-        log.info("lantern drifted to %.3f days", days)
+    def load_params() -> None:
+        ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
+        p = rt.params.values()
+        period = int(round(1e9 / p.rate_hz))
+        if period != state["period"]:
+            state["period"] = period
+            ctl[C_PERIOD] = period
+            ctl[C_TNEXT] = time.monotonic_ns() + period
+            ctl[C_HEAD] = ctl[C_COUNT] = ctl[C_NREND] = 0  # frames of the old rate are dropped
+        if p.drift_days != state["drift"]:
+            state["drift"] = p.drift_days
+            kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, p.drift_days, conf.loop.seed))
+            log.info("lantern drifted to %.3f days", p.drift_days)
+            ctl[C_TNEXT] = time.monotonic_ns() + period  # the change took several periods: restart the grid
+        rd.pv[:] = (float(bool(p.source)), kern.scale)
+        ctl[C_LAT] = int(p.latency_frames * period)
 
-    path = _path(conf)
-    if path != "python":  # the same loop, compiled (rtc/fast/camsim.py)
-        from rtc.fast import camsim as fast
+    def torn():  # the DM's writer stayed mid-write: this sample is skipped, the next period tries again
+        log.error("stream %r: its writer (pid %d) stayed in the middle of a write; DM sample skipped",
+                  dm_s.name, dm_s.writer_pid)
+        ctl[C_TNEXT] += ctl[C_PERIOD]
 
-        fast.run(rt, kern, dm, out, set_drift, LATENCY_MAX, render_ahead=path == "ahead")
-    p = rt.params.values()
-    version = -1  # the first pass takes the initial values as a change (an inherited drift too)
-    period = int(round(1e9 / p.rate_hz))
-    k = 0
-    ibuf = 0
-    if rt.alive:
-        rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
-    t_next = time.monotonic_ns() + period  # after running_now: locking memory takes tens of ms
-    while rt.alive:
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
-            new_period = int(round(1e9 / p.rate_hz))
-            if new_period != period:
-                period = new_period
-                t_next = time.monotonic_ns() + period
-                pending.clear()
-            if p.drift_days != drift_days:
-                drift_days = p.drift_days
-                set_drift(drift_days)
-                t_next = time.monotonic_ns() + period  # the change took several periods: restart the grid
-        latency_ns = int(p.latency_frames * period)
+    def args():
+        return run.drv, dm, run.outs, run.cals, rg, rd
 
-        # Sleep to whichever comes first: the next DM sample or the next release.
-        t_rel = pending[0][0] if pending else None
-        t_wake = t_next if t_rel is None or t_next <= t_rel else t_rel
-        now = time.monotonic_ns()
-        if t_wake > now:
-            time.sleep((t_wake - now) * 1e-9)
-        now = time.monotonic_ns()
-
-        if pending and pending[0][0] <= now:
-            t_r, ib = pending.popleft()
-            out.write(bufs[ib])
-            # a reader woken on this CPU has our priority and would wait for our next sleep
-            # (~20 us of Python): let it run first (returns at once if nobody is waiting)
-            os.sched_yield()
-            rt.status.set_extra("late_us", (now - t_r) * 1e-3)
-            continue
-
-        if now >= t_next:
-            t0 = now
-            late = (now - t_next) // period  # whole periods overslept: frames the bench lost
-            if late:
-                t_next += late * period
-            dm.read_into(surface)
-            kern.render(surface, bufs[ibuf], source_on=bool(p.source))
-            pending.append((t_next + latency_ns, ibuf))
-            ibuf = (ibuf + 1) % nbuf
-            if len(pending) >= nbuf:  # latency longer than the ring: release the oldest now
-                pending[0] = (now, pending[0][1])
-            t_next += period
-            k += 1
-            rt.status.tick(time.monotonic_ns() - t0, missed=int(late))
-            if k % 100 == 0:
-                rt.status.set_extra("flux", float(kern.port_flux.sum()))
+    run.compile(cam_loop, args())
+    rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
+    ctl[C_NEXT_HK] = 0
+    load_params()  # after running_now (locking memory takes tens of ms): the grid starts here
+    run.serve("camsim", cam_loop, args, {R_PARAMS: load_params, R_TORN: torn})
+    dm = None
     out.close()
-    dm.close()
+    dm_s.close()
     rt.close()
     return 0
 

@@ -1,10 +1,14 @@
 """ctrl: the leaky integrator, ``cmd = leak * cmd - gain * modeval`` per mode, onto the DM.
 
-Writes the integrator state to ``{loop}_modecmd`` and the DM map (cmd x control modes, clipped to
-the stroke) to the loop channel ``dm{NN}disp01``. Non-finite measurements and a diverging command
-open the loop (the watchdog says why in the status block); nothing non-finite or beyond the stroke
-is ever written. On start it takes up the command the last run left in ``modecmd``, so a restarted
-ctrl holds the DM where it was. When the DM itself stops moving (``dm{NN}disp`` not rewritten for
+Per frame (compiled, `ctrl_loop`): wait for ``{loop}_modeval``, integrate (or hold the command
+while the loop is open), write the integrator state to ``{loop}_modecmd`` and the DM map (cmd x
+control modes, clipped to the stroke) to the loop channel ``dm{NN}disp01``, both with the camera
+frame's source stamp.
+
+Guards: non-finite measurements and a diverging command open the loop on that very frame (the
+watchdog says why in the status block); nothing non-finite or beyond the stroke is ever written.
+On start ctrl takes up the command the last run left in ``modecmd``, so a restarted ctrl holds
+the DM where it was. When the DM itself stops moving (``dm{NN}disp`` not rewritten for
 ``dm_stall_frames`` frames: dmcomb dead or stalled), the command is held, state ``held``, rather
 than integrating a residual the DM no longer answers; it resumes when the DM does.
 
@@ -16,16 +20,22 @@ and when (CLOCK_MONOTONIC ns): the exact time from a set to its first use.
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
 import streams
 from rtc.config import controlled_modes
-from rtc.control.integrator import LeakyIntegrator
+from rtc.control import integrator as ig
+from rtc.fast import core
+from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.core import C_CAL, C_STAMP, C_T0, C_USER, R_CALIB, R_DRY, R_EVENT, R_FRAME, R_HOUSEKEEP, R_PARAMS, \
+    R_WATCHDOG
+from rtc.fast.driver import Runner
+from rtc.fast.prims import FW
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
-
-MAX_MODES = 2500
 
 
 def make_params(conf):
@@ -47,143 +57,118 @@ def make_params(conf):
     )
 
 
-def main(argv=None) -> int:
-    rt = RTProcess("ctrl", make_params, argv,
-                   extra=("residual_rms", "watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds"),
-                   description=__doc__.splitlines()[0])
-    conf = rt.conf
-    n = controlled_modes(conf)
-    dmshape = (conf.optics.dm.actuators,) * 2
-    modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
-    dmmodes_s = rt.open_or_create(stream_name(conf, "dmmodes"), (n, *dmshape), np.float32)
-    dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
-    dmo = DMWatch(rt.open_or_create(dm_output(conf), dmshape, np.float32))  # is the DM moving?
-    cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
-    reader = streams.Reader(modeval_s)
+# the scalar parameters the compiled loop reads, rows of `make_params` (`fill_slots` refuses a name it lacks)
+P = slots(("loop", "gain", "leak", "stroke_um", "divergence_rad", "dm_stall_frames"))
+EXTRAS = ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds")
+X = slots(EXTRAS)
 
-    p = rt.params.values()
-    version = rt.params.version
-    integ = LeakyIntegrator(n, divergence=p.divergence_rad)
-    state = np.zeros(n, np.float32)
-    cmd_s.read_into(state)  # take up where the last run left the DM
-    integ.cmd[:] = state if np.isfinite(state).all() else 0.0
-    modeval = np.zeros(n, np.float32)
-    dmmodes = np.zeros((n, *dmshape), np.float32)
-    dmmap = np.zeros(dmshape, np.float32)
-    dmmodes_s.read_into(dmmodes)
-    dmmodes_cnt = dmmodes_s.cnt
-    trips = 0
-    _warmup(n, dmshape)
+# ctl words of ctrl's own
+C_VERDICT = C_USER      # the integrator's code for the frame that tripped the watchdog
+C_PNEW = C_USER + 1     # 1: the parameters were just (re)loaded; stamp the next frame in the extras
+C_DMO_FW = C_USER + 2   # frames_written of dm{NN}disp at the last frame
+C_DMO_STILL = C_USER + 3  # frames in a row with no new DM map
+C_HELD = C_USER + 4     # 1: the command is held because the DM stopped updating
 
-    held_why = ""  # why the command is held (the DM stopped updating); "" when it is not
 
-    def loop_state():
-        return "held" if held_why else "running" if p.loop else "open"
+class Work(NamedTuple):
+    """ctrl's per-frame state, buffers and parameter values."""
 
-    def on_params():  # a parameter set: re-read the block, apply the one-shot zero
-        nonlocal p
-        p = rt.params.values()
-        integ.divergence = p.divergence_rad
-        if p.zero:
-            integ.zero()
-            rt.params.set_internal("zero", False)
-        rt.status.set_state(loop_state(), held_why)
-        return p
+    cmd: np.ndarray        # float64 (n,): the modal command (integrator state)
+    trial: np.ndarray      # float64 (n,): scratch for a guarded step
+    mode_gain: np.ndarray  # float64 (n,)
+    mode_leak: np.ndarray  # float64 (n,)
+    dmmodes: np.ndarray    # float32 (n, A, A): control modes as DM surfaces, um per rad
+    dmmap: np.ndarray      # float32 (A, A): the loop channel's map
+    dmflat: np.ndarray     # float32 (A * A,): the same, flat (for the write)
+    pv: np.ndarray         # float64 parameter values by `P`
+    dmo: np.ndarray        # int64 header of dm{NN}disp: is the DM moving?
 
-    holds, quiet_until, unlogged = 0, 0.0, 0
 
-    def on_held(now_held: bool, frames: int):  # the DM stopped (or resumed) updating
-        nonlocal held_why, holds, quiet_until, unlogged
-        held_why = f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held" if now_held else ""
-        rt.status.set_state(loop_state(), held_why)
-        if now_held:
-            holds += 1
-            rt.status.set_extra("dm_holds", holds)
-            now = time.monotonic()
-            if now >= quiet_until:  # a host stall can hold for a few ms: one line per 10 s at most
-                more = f" ({unlogged} shorter holds since the last line)" if unlogged else ""
-                rt.log.warning(held_why + more)
-                quiet_until, unlogged = now + 10.0, 0
-            else:
-                unlogged += 1
-        elif not unlogged:
-            rt.log.info("%s updating again: command released", dmo.name)
+@numba.njit(nogil=True, cache=True)
+def ctrl_step(w, modeval, held):
+    """One frame's command and DM map; returns the integrator's code (`rtc.control.integrator`).
 
-    def watchdog(verdict):  # a refused step: open the loop and say why
-        nonlocal trips, p
-        trips += 1
-        why = ("non-finite measurement or DM map" if verdict == "nonfinite"
-               else f"command RMS beyond {p.divergence_rad} rad")
-        if verdict == "diverged":
-            integ.zero()  # a diverged command is no shape to hold on the DM
-            integ.hold(dmmodes, p.stroke_um, dmmap)
-        rt.params.set_internal("loop", False)
-        p = rt.params.values()
-        rt.status.set_state("open", f"watchdog: {verdict}: {why}")
-        rt.status.set_extra("watchdog_trips", trips)
-        rt.log.error("watchdog opened the loop: %s", why)
+    Closed and not held: the guarded step. A refused step (non-finite input, divergence) opens the
+    loop here (``pv[P.loop] = 0``; Python confirms it in the block), and a diverged command is
+    zeroed: no shape to hold. Open or held: the command is held.
+    """
+    pv = w.pv
+    if pv[P.loop] != 0.0 and not held:
+        code = ig.control_step(w.cmd, w.trial, modeval, pv[P.gain], pv[P.leak], w.mode_gain, w.mode_leak,
+                               w.dmmodes, pv[P.stroke_um], pv[P.divergence_rad], w.dmmap)
+        if code == ig.NONFINITE or code == ig.DIVERGED:
+            pv[P.loop] = 0.0
+            if code == ig.DIVERGED:
+                w.cmd[:] = 0.0
+                ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
+        return code
+    ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
+    return ig.OK
 
-    def on_watchdog_fast(verdict, stamp, t0, missed):  # the compiled loop hands the frame back
-        watchdog(verdict)
-        cmd_s.write(integ.cmd, source_cnt=stamp[2], source_time_ns=stamp[3])
-        dm.write(dmmap, source_cnt=stamp[2], source_time_ns=stamp[3])
-        rt.status.tick(time.monotonic_ns() - t0, missed=missed)
-        rt.status.set_extra("residual_rms", float(np.sqrt(np.dot(modeval, modeval) / n)))
 
-    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/ctrl.py)
-        from rtc.fast import ctrl as fast
-
-        fast.run(rt, reader, modeval_s, dmmodes_s, cmd_s, dm, dmo, integ, modeval, dmmodes, dmmap, on_params,
-                 on_watchdog_fast, on_held)
+@numba.njit(nogil=True, cache=True)
+def dm_still(ctl, w):
+    """Is the DM stalled? Counts frames without a new ``dm{NN}disp``; 1 once ``dm_stall_frames`` in a row."""
+    fw = w.dmo[FW]  # has dmcomb turned our last map (or anyone's) into a DM frame since?
+    if fw != ctl[C_DMO_FW]:
+        ctl[C_DMO_FW] = fw
+        ctl[C_DMO_STILL] = 0
     else:
-        rt.running_now()
-        rt.status.set_state(loop_state(), "")
-    pnew = True  # stamp the next frame as the first of this parameter version
-    dmo_fw, still = dmo.cnt, 0
-    while rt.alive:
-        res = reader.wait(0.2)
-        if res.status != streams.OK:  # input missing: hold the last command, say so
-            rt.input_gap(reader, res)
-            continue
-        rt.input_back(loop_state())
-        t0 = time.monotonic_ns()
-        if rt.params.version != version:
-            version = rt.params.version
-            on_params()
-            pnew = True
-        if dmmodes_s.cnt != dmmodes_cnt:  # new control modes: taken between frames
-            dmmodes_cnt = dmmodes_s.cnt
-            dmmodes_s.read_into(dmmodes)
-        stamp = modeval_s.read_into(modeval)
-        if pnew:
-            pnew = False
-            rt.status.set_extra("param_version", version)
-            rt.status.set_extra("param_frame", stamp.source_cnt)
-            rt.status.set_extra("param_ns", t0)
-        if held_why and dmo.follow():  # the DM stream was re-created: watch the new one
-            dmo_fw = dmo.cnt
-        fw = dmo.cnt
-        dmo_fw, still = (fw, 0) if fw != dmo_fw else (dmo_fw, still + 1)
-        if (still >= p.dm_stall_frames) != bool(held_why):
-            on_held(not held_why, still)
-        if p.loop and not held_why:
-            verdict = integ.step(modeval, p.gain, p.leak, p.mode_gain, p.mode_leak, dmmodes, p.stroke_um, dmmap)
-            if verdict in ("nonfinite", "diverged"):
-                watchdog(verdict)
-                version = rt.params.version
-                pnew = True
-        else:
-            integ.hold(dmmodes, p.stroke_um, dmmap)
-        cmd_s.write(integ.cmd, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
-        dm.write(dmmap, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
-        rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
-        rt.status.set_extra("residual_rms", float(np.sqrt(np.dot(modeval, modeval) / n)))
-    reader.close()
-    cmd_s.close()
-    dm.close()
-    dmo.close()
-    rt.close()
-    return 0
+        ctl[C_DMO_STILL] += 1
+    return 1 if ctl[C_DMO_STILL] >= w.pv[P.dm_stall_frames] else 0
+
+
+@numba.njit(nogil=True, cache=True)
+def ctrl_loop(drv, inp, outs, cals, w):
+    """Frames until Python must act; returns a `rtc.fast.core` code.
+
+    R_WATCHDOG: this frame's step was refused and the loop opened (ctl[C_VERDICT] says why);
+    R_EVENT: the DM stopped (or resumed) updating, ctl[C_HELD] says which. Both after the post.
+    """
+    ctl = drv.ctl
+    if ctl[core.C_DRY] != 0:
+        return R_DRY
+    while True:
+        r = core.begin(drv, inp, outs, cals)
+        if r != R_FRAME:
+            return r
+        if ctl[C_PNEW] != 0:  # the first frame processed with the parameters of version C_PVER
+            ctl[C_PNEW] = 0
+            drv.ex[X.param_version] = ctl[core.C_PVER]
+            drv.ex[X.param_frame] = ctl[C_STAMP + 2]
+            drv.ex[X.param_ns] = ctl[C_T0]
+        held = dm_still(ctl, w)
+        code = ctrl_step(w, inp.buf, held)
+        core.post(drv, outs[0], w.cmd)
+        core.post(drv, outs[1], w.dmflat)
+        r = core.finish(drv)
+        if code == ig.NONFINITE or code == ig.DIVERGED:
+            ctl[C_VERDICT] = code
+            return R_WATCHDOG
+        if held != ctl[C_HELD]:
+            ctl[C_HELD] = held
+            return R_EVENT
+        if r != R_FRAME:
+            return r
+
+
+def work(n: int, dmshape, dmo: np.ndarray) -> Work:
+    """ctrl's work bundle (the process and the warm-up build it here)."""
+    z = np.zeros
+    dmmap = z(dmshape, np.float32)
+    return Work(z(n), z(n), np.ones(n), np.ones(n), z((n, *dmshape), np.float32), dmmap, dmmap.reshape(-1),
+                z(len(P)), dmo)
+
+
+def warm(conf) -> None:
+    """Compile `ctrl_loop` for ``conf`` on stand-in bundles (`rtc.fast.warm`)."""
+    n, na = controlled_modes(conf), conf.optics.dm.actuators
+    ctl = core.new_ctl(0.2, 0)
+    ctl[core.C_DRY] = 1
+    hdr = stand_in_in((1,), np.int64).hdr
+    outs = (stand_in_out((n,), np.float32), stand_in_out((na * na,), np.float32))
+    assert ctrl_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in((n,), np.float32), outs, (hdr,),
+                     work(n, (na, na), hdr)) == R_DRY
 
 
 class DMWatch:
@@ -195,10 +180,6 @@ class DMWatch:
     @property
     def name(self) -> str:
         return self.stream.name
-
-    @property
-    def cnt(self) -> int:
-        return self.stream.cnt
 
     def follow(self) -> bool:
         """Re-open the stream if its segment was re-created; True if it did."""
@@ -212,17 +193,102 @@ class DMWatch:
         self.stream = new
         return True
 
-    def close(self) -> None:
-        self.stream.close()
 
+def main(argv=None) -> int:
+    rt = RTProcess("ctrl", make_params, argv, extra=EXTRAS, description=__doc__.splitlines()[0])
+    conf = rt.conf
+    n = controlled_modes(conf)
+    dmshape = (conf.optics.dm.actuators,) * 2
+    modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
+    dmmodes_s = rt.open_or_create(stream_name(conf, "dmmodes"), (n, *dmshape), np.float32)
+    dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
+    dmo = DMWatch(rt.open_or_create(dm_output(conf), dmshape, np.float32))
+    cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
+    run = Runner(rt, modeval_s, [cmd_s, dm])
+    run.watch(dmmodes_s)
+    ctl = run.ctl
+    w = work(n, dmshape, dmo.stream.header_words())
+    taken = cmd_s.read().data  # take up where the last run left the DM
+    w.cmd[:] = taken if np.isfinite(taken).all() else 0.0
+    ctl[C_DMO_FW] = dmo.stream.cnt
+    state = {"loop": False, "held_why": "", "trips": 0, "holds": 0, "quiet_until": 0.0, "unlogged": 0}
 
-def _warmup(n: int, dmshape) -> None:
-    """Compile the integrator kernels before joining the loop."""
-    w = LeakyIntegrator(n)
-    out = np.zeros(dmshape, np.float32)
-    ones = np.ones(n)
-    w.step(np.zeros(n, np.float32), 0.1, 0.99, ones, ones, np.zeros((n, *dmshape), np.float32), 1.0, out)
-    w.hold(np.zeros((n, *dmshape), np.float32), 1.0, out)
+    def loop_state():
+        return "held" if state["held_why"] else "running" if state["loop"] else "open"
+
+    run.back_state = loop_state
+
+    def load_params(announce: bool = True):  # a parameter set: re-read the block, apply the one-shot zero
+        ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
+        p = rt.params.values()
+        fill_slots(w.pv, P, p)
+        w.mode_gain[:] = p.mode_gain
+        w.mode_leak[:] = p.mode_leak
+        ctl[C_PNEW] = 1
+        if p.zero:
+            w.cmd[:] = 0.0
+            rt.params.set_internal("zero", False)
+        state["loop"] = bool(p.loop)
+        if announce:
+            rt.status.set_state(loop_state(), state["held_why"])
+
+    def load_calib():  # new control modes: taken between frames
+        ctl[C_CAL] = dmmodes_s.cnt
+        dmmodes_s.read_into(w.dmmodes)
+
+    def watchdog():  # the loop opened on a refused step: say why, keep it open in the block
+        verdict = ig.STATUS[int(ctl[C_VERDICT])]
+        state["trips"] += 1
+        why = ("non-finite measurement or DM map" if verdict == "nonfinite"
+               else f"command RMS beyond {w.pv[P.divergence_rad]} rad")
+        rt.params.set_internal("loop", False)
+        load_params(announce=False)  # our own set: no R_PARAMS for it, and the watchdog's reason stays
+        rt.status.set_state("open", f"watchdog: {verdict}: {why}")
+        rt.status.set_extra("watchdog_trips", state["trips"])
+        rt.log.error("watchdog opened the loop: %s", why)
+
+    def on_held():  # the DM stopped (or resumed) updating
+        now_held, frames = bool(ctl[C_HELD]), int(ctl[C_DMO_STILL])
+        state["held_why"] = (f"{dmo.name} not updated for {frames} frames (dmcomb down?): command held"
+                             if now_held else "")
+        rt.status.set_state(loop_state(), state["held_why"])
+        if now_held:
+            state["holds"] += 1
+            rt.status.set_extra("dm_holds", state["holds"])
+            now = time.monotonic()
+            if now >= state["quiet_until"]:  # a host stall can hold for a few ms: one line per 10 s at most
+                more = f" ({state['unlogged']} shorter holds since the last line)" if state["unlogged"] else ""
+                rt.log.warning(state["held_why"] + more)
+                state["quiet_until"], state["unlogged"] = now + 10.0, 0
+            else:
+                state["unlogged"] += 1
+        elif not state["unlogged"]:
+            rt.log.info("%s updating again: command released", dmo.name)
+
+    def follow_dm():  # while held: the DM stream may have been re-created: watch the new one
+        nonlocal w
+        if ctl[C_HELD] and dmo.follow():
+            w = w._replace(dmo=dmo.stream.header_words())
+            ctl[C_DMO_FW] = dmo.stream.cnt
+
+    run.periodic.append(follow_dm)
+
+    def args():
+        return run.drv, run.inp, run.outs, run.cals, w
+
+    load_calib()
+    w.pv[:] = 0.0
+    ctl[core.C_PVER] = rt.params.version
+    run.compile(ctrl_loop, args())
+    rt.running_now()
+    load_params()  # and the state, "running" or "open"
+    run.serve("ctrl", ctrl_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib, R_WATCHDOG: watchdog,
+                                        R_EVENT: on_held})
+    w = None
+    for s in (cmd_s, dm, dmo.stream, dmmodes_s, modeval_s):
+        s.close()
+    rt.close()
+    return 0
 
 
 def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
@@ -233,7 +299,7 @@ def _open_state(rt: RTProcess, name: str, n: int) -> streams.Stream:
         old.close()
     except streams.StreamError:
         state = np.zeros(n, np.float32)
-    s = streams.create(name, (n,), np.float32, history=rt.history(name))
+    s = rt.create_output(name, (n,), np.float32)
     s.write(state)
     return s
 

@@ -1,90 +1,222 @@
 """dmcomb: sums the DM channels ``dm{NN}disp00..07`` into ``dm{NN}disp``.
 
-One semaphore is registered on all eight channels, so a write to any of them wakes dmcomb at once
-(never a poll). The sum is clipped to the stroke; a channel holding a non-finite value is left out
-of the sum and reported, so nothing non-finite or beyond the stroke ever reaches the DM. The output
-carries the source stamp of the loop channel (01) when it triggered the update, which makes the
-end-to-end latency (camera frame -> DM) readable here.
+Per frame (compiled, `dmcomb_loop`): one semaphore is registered on all eight channels, so a
+write to any of them wakes dmcomb at once (never a poll). A channel is copied (seqlock) only when
+its counter moved since the copy held, so a frame costs one 10 kB copy (the loop channel) instead
+of eight, and is classified once per copy (`rtc.frame.dm.kind_of`), so the sum skips idle
+channels. The sum is clipped to the stroke; a channel holding a non-finite value is left out of
+the sum and reported, so nothing non-finite or beyond the stroke ever reaches the DM.
+
+Source stamp: ``dm{NN}disp`` always carries the source stamp of the newest loop-channel (01)
+frame in its sum, whichever channel triggered the write, so the stamp never goes backwards and
+the end-to-end latency (camera frame -> DM) is read off it. Loop frames the sum never saw are the
+missed frames; latency statistics over the last 1000 loop frames are taken at housekeeping.
 """
 
 from __future__ import annotations
 
-import time
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
 import streams
-from rtc.frame.dm import ChannelSum
+from rtc.fast import core
+from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.core import C_MISSED, C_STAMP, C_T0, C_USER, R_DRY, R_FRAME, R_PARAMS, R_TORN
+from rtc.fast.driver import Runner
+from rtc.fast.prims import FW, now_ns, read_frame
+from rtc.frame.dm import kind_of, sum_channels
 from rtc.params import Param
 from rtc.runtime.proc import NCHANNELS, RTProcess, dm_channel, dm_output, run_main
 
 LOOP_CHANNEL = 1
+NLAT = 1000  # loop frames in the latency window
 
 PARAMS = (
     Param("enabled", 255, min=0, max=255, doc="bit mask of the channels summed (bit c = channel c)"),
 )
+P = slots(p.name for p in PARAMS)
+EXTRAS = ("latency_us", "latency_us_median", "latency_us_p99", "bad_channels", "clipped")
+X = slots(EXTRAS)
+
+C_LOOPCNT = C_USER      # loop-channel frames_written last summed
+C_NLAT = C_USER + 1     # loop frames whose latency is in the ring
+
+
+class Chans(NamedTuple):
+    """The eight channel streams (rebuilt when one is re-created)."""
+
+    hdrs: tuple   # int64 header views
+    pays: tuple   # float32 flat payloads
+
+
+class Work(NamedTuple):
+    """dmcomb's per-frame state and buffers."""
+
+    buf: np.ndarray    # float32 (nch, npix): the copy held of each channel
+    kinds: np.ndarray  # int64 (nch,): what each copy holds (ZERO, NONZERO, NONFINITE)
+    acc: np.ndarray    # int64 (nch,): frames_written consumed, per channel
+    have: np.ndarray   # int64 (nch,): frames_written of the copy held (-1: none)
+    src: np.ndarray    # int64 (2,): source stamp (cnt, time) of the newest loop-channel frame held
+    out: np.ndarray    # float32 (npix,): the sum
+    pv: np.ndarray     # float64 parameter values by `P`, then the stroke (um)
+    lat: np.ndarray    # float64 (NLAT,): us, camera frame -> DM write, of recent loop frames
+
+
+@numba.njit(nogil=True, cache=True)
+def take_channels(ch, w, stamp):
+    """Copy every channel whose counter moved since the copy held, classify it; R_TORN if one stays torn."""
+    for c in range(len(ch.hdrs)):
+        h = ch.hdrs[c]
+        if h[FW] != w.have[c]:
+            if not read_frame(h, ch.pays[c], w.buf[c], stamp):
+                return R_TORN
+            w.have[c] = stamp[0]
+            w.kinds[c] = kind_of(w.buf[c])
+            if c == LOOP_CHANNEL:
+                w.src[0] = stamp[2]
+                w.src[1] = stamp[3]
+        if w.have[c] > w.acc[c]:
+            w.acc[c] = w.have[c]
+    return R_FRAME
+
+
+@numba.njit(nogil=True, cache=True)
+def dmcomb_loop(drv, ch, outs, cals, w):
+    """Frames until Python must act; returns a `rtc.fast.core` code."""
+    ctl = drv.ctl
+    if ctl[core.C_DRY] != 0:
+        return R_DRY
+    stamp = ctl[C_STAMP:C_STAMP + 4]
+    stroke = w.pv[len(P)]
+    while True:
+        r = core.next_any(drv, ch.hdrs, w.acc)
+        if r != R_FRAME:
+            return r
+        ctl[C_T0] = now_ns(drv.ts)
+        r = core.checks(drv, outs, cals)
+        if r != R_FRAME:
+            return r
+        r = take_channels(ch, w, stamp)
+        if r != R_FRAME:
+            return r
+        bad, clipped = sum_channels(w.buf, w.kinds, np.int64(w.pv[P.enabled]), stroke, w.out)
+        have = w.have[LOOP_CHANNEL]
+        loop_frame = have > ctl[C_LOOPCNT]  # the loop channel brought this update
+        ctl[C_MISSED] = max(have - ctl[C_LOOPCNT] - 1, 0) if loop_frame else 0
+        if loop_frame:
+            ctl[C_LOOPCNT] = have
+        stamp[2] = w.src[0]  # the newest loop frame in the sum is the output's source
+        stamp[3] = w.src[1]
+        core.post(drv, outs[0], w.out)
+        if loop_frame:
+            k = ctl[C_NLAT]
+            w.lat[k % NLAT] = (now_ns(drv.ts) - w.src[1]) * 1e-3
+            ctl[C_NLAT] = k + 1
+            if (k + 1) % 100 == 0:
+                drv.ex[X.latency_us] = w.lat[k % NLAT]
+        if bad != 0 or clipped != 0:
+            drv.ex[X.bad_channels] = bad
+            drv.ex[X.clipped] = clipped
+        r = core.finish(drv)
+        if r != R_FRAME:
+            return r
+
+
+def chans(streams_) -> Chans:
+    return Chans(tuple(s.header_words() for s in streams_), tuple(s.payload_flat() for s in streams_))
+
+
+def work(nch: int, npix: int, stroke: float) -> Work:
+    """dmcomb's work bundle (the process and the warm-up build it here)."""
+    z = np.zeros
+    pv = z(len(P) + 1)
+    pv[len(P)] = stroke
+    return Work(z((nch, npix), np.float32), z(nch, np.int64), z(nch, np.int64), np.full(nch, -1, np.int64),
+                z(2, np.int64), z(npix, np.float32), pv, z(NLAT))
+
+
+def warm(conf) -> None:
+    """Compile `dmcomb_loop` for ``conf`` on stand-in bundles (`rtc.fast.warm`)."""
+    npix = conf.optics.dm.actuators ** 2
+    ctl = core.new_ctl(0.2, 0)
+    ctl[core.C_DRY] = 1
+    ins = [stand_in_in((npix,), np.float32) for _ in range(NCHANNELS)]
+    ch = Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins))
+    assert dmcomb_loop(stand_in_drv(ctl, len(EXTRAS)), ch, (stand_in_out((npix,), np.float32),),
+                       (ins[0].hdr,), work(NCHANNELS, npix, 1.0)) == R_DRY
 
 
 def main(argv=None) -> int:
-    rt = RTProcess("dmcomb", PARAMS, argv,
-                   extra=("latency_us", "latency_us_median", "latency_us_p99", "bad_channels", "clipped"),
-                   description=__doc__.splitlines()[0])
+    rt = RTProcess("dmcomb", PARAMS, argv, extra=EXTRAS, description=__doc__.splitlines()[0])
     conf = rt.conf
     shape = (conf.optics.dm.actuators,) * 2
-    stroke = conf.optics.dm.stroke_um
-    chans = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
+    npix = shape[0] * shape[1]
+    channels = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
     out = rt.open_or_create(dm_output(conf), shape, np.float32)  # readers keep their handles across a restart
-    reader = streams.Reader(chans)
-    comb = ChannelSum(NCHANNELS, shape, stroke)
-    comb.warmup()
-    lat = np.zeros(1000, np.float64)
-    nlat = 0
-    loop_cnt = chans[LOOP_CHANNEL].cnt
-    p = rt.params.values()
-    version = rt.params.version
-    out.write(comb.combine(chans, p.enabled))
+    run = Runner(rt, channels, [out])
+    ctl = run.ctl
+    w = work(NCHANNELS, npix, conf.optics.dm.stroke_um)
+    ch = chans(channels)
 
-    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/dmcomb.py)
-        from rtc.fast import dmcomb as fast
+    def load_params():
+        ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
+        fill_slots(w.pv, P, rt.params.values())
 
-        fast.run(rt, reader, chans, out, comb)
-    else:
-        rt.running_now()
-    while rt.alive:
-        res = reader.wait(0.2)
-        if res.status != streams.OK:
-            if res.status == streams.RECREATED:  # a channel writer re-created its stream
-                rt.input_gap(reader, res)
-                loop_cnt = chans[LOOP_CHANNEL].cnt
-            rt.status.heartbeat()
-            continue
-        t0 = time.monotonic_ns()
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
-        total = comb.combine(chans, p.enabled)
-        src = chans[LOOP_CHANNEL]
-        loop_written = any(s is src for s in res.stream)
-        missed = 0
-        if loop_written:
-            missed = max(0, src.cnt - loop_cnt - 1)  # loop frames this sum never saw
-            loop_cnt = src.cnt
-            out.write(total, source_cnt=src.source_cnt, source_time_ns=src.source_time_ns)
-            lat[nlat % lat.size] = (time.monotonic_ns() - src.source_time_ns) * 1e-3
-            nlat += 1
-            if nlat % 100 == 0:
-                window = lat[: min(nlat, lat.size)]
-                rt.status.set_extra("latency_us", lat[(nlat - 1) % lat.size])
-                rt.status.set_extra("latency_us_median", float(np.median(window)))
-                rt.status.set_extra("latency_us_p99", float(np.percentile(window, 99)))
-        else:
-            out.write(total)
-        rt.status.tick(time.monotonic_ns() - t0, missed=missed)
-        if comb.bad_channels or comb.clipped:
-            rt.status.set_extra("bad_channels", comb.bad_channels)
-            rt.status.set_extra("clipped", comb.clipped)
-    reader.close()
-    out.close()
+    def take_up(fresh):
+        """Channels (re)opened: the frames they hold now are not news; the loop channel's count is the start."""
+        for c, s in enumerate(channels):
+            if s in fresh:
+                w.acc[c] = s.cnt
+                w.have[c] = -1
+        if channels[LOOP_CHANNEL] in fresh:
+            ctl[C_LOOPCNT] = channels[LOOP_CHANNEL].cnt
+            w.src[:] = (channels[LOOP_CHANNEL].source_cnt, channels[LOOP_CHANNEL].source_time_ns)
+
+    def recreated():  # a channel writer re-created its stream
+        nonlocal ch
+        gone = [s for s in channels if s.obsolete]
+        rt.input_gap(run.reader, streams.WaitResult(streams.RECREATED, gone, 0))
+        ch = chans(channels)
+        take_up([s for s in gone if not s.obsolete])
+        rt.status.heartbeat()
+
+    def torn():  # a channel's writer stayed mid-write: drop that frame, sum the others
+        for c, s in enumerate(channels):
+            if s.cnt != w.have[c]:
+                rt.log.error("stream %r: its writer (pid %d) stayed in the middle of a write; frame %d dropped",
+                             s.name, s.writer_pid, s.cnt)
+                w.have[c] = w.acc[c] = s.cnt
+                break
+
+    def latency_stats():
+        nlat = int(ctl[C_NLAT])
+        if nlat:
+            window = w.lat[: min(nlat, NLAT)]
+            rt.status.set_extra("latency_us_median", float(np.median(window)))
+            rt.status.set_extra("latency_us_p99", float(np.percentile(window, 99)))
+
+    run.periodic.append(latency_stats)
+
+    def args():
+        return run.drv, ch, run.outs, run.cals, w
+
+    load_params()
+    take_up(channels)
+    run.compile(dmcomb_loop, args())
+    take_up(channels)
+    w.acc[0] = -1  # a first sum of what the channels hold now, at once
+    rt.running_now()
+    run.serve("dmcomb", dmcomb_loop, args, {
+        core.R_TIMEOUT: rt.status.heartbeat,  # no channel written: nothing to do (the DM holds)
+        core.R_RECREATED: recreated,
+        R_TORN: torn,
+        R_PARAMS: load_params,
+    })
+    ch = None
+    for s in (out, *channels):
+        s.close()
     rt.close()
     return 0
 

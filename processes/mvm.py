@@ -1,52 +1,102 @@
 """mvm: the reconstructor, ``modeval = cmat @ wfssig``.
 
-A new control matrix written to ``{loop}_cmat`` is copied in between two frames (never while a
-frame is being reconstructed); a matrix that is not finite is refused and the old one kept.
+Per frame (compiled, `mvm_loop`): wait for ``{loop}_wfssig``, reconstruct the modal residual
+with the control matrix, write ``{loop}_modeval`` with the camera frame's source stamp. A new
+control matrix written to ``{loop}_cmat`` is taken between two frames (never while a frame is
+being reconstructed); a matrix that is not finite is refused and the old one kept.
 """
 
 from __future__ import annotations
 
-import time
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
-import streams
-from rtc.config import controlled_modes
+from rtc.config import controlled_modes, wfs_signals
+from rtc.fast import core
+from rtc.fast.bind import slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME
+from rtc.fast.driver import Runner
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
-
-NPORTS = 19
 
 PARAMS = (
     Param("nmodes", 5, min=1, max=2500, readonly=True, doc="reconstructed modes (rows of cmat)"),
     Param("cmat_updates", 0, min=0, max=2**53, readonly=True, doc="control matrices taken so far"),
 )
+EXTRAS = ("residual_rms", "cmat_rejected")
+X = slots(EXTRAS)
+
+
+class Work(NamedTuple):
+    """mvm's per-frame buffers."""
+
+    cmat: np.ndarray     # float32 (nmodes, nsig): the matrix in use
+    modeval: np.ndarray  # float32 (nmodes,): the frame's result
+
+
+@numba.njit(nogil=True, cache=True)
+def matvec(cmat, sig, out):
+    """``out = cmat @ sig`` (float64 accumulation, cast to out's dtype)."""
+    n, m = cmat.shape
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += np.float64(cmat[i, j]) * sig[j]
+        out[i] = acc
+
+
+@numba.njit(nogil=True, cache=True)
+def mvm_loop(drv, inp, outs, cals, w):
+    """Frames until Python must act; returns a `rtc.fast.core` code."""
+    if drv.ctl[core.C_DRY] != 0:
+        return R_DRY
+    while True:
+        r = core.begin(drv, inp, outs, cals)
+        if r != R_FRAME:
+            return r
+        matvec(w.cmat, inp.buf, w.modeval)
+        core.post(drv, outs[0], w.modeval)
+        drv.ex[X.residual_rms] = core.rms(w.modeval)
+        r = core.finish(drv)
+        if r != R_FRAME:
+            return r
+
+
+def work(nmodes: int, nsig: int) -> Work:
+    """mvm's work bundle (the process and the warm-up build it here)."""
+    return Work(np.zeros((nmodes, nsig), np.float32), np.zeros(nmodes, np.float32))
+
+
+def warm(conf) -> None:
+    """Compile `mvm_loop` for ``conf`` on stand-in bundles (`rtc.fast.warm`)."""
+    n, m = controlled_modes(conf), wfs_signals(conf)
+    ctl = core.new_ctl(0.2, 0)
+    ctl[core.C_DRY] = 1
+    assert mvm_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in((m,), np.float32),
+                    (stand_in_out((n,), np.float32),), (stand_in_in((1,), np.int64).hdr,), work(n, m)) == R_DRY
 
 
 def main(argv=None) -> int:
-    rt = RTProcess("mvm", PARAMS, argv, extra=("residual_rms", "cmat_rejected"),
-                   initial=lambda c: {"nmodes": controlled_modes(c)},
+    rt = RTProcess("mvm", PARAMS, argv, extra=EXTRAS, initial=lambda c: {"nmodes": controlled_modes(c)},
                    description=__doc__.splitlines()[0])
     conf = rt.conf
-    n = controlled_modes(conf)
-    wfssig = rt.open_input(stream_name(conf, "wfssig"), (NPORTS,), np.float32)
-    cmat_s = rt.open_or_create(stream_name(conf, "cmat"), (n, NPORTS), np.float32)
-    out = streams.create(stream_name(conf, "modeval"), (n,), np.float32,
-                         history=rt.history(stream_name(conf, "modeval")))
-    reader = streams.Reader(wfssig)
-
-    sig = np.zeros(NPORTS, np.float32)
-    cmat = np.zeros((n, NPORTS), np.float32)
-    incoming = np.zeros_like(cmat)
-    modeval = np.zeros(n, np.float32)
-    cmat_cnt = -1
+    n, m = controlled_modes(conf), wfs_signals(conf)
+    wfssig = rt.open_input(stream_name(conf, "wfssig"), (m,), np.float32)
+    cmat_s = rt.open_or_create(stream_name(conf, "cmat"), (n, m), np.float32)
+    out = rt.create_output(stream_name(conf, "modeval"), (n,), np.float32)
+    run = Runner(rt, wfssig, [out])
+    w = work(n, m)
+    incoming = np.zeros_like(w.cmat)
     counts = {"updates": 0, "rejected": 0}
-    np.dot(cmat, sig, out=modeval)  # warm-up
+    run.watch(cmat_s)
 
     def take_cmat():  # between frames: take the new matrix whole, or not at all
+        run.ctl[C_CAL] = cmat_s.cnt
         stamp = cmat_s.read_into(incoming)
         if np.isfinite(incoming).all():
-            cmat[...] = incoming
+            w.cmat[...] = incoming
             counts["updates"] += 1
             rt.params.set_internal("cmat_updates", counts["updates"])
         else:
@@ -54,28 +104,19 @@ def main(argv=None) -> int:
             rt.status.set_extra("cmat_rejected", counts["rejected"])
             rt.log.error("refused control matrix #%d: it holds non-finite values; keeping the old one", stamp.cnt)
 
-    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/mvm.py)
-        from rtc.fast import mvm as fast
+    def params():  # only read-only parameters: nothing to load
+        run.ctl[core.C_PVER] = rt.params.version
 
-        fast.run(rt, reader, wfssig, cmat_s, out, sig, cmat, modeval, take_cmat)
-    else:
-        rt.running_now()
-    while rt.alive:
-        res = reader.wait(0.2)
-        if res.status != streams.OK:
-            rt.input_gap(reader, res)
-            continue
-        rt.input_back()
-        t0 = time.monotonic_ns()
-        if cmat_s.cnt != cmat_cnt:
-            cmat_cnt = cmat_s.cnt
-            take_cmat()
-        stamp = wfssig.read_into(sig)
-        np.dot(cmat, sig, out=modeval)
-        out.write(modeval, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
-        rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
-    reader.close()
+    def args():
+        return run.drv, run.inp, run.outs, run.cals, w
+
+    params()
+    take_cmat()
+    run.compile(mvm_loop, args())
+    rt.running_now()
+    run.serve("mvm", mvm_loop, args, {core.R_PARAMS: params, R_CALIB: take_cmat})
     out.close()
+    cmat_s.close()
     rt.close()
     return 0
 

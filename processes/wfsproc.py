@@ -1,92 +1,131 @@
-"""wfsproc: detector frame -> 19 normalised, reference-subtracted port signals.
+"""wfsproc: detector frame -> normalised, reference-subtracted port signals (one per lantern port).
 
-Per frame: dark subtraction, photometry of the 19 output spots (weighted masks), normalisation by
-the total flux, reference subtraction; the result goes to ``{loop}_wfssig`` with the camera
-frame's source stamp. New darks and references (``{loop}_wfsdark``, ``{loop}_wfsref``) are picked
-up between frames, when their frame counter moves.
+Per frame (compiled, `wfs_loop`): wait for ``{loop}_wfsim``, subtract the dark, take the
+photometry of the output spots (weighted masks, `rtc.frame.wfs.extract`), normalise by the total
+flux, subtract the reference, and write ``{loop}_wfssig`` with the camera frame's source stamp.
+New darks and references (``{loop}_wfsdark``, ``{loop}_wfsref``) are taken between frames, when
+their frame counter moves.
 """
 
 from __future__ import annotations
 
-import time
+from typing import NamedTuple
 
+import numba
 import numpy as np
 
-import streams
 from rtc import optics
+from rtc.config import wfs_signals
+from rtc.fast import core
+from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME, R_PARAMS
+from rtc.fast.driver import Runner
+from rtc.frame.wfs import Photometry, Spots, extract
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
-from rtc.frame.wfs import Photometry
 
 PARAMS = (
     Param("use_dark", True, doc="subtract the dark frame"),
     Param("use_ref", True, doc="subtract the reference signal"),
     Param("min_flux", 1.0, min=0.0, max=1e12, doc="photons; below this total the frame is flagged dark"),
 )
+P = slots(p.name for p in PARAMS)
+EXTRAS = ("flux", "dark_frames")
+X = slots(EXTRAS)
 
-NPORTS = 19
+
+class Work(NamedTuple):
+    """wfsproc's per-frame buffers and parameter values."""
+
+    spots: Spots        # the photometry masks
+    dark: np.ndarray    # float32, flat frame: the dark in use
+    ref: np.ndarray     # float32 (nsig,): the reference in use
+    zdark: np.ndarray   # zeros like dark (use_dark off)
+    zref: np.ndarray    # zeros like ref (use_ref off)
+    sig: np.ndarray     # float32 (nsig,): the frame's result
+    pv: np.ndarray      # float64, parameter values by `P`
+
+
+@numba.njit(nogil=True, cache=True)
+def wfs_step(w, frame):
+    """One frame's signal into ``w.sig``; returns the total flux."""
+    d = w.dark if w.pv[P.use_dark] != 0.0 else w.zdark
+    rf = w.ref if w.pv[P.use_ref] != 0.0 else w.zref
+    return extract(frame, d, w.spots, rf, w.sig)
+
+
+@numba.njit(nogil=True, cache=True)
+def wfs_loop(drv, inp, outs, cals, w):
+    """Frames until Python must act; returns a `rtc.fast.core` code."""
+    if drv.ctl[core.C_DRY] != 0:
+        return R_DRY
+    while True:
+        r = core.begin(drv, inp, outs, cals)
+        if r != R_FRAME:
+            return r
+        total = wfs_step(w, inp.buf)
+        core.post(drv, outs[0], w.sig)
+        drv.ex[X.flux] = total
+        if total < w.pv[P.min_flux]:
+            drv.ex[X.dark_frames] += 1.0
+        r = core.finish(drv)
+        if r != R_FRAME:
+            return r
+
+
+def work(spots: Spots, npix: int, nsig: int) -> Work:
+    """wfsproc's work bundle (the process and the warm-up build it here)."""
+    z = np.zeros
+    return Work(spots, z(npix, np.float32), z(nsig, np.float32), z(npix, np.float32), z(nsig, np.float32),
+                z(nsig, np.float32), z(len(P), np.float64))
+
+
+def warm(conf) -> None:
+    """Compile `wfs_loop` for ``conf``'s frame shape and dtype on stand-in bundles (`rtc.fast.warm`)."""
+    shape, dtype, m = tuple(conf.optics.detector.shape), np.dtype(conf.optics.detector.dtype), wfs_signals(conf)
+    ctl = core.new_ctl(0.2, 0)
+    ctl[core.C_DRY] = 1
+    hdr = stand_in_in((1,), np.int64).hdr
+    spots = Spots(np.zeros(m + 1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.float64))
+    assert wfs_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in(shape, dtype), (stand_in_out((m,), np.float32),),
+                    (hdr, hdr), work(spots, int(np.prod(shape)), m)) == R_DRY
 
 
 def main(argv=None) -> int:
-    rt = RTProcess("wfsproc", PARAMS, argv, extra=("flux", "dark_frames"),
-                   description=__doc__.splitlines()[0])
+    rt = RTProcess("wfsproc", PARAMS, argv, extra=EXTRAS, description=__doc__.splitlines()[0])
     conf = rt.conf
     shape = tuple(conf.optics.detector.shape)
     dtype = np.dtype(conf.optics.detector.dtype)
+    m = wfs_signals(conf)
     phot = Photometry(optics.spot_masks(conf))
-    phot.warmup(dtype)
-
     wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype)
     dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
-    ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (NPORTS,), np.float32)
-    out = streams.create(stream_name(conf, "wfssig"), (NPORTS,), np.float32,
-                         history=rt.history(stream_name(conf, "wfssig")))
-    reader = streams.Reader(wfsim)
+    ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (m,), np.float32)
+    out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)
+    run = Runner(rt, wfsim, [out])
+    w = work(phot.spots, int(np.prod(shape)), m)
+    run.watch(dark_s, ref_s)
 
-    frame = np.zeros(shape, dtype)
-    dark = np.zeros(shape, np.float32)
-    ref = np.zeros(NPORTS, np.float32)
-    sig = np.zeros(NPORTS, np.float32)
-    zeros_dark = np.zeros_like(dark)
-    zeros_ref = np.zeros_like(ref)
-    dark_cnt = ref_cnt = -1
-    p = rt.params.values()
-    version = rt.params.version
-    dark_frames = 0
+    def load_params():
+        run.ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
+        fill_slots(w.pv, P, rt.params.values())
 
-    if conf.loop.fast_path:  # the same loop, compiled (rtc/fast/wfsproc.py)
-        from rtc.fast import wfsproc as fast
+    def load_calib():
+        run.ctl[C_CAL] = dark_s.cnt
+        dark_s.read_into(w.dark.reshape(shape))
+        run.ctl[C_CAL + 1] = ref_s.cnt
+        ref_s.read_into(w.ref)
 
-        fast.run(rt, reader, wfsim, dark_s, ref_s, out, phot, frame, dark, ref, sig)
-    else:
-        rt.running_now()
-    while rt.alive:
-        res = reader.wait(0.2)
-        if res.status != streams.OK:
-            rt.input_gap(reader, res)
-            continue
-        rt.input_back()
-        t0 = time.monotonic_ns()
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
-        if dark_s.cnt != dark_cnt:
-            dark_cnt = dark_s.cnt
-            dark_s.read_into(dark)
-        if ref_s.cnt != ref_cnt:
-            ref_cnt = ref_s.cnt
-            ref_s.read_into(ref)
-        stamp = wfsim.read_into(frame)
-        total = phot.compute_into(frame, dark if p.use_dark else zeros_dark,
-                                  ref if p.use_ref else zeros_ref, sig)
-        if total < p.min_flux:
-            dark_frames += 1
-        out.write(sig, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
-        rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
-        rt.status.set_extra("flux", total)
-        rt.status.set_extra("dark_frames", dark_frames)
-    reader.close()
-    out.close()
+    def args():
+        return run.drv, run.inp, run.outs, run.cals, w
+
+    load_params()
+    load_calib()
+    run.compile(wfs_loop, args())
+    rt.running_now()
+    run.serve("wfsproc", wfs_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib})
+    for s in (out, dark_s, ref_s, wfsim):
+        s.close()
     rt.close()
     return 0
 

@@ -27,7 +27,7 @@ import yaml
 
 from rtc.errors import ConfigError
 
-__all__ = ["load", "loads", "section_hash", "controlled_modes", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
+__all__ = ["load", "loads", "section_hash", "controlled_modes", "wfs_signals", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
@@ -58,7 +58,6 @@ SCHEMA: dict[str, Any] = {
         "readout_latency_frames": Key("float", 0.0, 20.0, doc="frames from DM sample to frame release"),
         "seed": Key("int", 0, 2**63 - 1, doc="master seed"),
         "rt_priority": Key("int", 0, 99, doc="SCHED_FIFO priority of the RT processes; 0 = time-sharing"),
-        "fast_path": Key("bool", doc="RT processes run their wait-work-post loop compiled (rtc/fast)", default=True),
         "camsim_cpus": Key("list[int]", 0, 4095, doc="CPUs camsim runs on ([]: any)", default=()),
         "chain_cpus": Key("list[int]", 0, 4095, doc="CPUs the other real-time processes run on ([]: any)",
                           default=()),
@@ -450,6 +449,11 @@ def section_hash(conf: Section, *sections: str) -> str:
         parts[name] = _plain(node)
     blob = json.dumps(parts, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def wfs_signals(conf: Section) -> int:
+    """Signals the WFS gives per frame (wfssig's length, cmat's columns): one per lantern port."""
+    return conf.optics.lantern.ports
 
 
 def controlled_modes(conf: Section) -> int:

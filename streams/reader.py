@@ -236,6 +236,10 @@ class Reader:
                 missed += n
         return WaitResult(OK, written, missed) if written else None
 
+    def check_idle(self) -> WaitResult | None:
+        """After a wait that timed out: RECREATED (a segment unlinked or replaced), WRITER_DEAD, or None."""
+        return self._check_idle()
+
     def _check_idle(self) -> WaitResult | None:
         """Between slices: a segment unlinked behind our back, or writers all dead."""
         gone = []

@@ -187,6 +187,23 @@ class Stream:
         """Free the slots of dead readers (and unlink their semaphores); return how many."""
         return reclaim_dead(self._m.fd, self._m.mm, self._h)
 
+    # ---- views for compiled code (rtc.fast) ------------------------------------------------
+    def header_words(self) -> np.ndarray:
+        """int64 view of the mapped header (index it with the ``streams.layout`` WORD_* constants).
+
+        Independent of the views this handle holds; drop it before closing the stream.
+        """
+        return np.frombuffer(self._m.mm, np.int64, L.HEADER_BYTES // 8, 0)
+
+    def payload_flat(self) -> np.ndarray:
+        """Flat zero-copy view of the payload (the stream's dtype)."""
+        return self.data.reshape(-1)
+
+    def claim(self) -> None:
+        """Name this process as the stream's writer (done by the first write; compiled writers call it first)."""
+        if not self._claimed:
+            self._claim()
+
     # ---- writing -------------------------------------------------------------------------
     def _claim(self) -> None:
         self._h[L.WORD_WRITER_PID] = self._pid

@@ -1,6 +1,5 @@
 """ctrl watches its own effect: a DM that stops updating holds the command; a set is stamped with its frame.
 
-Both loop paths (compiled and plain Python), each in its own private loop.
 """
 
 import os
@@ -18,12 +17,8 @@ from test_reliability import ClosedLoop
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
-PATHS = [pytest.param(True, id="fast"), pytest.param(False, id="python")]
-
-
-@pytest.mark.parametrize("fast", PATHS)
-def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path, fast):
-    with running_loop(tmp_path, overrides={"loop.fast_path": fast}) as conf:
+def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path):
+    with running_loop(tmp_path) as conf:
         loop = ClosedLoop(conf)
         ctrl = StatusBlock.open(conf.loop.name, "ctrl")
         ch = streams.open(dm_channel(conf, 1))
@@ -47,9 +42,8 @@ def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path, f
         loop.close()
 
 
-@pytest.mark.parametrize("fast", PATHS)
-def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path, fast):
-    with running_loop(tmp_path, overrides={"loop.fast_path": fast}) as conf:
+def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path):
+    with running_loop(tmp_path) as conf:
         loop = ClosedLoop(conf)
         ctrl = StatusBlock.open(conf.loop.name, "ctrl")
         wfsim = streams.open(stream_name(conf, "wfsim"))

@@ -164,23 +164,23 @@ _ALLOC_PROBE = """
 import sys, numba, numpy as np
 from numba.core.runtime import rtsys
 from rtc import config, optics
-from rtc.optics.kernel import _render
+from rtc.optics.kernel import render
 conf = config.load()
 kern = optics.CameraKernel(optics.load_model(conf, cache_dir=sys.argv[1]), conf)
 out = np.empty(kern.shape, kern.dtype)
 surface = np.full(kern.model.dm_shape, 0.01, np.float32)
 
 @numba.njit
-def frames(n, surface, args, out):  # calls the kernel from numba: no argument unboxing per frame
+def frames(n, surface, cam, scale, flux, out):  # calls the kernel from numba: no argument unboxing per frame
     for _ in range(n):
-        _render(surface, *args, out)
+        render(surface, cam, scale, flux, out)
 
-args = kern.kernel_args()
-frames(1, surface, args, out)
+args = (kern.camera, kern.scale, kern.port_flux)
+frames(1, surface, *args, out)
 counts = []
 for n in (1, 200):  # the call itself unboxes its arguments (one count per array), once per call
     before = rtsys.get_allocation_stats().alloc
-    frames(n, surface, args, out)
+    frames(n, surface, *args, out)
     counts.append(rtsys.get_allocation_stats().alloc - before)
 print(counts[1] - counts[0])
 """

@@ -134,13 +134,12 @@ def test_read_history_refuses_a_counter_from_another_segment_and_a_wrong_buffer(
 
 
 def test_the_compiled_writer_fills_the_same_ring_as_the_python_writer(shm):
-    from rtc.fast.bind import header, payload
     from rtc.fast.prims import write_frame
 
     py = streams.create(shm.name("py"), (7,), np.float32, history=6)
     nb = streams.create(shm.name("nb"), (7,), np.float32, history=6)
     sems, ts = np.zeros(L.SLOT_COUNT, np.int64), np.zeros(2, np.int64)
-    hdr, pay = header(nb), payload(nb)
+    hdr, pay = nb.header_words(), nb.payload_flat()
     rng = np.random.default_rng(5)
     xs = rng.normal(size=(10, 7)).astype(np.float32)
     try:

@@ -3,9 +3,21 @@
 import numpy as np
 import pytest
 
-from rtc.frame.dm import combine_into
 from rtc.control.inject import modal_surface, parse_modes
-from rtc.frame.wfs import Photometry, extract_ports
+from rtc.frame.dm import NONFINITE, clip_stroke, kind_of, sum_channels
+from rtc.frame.wfs import Photometry
+
+
+def extract_ports(masks: np.ndarray, frame: np.ndarray, dark: np.ndarray) -> np.ndarray:
+    """Plain-numpy port fluxes (no normalisation): the independent answer."""
+    return np.tensordot(np.asarray(masks, np.float64), np.asarray(frame, np.float64) - dark, axes=([1, 2], [0, 1]))
+
+
+def combine_into(chans, enabled, stroke, out):
+    """dmcomb's sum as it runs: classify each channel, sum the enabled ones (flat), clip."""
+    flat = chans.reshape(chans.shape[0], -1)
+    kinds = np.array([kind_of(c) for c in flat], np.int64)
+    return sum_channels(flat, kinds, enabled, stroke, out.reshape(-1))
 
 
 def _masks(n=19, shape=(40, 40), sigma=0.8, seed=3):
@@ -74,3 +86,15 @@ def test_modal_surface_sums_modes_by_noll_index():
 def test_bad_injection_text_is_refused(text):
     with pytest.raises(ValueError, match="mode amplitude"):
         parse_modes(text)
+
+
+def test_channel_kinds_and_the_clip_agree_with_numpy():
+    rng = np.random.default_rng(4)
+    x = rng.normal(0, 2, 100).astype(np.float32)
+    assert kind_of(np.zeros(5, np.float32)) == 0 and kind_of(x) == 1
+    x[7] = np.nan
+    assert kind_of(x) == NONFINITE
+    y = rng.normal(0, 2, (10, 10)).astype(np.float32)
+    expect, beyond = np.clip(y, -1.5, 1.5), int(np.sum(np.abs(y) > 1.5))
+    assert beyond > 0
+    assert clip_stroke(y, 1.5) == beyond and np.array_equal(y, expect)

@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["integrate", "modes_to_dm", "clip_stroke", "all_finite", "control_step", "LeakyIntegrator",
+from rtc.frame.dm import clip_stroke
+
+__all__ = ["integrate", "modes_to_dm", "clip_stroke", "all_finite", "control_step", "hold", "LeakyIntegrator",
            "STATUS"]
 
 # what LeakyIntegrator.step reports; ctrl opens the loop on "nonfinite" and "diverged"
@@ -40,22 +42,6 @@ def modes_to_dm(cmd, dmmodes, out):
         row = modes[k]
         for p in range(npix):
             flat[p] += c * row[p]
-
-
-@njit(nogil=True, cache=True)
-def clip_stroke(out, stroke):
-    """Clip ``out`` in place to [-stroke, stroke]; return the number of values clipped."""
-    n = 0
-    flat = out.reshape(-1)
-    for i in range(flat.shape[0]):
-        v = flat[i]
-        if v > stroke:
-            flat[i] = stroke
-            n += 1
-        elif v < -stroke:
-            flat[i] = -stroke
-            n += 1
-    return n
 
 
 @njit(nogil=True, cache=True)
@@ -100,6 +86,16 @@ def control_step(cmd, trial, modeval, gain, leak, mode_gain, mode_leak, dmmodes,
     if clip_stroke(out, stroke) > 0 and code == OK:
         code = CLIPPED
     return code
+
+
+@njit(nogil=True, cache=True)
+def hold(cmd, dmmodes, stroke, out):
+    """Open loop, command kept: ``out`` = the command's DM surface, finite, clipped; returns actuators clipped."""
+    modes_to_dm(cmd, dmmodes, out)
+    if not all_finite(out):
+        out[:, :] = 0.0
+        return 0
+    return clip_stroke(out, stroke)
 
 
 class LeakyIntegrator:
@@ -166,11 +162,7 @@ class LeakyIntegrator:
     def hold(self, dmmodes: np.ndarray, stroke: float, out: np.ndarray) -> int:
         """Open loop, command kept: write the current command's DM surface; return actuators clipped."""
         self._check(dmmodes, out)
-        modes_to_dm(self.cmd, dmmodes, out)
-        if not all_finite(out):
-            out[...] = 0.0
-            return 0
-        return clip_stroke(out, float(stroke))
+        return hold(self.cmd, dmmodes, float(stroke), out)
 
     def zero(self) -> None:
         """Reset the modal command to zero (the DM goes flat on the next write)."""

@@ -1,74 +1,152 @@
-"""Python half of a compiled loop: numpy views of streams and blocks, and the writers' semaphore tables.
+"""The bundles a compiled loop takes: numpy views of streams and blocks, grouped in named tuples.
 
-The views are int64, so that the compiled code never mixes unsigned and signed integers (numba
-turns uint64 + int64 into float64); every header word of a stream or block stays below 2**63.
-They are made with ``np.frombuffer`` on the segment's mmap, so they are independent of the
-memoryviews the streams and params packages hold; `release` them before closing the blocks.
+A compiled loop takes a handful of bundles instead of dozens of positional arrays:
+
+- `Drv`: what the generic driver (`rtc.fast.driver.Runner`) owns: the control array, scratch
+  buffers, the input's semaphore, the parameter block's header, the status block's views;
+- `In`: one input stream (header, payload, the process's copy of the latest frame);
+- `Out`: one output stream (header, payload, the semaphores of its readers and their count);
+- a process's own work bundle (its buffers, parameter values, kernel arrays), declared in its
+  module beside its per-frame function.
+
+Every view is int64 where it is a header (numba would turn uint64 + int64 into float64, and
+every header word stays below 2**63) and is made with ``np.frombuffer`` on the segment's mmap
+through the owners' public methods (`streams.Stream.header_words`, `rtc.params.StatusBlock.views`,
+`rtc.params.ParamBlock.header_words`); drop the bundles before closing the segments.
+
+`stand_in` bundles have the same numba types as the real ones and touch no shared memory: the
+warm-up compiles the loops with them (`rtc.fast.warm`), so a process and its warm-up build
+their bundles with the same builder.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 import streams
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
 from rtc.params import status as _status
+from rtc.params.block import HEADER as _PARAM_HEADER
 from streams import layout as L
 
-__all__ = ["header", "payload", "status_views", "param_header", "SemTable"]
+__all__ = ["Drv", "In", "Out", "SemTable", "slots", "fill_slots", "new_drv", "link_in", "link_out",
+           "stand_in_drv", "stand_in_in", "stand_in_out", "MAX_SEMS", "SIGSET_WORDS"]
 
 MAX_SEMS = L.SLOT_COUNT
+SIGSET_WORDS = 16  # glibc sigset_t: 1024 bits
 
 
-def header(s: streams.Stream) -> np.ndarray:
-    """int64 view of a stream's 4096-byte header (index with `rtc.fast.prims` word constants)."""
-    return np.frombuffer(s._m.mm, np.int64, L.HEADER_BYTES // 8, 0)
+class Drv(NamedTuple):
+    """The driver's side of a compiled loop (see `rtc.fast.core` for the ``ctl`` words)."""
+
+    ctl: np.ndarray       # int64[CTL_SIZE]: state kept across calls, versions, stamps
+    ts: np.ndarray        # int64[2]: scratch timespec
+    sigset: np.ndarray    # int64[SIGSET_WORDS]: scratch sigset_t
+    sem: np.ndarray       # int64[1]: sem_t * of the input reader (0: no input, camsim)
+    par: np.ndarray       # int64 header words of the parameter block (WORD_VERSION)
+    q: np.ndarray         # int64 header words of the status block
+    ring_i: np.ndarray    # int64[RING] iteration times
+    ring_t: np.ndarray    # int64[RING] tick times
+    ex: np.ndarray        # float64 status extras, addressed with the process's `slots` of them
 
 
-def payload(s: streams.Stream) -> np.ndarray:
-    """Flat view of a stream's payload (its own dtype)."""
-    return s.data.reshape(-1)
+class In(NamedTuple):
+    """One input stream and the process's copy of its latest frame (flat)."""
+
+    hdr: np.ndarray
+    pay: np.ndarray
+    buf: np.ndarray
 
 
-def status_views(st) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(header words, iteration-time ring, tick-time ring, extras) of a StatusBlock, as numpy views."""
-    mm = st._mm
-    schema_len = int(np.frombuffer(mm, np.uint32, 1, 12)[0])
-    off = _status.HEADER + schema_len
-    n = len(st.extra)
-    q = np.frombuffer(mm, np.int64, _status.HEADER // 8, 0)
-    ex = np.frombuffer(mm, np.float64, n, off)
-    ri = np.frombuffer(mm, np.int64, _status.RING, off + 8 * n)
-    rt = np.frombuffer(mm, np.int64, _status.RING, off + 8 * (n + _status.RING))
-    return q, ri, rt, ex
+class Out(NamedTuple):
+    """One output stream and the semaphores its writes post (``sems[:nsems[0]]``)."""
+
+    hdr: np.ndarray
+    pay: np.ndarray
+    sems: np.ndarray      # int64[MAX_SEMS] sem_t * of the active readers
+    nsems: np.ndarray     # int64[1]
 
 
-def param_header(pb) -> np.ndarray:
-    """int64 view of a ParamBlock's header; word 6 is its version (bumped by every set)."""
-    return np.frombuffer(pb._mm, np.int64, 8, 0)
+def slots(names) -> tuple:
+    """A named tuple of indices 0..n-1, one per name: ``X = slots(EXTRAS); ex[X.flux]``.
+
+    Module-level slots are compile-time constants in numba code, so a loop addresses its extras
+    and parameter values by name at no cost.
+    """
+    names = tuple(names)
+    return NamedTuple("Slots", [(n, int) for n in names])(*range(len(names)))
 
 
-PARAM_VERSION = 6
+def fill_slots(dst: np.ndarray, idx, values) -> None:
+    """``dst[idx.NAME] = float(values.NAME)`` for every name of ``idx`` (parameter values into a loop's array)."""
+    for name, i in zip(idx._fields, idx):
+        try:
+            dst[i] = float(getattr(values, name))
+        except AttributeError:
+            raise AttributeError(f"the compiled loop reads parameter {name!r}, which the table does not "
+                                 f"declare (declared: {', '.join(vars(values))})") from None
 
 
+# ---------------------------------------------------------------------------- real bundles
+def new_drv(ctl: np.ndarray, sem_ptr: int, params, status) -> Drv:
+    """The driver bundle of a process with parameter block ``params`` and status block ``status``."""
+    v = status.views()
+    return Drv(ctl, np.zeros(2, np.int64), np.zeros(SIGSET_WORDS, np.int64), np.array([sem_ptr], np.int64),
+               params.header_words(), v.words, v.ring_iter, v.ring_time, v.extras)
+
+
+def link_in(s: streams.Stream, buf: np.ndarray | None = None) -> In:
+    """An input bundle of stream ``s`` (``buf``: the copy the loop reads into; a new one by default)."""
+    buf = np.zeros(s.shape, s.dtype) if buf is None else buf
+    return In(s.header_words(), s.payload_flat(), buf.reshape(-1))
+
+
+def link_out(s: streams.Stream, table: "SemTable") -> Out:
+    """An output bundle of stream ``s`` posting the semaphores of ``table`` (claims the stream)."""
+    s.claim()
+    return Out(s.header_words(), s.payload_flat(), table.ptrs, table.n)
+
+
+# ---------------------------------------------------------------------------- stand-ins
+def stand_in_drv(ctl: np.ndarray, n_extras: int) -> Drv:
+    """A driver bundle of the same types as `new_drv`'s, on private arrays (for compiling)."""
+    z = np.zeros
+    return Drv(ctl, z(2, np.int64), z(SIGSET_WORDS, np.int64), z(1, np.int64), z(_PARAM_HEADER // 8, np.int64),
+               z(_status.HEADER // 8, np.int64), z(_status.RING, np.int64), z(_status.RING, np.int64),
+               z(n_extras, np.float64))
+
+
+def stand_in_in(shape, dtype) -> In:
+    return In(np.zeros(L.HEADER_BYTES // 8, np.int64), np.zeros(int(np.prod(shape)), dtype),
+              np.zeros(int(np.prod(shape)), dtype))
+
+
+def stand_in_out(shape, dtype) -> Out:
+    return Out(np.zeros(L.HEADER_BYTES // 8, np.int64), np.zeros(int(np.prod(shape)), dtype),
+               np.zeros(MAX_SEMS, np.int64), np.zeros(1, np.int64))
+
+
+# ---------------------------------------------------------------------------- reader semaphores
 class SemTable:
     """The ``sem_t *`` of every active reader of one output stream, for `rtc.fast.prims.write_frame`.
 
-    ``ptrs[:n]`` are the pointers; ``version`` the ``slots_version`` they were read at. Call
+    ``ptrs[:n[0]]`` are the pointers; ``version`` the ``slots_version`` they were read at. Call
     `refresh` when the header's slots_version moved (the compiled loop returns to say so).
     """
 
     def __init__(self, s: streams.Stream):
         self.stream = s
         self.ptrs = np.zeros(MAX_SEMS, np.int64)
-        self.n = 0
+        self.n = np.zeros(1, np.int64)
         self.version = -1
         self._open: dict[tuple[int, int], int] = {}  # (slot, gen) -> sem_t *
 
     def refresh(self) -> None:
         """Re-read the slot table: open semaphores of new readers, close those of gone ones."""
         s = self.stream
-        self.version = s._h[L.WORD_SLOTS_VERSION]
+        self.version = int(s.header_words()[L.WORD_SLOTS_VERSION])
         keep: dict[tuple[int, int], int] = {}
         for info in s.readers():
             key = (info.slot, info.gen)
@@ -82,15 +160,16 @@ class SemTable:
         for ptr in self._open.values():
             sem_close_ptr(ptr)
         self._open = keep
-        self.ptrs[:] = 0
         vals = list(keep.values())
+        self.n[0] = 0  # never a count beyond the pointers being rewritten
+        self.ptrs[:] = 0
         self.ptrs[:len(vals)] = vals
-        self.n = len(vals)
+        self.n[0] = len(vals)
 
     def close(self) -> None:
         """Close every semaphore pointer (readers own and unlink them)."""
         for ptr in self._open.values():
             sem_close_ptr(ptr)
         self._open = {}
+        self.n[0] = 0
         self.ptrs[:] = 0
-        self.n = 0

@@ -1,10 +1,23 @@
-"""What every compiled loop shares: the control array, the return codes, the input wait, the frame end.
+"""The skeleton every compiled loop is written on: the control words, the return codes, and the steps
+of a frame (wait, check, read, post, tick).
 
-A compiled loop runs frames until Python must act, then returns a code saying why; Python acts
-and calls it again. The loop never consumes a frame it does not process: it checks for a new
-frame (``frames_written`` beyond the last consumed) *before* waiting on the semaphore, so a
-frame that was announced when the loop returned is processed at once on re-entry (the
-semaphore's extra count then costs one spurious wake-up, which the counter check absorbs).
+A compiled loop runs frames until Python must act, then returns a code saying why; the driver
+(`rtc.fast.driver.Runner`) acts and calls it again. A chain process's loop reads::
+
+    while True:
+        r = begin(drv, inp, outs, cals)        # wait for a new input frame, checks, untorn read
+        if r != R_FRAME:
+            return r
+        ...the process's per-frame function...
+        post(drv, outs[0], result)             # write with the input's source stamp, post readers
+        r = finish(drv)                        # status tick; R_DONE / R_HOUSEKEEP / go on
+        if r != R_FRAME:
+            return r
+
+The loop never consumes a frame it does not process: it checks for a new frame
+(``frames_written`` beyond the last consumed) *before* waiting on the semaphore, so a frame that
+was announced when the loop returned is processed at once on re-entry (the semaphore's extra
+count then costs one spurious wake-up, which the counter check absorbs).
 
 The control array ``ctl`` (int64, `CTL_SIZE`) carries the loop's state across calls; indices
 below. Python sets the known versions and counters; the loop compares them with the headers.
@@ -12,17 +25,21 @@ below. Python sets the known versions and counters; the loop compares them with 
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
-from rtc.fast.prims import FLAGS, FW, TIMED_OUT, now_ns, stop_pending, wait_sem
+from rtc.fast.prims import FLAGS, FW, SLOTS_VERSION, TIMED_OUT, now_ns, read_frame, stop_pending, tick, \
+    wait_sem, write_frame
+from rtc.params.block import WORD_VERSION
 
-__all__ = ["new_ctl", "next_input", "frame_end", "missed_before",
-           "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
+__all__ = ["new_ctl", "next_input", "next_any", "frame_end", "missed_before", "begin", "checks", "post", "finish",
+           "rms", "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
            "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "R_EVENT", "REASONS"]
 
 # return codes
-R_FRAME = 0       # internal to next_input: a new frame is there
+R_FRAME = 0       # internal: a new frame is there / go on
 R_STOP = 1        # SIGTERM/SIGINT pending
 R_TIMEOUT = 2     # no frame within ctl[C_TIMEOUT] ns (Python checks the writer and the segment)
 R_RECREATED = 3   # an input segment is obsolete: re-attach
@@ -30,7 +47,7 @@ R_PARAMS = 4      # the parameter block's version moved (before the frame: it is
 R_SLOTS = 5       # an output's reader table moved: refresh the semaphore pointers
 R_CALIB = 6       # a calibration stream's counter moved: load it
 R_HOUSEKEEP = 7   # periodic, after a frame: status extras, dead-reader reclaim, signals
-R_WATCHDOG = 8    # ctrl: the integrator refused a step; the frame is Python's to finish
+R_WATCHDOG = 8    # ctrl: a step was refused and the loop opened (after that frame's post)
 R_TORN = 9        # an input's writer stayed mid-write (died?): the frame is dropped
 R_DONE = 10       # one frame done and ctl[C_ONE] was set (Python wanted to see it: end of a gap)
 R_DRY = 11        # ctl[C_DRY] was set: returned at once (compiles the loop before it is needed)
@@ -47,17 +64,19 @@ C_NEXT_HK = 4      # CLOCK_MONOTONIC ns of the next R_HOUSEKEEP
 C_HK_PERIOD = 5    # ns between two R_HOUSEKEEP
 C_DRY = 6          # 1: return R_DRY at once
 C_ONE = 7          # 1: return R_DONE after the next frame
-C_T0 = 8           # ns, start of the frame handed back with R_WATCHDOG
-C_MISSED = 9       # frames missed before the frame handed back with R_WATCHDOG
+C_T0 = 8           # ns, start of the current frame's work
+C_MISSED = 9       # frames missed before the current frame
 C_STAMP = 10       # 10..13: stamp (cnt, write time, source cnt, source time) of the last frame read
 C_SLOTS = 16       # 16..19: slots_version known, per output
 C_CAL = 20         # 20..27: frames_written known, per calibration stream
 C_USER = 32        # 32..63: process-specific
 CTL_SIZE = 64
+MAX_OUTPUTS = C_CAL - C_SLOTS
+MAX_CALS = C_USER - C_CAL
 
 
 def new_ctl(timeout_s: float, sigmask: int, hk_period_s: float = 0.25) -> np.ndarray:
-    """A fresh control array (everything else is set by the process before the first call)."""
+    """A fresh control array (everything else is set by the driver before the first call)."""
     ctl = np.zeros(CTL_SIZE, np.int64)
     ctl[C_TIMEOUT] = int(timeout_s * 1e9)
     ctl[C_SIGMASK] = sigmask
@@ -66,21 +85,44 @@ def new_ctl(timeout_s: float, sigmask: int, hk_period_s: float = 0.25) -> np.nda
 
 
 @numba.njit(nogil=True, cache=True)
-def next_input(ctl, ts, sigset, sem, hdr):
-    """Until the input (header ``hdr``, woken through ``sem``) holds a frame newer than ctl[C_ACC].
+def next_input(drv, hdr):
+    """Until the input (header ``hdr``, woken through ``drv.sem``) holds a frame newer than ctl[C_ACC].
 
     Returns R_FRAME, or R_STOP / R_TIMEOUT / R_RECREATED for Python.
     """
+    ctl = drv.ctl
     while True:
         if hdr[FLAGS] != 0:
             return R_RECREATED
         if hdr[FW] > ctl[C_ACC]:
             return R_FRAME
-        r = wait_sem(sem, ctl[C_TIMEOUT], ts)
-        if stop_pending(sigset, ctl[C_SIGMASK]):
+        r = wait_sem(drv.sem[0], ctl[C_TIMEOUT], drv.ts)
+        if stop_pending(drv.sigset, ctl[C_SIGMASK]):
             return R_STOP
         if r == TIMED_OUT and hdr[FW] <= ctl[C_ACC] and hdr[FLAGS] == 0:
             return R_TIMEOUT
+
+
+@numba.njit(nogil=True, cache=True)
+def next_any(drv, hdrs, acc):
+    """`next_input` for several inputs on one semaphore: until input c holds a frame newer than ``acc[c]``."""
+    ctl = drv.ctl
+    while True:
+        for c in range(len(hdrs)):
+            if hdrs[c][FLAGS] != 0:
+                return R_RECREATED
+        for c in range(len(hdrs)):
+            if hdrs[c][FW] > acc[c]:
+                return R_FRAME
+        r = wait_sem(drv.sem[0], ctl[C_TIMEOUT], drv.ts)
+        if stop_pending(drv.sigset, ctl[C_SIGMASK]):
+            return R_STOP
+        if r == TIMED_OUT:
+            new = False
+            for c in range(len(hdrs)):
+                new = new or hdrs[c][FW] > acc[c] or hdrs[c][FLAGS] != 0
+            if not new:
+                return R_TIMEOUT
 
 
 @numba.njit(nogil=True, cache=True)
@@ -89,6 +131,53 @@ def missed_before(ctl, cnt):
     m = cnt - ctl[C_ACC] - 1
     ctl[C_ACC] = cnt
     return m if m > 0 else 0
+
+
+@numba.njit(nogil=True, cache=True)
+def checks(drv, outs, cals):
+    """What Python must take before this frame: new parameters, new output readers, new calibration.
+
+    ``outs`` is a tuple of `Out` bundles (their reader tables), ``cals`` a tuple of headers of
+    calibration streams (their frame counters); each is compared with what Python last loaded.
+    """
+    ctl = drv.ctl
+    if drv.par[WORD_VERSION] != ctl[C_PVER]:
+        return R_PARAMS
+    for i in range(len(outs)):
+        if outs[i].hdr[SLOTS_VERSION] != ctl[C_SLOTS + i]:
+            return R_SLOTS
+    for i in range(len(cals)):
+        if cals[i][FW] != ctl[C_CAL + i]:
+            return R_CALIB
+    return R_FRAME
+
+
+@numba.njit(nogil=True, cache=True)
+def begin(drv, inp, outs, cals):
+    """Wait for the input's next frame, take the frame's start time, run `checks`, read it untorn.
+
+    On R_FRAME the frame is in ``inp.buf``, its stamp in ctl[C_STAMP..], the frames skipped
+    before it in ctl[C_MISSED] and the start of the work in ctl[C_T0].
+    """
+    ctl = drv.ctl
+    r = next_input(drv, inp.hdr)
+    if r != R_FRAME:
+        return r
+    ctl[C_T0] = now_ns(drv.ts)
+    r = checks(drv, outs, cals)
+    if r != R_FRAME:
+        return r
+    if not read_frame(inp.hdr, inp.pay, inp.buf, ctl[C_STAMP:C_STAMP + 4]):
+        return R_TORN
+    ctl[C_MISSED] = missed_before(ctl, ctl[C_STAMP])
+    return R_FRAME
+
+
+@numba.njit(nogil=True, cache=True)
+def post(drv, out, data):
+    """Write ``data`` to ``out`` with the source stamp of the frame being processed, post its readers."""
+    ctl = drv.ctl
+    return write_frame(out.hdr, out.pay, data, ctl[C_STAMP + 2], ctl[C_STAMP + 3], out.sems, out.nsems[0], drv.ts)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -101,3 +190,24 @@ def frame_end(ctl, now):
         ctl[C_NEXT_HK] = now + ctl[C_HK_PERIOD]
         return R_HOUSEKEEP
     return R_FRAME
+
+
+@numba.njit(nogil=True, cache=True)
+def finish(drv):
+    """End of a frame: tick the status (iteration time since ctl[C_T0], frames missed); `frame_end`."""
+    ctl = drv.ctl
+    now = now_ns(drv.ts)
+    tick(drv.q, drv.ring_i, drv.ring_t, now - ctl[C_T0], ctl[C_MISSED], now)
+    return frame_end(ctl, now)
+
+
+@numba.njit(nogil=True, cache=True)
+def rms(x):
+    """Root mean square of a vector (float64 accumulation); 0 for an empty one."""
+    n = x.shape[0]
+    if n == 0:
+        return 0.0
+    ss = 0.0
+    for i in range(n):
+        ss += np.float64(x[i]) * x[i]
+    return math.sqrt(ss / n)

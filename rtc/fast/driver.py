@@ -1,25 +1,32 @@
-"""The Python side of a compiled loop: call it with stop signals blocked, and act on what it returns.
+"""The one driver of every compiled loop: call it with stop signals blocked, act on what it returns.
 
-Stop signals: SIGTERM and SIGINT are *blocked* while the compiled loop runs (Python's handler
-cannot run inside it), and the loop polls ``sigpending`` after every wait; when one is pending
-it returns R_STOP, Python unblocks, the handler runs (``rt.alive = False``), and the process
-stops as it does on the Python path. A stop takes at most one wait slice (``timeout``) plus one
-frame.
+A process builds its bundles, hands its loop and a table of its own handlers to `Runner`, and
+calls `Runner.serve`; everything else is here, written once for all five processes:
 
-`Runner` handles the return codes every process shares (stop, timeout and re-created input:
-the gap handling of `rtc.runtime.proc.RTProcess`; output reader tables; housekeeping); a process's
-module handles its own (parameters, calibration, watchdog).
+- stop signals: SIGTERM and SIGINT are *blocked* while the compiled loop runs (Python's handler
+  cannot run inside it), and the loop polls ``sigpending`` after every wait; when one is pending
+  it returns R_STOP, Python unblocks, the handler runs (``rt.alive = False``), and the process
+  stops. A stop takes at most one wait slice (``timeout``) plus one frame;
+- the input: a timeout, a dead writer, a re-created or torn segment (the state ``waiting`` and
+  its reason, re-attach, the input bundle rebuilt), the end of a gap (R_DONE);
+- the outputs: their readers' semaphore tables (R_SLOTS);
+- housekeeping (R_HOUSEKEEP, about every 250 ms): dead readers' slots, then each process's own
+  periodic work (`Runner.periodic`).
+
+A process's table (`serve`'s ``on``) handles its own codes (parameters, calibration, watchdog,
+events) or replaces a shared handler.
 """
 
 from __future__ import annotations
 
 import signal
+import time
 
 import numpy as np
 
 import streams
 from rtc.fast import core
-from rtc.fast.bind import SemTable, param_header, status_views
+from rtc.fast.bind import In, SemTable, link_in, link_out, new_drv, stand_in_in
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
 from streams.liveness import pid_alive
 
@@ -27,7 +34,6 @@ __all__ = ["Runner", "STOP_SIGNALS", "SIGMASK"]
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 SIGMASK = sum(1 << (int(s) - 1) for s in STOP_SIGNALS)
-SIGSET_WORDS = 16  # glibc sigset_t: 1024 bits
 
 
 class Runner:
@@ -36,54 +42,67 @@ class Runner:
     Parameters
     ----------
     rt : rtc.runtime.proc.RTProcess
-    reader : streams.Reader
-        The process's input reader (one stream, or several on one semaphore).
+    inputs : streams.Stream, a list of them, or None
+        What the loop waits on: one stream (``inp`` is its `In` bundle, rebuilt after a
+        re-attach), several on one semaphore (dmcomb: ``reader.streams``), or none (camsim, the clock).
     outputs : list of streams.Stream
-        Streams the loop writes; their reader tables are kept in ``tables`` (same order).
+        Streams the loop writes; ``outs`` are their `Out` bundles (same order).
+    buf : ndarray, optional
+        The single input's copy of the latest frame (a new one by default).
     timeout : float
         s, one wait at most before the loop returns to Python (the gap checks).
     """
 
-    def __init__(self, rt, reader: streams.Reader, outputs, timeout: float = 0.2):
+    def __init__(self, rt, inputs=None, outputs=(), buf: np.ndarray | None = None, timeout: float = 0.2):
         self.rt = rt
-        self.reader = reader
+        self.reader = streams.Reader(inputs) if inputs is not None else None
         self.ctl = core.new_ctl(timeout, SIGMASK)
-        self.ts = np.zeros(2, np.int64)
-        self.sigset = np.zeros(SIGSET_WORDS, np.int64)
-        self.sem = sem_open_ptr(reader.sem_name)
-        for s in outputs:
-            if not s._claimed:  # opened, not created: name this process as the writer first
-                s._claim()
+        self._sem = sem_open_ptr(self.reader.sem_name) if self.reader else 0
+        self.drv = new_drv(self.ctl, self._sem, rt.params, rt.status)
+        if len(outputs) > core.MAX_OUTPUTS:
+            raise ValueError(f"at most {core.MAX_OUTPUTS} outputs, got {len(outputs)}")
         self.tables = [SemTable(s) for s in outputs]
-        self.par_hdr = param_header(rt.params)
-        self.q, self.ri, self.rt_ring, self.ex = status_views(rt.status)
-        self.ctl[core.C_ACC] = reader.streams[0]._accounted
-        self.ctl[core.C_NEXT_HK] = 0
-        self.refresh_slots()
+        self.outs = tuple(link_out(s, t) for s, t in zip(outputs, self.tables))
+        self.single = isinstance(inputs, streams.Stream)
+        self.inp: In | None = link_in(inputs, buf) if self.single else None
+        self.cals = (stand_in_in((1,), np.int64).hdr,)  # headers of the calibration streams watched (`watch`)
+        self.periodic: list = []  # the process's own housekeeping, after the shared one
         self.back_state = lambda: "running"  # the state a process returns to after a gap
+        self.refresh_slots()
+        if self.single:
+            self.ctl[core.C_ACC] = inputs.cnt
+
+    def watch(self, *cal_streams: streams.Stream) -> None:
+        """Calibration streams whose new frames the loop hands to Python (R_CALIB) before a frame."""
+        if len(cal_streams) > core.MAX_CALS:
+            raise ValueError(f"at most {core.MAX_CALS} calibration streams, got {len(cal_streams)}")
+        self.cals = tuple(s.header_words() for s in cal_streams) or self.cals
+
+    @property
+    def input(self) -> streams.Stream:
+        return self.reader.streams[0]
 
     # ------------------------------------------------------------------ calling the loop
-    def call(self, kernel, args) -> int:
+    def call(self, loop, args) -> int:
         """Run the compiled loop with the stop signals blocked; return its code."""
         signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
         try:
-            return kernel(*args)
+            return loop(*args)
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # a pending stop runs its handler now
 
-    def compile(self, kernel, args) -> None:
+    def compile(self, loop, args) -> None:
         """Compile (or load from the cache) the loop before the process joins the loop."""
         self.ctl[core.C_DRY] = 1
-        code = kernel(*args)
+        code = loop(*args)
         self.ctl[core.C_DRY] = 0
-        assert code == core.R_DRY, code
-        # frames written while compiling are not news (as for a reader that registers now)
-        for s in self.reader.streams:
-            s._accounted = s._announced = s.cnt
-        self.ctl[core.C_ACC] = self.reader.streams[0].cnt
+        if code != core.R_DRY:
+            raise AssertionError(f"a dry call of {loop} returned {core.REASONS[code]}")
+        if self.single:  # frames written while compiling are not news (as for a reader that registers now)
+            self.ctl[core.C_ACC] = self.input.cnt
 
-    def serve(self, name: str, kernel, args, on: dict | None = None) -> None:
-        """Run the compiled loop until the process stops, then release; ``args()`` gives its arguments.
+    def serve(self, name: str, loop, args, on: dict | None = None) -> None:
+        """Run the compiled loop until the process stops, then release; ``args()`` gives its bundles.
 
         A code in ``on`` runs that handler (the process's own, replacing the shared one for that
         code); any other goes to `handle`; a code nobody handles is a bug and raises.
@@ -91,11 +110,11 @@ class Runner:
         on = on or {}
         try:
             while self.rt.alive:
-                code = self.call(kernel, args())
+                code = self.call(loop, args())
                 if code in on:
                     on[code]()
                 elif not self.handle(code):
-                    raise AssertionError(f"{name} fast loop returned {core.REASONS[code]}")
+                    raise AssertionError(f"{name}'s loop returned {core.REASONS[code]}, which nobody handles")
         finally:
             self.release()
 
@@ -112,13 +131,14 @@ class Runner:
         if code == core.R_STOP:
             rt.alive = False
         elif code == core.R_TIMEOUT:
-            res = self.reader._check_idle() or streams.WaitResult(streams.TIMEOUT, None, 0)
+            res = self.reader.check_idle() or streams.WaitResult(streams.TIMEOUT, None, 0)
             rt.input_gap(self.reader, res)
+            if res.status == streams.RECREATED:
+                self._reattached()
             self.ctl[core.C_ONE] = 1  # tell us when frames are back
         elif code == core.R_RECREATED:
             rt.input_gap(self.reader, streams.WaitResult(streams.RECREATED, None, 0))
-            if not any(s.obsolete for s in self.reader.streams):
-                self.reattached()
+            self._reattached()
             self.ctl[core.C_ONE] = 1
         elif code == core.R_SLOTS:
             self.refresh_slots()
@@ -127,29 +147,47 @@ class Runner:
         elif code == core.R_HOUSEKEEP:
             self.housekeep()
         elif code == core.R_TORN:
-            s = self.reader.streams[0]
-            raise streams.StreamError(f"stream {s.name!r}: its writer (pid {s.writer_pid}) died "
-                                      "in the middle of a write; the last frame is lost")
+            self.torn()
         else:
             return False
         return True
 
-    def reattached(self) -> None:
-        """After the input was re-attached: every frame of the new segment is new."""
-        self.ctl[core.C_ACC] = self.reader.streams[0]._accounted
+    def _reattached(self) -> None:
+        """After the input was re-attached: rebuild its bundle; every frame of the new segment is new."""
+        if self.single and not self.input.obsolete:
+            self.inp = link_in(self.input, self.inp.buf)
+            self.ctl[core.C_ACC] = 0
+
+    def torn(self) -> None:
+        """The input's writer stayed mid-write (~2 s): drop that frame, say so, wait for the next."""
+        s = self.input
+        self.rt.input_gap(self.reader, streams.WaitResult(streams.WRITER_DEAD, s, 0))
+        self.rt.log.error("stream %r: its writer (pid %d) stayed in the middle of a write; frame %d dropped",
+                          s.name, s.writer_pid, s.cnt)
+        if self.single:
+            self.ctl[core.C_ACC] = s.cnt
+        self.ctl[core.C_ONE] = 1
 
     def housekeep(self) -> None:
-        """Periodic work off the hot path: free the slots of output readers that died."""
+        """Periodic work off the hot path: free the slots of output readers that died, then the process's own."""
         for t in self.tables:
             s = t.stream
             if any(not pid_alive(info.pid) for info in s.readers()):
                 s.reclaim_dead_readers()
+        for f in self.periodic:
+            f()
 
     # ------------------------------------------------------------------ tear-down
     def release(self) -> None:
-        """Close the semaphore pointers and drop the views of the blocks (before they are closed)."""
+        """Close the semaphore pointers and the reader, drop the views of the blocks (before they are closed)."""
         for t in self.tables:
             t.close()
-        sem_close_ptr(self.sem)
-        self.sem = 0
-        self.par_hdr = self.q = self.ri = self.rt_ring = self.ex = None
+        sem_close_ptr(self._sem)
+        self._sem = 0
+        if self.reader is not None:
+            self.reader.close()
+        self.drv = self.outs = self.inp = self.cals = None
+
+
+def now_ns() -> int:
+    return time.monotonic_ns()

@@ -24,6 +24,7 @@ import numba
 from numba import types
 from numba.extending import intrinsic
 
+from rtc.params.status import RING, WORD_BEAT, WORD_LOOP, WORD_MISSED
 from streams import layout as L
 
 __all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "keep_frame", "tick",
@@ -47,9 +48,9 @@ _CLOCK_MONOTONIC = 1
 _SPIN_YIELD = 100        # seqlock spins before yielding the CPU
 _SPIN_GIVE_UP = 20000    # then sleeps of 100 us: ~2 s before a read gives up (writer died mid-write)
 
-# status block u64 words (rtc/params/status.py layout)
-_LOOP, _MISSED, _BEAT = 5, 6, 7
-_RING_MASK = 1023
+# status block words, from their owner
+_LOOP, _MISSED, _BEAT = WORD_LOOP, WORD_MISSED, WORD_BEAT
+_RING_MASK = RING - 1
 
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
 _sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))

@@ -1,76 +1,65 @@
-"""The DM channel combiner's math: sum the enabled channels, drop bad ones, clip to the stroke."""
+"""The DM's per-frame math: classify a channel, sum the enabled ones, clip to the stroke.
+
+The one home of the stroke clip: ctrl's loop channel (`rtc.control.integrator`) and dmcomb's sum
+both clip here, so nothing beyond the stroke reaches ``dm{NN}disp``.
+"""
 
 from __future__ import annotations
 
 import numba
 import numpy as np
 
-__all__ = ["ChannelSum", "combine_into"]
+__all__ = ["clip_stroke", "kind_of", "sum_channels", "ZERO", "NONZERO", "NONFINITE"]
+
+ZERO, NONZERO, NONFINITE = 0, 1, 2  # what a channel holds (`kind_of`)
 
 
 @numba.njit(nogil=True, cache=True)
-def combine_into(chans, enabled, stroke, out):
-    """Sum the enabled, finite channels of `chans` (nchan, ny, nx) into `out`, clipped to +-stroke.
+def clip_stroke(out, stroke):
+    """Clip ``out`` in place to [-stroke, stroke]; return the number of values clipped."""
+    n = 0
+    flat = out.reshape(-1)
+    for i in range(flat.shape[0]):
+        v = flat[i]
+        if v > stroke:
+            flat[i] = stroke
+            n += 1
+        elif v < -stroke:
+            flat[i] = -stroke
+            n += 1
+    return n
 
-    Returns (bit mask of the enabled channels left out for holding non-finite values,
-    number of actuators clipped).
+
+@numba.njit(nogil=True, cache=True)
+def kind_of(x):
+    """ZERO (all zeros), NONZERO (finite) or NONFINITE (a NaN or inf somewhere) of a flat array."""
+    k = ZERO
+    for i in range(x.shape[0]):
+        v = x[i]
+        if not np.isfinite(v):
+            return NONFINITE
+        if v != 0.0:
+            k = NONZERO
+    return k
+
+
+@numba.njit(nogil=True, cache=True)
+def sum_channels(buf, kinds, enabled, stroke, out):
+    """``out`` = the sum of the enabled channels of ``buf`` (nchan, npix), clipped to +-stroke.
+
+    ``kinds[c]`` says what channel c holds (`kind_of`): all-zero channels are skipped, and a
+    channel holding a non-finite value is left out of the sum and reported. Returns (bit mask
+    of the enabled channels left out as non-finite, number of actuators clipped).
     """
-    nchan = chans.shape[0]
-    flat_out = out.ravel()
-    flat_out[:] = 0.0
+    out[:] = 0.0
     bad = 0
-    for c in range(nchan):
+    for c in range(buf.shape[0]):
         if not (enabled >> c) & 1:
             continue
-        ch = chans[c].ravel()
-        finite = True
-        for i in range(ch.size):
-            if not np.isfinite(ch[i]):
-                finite = False
-                break
-        if not finite:
+        if kinds[c] == NONFINITE:
             bad |= 1 << c
-            continue
-        for i in range(ch.size):
-            flat_out[i] += ch[i]
-    clipped = 0
-    for i in range(flat_out.size):
-        v = flat_out[i]
-        if v > stroke:
-            flat_out[i] = stroke
-            clipped += 1
-        elif v < -stroke:
-            flat_out[i] = -stroke
-            clipped += 1
-    return bad, clipped
-
-
-class ChannelSum:
-    """Holds the buffers of the combiner; `combine` reads every channel (never torn) and sums.
-
-    Parameters
-    ----------
-    nchan : int
-        Number of channels.
-    shape : tuple
-        DM shape (actuators, actuators).
-    stroke : float, um
-        Largest |surface| written.
-    """
-
-    def __init__(self, nchan: int, shape: tuple[int, int], stroke: float):
-        self.buf = np.zeros((nchan, *shape), np.float32)
-        self.out = np.zeros(shape, np.float32)
-        self.stroke = float(stroke)
-        self.bad_channels = 0
-        self.clipped = 0
-
-    def combine(self, chans, enabled: int) -> np.ndarray:
-        """Read every channel stream and return the clipped sum (a reused buffer)."""
-        for c, s in enumerate(chans):
-            s.read_into(self.buf[c])
-        self.bad_channels, self.clipped = combine_into(self.buf, int(enabled), self.stroke, self.out)
-        return self.out
-
-    def warmup(self) -> None:
-        combine_into(self.buf, 255, self.stroke, self.out)
+        elif kinds[c] == NONZERO:
+            row = buf[c]
+            for i in range(out.shape[0]):
+                out[i] += row[i]
+    return bad, clip_stroke(out, stroke)

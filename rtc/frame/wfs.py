@@ -8,14 +8,26 @@ the spot footprints, not the whole frame.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 
-__all__ = ["Photometry", "extract_ports"]
+__all__ = ["Photometry", "Spots", "extract"]
+
+
+class Spots(NamedTuple):
+    """The photometry masks, sparse: port i's pixels are ``index[start[i]:start[i + 1]]`` with ``weight``."""
+
+    start: np.ndarray   # int64 (nports + 1,)
+    index: np.ndarray   # int64, flat pixel indices
+    weight: np.ndarray  # float64
 
 
 @numba.njit(nogil=True, cache=True)
-def _extract(frame, dark, start, index, weight, ref, out):
+def extract(frame, dark, spots, ref, out):
+    """``out = normalised (frame - dark) photometry - ref`` (flat frame and dark); returns the total flux."""
+    start, index, weight = spots.start, spots.index, spots.weight
     flat = frame.ravel()
     dflat = dark.ravel()
     n = out.shape[0]
@@ -58,9 +70,8 @@ class Photometry:
             index.append(keep)
             weight.append(m[keep])
             start.append(start[-1] + keep.size)
-        self._start = np.asarray(start, np.int64)
-        self._index = np.concatenate(index).astype(np.int64)
-        self._weight = np.concatenate(weight).astype(np.float64)
+        self.spots = Spots(np.asarray(start, np.int64), np.concatenate(index).astype(np.int64),
+                           np.concatenate(weight).astype(np.float64))
 
     def compute_into(self, frame: np.ndarray, dark: np.ndarray, ref: np.ndarray, out: np.ndarray) -> float:
         """Write the normalised, reference-subtracted signal into `out`; return the total flux.
@@ -72,7 +83,7 @@ class Photometry:
         ref : ndarray (nports,) float32, normalised flux of the reference
         out : ndarray (nports,) float32, written in place
         """
-        return _extract(frame, dark, self._start, self._index, self._weight, ref, out)
+        return extract(frame, dark, self.spots, ref, out)
 
     def warmup(self, dtype) -> None:
         """Compile the kernel for this frame dtype before the loop starts."""
@@ -80,9 +91,3 @@ class Photometry:
         d = np.zeros(self.frame_shape, np.float32)
         r = np.zeros(self.nports, np.float32)
         self.compute_into(f, d, r, np.zeros(self.nports, np.float32))
-
-
-def extract_ports(masks: np.ndarray, frame: np.ndarray, dark: np.ndarray | None = None) -> np.ndarray:
-    """Plain-numpy port fluxes (no normalisation): the independent answer tests compare with."""
-    f = np.asarray(frame, np.float64) - (0.0 if dark is None else dark)
-    return np.tensordot(np.asarray(masks, np.float64), f, axes=([1, 2], [0, 1]))

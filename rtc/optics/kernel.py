@@ -16,14 +16,14 @@ All in numba (``nogil=True``, ``cache=True``), into buffers allocated once by `C
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
 
 from rtc.optics import detector, rng
 
-__all__ = ["CameraKernel", "POISSON_NORMAL_ABOVE"]
+__all__ = ["CameraKernel", "Camera", "render", "POISSON_NORMAL_ABOVE"]
 
 POISSON_NORMAL_ABOVE = 10.0  # e-: above this expected count, photon noise is drawn as a normal
 
@@ -69,10 +69,39 @@ def _ports(mr, mi, er, ei, amps):
         amps[k, 1] = ri + ir
 
 
+class Camera(NamedTuple):
+    """The kernel's arrays, allocated once (`CameraKernel.camera`): what a frame is rendered with."""
+
+    b: np.ndarray           # float32 (n, nact): 1-D influence functions x 4 pi / lambda
+    bt: np.ndarray          # float32 (nact, n)
+    tmp: np.ndarray         # float32 (nact, n) scratch
+    phase: np.ndarray       # float32 (n, n): pupil phase, rad
+    phase_flat: np.ndarray  # its flat view
+    index: np.ndarray       # int64: flat pupil pixels
+    buf: np.ndarray         # float32 (npup,): phase on the pupil pixels
+    er: np.ndarray          # float32 (npup,): cos
+    ei: np.ndarray          # float32 (npup,): sin
+    mr: np.ndarray          # float32 (nports, npup): Re M
+    mi: np.ndarray          # float32 (nports, npup): Im M
+    amps: np.ndarray        # float32 (nports, 2): port amplitudes
+    windows: np.ndarray     # float64 (nports, w, w): spot footprints
+    origins: np.ndarray     # int64 (nports, 2): their corners on the frame
+    lam: np.ndarray         # float64 (H, W): expected e- per pixel
+    state: np.ndarray       # uint64: the noise generator's state
+    det: np.ndarray         # float64 (4,): dark e-, read noise e-, noise on, integer frame (`DET_*`)
+
+
+DET_DARK, DET_READ_NOISE, DET_NOISE, DET_INT = range(4)
+
+
 @nb.njit(nogil=True, cache=True)
-def _frame(port_flux, windows, origins, dark, read_noise, noise, is_int, state, lam, out):
+def _frame(port_flux, cam, out):
     h, w = out.shape
-    lam[:, :] = dark
+    lam, windows, origins, state = cam.lam, cam.windows, cam.origins, cam.state
+    lam[:, :] = cam.det[DET_DARK]
+    read_noise = cam.det[DET_READ_NOISE]
+    noise = cam.det[DET_NOISE] != 0.0
+    is_int = cam.det[DET_INT] != 0.0
     n = windows.shape[1]
     for k in range(windows.shape[0]):
         r0 = origins[k, 0]
@@ -103,16 +132,19 @@ def _frame(port_flux, windows, origins, dark, read_noise, noise, is_int, state, 
 
 
 @nb.njit(nogil=True, cache=True)
-def _render(surface, b, bt, tmp, phase, phase_flat, index, buf, er, ei, mr, mi, amps, scale, port_flux,
-            windows, origins, dark, read_noise, noise, is_int, state, lam, out):
-    np.dot(surface, bt, tmp)
-    np.dot(b, tmp, phase)
-    _gather(phase_flat, index, buf)  # phase_flat: 1-D view of phase (ravel() would copy in numba)
-    _sincos(buf, er, ei)
-    _ports(mr, mi, er, ei, amps)
+def render(surface, cam, scale, port_flux, out):
+    """One detector frame ``out`` of DM surface ``surface`` (um); ``scale`` photons per |a|^2 (0: source off).
+
+    ``port_flux`` gets the ports' photons of the frame.
+    """
+    np.dot(surface, cam.bt, cam.tmp)
+    np.dot(cam.b, cam.tmp, cam.phase)
+    _gather(cam.phase_flat, cam.index, cam.buf)  # phase_flat: 1-D view of phase (ravel() would copy in numba)
+    _sincos(cam.buf, cam.er, cam.ei)
+    _ports(cam.mr, cam.mi, cam.er, cam.ei, cam.amps)
     for k in range(port_flux.size):
-        port_flux[k] = scale * (np.float64(amps[k, 0]) ** 2 + np.float64(amps[k, 1]) ** 2)
-    _frame(port_flux, windows, origins, dark, read_noise, noise, is_int, state, lam, out)
+        port_flux[k] = scale * (np.float64(cam.amps[k, 0]) ** 2 + np.float64(cam.amps[k, 1]) ** 2)
+    _frame(port_flux, cam, out)
 
 
 class CameraKernel:
@@ -136,45 +168,42 @@ class CameraKernel:
         self.read_noise_e = float(det.read_noise_e)
         self.noise = bool(det.noise)
         self.spot_positions = detector.spot_positions(conf)
-        self._windows, self._origins = detector.spot_footprints(conf)
-        self._state = rng.seed_state(conf.loop.seed)
 
         # phase = (4 pi / lambda) B S B^T; the factor goes on the left B only. Entries below
         # 1e-30 are zeroed: float32 denormals would slow BLAS down by an order of magnitude.
         b = np.where(model.influence > 1e-30, model.influence, 0.0)
-        self._b = np.ascontiguousarray((4 * np.pi / model.wavelength_um) * b, dtype=np.float32)
-        self._bt = np.ascontiguousarray(b.T, dtype=np.float32)
-        n, nact = self._b.shape
-        self._surface = np.zeros((nact, nact), dtype=np.float32)
-        self._tmp = np.empty((nact, n), dtype=np.float32)
-        self._phase = np.empty((n, n), dtype=np.float32)
-        self._phase_flat = self._phase.reshape(-1)
-        self._index = np.ascontiguousarray(model.pupil_index, dtype=np.int64)
-        npup = self._index.size
-        self._buf = np.empty(npup, dtype=np.float32)
-        self._er = np.empty(npup, dtype=np.float32)
-        self._ei = np.empty(npup, dtype=np.float32)
-        self._mr = np.empty((model.nports, npup), dtype=np.float32)
-        self._mi = np.empty((model.nports, npup), dtype=np.float32)
-        self._amps = np.empty((model.nports, 2), dtype=np.float32)
-        self._lam = np.empty(self.shape, dtype=np.float64)
+        bt = np.ascontiguousarray(b.T, dtype=np.float32)
+        b = np.ascontiguousarray((4 * np.pi / model.wavelength_um) * b, dtype=np.float32)
+        n, nact = b.shape
+        phase = np.empty((n, n), dtype=np.float32)
+        index = np.ascontiguousarray(model.pupil_index, dtype=np.int64)
+        npup = index.size
+        windows, origins = detector.spot_footprints(conf)
+        e = np.empty
+        self.camera = Camera(b, bt, e((nact, n), np.float32), phase, phase.reshape(-1), index,
+                             e(npup, np.float32), e(npup, np.float32), e(npup, np.float32),
+                             e((model.nports, npup), np.float32), e((model.nports, npup), np.float32),
+                             e((model.nports, 2), np.float32), windows, origins, e(self.shape, np.float64),
+                             rng.seed_state(conf.loop.seed),
+                             np.array([self.dark_e, self.read_noise_e, float(self.noise),
+                                       float(self.dtype == np.uint16)], np.float64))
+        self._surface_shape = (nact, nact)
         self.port_flux = np.zeros(model.nports, dtype=np.float64)
         self.set_transfer(model.transfer)
 
     def set_transfer(self, u: np.ndarray) -> None:
         """Change the lantern's unitary (model and kernel); not for the per-frame path."""
         self.model.set_transfer(u)
-        self._mr[...] = self.model.matrix.real
-        self._mi[...] = self.model.matrix.imag
-        self._scale = self.flux_photons / self.model.coupling_efficiency
-        self._args_on, self._args_off = self.kernel_args(True), self.kernel_args(False)
+        self.camera.mr[...] = self.model.matrix.real
+        self.camera.mi[...] = self.model.matrix.imag
+        self.scale = self.flux_photons / self.model.coupling_efficiency
 
     def warmup(self) -> None:
         """Compile (or load from numba's cache) the kernels, and run them once."""
         out = np.empty(self.shape, dtype=self.dtype)
-        state = self._state.copy()
-        self.render(self._surface, out)
-        self._state[...] = state  # warm-up does not consume the noise sequence
+        state = self.camera.state.copy()
+        self.render(np.zeros(self._surface_shape, np.float32), out)
+        self.camera.state[...] = state  # warm-up does not consume the noise sequence
 
     def render(self, surface_um: np.ndarray, out: np.ndarray, source_on: bool = True) -> None:
         """Render one detector frame of the DM surface into ``out`` (no allocation).
@@ -188,15 +217,8 @@ class CameraKernel:
         source_on : bool
             False renders a dark frame (no photons from the source).
         """
-        if surface_um.dtype != np.float32 or surface_um.shape != self._surface.shape:
-            raise ValueError(f"surface must be float32 {self._surface.shape}; got {surface_um.dtype} {surface_um.shape}")
+        if surface_um.dtype != np.float32 or surface_um.shape != self._surface_shape:
+            raise ValueError(f"surface must be float32 {self._surface_shape}; got {surface_um.dtype} {surface_um.shape}")
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
-        _render(surface_um, *(self._args_on if source_on else self._args_off), out)
-
-    def kernel_args(self, source_on: bool = True) -> tuple:
-        """The arguments of the numba kernel after the surface and before the frame (for tests)."""
-        return (self._b, self._bt, self._tmp, self._phase, self._phase_flat, self._index, self._buf, self._er,
-                self._ei, self._mr, self._mi, self._amps, self._scale if source_on else 0.0, self.port_flux,
-                self._windows, self._origins, self.dark_e, self.read_noise_e, self.noise,
-                self.dtype == np.uint16, self._state, self._lam)
+        render(surface_um, self.camera, self.scale if source_on else 0.0, self.port_flux, out)

@@ -46,6 +46,7 @@ MAGIC = b"RTCPARAM"
 FORMAT = 1
 HEADER = 64
 _SEQ, _VERSION = 5, 6  # u64 indices in the header
+WORD_VERSION = _VERSION  # bumped by every set (compiled loops compare it with the version they run)
 _COUNTS = struct.Struct("<II")  # at 56: nvalues, reserved
 _SPIN = 200  # lock-free read attempts before a reader falls back to the lock
 
@@ -226,6 +227,10 @@ class ParamBlock:
     def names(self) -> list[str]:
         """Parameter names, in declaration order."""
         return list(self._by_name)
+
+    def header_words(self) -> np.ndarray:
+        """int64 view of the block's header (``WORD_VERSION``), for compiled loops; drop it before `close`."""
+        return np.frombuffer(self._mm, np.int64, HEADER // 8, 0)
 
     def _param(self, name: str) -> Param:
         try:

@@ -30,12 +30,14 @@ import os
 import struct
 import time
 
+from typing import NamedTuple
+
 import numpy as np
 
 from rtc.params.errors import ParamError
 from rtc.params import segment as seg
 
-__all__ = ["StatusBlock", "STATES", "RING", "frame_rate"]
+__all__ = ["StatusBlock", "StatusViews", "STATES", "RING", "WORD_LOOP", "WORD_MISSED", "WORD_BEAT", "frame_rate"]
 
 MAGIC = b"RTCSTATE"
 FORMAT = 1
@@ -44,6 +46,7 @@ RING = 1024
 HEADER = 320
 REASON_MAX = 240
 _LOOP, _MISSED, _BEAT, _SSEQ = 5, 6, 7, 8  # u64 indices
+WORD_LOOP, WORD_MISSED, WORD_BEAT = _LOOP, _MISSED, _BEAT  # for compiled writers (rtc.fast.prims.tick)
 _STATE = struct.Struct("<II")  # at 72: code, reason length
 _now = time.monotonic_ns
 
@@ -72,6 +75,15 @@ def frame_rate(times: np.ndarray, n: int, started_ns: int, now_ns: int, window_n
     start = max(start, int(times.min()) if n > len(times) else started_ns)
     span = now_ns - start
     return float(np.count_nonzero(times > start)) * 1e9 / span if span > 0 else 0.0
+
+
+class StatusViews(NamedTuple):
+    """int64/float64 numpy views of a status block, for compiled writers (`rtc.fast.prims.tick`)."""
+
+    words: np.ndarray   # int64 header words (WORD_LOOP, WORD_MISSED, WORD_BEAT)
+    ring_iter: np.ndarray  # int64[RING] iteration times, ns
+    ring_time: np.ndarray  # int64[RING] tick times, CLOCK_MONOTONIC ns
+    extras: np.ndarray  # float64[n_extra], in the order of ``extra``
 
 
 class StatusBlock:
@@ -164,6 +176,17 @@ class StatusBlock:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def views(self) -> StatusViews:
+        """Numpy views of the header, the rings and the extras (independent of this object's views;
+        drop them before `close`)."""
+        mm = self._mm
+        off = HEADER + struct.unpack_from("<I", mm, 12)[0]
+        n = len(self.extra)
+        return StatusViews(np.frombuffer(mm, np.int64, HEADER // 8, 0),
+                           np.frombuffer(mm, np.int64, RING, off + 8 * n),
+                           np.frombuffer(mm, np.int64, RING, off + 8 * (n + RING)),
+                           np.frombuffer(mm, np.float64, n, off))
 
     # ------------------------------------------------------------------ writing (owner)
     def tick(self, iteration_ns: int, missed: int = 0) -> None:

@@ -215,6 +215,10 @@ class RTProcess:
         """Frames of history to create stream ``name`` with (`stream_history` of this conf)."""
         return stream_history(self.conf, name)
 
+    def create_output(self, name: str, shape, dtype) -> streams.Stream:
+        """Create (or re-create) a stream this process writes, with the history the conf asks for."""
+        return streams.create(name, shape, dtype, history=self.history(name))
+
     def open_or_create(self, name: str, shape, dtype, fill: float = 0.0) -> streams.Stream:
         """Open a stream (e.g. a DM channel, a calibration product) or create it, zero-filled.
 

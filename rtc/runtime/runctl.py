@@ -137,29 +137,12 @@ def warm_kernels(conf) -> None:
     On a fresh clone six processes compiling at once on two cores take minutes to get ready;
     compiled once here (seconds when the cache is already there), each process only loads them.
     """
-    import numpy as np
-
-    from rtc import optics
-
+    from rtc.fast.warm import warm
     from rtc.runtime import kernelcache
-    from rtc.control.integrator import LeakyIntegrator
-    from rtc.frame.dm import ChannelSum
-    from rtc.frame.wfs import Photometry
 
     if kernelcache.ensure_fresh():
         print("kernel sources changed: numba's cache cleared, compiling (once) ...", flush=True)
-    model = optics.load_model(conf)
-    optics.CameraKernel(model, conf).warmup()
-    Photometry(optics.spot_masks(conf)).warmup(np.dtype(conf.optics.detector.dtype))
-    ChannelSum(8, model.dm_shape, conf.optics.dm.stroke_um).warmup()
-    n = config.controlled_modes(conf)
-    ones = np.ones(n)
-    LeakyIntegrator(n).step(np.zeros(n, np.float32), 0.1, 0.99, ones, ones,
-                            np.zeros((n, *model.dm_shape), np.float32), 1.0, np.zeros(model.dm_shape, np.float32))
-    if conf.loop.fast_path:
-        from rtc.fast.warm import warm
-
-        warm(conf)
+    warm(conf)
 
 
 def spawn(conf, proc: str) -> int:

@@ -1,5 +1,5 @@
-"""camsim's compiled loop (conf loop.fast_path) beside its Python loop, with real processes:
-the same frames bit for bit, every grid slot made or counted missed, the parameters, a clean stop.
+"""camsim's loop with real processes: every grid slot made or counted missed, the parameters, a
+clean stop. (Its frames are the kernel's: tests/test_optics_kernel.py checks them against numpy.)
 
 dmcomb runs first (the first start of a loop clears its leftovers); the test writes a seeded
 surface into a DM channel, so camsim samples the same non-zero DM map on both paths.
@@ -17,10 +17,7 @@ import pytest
 
 import streams
 from looptools import make_conf, wait_for
-from processes.camsim import PATH_ENV
-from processes.camsim import _path as camsim_path
 from rtc.runtime import runctl
-from rtc.errors import RTCError
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
@@ -40,10 +37,10 @@ def compiled(tmp_path_factory):
 class CamLoop:
     """dmcomb and camsim on a private conf, a seeded DM surface, and a reader of wfsim."""
 
-    def __init__(self, tmp: Path, fast: bool, rate: float = RATE):
+    def __init__(self, tmp: Path, rate: float = RATE):
         tmp.mkdir(parents=True, exist_ok=True)
         # wfsim gets a history ring (as a logged stream): the frames are read from it, none missed
-        self.conf = make_conf(tmp, overrides={"loop.fast_path": fast, "loop.rate_hz": rate,
+        self.conf = make_conf(tmp, overrides={"loop.rate_hz": rate,
                                               "logger.streams": ["wfsim"], "logger.history": 1000})
         self.reader = self.wfsim = None
 
@@ -89,27 +86,6 @@ class CamLoop:
         runctl.stop(self.conf, quiet=True)
 
 
-def test_the_fast_camsim_writes_the_python_camsims_frames_bit_for_bit(tmp_path, monkeypatch):
-    runs = {}
-    for path in ("ahead", "inline", "python"):  # the fast path's default, its A/B variant, the Python loop
-        monkeypatch.setenv(PATH_ENV, path)  # inherited by the spawned camsim
-        with CamLoop(tmp_path / path, path != "python") as loop:
-            runs[path] = loop.frames(NFRAMES, first=1)
-    common = sorted(set.intersection(*(set(r) for r in runs.values())))
-    assert common == list(range(1, NFRAMES + 1)), f"frames in common: {common}"
-    frames = np.array([runs["python"][k] for k in common])
-    assert np.ptp(frames.mean(axis=(1, 2))) > 0  # noisy frames that differ: the comparison can fail
-    for path in ("ahead", "inline"):
-        for k in common:
-            assert np.array_equal(runs[path][k], runs["python"][k]), f"frame {k} differs: {path} vs python"
-
-
-def test_an_unknown_camsim_loop_in_the_environment_is_refused_by_name(tmp_path, monkeypatch):
-    monkeypatch.setenv(PATH_ENV, "turbo")
-    with pytest.raises(RTCError, match=f"{PATH_ENV}='turbo': allowed ahead, inline, python"):
-        camsim_path(make_conf(tmp_path))
-
-
 def _span(loop: CamLoop, rate: float, during) -> tuple[int, int, float]:
     """(frames made, frames missed, grid slots) while `during()` runs, timed by camsim's own
     wfsim write times (not this process's clock, which a busy machine can preempt)."""
@@ -134,17 +110,16 @@ def _stall(loop: CamLoop, seconds: float) -> tuple[int, int, float]:
     return _span(loop, RATE, stop_and_go)
 
 
-def test_every_grid_slot_is_made_or_counted_missed_on_both_paths(tmp_path):
-    for fast in (True, False):
-        with CamLoop(tmp_path / str(fast), fast) as loop:
-            loop.frames(5)
-            made, missed, slots = _stall(loop, 0.5)
-            assert missed >= 0.4 * RATE, f"fast_path {fast}: stopped 0.5 s, only {missed} missed"
-            assert abs(made + missed - slots) <= 3, f"fast_path {fast}: {made} made + {missed} missed != {slots:.1f}"
+def test_every_grid_slot_is_made_or_counted_missed(tmp_path):
+    with CamLoop(tmp_path) as loop:
+        loop.frames(5)
+        made, missed, slots = _stall(loop, 0.5)
+        assert missed >= 0.4 * RATE, f"stopped 0.5 s, only {missed} missed"
+        assert abs(made + missed - slots) <= 3, f"{made} made + {missed} missed != {slots:.1f}"
 
 
-def test_the_fast_camsim_follows_its_parameters(tmp_path):
-    with CamLoop(tmp_path, True) as loop:
+def test_camsim_follows_its_parameters(tmp_path):
+    with CamLoop(tmp_path) as loop:
         lit = np.mean([f.mean() for f in loop.frames(5).values()])
         loop.params.set("source", False)
         wait_for(lambda: loop.wfsim.read().data.mean() < 0.5 * lit, 10, "dark frames after source off")
@@ -160,8 +135,8 @@ def test_the_fast_camsim_follows_its_parameters(tmp_path):
         assert abs(made + missed - slots) <= 3, f"at 100 Hz: {made} made + {missed} missed in {slots:.1f} slots"
 
 
-def test_the_fast_camsim_stops_cleanly_on_sigterm(tmp_path):
-    with CamLoop(tmp_path, True) as loop:
+def test_camsim_stops_cleanly_on_sigterm(tmp_path):
+    with CamLoop(tmp_path) as loop:
         loop.frames(3)
         pid = runctl.loop_pids(loop.conf)["camsim"]
         os.kill(pid, signal.SIGTERM)

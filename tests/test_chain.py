@@ -1,8 +1,9 @@
-"""The compiled loops (conf loop.fast_path) with real processes: same outputs as the Python loops,
-exact missed-frame counts, gaps and re-created inputs handled, clean stop on SIGTERM.
+"""The chain wfsproc -> mvm -> ctrl -> dmcomb as real processes: every output of every frame equal to
+a plain-numpy reference of the chain, exact missed-frame counts, gaps and re-created inputs
+handled, clean stop on SIGTERM.
 
 The test plays the camera: it owns ``{loop}_wfsim`` and feeds seeded frames one at a time,
-waiting for the DM output derived from each, so both paths see exactly the same inputs.
+waiting for the DM output derived from each, so every process sees each frame exactly once.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import pytest
 import streams
 from looptools import make_conf, running_loop, wait_for
 from rtc.runtime import runctl
-from rtc.config import controlled_modes
+from rtc import optics
+from rtc.config import controlled_modes, wfs_signals
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
@@ -47,14 +49,19 @@ class Camera:
             ("wfssig", stream_name(c, "wfssig")), ("modeval", stream_name(c, "modeval")),
             ("modecmd", stream_name(c, "modecmd")), ("dm01", dm_channel(c, 1)), ("dm", dm_output(c)))}
         self.dm_reader = streams.Reader(self.outs["dm"])
+        m = wfs_signals(c)
         rng = np.random.default_rng(11)
-        streams.open(stream_name(c, "cmat")).write(rng.normal(0, 0.5, (n, 19)).astype(np.float32))
-        streams.open(stream_name(c, "dmmodes")).write(rng.normal(0, 0.1, (n, na, na)).astype(np.float32))
-        streams.open(stream_name(c, "wfsref")).write(np.full(19, 1 / 19, np.float32))
+        self.cmat = rng.normal(0, 0.5, (n, m)).astype(np.float32)
+        self.dmmodes = rng.normal(0, 0.1, (n, na, na)).astype(np.float32)
+        self.ref = np.full(m, 1 / m, np.float32)
+        streams.open(stream_name(c, "cmat")).write(self.cmat)
+        streams.open(stream_name(c, "dmmodes")).write(self.dmmodes)
+        streams.open(stream_name(c, "wfsref")).write(self.ref)
         ParamBlock.open(c.loop.name, "ctrl").set("loop", True)
 
     def frame(self, settle: bool = True) -> int:
-        k = self.wfsim.write(self.rng.uniform(0, 100, self.shape).astype(np.float32))
+        self.last = self.rng.uniform(0, 100, self.shape).astype(np.float32)
+        k = self.wfsim.write(self.last)
         if settle:
             self.wait_dm(k)
         return k
@@ -80,10 +87,10 @@ class Camera:
         self.wfsim.close()
 
 
-def _run(tmp: Path, fast: bool, body):
+def _run(tmp: Path, body):
     """Run ``body(conf, camera)`` on a private loop of PROCS fed by the test's camera."""
     tmp.mkdir(parents=True, exist_ok=True)
-    conf = make_conf(tmp, overrides={"loop.fast_path": fast})
+    conf = make_conf(tmp)
     cam = None
     try:
         # dmcomb first: the first start of a loop clears its leftovers, which would take wfsim too
@@ -108,17 +115,36 @@ def compiled(tmp_path_factory):
     warm(make_conf(tmp_path_factory.mktemp("warm")))
 
 
-def _feed(conf, cam) -> list[dict]:
-    return [(cam.frame(), cam.record())[1] for _ in range(NFRAMES)]
+def _feed(conf, cam) -> list[tuple[np.ndarray, dict]]:
+    return [(cam.frame(), (cam.last, cam.record()))[1] for _ in range(NFRAMES)]
 
 
-def test_the_fast_path_writes_the_python_paths_outputs_frame_for_frame(tmp_path):
-    fast = _run(tmp_path / "f", True, _feed)
-    slow = _run(tmp_path / "p", False, _feed)
-    assert np.ptp(np.array([r["dm"] for r in slow])) > 0  # the loop moved: the comparison can fail
-    for k, (a, b) in enumerate(zip(fast, slow)):
-        for name in a:
-            np.testing.assert_allclose(a[name], b[name], rtol=2e-5, atol=1e-6, err_msg=f"frame {k} {name}")
+def _reference(conf, cam, frames):
+    """The chain's outputs for each frame, in plain numpy: photometry, matrix product, integrator, sum."""
+    masks = optics.spot_masks(conf).astype(np.float64)
+    masks = np.where(masks > 1e-3 * masks.max(axis=(1, 2), keepdims=True), masks, 0.0)  # wfsproc's sparse masks
+    gain, leak, stroke = conf.control.gain, conf.control.leak, conf.optics.dm.stroke_um
+    cmd = np.zeros(controlled_modes(conf))
+    for frame in frames:
+        flux = np.tensordot(masks, frame.astype(np.float64), axes=2)
+        sig = flux / flux.sum() - cam.ref
+        modeval = cam.cmat.astype(np.float64) @ sig.astype(np.float32)
+        cmd = leak * cmd - gain * modeval.astype(np.float32)
+        dm01 = np.clip(np.tensordot(cmd, cam.dmmodes.astype(np.float64), axes=1), -stroke, stroke)
+        yield {"wfssig": sig, "modeval": modeval, "modecmd": cmd, "dm01": dm01, "dm": dm01}
+
+
+def _feed_and_compare(conf, cam):
+    fed = _feed(conf, cam)
+    assert np.ptp(np.array([r["dm"] for _, r in fed])) > 0  # the loop moved: the comparison can fail
+    for k, ((_, got), want) in enumerate(zip(fed, _reference(conf, cam, [f for f, _ in fed]))):
+        for name, value in want.items():
+            np.testing.assert_allclose(got[name].reshape(value.shape), value, rtol=1e-4, atol=1e-6,
+                                       err_msg=f"frame {k + 1}: {name}")
+
+
+def test_every_output_of_every_frame_is_the_numpy_reference_of_the_chain(tmp_path):
+    _run(tmp_path, _feed_and_compare)
 
 
 def _stall_and_resume(conf, cam):
@@ -138,9 +164,8 @@ def _stall_and_resume(conf, cam):
 
 
 def test_frames_overwritten_while_wfsproc_is_stopped_count_as_missed_exactly(tmp_path):
-    for fast in (True, False):
-        done, missed = _run(tmp_path / str(fast), fast, _stall_and_resume)
-        assert (done, missed) == (1, 4), f"fast_path {fast}: processed {done}, missed {missed}"
+    done, missed = _run(tmp_path, _stall_and_resume)
+    assert (done, missed) == (1, 4), f"processed {done}, missed {missed}"
 
 
 def _gap_then_back(conf, cam):
@@ -158,8 +183,8 @@ def _gap_then_back(conf, cam):
     return reason, k, st.snapshot()
 
 
-def test_the_fast_path_reports_a_gap_and_follows_a_re_created_input(tmp_path):
-    reason, k, snap = _run(tmp_path, True, _gap_then_back)
+def test_a_gap_is_reported_and_a_re_created_input_followed(tmp_path):
+    reason, k, snap = _run(tmp_path, _gap_then_back)
     assert "no input frame" in reason
     assert k == 1 and snap["state"] == "running"  # frame 1 of the new segment reached the DM
 
@@ -184,8 +209,8 @@ def _zombie(pid: int) -> bool:
         return True
 
 
-def test_every_fast_process_stops_cleanly_on_sigterm(tmp_path):
-    logs = _run(tmp_path, True, _sigterm)
+def test_every_process_stops_cleanly_on_sigterm(tmp_path):
+    logs = _run(tmp_path, _sigterm)
     for proc, text in logs.items():
         assert text.rstrip().endswith("stopped"), f"{proc} log ends: {text[-300:]}"
         assert "ignored SIGTERM" not in text and "Traceback" not in text
