@@ -183,6 +183,7 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
         "frames": int(s1["camsim"]["loop_count"] - s0["camsim"]["loop_count"]),
         "processed": {p: int(s1[p]["loop_count"] - s0[p]["loop_count"]) for p in RT},
         "missed": {p: int(s1[p]["missed_frames"] - s0[p]["missed_frames"]) for p in RT},
+        "iter_us": {p: {k: s1[p][f"iter_us_{k}"] for k in ("median", "p99", "max")} for p in RT},
         "cpu_percent": {p: 100.0 * (c1[p] - c0[p]) / hz / dt for p in RT},
         "e2e": pct(e2e),
         "hops": {k: pct(v) for k, v in hop_latencies(arr).items()},
@@ -248,16 +249,6 @@ def row(label: str, s: dict) -> str:
     return f"  {label:24s} {s['median_us']:9.1f} {s['p99_us']:9.1f} {s['p999_us']:9.1f} {s['max_us']:9.1f}"
 
 
-def path_conf(conf, fast: bool) -> config.Section:
-    """A copy of the conf with loop.fast_path set (written next to the run folder)."""
-    data = yaml.safe_load(Path(conf.path).read_text())
-    data["loop"]["fast_path"] = fast
-    out = Path(conf.loop.run_dir) / "bench" / f"conf_{'fast' if fast else 'python'}.yaml"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(yaml.safe_dump(data, sort_keys=False))
-    return config.load(out)
-
-
 def parse_pin(text: str) -> dict[str, int]:
     """``camsim=0,wfsproc=1`` -> {process: cpu}; names must be loop processes, cpus online ones."""
     pins = {}
@@ -288,8 +279,7 @@ def run_path(conf, seconds: float, search: bool, search_seconds: float, pins=Non
         ctrl.set("loop", True)
         ctrl.close()
         time.sleep(2.0)  # past warm-up
-        print(f"loop (fast_path {conf.loop.fast_path}), closed, {seconds:.0f} s at {conf.loop.rate_hz:.0f} Hz ...",
-              flush=True)
+        print(f"loop {Path(conf.path).name}, closed, {seconds:.0f} s at {conf.loop.rate_hz:.0f} Hz ...", flush=True)
         res = measure(conf, seconds)
         if search:
             print("max-rate search:", flush=True)
@@ -306,41 +296,29 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="s of the 1 kHz measurement")
     ap.add_argument("--search-seconds", type=float, default=10.0, help="s per rate in the max-rate search")
     ap.add_argument("--no-search", action="store_true")
-    ap.add_argument("--paths", default="fast,python",
-                    help="loop paths to measure, in order (fast: compiled loops; python: plain Python)")
-    ap.add_argument("--search-paths", default="fast", help="paths whose highest clean rate is searched")
+    ap.add_argument("--also", default="", help="more confs measured in the same run, beside CONF "
+                    "(comma-separated; e.g. the ISIO edges or another control law)")
     ap.add_argument("--out", default=None, help="JSON (default {run_dir}/bench/loop.json)")
-    ap.add_argument("--camsim", default="", choices=("", "ahead", "inline", "python"),
-                    help="camsim's loop on every path (default: the path's own; inline: compiled, render at the "
-                         "sample; for A/B runs of camsim alone)")
     ap.add_argument("--pin", default="", help="bind processes to CPUs, e.g. camsim=0,wfsproc=1 (default: none)")
     a = ap.parse_args(argv)
     try:
         pins = parse_pin(a.pin)
     except ValueError as exc:
         ap.error(str(exc))
-    if a.camsim:
-        os.environ["PLWFS_CAMSIM"] = a.camsim  # read by processes/camsim.py, inherited by the spawned processes
     conf = config.load(a.conf)
-    paths = [x for x in a.paths.split(",") if x]
-    bad = [x for x in paths if x not in ("fast", "python")]
-    if bad:
-        ap.error(f"--paths: unknown path {bad[0]!r}; allowed fast, python")
+    confs = [conf] + [config.load(c) for c in a.also.split(",") if c]
     prio = conf.loop.rt_priority
     rate = conf.loop.rate_hz
     frames = int(rate * min(a.seconds, 20.0))
-    if "fast" in paths:
-        from rtc.fast.warm import warm
-
-        print("compiling the fast loops (numba cache) ...", flush=True)
-        warm(conf)
+    for c in confs:
+        runctl.ensure_model(c)  # a fresh clone has no optical-model cache yet
+        print(f"compiling the loops of {Path(c.path).name} (numba cache) ...", flush=True)
+        runctl.warm_kernels(c)
     print(f"C relay, 4 hops, {rate:.0f} Hz, {frames} frames (before) ...", flush=True)
     c_before = c_relay(a.c_relay, rate, frames, prio)
     runs = {}
-    for path in paths:
-        pc = path_conf(conf, path == "fast")
-        runs[path] = run_path(pc, a.seconds, not a.no_search and path in a.search_paths.split(","),
-                              a.search_seconds, pins)
+    for k, c in enumerate(confs):
+        runs[Path(c.path).stem] = run_path(c, a.seconds, not a.no_search and k == 0, a.search_seconds, pins)
     print("C relay (after) ...", flush=True)
     c_after = c_relay(a.c_relay, rate, frames, prio)
     c_mid = {k: (c_before[k] + c_after[k]) / 2 for k in ("median_us", "p99_us", "p999_us", "max_us")}
@@ -351,7 +329,7 @@ def main(argv=None) -> int:
     print(row("C relay, before", c_before))
     print(row("C relay, after", c_after))
     for path, r in runs.items():
-        print(row(f"loop ({path}) end to end", r["e2e"]))
+        print(row(f"loop {path}: end to end", r["e2e"]))
         for k, v in r["hops"].items():
             print(row(f"  {k}", v))
         print(row("  camsim |t - grid|", r["jitter"]))
@@ -360,11 +338,13 @@ def main(argv=None) -> int:
         w = r["wfsproc_misses"]
         print(f"  wfsim frames wfssig never carried: {w['lost']} ({w['back_to_back']} released within a quarter "
               f"period of the next, {w['reader_late']} not)")
-    print("\nprocess   " + "".join(f"{p + ' missed':>14s} {p + ' CPU %':>12s}" for p in runs))
-    for proc in RT:
-        print(f"  {proc:8s}" + "".join(f"{r['missed'][proc]:14d} {r['cpu_percent'][proc]:12.1f}" for r in runs.values()))
-    print("  total   " + "".join(f"{sum(r['missed'].values()):14d} {sum(r['cpu_percent'].values()):12.1f}"
-                            for r in runs.values()))
+    for path, r in runs.items():
+        print(f"\n{path}: process   missed    CPU %   iteration us: median    p99    max")
+        for proc in RT:
+            it = r["iter_us"][proc]
+            print(f"  {proc:16s} {r['missed'][proc]:8d} {r['cpu_percent'][proc]:8.1f} {it['median'] or 0:22.1f} "
+                  f"{it['p99'] or 0:6.1f} {it['max'] or 0:6.1f}")
+        print(f"  {'total':16s} {sum(r['missed'].values()):8d} {sum(r['cpu_percent'].values()):8.1f}")
     for path, r in runs.items():
         if r.get("max_rate"):
             m = r["max_rate"]
@@ -372,7 +352,7 @@ def main(argv=None) -> int:
                   f"{m['max_clean_rate_hz']:.0f} Hz; under 0.1 % missed {m['max_rate_missed_under_0.1pct_hz']:.0f} Hz")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
-              "camsim_path": a.camsim or "per path", "pins": pins, "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
+              "confs": [str(c.path) for c in confs], "pins": pins, "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
               "ratio_loop_over_c": ratios}
     out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)

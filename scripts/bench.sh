@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Loop benchmark: scripts/bench.sh [CONF] [--seconds 60] [--no-search] [--paths fast,python]
-#                 [--camsim ahead|inline|python] [--pin camsim=0,wfsproc=1,...]   (A/B options)
+# Loop benchmark: scripts/bench.sh [CONF] [--seconds 60] [--no-search] [--also CONF2,CONF3]
+#                 [--pin camsim=0,wfsproc=1,...]   (A/B options)
 # End-to-end and per-hop latency off the source stamps, beside the C relay of the same hops
 # (built here with cc) before and after, camsim jitter, missed frames, CPU per process, and the
-# highest clean camera rate; the compiled (fast) and plain-Python loops in the same run.
+# highest clean camera rate, per process iteration times; the loops of the --also confs beside it, same run.
 # Prints a table; writes {run_dir}/bench/loop.json.
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
