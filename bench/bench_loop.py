@@ -29,19 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import streams  # noqa: E402
-import yaml  # noqa: E402
-from streams import layout as L  # noqa: E402
-from bench.bench_streams import run_c  # noqa: E402
+import streams
+from bench.bench_streams import run_c
 from rtc import config
-from rtc.runtime import runctl  # noqa: E402
-from rtc.calib.products import load_into_loop  # noqa: E402
-from rtc.calib.synthetic import synthetic_calibration  # noqa: E402
-from rtc.params import ParamBlock, StatusBlock  # noqa: E402
-from rtc.runtime.proc import dm_channel, dm_output, stream_name  # noqa: E402
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.params import ParamBlock, StatusBlock
+from rtc.runtime import runctl
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
+from streams import layout as L
 
 RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
 _SEQ, _WT, _SC, _ST = L.WORD_SEQ, L.WORD_WRITE_TIME, L.WORD_SOURCE_CNT, L.WORD_SOURCE_TIME
@@ -205,7 +201,8 @@ def max_rate(conf, seconds: float, rates=SWEEP_HZ) -> dict:
     A sweep rather than a bisection: on a shared machine a rate can miss a frame by bad luck
     while a higher one does not, and the sweep shows it. Also reported: the highest rate whose
     missed fraction (all processes) stays under 0.1 %, and whether the loop kept up at all
-    (dmcomb summed >= 99 % of camsim's frames, camsim made >= 98 % of its rate). The sweep stops after two rates that did not keep up.
+    (dmcomb summed >= 99 % of camsim's frames, camsim made >= 98 % of its rate). The sweep stops
+    after two rates that did not keep up.
     """
     tried = []
     behind = 0
@@ -352,7 +349,8 @@ def main(argv=None) -> int:
                   f"{m['max_clean_rate_hz']:.0f} Hz; under 0.1 % missed {m['max_rate_missed_under_0.1pct_hz']:.0f} Hz")
     record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(), "cpus": os.cpu_count(),
               "loadavg_1min": os.getloadavg()[0], "conf": str(conf.path), "rt_priority": prio,
-              "confs": [str(c.path) for c in confs], "pins": pins, "c_relay_before": c_before, "c_relay_after": c_after, "loops": runs,
+              "confs": [str(c.path) for c in confs], "pins": pins, "c_relay_before": c_before, "c_relay_after": c_after,
+              "loops": runs,
               "ratio_loop_over_c": ratios}
     out = Path(a.out) if a.out else Path(conf.loop.run_dir) / "bench" / "loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)

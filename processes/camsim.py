@@ -30,8 +30,19 @@ from numba import types
 from rtc import optics
 from rtc.fast import core
 from rtc.fast.bind import In, slots, stand_in_drv, stand_in_in, stand_in_out
-from rtc.fast.core import C_MISSED, C_NEXT_HK, C_STAMP, C_T0, C_USER, R_DRY, R_FRAME, R_HOUSEKEEP, R_PARAMS, \
-    R_STOP, R_TORN
+from rtc.fast.core import (
+    C_MISSED,
+    C_NEXT_HK,
+    C_STAMP,
+    C_T0,
+    C_USER,
+    R_DRY,
+    R_FRAME,
+    R_HOUSEKEEP,
+    R_PARAMS,
+    R_STOP,
+    R_TORN,
+)
 from rtc.fast.driver import Runner
 from rtc.fast.prims import now_ns, read_frame, stop_pending, write_frame
 from rtc.optics.drift import drifted_transfer

@@ -30,8 +30,18 @@ from rtc.config import controlled_modes
 from rtc.control import integrator as ig
 from rtc.fast import core
 from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
-from rtc.fast.core import C_CAL, C_STAMP, C_T0, C_USER, R_CALIB, R_DRY, R_EVENT, R_FRAME, R_HOUSEKEEP, R_PARAMS, \
-    R_WATCHDOG
+from rtc.fast.core import (
+    C_CAL,
+    C_STAMP,
+    C_T0,
+    C_USER,
+    R_CALIB,
+    R_DRY,
+    R_EVENT,
+    R_FRAME,
+    R_PARAMS,
+    R_WATCHDOG,
+)
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW
 from rtc.params import Param

@@ -3,9 +3,9 @@
 Paced by the camera: it waits on ``{loop}_wfsim`` and writes one step of `rtc.control.disturb` (static
 offsets plus the AR(1) process of Lin et al., appendix A) to ``dm{NN}disp03`` after each frame,
 so the process advances exactly one step per frame (a frame it missed still advances the process,
-so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal coefficients of each step go to
-``{loop}_distmodes`` (nmodes,) float32, rad, with the same source stamp as the DM write: the
-camera frame after which the step was written. With the camera's readout latency L (frames), the
+so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal
+coefficients of each step go to ``{loop}_distmodes`` (nmodes,) float32, rad, with the same source
+stamp as the DM write: the camera frame after which the step was written. With the camera's readout latency L (frames), the
 step written after frame k is first seen by frame k + floor(L) + 1.
 
 Parameters: ``on``, ``tc_frames``, ``amplitude[n]`` (rad RMS of each mode's AR(1) part),

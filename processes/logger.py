@@ -23,8 +23,8 @@ import threading
 import time
 from pathlib import Path
 
-from rtc.ops import record as rec
 from rtc.errors import RTCError
+from rtc.ops import record as rec
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main
 

@@ -19,8 +19,14 @@ from pathlib import Path
 
 import yaml
 
-from rtc import config
+import streams
+from rtc import config, optics
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.control.inject import modal_surface, write_channel
+from rtc.params import ParamBlock
 from rtc.runtime import runctl
+from rtc.runtime.proc import dm_output
 
 _counter = itertools.count()
 
@@ -85,3 +91,36 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
         time.sleep(period)
+
+
+TILT = 0.2  # rad RMS injected on channel 02 by `ClosedLoop`
+
+
+class ClosedLoop:
+    """A private loop, calibrated, with a static tilt injected and the loop closed."""
+
+    def __init__(self, conf):
+        self.conf = conf
+        self.model = optics.load_model(conf)
+        load_into_loop(conf, synthetic_calibration(conf, self.model))
+        zern = optics.modes.zernike(self.model, 1)
+        write_channel(conf, 2, modal_surface(zern, {2: TILT}, first_index=2))
+        self.dm = streams.open(dm_output(conf))
+        self.ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        self.ctrl.set("loop", True)
+        self.wait_converged(10)
+
+    def residual(self) -> float:
+        return self.model.phase_rms(self.dm.read().data)
+
+    def converged(self) -> bool:
+        return self.residual() < 0.1 * TILT
+
+    def wait_converged(self, timeout: float) -> float:
+        t0 = time.monotonic()
+        wait_for(self.converged, timeout, "the loop to correct the tilt")
+        return time.monotonic() - t0
+
+    def close(self):
+        self.dm.close()
+        self.ctrl.close()

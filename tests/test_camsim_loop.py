@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from looptools import make_conf, wait_for
 
 import streams
-from looptools import make_conf, wait_for
-from rtc.runtime import runctl
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
+from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]

@@ -15,14 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from looptools import make_conf, running_loop, wait_for
 
 import streams
-from looptools import make_conf, running_loop, wait_for
-from rtc.runtime import runctl
 from rtc import optics
 from rtc.config import controlled_modes, wfs_signals
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
+from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
@@ -195,8 +195,8 @@ def _sigterm(conf, cam):
     for proc in PROCS:
         os.kill(pids[proc], signal.SIGTERM)
     for proc in PROCS:
-        wait_for(lambda: not os.path.exists(f"/proc/{pids[proc]}") or _zombie(pids[proc]), 5.0,
-                              f"{proc} to exit on SIGTERM")
+        pid = pids[proc]
+        wait_for(lambda pid=pid: not os.path.exists(f"/proc/{pid}") or _zombie(pid), 5.0, f"{proc} to exit on SIGTERM")
     logs = {p: (Path(conf.loop.run_dir) / "logs" / f"{p}.log").read_text() for p in PROCS}
     return logs
 

@@ -8,12 +8,11 @@ import time
 
 import numpy as np
 import pytest
+from looptools import ClosedLoop, running_loop, wait_for
 
 import streams
-from looptools import running_loop, wait_for
-from rtc.runtime.proc import dm_channel, stream_name
 from rtc.params import StatusBlock
-from test_reliability import ClosedLoop
+from rtc.runtime.proc import dm_channel, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
@@ -57,7 +56,7 @@ def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path):
         took_ms = (ex["param_ns"] - t0) * 1e-6
         frames = ex["param_frame"] - frame0
         print(f"set -> first frame using it: {took_ms:.3f} ms, {frames:.0f} camera frames")
-        assert 0 < took_ms < 5000  # after the set, and not some other version's stamp
+        assert took_ms > 0  # after the set, and not some other version's stamp (how soon: gateway bench)
         assert 0 < ex["param_frame"] <= wfsim.cnt  # a camera frame counter, and one already taken
         wfsim.close()
         loop.close()

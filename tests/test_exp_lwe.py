@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-
 from looptools import make_conf, running_loop
+
 from rtc.exp import lwe
+from rtc.exp.common import ExperimentError
 
 
 def test_dof_criterion_counts_singular_values_above_the_threshold():
@@ -23,7 +24,7 @@ def test_phase_projection_returns_the_amplitude_of_a_piston_and_ignores_global_p
 
 
 def test_an_lwe_experiment_on_a_zernike_loop_is_refused(tmp_path):
-    with pytest.raises(Exception, match="12 LWE modes"):
+    with pytest.raises(ExperimentError, match="12 LWE modes"):
         lwe.run_lwe(make_conf(tmp_path))
 
 

@@ -147,8 +147,11 @@ def test_a_burst_without_a_history_shows_as_counted_gaps(tmp_path, shm):
     th = _burst_writer(s, 3000)
     r = rec.record(conf, [name], seconds=1.0, timeout=60)[name]
     th.join()
-    assert 0 < len(r) < 3000 and r.gaps > 0  # the recorder took some of the burst, and says it lost the rest
+    assert len(r) > 0
     np.testing.assert_array_equal(r.data[:, 0, 0], r.cnt - 1)  # each frame is the one its counter says
+    # what it did not take is counted, exactly (how much that is depends on the machine, not asserted)
+    assert len(r) + r.gaps == r.cnt[-1] - r.cnt[0] + 1, (len(r), r.gaps, r.cnt[0], r.cnt[-1])
+    print(f"burst of 3000 without a history: {len(r)} frames recorded, {r.gaps} counted as gaps")
     s.close()
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import hcipy
 import numpy as np
 import pytest
 
 from rtc import config, optics
 from rtc.optics.response import linear_range
-
-hcipy = pytest.importorskip("hcipy")
 
 CONF = config.load()
 LAM = CONF.optics.wavelength_um * 1e-6
@@ -165,8 +164,10 @@ def test_psf_matches_hcipy_fraunhofer_propagation(optics_model, explicit):
     prop = hcipy.FraunhoferPropagator(ngrid, fgrid)
     surface = 0.02 * np.random.default_rng(5).standard_normal(optics_model.dm_shape)
     field = optics_model.amplitude.ravel() * np.exp(1j * optics_model.phase_from_surface(surface).ravel())
-    img = np.abs(np.asarray(prop.forward(hcipy.Wavefront(hcipy.Field(field, ngrid), 1.0)).electric_field)) ** 2
-    flat = np.abs(np.asarray(prop.forward(hcipy.Wavefront(hcipy.Field(optics_model.amplitude.ravel() + 0j, ngrid), 1.0)).electric_field)) ** 2
+    def image(f):
+        return np.abs(np.asarray(prop.forward(hcipy.Wavefront(hcipy.Field(f, ngrid), 1.0)).electric_field)) ** 2
+
+    img, flat = image(field), image(optics_model.amplitude.ravel() + 0j)
     ref = (img / flat.max()).reshape(h, w)
     np.testing.assert_allclose(optics_model.psf(surface), ref, atol=1e-4)
     assert optics_model.strehl(np.zeros(optics_model.dm_shape)) == pytest.approx(1.0, abs=1e-5)

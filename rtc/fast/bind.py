@@ -103,7 +103,7 @@ def link_in(s: streams.Stream, buf: np.ndarray | None = None) -> In:
     return In(s.header_words(), s.payload_flat(), buf.reshape(-1))
 
 
-def link_out(s: streams.Stream, table: "SemTable") -> Out:
+def link_out(s: streams.Stream, table: SemTable) -> Out:
     """An output bundle of stream ``s`` posting the semaphores of ``table`` (claims the stream)."""
     s.claim()
     return Out(s.header_words(), s.payload_flat(), table.ptrs, table.n)

@@ -30,8 +30,18 @@ import math
 import numba
 import numpy as np
 
-from rtc.fast.prims import FLAGS, FW, SLOTS_VERSION, TIMED_OUT, now_ns, read_frame, stop_pending, tick, \
-    wait_sem, write_frame
+from rtc.fast.prims import (
+    FLAGS,
+    FW,
+    SLOTS_VERSION,
+    TIMED_OUT,
+    now_ns,
+    read_frame,
+    stop_pending,
+    tick,
+    wait_sem,
+    write_frame,
+)
 from rtc.params.block import WORD_VERSION
 
 __all__ = ["new_ctl", "next_input", "next_any", "frame_end", "missed_before", "begin", "checks", "post", "finish",

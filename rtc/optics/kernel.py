@@ -84,7 +84,7 @@ class Camera(NamedTuple):
     mr: np.ndarray          # float32 (nports, npup): Re M
     mi: np.ndarray          # float32 (nports, npup): Im M
     amps: np.ndarray        # float32 (nports, 2): port amplitudes
-    windows: np.ndarray     # float64 (nports, w, w): spot footprints
+    windows: np.ndarray     # float32 (nports, w, w): spot footprints
     origins: np.ndarray     # int64 (nports, 2): their corners on the frame
     lam: np.ndarray         # float64 (H, W): expected e- per pixel
     state: np.ndarray       # uint64: the noise generator's state
@@ -218,7 +218,8 @@ class CameraKernel:
             False renders a dark frame (no photons from the source).
         """
         if surface_um.dtype != np.float32 or surface_um.shape != self._surface_shape:
-            raise ValueError(f"surface must be float32 {self._surface_shape}; got {surface_um.dtype} {surface_um.shape}")
+            raise ValueError(f"surface must be float32 {self._surface_shape}; "
+                             f"got {surface_um.dtype} {surface_um.shape}")
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
         render(surface_um, self.camera, self.scale if source_on else 0.0, self.port_flux, out)
