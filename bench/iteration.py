@@ -75,12 +75,14 @@ def parts(conf, calls: int) -> dict:
         dmcomb.sum_channels(d.buf, d.kinds, 255, 10.0, d.out)
     res["dmcomb: take + sum (incl. ctrl's write)"] = timed(comb, calls)
     # plumbing
-    for label, size, hist in (("19 float32", m, 0), ("2500 float32", na * na, 0), ("2500 float32 + ring", na * na, 500)):
+    sizes = (("19 float32", m, 0), ("2500 float32", na * na, 0), ("2500 float32 + ring", na * na, 500))
+    for label, size, hist in sizes:
         s = streams.create(f"benchit{id(res)}", (size,), np.float32, history=hist)
         try:
-            hdr, pay, y, buf = s.header_words(), s.payload_flat(), np.ones(size, np.float32), np.zeros(size, np.float32)
-            res[f"write {label}"] = timed(lambda hdr=hdr, pay=pay, y=y: write_frame(hdr, pay, y, 5, 5, none, 0, ts), calls)
-            res[f"read {label}"] = timed(lambda hdr=hdr, pay=pay, buf=buf: read_frame(hdr, pay, buf, st), calls)
+            hdr, pay = s.header_words(), s.payload_flat()
+            y, buf = np.ones(size, np.float32), np.zeros(size, np.float32)
+            res[f"write {label}"] = timed(lambda h=hdr, p=pay, y=y: write_frame(h, p, y, 5, 5, none, 0, ts), calls)
+            res[f"read {label}"] = timed(lambda h=hdr, p=pay, b=buf: read_frame(h, p, b, st), calls)
             del hdr, pay
         finally:
             s.close()
@@ -124,7 +126,8 @@ def main(argv=None) -> int:
             for proc, key in (("wfsproc", "wfsproc: wfs_step"), ("mvm", "mvm: matvec"), ("ctrl", "ctrl: ctrl_step"),
                               ("dmcomb", "dmcomb: take + sum (incl. ctrl's write)")):
                 it = r["iter_us"][proc]["median"]
-                print(f"  {proc:8s} {it:8.2f}  (its arithmetic {res[key]['median_us']:.2f}; ratio {it / res[key]['median_us']:.1f})")
+                ar = res[key]["median_us"]
+                print(f"  {proc:8s} {it:8.2f}  (its arithmetic {ar:.2f}; ratio {it / ar:.1f})")
     return 0
 
 
