@@ -25,7 +25,7 @@ from rtc import config
 from rtc.runtime import runctl
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
-from rtc.runtime.proc import dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 from rtc.ops.smoke import save_figures
 
 __all__ = ["main", "run_soak"]
@@ -45,7 +45,7 @@ def rss_kib(pid: int) -> int:
 def _outputs(conf) -> dict[str, str]:
     return {"camsim": stream_name(conf, "wfsim"), "wfsproc": stream_name(conf, "wfssig"),
             "mvm": stream_name(conf, "modeval"), "ctrl": stream_name(conf, "modecmd"),
-            "dmcomb": dm_output(conf), "disturb": f"dm{conf.loop.dm_index:02d}disp03"}
+            "dmcomb": dm_output(conf), "disturb": dm_channel(conf, 3)}
 
 
 def sample(conf, pids: dict[str, int], outs: dict[str, streams.Stream]) -> dict:
