@@ -81,6 +81,15 @@ def running_loop(tmp: Path, name: str | None = None, procs=RT_PROCS, overrides: 
         runctl.stop(conf, quiet=True)
 
 
+def process_gone(pid: int) -> bool:
+    """True once ``pid`` has exited (a zombie, not yet reaped, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in "ZX"
+    except FileNotFoundError:
+        return True
+
+
 def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
     """Poll `predicate` until it returns a truthy value (returned) or fail naming `what`."""
     deadline = time.monotonic() + timeout

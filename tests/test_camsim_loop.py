@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from looptools import make_conf, wait_for
+from looptools import make_conf, process_gone, wait_for
 
 import streams
 from rtc.fast.warm import warm
@@ -140,15 +140,7 @@ def test_camsim_stops_cleanly_on_sigterm(tmp_path):
         loop.frames(3)
         pid = runctl.loop_pids(loop.conf)["camsim"]
         os.kill(pid, signal.SIGTERM)
-        wait_for(lambda: _gone(pid), 5.0, "camsim to exit on SIGTERM")
+        wait_for(lambda: process_gone(pid), 5.0, "camsim to exit on SIGTERM")
         text = (Path(loop.conf.loop.run_dir) / "logs" / "camsim.log").read_text()
     assert text.rstrip().endswith("stopped"), f"camsim log ends: {text[-300:]}"
     assert "Traceback" not in text
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in "ZX"
-    except FileNotFoundError:
-        return True

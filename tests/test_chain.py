@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from looptools import make_conf, running_loop, wait_for
+from looptools import make_conf, process_gone, running_loop, wait_for
 
 import streams
 from rtc import optics
@@ -196,17 +196,9 @@ def _sigterm(conf, cam):
         os.kill(pids[proc], signal.SIGTERM)
     for proc in PROCS:
         pid = pids[proc]
-        wait_for(lambda pid=pid: not os.path.exists(f"/proc/{pid}") or _zombie(pid), 5.0, f"{proc} to exit on SIGTERM")
+        wait_for(lambda pid=pid: process_gone(pid), 5.0, f"{proc} to exit on SIGTERM")
     logs = {p: (Path(conf.loop.run_dir) / "logs" / f"{p}.log").read_text() for p in PROCS}
     return logs
-
-
-def _zombie(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] in "ZX"
-    except FileNotFoundError:
-        return True
 
 
 def test_every_process_stops_cleanly_on_sigterm(tmp_path):
