@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import ipaddress
 import json
 import math
 import os
@@ -27,7 +28,8 @@ import yaml
 
 from rtc.errors import ConfigError
 
-__all__ = ["load", "loads", "section_hash", "controlled_modes", "Section", "DEFAULT_CONF", "PROJECT_ROOT"]
+__all__ = ["load", "loads", "section_hash", "controlled_modes", "Section", "DEFAULT_CONF", "PROJECT_ROOT",
+           "parse_endpoint", "is_loopback"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
@@ -37,7 +39,8 @@ DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
 class Key:
     """One conf value: its type and what it may be."""
 
-    type: str  # "int", "float", "bool", "str", "path", "existing", "list[float]", "list[int]", "streams"
+    type: str  # "int", "float", "bool", "str", "path", "endpoint", "list[float]", "list[int]", "list[str]",
+    #           "list[endpoint]", "streams"
     min: float | None = None
     max: float | None = None
     choices: tuple[str, ...] | None = None
@@ -134,10 +137,31 @@ SCHEMA: dict[str, Any] = {
         "pixels_per_lambda_over_d": Key("float", 0.5, 32.0, doc="sampling"),
     },
     "zenoh": {
-        "listen": Key("str", pattern=r"(tcp|udp)/[^\s]+:\d+", doc="zenoh endpoint"),
-        "connect": Key("list[str]", doc="endpoints to connect to"),
+        "listen": Key("endpoint", doc="zenoh endpoint the gateway listens on, PROTO/HOST:PORT"),
+        "connect": Key("list[endpoint]", doc="endpoints to connect to"),
         "telemetry_hz": Key("float", 0.1, 100.0, doc="Hz"),
         "streams": Key("streams", doc="streams to republish"),
+        "insecure": Key("bool", default=False,
+                        doc="allow listen/connect off loopback without access control or TLS (a bench on a "
+                            "private network only)"),
+        "access": {  # zenoh's own user/password authentication and access control (docs/telemetry.md)
+            "enabled": Key("bool", default=False, doc="authenticate every session and apply the roles"),
+            "users": Key("path", default="", doc="the gateway's (and router's) user:password file, mode 0600"),
+            "viewers": Key("list[str]", default=(), doc="users who read telemetry, streams and parameters"),
+            "operators": Key("list[str]", default=(), doc="users who also set parameters and run actions"),
+            "credentials": Key("path", default="",
+                               doc="this client's user:password file, mode 0600 (env RTC_ZENOH_CREDENTIALS wins)"),
+            "gateway_credentials": Key("path", default="",
+                                       doc="the gateway's own user:password file, to log in to a router"),
+            "router_id": Key("str", pattern=r"[0-9a-f]{2,32}", default="",
+                             doc="zenoh id (hex) of the router the gateway connects to; its link is trusted"),
+        },
+        "tls": {  # TLS for tls/ endpoints (a link off the machine)
+            "root_ca": Key("path", default="", doc="CA certificate (PEM) that signed the peers' certificates"),
+            "certificate": Key("path", default="", doc="this session's certificate (PEM)"),
+            "private_key": Key("path", default="", doc="this session's private key (PEM), mode 0600"),
+            "mtls": Key("bool", default=False, doc="require a certificate from the connecting side too"),
+        },
     },
 }
 
@@ -198,10 +222,21 @@ class _Where:
 
     def _walk(self, node: yaml.Node, prefix: str) -> None:
         if isinstance(node, yaml.MappingNode):
+            here: dict[str, int] = {}
             for knode, vnode in node.value:
+                if knode.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor` merges, it does not repeat
+                    continue
                 dotted = f"{prefix}{knode.value}"
-                self.lines[dotted] = knode.start_mark.line + 1
+                line = knode.start_mark.line + 1
+                if dotted in here:  # YAML would silently keep the last one
+                    raise ConfigError(f"{self.source}, line {line}: duplicate key '{dotted}' (first at line "
+                                      f"{here[dotted]}); each key may appear once")
+                here[dotted] = line
+                self.lines[dotted] = line
                 self._walk(vnode, dotted + ".")
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                self._walk(item, f"{prefix.rstrip('.')}[{i}].")
 
     def error(self, dotted: str, message: str) -> ConfigError:
         line = self.lines.get(dotted) or self.lines.get(dotted.rsplit(".", 1)[0])
@@ -209,8 +244,14 @@ class _Where:
         return ConfigError(f"{at}: {message}")
 
 
+def _short(value: Any, n: int = 40) -> str:
+    """``repr(value)`` cut to `n` characters (a 400-digit number in a message helps nobody)."""
+    text = repr(value)
+    return text if len(text) <= n else f"{text[:n // 2]}...{text[-8:]} ({len(text)} characters)"
+
+
 def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -> float | int:
-    leaf = dotted.rsplit(".", 1)[-1]
+    leaf = dotted.rsplit(".", 1)[-1].split("[")[0]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         hint = ""
         if isinstance(value, str) and re.fullmatch(r"[-+]?[0-9.]+[eE][0-9]+", value):
@@ -221,21 +262,77 @@ def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -
             value = int(value)
         else:
             raise where.error(dotted, f"{dotted} = {value!r} is not an integer")
+    rng = f"allowed {key.min:g} <= {leaf} <= {key.max:g}" if key.min is not None else ""
     if kind == "float":
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond float64
+            raise where.error(dotted, f"{dotted} = {_short(value)} is out of range; {rng}") from None
         if not math.isfinite(value):
             raise where.error(dotted, f"{dotted} = {value!r} is not finite")
     if (key.min is not None and value < key.min) or (key.max is not None and value > key.max):
-        raise where.error(
-            dotted, f"{dotted} = {value!r} is out of range; allowed {key.min:g} <= {leaf} <= {key.max:g}"
-        )
+        raise where.error(dotted, f"{dotted} = {_short(value)} is out of range; {rng}")
     return value
+
+
+_SCHEMES = ("tcp", "tls", "udp", "quic")
+_HOSTNAME = re.compile(r"(?=.{1,253}$)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+def parse_endpoint(text: Any) -> tuple[str, str, int]:
+    """``"tcp/127.0.0.1:7447"`` -> ``("tcp", "127.0.0.1", 7447)``; IPv6 hosts in brackets: ``tcp/[::1]:7447``.
+
+    Raises
+    ------
+    ValueError
+        Saying what is wrong: the scheme (one of tcp, tls, udp, quic), the host (an IPv4 or
+        bracketed IPv6 address, or a host name), or the port (1..65535).
+    """
+    if not isinstance(text, str) or "/" not in text:
+        raise ValueError(f"{text!r} is not a zenoh endpoint; expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    proto, _, rest = text.partition("/")
+    if proto not in _SCHEMES:
+        raise ValueError(f"{text!r}: scheme {proto!r} is not one of {', '.join(_SCHEMES)}")
+    if any(c in rest for c in "?#"):
+        raise ValueError(f"{text!r}: endpoint options (?...#...) are not taken; TLS files go in zenoh.tls")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{text!r}: port {port!r} is not an integer in 1..65535")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise ValueError(f"{text!r}: {host} is not an IPv6 address") from None
+    elif re.fullmatch(r"[0-9.]+", host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise ValueError(f"{text!r}: {host!r} is not an IPv4 address (four numbers 0..255)") from None
+    elif not _HOSTNAME.fullmatch(host):
+        raise ValueError(f"{text!r}: host {host!r} is not an IP address or a host name")
+    return proto, host, int(port)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost`` (a wildcard 0.0.0.0 or [::] is every interface: False)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -> Any:
     t = key.type
     if t in ("int", "float"):
         return _check_number(key, dotted, value, where, t)
+    if t == "endpoint":
+        try:
+            parse_endpoint(value)
+        except ValueError as exc:
+            raise where.error(dotted, f"{dotted} = {exc}") from None
+        return value
     if t == "bool":
         if not isinstance(value, bool):
             raise where.error(dotted, f"{dotted} = {value!r} is not a boolean; expected true or false")
@@ -248,7 +345,7 @@ def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -
         if key.pattern and not re.fullmatch(key.pattern, value):
             raise where.error(dotted, f"{dotted} = {value!r} does not match the pattern {key.pattern}")
         if t == "path":
-            p = Path(value)
+            p = Path(value).expanduser()
             return p if p.is_absolute() else (root / p)
         return value
     if t.startswith("list["):
@@ -257,10 +354,13 @@ def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -
             raise where.error(dotted, f"{dotted} = {value!r} is not a list")
         if key.length is not None and len(value) != key.length:
             raise where.error(dotted, f"{dotted} = {value!r} has {len(value)} items; expected {key.length}")
-        if inner == "str":
+        if inner in ("str", "endpoint"):
             bad = [v for v in value if not isinstance(v, str)]
             if bad:
                 raise where.error(dotted, f"{dotted} item {bad[0]!r} is not a string")
+            if inner == "endpoint":
+                for i, v in enumerate(value):
+                    _check_value(Key("endpoint"), f"{dotted}[{i}]", v, where, root)
             return tuple(value)
         item_key = Key(inner, key.min, key.max)
         return tuple(_check_number(item_key, f"{dotted}[{i}]", v, where, inner) for i, v in enumerate(value))
@@ -317,6 +417,9 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
         if k not in data and isinstance(spec, Key) and spec.default is not None:
             values[k] = spec.default
             continue
+        if k not in data and isinstance(spec, dict) and _all_default(spec):  # an optional section
+            values[k] = _build(spec, {}, dotted + ".", where, root)
+            continue
         if k not in data:
             raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
         if isinstance(spec, dict):
@@ -324,6 +427,11 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
         else:
             values[k] = _check_value(spec, dotted, data[k], where, root)
     return Section(name, values)
+
+
+def _all_default(schema: dict) -> bool:
+    """True if every key of a section (and its subsections) has a default: the section may be left out."""
+    return all(_all_default(v) if isinstance(v, dict) else v.default is not None for v in schema.values())
 
 
 def online_cpus() -> list[int]:
@@ -381,6 +489,7 @@ def _cross_checks(conf: Section, where: _Where) -> None:
             "optics.dm.actuators_across_pupil",
             f"optics.dm.actuators_across_pupil = {dm.actuators_across_pupil} exceeds optics.dm.actuators = {dm.actuators}",
         )
+    _access_checks(conf.zenoh.access, where)
     transfer = conf.optics.lantern.transfer
     if transfer != "haar":
         p = Path(transfer)
@@ -390,6 +499,24 @@ def _cross_checks(conf: Section, where: _Where) -> None:
                 "optics.lantern.transfer",
                 f"optics.lantern.transfer = {transfer!r}: no such file ({p}); use \"haar\" or a path to a .npy file",
             )
+
+
+_USER = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+
+
+def _access_checks(a: Section, where: _Where) -> None:
+    for role in ("viewers", "operators"):
+        bad = [u for u in a[role] if not _USER.fullmatch(u)]
+        if bad:
+            raise where.error(f"zenoh.access.{role}", f"zenoh.access.{role}: user {bad[0]!r} is not a user name "
+                                                      "(letters, digits, _ . -, at most 64)")
+    both = sorted(set(a.viewers) & set(a.operators))
+    if both:
+        raise where.error("zenoh.access.operators", f"zenoh.access: user {both[0]!r} is both a viewer and an "
+                                                    "operator; list each user under one role")
+    if a.enabled and not (a.viewers or a.operators):
+        raise where.error("zenoh.access.enabled", "zenoh.access.enabled is true but no user has a role; "
+                                                  "list users under zenoh.access.viewers and operators")
 
 
 def loads(text: str, source: str = "<string>") -> Section:

@@ -18,6 +18,12 @@ TYPES = ("bool", "int", "float")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
+def _short(value: Any, n: int = 40) -> str:
+    """``repr(value)``, cut to `n` characters (a 400-digit integer in an error message helps nobody)."""
+    text = repr(value)
+    return text if len(text) <= n else f"{text[:n // 2]}...{text[-8:]} ({len(text)} characters)"
+
+
 def _type_of(default: Any) -> str:
     """The parameter type implied by a default value (scalar or the first element of a vector)."""
     if isinstance(default, (list, tuple, np.ndarray)):
@@ -58,6 +64,12 @@ class Param:
         True: only the owning process may write it (``ParamBlock.set_internal``).
     size : int or None
         None for a scalar; N >= 1 for a vector of N values of the same type and bounds.
+    remote_min, remote_max : float or None
+        Tighter bounds for a set that comes from outside the machine's processes (the zenoh
+        gateway: ``rtc set``, the dashboard), for parameters whose remote misuse is dangerous
+        (camera rate, watchdog threshold, recording length). None: the local bound applies.
+        They must lie within [min, max]; a local tool (``ParamBlock.set``) is held to
+        [min, max] only.
     """
 
     name: str
@@ -69,6 +81,8 @@ class Param:
     readonly: bool = False
     size: int | None = None
     type: str = field(default="", compare=False)
+    remote_min: float | None = None
+    remote_max: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.match(self.name):
@@ -80,7 +94,7 @@ class Param:
         if kind not in TYPES:
             raise ParamError(f"parameter {self.name!r}: type {kind!r} is not one of {TYPES}")
         object.__setattr__(self, "type", kind)
-        for attr in ("min", "max", "default"):  # numpy scalars (e.g. from a conf array) -> Python, for JSON
+        for attr in ("min", "max", "default", "remote_min", "remote_max"):  # numpy scalars (e.g. from a conf array) -> Python, for JSON
             v = getattr(self, attr)
             if isinstance(v, np.generic):
                 object.__setattr__(self, attr, v.item())
@@ -88,12 +102,18 @@ class Param:
             raise ParamError(f"parameter {self.name!r}: size {self.size!r} must be None or an int >= 1")
         if kind == "bool" and (self.min is not None or self.max is not None):
             raise ParamError(f"parameter {self.name!r}: a bool takes no min/max")
-        for bound in ("min", "max"):
+        if kind == "bool" and (self.remote_min is not None or self.remote_max is not None):
+            raise ParamError(f"parameter {self.name!r}: a bool takes no remote_min/remote_max")
+        for bound in ("min", "max", "remote_min", "remote_max"):
             b = getattr(self, bound)
             if b is not None and (isinstance(b, bool) or not isinstance(b, numbers.Real) or not math.isfinite(b)):
                 raise ParamError(f"parameter {self.name!r}: {bound}={b!r} must be a finite number or None")
         if self.min is not None and self.max is not None and self.min > self.max:
             raise ParamError(f"parameter {self.name!r}: min {self.min} > max {self.max}")
+        lo, hi = self.remote_bounds()
+        if (self.min is not None and lo < self.min) or (self.max is not None and hi > self.max) or lo > hi:
+            raise ParamError(f"parameter {self.name!r}: remote bounds [{lo}, {hi}] must lie within "
+                             f"[{self.min}, {self.max}] and not be empty")
         if isinstance(self.default, (list, tuple, np.ndarray)) and self.size is None:
             raise ParamError(f"parameter {self.name!r}: a vector default needs size=")
         # the default must itself be a valid value
@@ -117,7 +137,7 @@ class Param:
 
     def _scalar(self, value: Any, where: str) -> float:
         """Check one element; return it as the float64 stored in the block."""
-        bad = f"{where} = {value!r} refused: expected {self.allowed()}"
+        bad = f"{where} = {_short(value)} refused: expected {self.allowed()}"
         if isinstance(value, (str, bytes)):
             raise ParamError(bad + " (got a string)")
         if self.type == "bool":
@@ -130,7 +150,10 @@ class Param:
             raise ParamError(bad + " (got a bool)")
         if not isinstance(value, numbers.Real):
             raise ParamError(bad)
-        x = float(value)
+        try:
+            x = float(value)
+        except OverflowError:  # an int beyond float64 (about 1.8e308)
+            raise ParamError(f"{where} = {_short(value)} refused: expected {self.allowed()} (out of range)") from None
         if not math.isfinite(x):
             raise ParamError(bad + " (not finite)")
         if self.type == "int":
@@ -181,6 +204,7 @@ class Param:
             raise ParamError(f"{where} = {value!r} refused: expected {self.allowed()}; got {got}")
         if seq.dtype.kind in "fiu" and self._fast_ok(seq):
             return seq.astype(np.float64)
+        # (an object array of Python ints beyond float64 goes the per-element way, which names it)
         out = np.empty(self.size)
         for i, v in enumerate(seq.tolist()):
             out[i] = self._scalar(v, f"{where}[{i}]")
@@ -188,7 +212,10 @@ class Param:
 
     def _fast_ok(self, arr: np.ndarray) -> bool:
         """Vectorised check of a numeric array (the per-element path explains any failure)."""
-        x = arr.astype(np.float64)
+        try:
+            x = arr.astype(np.float64)
+        except OverflowError:
+            return False
         if self.type == "bool":
             return arr.dtype.kind in "iu" and bool(np.all((x == 0) | (x == 1)))
         ok = np.all(np.isfinite(x))
@@ -196,6 +223,34 @@ class Param:
         if self.type == "int":
             ok = ok and bool(np.all(x == np.floor(x)))
         return bool(ok)
+
+    def remote_bounds(self) -> tuple[float, float]:
+        """(lo, hi) a remote set may use: the remote bounds where declared, else the local ones."""
+        lo = self.remote_min if self.remote_min is not None else self.min
+        hi = self.remote_max if self.remote_max is not None else self.max
+        return (-math.inf if lo is None else lo), (math.inf if hi is None else hi)
+
+    def validate_remote(self, value: Any, where: str | None = None) -> np.ndarray:
+        """`validate`, then the remote bounds: what the zenoh gateway's set path calls.
+
+        Raises
+        ------
+        ParamError
+            As `validate`, or naming the remote limit the value exceeds (and the local one).
+        """
+        where = where or self.name
+        raw = self.validate(value, where)
+        lo, hi = self.remote_bounds()
+        if self.type != "bool" and raw.size and (raw.min() < lo or raw.max() > hi):
+            bad = raw.min() if raw.min() < lo else raw.max()
+            which, limit = ("remote_min", lo) if bad < lo else ("remote_max", hi)
+            shown = self.decode(np.array([bad]))
+            unit = f" {self.unit}" if self.unit else ""
+            raise ParamError(
+                f"{where} = {shown!r}{unit} refused from a remote client: its {which} is {limit:g}{unit} "
+                f"(remote range [{lo:g}, {hi:g}]; the local range [{self.min}, {self.max}] is for tools "
+                f"on the RTC machine)")
+        return raw
 
     def decode(self, raw: np.ndarray) -> Any:
         """Convert stored float64 slots back to the parameter's Python value (vectors: a copy)."""
@@ -211,10 +266,12 @@ class Param:
         if isinstance(default, (list, tuple, np.ndarray)):
             default = np.asarray(default).tolist()
         return {"name": self.name, "type": self.type, "default": default, "min": self.min, "max": self.max,
-                "unit": self.unit, "doc": self.doc, "readonly": self.readonly, "size": self.size}
+                "unit": self.unit, "doc": self.doc, "readonly": self.readonly, "size": self.size,
+                "remote_min": self.remote_min, "remote_max": self.remote_max}
 
     @classmethod
     def from_schema(cls, d: dict) -> "Param":
         """Rebuild a declaration from its ``schema()`` dict."""
         return cls(d["name"], d["default"], min=d["min"], max=d["max"], unit=d["unit"], doc=d["doc"],
-                   readonly=d["readonly"], size=d["size"], type=d["type"])
+                   readonly=d["readonly"], size=d["size"], type=d["type"],
+                   remote_min=d.get("remote_min"), remote_max=d.get("remote_max"))
