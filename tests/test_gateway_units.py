@@ -212,8 +212,8 @@ def test_a_wildcard_read_answers_every_parameter(registry, pattern):
 
 
 def test_a_set_answers_the_applied_value_and_writes_the_block(registry):
-    [(_, rec)] = answer(registry, f"rtc/{registry.loop}/ctrl/param/mode_gain", b'{"value": 2}')
-    assert rec["value"] == [2.0, 2.0, 2.0]
+    [(key, rec)] = answer(registry, f"rtc/{registry.loop}/ctrl/set/mode_gain", b'{"value": 2}')
+    assert rec["value"] == [2.0, 2.0, 2.0] and key == f"rtc/{registry.loop}/ctrl/param/mode_gain"
     with ParamBlock.open(registry.loop, "ctrl") as pb:
         np.testing.assert_array_equal(pb.get("mode_gain"), [2.0, 2.0, 2.0])
 
@@ -243,8 +243,61 @@ def test_a_bad_set_is_refused_with_a_reason_and_changes_nothing(registry, proc, 
     with ParamBlock.open(registry.loop, "ctrl") as pb:
         version, before = pb.version, pb.records()
         with pytest.raises(GatewayError, match=match):
-            answer(registry, f"rtc/{registry.loop}/{proc}/param/{name}", payload)
+            answer(registry, f"rtc/{registry.loop}/{proc}/set/{name}", payload)
         assert pb.version == version and pb.records() == before
+
+
+def test_a_payload_on_a_read_key_is_refused_so_sets_go_only_through_the_set_key(registry):
+    # zenoh's access control tells reads from sets by key alone: the read key must never write
+    with ParamBlock.open(registry.loop, "ctrl") as pb:
+        version = pb.version
+        with pytest.raises(GatewayError, match=r"read key and takes no payload; a set goes to rtc/.*/ctrl/set/gain"):
+            answer(registry, f"rtc/{registry.loop}/ctrl/param/gain", b'{"value": 0.1}')
+        with pytest.raises(GatewayError, match="needs the payload"):
+            answer(registry, f"rtc/{registry.loop}/ctrl/set/gain", None)
+        assert pb.version == version and pb.get("gain") == 0.2
+
+
+def test_an_integer_too_large_for_a_float_is_a_clear_refusal_not_an_overflow(registry):
+    big = "1" + "0" * 400
+    for payload, match in ((f'{{"value": {big}}}', r"gain = 10+\.\.\.0+ \(401 characters\) refused: .*out of range"),
+                           (f'{{"value": [1, {big}, 1]}}', r"mode_gain\[1\] = .* refused"),
+                           (f'{{"value": 1{"0" * 5000}}}', "set payload of 5012 characters refused: Exceeds the limit")):
+        name = "mode_gain" if "[" in payload else "gain"
+        with pytest.raises(GatewayError, match=match):
+            answer(registry, f"rtc/{registry.loop}/ctrl/set/{name}", payload.encode())
+
+
+REMOTE = (
+    Param("rate_hz", 1000.0, min=1.0, max=20000.0, remote_max=3000.0, unit="Hz", doc="frame rate"),
+    Param("offsets", 0.0, min=-5.0, max=5.0, remote_min=-1.0, remote_max=1.0, size=3, doc="a vector"),
+    Param("free", 1.0, min=0.0, max=10.0, doc="no remote limit"),
+)
+
+
+def test_remote_limits_are_enforced_on_the_set_path_and_named_in_the_refusal(registry):
+    pb = ParamBlock.create(registry.loop, "limited", REMOTE)
+    try:
+        registry.scan()
+        key = f"rtc/{registry.loop}/limited/set/"
+        [(_, rec)] = answer(registry, key + "rate_hz", b'{"value": 2500}')
+        assert rec["value"] == 2500.0 and rec["remote_max"] == 3000.0 and rec["max"] == 20000.0
+        version = pb.version
+        with pytest.raises(GatewayError, match=r"rate_hz = 5000\.0 Hz refused from a remote client: its remote_max "
+                                               r"is 3000 Hz .*local range \[1\.0, 20000\.0\]"):
+            answer(registry, key + "rate_hz", b'{"value": 5000}')
+        with pytest.raises(GatewayError, match=r"offsets\[1\] = -2\.0 refused from a remote client: its remote_min is -1"):
+            answer(registry, key + "offsets", b'{"value": [0, -2, 0.5]}')
+        assert pb.version == version and pb.get("rate_hz") == 2500.0
+        pb.set("rate_hz", 5000.0)  # a local tool keeps the full local range
+        assert pb.get("rate_hz") == 5000.0
+        [(_, rec)] = answer(registry, key + "free", b'{"value": 9.5}')  # no remote limit: the local one
+        assert rec["value"] == 9.5 and rec["remote_max"] is None
+        [(_, rec)] = answer(registry, f"rtc/{registry.loop}/limited/param/offsets", None)
+        assert (rec["remote_min"], rec["remote_max"]) == (-1.0, 1.0)
+    finally:
+        pb.close()
+        pb.unlink()
 
 
 def test_the_set_payload_must_be_an_object_with_one_finite_value():

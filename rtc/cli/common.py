@@ -40,15 +40,24 @@ def add_common(parser: argparse.ArgumentParser, *, timeout: float = 2.0) -> argp
 
 
 def open_client(args: argparse.Namespace) -> Any:
-    """A `rtc.gateway.Client` for the loop of ``--conf``, connected per ``--connect`` or the conf."""
-    from rtc.config import load
-    from rtc.gateway import Client, client_endpoint
+    """A `rtc.gateway.Client` for the loop of ``--conf``, connected per ``--connect`` or the conf.
+
+    Credentials come from the file named by ``$RTC_ZENOH_CREDENTIALS`` or by the conf's
+    ``zenoh.access.credentials``; the command line takes none, by design (it is visible to every
+    user of the machine in ``ps``).
+    """
+    from rtc.config import load, parse_endpoint
+    from rtc.gateway import Client
 
     conf = load(args.conf)
-    connect = args.connect or [client_endpoint(conf.zenoh.listen)]
+    for endpoint in args.connect or ():
+        try:
+            parse_endpoint(endpoint)
+        except ValueError as exc:
+            raise UsageError(f"--connect {exc}") from None
     if args.timeout <= 0:
         raise UsageError(f"--timeout {args.timeout:g}: must be > 0 s")
-    return Client(conf.loop.name, connect, timeout=args.timeout)
+    return Client.from_conf(conf, args.connect, timeout=args.timeout)
 
 
 def split_target(text: str) -> tuple[str, str]:

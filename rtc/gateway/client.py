@@ -1,9 +1,12 @@
 """A client of the gateway: read and set parameters, read status, follow telemetry and streams.
 
 The client opens its own zenoh session in client mode, connected to the gateway's endpoint
-(the conf's ``zenoh.listen``, loopback by default) or to a router, and listens nowhere.
+(the conf's ``zenoh.listen``, loopback by default) or to a router, and listens nowhere. With
+access control on it logs in with the credentials file named by ``$RTC_ZENOH_CREDENTIALS`` or
+the conf's ``zenoh.access.credentials`` (never a command-line argument); `Client.from_conf`
+takes the loop, endpoint, credentials and TLS files from a conf.
 
->>> with Client("pl0", ["tcp/127.0.0.1:7447"]) as c:
+>>> with Client.from_conf(rtc.config.load("conf/plwfs.yaml")) as c:
 ...     c.set("ctrl", "gain", 0.05)["value"]
 0.05
 """
@@ -20,7 +23,9 @@ import zenoh
 
 from rtc.gateway import streamcodec, telemetry
 from rtc.gateway.errors import NoAnswerError, RefusedError, UnreachableError
-from rtc.gateway.keys import liveliness_key, param_key, split_proc_key, stream_key, telemetry_key
+from rtc.gateway.keys import action_key, liveliness_key, param_key, set_key, split_proc_key, stream_key, telemetry_key
+from rtc.gateway.security import ENV_CREDENTIALS, Credentials, TlsFiles, client_credentials
+from rtc.gateway.server import GATEWAY_PROC
 from rtc.gateway.session import client_config, zenoh_message
 
 __all__ = ["Client"]
@@ -46,24 +51,47 @@ class Client:
         Endpoints: the gateway's listen endpoint, or a router's.
     timeout : float
         s, how long a query waits for its answers.
+    credentials : Credentials, optional
+        The login; by default the file named by ``$RTC_ZENOH_CREDENTIALS``, if set.
+    tls : TlsFiles, optional
+        CA (and, for mutual TLS, own certificate) for ``tls/`` endpoints.
 
     Raises
     ------
     UnreachableError
-        Nothing listens at `connect`.
+        Nothing listens at `connect`, or it refused the login (zenoh does not say which).
+    SecurityError
+        The credentials file is missing, malformed or readable by others.
     """
 
-    def __init__(self, loop: str, connect: Sequence[str], timeout: float = 2.0):
+    def __init__(self, loop: str, connect: Sequence[str], timeout: float = 2.0,
+                 credentials: Credentials | None = None, tls: TlsFiles | None = None):
         self.loop = loop
         self.connect = list(connect)
         self.timeout = float(timeout)
+        self.credentials = credentials if credentials is not None else client_credentials()
         try:
-            self.session = zenoh.open(client_config(self.connect))
+            self.session = zenoh.open(client_config(self.connect, self.credentials, tls))
         except zenoh.ZError as exc:
+            if self.credentials is not None:
+                who = (f"or it refused user {self.credentials.user!r} of {self.credentials.source} "
+                       "(wrong password, or not in its users file)")
+            else:
+                who = (f"or it requires a login (access control on): name a user:password file in "
+                       f"${ENV_CREDENTIALS} or zenoh.access.credentials")
             raise UnreachableError(
                 f"cannot reach the gateway of loop {loop!r} at {', '.join(self.connect)} "
-                f"({zenoh_message(exc)}); is the loop running (scripts/start.sh)?") from None
+                f"({zenoh_message(exc)}): is the loop running (scripts/start.sh)? {who}") from None
         self._subs: list[Any] = []
+
+    @classmethod
+    def from_conf(cls, conf: Any, connect: Sequence[str] | None = None, timeout: float = 2.0) -> "Client":
+        """A client of the loop of `conf`: its name, its gateway's endpoint (or `connect`), the
+        credentials of ``$RTC_ZENOH_CREDENTIALS`` or ``zenoh.access.credentials``, its TLS files."""
+        from rtc.gateway.settings import client_endpoint
+
+        return cls(conf.loop.name, list(connect or [client_endpoint(conf.zenoh.listen)]), timeout=timeout,
+                   credentials=client_credentials(conf), tls=TlsFiles.from_conf(conf))
 
     def close(self) -> None:
         """Undeclare subscribers and close the session (zenoh hangs at exit otherwise)."""
@@ -113,12 +141,13 @@ class Client:
         return json.loads(self.query(param_key(self.loop, proc, name))[0][1])
 
     def set(self, proc: str, name: str, value: Any) -> dict:
-        """Validate and set one parameter; return the applied record.
+        """Validate and set one parameter (on its set key); return the applied record.
 
         Raises
         ------
         RefusedError
-            Unknown process or parameter, wrong type, not finite, out of range, read-only.
+            Unknown process or parameter, wrong type, not finite, out of range (local or remote
+            limit), read-only; or the gateway's access control dropped it (a viewer's set).
         """
         if isinstance(value, np.ndarray):
             value = value.tolist()
@@ -126,7 +155,48 @@ class Client:
             body = json.dumps({"value": value}, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise RefusedError(f"{proc}.{name} = {value!r} cannot be sent: {exc}") from None
-        return json.loads(self.query(param_key(self.loop, proc, name), body.encode())[0][1])
+        try:
+            return json.loads(self.query(set_key(self.loop, proc, name), body.encode())[0][1])
+        except NoAnswerError:
+            self._denied(f"set of {proc}.{name}", lambda: f"; {proc}.{name} is still {self.get(proc, name)['value']!r}")
+            raise
+
+    def action(self, name: str, args: dict | None = None) -> list[dict]:
+        """Run an action of the loop (``rtc/{loop}/action/{name}``, operators only); its JSON replies.
+
+        Raises
+        ------
+        RefusedError
+            The action refused (its reason), or access control dropped it.
+        """
+        body = json.dumps(args or {}, allow_nan=False).encode()
+        try:
+            return [json.loads(p) for _, p in self.query(action_key(self.loop, name), body)]
+        except NoAnswerError:
+            self._denied(f"action {name!r}", lambda: "")
+            raise
+
+    def _denied(self, what: str, state: Any) -> None:
+        """After a set or action got no answer: tell access control's silent drop from a timeout.
+
+        Zenoh drops a query its ACL denies, with no reply. If the gateway answers a read but
+        not even a set it must refuse (a set on its own process, which has no parameters),
+        this session may not set: raise a RefusedError saying so.
+        """
+        try:
+            self.query(telemetry_key(self.loop, GATEWAY_PROC))
+            still = state()
+        except (NoAnswerError, RefusedError):
+            return  # the gateway does not answer reads either: a plain NoAnswerError
+        try:
+            self.query(set_key(self.loop, GATEWAY_PROC, "access_probe"), b'{"value": 0}')
+        except RefusedError:
+            return  # the set path answers (with its refusal): the first query only timed out
+        except NoAnswerError:
+            pass
+        user = f"user {self.credentials.user!r}" if self.credentials else "this session (no login)"
+        raise RefusedError(f"{what} refused by the gateway's access control: {user} may read but not set "
+                           f"(the operator role sets and runs actions){still}") from None
 
     def params(self, proc: str) -> list[dict]:
         """Every parameter record of `proc`, sorted by name."""

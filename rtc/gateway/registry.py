@@ -19,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from rtc.gateway.keys import liveliness_key
+from rtc.gateway.keys import RESERVED_PROCS, liveliness_key
 from rtc.params import ParamBlock, ParamError, StatusBlock, list_processes
 
 __all__ = ["Entry", "Registry"]
@@ -82,7 +82,7 @@ class Registry:
 
     def scan(self) -> list[tuple[str, dict]]:
         """Refresh the table and the tokens; return [(proc, status snapshot)] of processes with a status block."""
-        names = list_processes(self.loop)
+        names = [n for n in list_processes(self.loop) if n not in RESERVED_PROCS]
         out = []
         with self._lock:
             for proc in list(self._entries):

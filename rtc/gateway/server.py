@@ -20,7 +20,7 @@ import zenoh
 
 import streams
 from rtc.gateway import telemetry
-from rtc.gateway.keys import param_key, telemetry_key
+from rtc.gateway.keys import param_key, set_key, telemetry_key
 from rtc.gateway.paramquery import handle_query
 from rtc.gateway.registry import Registry
 from rtc.gateway.session import open_session, peer_config
@@ -104,7 +104,7 @@ class Gateway:
             If the session cannot be opened (listen port taken, connect endpoint refused).
         """
         s = self.settings
-        with open_session(peer_config(s.listen, s.connect), "gateway") as session:
+        with open_session(peer_config(s.listen, s.connect, loop=s.loop, security=s.security), "gateway") as session:
             status = StatusBlock.create(s.loop, GATEWAY_PROC, extra=_EXTRA)
             registry = Registry(s.loop, session)
             declared = []
@@ -112,8 +112,8 @@ class Gateway:
             dm = _DmLatency(f"dm{s.dm_index:02d}disp")
             try:
                 status.set_state("starting")
-                declared.append(session.declare_queryable(
-                    param_key(s.loop, "*", "**"), lambda q: handle_query(registry, q)))
+                for key in (param_key(s.loop, "*", "**"), set_key(s.loop, "*", "**")):
+                    declared.append(session.declare_queryable(key, lambda q: handle_query(registry, q)))
                 declared.append(session.declare_queryable(
                     telemetry_key(s.loop, "*"), lambda q: self._answer_telemetry(registry, dm, q)))
                 pubs = [StreamPublisher(session, s.loop, spec, stop) for spec in s.streams]

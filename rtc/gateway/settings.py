@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from rtc.config import is_loopback, parse_endpoint
 from rtc.gateway.errors import GatewayError
 from rtc.gateway.keys import check_chunk
+from rtc.gateway.security import Security, SecurityError
 
-__all__ = ["StreamSpec", "GatewaySettings", "client_endpoint"]
+__all__ = ["StreamSpec", "GatewaySettings", "client_endpoint", "check_exposure"]
 
 _ANY_HOST = ("0.0.0.0", "[::]", "::")
 
@@ -59,6 +61,16 @@ class GatewaySettings:
         Streams to republish (conf.zenoh.streams).
     dm_index : int
         DM number NN of the ``dm{NN}disp`` stream, read for the end-to-end latency.
+    security : Security
+        Access control, TLS, the insecure switch (conf.zenoh.access, tls, insecure).
+    source : str
+        The conf file, for error messages.
+
+    Raises
+    ------
+    GatewayError
+        A bad endpoint, or an endpoint off loopback that the security settings do not allow
+        (`check_exposure`); SecurityError for a bad users or credentials file.
     """
 
     loop: str
@@ -67,11 +79,20 @@ class GatewaySettings:
     telemetry_hz: float = 10.0
     streams: tuple[StreamSpec, ...] = ()
     dm_index: int = 0
+    security: Security = Security()
+    source: str = ""
 
     def __post_init__(self) -> None:
         check_chunk("loop", self.loop)
         if not 0.1 <= self.telemetry_hz <= 100.0:
             raise GatewayError(f"telemetry_hz = {self.telemetry_hz}; allowed 0.1..100 Hz")
+        check_exposure(self.listen, self.connect, self.security, self.source)
+        self.security.check_users()
+        if self.security.enabled and self.connect and not (self.security.own and self.security.router_id):
+            raise SecurityError(
+                f"{self.source or 'conf'}: zenoh.connect = {list(self.connect)} with access control on needs "
+                "zenoh.access.gateway_credentials (the gateway's login to the router) and zenoh.access.router_id "
+                "(the router's zenoh id, whose link the gateway trusts); docs/telemetry.md, \"Security\"")
 
     @classmethod
     def from_conf(cls, conf: Any) -> "GatewaySettings":
@@ -88,7 +109,43 @@ class GatewaySettings:
             telemetry_hz=float(z.telemetry_hz),
             streams=tuple(specs),
             dm_index=int(conf.loop.dm_index),
+            security=Security.from_conf(conf),
+            source=str(conf.path) if "path" in conf else "",
         )
+
+
+def check_exposure(listen: tuple[str, ...], connect: tuple[str, ...], security: Security, source: str = "") -> None:
+    """Refuse an endpoint off loopback unless access control is on and the link is TLS, or the conf says insecure.
+
+    Off loopback, anyone who reaches the address could read and set the loop without access
+    control, and without TLS the traffic (telemetry, sets) crosses the network in clear.
+
+    Raises
+    ------
+    GatewayError
+        Naming the conf key, the endpoint and what would allow it.
+    """
+    where = f"{source}: " if source else ""
+    keyed = [("zenoh.listen", e) for e in listen] + [(f"zenoh.connect[{i}]", e) for i, e in enumerate(connect)]
+    for key, endpoint in keyed:
+        try:
+            proto, host, _ = parse_endpoint(endpoint)
+        except ValueError as exc:
+            raise GatewayError(f"{where}{key} = {exc}") from None
+        if is_loopback(host) or security.insecure:
+            continue
+        if not security.enabled:
+            raise GatewayError(
+                f"{where}{key} = {endpoint} is off loopback with access control off: anyone reaching {host} "
+                "could read and set the loop. Turn on zenoh.access (users, roles) and use a tls/ endpoint "
+                "(zenoh.tls), or set zenoh.insecure: true on a private bench network")
+        if proto != "tls":
+            raise GatewayError(
+                f"{where}{key} = {endpoint} is off loopback over {proto}: telemetry and sets would cross the "
+                f"network in clear. Use tls/{host}:... with zenoh.tls (docs/telemetry.md, \"Security\"), "
+                "or set zenoh.insecure: true")
+        if security.tls is None:
+            raise GatewayError(f"{where}{key} = {endpoint} needs zenoh.tls.root_ca (and certificate, private_key)")
 
 
 def client_endpoint(listen: str) -> str:

@@ -241,13 +241,16 @@ class Param:
         where = where or self.name
         raw = self.validate(value, where)
         lo, hi = self.remote_bounds()
-        if self.type != "bool" and raw.size and (raw.min() < lo or raw.max() > hi):
-            bad = raw.min() if raw.min() < lo else raw.max()
+        outside = np.flatnonzero((raw < lo) | (raw > hi)) if self.type != "bool" else []
+        if len(outside):
+            i = int(outside[0])
+            bad = raw[i]
             which, limit = ("remote_min", lo) if bad < lo else ("remote_max", hi)
-            shown = self.decode(np.array([bad]))
+            shown = int(bad) if self.type == "int" else float(bad)
+            at = f"{where}[{i}]" if self.size is not None else where
             unit = f" {self.unit}" if self.unit else ""
             raise ParamError(
-                f"{where} = {shown!r}{unit} refused from a remote client: its {which} is {limit:g}{unit} "
+                f"{at} = {shown!r}{unit} refused from a remote client: its {which} is {limit:g}{unit} "
                 f"(remote range [{lo:g}, {hi:g}]; the local range [{self.min}, {self.max}] is for tools "
                 f"on the RTC machine)")
         return raw
