@@ -153,7 +153,7 @@ SCHEMA: dict[str, Any] = {
                                doc="this client's user:password file, mode 0600 (env RTC_ZENOH_CREDENTIALS wins)"),
             "gateway_credentials": Key("path", default="",
                                        doc="the gateway's own user:password file, to log in to a router"),
-            "router_id": Key("str", pattern=r"[0-9a-f]{2,32}", default="",
+            "router_id": Key("str", pattern=r"([0-9a-f]{2}){1,16}", default="",
                              doc="zenoh id (hex) of the router the gateway connects to; its link is trusted"),
         },
         "tls": {  # TLS for tls/ endpoints (a link off the machine)
@@ -338,6 +338,8 @@ def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -
             raise where.error(dotted, f"{dotted} = {value!r} is not a boolean; expected true or false")
         return value
     if t in ("str", "path"):
+        if value == "" and key.default == "":  # an optional name or file, left empty: none
+            return ""
         if not isinstance(value, str) or not value:
             raise where.error(dotted, f"{dotted} = {value!r} is not a non-empty string")
         if key.choices and value not in key.choices:

@@ -91,7 +91,7 @@ def test_a_raw_non_finite_set_is_refused_with_an_error_reply(env, payload):
     env.start_standin()
     env.start_gateway()
     with open_session(client_config([env.endpoint])) as s:
-        replies = list(s.get(f"rtc/{env.loop}/ctrl/param/gain", payload=payload, timeout=3.0))
+        replies = list(s.get(f"rtc/{env.loop}/ctrl/set/gain", payload=payload, timeout=3.0))
         assert len(replies) == 1 and replies[0].ok is None
         assert "not finite" in json.loads(replies[0].err.payload.to_bytes())["error"]
         [r] = s.get(f"rtc/{env.loop}/ctrl/param/gain", timeout=3.0)

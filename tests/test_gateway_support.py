@@ -49,8 +49,12 @@ def wait_for(cond, timeout: float, what: str, every: float = 0.05):
 
 
 def write_conf(path: Path, loop: str, port: int, connect: list[str] | None = None,
-               stream_specs: list[dict] | None = None, telemetry_hz: float = 10.0) -> Path:
-    """conf/plwfs.yaml with this loop name, listen port, connect list and streams; validated."""
+               stream_specs: list[dict] | None = None, telemetry_hz: float = 10.0,
+               zenoh_extra: dict | None = None) -> Path:
+    """conf/plwfs.yaml with this loop name, listen port, connect list and streams; validated.
+
+    `zenoh_extra` adds or replaces keys of the zenoh section (``access``, ``tls``, ``insecure``, ``listen``).
+    """
     data = yaml.safe_load((ROOT / "conf" / "plwfs.yaml").read_text())
     data["loop"]["name"] = loop
     data["loop"]["run_dir"] = str(path.parent / "run")
@@ -60,14 +64,39 @@ def write_conf(path: Path, loop: str, port: int, connect: list[str] | None = Non
     z["connect"] = connect or []
     z["telemetry_hz"] = telemetry_hz
     z["streams"] = stream_specs if stream_specs is not None else []
+    z.update(zenoh_extra or {})
     text = yaml.safe_dump(data, sort_keys=False)
     loads(text, str(path))  # fail here, clearly, if the test's conf is invalid
     path.write_text(text)
     return path
 
 
+def zenoh_segments(pid: int) -> set[str]:
+    """The zenoh shared-memory segments (``/dev/shm/NNNN.zenoh``) process `pid` has mapped or open."""
+    found = set()
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            found |= {line.split()[-1] for line in f if line.rstrip().endswith(".zenoh")}
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if target.endswith(".zenoh"):
+                found.add(target)
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        pass
+    return found
+
+
 class Children:
-    """Child processes of a test: started with pipes, killed and reaped at teardown."""
+    """Child processes of a test: started with pipes, killed and reaped at teardown.
+
+    At teardown it also fails the test if a child's zenoh shared-memory segment
+    (``/dev/shm/NNNN.zenoh``) is left once the child is gone: every session here has zenoh's
+    shared-memory transport off, so there must be none (the leftover ``scripts/stop.sh`` used
+    to leave behind).
+    """
 
     def __init__(self):
         self.procs: list[subprocess.Popen] = []
@@ -103,11 +132,18 @@ class Children:
             p.kill()
             return p.wait(5)
 
-    def close(self) -> None:
+    def close(self) -> list[str]:
+        """Stop every child; return the zenoh segments they left (removed here, so nothing stays)."""
+        segments = set()
         for p in self.procs:
+            segments |= zenoh_segments(p.pid)
             self.stop(p)
             p.stdout.close()
             p.stderr.close()
+        left = sorted(s for s in segments if os.path.exists(s))
+        for s in left:
+            os.unlink(s)
+        return left
 
 
 class LoopEnv:
@@ -139,12 +175,13 @@ class LoopEnv:
         return p
 
     def close(self) -> None:
-        self.children.close()
+        left = self.children.close()
         remove_blocks(self.loop)
         for info in streams.list_streams():
             name = getattr(info, "name", None)
             if name and name.startswith(self.loop + "_"):
                 streams.remove(name)
+        assert not left, f"zenoh shared memory left behind by the test's processes: {left}"
 
 
 @pytest.fixture

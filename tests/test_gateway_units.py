@@ -213,7 +213,7 @@ def test_a_wildcard_read_answers_every_parameter(registry, pattern):
 
 def test_a_set_answers_the_applied_value_and_writes_the_block(registry):
     [(key, rec)] = answer(registry, f"rtc/{registry.loop}/ctrl/set/mode_gain", b'{"value": 2}')
-    assert rec["value"] == [2.0, 2.0, 2.0] and key == f"rtc/{registry.loop}/ctrl/param/mode_gain"
+    assert rec["value"] == [2.0, 2.0, 2.0] and key == f"rtc/{registry.loop}/ctrl/set/mode_gain"
     with ParamBlock.open(registry.loop, "ctrl") as pb:
         np.testing.assert_array_equal(pb.get("mode_gain"), [2.0, 2.0, 2.0])
 

@@ -6,7 +6,7 @@
   ``rtc/pl0/ctrl/param/*`` lists them all; a payload there is refused;
 - a get whose payload is JSON ``{"value": V}`` on one concrete set key validates V (rtc.params
   ``ParamBlock.set``: type, range, finite, length; and the parameter's remote limits), writes
-  it, and answers the applied record on the param key. Sets have their own key so that zenoh's
+  it, and answers the applied record (on the set key: zenoh replies on the query's key). Sets have their own key so that zenoh's
   access control, which filters by key and cannot see a payload, can allow them to operators only;
 - anything refused (unknown process or parameter, bad JSON, wrong type, NaN, inf, out of
   range, read-only, a set on a wildcard) answers one error reply ``{"error": message, "key": key}``
@@ -137,7 +137,7 @@ def answer_read(registry: Registry, key: str, payload: bytes | None = None) -> l
 
 
 def answer_set(registry: Registry, key: str, payload: bytes | None) -> list[tuple[str, dict]]:
-    """Validate and write one parameter from a set key; [(param key, applied record)] (see `answer`).
+    """Validate and write one parameter from a set key; [(set key, applied record)] (see `answer`).
 
     The value is held to the parameter's remote limits (`Param.validate_remote`) as well as to
     its local ones: the gateway is the path of every remote client.
@@ -158,7 +158,7 @@ def answer_set(registry: Registry, key: str, payload: bytes | None) -> list[tupl
             pb.set(name, value)
         except ParamError as exc:
             raise GatewayError(str(exc)) from None
-        return [(param_key(registry.loop, p, name), _record(pb, name))]
+        return [(set_key(registry.loop, p, name), _record(pb, name))]  # zenoh replies on the query's key
 
 
 def handle_query(registry: Registry, query: zenoh.Query) -> None:

@@ -275,3 +275,70 @@ class Security:
     def role_of(self, user: str) -> str | None:
         """``"operator"``, ``"viewer"`` or None."""
         return "operator" if user in self.operators else "viewer" if user in self.viewers else None
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create `path` mode 0600 (refusing to follow a symlink or to overwrite), write `text`, fsync."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def make_credentials(folder: Path | str, users: list[str]) -> dict[str, Path]:
+    """Make a users file and one login file per user in `folder` (mode 0700), random passwords.
+
+    Writes ``folder/users`` (every ``user:password``, for the gateway and a router) and
+    ``folder/{user}.login`` (one line each, for that user's clients), all mode 0600. Nothing is
+    overwritten: an existing file is an error. Returns {"users": path, user: login path}.
+    """
+    import secrets
+
+    d = Path(folder).expanduser()
+    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    paths = {"users": d / "users", **{u: d / f"{u}.login" for u in users}}
+    taken = [str(p) for p in paths.values() if p.exists() or p.is_symlink()]
+    if taken:
+        raise SecurityError(f"{taken[0]} exists; remove it first (nothing was written)")
+    words = {u: secrets.token_urlsafe(24) for u in users}
+    _write_private(paths["users"], "".join(f"{u}:{w}\n" for u, w in words.items()))
+    for u, w in words.items():
+        _write_private(paths[u], f"{u}:{w}\n")
+    return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rtc.gateway.security init --conf FILE [--dir DIR]``: make the conf's credential files."""
+    import argparse
+    import sys
+
+    from rtc.config import load
+    from rtc.errors import RTCError
+
+    parser = argparse.ArgumentParser(prog="python -m rtc.gateway.security", description=main.__doc__)
+    parser.add_argument("command", choices=["init"])
+    parser.add_argument("--conf", required=True, help="a conf with zenoh.access (e.g. conf/secure.yaml)")
+    parser.add_argument("--dir", default=None, help="folder (default: the folder of zenoh.access.users)")
+    args = parser.parse_args(argv)
+    try:
+        conf = load(args.conf)
+        a = conf.zenoh.access
+        if not a.users and not args.dir:
+            raise SecurityError(f"{args.conf}: zenoh.access.users names no users file; give --dir")
+        folder = Path(args.dir) if args.dir else Path(a.users).parent
+        gw = [Path(a.gateway_credentials).stem] if a.gateway_credentials else []
+        paths = make_credentials(folder, list(dict.fromkeys([*a.viewers, *a.operators, *gw])))
+    except RTCError as exc:
+        print(f"security: {exc}", file=sys.stderr)
+        return 1
+    for what, p in paths.items():
+        print(f"{what:>10}  {p}")
+    if a.users and Path(a.users) != paths["users"]:
+        print(f"note: zenoh.access.users is {a.users}; point it at {paths['users']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
