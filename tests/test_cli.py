@@ -43,6 +43,8 @@ def test_a_value_is_parsed_as_json_and_a_bare_word_stays_a_string(text, value):
     (["frobnicate"], 2, "invalid choice"),
     (["get", "ctrl.gain", "--timeout", "0"], 2, "must be > 0"),
     (["set", "ctrl.gain", "NaN"], 1, "not finite"),
+    (["get", "ctrl.gain", "--connect", "tcp/127.0.0.1:99999"], 2, "--connect 'tcp/127.0.0.1:99999': port"),
+    (["get", "ctrl.gain", "--connect", "ftp/127.0.0.1:21"], 2, "scheme 'ftp' is not one of"),
 ])
 def test_a_bad_command_line_is_one_line_and_a_non_zero_exit(env, capsys, argv, code, match):
     got, out, err = run(env, *argv, capsys=capsys)
@@ -92,6 +94,8 @@ def test_set_then_get_shows_the_new_value_and_the_old_one(loop_env, capsys):
     (["set", "ctrl.nmodes", "3"], "read-only"),
     (["get", "ctrl.gian"], "no parameter 'gian'"),
     (["params", "camsim"], "no process 'camsim'"),
+    (["set", "ctrl.gain", "1" + "0" * 400], "(401 characters) refused: expected a finite number in [0.0, 2.0] (out of range)"),
+    (["set", "ctrl.mode_gain", "[1, 1, 1e999, 1, 1]"], "not finite"),
 ])
 def test_a_refused_request_is_one_line_exit_1_and_changes_nothing(loop_env, capsys, argv, match):
     code, out, err = run(loop_env, *argv, capsys=capsys)

@@ -1,5 +1,6 @@
 """The conf loader: the default conf loads, and every kind of bad file stops with one clear line."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -111,3 +112,73 @@ def test_section_hash_follows_the_optics_and_the_seed_only():
     assert h(a, "optics") == h(b, "optics")
     assert h(a, "optics") != h(c, "optics")
     assert h(a, "optics") != h(d, "optics")
+
+
+def test_a_duplicate_key_is_refused_with_both_line_numbers():
+    text = DEFAULT.replace("  leak: 0.99", "  leak: 0.99\n  gain: 0.3")
+    first = next(i for i, line in enumerate(DEFAULT.splitlines(), 1) if line.startswith("  gain:"))
+    second = next(i for i, line in enumerate(text.splitlines(), 1) if line.startswith("  gain: 0.3"))
+    with pytest.raises(ConfigError, match=rf"x\.yaml, line {second}: duplicate key 'control\.gain' \(first at line {first}\)"):
+        config.loads(text, "x.yaml")
+
+
+def test_a_duplicate_key_inside_a_list_entry_or_a_section_is_refused():
+    text = DEFAULT.replace("{name: wfssig, mode: decimate, every: 50}", "{name: wfssig, mode: decimate, every: 50, every: 5}")
+    with pytest.raises(ConfigError, match=r"duplicate key 'zenoh\.streams\[1\]\.every'"):
+        config.loads(text, "x.yaml")
+    text = DEFAULT + "\ncontrol:\n  gain: 0.1\n"
+    with pytest.raises(ConfigError, match=r"duplicate key 'control' \(first at line \d+\)"):
+        config.loads(text, "x.yaml")
+
+
+@pytest.mark.parametrize("endpoint, message", [
+    ("tcp/127.0.0.1:70000", r"port '70000' is not an integer in 1\.\.65535"),
+    ("tcp/127.0.0.1:0", r"port '0' is not an integer in 1\.\.65535"),
+    ("tcp/127.0.0.1", r"port .* is not an integer"),
+    ("http/127.0.0.1:80", r"scheme 'http' is not one of tcp, tls, udp, quic"),
+    ("tcp/256.1.1.1:7447", r"'256\.1\.1\.1' is not an IPv4 address"),
+    ("tcp/[::zz]:7447", r"\[::zz\] is not an IPv6 address"),
+    ("tcp/bad host:7447", r"host 'bad host' is not an IP address or a host name"),
+    ("tcp/127.0.0.1:7447#iface=lo", r"endpoint options"),
+    ("127.0.0.1:7447", r"expected PROTO/HOST:PORT"),
+])
+def test_a_bad_zenoh_endpoint_is_refused_naming_key_and_value(endpoint, message):
+    with pytest.raises(ConfigError, match=r"line \d+: zenoh\.listen = .*" + message):
+        config.loads(_with("zenoh.listen", endpoint), "x.yaml")
+    with pytest.raises(ConfigError, match=r"zenoh\.connect\[1\] = .*" + message):
+        config.loads(_with("zenoh.connect", ["tcp/127.0.0.1:7448", endpoint]), "x.yaml")
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tls/192.168.1.5:7448", "tcp/[::1]:7447",
+                                      "udp/rtc-bench.example.org:7447", "quic/localhost:1"])
+def test_good_zenoh_endpoints_load(endpoint):
+    assert config.loads(_with("zenoh.listen", endpoint)).zenoh.listen == endpoint
+
+
+@pytest.mark.parametrize("dotted", ["control.gain", "loop.rate_hz", "loop.seed", "optics.detector.flux_photons"])
+def test_an_integer_too_large_is_a_clear_refusal_with_the_range_not_an_overflow(dotted):
+    big = 10 ** 400
+    key = re.escape(dotted)
+    with pytest.raises(ConfigError, match=key + r" = 10+\.\.\.0+ \(401 characters\) is out of range; allowed"):
+        config.loads(_with(dotted, big), "x.yaml")
+
+
+def test_secure_conf_loads_with_access_control_on_and_roles():
+    c = config.load(config.PROJECT_ROOT / "conf" / "secure.yaml")
+    a = c.zenoh.access
+    assert a.enabled and a.viewers == ("viewer",) and a.operators == ("operator",) and c.zenoh.insecure is False
+    plain = config.load()
+    assert plain.zenoh.access.enabled is False and plain.zenoh.tls.root_ca == ""
+    # everything else is conf/plwfs.yaml's
+    assert {k: v for k, v in c.to_dict().items() if k not in ("zenoh", "path")} == {
+        k: v for k, v in plain.to_dict().items() if k not in ("zenoh", "path")}
+
+
+def test_a_user_with_two_roles_or_roles_without_users_are_refused():
+    data = yaml.safe_load(DEFAULT)
+    data["zenoh"]["access"] = {"enabled": True, "users": "u", "viewers": ["ann"], "operators": ["ann"]}
+    with pytest.raises(ConfigError, match=r"user 'ann' is both a viewer and an operator"):
+        config.loads(yaml.safe_dump(data), "x.yaml")
+    data["zenoh"]["access"] = {"enabled": True, "users": "u"}
+    with pytest.raises(ConfigError, match=r"no user has a role"):
+        config.loads(yaml.safe_dump(data), "x.yaml")
