@@ -1,7 +1,9 @@
 """The zenoh gateway process: the loop's one zenoh session (telemetry, parameters, liveliness, streams).
 
 Run with ``python -m processes.gateway --conf conf/plwfs.yaml``; stops cleanly on SIGTERM or
-SIGINT (session closed, tokens withdrawn, its status block removed).
+SIGINT (session closed, tokens withdrawn, its status block removed). Exits 2, with one line naming
+the key and the value, on a conf it refuses: an endpoint off loopback without access control and
+TLS (or ``zenoh.insecure``), a users or credentials file that is missing or readable by others.
 """
 
 from __future__ import annotations
@@ -35,10 +37,14 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
 
+    sec = settings.security
+    access = (f"access control on (viewers {', '.join(sec.viewers) or 'none'}; operators "
+              f"{', '.join(sec.operators) or 'none'})" if sec.enabled else "access control off")
+
     def ready(session) -> None:
         print(f"gateway: loop {settings.loop} on {', '.join(settings.listen)}"
               f" (connect {', '.join(settings.connect) or 'none'}), "
-              f"streams {', '.join(s.name for s in settings.streams) or 'none'}", flush=True)
+              f"streams {', '.join(s.name for s in settings.streams) or 'none'}, {access}", flush=True)
 
     try:
         Gateway(settings).serve(stop, on_ready=ready)

@@ -26,7 +26,7 @@ from typing import Any
 
 import yaml
 
-from rtc.errors import ConfigError
+from rtc.errors import ConfigError, short_repr
 
 __all__ = ["load", "loads", "section_hash", "controlled_modes", "Section", "DEFAULT_CONF", "PROJECT_ROOT",
            "parse_endpoint", "is_loopback"]
@@ -244,11 +244,6 @@ class _Where:
         return ConfigError(f"{at}: {message}")
 
 
-def _short(value: Any, n: int = 40) -> str:
-    """``repr(value)`` cut to `n` characters (a 400-digit number in a message helps nobody)."""
-    text = repr(value)
-    return text if len(text) <= n else f"{text[:n // 2]}...{text[-8:]} ({len(text)} characters)"
-
 
 def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -> float | int:
     leaf = dotted.rsplit(".", 1)[-1].split("[")[0]
@@ -267,11 +262,11 @@ def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -
         try:
             value = float(value)
         except OverflowError:  # an integer beyond float64
-            raise where.error(dotted, f"{dotted} = {_short(value)} is out of range; {rng}") from None
+            raise where.error(dotted, f"{dotted} = {short_repr(value)} is out of range; {rng}") from None
         if not math.isfinite(value):
             raise where.error(dotted, f"{dotted} = {value!r} is not finite")
     if (key.min is not None and value < key.min) or (key.max is not None and value > key.max):
-        raise where.error(dotted, f"{dotted} = {_short(value)} is out of range; {rng}")
+        raise where.error(dotted, f"{dotted} = {short_repr(value)} is out of range; {rng}")
     return value
 
 

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from rtc.errors import short_repr
 from rtc.params.errors import ParamError
 
 __all__ = ["Param", "TYPES"]
@@ -17,11 +18,6 @@ __all__ = ["Param", "TYPES"]
 TYPES = ("bool", "int", "float")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
-
-def _short(value: Any, n: int = 40) -> str:
-    """``repr(value)``, cut to `n` characters (a 400-digit integer in an error message helps nobody)."""
-    text = repr(value)
-    return text if len(text) <= n else f"{text[:n // 2]}...{text[-8:]} ({len(text)} characters)"
 
 
 def _type_of(default: Any) -> str:
@@ -137,7 +133,7 @@ class Param:
 
     def _scalar(self, value: Any, where: str) -> float:
         """Check one element; return it as the float64 stored in the block."""
-        bad = f"{where} = {_short(value)} refused: expected {self.allowed()}"
+        bad = f"{where} = {short_repr(value)} refused: expected {self.allowed()}"
         if isinstance(value, (str, bytes)):
             raise ParamError(bad + " (got a string)")
         if self.type == "bool":
@@ -153,7 +149,7 @@ class Param:
         try:
             x = float(value)
         except OverflowError:  # an int beyond float64 (about 1.8e308)
-            raise ParamError(f"{where} = {_short(value)} refused: expected {self.allowed()} (out of range)") from None
+            raise ParamError(f"{where} = {short_repr(value)} refused: expected {self.allowed()} (out of range)") from None
         if not math.isfinite(x):
             raise ParamError(bad + " (not finite)")
         if self.type == "int":
