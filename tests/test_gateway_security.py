@@ -104,6 +104,7 @@ def test_a_viewer_reads_telemetry_streams_and_parameters_and_every_set_is_refuse
                 c.set("ctrl", name, value)
         with pytest.raises(RefusedError, match="action 'calibrate' refused by the gateway's access control"):
             c.action("calibrate")
+        assert c.may_set() is False
         # around the client: raw queries with a payload on every key shape a viewer could try
         for key in (f"rtc/{env.loop}/ctrl/set/gain", f"rtc/{env.loop}/**", f"rtc/{env.loop}/ctrl/**",
                     f"rtc/{env.loop}/*/set/*"):
@@ -121,6 +122,7 @@ def test_a_viewer_reads_telemetry_streams_and_parameters_and_every_set_is_refuse
 def test_an_operator_sets_and_the_process_uses_the_value(secure):
     env, creds = secure
     with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as c:
+        assert c.may_set() is True
         assert c.set("ctrl", "gain", 0.05)["value"] == 0.05
         with pytest.raises(RefusedError, match="out of range"):  # still validated
             c.set("ctrl", "gain", 5.0)

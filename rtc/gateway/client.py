@@ -176,24 +176,35 @@ class Client:
             self._denied(f"action {name!r}", lambda: "")
             raise
 
+    def may_set(self) -> bool:
+        """True if this session's login may set and run actions (the operator role, or no access control).
+
+        Asks for a set the gateway always refuses (a parameter of its own process, which has
+        none): an answer, even that refusal, means the set path is open to this session; none
+        means zenoh's access control dropped it. Nothing is changed either way. A dashboard
+        calls it once to enable or disable its controls.
+        """
+        try:
+            self.query(set_key(self.loop, GATEWAY_PROC, "access_probe"), b'{"value": 0}')
+        except RefusedError:
+            return True
+        except NoAnswerError:
+            return False
+        return True
+
     def _denied(self, what: str, state: Any) -> None:
         """After a set or action got no answer: tell access control's silent drop from a timeout.
 
         Zenoh drops a query its ACL denies, with no reply. If the gateway answers a read but
-        not even a set it must refuse (a set on its own process, which has no parameters),
-        this session may not set: raise a RefusedError saying so.
+        not even the probe of `may_set`, this session may not set: raise a RefusedError saying so.
         """
         try:
             self.query(telemetry_key(self.loop, GATEWAY_PROC))
             still = state()
         except (NoAnswerError, RefusedError):
             return  # the gateway does not answer reads either: a plain NoAnswerError
-        try:
-            self.query(set_key(self.loop, GATEWAY_PROC, "access_probe"), b'{"value": 0}')
-        except RefusedError:
-            return  # the set path answers (with its refusal): the first query only timed out
-        except NoAnswerError:
-            pass
+        if self.may_set():
+            return  # the set path answers: the first query only timed out
         user = f"user {self.credentials.user!r}" if self.credentials else "this session (no login)"
         raise RefusedError(f"{what} refused by the gateway's access control: {user} may read but not set "
                            f"(the operator role sets and runs actions){still}") from None
