@@ -516,6 +516,20 @@ def _access_checks(a: Section, where: _Where) -> None:
                                                   "list users under zenoh.access.viewers and operators")
 
 
+def _long_number_line(node: Any) -> int | None:
+    """The line of the first scalar of more than 4300 digits under `node` (None if there is none)."""
+    todo = [node]
+    while todo:
+        n = todo.pop(0)
+        if isinstance(n, yaml.ScalarNode) and sum(c.isdigit() for c in n.value) > 4300:
+            return n.start_mark.line + 1
+        if isinstance(n, yaml.MappingNode):
+            todo.extend(v for pair in n.value for v in pair)
+        elif isinstance(n, yaml.SequenceNode):
+            todo.extend(n.value)
+    return None
+
+
 def loads(text: str, source: str = "<string>") -> Section:
     """Validate YAML text against the schema and return the conf tree.
 
@@ -527,6 +541,9 @@ def loads(text: str, source: str = "<string>") -> Section:
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
+    except ValueError as exc:  # an integer of more than 4300 digits: Python's int() refuses to parse it
+        line = _long_number_line(node)
+        raise ConfigError(f"{source}{f', line {line}' if line else ''}: a number is too long ({exc})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f", line {mark.line + 1}" if mark is not None else ""

@@ -43,6 +43,7 @@ def test_a_value_is_parsed_as_json_and_a_bare_word_stays_a_string(text, value):
     (["frobnicate"], 2, "invalid choice"),
     (["get", "ctrl.gain", "--timeout", "0"], 2, "must be > 0"),
     (["set", "ctrl.gain", "NaN"], 1, "not finite"),
+    (["set", "ctrl.gain", "1" + "0" * 5000], 1, "VALUE of 5001 characters refused"),
     (["get", "ctrl.gain", "--connect", "tcp/127.0.0.1:99999"], 2, "--connect 'tcp/127.0.0.1:99999': port"),
     (["get", "ctrl.gain", "--connect", "ftp/127.0.0.1:21"], 2, "scheme 'ftp' is not one of"),
 ])

@@ -182,3 +182,10 @@ def test_a_user_with_two_roles_or_roles_without_users_are_refused():
     data["zenoh"]["access"] = {"enabled": True, "users": "u"}
     with pytest.raises(ConfigError, match=r"no user has a role"):
         config.loads(yaml.safe_dump(data), "x.yaml")
+
+
+def test_a_number_too_long_for_python_to_parse_is_a_conf_error_with_its_line():
+    text = DEFAULT.replace("  gain: 0.2 ", "  gain: 1" + "0" * 5000 + " ")
+    line = next(i for i, l in enumerate(text.splitlines(), 1) if l.startswith("  gain: 1000"))
+    with pytest.raises(ConfigError, match=rf"x\.yaml, line {line}: a number is too long"):
+        config.loads(text, "x.yaml")

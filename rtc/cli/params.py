@@ -21,8 +21,12 @@ def parse_value(text: str) -> Any:
     """
     try:
         value = json.loads(text, parse_constant=lambda c: float(c))
-    except ValueError:
+    except json.JSONDecodeError:
         return text
+    except ValueError as exc:  # an integer of more than 4300 digits
+        from rtc.gateway.errors import RefusedError
+
+        raise RefusedError(f"VALUE of {len(text)} characters refused: {exc}") from None
     flat = value if isinstance(value, list) else [value]
     if any(isinstance(v, float) and not math.isfinite(v) for v in flat):
         from rtc.gateway.errors import RefusedError
