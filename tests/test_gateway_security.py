@@ -132,6 +132,29 @@ def test_an_operator_sets_and_the_process_uses_the_value(secure):
     st.close()
 
 
+def test_an_operator_session_serves_an_action_that_only_operators_reach(secure):
+    env, creds = secure
+    calls = []
+
+    def serve(q):
+        calls.append(q.payload.to_bytes() if q.payload is not None else b"")
+        q.reply(str(q.key_expr), json.dumps({"started": True}))
+
+    with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as server:
+        qbl = server.session.declare_queryable(f"rtc/{env.loop}/action/calibrate", serve)
+        try:
+            time.sleep(0.3)
+            with Client(env.loop, [env.endpoint], credentials=_login(creds, "viewer")) as v:
+                with pytest.raises(RefusedError, match="action 'calibrate' refused by the gateway's access control"):
+                    v.action("calibrate", {"modes": 5})
+            assert calls == []
+            with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as o:
+                assert o.action("calibrate", {"modes": 5}) == [{"started": True}]
+            assert calls == [b'{"modes": 5}']
+        finally:
+            qbl.undeclare()
+
+
 def test_the_cli_logs_in_from_the_env_variable_or_the_conf_never_the_command_line(secure, capsys, monkeypatch):
     env, creds = secure
     monkeypatch.setenv(ENV_CREDENTIALS, str(creds["viewer"]))

@@ -9,7 +9,7 @@ Everything here uses zenoh's own mechanisms (docs/telemetry.md, "Security"):
 - **access control**: zenoh's ``access_control``, default deny. A ``viewer`` may query
   parameters and telemetry, subscribe to telemetry and streams, and see liveliness tokens; an
   ``operator`` may also query the set and action keys (`rtc.gateway.keys.set_keys`,
-  `action_keys`). A query the ACL denies is dropped by zenoh: the client sees no answer (the
+  `action_keys`), and serve actions (declare an action queryable, as the dashboard does). A query the ACL denies is dropped by zenoh: the client sees no answer (the
   `rtc.gateway.Client` turns that into a clear refusal);
 - **TLS** for ``tls/`` endpoints (a link off the machine), from the PEM files of ``zenoh.tls``.
 
@@ -199,6 +199,12 @@ def access_control(loop: str, viewers: tuple[str, ...], operators: tuple[str, ..
          "key_exprs": live},
         {"id": "set-in", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": sets},
         {"id": "set-out", "permission": "allow", "flows": ["egress"], "messages": ["reply"], "key_exprs": sets},
+        # an operator's session may serve actions (the dashboard's queryables): its declaration
+        # and replies come in, the queries go out to it
+        {"id": "serve-in", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
+         "key_exprs": action_keys(loop)},
+        {"id": "serve-out", "permission": "allow", "flows": ["egress"], "messages": ["query"],
+         "key_exprs": action_keys(loop)},
         {"id": "trusted", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                       "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
@@ -206,7 +212,7 @@ def access_control(loop: str, viewers: tuple[str, ...], operators: tuple[str, ..
     ]
     subjects, policies = [], []
     read_rules = ["read-in", "read-out", "live-in", "live-out"]
-    for sid, users, rule_ids in (("viewers", viewers, read_rules), ("operators", operators, read_rules + ["set-in", "set-out"]),
+    for sid, users, rule_ids in (("viewers", viewers, read_rules), ("operators", operators, read_rules + ["set-in", "set-out", "serve-in", "serve-out"]),
                                  ("trusted-users", trusted_users, ["trusted"])):
         if users:
             subjects.append({"id": sid, "usernames": list(users)})
