@@ -2,7 +2,7 @@
 # conf/plwfs.yaml with the zenoh section extended (docs/telemetry.md, "Security"): every zenoh session
 # logs in (zenoh's user/password), a viewer reads telemetry, streams and parameters, an operator also
 # sets. Make the credential files once (random passwords, mode 0600, nothing overwritten):
-#     python -m rtc.gateway.security init --conf conf/secure.yaml
+#     rtc access init --conf conf/secure.yaml
 # then `rtc status --conf conf/secure.yaml` logs in as zenoh.access.credentials, or as the file named
 # by $RTC_ZENOH_CREDENTIALS (e.g. ~/.config/plwfs-rtc/viewer.login). Never a password on a command line.
 # Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):

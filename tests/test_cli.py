@@ -124,3 +124,21 @@ def test_watch_json_prints_one_telemetry_record_per_line(loop_env, capsys):
 def test_watch_draws_the_table_until_its_deadline(loop_env, capsys):
     code, out, _ = run(loop_env, "watch", "--seconds", "0.5", capsys=capsys)
     assert code == 0 and "ctrl" in out and "gateway" in out
+
+
+def test_access_init_makes_private_credential_files_and_overwrites_nothing(tmp_path, capsys):
+    import stat
+
+    conf = ROOT / "conf" / "secure.yaml"
+    assert main(["access", "init", "--conf", str(conf), "--dir", str(tmp_path / "c")]) == 0
+    made = {p.name: p for p in (tmp_path / "c").iterdir()}
+    assert sorted(made) == ["gateway.login", "operator.login", "users", "viewer.login"]
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in made.values())
+    assert stat.S_IMODE((tmp_path / "c").stat().st_mode) == 0o700
+    users = dict(line.split(":", 1) for line in made["users"].read_text().split())
+    assert made["viewer.login"].read_text().strip() == f"viewer:{users['viewer']}" and len(users["viewer"]) >= 24
+    before = made["users"].read_text()
+    capsys.readouterr()
+    assert main(["access", "init", "--conf", str(conf), "--dir", str(tmp_path / "c")]) == 1
+    assert "exists; remove it first (nothing was written)" in capsys.readouterr().err
+    assert made["users"].read_text() == before

@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "model": "rtc.cli.model:register",
     "calib": "rtc.cli.calib:register",
     "exp": "rtc.cli.exp:register",
+    "access": "rtc.cli.access:register",
 }
 
 

@@ -33,7 +33,7 @@ from rtc.gateway.keys import action_keys, liveliness_keys, read_keys, set_keys
 
 __all__ = [
     "ENV_CREDENTIALS", "SecurityError", "Credentials", "TlsFiles", "Security",
-    "check_private", "read_credentials", "read_users", "client_credentials", "access_control",
+    "check_private", "read_credentials", "read_users", "client_credentials", "access_control", "make_credentials",
 ]
 
 ENV_CREDENTIALS = "RTC_ZENOH_CREDENTIALS"  # path of a client's user:password file
@@ -314,37 +314,3 @@ def make_credentials(folder: Path | str, users: list[str]) -> dict[str, Path]:
         _write_private(paths[u], f"{u}:{w}\n")
     return paths
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m rtc.gateway.security init --conf FILE [--dir DIR]``: make the conf's credential files."""
-    import argparse
-    import sys
-
-    from rtc.config import load
-    from rtc.errors import RTCError
-
-    parser = argparse.ArgumentParser(prog="python -m rtc.gateway.security", description=main.__doc__)
-    parser.add_argument("command", choices=["init"])
-    parser.add_argument("--conf", required=True, help="a conf with zenoh.access (e.g. conf/secure.yaml)")
-    parser.add_argument("--dir", default=None, help="folder (default: the folder of zenoh.access.users)")
-    args = parser.parse_args(argv)
-    try:
-        conf = load(args.conf)
-        a = conf.zenoh.access
-        if not a.users and not args.dir:
-            raise SecurityError(f"{args.conf}: zenoh.access.users names no users file; give --dir")
-        folder = Path(args.dir) if args.dir else Path(a.users).parent
-        gw = [Path(a.gateway_credentials).stem] if a.gateway_credentials else []
-        paths = make_credentials(folder, list(dict.fromkeys([*a.viewers, *a.operators, *gw])))
-    except RTCError as exc:
-        print(f"security: {exc}", file=sys.stderr)
-        return 1
-    for what, p in paths.items():
-        print(f"{what:>10}  {p}")
-    if a.users and Path(a.users) != paths["users"]:
-        print(f"note: zenoh.access.users is {a.users}; point it at {paths['users']}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
