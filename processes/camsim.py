@@ -56,7 +56,8 @@ RENDER_WINDOW = 64          # renders whose longest time is the render estimate
 
 PARAMS = (
     Param("source", True, doc="light source on (false for darks)"),
-    Param("rate_hz", 1000.0, min=1.0, max=20000.0, doc="frame rate, Hz (takes effect at once)"),
+    Param("rate_hz", 1000.0, min=1.0, max=20000.0, unit="Hz", remote_min=10.0, remote_max=2000.0,
+          doc="frame rate, Hz (takes effect at once)"),
     Param("drift_days", 0.0, min=0.0, max=10000.0, unit="day",
           doc="simulated time of the lantern's drift (changes the transfer matrix; ~10 ms, frames skipped)"),
     Param("latency_frames", 2.2, min=0.0, max=LATENCY_MAX, doc="frames from the DM sample to the frame's release"),

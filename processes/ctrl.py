@@ -54,15 +54,15 @@ def make_params(conf):
     stroke = conf.optics.dm.stroke_um
     return (
         Param("loop", False, doc="loop closed (true) or open: the command is held"),
-        Param("gain", conf.control.gain, min=0.0, max=2.0, doc="integrator gain"),
+        Param("gain", conf.control.gain, min=0.0, max=2.0, remote_max=0.5, doc="integrator gain"),
         Param("leak", conf.control.leak, min=0.0, max=1.0, doc="integrator leak (1 = pure integrator)"),
-        Param("mode_gain", 1.0, min=0.0, max=10.0, size=n, doc="per-mode gain multiplier"),
+        Param("mode_gain", 1.0, min=0.0, max=10.0, remote_max=2.0, size=n, doc="per-mode gain multiplier"),
         Param("mode_leak", 1.0, min=0.0, max=1.0, size=n, doc="per-mode leak multiplier"),
         Param("zero", False, doc="true: zero the command once (reset to false by ctrl)"),
         Param("stroke_um", stroke, min=0.0, max=stroke, unit="um", doc="largest |surface| sent to the DM"),
-        Param("divergence_rad", conf.control.divergence_rad, min=0.01, max=100.0, unit="rad",
+        Param("divergence_rad", conf.control.divergence_rad, min=0.01, max=100.0, remote_max=5.0, unit="rad",
               doc="command RMS above which the watchdog opens the loop"),
-        Param("dm_stall_frames", 10, min=1, max=1_000_000, unit="frame",
+        Param("dm_stall_frames", 10, min=1, max=1_000_000, remote_max=100, unit="frame",
               doc="frames without a new DM map (dmcomb down) after which the command is held"),
     )
 

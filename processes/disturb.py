@@ -35,9 +35,10 @@ def make_params(conf):
     return (
         Param("on", True, doc="write the disturbance (false: the channel is flat, the process is held)"),
         Param("tc_frames", 1000.0, min=1.0, max=1e9, unit="frames", doc="AR(1) decorrelation time t_c"),
-        Param("amplitude", 0.0, min=0.0, max=AMP_MAX, size=n, unit="rad",
+        Param("amplitude", 0.0, min=0.0, max=AMP_MAX, remote_max=0.5, size=n, unit="rad",
               doc="stationary RMS of each mode's AR(1) part (0: mode not driven)"),
-        Param("static", 0.0, min=-AMP_MAX, max=AMP_MAX, size=n, unit="rad", doc="static offset of each mode"),
+        Param("static", 0.0, min=-AMP_MAX, max=AMP_MAX, remote_min=-0.5, remote_max=0.5, size=n, unit="rad",
+              doc="static offset of each mode"),
         Param("restart", False, doc="true: start the process again from the seed (reset to false)"),
         Param("steps", 0, min=0, max=2**53, readonly=True, doc="steps written since start"),
     )

@@ -22,7 +22,7 @@ from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_output, run_main, stream_name
 
 PARAMS = (
-    Param("rate_hz", 50.0, min=0.1, max=1000.0, unit="Hz", doc="image rate"),
+    Param("rate_hz", 50.0, min=0.1, max=1000.0, remote_max=100.0, unit="Hz", doc="image rate"),
     Param("on", True, doc="take images (false: hold the last)"),
 )
 
