@@ -158,13 +158,14 @@ def _bad_folders(conf, tmp_path) -> dict:
     """Folders that must be refused: a wrong shape, another conf's hash, nothing in it."""
     n = conf.control.nmodes
     shape = tmp_path / "shape"
-    write_products(conf, Calibration(cmat=np.ones((n + 1, 19), np.float32)), shape)
-    other = make_conf(tmp_path, overrides={"optics.lantern.f_number": 6.0})
+    other = make_conf(tmp_path, conf.loop.name, overrides={"control.nmodes": n + 1})
+    write_products(other, Calibration(cmat=np.ones((n + 1, 19), np.float32), meta={"kind": "measured"}), shape)
+    other = make_conf(tmp_path, conf.loop.name, overrides={"optics.lantern.f_number": 6.0})
     foreign = tmp_path / "foreign"
-    write_products(other, Calibration(cmat=np.ones((n, 19), np.float32)), foreign)
+    write_products(other, Calibration(cmat=np.ones((n, 19), np.float32), meta={"kind": "measured"}), foreign)
     empty = tmp_path / "empty"
     empty.mkdir()
-    return {"shape": (shape, "does not fit"), "foreign": (foreign, "another conf"), "empty": (empty, "none of")}
+    return {"shape": (shape, "NBASIS is 6"), "foreign": (foreign, "another conf"), "empty": (empty, "none of")}
 
 
 @pytest.mark.parametrize("case", ["shape", "foreign", "empty"])
@@ -180,9 +181,10 @@ def test_a_bad_calibration_folder_is_refused_and_changes_nothing(noisy_loop, tmp
 
 def test_rtc_calib_cm_refuses_a_response_matrix_of_another_basis(noisy_loop, tmp_path, capsys):
     conf = noisy_loop
-    write_products(conf, Calibration(rm=np.ones((19, 12), np.float32), meta={"basis": "lwe"}), tmp_path)
+    lwe = make_conf(tmp_path / "lwe", conf.loop.name, {"control.basis": "lwe", "control.nmodes": 12})
+    write_products(lwe, Calibration(rm=np.ones((19, 12), np.float32), meta={"kind": "measured"}), tmp_path / "c")
     cnt0, _ = _cmat(conf)
-    code = cli.main(["calib", "cm", "--conf", str(conf.path), "--dir", str(tmp_path)])
+    code = cli.main(["calib", "cm", "--conf", str(conf.path), "--dir", str(tmp_path / "c")])
     err = capsys.readouterr().err
     assert code == 1 and "rm.fits" in err and "lwe" in err, err
     assert _cmat(conf)[0] == cnt0

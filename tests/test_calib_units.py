@@ -7,6 +7,7 @@ from looptools import make_conf
 from rtc import optics
 from rtc.calib import measured
 from rtc.calib.acquire import Settings
+from rtc.calib import products
 from rtc.calib.products import Calibration, write_products
 from rtc.calib.session import LoopSession
 from rtc.calib.zonal import HadamardPlan, pupil_actuators
@@ -88,34 +89,38 @@ def test_a_session_on_a_loop_that_is_not_running_says_so(tmp_path):
 
 
 def test_a_response_matrix_of_another_basis_is_refused_naming_the_file(tmp_path):
-    conf = make_conf(tmp_path)
-    write_products(conf, Calibration(rm=np.ones((19, 12), np.float32), meta={"basis": "lwe"}), tmp_path)
+    conf = make_conf(tmp_path, "rmz")
+    lwe = make_conf(tmp_path / "lwe", "rmz", {"control.basis": "lwe", "control.nmodes": 12})
+    write_products(lwe, Calibration(rm=np.ones((19, 12), np.float32), meta={"kind": "measured"}), tmp_path / "c")
     with pytest.raises(CalibrationError, match=r"rm\.fits.*'lwe'"):
-        measured.read_rm(conf, tmp_path)
+        measured.read_rm(conf, tmp_path / "c")
 
 
 def test_a_response_matrix_of_another_conf_is_refused(tmp_path):
     conf = make_conf(tmp_path)
     other = make_conf(tmp_path, overrides={"optics.wavelength_um": 1.6})
     write_products(other, Calibration(rm=np.ones((19, conf.control.nmodes), np.float32),
-                                      meta={"basis": conf.control.basis}), tmp_path)
+                                      meta={"kind": "measured"}), tmp_path / "c")
     with pytest.raises(CalibrationError, match="another conf"):
-        measured.read_rm(conf, tmp_path)
+        measured.read_rm(conf, tmp_path / "c")
 
 
 def test_control_products_from_a_stored_response_matrix_carry_its_header(tmp_path, model):
     conf = make_conf(tmp_path, overrides={"control.nmodes": 20, "control.svd_modes": 12})
     modes = measured.basis_modes(conf, model)
     rm = model.jacobian(modes).astype(np.float32)
-    write_products(conf, Calibration(rm=rm, meta={"basis": "zernike", "amplrad": 0.05, "kind": "measured"}), tmp_path)
-    cal = measured.run_cm(conf, tmp_path, model=model, load=False)
+    folder = tmp_path / "c"
+    write_products(conf, Calibration(rm=rm, meta={"amplrad": 0.05, "kind": "measured"}), folder)
+    cal = measured.run_cm(conf, folder, model=model, load=False)
     assert cal.cmat.shape == (12, 19) and cal.dmmodes.shape == (12, 50, 50)
     # the 12 control modes are sensed back as themselves through the response matrix
     coeffs = np.stack([np.linalg.lstsq(modes.reshape(20, -1).T, m.ravel(), rcond=None)[0] for m in cal.dmmodes])
     assert cal.cmat @ rm @ coeffs.T == pytest.approx(np.eye(12), abs=1e-3)
     from astropy.io import fits
-    h = fits.getheader(tmp_path / "cmat.fits")
+    h = fits.getheader(folder / "cmat.fits")
     assert h["BASIS"] == "zernike" and h["AMPLRAD"] == 0.05 and h["NMODES"] == 12 and "DATE" in h and "CONFHASH" in h
+    assert h["SVDMODES"] == 12 and h["NBASIS"] == 20 and h["KIND"] == "measured" and h["LOOP"] == conf.loop.name
+    assert h["CTLHASH"] == products.control_hash(conf)
 
 
 @pytest.mark.parametrize("step", ["run_dark", "run_ref"])

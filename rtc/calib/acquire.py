@@ -28,7 +28,7 @@ from rtc.config import Section
 from rtc.errors import CalibrationError
 from rtc.control.pushpull import response_matrix
 
-__all__ = ["Settings", "measure_dark", "measure_ref", "measure_rm", "open_and_flatten"]
+__all__ = ["Settings", "measure_dark", "measure_ref", "measure_rm", "open_and_flatten", "check_finite"]
 
 
 @dataclass(frozen=True)
@@ -68,19 +68,29 @@ def open_and_flatten(s: LoopSession) -> None:
     s.flat()
 
 
+def check_finite(what: str, mean: np.ndarray, nonfinite: int, nframes: int) -> np.ndarray:
+    """Refuse an average that took non-finite frames (or is not finite): a faulty camera or wfsproc."""
+    if nonfinite or not np.isfinite(mean).all():
+        raise CalibrationError(f"{what}: {nonfinite} of {nframes} frames averaged held non-finite values (NaN or inf); "
+                               "the camera or wfsproc is faulty: nothing was written or loaded")
+    return mean
+
+
 def measure_dark(s: LoopSession, nframes: int, settle: int) -> np.ndarray:
-    """Mean detector frame with the source off, (H, W) float32 ADU."""
+    """Mean detector frame with the source off, (H, W) float32 ADU; refused if a frame is not finite."""
     s.set("camsim", "source", False)
     c = s.camera_frame()
-    return s.average("wfsim", nframes, after=c + settle).astype(np.float32)
+    dark = s.average("wfsim", nframes, after=c + settle).astype(np.float32)
+    return check_finite("dark", dark, s.nonfinite["wfsim"], nframes)
 
 
 def measure_ref(s: LoopSession, nframes: int, settle: int) -> np.ndarray:
-    """Mean normalised port fluxes of the flat DM, loop open, (19,) float32."""
+    """Mean normalised port fluxes of the flat DM, loop open, (19,) float32; refused if a frame is not finite."""
     open_and_flatten(s)
     s.set("wfsproc", "use_ref", False)
     c = s.flat()
-    return s.average("wfssig", nframes, after=c + settle).astype(np.float32)
+    ref = s.average("wfssig", nframes, after=c + settle).astype(np.float32)
+    return check_finite("reference", ref, s.nonfinite["wfssig"], nframes)
 
 
 def measure_rm(s: LoopSession, probes: np.ndarray, settings: Settings, quiet: bool = False,

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from rtc.calib import acquire
-from rtc.calib.products import Calibration, load_into_loop, read_products, write_products
+from rtc.calib.products import Calibration, load_into_loop, product_hdu, read_products, write_products
 from rtc.calib.session import LoopSession
 from rtc.calib.synthetic import control_from_rm
 from rtc.calib.zonal import HadamardPlan
-from rtc.config import Section, section_hash
+from rtc.config import Section
 from rtc.errors import CalibrationError
 
 __all__ = ["run_dark", "run_ref", "run_rm", "run_cm", "basis_modes", "read_rm"]
@@ -112,25 +112,18 @@ def run_rm(conf: Section, settings: acquire.Settings, folder=None, model=None, q
             "seconds": round(seconds, 3), "frames": frames}
     cal = Calibration(rm=rm.astype(np.float32), sv=np.linalg.svd(rm, compute_uv=False).astype(np.float32),
                       meta=meta)
-    out = write_products(conf, cal, _folder(conf, folder))
-    if plan is not None:
-        _write_zonal(conf, out, zonal, plan, meta)
+    extra = {"rmzonal.fits": _zonal_hdul(conf, zonal, plan, meta)} if plan is not None else None
+    write_products(conf, cal, _folder(conf, folder), extra=extra)
     return cal
 
 
-def _write_zonal(conf: Section, folder: Path, zonal: np.ndarray, plan: HadamardPlan, meta: dict) -> None:
+def _zonal_hdul(conf: Section, zonal: np.ndarray, plan: HadamardPlan, meta: dict):
+    """rmzonal.fits: the zonal response per um, with the probed actuators' indices in an extension."""
     from astropy.io import fits
 
-    hdu = fits.PrimaryHDU(zonal.astype(np.float32))
-    hdu.header["CONFHASH"] = section_hash(conf, "optics")
-    hdu.header["PRODUCT"] = "rmzonal"
+    hdu = product_hdu(conf, "rmzonal", np.ascontiguousarray(zonal, np.float32), meta)
     hdu.header["BUNIT"] = "signal/um"
-    for k, v in meta.items():
-        hdu.header[k.upper()[:8]] = v
-    hdul = fits.HDUList([hdu, fits.ImageHDU(plan.actuators.astype(np.int32), name="ACTUATORS")])
-    tmp = folder / "rmzonal.fits.tmp"
-    hdul.writeto(tmp, overwrite=True)
-    tmp.replace(folder / "rmzonal.fits")
+    return fits.HDUList([hdu, fits.ImageHDU(plan.actuators.astype(np.int32), name="ACTUATORS")])
 
 
 def read_rm(conf: Section, folder=None) -> tuple[np.ndarray, dict]:
@@ -138,15 +131,14 @@ def read_rm(conf: Section, folder=None) -> tuple[np.ndarray, dict]:
     from astropy.io import fits
 
     folder = _folder(conf, folder)
-    cal = read_products(folder, conf, keys=("rm",))  # CalibrationError if missing or another conf
+    cal = read_products(folder, conf, keys=("rm",))  # CalibrationError if missing, another conf or basis
     path = folder / "rm.fits"
-    header = dict(fits.getheader(path))
     want = (19, conf.control.nmodes)
-    if header.get("BASIS") != conf.control.basis or cal.rm.shape != want:
-        raise CalibrationError(f"{path}: response matrix of {header.get('BASIS')!r} with shape {cal.rm.shape}; "
-                               f"this conf controls {conf.control.basis!r} {conf.control.nmodes} modes, shape {want}: "
+    if cal.rm.shape != want:
+        raise CalibrationError(f"{path}: response matrix of shape {cal.rm.shape}; this conf controls "
+                               f"{conf.control.basis!r} {conf.control.nmodes} modes, shape {want}: "
                                "measure it again with rtc calib rm")
-    return cal.rm, header
+    return cal.rm, dict(fits.getheader(path))
 
 
 def run_cm(conf: Section, folder=None, model=None, load: bool = True) -> Calibration:
@@ -158,7 +150,7 @@ def run_cm(conf: Section, folder=None, model=None, load: bool = True) -> Calibra
     modes = basis_modes(conf, model)
     cmat, dmmodes, sv = control_from_rm(conf, rm.astype(np.float64), modes)
     c = conf.control
-    meta = {"kind": header.get("KIND", "measured"), "basis": c.basis, "nbasis": c.nmodes,
+    meta = {"kind": header["KIND"], "basis": c.basis, "nbasis": c.nmodes,
             "nmodes": int(np.asarray(cmat).shape[0]), "svdmodes": c.svd_modes, "reg": c.regularisation,
             "amplrad": header.get("AMPLRAD", 0.0), "rmdate": header.get("DATE", "")}
     cal = Calibration(cmat=np.asarray(cmat, np.float32), dmmodes=np.asarray(dmmodes, np.float32),

@@ -65,6 +65,7 @@ class LoopSession:
         self._old_handlers: dict[int, Any] = {}
         self._probe: streams.Stream | None = None
         self._last_cnt: dict[str, int] = {}
+        self.nonfinite: dict[str, int] = {}  # frames of the last `average` of each stream that held NaN or inf
         self._old_sched = None
 
     # ------------------------------------------------------------------ life cycle
@@ -188,6 +189,7 @@ class LoopSession:
         """Mean of the next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after`.
 
         Frames are taken as the stream's semaphore delivers them (never polled); each is used once.
+        ``nonfinite[short]`` is then the number of them that held a NaN or an inf.
 
         Returns
         -------
@@ -195,7 +197,7 @@ class LoopSession:
         """
         reader, s, buf = self._readers[short], self._streams[short], self._buf[short]
         acc = np.zeros(buf.shape, np.float64)
-        got = 0
+        got = bad = 0
         last = self._last_cnt.get(short, -1)
         while got < nframes:
             res = reader.wait(WAIT_S)
@@ -206,7 +208,10 @@ class LoopSession:
             if stamp.source_cnt <= after or stamp.cnt == last:
                 continue
             last = stamp.cnt
+            if not np.isfinite(buf).all():
+                bad += 1
             acc += buf
             got += 1
         self._last_cnt[short] = last
+        self.nonfinite[short] = bad
         return acc / nframes
