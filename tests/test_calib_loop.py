@@ -188,3 +188,19 @@ def test_rtc_calib_cm_refuses_a_response_matrix_of_another_basis(noisy_loop, tmp
     err = capsys.readouterr().err
     assert code == 1 and "rm.fits" in err and "lwe" in err, err
     assert _cmat(conf)[0] == cnt0
+
+
+@pytest.mark.xfail(strict=True, reason="mvm takes a calibration when {loop}_calgen moves (rtc.calib.products.Follower): "
+                                       "wired by the lead's loop rewrite (issue #13); remove this mark then")
+def test_mvm_takes_a_calibration_loaded_into_a_re_created_cmat_stream(noisy_loop):
+    # the fault: mvm holds the old segment of {loop}_cmat; a later calibration in a re-created
+    # stream is silently ignored (its counter never moves in mvm's mapping)
+    conf = noisy_loop
+    mvm = ParamBlock.open(conf.loop.name, "mvm")
+    try:
+        n0 = mvm.get("cmat_updates")
+        streams.remove(stream_name(conf, "cmat"))
+        load_into_loop(conf, synthetic_calibration(conf, optics.load_model(conf)))
+        wait_for(lambda: mvm.get("cmat_updates") > n0, 10, "mvm to take the control matrix of the new generation")
+    finally:
+        mvm.close()

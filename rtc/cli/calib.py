@@ -32,7 +32,7 @@ def _synthetic(args: argparse.Namespace) -> int:
         print(f"loop {conf.loop.name} is not running: nothing loaded (start it, then: rtc calib load {folder})")
         return 0
     written = load_into_loop(conf, cal)
-    print(f"loaded into {', '.join(written)}")
+    print(f"loaded into {', '.join(written)} (generation {cal.meta['generation']}, synthetic)")
     return 0
 
 
@@ -53,7 +53,8 @@ def _load(args: argparse.Namespace) -> int:
     if not loop_running(conf):
         raise CalibrationError(f"loop {conf.loop.name} is not running: start it first (scripts/start.sh)")
     written = load_into_loop(conf, cal)
-    print(f"loaded {', '.join(cal.meta['files'])} into {', '.join(written)}")
+    print(f"loaded {', '.join(cal.meta['files'])} ({cal.meta['kind']}) into {', '.join(written)} "
+          f"(generation {cal.meta['generation']})")
     return 0
 
 

@@ -1,7 +1,8 @@
 """What the experiments share: driving the running loop, recording it, projecting DM maps, output.
 
 An experiment runs beside a running loop (``scripts/start.sh CONF``): it loads a calibration into
-the loop, writes DM channels, sets ctrl's parameters, records streams at full rate, and writes
+the loop (measured by default, refused if there is none; synthetic only when asked, and then
+labelled so in its JSON and on its figure), writes DM channels, sets ctrl's parameters, records streams at full rate, and writes
 its numbers (``result.json``) and figure (``NAME.png``) under ``{run_dir}/exp/NAME/``.
 """
 
@@ -20,7 +21,8 @@ from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 __all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "regular_series", "project",
-           "load_calibration", "zero_channel", "expected_fraction"]
+           "load_calibration", "calibration_fields", "save_figure", "add_calib_option", "zero_channel",
+           "expected_fraction", "CALIB_DEFAULT"]
 
 
 class ExperimentError(RTCError):
@@ -54,6 +56,8 @@ def write_result(conf: Section, name: str, result: dict) -> Path:
     """Write ``result`` as JSON (NaN -> null) to ``{run_dir}/exp/{name}/result.json``; return the path."""
     path = out_dir(conf, name) / "result.json"
     path.write_text(json.dumps(_plain(result), indent=1))
+    if result.get("calibration_label"):
+        print(f"{name}: {result['calibration_label']}", flush=True)
     return path
 
 
@@ -70,43 +74,95 @@ def zero_channel(conf: Section, channel: int) -> None:
     write_channel(conf, channel, np.zeros((a, a), np.float32))
 
 
-def load_calibration(conf: Section, model, source: str = "auto"):
-    """Load a calibration into the running loop and return it.
+CALIB_DEFAULT = "stored"
+CALIB_HELP = ("stored (default): the measured calibration in the conf's calib_dir, refused if there is none | "
+              "measured: measure one on the loop now (rtc calib all) | synthetic: the optical model's Jacobian, "
+              "the run labelled synthetic | DIR: a calibration folder (labelled with its kind)")
+
+
+def add_calib_option(ap) -> None:
+    """The ``--calib`` option every experiment takes (`load_calibration`)."""
+    ap.add_argument("--calib", default=CALIB_DEFAULT, help=CALIB_HELP)
+
+
+def _no_measured(conf: Section, folder: Path, why: str) -> ExperimentError:
+    path = getattr(conf, "path", "CONF")
+    return ExperimentError(
+        f"no measured calibration for loop {conf.loop.name} in {folder} ({why}); measure one with "
+        f"`rtc calib all --conf {path}` (or run the experiment with --calib measured to measure it now), "
+        "or run it on the model with --calib synthetic (the results are then labelled synthetic)")
+
+
+def load_calibration(conf: Section, model, source: str = CALIB_DEFAULT, need=("cmat", "dmmodes")):
+    """Load a calibration into the running loop (one generation) and return it, labelled.
 
     Parameters
     ----------
     source : str
-        ``"synthetic"``: the model's Jacobian (rtc.calib.synthetic); a folder path: FITS products
-        made for this conf (e.g. a measured ``rtc calib rm/cm``); ``"auto"``: the conf's
-        ``calib_dir`` if it holds a control matrix for this loop, else synthetic; ``"measured"``:
+        ``"stored"``: the measured products in the conf's ``calib_dir`` (refused, with what to do,
+        if there are none, if they do not fit the loop or if they are synthetic); ``"measured"``:
         measure dark, reference, response and control matrix on the loop now (rtc.calib.measured,
-        the conf's calibration section), written to ``calib_dir``.
+        the conf's calibration section), into ``calib_dir``; ``"synthetic"``: the model's Jacobian
+        (rtc.calib.synthetic); a folder path: its products, with their kind.
+    need : products the experiment uses (refused if the calibration lacks one).
+
+    ``cal.meta`` then has ``kind`` (measured | synthetic, the control matrix's), ``source`` and
+    ``label``; `calibration_fields` gives what goes in the JSON, `save_figure` puts the label on the figure.
     """
     from rtc.calib.products import load_into_loop, read_products
     from rtc.calib.synthetic import synthetic_calibration
+    from rtc.errors import CalibrationError
 
-    if source == "auto":
-        folder = Path(conf.loop.calib_dir)
-        source = str(folder) if (folder / "cmat.fits").exists() else "synthetic"
+    keys = ("dark", "ref", "rm", "cmat", "dmmodes", "sv")
     if source == "synthetic":
         cal = synthetic_calibration(conf, model)
+        cal.meta["source"] = "the optical model's Jacobian"
     elif source == "measured":
         from rtc.calib import acquire, measured
 
         measured.run_dark(conf)
         measured.run_ref(conf)
         measured.run_rm(conf, acquire.Settings.from_conf(conf), model=model, quiet=True)
-        cal = measured.run_cm(conf, model=model, load=False)
-        cal.rm = measured.read_rm(conf)[0]
-        cal.meta["kind"] = "measured"
+        measured.run_cm(conf, model=model, load=False)
+        cal = read_products(conf.loop.calib_dir, conf, keys=keys)
+        cal.meta["source"] = f"measured now into {conf.loop.calib_dir}"
     else:
-        cal = read_products(source, conf, keys=("dark", "ref", "rm", "cmat", "dmmodes", "sv"))
-        if cal.cmat is None or cal.dmmodes is None:
-            raise ExperimentError(f"{source}: needs cmat.fits and dmmodes.fits for loop {conf.loop.name}")
-        cal.meta.setdefault("kind", "measured")
+        folder = Path(conf.loop.calib_dir if source == CALIB_DEFAULT else source)
+        try:
+            cal = read_products(folder, conf, keys=keys)
+        except CalibrationError as exc:
+            if source == CALIB_DEFAULT:
+                raise _no_measured(conf, folder, str(exc)) from None
+            raise
+        if source == CALIB_DEFAULT and cal.meta["kind"] != "measured":
+            raise _no_measured(conf, folder, f"its control matrix is {cal.meta['kind']}")
+        cal.meta["source"] = str(folder)
+    missing = [k for k in need if getattr(cal, k) is None]
+    if missing:
+        raise ExperimentError(f"calibration {cal.meta['source']}: no {', '.join(k + '.fits' for k in missing)} for "
+                              f"loop {conf.loop.name}; this experiment needs it")
     load_into_loop(conf, cal)
-    cal.meta["source"] = source
+    kinds = set(cal.meta.get("kinds", {}).values()) - {cal.meta["kind"]}
+    cal.meta["label"] = (f"{cal.meta['kind'].upper()} calibration: {cal.meta['source']}"
+                         + (f" ({cal.meta.get('date')})" if cal.meta.get("date") else "")
+                         + (f"; some products {', '.join(sorted(kinds))}" if kinds else ""))
     return cal
+
+
+def calibration_fields(cal) -> dict:
+    """What an experiment's JSON says of its calibration: kind (measured | synthetic), where from, when, generation."""
+    return {"calibration": cal.meta["kind"], "calibration_source": cal.meta.get("source"),
+            "calibration_date": cal.meta.get("date"), "calibration_kinds": cal.meta.get("kinds"),
+            "calibration_generation": cal.meta.get("generation"), "calibration_label": cal.meta.get("label")}
+
+
+def save_figure(fig, path, res: dict, **kw) -> None:
+    """Save an experiment's figure with its calibration written on it (in red when synthetic)."""
+    label = res.get("calibration_label") or f"calibration: {res.get('calibration', 'not used')}"
+    synthetic = res.get("calibration") == "synthetic"
+    fig.text(0.995, 0.005, label + (" (model, not a measurement)" if synthetic else ""), ha="right", va="bottom",
+             fontsize=7, color="red" if synthetic else "0.35")
+    fig.savefig(path, **{"dpi": 110, **kw})
 
 
 class Loop:

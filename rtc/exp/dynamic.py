@@ -22,7 +22,8 @@ import numpy as np
 from rtc.config import Section
 from rtc.control.psd import psd
 from rtc.control.tf import rejection, zero_db_frequency
-from rtc.exp.common import ExperimentError, Loop, load_calibration, out_dir, regular_series, write_result
+from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, ExperimentError, \
+    load_calibration, Loop, out_dir, regular_series, save_figure, write_result
 
 __all__ = ["run_dynamic", "analyse", "plot", "loop_latency", "log_bins", "zero_db_crossing"]
 
@@ -104,7 +105,7 @@ def _record(conf: Section, seconds: float) -> tuple[np.ndarray, int]:
 
 
 def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int = 4096,
-                settle_s: float = 2.0, calib: str = "auto") -> dict:
+                settle_s: float = 2.0, calib: str = CALIB_DEFAULT) -> dict:
     """Open- and closed-loop modal telemetry under the AR(1) disturbance; returns raw PSDs and analysis."""
     from rtc import optics
 
@@ -139,7 +140,7 @@ def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int 
     tau, tau_from = loop_latency(conf)
     res = {"rate_hz": rate, "Te_s": 1.0 / rate, "tau_s": tau, "tau_from": tau_from, "leak": leak,
            "gains": list(gains), "seconds": seconds, "nperseg": nperseg, "disturbance": how,
-           "calibration": cal.meta.get("source"), "nmodes": int(series["open"].shape[1]),
+           **calibration_fields(cal), "nmodes": int(series["open"].shape[1]),
            "filled_frames": {str(k): v for k, v in filled.items()},
            "open_rms_rad": np.sqrt(np.mean(series["open"] ** 2, axis=0))}
     f, p_open = psd(series["open"], rate, nperseg)
@@ -198,7 +199,7 @@ def plot(res: dict, path) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, res)
     plt.close(fig)
 
 
@@ -222,7 +223,7 @@ def main(argv=None) -> int:
     ap.add_argument("--conf", default="conf/dynamic.yaml")
     ap.add_argument("--quick", action="store_true", help="gain 0.2 only, 20 s, 2048-frame segments (tests)")
     ap.add_argument("--seconds", type=float, default=60.0, help="s of recording per loop state")
-    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    add_calib_option(ap)
     ap.add_argument("--reanalyse", action="store_true",
                     help="no new recording: redo the analysis of the last result.json (e.g. with a new latency.json)")
     args = ap.parse_args(argv)

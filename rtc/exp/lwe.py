@@ -3,8 +3,8 @@
 The loop controls the 12 LWE modes (piston, tip, tilt of each of the 4 segments; conf/lwe.yaml,
 Tikhonov regularisation 0.1). Reported:
 
-- the response of the 12 modes (the loop's response matrix: measured by push-pull if the loop was
-  calibrated on the bench, else the model's Jacobian; the model's is reported beside it) and the
+- the response of the 12 modes (the loop's response matrix: measured by push-pull, or the model's
+  Jacobian with ``--calib synthetic``, labelled so; the model's is reported beside it) and the
   number of the 11 degrees of freedom sensed, by the criterion: singular values of the 12-mode
   response at or above ``threshold`` (default 0.1 = the regularisation) times the largest. Below
   it the regularised reconstructor damps the direction (it is not corrected); the 12th direction,
@@ -22,8 +22,8 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import ExperimentError, Loop, expected_fraction, load_calibration, out_dir, write_result, \
-    zero_channel
+from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, expected_fraction, \
+    ExperimentError, load_calibration, Loop, out_dir, save_figure, write_result, zero_channel
 from rtc.exp.static import OFF_LINE, scan_point
 
 __all__ = ["run_lwe", "dof_sensed", "phase_projection", "PISTONS"]
@@ -52,7 +52,7 @@ def phase_projection(model, surface: np.ndarray, mode: np.ndarray) -> float:
 
 
 def run_lwe(conf: Section, pistons=PISTONS, amplitudes=FULL_AMPLITUDES, threshold: float = 0.1,
-            settle_s: float = 1.0, samples: int = 20, sample_s: float = 2.0, calib: str = "auto") -> dict:
+            settle_s: float = 1.0, samples: int = 20, sample_s: float = 2.0, calib: str = CALIB_DEFAULT) -> dict:
     """Sensed DOF and the segment-piston scans on the running LWE loop of `conf`."""
     from rtc import optics
     from rtc.control.inject import write_channel
@@ -62,9 +62,9 @@ def run_lwe(conf: Section, pistons=PISTONS, amplitudes=FULL_AMPLITUDES, threshol
                               f"this conf has {conf.control.basis!r} {conf.control.nmodes} (use conf/lwe.yaml)")
     model = optics.load_model(conf)
     basis = optics.modes.lwe(model)
-    cal = load_calibration(conf, model, calib)
+    cal = load_calibration(conf, model, calib, need=("cmat", "dmmodes", "rm"))  # the loop's own response
     rm_model = model.jacobian(basis)
-    rm = np.asarray(cal.rm, np.float64) if cal.rm is not None else rm_model
+    rm = np.asarray(cal.rm, np.float64)
     n_sensed, rel = dof_sensed(rm, threshold)
     n_model, rel_model = dof_sensed(rm_model, threshold)
     loop = Loop(conf)
@@ -107,7 +107,7 @@ def run_lwe(conf: Section, pistons=PISTONS, amplitudes=FULL_AMPLITUDES, threshol
             "fraction": float(x @ y / (x @ x)) if len(x) else float("nan"),
             "under_correction": float(1 - (x @ y / (x @ x)) / frac) if len(x) else float("nan"),
             "stable_amplitudes": stable, "all_stable": len(stable) == len(pts)}
-    return {"gain": gain, "leak": leak, "expected_fraction": frac, "calibration": cal.meta.get("source"),
+    return {"gain": gain, "leak": leak, "expected_fraction": frac, **calibration_fields(cal),
             "threshold": threshold, "dof_sensed": n_sensed, "dof_sensed_model": n_model,
             "dof_at_thresholds": {str(t): int(np.count_nonzero(rel >= t)) for t in (0.05, 0.1, 0.2, 0.3, 0.5)},
             "sv_relative": rel, "sv_relative_model": rel_model, "points": points, "per_segment": per_segment,
@@ -150,7 +150,7 @@ def plot(res: dict, path) -> None:
             a.set_yticks([])
         fig.colorbar(im, ax=ax[3], shrink=0.8, label="rad")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, res)
     plt.close(fig)
 
 
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     ap.add_argument("--conf", default="conf/lwe.yaml")
     ap.add_argument("--quick", action="store_true", help="segment 1 only, 4 small amplitudes (tests)")
     ap.add_argument("--threshold", type=float, default=0.1, help="s/s_max above which a DOF counts as sensed")
-    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    add_calib_option(ap)
     args = ap.parse_args(argv)
     conf = config.load(args.conf)
     if args.quick:

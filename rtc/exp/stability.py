@@ -28,7 +28,8 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import ExperimentError, Loop, load_calibration, out_dir, write_result, zero_channel
+from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, ExperimentError, \
+    load_calibration, Loop, out_dir, save_figure, write_result, zero_channel
 
 __all__ = ["run_stability", "selfrm", "fit_selfrm", "model_selfrm", "numerical_jacobian"]
 
@@ -190,7 +191,7 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
 
 
 def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0.1, half_period: int = 50,
-                  cycles: int = 4, settle_s: float = 1.0, selfrm_leak: float = 0.6, calib: str = "auto") -> dict:
+                  cycles: int = 4, settle_s: float = 1.0, selfrm_leak: float = 0.6, calib: str = CALIB_DEFAULT) -> dict:
     """selfRM at each simulated drift time; measured and modelled err = |A0+ An - I|_F."""
     from rtc import optics
     from rtc.optics.drift import drifted_transfer
@@ -239,7 +240,7 @@ def run_stability(conf: Section, days=(0.0, 1.0, 3.0, 7.0), amplitude: float = 0
         loop.cam.set("drift_days", 0.0)
         loop.ctrl.set("leak", conf.control.leak)
         loop.close()
-    return {"nmodes": n, "calibration": cal.meta.get("source"), "drift_per_day": rate_per_day,
+    return {"nmodes": n, **calibration_fields(cal), "drift_per_day": rate_per_day,
             "amplitude_rad": amplitude, "half_period_frames": half_period, "cycles": cycles,
             "gain": conf.control.gain, "selfrm_leak": selfrm_leak, "rows": rows}
 
@@ -273,7 +274,7 @@ def plot(res: dict, path) -> None:
         a.set_xlabel("injected control mode")
     ax[1].set_ylabel("measured control mode")
     fig.colorbar(im, ax=ax[1:], shrink=0.8)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    save_figure(fig, path, res, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -287,7 +288,7 @@ def main(argv=None) -> int:
     ap.add_argument("--conf", default="conf/stability.yaml")
     ap.add_argument("--quick", action="store_true", help="7 days only, 2 probe cycles (tests)")
     ap.add_argument("--days", default="0,1,3,7", help="simulated drift times, days, comma separated")
-    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    add_calib_option(ap)
     args = ap.parse_args(argv)
     conf = config.load(args.conf)
     if args.quick:

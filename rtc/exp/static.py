@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import ExperimentError, Loop, expected_fraction, load_calibration, out_dir, project, \
-    write_result, zero_channel
+from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, expected_fraction, \
+    ExperimentError, load_calibration, Loop, out_dir, project, save_figure, write_result, zero_channel
 
 __all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES"]
 
@@ -58,7 +58,7 @@ def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray
 
 
 def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES, settle_s: float = 1.0,
-               samples: int = 20, sample_s: float = 2.0, calib: str = "auto") -> dict:
+               samples: int = 20, sample_s: float = 2.0, calib: str = CALIB_DEFAULT) -> dict:
     """Run the scan on the running loop of `conf`; return the raw points and the analysis."""
     from rtc import optics
     from rtc.control.inject import modal_surface
@@ -88,7 +88,7 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
         loop.open_loop(zero=True)
         loop.close()
     res = {"gain": gain, "leak": leak, "expected_fraction": expected_fraction(gain, leak),
-           "calibration": cal.meta.get("source"), "modes": list(modes), "amplitudes": list(amplitudes),
+           **calibration_fields(cal), "modes": list(modes), "amplitudes": list(amplitudes),
            "settle_s": settle_s, "samples": samples, "sample_s": sample_s, "points": points}
     res.update(analyse(res))
     return res
@@ -163,7 +163,7 @@ def plot(res: dict, path) -> None:
     axes[0][0].set_ylabel("correction applied (sign flipped), rad RMS")
     axes[0][0].legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, res)
     plt.close(fig)
 
 
@@ -176,7 +176,7 @@ def summary(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    """``rtc exp static --conf FILE [--quick] [--calib auto|synthetic|DIR]``."""
+    """``rtc exp static --conf FILE [--quick] [--calib stored|measured|synthetic|DIR]``."""
     import argparse
 
     from rtc import config
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="rtc exp static", description=__doc__.splitlines()[0])
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
     ap.add_argument("--quick", action="store_true", help="tilt only, 4 small amplitudes, short samples (tests)")
-    ap.add_argument("--calib", default="auto", help="auto | synthetic | a calibration folder")
+    add_calib_option(ap)
     args = ap.parse_args(argv)
     conf = config.load(args.conf)
     if args.quick:
