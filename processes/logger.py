@@ -5,8 +5,11 @@ Runs beside the loop (``scripts/start.sh CONF logger``) and waits, idle, until i
 ``logger.streams`` for ``seconds`` (or ``frames`` of the first stream) into
 ``{run_dir}/rec/YYYYmmdd-HHMMSS/`` in the layout of `rtc.ops.record` (``NAME.npy`` frames,
 ``NAME_stamps.npy`` counters and times, ``meta.json``), sets ``record`` back to false and
-reports the frames and the gaps (frames it could not take) in its status. Setting ``record`` to
-false during a recording ends it early and keeps what was taken.
+reports the frames, the gaps (frames it could not take) and the drops (frames its bounded disk
+queue could not hold) in its status. Setting ``record`` to false during a recording, or stopping
+the logger (SIGTERM), ends it early and keeps what was taken, marked complete; a logger killed
+(SIGKILL) leaves every frame flushed before (at most `rtc.ops.record.FLUSH_S` earlier), with its
+stamps, in a recording marked ``"complete": false`` that `rtc.ops.record.load` opens.
 
 Extra options, for a run by hand::
 
@@ -87,19 +90,20 @@ def _one_recording(rt: RTProcess, names: list[str], root: Path) -> dict:
     recs = box["recs"]
     total = sum(len(r) for r in recs.values())
     gaps = sum(r.gaps for r in recs.values())
-    return {"folder": folder, "frames": total, "gaps": gaps,
+    dropped = sum(r.meta.get("dropped", 0) for r in recs.values())
+    return {"folder": folder, "frames": total, "gaps": gaps, "dropped": dropped,
             "per_stream": {n: (len(r), r.gaps) for n, r in recs.items()}}
 
 
 def main(argv=None) -> int:
     opts, rest = _options(argv)
-    rt = RTProcess("logger", PARAMS, rest, extra=("recording", "frames", "gaps", "last_gaps"),
+    rt = RTProcess("logger", PARAMS, rest, extra=("recording", "frames", "gaps", "last_gaps", "dropped"),
                    initial=lambda c: {"seconds": c.logger.seconds, "frames": c.logger.frames, "record": opts.now},
                    description=__doc__.splitlines()[0])
     conf = rt.conf
     names = [n for n in (opts.streams.split(",") if opts.streams else conf.logger.streams) if n]
     root = Path(opts.out) if opts.out else Path(conf.loop.run_dir) / "rec"
-    count = frames_total = gaps_total = 0
+    count = frames_total = gaps_total = dropped_total = 0
     rt.running_now()
     idle = f"idle: set logger.record true to record {', '.join(names)}"
     rt.status.set_state("running", idle)
@@ -120,14 +124,17 @@ def main(argv=None) -> int:
         count += 1
         frames_total += res["frames"]
         gaps_total += res["gaps"]
+        dropped_total += res["dropped"]
         rt.params.set_internal("recordings", count)
         rt.params.set_internal("record", False)
         rt.status.set_extra("frames", frames_total)
         rt.status.set_extra("gaps", gaps_total)
         rt.status.set_extra("last_gaps", res["gaps"])
+        rt.status.set_extra("dropped", dropped_total)
         per = ", ".join(f"{n} {k} frames, {g} gaps" for n, (k, g) in res["per_stream"].items())
         rt.log.info("recorded %s: %s", res["folder"], per)
-        rt.status.set_state("running", f"wrote {res['folder']} ({res['frames']} frames, {res['gaps']} gaps); " + idle)
+        rt.status.set_state("running", f"wrote {res['folder']} ({res['frames']} frames, {res['gaps']} gaps, "
+                                       f"{res['dropped']} dropped); " + idle)
         if opts.once:
             break
     rt.close()

@@ -1,15 +1,30 @@
-"""Full-rate recordings of streams: every frame with its counter and stamps, gaps counted.
+"""Full-rate recordings of streams: every frame with its counter and stamps, gaps counted, crash-safe.
 
 A recording is a folder an AO engineer opens with numpy alone (``np.load``)::
 
-    meta.json            what was recorded: loop, conf, streams, frames, gaps, times, this layout
+    meta.json            what was recorded: loop, conf, streams, frames, gaps, drops, times, this layout,
+                         and "complete" (false until the recorder closed it cleanly)
     NAME.npy             (N, *shape) frames of stream NAME, in the stream's dtype
     NAME_stamps.npy      (N, 4) int64, one row per frame: cnt (the stream's frames_written),
                          write_time_ns, source_cnt, source_time_ns (CLOCK_MONOTONIC ns)
 
 NAME is the full stream name (``pl0_wfssig``, ``dm00disp``). Frames are in the order written;
 ``diff(cnt) - 1`` is the number of frames the recorder could not take between two rows (a gap),
-which ``meta.json`` also lists. `load` gives the same `Recording` objects `record` returns.
+which ``meta.json`` also lists. `load` gives the same `Recording` objects `record` returns, for a
+complete recording and for one whose recorder was killed.
+
+**Crash safety.** ``meta.json`` is written first, atomically (a temporary file opened
+``O_CREAT|O_EXCL|O_NOFOLLOW``, fsynced, renamed), with ``"complete": false`` and every stream's
+file names, shape and dtype. Frames and stamps are streamed to their two ``.npy`` files by a disk
+writer per stream, at least every `FLUSH_S` (and every `CHUNK` frames); after each flush the writer
+rewrites both files' fixed-size headers with the count they now hold, data first. A recorder killed
+at any moment (SIGKILL) leaves every frame up to its last flush readable, with its stamps: `load`
+takes the smaller of the two counts. A clean close fsyncs both files, then rewrites
+``meta.json`` with ``"complete": true`` and the totals.
+
+**Bounded queue.** Each disk writer's queue holds at most `QUEUE_BYTES` of frames; a chunk that
+would exceed it is dropped, and its frames counted (``dropped`` per stream and in total in
+``meta.json``, the logger's status): they show as gaps in ``cnt``, never as invented data.
 
 `record` runs in the caller's process: one recorder thread with one `streams.Reader` on every
 stream (it blocks on the semaphore, never polls), and with a folder a disk-writer thread per
@@ -33,15 +48,18 @@ from typing import Sequence
 import numpy as np
 
 import streams
+from rtc.durable import create_exclusive, fsync_dir, write_atomic
 from rtc.errors import RTCError
 
-__all__ = ["Recording", "record", "load", "save", "resolve_names", "STAMP_COLUMNS"]
+__all__ = ["Recording", "record", "load", "save", "read_meta", "resolve_names", "STAMP_COLUMNS"]
 
 STAMP_COLUMNS = ("cnt", "write_time_ns", "source_cnt", "source_time_ns")
 FORMAT = "plwfs-rtc recording"
-VERSION = 1
+VERSION = 2           # 2: meta first (complete false), frames and stamps streamed; `load` reads 1 and 2
 CHUNK = 1024          # frames per buffer handed to the writer
-HEADER_BYTES = 256    # fixed .npy header size, rewritten with the final shape at the end
+FLUSH_S = 0.25        # s: frames taken are handed to the disk at least this often
+QUEUE_BYTES = 64 << 20  # bytes of frames a stream's disk queue may hold; beyond, chunks are dropped (counted)
+HEADER_BYTES = 256    # fixed .npy header size, rewritten in place with the count after each flush
 GAP_LIST_MAX = 100    # gaps itemised in meta.json (all are counted)
 HISTORY_CHUNK = 256   # frames fetched from a history ring per call
 
@@ -84,6 +102,11 @@ class Recording:
 
     def __len__(self) -> int:
         return len(self.stamps)
+
+    @property
+    def complete(self) -> bool:
+        """False for a recording whose recorder died before closing it (it holds what was flushed)."""
+        return bool(self.meta.get("complete", True))
 
 
 def _exists(name: str) -> bool:
@@ -131,18 +154,47 @@ def _set_priority(priority: int) -> None:
 
 
 class _DiskSink:
-    """Frames of one stream appended to NAME.npy by a writer thread; header fixed at close."""
+    """Frames and stamps of one stream streamed to NAME.npy and NAME_stamps.npy by a writer thread.
 
-    def __init__(self, path: Path, dtype: np.dtype, frame_shape: tuple, priority: int = 0):
-        self.path, self.dtype, self.frame_shape = path, dtype, frame_shape
-        self.priority = priority
-        self.f = open(path, "wb")
-        self.f.write(_npy_header(dtype, (0, *frame_shape)))
-        self.q: queue.Queue = queue.Queue()
+    After each chunk both headers are rewritten with the count written (data first), so the files
+    are valid .npy files of every flushed frame at any moment; `close` fsyncs them.
+    """
+
+    def __init__(self, folder: Path, name: str, dtype: np.dtype, frame_shape: tuple, priority: int = 0,
+                 queue_bytes: int = QUEUE_BYTES, start: bool = True):
+        self.dtype, self.frame_shape, self.priority = dtype, frame_shape, priority
+        self.paths = (folder / f"{name}.npy", folder / f"{name}_stamps.npy")
+        self.shapes = (frame_shape, (4,))
+        self.dtypes = (np.dtype(dtype), np.dtype(np.int64))
+        self.fds: list[int] = []
+        try:
+            for path in self.paths:
+                self.fds.append(create_exclusive(path))
+        except FileExistsError:
+            self._close_fds()
+            raise RTCError(f"{folder}: already holds a recording of {name}; record into a new folder") from None
+        self.offsets = [HEADER_BYTES, HEADER_BYTES]
         self.n = 0
+        self._headers(0)
+        self.q: queue.Queue = queue.Queue()
+        self.queue_bytes, self.queued = queue_bytes, 0
+        self.lock = threading.Lock()
+        self.dropped = 0
         self.error: Exception | None = None
-        self.thread = threading.Thread(target=self._run, name=f"write {path.name}", daemon=True)
-        self.thread.start()
+        self.thread = threading.Thread(target=self._run, name=f"write {self.paths[0].name}", daemon=True)
+        if start:
+            self.thread.start()
+
+    def _headers(self, n: int) -> None:
+        for fd, dt, shape in zip(self.fds, self.dtypes, self.shapes):
+            os.pwrite(fd, _npy_header(dt, (n, *shape)), 0)
+
+    def _append(self, i: int, arr: np.ndarray) -> None:
+        view = memoryview(np.ascontiguousarray(arr)).cast("B")
+        while view:
+            k = os.pwrite(self.fds[i], view, self.offsets[i])
+            self.offsets[i] += k
+            view = view[k:]
 
     def _run(self) -> None:
         _set_priority(self.priority)  # a preempted writer holding the GIL would stall the recorder
@@ -150,35 +202,60 @@ class _DiskSink:
             item = self.q.get()
             if item is None:
                 return
+            data, stamps = item
             try:
-                self.f.write(memoryview(np.ascontiguousarray(item)).cast("B"))
-                self.n += len(item)
+                if self.error is None:
+                    self._append(0, data)
+                    self._append(1, stamps)
+                    self.n += len(stamps)
+                    self._headers(self.n)  # data header first: a reader takes the smaller count
             except Exception as exc:  # disk full ...: reported by close()
                 self.error = exc
+            with self.lock:
+                self.queued -= data.nbytes
 
-    def put(self, chunk: np.ndarray) -> None:
-        self.q.put(chunk)
+    def put(self, data: np.ndarray, stamps: np.ndarray) -> None:
+        """Queue a chunk for the disk, or drop it (counted) if the queue holds `queue_bytes` already."""
+        with self.lock:
+            if self.queued and self.queued + data.nbytes > self.queue_bytes:
+                self.dropped += len(stamps)
+                return
+            self.queued += data.nbytes
+        self.q.put((data, stamps))
 
-    def close(self) -> np.ndarray:
+    def _close_fds(self) -> None:
+        for fd in self.fds:
+            os.close(fd)
+        self.fds = []
+
+    def close(self) -> tuple[np.ndarray, np.ndarray]:
+        """Write what is queued, fsync both files; the frames and stamps (memory maps)."""
         self.q.put(None)
+        if not self.thread.is_alive() and self.thread.ident is None:
+            self.thread.start()
         self.thread.join()
-        self.f.seek(0)
-        self.f.write(_npy_header(self.dtype, (self.n, *self.frame_shape)))
-        self.f.close()
+        try:
+            for fd in self.fds:
+                os.fsync(fd)
+        finally:
+            self._close_fds()
         if self.error is not None:
-            raise RTCError(f"writing {self.path} failed: {self.error}")
-        return np.load(self.path, mmap_mode="r")
+            raise RTCError(f"writing {self.paths[0]} failed: {self.error}")
+        return _open_pair(*self.paths, mmap=True)
 
 
 class _MemSink:
     def __init__(self, dtype: np.dtype, frame_shape: tuple):
         self.chunks: list[np.ndarray] = [np.empty((0, *frame_shape), dtype)]
+        self.stamps: list[np.ndarray] = [np.empty((0, 4), np.int64)]
+        self.dropped = 0
 
-    def put(self, chunk: np.ndarray) -> None:
-        self.chunks.append(chunk)
+    def put(self, data: np.ndarray, stamps: np.ndarray) -> None:
+        self.chunks.append(data)
+        self.stamps.append(stamps)
 
-    def close(self) -> np.ndarray:
-        return np.concatenate(self.chunks)
+    def close(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.concatenate(self.chunks), np.concatenate(self.stamps)
 
 
 class _Track:
@@ -190,13 +267,17 @@ class _Track:
     latest frame, and frames overwritten meanwhile are gaps.
     """
 
-    def __init__(self, name: str, sink_dir: Path | None, priority: int):
+    def __init__(self, name: str, sink_dir: Path | None, priority: int, queue_bytes: int = QUEUE_BYTES):
         self.stream = s = streams.open(name)
         self.name = name
-        self.sink = _DiskSink(sink_dir / f"{name}.npy", s.dtype, s.shape, priority) if sink_dir else _MemSink(s.dtype, s.shape)
+        self.sink = (_DiskSink(sink_dir, name, s.dtype, s.shape, priority, queue_bytes) if sink_dir
+                     else _MemSink(s.dtype, s.shape))
         self.buf = np.empty((CHUNK, *s.shape), s.dtype)
+        self.sbuf = np.empty((CHUNK, 4), np.int64)
         self.i = 0
-        self.stamps: list[tuple] = []
+        self.count = 0          # frames kept (handed to the sink or in buf)
+        self.last_time = 0      # write time of the last frame kept
+        self.t_flush = time.monotonic_ns()
         self.t_stop: int | None = None
         self.frames: int | None = None
         self.done = False
@@ -229,23 +310,38 @@ class _Track:
         if self.t_stop is not None and stamp[1] >= self.t_stop:
             self.done = True
             return
-        self.stamps.append(stamp)
+        self.sbuf[self.i] = stamp
         self.i += 1
-        if self.i == CHUNK:
-            self.sink.put(self.buf)
-            self.buf = np.empty_like(self.buf)
-            self.i = 0
-        if self.frames is not None and len(self.stamps) >= self.frames:
+        self.count += 1
+        self.last_time = stamp[1]
+        if self.i == CHUNK or stamp[1] - self.t_flush >= FLUSH_S * 1e9:
+            self.flush(stamp[1])
+        if self.frames is not None and self.count >= self.frames:
             self.done = True
 
+    def flush(self, now: int) -> None:
+        """Hand the frames taken since the last flush to the sink (the disk writer)."""
+        self.t_flush = now
+        if not self.i:
+            return
+        if self.i == CHUNK:
+            self.sink.put(self.buf, self.sbuf)
+            self.buf, self.sbuf = np.empty_like(self.buf), np.empty_like(self.sbuf)
+        else:
+            self.sink.put(self.buf[: self.i].copy(), self.sbuf[: self.i].copy())
+        self.i = 0
+
+    def flush_due(self, now: int) -> None:
+        if self.i and now - self.t_flush >= FLUSH_S * 1e9:
+            self.flush(now)
+
     def finish(self) -> Recording:
-        self.sink.put(self.buf[: self.i].copy())
+        self.flush(time.monotonic_ns())
         self.stream.close()
-        data = self.sink.close()
-        stamps = np.array(self.stamps, dtype=np.int64).reshape(-1, 4)
-        rec = Recording(self.name, data, stamps)
+        data, stamps = self.sink.close()
+        rec = Recording(self.name, data, np.asarray(stamps))
         rec.meta = {"shape": list(data.shape[1:]), "dtype": str(data.dtype), "frames": len(rec),
-                    "gaps": rec.gaps, "gap_list": rec.gap_list()[:GAP_LIST_MAX]}
+                    "gaps": rec.gaps, "dropped": self.sink.dropped, "gap_list": rec.gap_list()[:GAP_LIST_MAX]}
         return rec
 
 
@@ -280,7 +376,7 @@ class _Recorder(threading.Thread):
     def _end_others(self) -> None:
         """The first stream took its last frame: the others stop at the same write time."""
         first = self.tracks[0]
-        end = first.stamps[-1][1] + 1 if first.stamps else time.monotonic_ns()
+        end = first.last_time + 1 if first.count else time.monotonic_ns()
         for t in self.tracks[1:]:
             if t.t_stop is None or t.t_stop > end:
                 t.t_stop = end
@@ -297,6 +393,9 @@ class _Recorder(threading.Thread):
                 if not t.done and t.t_stop is not None and now > t.t_stop + 200_000_000:
                     t.done = True
             res = rd.wait(0.05)  # a signal landing on this wait returns TIMEOUT (streams.Reader)
+            now = time.monotonic_ns()
+            for t in tracks:  # frames of a quiet stream reach the disk within FLUSH_S too
+                t.flush_due(now)
             if res.status == streams.TIMEOUT:
                 continue
             if res.status != streams.OK:
@@ -314,7 +413,7 @@ class _Recorder(threading.Thread):
 # ----------------------------------------------------------------------------- public
 def record(conf, names: Sequence[str], frames: int | None = None, seconds: float | None = None,
            folder: str | Path | None = None, priority: int | None = None, stop: threading.Event | None = None,
-           timeout: float | None = None) -> dict[str, Recording]:
+           timeout: float | None = None, queue_bytes: int = QUEUE_BYTES) -> dict[str, Recording]:
     """Record streams of a running loop at full rate.
 
     Parameters
@@ -328,8 +427,8 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
     seconds : float, optional
         Record every frame written during this many seconds (one of `frames`, `seconds` is needed).
     folder : str or Path, optional
-        Write the recording there (the layout of the module doc) as it comes; the returned
-        arrays are then read-only memory maps of the files. None: keep it in memory.
+        Write the recording there (the layout of the module doc) as it comes, crash-safe; the
+        returned arrays are then read-only memory maps of the files. None: keep it in memory.
     priority : int, optional
         SCHED_FIFO priority of the recording thread (0: time-shared; default conf.loop.rt_priority,
         as the loop's processes: on a loaded machine a time-shared recorder misses frames). The
@@ -338,6 +437,9 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
         Set it to end the recording early (what was taken is kept).
     timeout : float, optional
         s: fail if a `frames` recording is not done by then (default: 10 s + 2 s per 1000 frames).
+    queue_bytes : int
+        With a folder: bytes of frames each stream's disk queue may hold before chunks are dropped
+        (counted as ``dropped``, seen as gaps).
 
     Returns
     -------
@@ -356,12 +458,26 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
     if folder is not None:
         sink_dir = Path(folder)
         sink_dir.mkdir(parents=True, exist_ok=True)
+        if (sink_dir / "meta.json").exists():
+            raise RTCError(f"{sink_dir}: already holds a recording; record into a new folder")
     prio = conf.loop.rt_priority if priority is None else int(priority)
-    tracks = [_Track(n, sink_dir, prio) for n in full]
-    rec_thread = _Recorder(tracks, prio)
+    tracks: list[_Track] = []
+    try:
+        for n in full:
+            tracks.append(_Track(n, sink_dir, prio, queue_bytes))
+        rec_thread = _Recorder(tracks, prio)
+    except BaseException:
+        for t in tracks:
+            t.finish()
+        raise
     first = tracks[0]
     t0 = time.monotonic_ns()
     rec_thread.t_start = t0
+    meta = None
+    if sink_dir is not None:  # first, atomically: a recorder killed from now on leaves a readable, partial recording
+        meta = _base_meta(conf, {"frames": frames, "seconds": seconds}, t0)
+        meta["streams"] = {t.name: _stream_entry(t.name, t.stream.shape, t.stream.dtype) for t in tracks}
+        write_atomic(sink_dir / "meta.json", json.dumps(meta, indent=1))
     if seconds is not None:
         for t in tracks:
             t.t_stop = t0 + int(seconds * 1e9)
@@ -378,57 +494,116 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
         rec_thread.stop_now.set()
     rec_thread.join()
     recs = {t.name: t.finish() for t in tracks}
+    error = None
     if rec_thread.error is not None:
-        raise RTCError(f"record: {rec_thread.error}")
-    if frames is not None and len(recs[full[0]]) < frames and not (stop is not None and stop.is_set()):
-        raise RTCError(f"record: {full[0]} gave {len(recs[full[0]])} of {frames} frames within {limit:.0f} s")
-    if seconds is not None and rec_thread.ended_early and not (stop is not None and stop.is_set()):
-        raise RTCError(f"record: the recording of {seconds:g} s did not end within {limit:.0f} s")
-    if sink_dir is not None:
-        _write_meta(conf, recs, sink_dir, {"frames": frames, "seconds": seconds}, t0)
+        error = f"record: {rec_thread.error}"
+    elif frames is not None and len(recs[full[0]]) < frames and not (stop is not None and stop.is_set()):
+        error = f"record: {full[0]} gave {len(recs[full[0]])} of {frames} frames within {limit:.0f} s"
+    elif seconds is not None and rec_thread.ended_early and not (stop is not None and stop.is_set()):
+        error = f"record: the recording of {seconds:g} s did not end within {limit:.0f} s"
+    if meta is not None:
+        _finish_meta(meta, recs, sink_dir, error, ended_early=rec_thread.ended_early)
+    if error is not None:
+        raise RTCError(error)
     return recs
 
 
-def _write_meta(conf, recs: dict[str, Recording], folder: Path, requested: dict, t0: int) -> None:
-    for name, rec in recs.items():
-        np.save(folder / f"{name}_stamps.npy", rec.stamps)
-        rec.meta.update(file=f"{name}.npy", stamps=f"{name}_stamps.npy")
-    meta = {
-        "format": FORMAT, "version": VERSION,
-        "layout": {"NAME.npy": "(N, *shape) frames", "NAME_stamps.npy": "(N, 4) int64: " + ", ".join(STAMP_COLUMNS)},
+def _base_meta(conf, requested: dict, t0: int) -> dict:
+    return {
+        "format": FORMAT, "version": VERSION, "complete": False,
+        "layout": {"NAME.npy": "(N, *shape) frames", "NAME_stamps.npy": "(N, 4) int64: " + ", ".join(STAMP_COLUMNS),
+                   "complete": "false until the recorder closed the files cleanly (a killed recorder leaves "
+                               "every flushed frame; the smaller of the two .npy counts is valid)"},
         "loop": conf.loop.name, "conf": str(getattr(conf, "path", "")) if "path" in conf else "",
         "rate_hz": conf.loop.rate_hz, "requested": requested, "started_ns": t0,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "streams": {n: r.meta for n, r in recs.items()},
-        "gaps": int(sum(r.gaps for r in recs.values())),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "streams": {},
     }
-    (folder / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+def _stream_entry(name: str, shape, dtype) -> dict:
+    return {"file": f"{name}.npy", "stamps": f"{name}_stamps.npy", "shape": list(shape), "dtype": str(np.dtype(dtype))}
+
+
+def _finish_meta(meta: dict, recs: dict[str, Recording], folder: Path, error: str | None,
+                 ended_early: bool = False) -> None:
+    """Rewrite meta.json atomically: complete, with the totals (the files are fsynced already)."""
+    for name, rec in recs.items():
+        meta["streams"][name] = {**meta["streams"].get(name, {}), **rec.meta}
+        rec.meta = meta["streams"][name]
+    meta.update(complete=True, ended_early=bool(ended_early), ended_ns=time.monotonic_ns(),
+                gaps=int(sum(r.gaps for r in recs.values())),
+                dropped=int(sum(r.meta.get("dropped", 0) for r in recs.values())))
+    if error:
+        meta["error"] = error
+    write_atomic(folder / "meta.json", json.dumps(meta, indent=1))
+    for rec in recs.values():
+        rec.meta["complete"] = True
 
 
 def save(conf, recs: dict[str, Recording], folder: str | Path) -> Path:
     """Write in-memory recordings to `folder` in the layout of the module doc; return the folder."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    t0 = int(recs[next(iter(recs))].write_time_ns[0]) if recs and len(next(iter(recs.values()))) else 0
+    meta = _base_meta(conf, {}, t0)
     for name, rec in recs.items():
-        np.save(folder / f"{name}.npy", np.asarray(rec.data))
+        meta["streams"][name] = _stream_entry(name, rec.data.shape[1:], rec.data.dtype)
+        for path, arr in ((folder / f"{name}.npy", rec.data), (folder / f"{name}_stamps.npy", rec.stamps)):
+            with open(path, "wb") as f:
+                np.save(f, np.asarray(arr))
+                f.flush()
+                os.fsync(f.fileno())
         rec.meta.update(shape=list(rec.data.shape[1:]), dtype=str(rec.data.dtype), frames=len(rec),
                         gaps=rec.gaps, gap_list=rec.gap_list()[:GAP_LIST_MAX])
-    _write_meta(conf, recs, folder, {}, int(recs[next(iter(recs))].write_time_ns[0]) if recs else 0)
+        rec.meta.setdefault("dropped", 0)
+    fsync_dir(folder)
+    _finish_meta(meta, recs, folder, None)
     return folder
 
 
-def load(folder: str | Path, mmap: bool = True) -> dict[str, Recording]:
-    """Open a recording folder: name -> Recording (frames memory-mapped unless ``mmap=False``)."""
+def read_meta(folder: str | Path) -> dict:
+    """A recording's meta.json, checked (format, version); ``complete`` is False for a partial recording."""
     folder = Path(folder)
     try:
         meta = json.loads((folder / "meta.json").read_text())
     except FileNotFoundError:
         raise RTCError(f"{folder}: not a recording (no meta.json)") from None
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+    except json.JSONDecodeError as exc:
+        raise RTCError(f"{folder}/meta.json: not JSON ({exc})") from None
+    if meta.get("format") != FORMAT or meta.get("version") not in (1, VERSION):
         raise RTCError(f"{folder}/meta.json: format {meta.get('format')!r} version {meta.get('version')!r}; "
-                       f"this reader knows {FORMAT!r} version {VERSION}")
+                       f"this reader knows {FORMAT!r} versions 1 and {VERSION}")
+    meta.setdefault("complete", True)  # version 1 wrote meta.json last: a v1 recording with one is complete
+    return meta
+
+
+def _open_pair(data_path: Path, stamps_path: Path, mmap: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and stamps of one stream: the rows both files hold (a killed recorder may leave one ahead)."""
+    try:
+        data = np.load(data_path, mmap_mode="r" if mmap else None)
+        stamps = np.load(stamps_path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise RTCError(f"{data_path.parent}: cannot read {data_path.name} or {stamps_path.name} ({exc})") from None
+    n = min(len(data), len(stamps))
+    return data[:n], np.array(stamps[:n], np.int64)
+
+
+def load(folder: str | Path, mmap: bool = True) -> dict[str, Recording]:
+    """Open a recording folder, complete or partial: name -> Recording (frames memory-mapped unless ``mmap=False``).
+
+    The one reader of recordings. A partial recording (its recorder was killed) gives every frame
+    flushed before the kill, with its stamps, and ``Recording.complete`` False.
+    """
+    folder = Path(folder)
+    meta = read_meta(folder)
     out = {}
     for name, m in meta["streams"].items():
-        data = np.load(folder / m["file"], mmap_mode="r" if mmap else None)
-        out[name] = Recording(name, data, np.load(folder / m["stamps"]), m)
+        data, stamps = _open_pair(folder / m["file"], folder / m["stamps"], mmap)
+        m = {**m, "complete": meta["complete"]}
+        if not meta["complete"]:
+            m.update(frames=len(stamps))
+        rec = Recording(name, data, stamps, m)
+        if not meta["complete"]:
+            rec.meta.update(gaps=rec.gaps, gap_list=rec.gap_list()[:GAP_LIST_MAX])
+        out[name] = rec
     return out
