@@ -77,7 +77,7 @@ def test_a_recording_folder_opens_with_numpy_alone_and_loads_back_the_same(tmp_p
     assert set(meta["streams"]) == {a, b}
     data = np.load(folder / f"{b}.npy")
     stamps = np.load(folder / f"{b}_stamps.npy")
-    assert data.dtype == np.uint16 and data.shape == (len(stamps), 5) and stamps.shape[1] == 4
+    assert data.dtype == np.uint16 and data.shape == (len(stamps), 5) and stamps.shape[1] == len(rec.STAMP_COLUMNS)
     # each frame's payload is the one written with its counter (cnt i+1 carries 2 i)
     np.testing.assert_array_equal(data[:, 0], 2 * (stamps[:, 0] - 1))
     assert meta["streams"][b]["frames"] + meta["streams"][b]["gaps"] == stamps[-1, 0] - stamps[0, 0] + 1
@@ -158,3 +158,21 @@ def test_logged_streams_are_created_with_the_confs_history(tmp_path):
     conf = make_conf(tmp_path, overrides={"logger.history": 321})
     assert stream_history(conf, stream_name(conf, "wfssig")) == 321
     assert stream_history(conf, stream_name(conf, "wfsim")) == 0  # not logged, not batched
+
+
+@pytest.mark.skipif(rec._STREAM_STAMP < 5, reason="this streams package stamps no per-frame tag yet (issue #14 part 1)")
+def test_the_writers_per_frame_tag_is_recorded_beside_the_stamps(tmp_path, shm):
+    conf = make_conf(tmp_path)
+    name = shm.name("tag")
+    s = streams.create(name, (3,), np.float32, history=200)
+
+    def write_all(deadline):
+        time.sleep(0.05)
+        for i in range(100):
+            s.write(np.full(3, i, np.float32), source_cnt=i + 1, tag=1000 + i)
+    th = _writer(s, write_all)
+    r = rec.record(conf, [name], frames=100, timeout=60, folder=tmp_path / "r")[name]
+    th.join()
+    np.testing.assert_array_equal(r.tag, 1000 + r.data[:, 0])
+    np.testing.assert_array_equal(rec.load(tmp_path / "r")[name].tag, r.tag)
+    s.close()

@@ -118,7 +118,7 @@ def test_a_full_disk_queue_drops_whole_chunks_and_counts_them(tmp_path):
     sink = rec._DiskSink(tmp_path, "x", np.dtype(np.float32), shape, queue_bytes=3 * 40 * 10, start=False)
     for k in range(6):  # the writer has not started: the queue fills after three chunks of 10 frames
         cnt = np.arange(10 * k + 1, 10 * k + 11)
-        stamps = np.stack([cnt, cnt, cnt, cnt], axis=1).astype(np.int64)
+        stamps = np.stack([cnt] * len(rec.STAMP_COLUMNS), axis=1).astype(np.int64)
         sink.put(np.repeat(cnt[:, None], 10, axis=1).astype(np.float32), stamps)
     assert sink.dropped == 30
     data, stamps = sink.close()

@@ -5,8 +5,9 @@ A recording is a folder an AO engineer opens with numpy alone (``np.load``)::
     meta.json            what was recorded: loop, conf, streams, frames, gaps, drops, times, this layout,
                          and "complete" (false until the recorder closed it cleanly)
     NAME.npy             (N, *shape) frames of stream NAME, in the stream's dtype
-    NAME_stamps.npy      (N, 4) int64, one row per frame: cnt (the stream's frames_written),
-                         write_time_ns, source_cnt, source_time_ns (CLOCK_MONOTONIC ns)
+    NAME_stamps.npy      (N, 5) int64, one row per frame: cnt (the stream's frames_written),
+                         write_time_ns, source_cnt, source_time_ns (CLOCK_MONOTONIC ns), tag (the
+                         writer's per-frame word, e.g. mvm's calibration generation; 0 if none)
 
 NAME is the full stream name (``pl0_wfssig``, ``dm00disp``). Frames are in the order written;
 ``diff(cnt) - 1`` is the number of frames the recorder could not take between two rows (a gap),
@@ -53,7 +54,9 @@ from rtc.errors import RTCError
 
 __all__ = ["Recording", "record", "load", "save", "read_meta", "resolve_names", "STAMP_COLUMNS"]
 
-STAMP_COLUMNS = ("cnt", "write_time_ns", "source_cnt", "source_time_ns")
+STAMP_COLUMNS = ("cnt", "write_time_ns", "source_cnt", "source_time_ns", "tag")
+NSTAMP = len(STAMP_COLUMNS)
+_STREAM_STAMP = len(streams.Stamp._fields)  # what this streams package stamps a frame with (4, or 5 with a tag)
 FORMAT = "plwfs-rtc recording"
 VERSION = 2           # 2: meta first (complete false), frames and stamps streamed; `load` reads 1 and 2
 CHUNK = 1024          # frames per buffer handed to the writer
@@ -70,7 +73,7 @@ class Recording:
 
     name: str
     data: np.ndarray                  # (N, *shape)
-    stamps: np.ndarray                # (N, 4) int64, columns STAMP_COLUMNS
+    stamps: np.ndarray                # (N, 5) int64, columns STAMP_COLUMNS ((N, 4) in version-1 recordings)
     meta: dict = field(default_factory=dict)
 
     @property
@@ -88,6 +91,11 @@ class Recording:
     @property
     def source_time_ns(self) -> np.ndarray:
         return self.stamps[:, 3]
+
+    @property
+    def tag(self) -> np.ndarray:
+        """The writer's per-frame word (0 where it wrote none, and in version-1 recordings)."""
+        return self.stamps[:, 4] if self.stamps.shape[1] > 4 else np.zeros(len(self.stamps), np.int64)
 
     @property
     def gaps(self) -> int:
@@ -164,7 +172,7 @@ class _DiskSink:
                  queue_bytes: int = QUEUE_BYTES, start: bool = True):
         self.dtype, self.frame_shape, self.priority = dtype, frame_shape, priority
         self.paths = (folder / f"{name}.npy", folder / f"{name}_stamps.npy")
-        self.shapes = (frame_shape, (4,))
+        self.shapes = (frame_shape, (NSTAMP,))
         self.dtypes = (np.dtype(dtype), np.dtype(np.int64))
         self.fds: list[int] = []
         try:
@@ -247,7 +255,7 @@ class _DiskSink:
 class _MemSink:
     def __init__(self, dtype: np.dtype, frame_shape: tuple):
         self.chunks: list[np.ndarray] = [np.empty((0, *frame_shape), dtype)]
-        self.stamps: list[np.ndarray] = [np.empty((0, 4), np.int64)]
+        self.stamps: list[np.ndarray] = [np.empty((0, NSTAMP), np.int64)]
         self.dropped = 0
 
     def put(self, data: np.ndarray, stamps: np.ndarray) -> None:
@@ -273,7 +281,7 @@ class _Track:
         self.sink = (_DiskSink(sink_dir, name, s.dtype, s.shape, priority, queue_bytes) if sink_dir
                      else _MemSink(s.dtype, s.shape))
         self.buf = np.empty((CHUNK, *s.shape), s.dtype)
-        self.sbuf = np.empty((CHUNK, 4), np.int64)
+        self.sbuf = np.zeros((CHUNK, NSTAMP), np.int64)
         self.i = 0
         self.count = 0          # frames kept (handed to the sink or in buf)
         self.last_time = 0      # write time of the last frame kept
@@ -285,7 +293,7 @@ class _Track:
         if s.history:
             k = min(s.history, HISTORY_CHUNK)
             self.hbuf = np.empty((k, *s.shape), s.dtype)
-            self.hstamps = np.empty((k, 4), np.int64)
+            self.hstamps = np.empty((k, _STREAM_STAMP), np.int64)
 
     def take(self, t_start: int) -> None:
         """Take what the stream wrote since the last call (the latest frame, without a ring)."""
@@ -310,7 +318,7 @@ class _Track:
         if self.t_stop is not None and stamp[1] >= self.t_stop:
             self.done = True
             return
-        self.sbuf[self.i] = stamp
+        self.sbuf[self.i, :len(stamp)] = stamp  # a stream without tags leaves the tag column 0
         self.i += 1
         self.count += 1
         self.last_time = stamp[1]
@@ -326,7 +334,7 @@ class _Track:
             return
         if self.i == CHUNK:
             self.sink.put(self.buf, self.sbuf)
-            self.buf, self.sbuf = np.empty_like(self.buf), np.empty_like(self.sbuf)
+            self.buf, self.sbuf = np.empty_like(self.buf), np.zeros_like(self.sbuf)
         else:
             self.sink.put(self.buf[: self.i].copy(), self.sbuf[: self.i].copy())
         self.i = 0
@@ -511,7 +519,7 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
 def _base_meta(conf, requested: dict, t0: int) -> dict:
     return {
         "format": FORMAT, "version": VERSION, "complete": False,
-        "layout": {"NAME.npy": "(N, *shape) frames", "NAME_stamps.npy": "(N, 4) int64: " + ", ".join(STAMP_COLUMNS),
+        "layout": {"NAME.npy": "(N, *shape) frames", "NAME_stamps.npy": f"(N, {NSTAMP}) int64: " + ", ".join(STAMP_COLUMNS),
                    "complete": "false until the recorder closed the files cleanly (a killed recorder leaves "
                                "every flushed frame; the smaller of the two .npy counts is valid)"},
         "loop": conf.loop.name, "conf": str(getattr(conf, "path", "")) if "path" in conf else "",
