@@ -245,3 +245,19 @@ def test_a_product_stream_of_another_shape_refuses_the_load_and_writes_nothing(l
         load_into_loop(conf, _products(conf, 2.0))
     g, cal = products.current(conf, keys=("dark", "ref", "cmat"))
     assert g.gen == g1.gen and cal.cmat.flat[0] == 1.0
+
+
+@pytest.mark.skipif(not hasattr(streams.Stream, "claim"), reason="this streams package has no writer claim yet")
+def test_a_calibration_stream_held_by_another_writer_refuses_the_load_whole(loop_streams):
+    conf = loop_streams
+    load_into_loop(conf, _products(conf, 1.0))
+    g1, _ = products.current(conf)
+    holder = streams.open(stream_name(conf, "dmmodes"))
+    holder.claim()
+    try:
+        with pytest.raises(CalibrationError, match=f"{stream_name(conf, 'dmmodes')}.*nothing was loaded"):
+            load_into_loop(conf, _products(conf, 2.0))
+    finally:
+        holder.close()
+    g, cal = products.current(conf)
+    assert g.gen == g1.gen and cal.cmat.flat[0] == 1.0  # not even the control matrix was written

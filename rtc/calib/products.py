@@ -387,6 +387,29 @@ def _load_lock(conf: Section):
         os.close(fd)
 
 
+CLAIM_WAIT_S = 2.0  # s a load waits for another tool's writer claim on a calibration stream
+
+
+def _claim_all(conf: Section, handles: list) -> None:
+    """Take the writer claim of every stream a load writes before writing any (streams with claims).
+
+    A stream another live process holds for writing refuses the load whole, naming it.
+    """
+    import streams
+
+    taken = []
+    for h in handles:
+        if not hasattr(h, "claim"):
+            return  # a streams package without writer claims
+        try:
+            h.claim(wait=CLAIM_WAIT_S)
+        except streams.StreamError as exc:
+            for t in taken:
+                t.release()
+            raise CalibrationError(f"loop {conf.loop.name}: cannot write {h.name} ({exc}); nothing was loaded") from None
+        taken.append(h)
+
+
 def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
     """Write the stream-bound products of `cal` to the loop's streams, then one calgen frame; return the streams.
 
@@ -417,6 +440,7 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
                 handles[key] = _open_or_create(conf, name, want[key], np.float32, stream_history(conf, name))
             calgen = open_calgen(conf)
             handles["calgen"] = calgen
+            _claim_all(conf, [handles[k] for k in todo] + [calgen])
             for key, arr in todo.items():
                 handles[key].write(arr)
             prev = read_generation(calgen.read().data).gen
@@ -437,7 +461,7 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
             os.pwrite(lockfd, f"{gen}\n".encode(), 0)
         finally:
             for h in handles.values():
-                h.close()
+                h.close()  # closing releases the writer claim (the streams' hand-over)
     cal.meta["generation"] = gen
     return [stream_name(conf, STREAMS[k]) for k in todo] + [calgen_name(conf)]
 
