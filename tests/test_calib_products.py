@@ -219,7 +219,11 @@ def test_a_re_created_calibration_stream_is_followed_by_its_readers(loop_streams
     # the fix: calgen moved, and the follower re-attaches the new segment and takes it
     assert follower.moved()
     g2 = follower.take(out)
-    assert g2.gen == g.gen + 1 and out["cmat"].flat[0] == 3.0
+    assert g2.gen == g.gen + 1 and out["cmat"].flat[0] == 3.0 and follower.changed == ("cmat",)
+    load_into_loop(conf, Calibration(dark=np.zeros(products.expected_shapes(conf)["dark"], np.float32),
+                                     meta={"kind": "measured"}))
+    g3 = follower.take(out)
+    assert g3.gen == g2.gen + 1 and follower.changed == () and out["cmat"].flat[0] == 3.0  # a dark-only load
     plain.close()
     follower.close()
 

@@ -417,6 +417,8 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
     before anything is written, so a bad product or a stream of another shape leaves the loop's
     calibration as it was. The new generation number is in ``cal.meta["generation"]``.
     """
+    import streams
+
     from rtc.runtime.proc import stream_history, stream_name
 
     kind = cal.meta.get("kind")
@@ -435,9 +437,15 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
     handles = {}
     with _load_lock(conf) as lockfd:
         try:
-            for key in PRODUCT_ORDER:
+            for key in PRODUCT_ORDER:  # the streams loaded now are created if missing; the others only named
                 name = stream_name(conf, STREAMS[key])
-                handles[key] = _open_or_create(conf, name, want[key], np.float32, stream_history(conf, name))
+                if key in todo:
+                    handles[key] = _open_or_create(conf, name, want[key], np.float32, stream_history(conf, name))
+                else:
+                    try:
+                        handles[key] = streams.open(name)
+                    except streams.StreamNotFoundError:
+                        pass
             calgen = open_calgen(conf)
             handles["calgen"] = calgen
             _claim_all(conf, [handles[k] for k in todo] + [calgen])
@@ -453,8 +461,9 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
             words[G_TIME] = time.monotonic_ns()
             ids = np.zeros(4, np.uint64)
             for i, key in enumerate(PRODUCT_ORDER):
-                words[G_CNT + i] = handles[key].cnt
-                ids[i] = handles[key].creation_id
+                if key in handles:
+                    words[G_CNT + i] = handles[key].cnt
+                    ids[i] = handles[key].creation_id
             words[G_ID:G_ID + 4] = ids.view(np.int64)
             calgen.write(words)
             os.ftruncate(lockfd, 0)
@@ -474,6 +483,9 @@ class Follower:
         f = Follower(conf, ("cmat",))          # mvm; ("dmmodes",) for ctrl; ("dark", "ref") for wfsproc
         if f.moved():                          # calgen's frame counter moved (or calgen was re-created)
             g = f.take({"cmat": incoming})     # copies this generation's products; g.gen is its number
+            if "cmat" in f.changed: ...        # the products this generation changed (a dark-only load: none)
+
+    Generation 0 (calgen created by a loop before any load) names no product: nothing is copied.
 
     A product stream re-created since (another segment id than the generation names) is
     re-attached before it is read; a product whose stream has moved past the generation's counter
@@ -497,6 +509,7 @@ class Follower:
                 self.handles[k] = None  # opened when a generation names it
         self.seen = -1           # calgen frame counter last taken
         self.generation: Generation | None = None
+        self.changed: tuple = ()  # the keys whose product the last `take` found new
 
     def moved(self) -> bool:
         """True if calgen was written (or re-created) since the last `take`."""
@@ -536,6 +549,9 @@ class Follower:
             except streams.StreamError:
                 ok = False
             if ok and self.calgen.cnt == stamp_cnt and not self.calgen.obsolete:
+                prev = self.generation
+                self.changed = tuple(k for k in self.keys if g.ids[k] and (
+                    prev is None or (g.cnt[k], g.ids[k]) != (prev.cnt[k], prev.ids[k])))
                 self.seen = stamp_cnt
                 self.generation = g
                 return g
