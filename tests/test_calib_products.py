@@ -224,6 +224,7 @@ def test_a_re_created_calibration_stream_is_followed_by_its_readers(loop_streams
                                      meta={"kind": "measured"}))
     g3 = follower.take(out)
     assert g3.gen == g2.gen + 1 and follower.changed == () and out["cmat"].flat[0] == 3.0  # a dark-only load
+    assert g3.kind == "synthetic"  # the kind of the control matrix in force, not of the dark
     plain.close()
     follower.close()
 

@@ -75,7 +75,7 @@ CALGEN = "calgen"            # {loop}_calgen: one frame per load
 CALGEN_WORDS = 12            # int64 words of a calgen frame:
 G_GEN = 0                    # generation number (0: nothing loaded yet; increases across restarts)
 G_NMODES = 1                 # modes controlled (rows of cmat)
-G_KIND = 2                   # 1 measured, 2 synthetic (0 none)
+G_KIND = 2                   # the control matrix's kind: 1 measured, 2 synthetic (0 none)
 G_TIME = 3                   # CLOCK_MONOTONIC ns of the load
 G_CNT = 4                    # 4 words: frames_written of wfsdark, wfsref, cmat, dmmodes as this generation left them
 G_ID = 8                     # 4 words: creation_id of those segments (a re-created stream has a new one)
@@ -451,13 +451,14 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
             _claim_all(conf, [handles[k] for k in todo] + [calgen])
             for key, arr in todo.items():
                 handles[key].write(arr)
-            prev = read_generation(calgen.read().data).gen
+            last = calgen.read().data
+            prev = int(last[G_GEN])
             stored = os.pread(lockfd, 32, 0).decode(errors="replace").strip()
             gen = max(prev, int(stored) if stored.isdigit() else 0) + 1
             words = np.zeros(CALGEN_WORDS, np.int64)
             words[G_GEN] = gen
             words[G_NMODES] = want["cmat"][0]
-            words[G_KIND] = 1 + KINDS.index(kind)
+            words[G_KIND] = 1 + KINDS.index(kind) if "cmat" in todo else last[G_KIND]  # the control matrix's kind
             words[G_TIME] = time.monotonic_ns()
             ids = np.zeros(4, np.uint64)
             for i, key in enumerate(PRODUCT_ORDER):
