@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 import streams
-from rtc.exp.common import ExperimentError, out_dir
+from rtc.exp.common import ExperimentError, out_dir, save_figure
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
 from rtc.exp.latency_figure import figure, report
 from rtc.ops.record import record
@@ -365,6 +365,7 @@ def run(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None = N
         plot: bool = True) -> dict:
     """Measure, then write latency.json (and latency.png) under {run_dir}/exp/latency/; return the result."""
     res = measure(conf, pokes=pokes, amplitude_rad=amplitude_rad, noll=noll, seed=seed)
+    res["calibration"] = "not used (the loop is open; the delay is read off wfssig changes)"
     d = out_dir(conf, NAME)
     res["files"] = {"json": str(d / f"{NAME}.json")}
     if plot and res["valid"]:
@@ -372,7 +373,7 @@ def run(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None = N
 
         fig = figure(res)
         res["files"]["png"] = str(d / f"{NAME}.png")
-        fig.savefig(res["files"]["png"], dpi=110)
+        save_figure(fig, res["files"]["png"], res)
         plt.close(fig)
     (d / f"{NAME}.json").write_text(json.dumps(_jsonable(res), indent=1))
     return res
