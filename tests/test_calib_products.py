@@ -165,6 +165,24 @@ def test_a_writer_killed_at_any_moment_leaves_the_old_set_or_the_new_one_never_a
     assert [p.name for p in folder.parent.iterdir() if p.name.startswith(".calib.")] == [".calib.lock"]
 
 
+def test_a_reader_beside_a_writer_of_whole_sets_reads_one_set_each_time(tmp_path):
+    conf = make_conf(tmp_path)
+    folder = tmp_path / "calib"
+    write_products(conf, _products(conf, 0.0), folder)
+    child = subprocess.Popen([sys.executable, "-c", WRITER, str(conf.path), str(folder), "0"],
+                             cwd=PROJECT_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline(), child.stderr.read()
+        seen = set()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            seen.add(_set_value(conf, folder))  # fails on a mix of two sets
+    finally:
+        child.kill()
+        child.communicate()
+    assert len(seen) > 3  # the sets did change under the reader
+
+
 def test_a_new_set_keeps_the_products_it_does_not_replace(tmp_path):
     conf = make_conf(tmp_path)
     folder = tmp_path / "calib"

@@ -293,29 +293,45 @@ def _read_fits(dfd: int, folder: Path, fname: str):
 def read_products(folder: str | Path, conf: Section, keys=("dark", "ref", "cmat", "dmmodes")) -> Calibration:
     """Read and check products for this conf; raise CalibrationError naming the folder, product and problem.
 
-    The files are read through one handle on the folder: a set swapped in meanwhile is not mixed in.
+    The files are read through one handle on the folder: a set swapped in meanwhile is not mixed
+    in (if the old set is removed under the reader, the read starts again on the new one).
     """
     folder = Path(folder)
-    if not folder.is_dir():
-        raise CalibrationError(f"{folder}: no such calibration folder")
+    for _ in range(5):
+        if not folder.is_dir():
+            raise CalibrationError(f"{folder}: no such calibration folder")
+        dfd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+        try:
+            cal = _read_set(dfd, folder, conf, keys)
+            if cal is not None:
+                return cal
+        finally:
+            os.close(dfd)
+    raise CalibrationError(f"{folder}: the calibration set kept changing while it was read")
+
+
+def _read_set(dfd: int, folder: Path, conf: Section, keys) -> Calibration | None:
+    """The products of the folder open as `dfd`; None if a new set replaced it during the read."""
     want = expected_shapes(conf)
     cal = Calibration()
     kinds, dates = {}, {}
-    dfd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    try:
-        for key in keys:
-            fname = FILES[key]
+    for key in keys:
+        fname = FILES[key]
+        try:
+            data, header = _read_fits(dfd, folder, fname)
+        except FileNotFoundError:
             try:
-                data, header = _read_fits(dfd, folder, fname)
+                swapped = os.stat(folder).st_ino != os.fstat(dfd).st_ino
             except FileNotFoundError:
-                continue
-            kinds[key] = check_header(conf, folder, key, fname, header)
-            dates[key] = str(header.get("DATE", ""))
-            _check_array(key, data, want, f"{folder / fname}")
-            setattr(cal, key, data)
-            cal.meta.setdefault("files", []).append(str(folder / fname))
-    finally:
-        os.close(dfd)
+                swapped = True
+            if swapped:
+                return None
+            continue
+        kinds[key] = check_header(conf, folder, key, fname, header)
+        dates[key] = str(header.get("DATE", ""))
+        _check_array(key, data, want, f"{folder / fname}")
+        setattr(cal, key, data)
+        cal.meta.setdefault("files", []).append(str(folder / fname))
     if not kinds:
         raise CalibrationError(f"{folder}: none of {', '.join(FILES[k] for k in keys)} found")
     main = "cmat" if "cmat" in kinds else next(iter(kinds))
