@@ -219,6 +219,17 @@ def test_each_load_is_one_generation_whose_products_current_returns(loop_streams
     assert g2.cnt["cmat"] == g1.cnt["cmat"] + 1 and g2.cnt["dmmodes"] == g1.cnt["dmmodes"]
 
 
+def test_rtc_calib_current_names_the_generation_in_force(loop_streams, capsys):
+    conf = loop_streams
+    assert cli.main(["calib", "current", "--conf", str(conf.path)]) == 1  # nothing loaded yet
+    assert "no calibration loaded" in capsys.readouterr().err
+    load_into_loop(conf, _products(conf, 1.0, kind="measured"))
+    g, _ = products.current(conf)
+    assert cli.main(["calib", "current", "--conf", str(conf.path)]) == 0
+    out = capsys.readouterr().out
+    assert f"generation {g.gen}, measured, {controlled_modes(conf)} modes" in out
+
+
 def test_a_re_created_calibration_stream_is_followed_by_its_readers(loop_streams):
     conf = loop_streams
     load_into_loop(conf, _products(conf, 1.0))

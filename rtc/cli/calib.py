@@ -1,7 +1,8 @@
 """``rtc calib ...``: calibration products of a loop.
 
 ``synthetic`` computes them from the optical model; ``load DIR`` puts a folder of FITS products
-into the running loop after checking every file against the conf (nothing is loaded if one is bad).
+into the running loop after checking every file against the conf (nothing is loaded if one is bad);
+``current`` says which generation of the calibration the loop has (``{loop}_calgen``).
 ``dark``, ``ref``, ``rm``, ``cm`` measure them on the running loop (rtc.calib.measured), ``all``
 runs the four in order (scripts/calibrate.sh). An interrupted step (Ctrl-C, SIGTERM) leaves the
 probe channel flat, the parameters it changed restored and the loop's calibration as it was
@@ -55,6 +56,20 @@ def _load(args: argparse.Namespace) -> int:
     written = load_into_loop(conf, cal)
     print(f"loaded {', '.join(cal.meta['files'])} ({cal.meta['kind']}) into {', '.join(written)} "
           f"(generation {cal.meta['generation']})")
+    return 0
+
+
+def _current(args: argparse.Namespace) -> int:
+    import time
+
+    from rtc import config
+    from rtc.calib.products import current
+
+    conf = config.load(args.conf)
+    g, _ = current(conf)
+    age = (time.monotonic_ns() - g.loaded_ns) * 1e-9
+    print(f"loop {conf.loop.name}: calibration generation {g.gen}, {g.kind}, {g.nmodes} modes, loaded {age:.0f} s ago; "
+          + ", ".join(f"{k} frame {g.cnt[k]}" for k in g.cnt if g.ids[k]))
     return 0
 
 
@@ -192,8 +207,8 @@ def _register_measured(csub) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """``rtc calib synthetic|load|dark|ref|rm|cm|all``."""
-    p = sub.add_parser("calib", help="calibration: synthetic, load, dark, ref, rm, cm, all")
+    """``rtc calib synthetic|load|current|dark|ref|rm|cm|all``."""
+    p = sub.add_parser("calib", help="calibration: synthetic, load, current, dark, ref, rm, cm, all")
     csub = p.add_subparsers(dest="calib_command", metavar="STEP")
     s = csub.add_parser("synthetic", help="calibration from the optical model's Jacobian")
     s.add_argument("--conf", default=None)
@@ -204,4 +219,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ld.add_argument("folder")
     ld.add_argument("--conf", default=None)
     ld.set_defaults(func=_load)
+    cur = csub.add_parser("current", help="the loop's calibration generation in force ({loop}_calgen)")
+    cur.add_argument("--conf", default=None)
+    cur.set_defaults(func=_current)
     _register_measured(csub)
