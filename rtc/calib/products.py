@@ -415,8 +415,8 @@ def _claim_all(conf: Section, handles: list) -> None:
 
     taken = []
     for h in handles:
-        if not hasattr(h, "claim"):
-            return  # a streams package without writer claims
+        if not hasattr(h, "release"):
+            return  # a streams package without exclusive writer claims (claim(wait), release)
         try:
             h.claim(wait=CLAIM_WAIT_S)
         except streams.StreamError as exc:
