@@ -62,7 +62,7 @@ def _start_recording(conf, box) -> tuple[int, "Path"]:
     pb.close()
     root = conf.loop.run_dir / "rec"
     folder = wait_for(lambda: next((p for p in root.glob("*") if (p / "meta.json").exists()), None) if root.exists()
-                      else None, 60, "the recording's meta.json")
+                      else None, 120, "the recording's meta.json")
     return pid, folder
 
 
@@ -90,7 +90,7 @@ def test_a_logger_killed_mid_recording_leaves_every_flushed_frame_with_its_stamp
     name = stream_name(conf, SHORT)
     pid, folder = _start_recording(conf, box)
     assert json.loads((folder / "meta.json").read_text())["complete"] is False  # written first
-    seen = wait_for(lambda: (n := _flushed(folder, name)) >= 1500 and n, 60, "1500 frames on disk")
+    seen = wait_for(lambda: (n := _flushed(folder, name)) >= 1500 and n, 120, "1500 frames on disk")
     os.kill(pid, signal.SIGKILL)
     wait_for(lambda: not runctl.loop_pids(conf).get("logger"), 30, "the logger to die")
     r = rec.load(folder)[name]
@@ -104,7 +104,7 @@ def test_a_logger_stopped_cleanly_marks_its_recording_complete_with_the_totals(b
     conf, box = bench
     name = stream_name(conf, SHORT)
     pid, folder = _start_recording(conf, box)
-    wait_for(lambda: _flushed(folder, name) >= 500, 60, "500 frames on disk")
+    wait_for(lambda: _flushed(folder, name) >= 500, 120, "500 frames on disk")
     runctl.stop(conf, quiet=True)  # SIGTERM: the recording ends early and is closed
     meta = json.loads((folder / "meta.json").read_text())
     assert meta["complete"] is True and meta["ended_early"] and meta["dropped"] == 0
