@@ -81,6 +81,12 @@ class LoopSession:
             except streams.StreamNotFoundError:
                 raise CalibrationError(f"loop {self.loop} is not running: DM channel {name} does not exist "
                                        f"(start the loop with scripts/start.sh {self.conf.path})") from None
+            if hasattr(self._probe, "release"):  # exclusive writer claims: hold the probe channel for the session
+                try:
+                    self._probe.claim(wait=2.0)
+                except streams.StreamError as exc:
+                    raise CalibrationError(f"the probe channel {name} has another writer ({exc}); "
+                                           "is another calibration or experiment running?") from None
             self._flat = np.zeros(shape, np.float32)
             self._open_input("wfssig", (19,), np.float32)
             self._open_input("wfsim", tuple(self.conf.optics.detector.shape),
