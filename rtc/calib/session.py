@@ -65,6 +65,7 @@ class LoopSession:
         self._old_handlers: dict[int, Any] = {}
         self._probe: streams.Stream | None = None
         self._last_cnt: dict[str, int] = {}
+        self.nonfinite: dict[str, int] = {}  # frames of the last `average` of each stream that held NaN or inf
         self._old_sched = None
 
     # ------------------------------------------------------------------ life cycle
@@ -80,6 +81,12 @@ class LoopSession:
             except streams.StreamNotFoundError:
                 raise CalibrationError(f"loop {self.loop} is not running: DM channel {name} does not exist "
                                        f"(start the loop with scripts/start.sh {self.conf.path})") from None
+            if hasattr(self._probe, "release"):  # exclusive writer claims: hold the probe channel for the session
+                try:
+                    self._probe.claim(wait=2.0)
+                except streams.StreamError as exc:
+                    raise CalibrationError(f"the probe channel {name} has another writer ({exc}); "
+                                           "is another calibration or experiment running?") from None
             self._flat = np.zeros(shape, np.float32)
             self._open_input("wfssig", (19,), np.float32)
             self._open_input("wfsim", tuple(self.conf.optics.detector.shape),
@@ -188,6 +195,7 @@ class LoopSession:
         """Mean of the next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after`.
 
         Frames are taken as the stream's semaphore delivers them (never polled); each is used once.
+        ``nonfinite[short]`` is then the number of them that held a NaN or an inf.
 
         Returns
         -------
@@ -195,7 +203,7 @@ class LoopSession:
         """
         reader, s, buf = self._readers[short], self._streams[short], self._buf[short]
         acc = np.zeros(buf.shape, np.float64)
-        got = 0
+        got = bad = 0
         last = self._last_cnt.get(short, -1)
         while got < nframes:
             res = reader.wait(WAIT_S)
@@ -206,7 +214,10 @@ class LoopSession:
             if stamp.source_cnt <= after or stamp.cnt == last:
                 continue
             last = stamp.cnt
+            if not np.isfinite(buf).all():
+                bad += 1
             acc += buf
             got += 1
         self._last_cnt[short] = last
+        self.nonfinite[short] = bad
         return acc / nframes
