@@ -6,7 +6,7 @@
  *   c_reader NAME --history K  print the header and the last K frames kept in the history
  *                            ring (docs/streams.md "History ring"), oldest first, with stamps
  *
- * Reads format version 2 (version 1 segments, and any other, are refused).
+ * Reads format version 3 (versions 1 and 2, and any other, are refused).
  * Build: cc -O2 -o c_reader c_reader.c -pthread
  * Exit status: 0 ok, 1 usage or format error, 2 timeout, 3 writer dead.
  */
@@ -30,6 +30,10 @@
 #define SLOT_OFF 256
 #define SLOT_BYTES 64
 #define FLAG_OBSOLETE 1u
+#define OFF_TAG 2328
+#define OFF_WRITER_STATE 2336
+#define OFF_STAMP_BACKSTEPS 2344
+#define HIST_STAMP_BYTES 40
 
 #define BARRIER() __asm__ __volatile__("" ::: "memory")
 
@@ -42,7 +46,7 @@ static uint32_t u32at(size_t off) { uint32_t v; memcpy(&v, base + off, 4); retur
 static int die(const char *msg) { fprintf(stderr, "c_reader: %s\n", msg); return 1; }
 
 /* seqlock read of the payload and the dynamic fields, docs/streams.md "Reading a frame" */
-static void read_frame(unsigned char *out, uint64_t nbytes, uint64_t stamp[4]) {
+static void read_frame(unsigned char *out, uint64_t nbytes, uint64_t stamp[5]) {
     for (;;) {
         uint64_t s1 = *u64at(192);
         if (s1 & 1) { sched_yield(); continue; }
@@ -50,6 +54,7 @@ static void read_frame(unsigned char *out, uint64_t nbytes, uint64_t stamp[4]) {
         memcpy(out, base + HEADER_BYTES, nbytes);
         stamp[0] = *u64at(200); stamp[1] = *u64at(208);
         stamp[2] = *u64at(216); stamp[3] = *u64at(224);
+        stamp[4] = *u64at(OFF_TAG);
         BARRIER();
         if (*u64at(192) == s1) return;
     }
@@ -57,11 +62,11 @@ static void read_frame(unsigned char *out, uint64_t nbytes, uint64_t stamp[4]) {
 
 /* one history entry, docs/streams.md "Reading the history": 1 if it held frame `cnt` untorn */
 static int read_entry(size_t entry_off, uint64_t cnt, unsigned char *out, uint64_t nbytes,
-                      uint64_t stamp[4]) {
+                      uint64_t stamp[5]) {
     if (*u64at(entry_off) != cnt) return 0;
     BARRIER();
-    memcpy(out, base + entry_off + 32, nbytes);
-    for (int i = 1; i < 4; i++) stamp[i] = *u64at(entry_off + 8 * i);
+    memcpy(out, base + entry_off + HIST_STAMP_BYTES, nbytes);
+    for (int i = 1; i < 5; i++) stamp[i] = *u64at(entry_off + 8 * i);
     BARRIER();
     stamp[0] = *u64at(entry_off);
     return stamp[0] == cnt;
@@ -139,7 +144,7 @@ int main(int argc, char **argv) {
     if (base == MAP_FAILED) return die("mmap failed");
 
     if (memcmp(base, "PLWFSSTM", 8)) return die("bad magic");
-    if (u32at(8) != 2) return die("unknown format version (this reader knows version 2)");
+    if (u32at(8) != 3) return die("unknown format version (this reader knows version 3)");
     if (u32at(12) != HEADER_BYTES) return die("header_bytes is not 4096");
     char name[65] = {0}, dtype[9] = {0};
     memcpy(name, base + 16, 64);
@@ -152,7 +157,7 @@ int main(int argc, char **argv) {
     if (data_bytes != count * itemsize || (uint64_t)st.st_size < HEADER_BYTES + data_bytes)
         return die("inconsistent sizes");
     uint64_t depth = *u64at(2304), ring_off = *u64at(2312), entry_bytes = *u64at(2320);
-    if (depth && (ring_off < HEADER_BYTES + data_bytes || ring_off % 64 || entry_bytes < 32 + data_bytes
+    if (depth && (ring_off < HEADER_BYTES + data_bytes || ring_off % 64 || entry_bytes < HIST_STAMP_BYTES + data_bytes
                   || entry_bytes % 64 || (uint64_t)st.st_size < ring_off + depth * entry_bytes))
         return die("inconsistent history ring");
 
@@ -166,13 +171,14 @@ int main(int argc, char **argv) {
                name, (unsigned long long)depth, (unsigned long long)n);
         int first = 1;
         for (uint64_t c = n - want + 1; c <= n; c++) {
-            uint64_t stamp[4];
+            uint64_t stamp[5];
             if (!read_entry(ring_off + ((c - 1) % depth) * entry_bytes, c, frame, data_bytes, stamp))
                 continue;                       /* overwritten meanwhile: lost */
             printf("%s{\"cnt\": %llu, \"write_time_ns\": %llu, \"source_cnt\": %llu, "
-                   "\"source_time_ns\": %llu, \"data\": [", first ? "" : ", ",
+                   "\"source_time_ns\": %llu, \"tag\": %llu, \"data\": [", first ? "" : ", ",
                    (unsigned long long)stamp[0], (unsigned long long)stamp[1],
-                   (unsigned long long)stamp[2], (unsigned long long)stamp[3]);
+                   (unsigned long long)stamp[2], (unsigned long long)stamp[3],
+                   (unsigned long long)stamp[4]);
             for (uint64_t i = 0; i < count; i++) {
                 if (i) printf(", ");
                 print_elem(dtype, frame + i * itemsize);
@@ -190,7 +196,7 @@ int main(int argc, char **argv) {
         double timeout = atof(argv[3]);
         char sem_name[40];
         snprintf(sem_name, sizeof sem_name, "/plwfs.r.%d.0", (int)getpid());
-        sem_t *sem = sem_open(sem_name, O_CREAT | O_EXCL, 0666, 0);
+        sem_t *sem = sem_open(sem_name, O_CREAT | O_EXCL, 0600, 0);  /* docs: 0600, or 0660 for a group */
         if (sem == SEM_FAILED) return die("sem_open failed");
         uint64_t seen = *u64at(200);
         int slot = register_slot(fd, sem_name, seen);
@@ -222,16 +228,20 @@ int main(int argc, char **argv) {
     }
 
     unsigned char *frame = malloc(data_bytes ? data_bytes : 1);
-    uint64_t stamp[4];
+    uint64_t stamp[5];
     read_frame(frame, data_bytes, stamp);
+    /* writer_state: 1 the writer holds the claim (dead if its pid is), 2 it closed cleanly, 0 none */
+    uint64_t wstate = *u64at(OFF_WRITER_STATE);
+    const char *state = wstate == 2 ? "closed" : wstate == 1 ? (writer_alive() ? "alive" : "dead") : "none";
     printf("{\"name\": \"%s\", \"dtype\": \"%s\", \"shape\": [", name, dtype);
     for (uint32_t i = 0; i < ndim; i++) printf("%s%llu", i ? ", " : "", (unsigned long long)shape[i]);
     printf("], \"frames_written\": %llu, \"write_time_ns\": %llu, \"source_cnt\": %llu, "
-           "\"source_time_ns\": %llu, \"writer_pid\": %llu, \"writer_alive\": %s, \"history\": %llu, "
-           "\"data\": [",
+           "\"source_time_ns\": %llu, \"tag\": %llu, \"writer_pid\": %llu, \"writer_alive\": %s, "
+           "\"writer_state\": \"%s\", \"stamp_backsteps\": %llu, \"history\": %llu, \"data\": [",
            (unsigned long long)stamp[0], (unsigned long long)stamp[1], (unsigned long long)stamp[2],
-           (unsigned long long)stamp[3], (unsigned long long)*u64at(232),
-           writer_alive() ? "true" : "false", (unsigned long long)depth);
+           (unsigned long long)stamp[3], (unsigned long long)stamp[4], (unsigned long long)*u64at(232),
+           writer_alive() ? "true" : "false", state, (unsigned long long)*u64at(OFF_STAMP_BACKSTEPS),
+           (unsigned long long)depth);
     for (uint64_t i = 0; i < count; i++) {
         if (i) printf(", ");
         print_elem(dtype, frame + i * itemsize);

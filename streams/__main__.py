@@ -1,6 +1,6 @@
 """``python -m streams``: list, show, watch and remove shared-memory streams.
 
-    python -m streams list                 name, shape, dtype, frames, rate, writer, readers
+    python -m streams list                 name, shape, dtype, frames, rate, writer (pid, state), readers
     python -m streams show NAME            header fields and a summary of the latest frame
     python -m streams watch NAME [-n S]    live rate and latency, one line a second
     python -m streams rm NAME [NAME ...]   delete streams (segment and reader semaphores)
@@ -23,8 +23,9 @@ from .segment import open_stream
 RATE_WINDOW_S = 0.25  # s over which `list` counts frames to estimate rates
 
 
-def _writer(pid: int, alive: bool) -> str:
-    return f"{pid} ({'alive' if alive else 'dead'})"
+def _writer(i: admin.StreamInfo) -> str:
+    """The writer's pid and state: alive, closed (released cleanly), dead (died holding it), none."""
+    return f"{i.writer_pid} ({i.writer_state})"
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -48,7 +49,7 @@ def cmd_list(args: argparse.Namespace) -> int:
         live = sum(r.alive for r in i.readers)
         readers = f"{live}" + (f" (+{len(i.readers) - live} dead)" if live < len(i.readers) else "")
         rows.append((i.name, "x".join(map(str, i.shape)) or "()", i.dtype, str(i.frames_written),
-                     rate, _writer(i.writer_pid, i.writer_alive), readers))
+                     rate, _writer(i), readers))
     widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]) - 1)]
     for r in rows:
         print("  ".join(v.ljust(w) for v, w in zip(r, widths)) + "  " + r[-1])
@@ -73,8 +74,11 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(f"name            {i.name}\npath            {i.path} ({i.size_bytes} bytes)")
     print(f"shape, dtype    {i.shape} {i.dtype}")
     print(f"frames_written  {i.frames_written}\nwrite_time_ns   {i.write_time_ns} ({age})")
-    print(f"source          cnt {i.source_cnt}, time_ns {i.source_time_ns}")
-    print(f"writer          {_writer(i.writer_pid, i.writer_alive)}")
+    print(f"source          cnt {i.source_cnt}, time_ns {i.source_time_ns}"
+          + (f" (went backwards {i.stamp_backsteps} times)" if i.stamp_backsteps else ""))
+    print(f"tag             {i.tag}")
+    print(f"writer          {_writer(i)}")
+    print(f"access          mode {i.mode:04o}, uid {i.uid}, gid {i.gid}")
     if i.history:
         kept = min(i.history, i.frames_written)
         span = f": cnt {i.frames_written - kept + 1}..{i.frames_written}" if kept else ""

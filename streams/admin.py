@@ -11,9 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import posix_ipc
 
+from . import access
 from . import layout as L
 from .errors import StreamError, StreamNotFoundError
-from .liveness import pid_alive
+from .liveness import pid_alive, writer_state
 from .mapping import read_static, retire
 from .slots import active_slots
 
@@ -48,18 +49,29 @@ class StreamInfo:
     source_time_ns: int = 0
     writer_pid: int = 0
     writer_alive: bool = False
+    #: "alive", "closed" (released cleanly), "dead" (died holding the claim) or "none"
+    writer_state: str = "none"
+    tag: int = 0
+    stamp_backsteps: int = 0
     readers: list = field(default_factory=list)
     size_bytes: int = 0
     history: int = 0
+    uid: int = -1
+    gid: int = -1
+    mode: int = 0
     error: str | None = None
 
 
 def _snapshot(path: str) -> StreamInfo:
     name = os.path.basename(path)[:-len(L.SUFFIX)]
     try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            mm = mmap.mmap(f.fileno(), min(size, L.HEADER_BYTES), prot=mmap.PROT_READ)
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        try:
+            st = os.fstat(fd)
+            size = st.st_size
+            mm = mmap.mmap(fd, min(size, L.HEADER_BYTES), prot=mmap.PROT_READ)
+        finally:
+            os.close(fd)
     except (OSError, ValueError) as exc:
         return StreamInfo(name, path, error=f"cannot map: {exc}")
     try:
@@ -78,8 +90,10 @@ def _snapshot(path: str) -> StreamInfo:
         name=static["name"], path=path, shape=static["shape"], dtype=str(static["dtype"]),
         frames_written=words[L.WORD_FRAMES_WRITTEN], write_time_ns=words[L.WORD_WRITE_TIME],
         source_cnt=words[L.WORD_SOURCE_CNT], source_time_ns=words[L.WORD_SOURCE_TIME],
-        writer_pid=wpid, writer_alive=pid_alive(wpid, wstart), readers=readers, size_bytes=size,
-        history=static["history"])
+        writer_pid=wpid, writer_alive=pid_alive(wpid, wstart),
+        writer_state=writer_state(words[L.WORD_WRITER_STATE], wpid, wstart), tag=words[L.WORD_TAG],
+        stamp_backsteps=words[L.WORD_STAMP_BACKSTEPS], readers=readers, size_bytes=size,
+        history=static["history"], uid=st.st_uid, gid=st.st_gid, mode=st.st_mode & 0o7777)
 
 
 def list_streams() -> list[StreamInfo]:
@@ -93,7 +107,7 @@ def remove(name: str, *, missing_ok: bool = False) -> None:
     and the segment. Raises StreamNotFoundError unless ``missing_ok``."""
     path = L.stream_path(L.check_name(name))
     try:
-        fd = os.open(path, os.O_RDWR)
+        fd = access.open_existing(path)
     except FileNotFoundError:
         if missing_ok:
             return

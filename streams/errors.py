@@ -7,6 +7,7 @@ __all__ = [
     "StreamMismatchError",
     "StreamFormatError",
     "StreamClosedError",
+    "StreamWriterError",
 ]
 
 
@@ -32,3 +33,7 @@ class StreamFormatError(StreamError):
 
 class StreamClosedError(StreamError):
     """The handle was closed and can no longer be used."""
+
+
+class StreamWriterError(StreamError):
+    """Another live process holds the stream's writer claim (one writer at a time)."""

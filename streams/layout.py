@@ -20,14 +20,16 @@ from .errors import StreamError
 
 __all__ = [
     "SHM_DIR", "MAGIC", "VERSION", "HEADER_BYTES", "SLOT_COUNT", "SLOT_BYTES", "MAX_NDIM",
-    "MAX_HISTORY", "HIST_STAMP_BYTES", "stream_path", "check_name", "encode_dtype", "decode_dtype",
-    "check_shape", "check_history", "history_geometry",
+    "MAX_HISTORY", "HIST_STAMP_BYTES", "WRITER_NONE", "WRITER_ACTIVE", "WRITER_CLOSED", "stream_path",
+    "check_name", "encode_dtype", "decode_dtype", "check_shape", "check_history", "history_geometry",
 ]
 
-SHM_DIR = "/dev/shm"
+#: where segments live; ``PLWFS_SHM_DIR`` overrides it (e.g. a small tmpfs in a test). Semaphores
+#: stay in /dev/shm whatever this says (sem_open's place).
+SHM_DIR = os.environ.get("PLWFS_SHM_DIR", "/dev/shm")
 SUFFIX = ".stream"
 MAGIC = b"PLWFSSTM"
-VERSION = 2  # 2: history ring (version 1 had no OFF_HIST_* fields)
+VERSION = 3  # 3: tag, writer_state, stamp_backsteps, the writer claim; 2: history ring
 HEADER_BYTES = 4096
 MAX_NDIM = 8
 NAME_BYTES = 64
@@ -56,7 +58,7 @@ OFF_FRAMES_WRITTEN = 200  # u64, CACAO's cnt0
 OFF_WRITE_TIME = 208      # u64, CLOCK_MONOTONIC ns of the last commit
 OFF_SOURCE_CNT = 216      # u64, origin frame counter carried forward
 OFF_SOURCE_TIME = 224     # u64, CLOCK_MONOTONIC ns of the origin frame
-OFF_WRITER_PID = 232      # u64
+OFF_WRITER_PID = 232      # u64, the writer (or last writer); its claim is an OFD lock on these 8 bytes
 OFF_WRITER_START = 240    # u64, field 22 of /proc/<pid>/stat (detects pid reuse), 0 if unknown
 OFF_SLOTS_VERSION = 248   # u64, bumped by every slot registration or release
 OFF_SLOTS = 256           # SLOT_COUNT slots of SLOT_BYTES each
@@ -69,18 +71,29 @@ SLOT_SEM = 24      # char[40], POSIX semaphore name with its leading '/', NUL pa
 OFF_HIST_DEPTH = 2304   # u64, frames the ring keeps (N)
 OFF_HIST_OFFSET = 2312  # u64, byte offset of the ring from the start of the file (64-byte aligned)
 OFF_HIST_ENTRY = 2320   # u64, bytes per ring entry (a multiple of 64)
-OFF_RESERVED = 2328     # zero up to HEADER_BYTES
-# inside a ring entry: four u64 stamp words, then the frame's payload
+# more dynamic words (version 3)
+OFF_TAG = 2328              # u64, the tag of the last frame (a writer's own per-frame word; 0 if unused)
+OFF_WRITER_STATE = 2336     # u64, WRITER_*: is the writer active, or did it close cleanly
+OFF_STAMP_BACKSTEPS = 2344  # u64, frames whose source_cnt was below the previous frame's
+OFF_RESERVED = 2352     # zero up to HEADER_BYTES
+# inside a ring entry: five u64 stamp words, then the frame's payload
 HIST_CNT = 0            # u64, frames_written of the frame held; 0 = empty or being rewritten
 HIST_WRITE_TIME = 8     # u64, its write_time_ns
 HIST_SOURCE_CNT = 16    # u64, its source_cnt
 HIST_SOURCE_TIME = 24   # u64, its source_time_ns
-HIST_STAMP_BYTES = 32   # the payload starts here
+HIST_TAG = 32           # u64, its tag
+HIST_STAMP_BYTES = 40   # the payload starts here
+STAMP_WORDS = 5         # cnt, write_time_ns, source_cnt, source_time_ns, tag
 HIST_ALIGN = 64
 MAX_HISTORY = 1 << 20         # frames
 MAX_HISTORY_BYTES = 1 << 30   # bytes of ring per stream
 
 FLAG_OBSOLETE = 1  # the segment was re-created or removed: readers must re-attach
+
+# writer_state
+WRITER_NONE = 0    # nobody has claimed the stream (not written since creation by a writer)
+WRITER_ACTIVE = 1  # writer_pid holds the claim (if that pid is dead, it died without closing)
+WRITER_CLOSED = 2  # writer_pid released its claim cleanly (closed the stream, or handed it over)
 
 # the same offsets as indices into the header seen as uint64 words
 WORD_FLAGS = OFF_FLAGS // 8
@@ -95,6 +108,9 @@ WORD_SLOTS_VERSION = OFF_SLOTS_VERSION // 8
 WORD_HIST_DEPTH = OFF_HIST_DEPTH // 8
 WORD_HIST_OFFSET = OFF_HIST_OFFSET // 8
 WORD_HIST_ENTRY = OFF_HIST_ENTRY // 8
+WORD_TAG = OFF_TAG // 8
+WORD_WRITER_STATE = OFF_WRITER_STATE // 8
+WORD_STAMP_BACKSTEPS = OFF_STAMP_BACKSTEPS // 8
 
 
 def slot_word(slot: int, field: int) -> int:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["process_start", "pid_alive"]
+from . import layout as L
+
+__all__ = ["process_start", "pid_alive", "writer_state"]
 
 
 def _stat_fields(pid: int) -> list[str] | None:
@@ -51,3 +53,17 @@ def pid_alive(pid: int, start: int = 0) -> bool:
     if fields[0] in ("Z", "X", "x"):
         return False
     return start <= 0 or len(fields) <= 19 or int(fields[19]) == start
+
+
+def writer_state(state: int, pid: int, start: int) -> str:
+    """What a stream header's ``writer_state`` word and writer pid say about its writer.
+
+    ``"alive"``: the writer holds the claim and is alive; ``"dead"``: it died holding the claim
+    (without closing); ``"closed"``: it released the claim cleanly (closed the stream, or handed
+    it over); ``"none"``: nobody ever claimed it.
+    """
+    if state == L.WRITER_CLOSED:
+        return "closed"
+    if state == L.WRITER_ACTIVE:
+        return "alive" if pid_alive(pid, start) else "dead"
+    return "none"

@@ -9,12 +9,14 @@ import struct
 import numpy as np
 import posix_ipc
 
+from . import access
+from . import claim
 from . import layout as L
-from .errors import StreamExistsError, StreamFormatError, StreamNotFoundError
-from .liveness import process_start
+from .errors import StreamExistsError, StreamFormatError, StreamNotFoundError, StreamWriterError
+from .liveness import pid_alive, process_start
 from .slots import active_slots
 
-__all__ = ["Mapping", "create_segment", "map_segment", "retire", "read_static"]
+__all__ = ["Mapping", "create_segment", "map_segment", "retire", "read_static", "writer_busy"]
 
 
 class Mapping:
@@ -91,7 +93,7 @@ def map_segment(name: str) -> Mapping:
     """Open and map stream ``name``'s segment; raise StreamNotFoundError if there is none."""
     path = L.stream_path(L.check_name(name))
     try:
-        fd = os.open(path, os.O_RDWR)
+        fd = access.open_existing(path)
     except FileNotFoundError:
         raise StreamNotFoundError(
             f"stream {name!r} does not exist (no {path}); create it with "
@@ -126,6 +128,29 @@ def _write_header(mm: mmap.mmap, name: str, shape: tuple, dt: np.dtype, dtype_fi
     struct.pack_into("<QQ", mm, L.OFF_WRITER_PID, os.getpid(), process_start())
     off, entry, _ = L.history_geometry(data_bytes, history)
     struct.pack_into("<QQQ", mm, L.OFF_HIST_DEPTH, history, off, entry)
+    struct.pack_into("<Q", mm, L.OFF_WRITER_STATE, L.WRITER_ACTIVE)  # the creator holds the claim
+
+
+def writer_busy(name: str, fd: int, words) -> str | None:
+    """Why a process may not write stream ``name`` now (another live claim), or None if it may.
+
+    ``fd`` is the segment opened by the caller (its own claim does not count).
+    """
+    if not claim.is_locked(fd):
+        return None
+    pid, start = words[L.WORD_WRITER_PID], words[L.WORD_WRITER_START]
+    who = f"pid {pid}" if pid_alive(pid, start) else f"a process that inherited pid {pid}'s file"
+    return (f"stream {name!r} is being written by {who} (it holds the writer claim); one writer at a "
+            "time: stop it or wait until it closes the stream (Stream.claim(wait=S) waits)")
+
+
+def _new_file(tmp: str) -> int:
+    """Create the temporary file new (never reusing or following what is there)."""
+    try:
+        return access.create_new(tmp)
+    except FileExistsError:  # left by a crash of a process that had our pid (or planted): drop it
+        os.unlink(tmp)
+        return access.create_new(tmp)
 
 
 def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) -> Mapping:
@@ -140,12 +165,16 @@ def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) 
                                 "pass replace=True to re-create it, or streams.remove it first")
     size = L.history_geometry(data_bytes, history)[2]
     tmp = os.path.join(L.SHM_DIR, f".{name}.stream.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+    fd = _new_file(tmp)
+    old = None
     try:
         os.ftruncate(fd, size)
+        access.reserve(fd, size, path, f"stream {name!r} ({history} frames of history)" if history
+                       else f"stream {name!r}")
         mm = mmap.mmap(fd, size)
         _write_header(mm, name, shape, dt, dtype_field, data_bytes, history)
-        old = _open_old(path) if replace else None
+        claim.try_lock(fd)  # a new file: nobody else can hold it
+        old = _open_old(name, path) if replace else None
         if replace:
             os.rename(tmp, path)
         else:
@@ -156,9 +185,12 @@ def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) 
             finally:
                 os.unlink(tmp)
         if old is not None:
-            retire(*old)
+            retire(old)
+            old = None
         static = read_static(mm, path)
     except BaseException:
+        if old is not None:
+            old.close()
         os.close(fd)
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -166,10 +198,14 @@ def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) 
     return Mapping(fd, mm, static, os.fstat(fd).st_ino)
 
 
-def _open_old(path: str):
-    """Map an existing segment to retire it after the rename; None if absent or not a stream."""
+def _open_old(name: str, path: str):
+    """Map an existing segment to retire it after the rename; None if absent or not a stream.
+
+    Raises StreamWriterError if another live process holds its writer claim (a process may
+    re-create a stream it writes itself).
+    """
     try:
-        fd = os.open(path, os.O_RDWR)
+        fd = access.open_existing(path)
     except FileNotFoundError:
         return None
     try:
@@ -180,12 +216,20 @@ def _open_old(path: str):
         if bytes(mm[0:8]) != L.MAGIC:
             mm.close()
             return None
-        return mm, None
+        words = memoryview(mm).cast("Q")
+        try:
+            busy = words[L.WORD_WRITER_PID] != os.getpid() and writer_busy(name, fd, words)
+        finally:
+            words.release()
+        if busy:
+            mm.close()
+            raise StreamWriterError(f"cannot re-create it: {busy}")
+        return mm
     finally:
         os.close(fd)
 
 
-def retire(mm: mmap.mmap, _unused=None, *, unlink_sems: bool = False) -> None:
+def retire(mm: mmap.mmap, *, unlink_sems: bool = False) -> None:
     """Mark a segment obsolete and post all its readers, so their waits return RECREATED.
 
     With ``unlink_sems`` also unlink the readers' semaphores (used by streams.remove).

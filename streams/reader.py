@@ -17,6 +17,7 @@ from typing import NamedTuple, Sequence
 
 import posix_ipc
 
+from . import access
 from . import layout as L
 from .errors import StreamClosedError, StreamError
 from .segment import Stream
@@ -85,9 +86,16 @@ def _new_semaphore() -> posix_ipc.Semaphore:
     while True:
         name = f"{SEM_PREFIX}{os.getpid()}.{next(_counter)}"
         try:
-            return posix_ipc.Semaphore(name, posix_ipc.O_CREX, initial_value=0)
+            sem = posix_ipc.Semaphore(name, posix_ipc.O_CREX, mode=access.MODE_PRIVATE, initial_value=0)
         except posix_ipc.ExistentialError:
             continue  # left over by a dead process that had our pid
+        try:
+            access.share_semaphore(name)  # the writer (maybe another user of the group) posts it
+        except BaseException:
+            sem.unlink()
+            sem.close()
+            raise
+        return sem
 
 
 class Reader:

@@ -9,30 +9,35 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
+from . import claim
 from . import layout as L
-from .errors import StreamClosedError, StreamError, StreamMismatchError
-from .liveness import pid_alive, process_start
-from .mapping import Mapping, create_segment, map_segment
+from .errors import StreamClosedError, StreamError, StreamMismatchError, StreamWriterError
+from .liveness import pid_alive, process_start, writer_state
+from .mapping import Mapping, create_segment, map_segment, writer_busy
 from .slots import Poster, active_slots, reclaim_dead
 
-__all__ = ["Stream", "Frame", "Stamp", "History", "create", "open_stream"]
+__all__ = ["Stream", "Frame", "Stamp", "History", "create", "open_stream", "open_or_create"]
 
 _SEQ = L.WORD_SEQ
 _FW = L.WORD_FRAMES_WRITTEN
 _WT = L.WORD_WRITE_TIME
 _SC = L.WORD_SOURCE_CNT
 _ST = L.WORD_SOURCE_TIME
+_TAG = L.WORD_TAG
+_BACK = L.WORD_STAMP_BACKSTEPS
+_STATE = L.WORD_WRITER_STATE
 _FLAGS = L.WORD_FLAGS
-_RECLAIM_PERIOD_NS = 1_000_000_000  # how often a writer looks for dead readers' slots
+_CLAIM_POLL_S = 0.01  # Stream.claim(wait=...) retries this often
 
 
 class Stamp(NamedTuple):
-    """What identifies a frame: its counter, write time and origin (CLOCK_MONOTONIC ns)."""
+    """What identifies a frame: its counter, write time, origin (CLOCK_MONOTONIC ns) and tag."""
 
     cnt: int
     write_time_ns: int
     source_cnt: int
     source_time_ns: int
+    tag: int = 0
 
 
 class Frame(NamedTuple):
@@ -43,6 +48,7 @@ class Frame(NamedTuple):
     write_time_ns: int
     source_cnt: int
     source_time_ns: int
+    tag: int = 0
 
 
 def _mismatch(name: str, shape, dtype, exp_shape, exp_dtype) -> None:
@@ -104,8 +110,7 @@ class Stream:
         self._owner = owner  # created by this handle (reattach makes no sense then)
         self._poster = Poster()
         self._pid = os.getpid()
-        self._claimed = owner  # writer_pid already names this process
-        self._next_reclaim = 0
+        self._claimed = owner  # this handle holds the writer claim (the creator holds it from creation)
         # per-handle consumption accounting, used by Reader.wait (see reader.py)
         self._accounted = 0
         self._announced = 0
@@ -166,9 +171,32 @@ class Stream:
         return self._h[_ST]
 
     @property
+    def tag(self) -> int:
+        """The tag of the last frame (the writer's own per-frame word, 0 if it passes none)."""
+        return self._h[_TAG]
+
+    @property
     def writer_pid(self) -> int:
-        """Pid of the process that created the stream or last started writing it."""
+        """Pid of the process that holds the writer claim, or last held it (see writer_state)."""
         return self._h[L.WORD_WRITER_PID]
+
+    @property
+    def writer_state(self) -> str:
+        """``"alive"`` (writer_pid holds the claim and is alive), ``"closed"`` (it released the
+        claim cleanly: closed the stream or handed it over), ``"dead"`` (it died holding the claim),
+        or ``"none"`` (never claimed)."""
+        h = self._h
+        return writer_state(h[_STATE], h[L.WORD_WRITER_PID], h[L.WORD_WRITER_START])
+
+    @property
+    def stamp_backsteps(self) -> int:
+        """Frames written with a source_cnt below the previous frame's (docs/streams.md)."""
+        return self._h[_BACK]
+
+    @property
+    def claimed(self) -> bool:
+        """True while this handle holds the writer claim."""
+        return self._claimed
 
     @property
     def obsolete(self) -> bool:
@@ -183,17 +211,78 @@ class Stream:
         """Active reader slots: SlotInfo(slot, gen, pid, sem_name, last_cnt)."""
         return active_slots(self._m.mm, self._h)
 
-    def reclaim_dead_readers(self) -> int:
-        """Free the slots of dead readers (and unlink their semaphores); return how many."""
-        return reclaim_dead(self._m.fd, self._m.mm, self._h)
+    def reclaim_dead_readers(self, *, block: bool = False) -> int:
+        """Free the slots of dead readers (and unlink their semaphores); return how many.
 
-    # ---- writing -------------------------------------------------------------------------
-    def _claim(self) -> None:
-        self._h[L.WORD_WRITER_PID] = self._pid
-        self._h[L.WORD_WRITER_START] = process_start()
+        The writer's housekeeping, off its frame path: it looks for dead readers without a
+        lock, and only if it finds one takes the slot table's lock, without waiting for it
+        unless ``block`` (if another process holds it, nothing is done: returns 0, try later).
+        """
+        return reclaim_dead(self._m.fd, self._m.mm, self._h, block=block)
+
+    # ---- the writer claim ----------------------------------------------------------------
+    def claim(self, wait: float = 0.0) -> None:
+        """Become the stream's one writer (write() does this by itself on its first frame).
+
+        The claim lasts until `release` or `close` (or this process dies: the kernel frees it).
+        A frame that a writer which died mid-write left open (``seq`` odd) is repaired by the
+        first write after the claim. Does nothing if this handle holds the claim already.
+
+        Parameters
+        ----------
+        wait : float
+            Seconds to wait for a live holder to release it (0: fail at once).
+
+        Raises
+        ------
+        StreamWriterError
+            Another live process (or another handle of this one) holds the claim; the message
+            names its pid.
+        """
+        if self._claimed:
+            return
+        if self._m is None:
+            raise StreamClosedError(f"stream {self.name!r} is closed")
+        deadline = time.monotonic() + wait
+        while not claim.try_lock(self._m.fd):
+            if time.monotonic() >= deadline:
+                why = writer_busy(self.name, self._m.fd, self._h)
+                raise StreamWriterError(why or f"stream {self.name!r}: its writer claim is held")
+            time.sleep(_CLAIM_POLL_S)
+        h = self._h
+        h[L.WORD_WRITER_PID] = self._pid
+        h[L.WORD_WRITER_START] = process_start()
+        h[_STATE] = L.WRITER_ACTIVE
         self._claimed = True
 
-    def _keep(self, n: int, t: int, sc: int, st: int) -> None:
+    _claim = claim  # the name rtc/fast uses
+
+    def release(self) -> None:
+        """Hand the stream over: mark it closed cleanly and free the claim for the next writer.
+
+        The handle stays open (to read, or to claim again later). Called by `close`.
+        """
+        if not self._claimed:
+            return
+        self._claimed = False
+        if self._m is None:
+            return
+        self._h[_STATE] = L.WRITER_CLOSED
+        claim.unlock(self._m.fd)
+
+    handover = release
+
+    @contextlib.contextmanager
+    def writer(self, wait: float = 0.0) -> Iterator["Stream"]:
+        """``with s.writer(): s.write(x)``: hold the claim for the block only (tools that write in turn)."""
+        self.claim(wait)
+        try:
+            yield self
+        finally:
+            self.release()
+
+    # ---- writing -------------------------------------------------------------------------
+    def _keep(self, n: int, t: int, sc: int, st: int, tag: int) -> None:
         """Copy the payload just written, with its stamp, into ring entry (n - 1) mod depth."""
         i = (n - 1) % self.history
         w, e = self._ring_w, i * self._entry_w
@@ -206,33 +295,47 @@ class Stream:
         w[e + 1] = t
         w[e + 2] = sc
         w[e + 3] = st
+        w[e + 4] = tag
         w[e] = n  # published last
 
-    def _commit(self, seq: int, source_cnt, source_time_ns) -> int:
+    def _begin(self) -> int:
+        """Claim if needed and open the frame: ``seq`` odd. Returns the even base of ``seq``.
+
+        A ``seq`` found odd was left by a writer that died mid-write (we hold the claim, so no
+        live writer is mid-write): it stays odd through our write and our commit makes it even.
+        """
+        if not self._claimed:
+            self.claim()
+        h = self._h
+        seq = h[_SEQ]
+        seq -= seq & 1
+        h[_SEQ] = seq + 1
+        return seq
+
+    def _commit(self, seq: int, source_cnt, source_time_ns, tag: int) -> int:
         h = self._h
         t = time.monotonic_ns()
         n = h[_FW] + 1
         sc = n if source_cnt is None else source_cnt
         st = t if source_time_ns is None else source_time_ns
         if self._ring_w is not None:  # the one cost of the ring for a stream without one
-            self._keep(n, t, sc, st)
+            self._keep(n, t, sc, st, tag)
+        if sc < h[_SC]:
+            h[_BACK] += 1
         h[_FW] = n
         h[_WT] = t
         h[_SC] = sc
         h[_ST] = st
+        h[_TAG] = tag
         h[_SEQ] = seq + 2
-        if h[L.WORD_SLOTS_VERSION] != self._poster.version:
+        if h[L.WORD_SLOTS_VERSION] != self._poster.version:  # a reader came or went: no lock taken
             self._poster.refresh(self._m.mm, h)
         for post in self._poster.posts:
             post()
-        if t > self._next_reclaim:  # housekeeping after the posts, so no reader waits for it
-            self._next_reclaim = t + _RECLAIM_PERIOD_NS
-            if any(not pid_alive(s.pid) for s in active_slots(self._m.mm, h)):
-                reclaim_dead(self._m.fd, self._m.mm, h, block=False)
         return n
 
     def write(self, array, *, source_cnt: int | None = None,
-              source_time_ns: int | None = None) -> int:
+              source_time_ns: int | None = None, tag: int = 0) -> int:
         """Copy ``array`` in, commit it, and wake every registered reader.
 
         Parameters
@@ -242,20 +345,26 @@ class Stream:
             only: float64 into float32 is fine, float into an integer stream raises TypeError).
         source_cnt, source_time_ns : int, optional
             Origin stamp to carry forward (frame counter, CLOCK_MONOTONIC ns). If None the
-            frame is its own origin: the new frames_written and the write time.
+            frame is its own origin: the new frames_written and the write time. A process with
+            several inputs passes the newest stamp among the inputs this frame used.
+        tag : int
+            The writer's own word for this frame (0 <= tag < 2**63), returned by reads with the
+            stamp (e.g. the calibration generation a frame was computed with).
 
         Returns
         -------
         int
             The new frames_written.
+
+        Raises
+        ------
+        StreamWriterError
+            On the first write, if another live process holds the writer claim (`claim`).
         """
-        if not self._claimed:
-            self._claim()
         if array is not self._in_obj:
             self._in_obj, self._in_mv = array, self._bind(array, False)
+        seq = self._begin()
         h = self._h
-        seq = h[_SEQ]
-        h[_SEQ] = seq + 1
         try:
             if self._in_mv is not None:
                 self._payload[:] = self._in_mv
@@ -264,27 +373,24 @@ class Stream:
         except BaseException:
             h[_SEQ] = seq + 2  # the payload may be partly overwritten, but the stamp is unchanged
             raise
-        return self._commit(seq, source_cnt, source_time_ns)
+        return self._commit(seq, source_cnt, source_time_ns, tag)
 
     @contextlib.contextmanager
     def writing(self, source_cnt: int | None = None,
-                source_time_ns: int | None = None) -> Iterator[np.ndarray]:
+                source_time_ns: int | None = None, tag: int = 0) -> Iterator[np.ndarray]:
         """Fill the payload in place: ``with s.writing() as buf: buf[...] = x``.
 
         The frame is committed and readers are woken when the block exits. If the block raises,
         nothing is committed (the payload may be partly modified; the stamp is unchanged).
         """
-        if not self._claimed:
-            self._claim()
+        seq = self._begin()
         h = self._h
-        seq = h[_SEQ]
-        h[_SEQ] = seq + 1
         try:
             yield self.data
         except BaseException:
             h[_SEQ] = seq + 2
             raise
-        self._commit(seq, source_cnt, source_time_ns)
+        self._commit(seq, source_cnt, source_time_ns, tag)
 
     # ---- reading -------------------------------------------------------------------------
     def _wait_even(self, seq: int, spins: int) -> None:
@@ -314,6 +420,7 @@ class Stream:
             else:
                 np.copyto(out, self.data)
             stamp = h[_FW:_ST + 1].tolist()  # cnt, write time, source cnt, source time
+            stamp.append(h[_TAG])
             if h[_SEQ] == seq:
                 break
             spins += 1
@@ -338,8 +445,8 @@ class Stream:
             The last frame counter (frames_written) the caller has; 0 for all that are kept.
         out : ndarray, shape (k, *shape)
             Receives up to k consecutive frames, the oldest available first.
-        stamps : ndarray of int64 or uint64, shape (k, 4), optional
-            Receives each frame's cnt, write_time_ns, source_cnt, source_time_ns.
+        stamps : ndarray of int64 or uint64, shape (k, 4) or (k, 5), optional
+            Receives each frame's cnt, write_time_ns, source_cnt, source_time_ns (and tag).
 
         Returns
         -------
@@ -362,16 +469,18 @@ class Stream:
         if not 0 <= after <= n:
             raise StreamError(f"stream {self.name!r}: read_history(after={after}) but frames_written "
                               f"is {n}; after a re-attach start again from 0")
-        if out.shape[1:] != self.shape or cap == 0 or (stamps is not None and len(stamps) < cap):
+        w = 0 if stamps is None else (stamps.shape[1] if stamps.ndim == 2 else -1)
+        if out.shape[1:] != self.shape or cap == 0 or (stamps is not None and (len(stamps) < cap
+                                                                              or w not in (4, 5))):
             raise StreamError(f"stream {self.name!r}: read_history needs out of shape (k >= 1, "
-                              f"*{self.shape}) and stamps of (k, 4); got {out.shape} and "
+                              f"*{self.shape}) and stamps of (k, 4) or (k, 5); got {out.shape} and "
                               f"{None if stamps is None else stamps.shape}")
         if n == after:
             return _tnew(History, (after + 1, 0, 0))
         if not self.history:
             st = self.read_into(out[0])
             if stamps is not None:
-                stamps[0] = st
+                stamps[0] = st[:w]
             return _tnew(History, (st.cnt, 1, st.cnt - after - 1))
         oldest = max(after + 1, n - self.history + 1)
         k = min(n - oldest + 1, cap)
@@ -387,7 +496,7 @@ class Stream:
             out[dst:dst + n_] = m.ring_data[src:src + n_]
         if stamps is not None:
             for src, dst, n_ in segs:
-                stamps[dst:dst + n_] = rs[src:src + n_]
+                stamps[dst:dst + n_] = rs[src:src + n_, :w]
         ok = before == cnts
         for src, dst, n_ in segs:
             ok[dst:dst + n_] &= rs[src:src + n_, 0] == cnts[dst:dst + n_]
@@ -431,12 +540,12 @@ class Stream:
             new.close()
             raise
         old = self._m
+        self.release()  # a claim on the old segment ends with it
         self._poster.close()
         self._release_views()
         self._attach(new)
         old.close()
         self._owner = False
-        self._claimed = False
         self._accounted = self._announced = 0  # every frame of the new segment is new
         self._pending = 0
         self._read_since_wait = True
@@ -444,6 +553,7 @@ class Stream:
     def close(self) -> None:
         """Unmap the segment (the stream itself lives on; streams.remove deletes it)."""
         if self._m is not None:
+            self.release()
             self._poster.close()
             self._release_views()
             self._h = None
@@ -462,6 +572,13 @@ class Stream:
     def closed(self) -> bool:
         return self._m is None
 
+    def __del__(self) -> None:
+        # a handle dropped without close() must not keep its writer claim (the fd holds it)
+        try:
+            self.close()
+        except Exception:
+            pass
+
     def __enter__(self) -> "Stream":
         return self
 
@@ -474,7 +591,11 @@ class Stream:
 
 
 def create(name: str, shape, dtype, *, replace: bool = True, history: int = 0) -> Stream:
-    """Create stream ``name`` in /dev/shm and return its handle (this process is its writer).
+    """Create stream ``name`` in /dev/shm and return its handle, which holds the writer claim.
+
+    The segment is created ``0600`` (``0660`` and of the group set by `streams.access.configure`)
+    and its space reserved at once. The creator is the stream's writer until it closes the
+    handle or calls ``release()`` (to let another process write it: see `open_or_create`).
 
     Parameters
     ----------
@@ -489,8 +610,37 @@ def create(name: str, shape, dtype, *, replace: bool = True, history: int = 0) -
         Frames to keep, with their stamps, in a ring after the payload, so that a reader can
         fetch every frame since the last it saw (`Stream.read_history`); 0 (default): only the
         latest frame, and no cost to the writer beyond one test.
+
+    Raises
+    ------
+    StreamWriterError
+        ``replace`` and another live process holds the old segment's writer claim.
+    StreamError
+        Bad name, shape, dtype or history, or not enough free space (the bytes needed and free).
+    StreamPermissionError
+        The old segment belongs to another user.
     """
     return Stream(create_segment(name, shape, dtype, replace=replace, history=history), owner=True)
+
+
+def open_or_create(name: str, shape, dtype, *, fill=0.0, history: int = 0) -> Stream:
+    """Open stream ``name``, or create it with one frame of ``fill``; the handle is not its writer.
+
+    For a process that reads a stream another tool writes (a DM channel, a calibration product)
+    and creates it if it comes first: what is already there is kept, and the claim the creation
+    took is released at once, so the tools write it in turn. Shape and dtype are checked.
+    """
+    try:
+        return open_stream(name, shape, dtype)
+    except FileNotFoundError:
+        pass
+    try:
+        s = create(name, shape, dtype, replace=False, history=history)
+    except FileExistsError:  # lost a creation race: the other one wins
+        return open_stream(name, shape, dtype)
+    s.write(np.full(s.shape, fill, dtype=s.dtype))
+    s.release()
+    return s
 
 
 def open_stream(name: str, shape=None, dtype=None) -> Stream:

@@ -2,8 +2,10 @@
 
 Registration and release take an exclusive ``flock`` on the segment file, so concurrent
 readers never claim the same slot, and a reader killed while holding the lock releases it
-(the kernel drops the lock with the process). The writer never locks: it reads the table
-only when ``slots_version`` changed, and caches one open semaphore per (slot, generation).
+(the kernel drops the lock with the process). The writer never locks in its frame path: it
+reads the table only when ``slots_version`` changed, and caches one open semaphore per (slot,
+generation). Dead readers' slots are reclaimed by the next registration, and by the writer's
+housekeeping between frames (`reclaim_dead`, which never waits for the lock).
 """
 
 from __future__ import annotations
@@ -66,11 +68,15 @@ def _reclaim_locked(mm: mmap.mmap, words: memoryview) -> int:
     return freed
 
 
-def reclaim_dead(fd: int, mm: mmap.mmap, words: memoryview, *, block: bool = True) -> int:
+def reclaim_dead(fd: int, mm: mmap.mmap, words: memoryview, *, block: bool = False) -> int:
     """Free the slots of dead readers and unlink their semaphores; return how many were freed.
 
-    With ``block=False`` give up (return 0) if another process holds the table lock.
+    Takes the table lock only if a dead reader is seen (no lock at all otherwise); unless
+    ``block``, gives up (returns 0) if another process holds the lock, so that an outside
+    process holding it can never stall the writer that calls this.
     """
+    if not any(not pid_alive(info.pid) for info in active_slots(mm, words)):
+        return 0
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
     except BlockingIOError:

@@ -27,14 +27,17 @@ from numba.extending import intrinsic
 from streams import layout as L
 
 __all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "keep_frame", "tick",
-           "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "FLAGS", "SLOTS_VERSION",
-           "HIST_DEPTH"]
+           "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "TAG", "FLAGS", "SLOTS_VERSION",
+           "HIST_DEPTH", "STAMP_WORDS"]
 
 SEQ = L.WORD_SEQ
 FW = L.WORD_FRAMES_WRITTEN
 WT = L.WORD_WRITE_TIME
 SC = L.WORD_SOURCE_CNT
 ST = L.WORD_SOURCE_TIME
+TAG = L.WORD_TAG
+_BACK = L.WORD_STAMP_BACKSTEPS
+STAMP_WORDS = L.STAMP_WORDS  # read_frame's stamp: cnt, write time, source cnt, source time, tag
 FLAGS = L.WORD_FLAGS
 SLOTS_VERSION = L.WORD_SLOTS_VERSION
 HIST_DEPTH = L.WORD_HIST_DEPTH
@@ -114,8 +117,9 @@ def stop_pending(sigset, mask):
 def read_frame(hdr, src, dst, stamp):
     """Seqlock read: copy payload ``src`` into ``dst`` (flat, same size) untorn.
 
-    ``stamp`` (int64[4]) gets frames_written, write_time_ns, source_cnt, source_time_ns of the
-    copied frame. Returns False if the writer stayed mid-write for ~2 s (it probably died).
+    ``stamp`` (int64[STAMP_WORDS] = int64[5]) gets frames_written, write_time_ns, source_cnt,
+    source_time_ns and the tag of the copied frame (an int64[4] gets the first four). Returns
+    False if the writer stayed mid-write for ~2 s (it died, and no new writer has written since).
     """
     spins = 0
     n = dst.shape[0]
@@ -137,6 +141,8 @@ def read_frame(hdr, src, dst, stamp):
         stamp[1] = hdr[WT]
         stamp[2] = hdr[SC]
         stamp[3] = hdr[ST]
+        if stamp.shape[0] > 4:
+            stamp[4] = hdr[TAG]
         fence()
         if hdr[SEQ] == s1:
             return True
@@ -144,14 +150,18 @@ def read_frame(hdr, src, dst, stamp):
 
 
 @numba.njit(nogil=True, cache=True)
-def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts):
+def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts, tag=0):
     """Seqlock write of ``src`` into payload ``dst`` (flat; cast to its dtype), then post ``sems[:nsems]``.
 
     A negative ``source_cnt`` / ``source_time_ns`` makes the frame its own origin (the new
-    frames_written / the write time), like ``Stream.write`` without a stamp. Returns the new
-    frames_written.
+    frames_written / the write time), like ``Stream.write`` without a stamp. ``tag`` (>= 0) is
+    stored with the frame (`read_frame` returns it in ``stamp[4]``). Returns the new
+    frames_written. The caller holds the stream's writer claim (``Stream.claim()`` in Python,
+    before the loop): no lock, no reclaim and no allocation here. A ``seq`` left odd by a writer
+    that died mid-write stays odd through this write and is even after it (the repair).
     """
     seq = hdr[SEQ]
+    seq -= seq & 1
     hdr[SEQ] = seq + 1
     fence()
     for i in range(dst.shape[0]):
@@ -162,11 +172,14 @@ def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts):
     sc = n if source_cnt < 0 else source_cnt
     st = t if source_time_ns < 0 else source_time_ns
     if hdr[HIST_DEPTH] > 0:  # the one cost of the history ring for a stream without one
-        keep_frame(hdr, dst, n, t, sc, st)
+        keep_frame(hdr, dst, n, t, sc, st, tag)
+    if sc < hdr[SC]:
+        hdr[_BACK] += 1
     hdr[FW] = n
     hdr[WT] = t
     hdr[SC] = sc
     hdr[ST] = st
+    hdr[TAG] = tag
     fence()
     hdr[SEQ] = seq + 2
     for i in range(nsems):
@@ -175,8 +188,8 @@ def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts):
 
 
 @numba.njit(nogil=True, cache=True)
-def keep_frame(hdr, dst, n, t, sc, st):
-    """Copy payload ``dst`` (just written) and its stamp into history entry (n - 1) mod depth.
+def keep_frame(hdr, dst, n, t, sc, st, tag):
+    """Copy payload ``dst`` (just written) and its stamp and tag into history entry (n - 1) mod depth.
 
     ``hdr`` must be the view of a mapped header whose segment holds the ring (the ring's offset
     and entry size are header fields, checked when the segment was mapped); docs/streams.md
@@ -184,13 +197,14 @@ def keep_frame(hdr, dst, n, t, sc, st):
     """
     depth = hdr[HIST_DEPTH]
     addr = hdr.ctypes.data + hdr[_HIST_OFFSET] + ((n - 1) % depth) * hdr[_HIST_ENTRY]
-    words = numba.carray(_as_pointer(addr), 4, numba.int64)
+    words = numba.carray(_as_pointer(addr), STAMP_WORDS, numba.int64)
     words[0] = 0  # being rewritten
     fence()
     _memcpy(addr + _HIST_STAMP, dst.ctypes.data, dst.size * dst.itemsize)
     words[1] = t
     words[2] = sc
     words[3] = st
+    words[4] = tag
     fence()
     words[0] = n
 
