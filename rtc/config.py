@@ -62,6 +62,8 @@ SCHEMA: dict[str, Any] = {
         "camsim_cpus": Key("list[int]", 0, 4095, doc="CPUs camsim runs on ([]: any)", default=()),
         "chain_cpus": Key("list[int]", 0, 4095, doc="CPUs the other real-time processes run on ([]: any)",
                           default=()),
+        "shm_group": Key("str", pattern=r"([a-z_][a-z0-9_-]{0,31})?", default="",
+                         doc="group sharing the loop's streams, blocks and semaphores (0660); empty: 0600, owner only"),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),

@@ -131,6 +131,53 @@ def role_reattacher(name: str) -> None:
     say(event="result", statuses=statuses, shape=list(s.shape))
 
 
+def role_dies_mid_write(name: str, size: int = 64) -> None:
+    """Create ``name``, write frame 1, start writing frame 2 (seq odd, half a payload), and die (SIGKILL)."""
+    import signal
+    from streams import layout as L
+    s = streams.create(name, (size,), np.uint64)
+    buf = np.empty(size, np.uint64)
+    make_frame(1, buf)
+    s.write(buf)
+    s._h[L.WORD_SEQ] += 1           # what Stream.write does first ...
+    s.data[: size // 2] = 12345     # ... and half of the copy
+    say(event="ready", pid=os.getpid())
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def role_tool_writer(name: str, frames: int = 1, hold_s: float = 0.0, size: int = 64) -> None:
+    """Open ``name`` as a tool does, write ``frames`` checksummed frames, keep it ``hold_s``, close."""
+    s = streams.open(name, (size,), np.uint64)
+    buf = np.empty(size, np.uint64)
+    try:
+        for k in range(1, frames + 1):
+            make_frame(s.cnt + 1, buf)
+            s.write(buf)
+    except streams.StreamError as exc:
+        say(event="result", error=str(exc), kind=type(exc).__name__)
+        return
+    say(event="ready", pid=os.getpid())
+    time.sleep(hold_s)
+    cnt = s.cnt
+    s.close()
+    say(event="result", cnt=cnt)
+
+
+def role_flock_holder(name: str, hold_s: float) -> None:
+    """An outside process holding the reader-table flock of ``name`` for ``hold_s``; report the writer's progress."""
+    import fcntl
+    s = streams.open(name)
+    fd = os.open(s.path, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    cnt0 = s.cnt
+    say(event="ready", pid=os.getpid(), cnt=cnt0)
+    time.sleep(hold_s)
+    cnt1 = s.cnt
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+    say(event="result", during=cnt1 - cnt0)
+
+
 ROLES = {k[5:]: v for k, v in globals().items() if k.startswith("role_")}
 
 if __name__ == "__main__":

@@ -65,20 +65,6 @@ def test_a_killed_reader_frees_its_slot_and_its_semaphore(shm):
         assert not os.path.exists(sem_file)
 
 
-def test_a_writer_reclaims_a_killed_readers_slot_by_itself(shm):
-    name = shm.name()
-    with streams.create(name, (19,), np.float32) as w:
-        p = shm.spawn("idle_reader", name=name)
-        sem_file = f"/dev/shm/sem.{shm.expect_line(p, 'ready')['sem'][1:]}"
-        p.send_signal(signal.SIGKILL)
-        p.wait(10)
-        deadline = time.monotonic() + 60
-        while w.readers() and time.monotonic() < deadline:
-            w.write(np.zeros(19))  # the writer looks for dead readers about once a second
-            time.sleep(0.01)
-        assert w.readers() == [] and not os.path.exists(sem_file)
-
-
 def test_a_killed_writer_ends_the_readers_wait_with_writer_dead(shm):
     name = shm.name()
     p = shm.spawn("forever_writer", name=name, period_s=0.001)

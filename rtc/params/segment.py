@@ -5,6 +5,10 @@ A block is a file in ``/dev/shm`` named ``{loop}.{proc}.{kind}`` (kind ``params`
 under a temporary name and renames it into place, so an opener never sees a
 half-initialised block. Each block records its owner's pid and the pid's start time
 (from ``/proc``), so a reused pid is not mistaken for the owner.
+
+Blocks follow the streams' access rules (`streams.access`): created ``0600`` (``0660`` with
+the bench's group), new files only (``O_EXCL | O_NOFOLLOW``), space reserved at creation, and
+the owner checked on open. They live in the streams' directory (``streams.layout.SHM_DIR``).
 """
 
 from __future__ import annotations
@@ -17,11 +21,13 @@ import struct
 from collections.abc import Callable
 
 from rtc.params.errors import ParamError
+from streams import access
+from streams import layout as _layout
+from streams.errors import StreamError
 
-__all__ = ["SHM_DIR", "block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
+__all__ = ["block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
            "pid_alive", "list_processes", "remove_blocks", "read_owner", "pack_json", "KINDS"]
 
-SHM_DIR = "/dev/shm"
 KINDS = ("params", "status")
 _NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 # every block starts with: magic (8 s), format version (u32), json length (u32), owner pid (i64),
@@ -38,7 +44,7 @@ def check_name(what: str, name: str) -> str:
 
 def block_path(loop: str, proc: str, kind: str) -> str:
     """Path of the ``kind`` block of ``loop.proc`` in ``/dev/shm``."""
-    return os.path.join(SHM_DIR, f"{check_name('loop', loop)}.{check_name('process', proc)}.{kind}")
+    return os.path.join(_layout.SHM_DIR, f"{check_name('loop', loop)}.{check_name('process', proc)}.{kind}")
 
 
 def pack_json(obj: object) -> bytes:
@@ -96,9 +102,20 @@ def create_segment(path: str, size: int, fill: Callable[[mmap.mmap], None], what
         raise ParamError(f"{what} already exists and belongs to live pid {owner[2]} ({path}); "
                          f"stop that process or remove the block first")
     tmp = f"{path}.tmp{os.getpid()}"
-    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o666)
+    try:
+        try:
+            fd = access.create_new(tmp)
+        except FileExistsError:  # left by a crash of a process that had our pid (or planted): drop it
+            os.unlink(tmp)
+            fd = access.create_new(tmp)
+    except OSError as exc:
+        raise ParamError(f"{what}: cannot create {tmp} ({exc.strerror})") from None
     try:
         os.ftruncate(fd, size)
+        try:
+            access.reserve(fd, size, path, what)
+        except StreamError as exc:
+            raise ParamError(str(exc)) from None
         mm = mmap.mmap(fd, size)
         fill(mm)
         os.rename(tmp, path)
@@ -115,10 +132,12 @@ def create_segment(path: str, size: int, fill: Callable[[mmap.mmap], None], what
 def open_segment(path: str, magic: bytes, fmt: int, loop: str, proc: str, kind: str) -> tuple[int, mmap.mmap]:
     """Open and map an existing block, checking its magic and format version."""
     try:
-        fd = os.open(path, os.O_RDWR)
+        fd = access.open_existing(path)
     except FileNotFoundError:
         running = ", ".join(list_processes(loop)) or "none"
         raise ParamError(f"no process '{proc}' in loop '{loop}' (running: {running}; no {path})") from None
+    except access.StreamPermissionError as exc:
+        raise ParamError(str(exc)) from None
     try:
         size = os.fstat(fd).st_size
         if size < OWNER.size:
@@ -141,7 +160,7 @@ def _blocks(loop: str, with_tmp: bool = False) -> list[tuple[str, str]]:
     """(proc, kind) of every block of ``loop`` in ``/dev/shm``."""
     check_name("loop", loop)
     out = []
-    for entry in os.listdir(SHM_DIR):
+    for entry in os.listdir(_layout.SHM_DIR):
         parts = entry.split(".")
         if len(parts) == 3 and parts[0] == loop and parts[2] in KINDS:
             out.append((parts[1], parts[2]))
@@ -163,7 +182,7 @@ def remove_blocks(loop: str, proc: str | None = None) -> list[str]:
     removed = []
     for name, kind in _blocks(loop, with_tmp=True):
         if proc is None or name == proc:
-            path = os.path.join(SHM_DIR, f"{loop}.{name}.{kind}")
+            path = os.path.join(_layout.SHM_DIR, f"{loop}.{name}.{kind}")
             try:
                 os.unlink(path)
                 removed.append(path)
