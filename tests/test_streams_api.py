@@ -14,11 +14,11 @@ import streams
 from streams import layout as L
 
 EXPORTED = sorted([
-    "create", "open", "remove", "remove_stale", "list_streams",
+    "create", "open", "open_or_create", "remove", "remove_stale", "list_streams", "access",
     "Stream", "Reader", "Frame", "Stamp", "History", "WaitResult", "Status", "StreamInfo", "ReaderInfo",
     "OK", "TIMEOUT", "WRITER_DEAD", "RECREATED",
     "StreamError", "StreamNotFoundError", "StreamExistsError", "StreamMismatchError",
-    "StreamFormatError", "StreamClosedError",
+    "StreamFormatError", "StreamClosedError", "StreamWriterError", "StreamPermissionError",
 ])
 
 
