@@ -230,9 +230,8 @@ int main(int argc, char **argv) {
     unsigned char *frame = malloc(data_bytes ? data_bytes : 1);
     uint64_t stamp[5];
     read_frame(frame, data_bytes, stamp);
-    /* writer_state: 1 the writer holds the claim (dead if its pid is), 2 it closed cleanly, 0 none */
-    uint64_t wstate = *u64at(OFF_WRITER_STATE);
-    const char *state = wstate == 2 ? "closed" : wstate == 1 ? (writer_alive() ? "alive" : "dead") : "none";
+    /* writer_state 2: closed cleanly; otherwise writer_pid is alive or died without closing */
+    const char *state = *u64at(OFF_WRITER_STATE) == 2 ? "closed" : writer_alive() ? "alive" : "dead";
     printf("{\"name\": \"%s\", \"dtype\": \"%s\", \"shape\": [", name, dtype);
     for (uint32_t i = 0; i < ndim; i++) printf("%s%llu", i ? ", " : "", (unsigned long long)shape[i]);
     printf("], \"frames_written\": %llu, \"write_time_ns\": %llu, \"source_cnt\": %llu, "

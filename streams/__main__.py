@@ -24,7 +24,7 @@ RATE_WINDOW_S = 0.25  # s over which `list` counts frames to estimate rates
 
 
 def _writer(i: admin.StreamInfo) -> str:
-    """The writer's pid and state: alive, closed (released cleanly), dead (died holding it), none."""
+    """The writer's pid and state: alive, closed (closed cleanly or handed over), dead (died without closing)."""
     return f"{i.writer_pid} ({i.writer_state})"
 
 

@@ -49,8 +49,8 @@ class StreamInfo:
     source_time_ns: int = 0
     writer_pid: int = 0
     writer_alive: bool = False
-    #: "alive", "closed" (released cleanly), "dead" (died holding the claim) or "none"
-    writer_state: str = "none"
+    #: "alive", "closed" (closed cleanly or handed over) or "dead" (died without closing)
+    writer_state: str = "dead"
     tag: int = 0
     stamp_backsteps: int = 0
     readers: list = field(default_factory=list)

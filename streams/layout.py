@@ -91,9 +91,10 @@ MAX_HISTORY_BYTES = 1 << 30   # bytes of ring per stream
 FLAG_OBSOLETE = 1  # the segment was re-created or removed: readers must re-attach
 
 # writer_state
-WRITER_NONE = 0    # nobody has claimed the stream (not written since creation by a writer)
+WRITER_NONE = 0    # nobody has claimed the stream since its creation (writer_pid: the creator)
 WRITER_ACTIVE = 1  # writer_pid holds the claim (if that pid is dead, it died without closing)
-WRITER_CLOSED = 2  # writer_pid released its claim cleanly (closed the stream, or handed it over)
+WRITER_CLOSED = 2  # writer_pid released its claim cleanly (closed the stream, or handed it over),
+                   # or the creator closed a stream nobody claimed
 
 # the same offsets as indices into the header seen as uint64 words
 WORD_FLAGS = OFF_FLAGS // 8

@@ -58,12 +58,9 @@ def pid_alive(pid: int, start: int = 0) -> bool:
 def writer_state(state: int, pid: int, start: int) -> str:
     """What a stream header's ``writer_state`` word and writer pid say about its writer.
 
-    ``"alive"``: the writer holds the claim and is alive; ``"dead"``: it died holding the claim
-    (without closing); ``"closed"``: it released the claim cleanly (closed the stream, or handed
-    it over); ``"none"``: nobody ever claimed it.
+    ``"closed"``: the writer (or, if nobody claimed the stream, its creator) closed it cleanly or
+    handed it over; ``"alive"``: writer_pid is alive; ``"dead"``: it died without closing.
     """
     if state == L.WRITER_CLOSED:
         return "closed"
-    if state == L.WRITER_ACTIVE:
-        return "alive" if pid_alive(pid, start) else "dead"
-    return "none"
+    return "alive" if pid_alive(pid, start) else "dead"

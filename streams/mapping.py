@@ -128,7 +128,6 @@ def _write_header(mm: mmap.mmap, name: str, shape: tuple, dt: np.dtype, dtype_fi
     struct.pack_into("<QQ", mm, L.OFF_WRITER_PID, os.getpid(), process_start())
     off, entry, _ = L.history_geometry(data_bytes, history)
     struct.pack_into("<QQQ", mm, L.OFF_HIST_DEPTH, history, off, entry)
-    struct.pack_into("<Q", mm, L.OFF_WRITER_STATE, L.WRITER_ACTIVE)  # the creator holds the claim
 
 
 def writer_busy(name: str, fd: int, words) -> str | None:
@@ -173,7 +172,6 @@ def create_segment(name: str, shape, dtype, *, replace: bool, history: int = 0) 
                        else f"stream {name!r}")
         mm = mmap.mmap(fd, size)
         _write_header(mm, name, shape, dt, dtype_field, data_bytes, history)
-        claim.try_lock(fd)  # a new file: nobody else can hold it
         old = _open_old(name, path) if replace else None
         if replace:
             os.rename(tmp, path)

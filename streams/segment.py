@@ -110,7 +110,8 @@ class Stream:
         self._owner = owner  # created by this handle (reattach makes no sense then)
         self._poster = Poster()
         self._pid = os.getpid()
-        self._claimed = owner  # this handle holds the writer claim (the creator holds it from creation)
+        self._claimed = False  # this handle holds the writer claim
+        self._initial = owner  # the creator's first write initialises the stream (a momentary claim)
         # per-handle consumption accounting, used by Reader.wait (see reader.py)
         self._accounted = 0
         self._announced = 0
@@ -182,9 +183,9 @@ class Stream:
 
     @property
     def writer_state(self) -> str:
-        """``"alive"`` (writer_pid holds the claim and is alive), ``"closed"`` (it released the
-        claim cleanly: closed the stream or handed it over), ``"dead"`` (it died holding the claim),
-        or ``"none"`` (never claimed)."""
+        """``"alive"`` (writer_pid is alive), ``"closed"`` (it closed the stream cleanly or handed it
+        over) or ``"dead"`` (it died without closing). writer_pid is the claim's holder, or the
+        creator while nobody has claimed the stream."""
         h = self._h
         return writer_state(h[_STATE], h[L.WORD_WRITER_PID], h[L.WORD_WRITER_START])
 
@@ -222,7 +223,7 @@ class Stream:
 
     # ---- the writer claim ----------------------------------------------------------------
     def claim(self, wait: float = 0.0) -> None:
-        """Become the stream's one writer (write() does this by itself on its first frame).
+        """Become the stream's one writer (write() does this by itself, see `write`).
 
         The claim lasts until `release` or `close` (or this process dies: the kernel frees it).
         A frame that a writer which died mid-write left open (``seq`` odd) is repaired by the
@@ -254,6 +255,7 @@ class Stream:
         h[L.WORD_WRITER_START] = process_start()
         h[_STATE] = L.WRITER_ACTIVE
         self._claimed = True
+        self._initial = False
 
     _claim = claim  # the name rtc/fast uses
 
@@ -271,6 +273,26 @@ class Stream:
         claim.unlock(self._m.fd)
 
     handover = release
+
+    def _initialise(self, write, *args, **kwargs):
+        """The creator's first frame: written under a claim held for that frame only.
+
+        So a process that creates a stream for another to write (a DM channel, a calibration
+        product) and gives it an initial value does not become its writer; ``writer_state``
+        stays "unclaimed" (WRITER_NONE, writer_pid the creator) until a writer claims it.
+        """
+        self.claim()
+        try:
+            return write(*args, **kwargs)
+        finally:
+            self._let_go()
+
+    def _let_go(self) -> None:
+        """Free the claim taken for the initial frame (no writer yet: not a clean close)."""
+        self._claimed = False
+        if self._m is not None:
+            self._h[_STATE] = L.WRITER_NONE
+            claim.unlock(self._m.fd)
 
     @contextlib.contextmanager
     def writer(self, wait: float = 0.0) -> Iterator["Stream"]:
@@ -360,7 +382,17 @@ class Stream:
         ------
         StreamWriterError
             On the first write, if another live process holds the writer claim (`claim`).
+
+        Notes
+        -----
+        The first write through a handle claims the stream (`claim`) until `close` or
+        `release`, except the first write of the handle that created the stream: that initial
+        frame is written under a claim for itself only, and the next write claims. A process
+        that creates a stream to keep writing it may call ``claim()`` at once instead.
         """
+        if self._initial and not self._claimed:
+            return self._initialise(self.write, array, source_cnt=source_cnt,
+                                    source_time_ns=source_time_ns, tag=tag)
         if array is not self._in_obj:
             self._in_obj, self._in_mv = array, self._bind(array, False)
         seq = self._begin()
@@ -382,7 +414,16 @@ class Stream:
 
         The frame is committed and readers are woken when the block exits. If the block raises,
         nothing is committed (the payload may be partly modified; the stamp is unchanged).
+        Claims like `write`.
         """
+        if self._initial and not self._claimed:
+            self.claim()
+            try:
+                with self.writing(source_cnt, source_time_ns, tag) as buf:
+                    yield buf
+            finally:
+                self._let_go()
+            return
         seq = self._begin()
         h = self._h
         try:
@@ -553,6 +594,10 @@ class Stream:
     def close(self) -> None:
         """Unmap the segment (the stream itself lives on; streams.remove deletes it)."""
         if self._m is not None:
+            h = self._h
+            if self._owner and not self._claimed and h[_STATE] == L.WRITER_NONE and \
+                    h[L.WORD_WRITER_PID] == self._pid:
+                h[_STATE] = L.WRITER_CLOSED  # the creator, no writer since: finished, not dead
             self.release()
             self._poster.close()
             self._release_views()
@@ -591,11 +636,11 @@ class Stream:
 
 
 def create(name: str, shape, dtype, *, replace: bool = True, history: int = 0) -> Stream:
-    """Create stream ``name`` in /dev/shm and return its handle, which holds the writer claim.
+    """Create stream ``name`` in /dev/shm and return its handle.
 
     The segment is created ``0600`` (``0660`` and of the group set by `streams.access.configure`)
-    and its space reserved at once. The creator is the stream's writer until it closes the
-    handle or calls ``release()`` (to let another process write it: see `open_or_create`).
+    and its space reserved at once. The handle's first write is the stream's initial frame and
+    does not make this process the writer; its second write (or ``claim()``) does (see `write`).
 
     Parameters
     ----------
@@ -627,8 +672,8 @@ def open_or_create(name: str, shape, dtype, *, fill=0.0, history: int = 0) -> St
     """Open stream ``name``, or create it with one frame of ``fill``; the handle is not its writer.
 
     For a process that reads a stream another tool writes (a DM channel, a calibration product)
-    and creates it if it comes first: what is already there is kept, and the claim the creation
-    took is released at once, so the tools write it in turn. Shape and dtype are checked.
+    and creates it if it comes first: what is already there is kept, and the initial frame does
+    not make this process the writer, so the tools write it in turn. Shape and dtype are checked.
     """
     try:
         return open_stream(name, shape, dtype)
@@ -638,8 +683,7 @@ def open_or_create(name: str, shape, dtype, *, fill=0.0, history: int = 0) -> St
         s = create(name, shape, dtype, replace=False, history=history)
     except FileExistsError:  # lost a creation race: the other one wins
         return open_stream(name, shape, dtype)
-    s.write(np.full(s.shape, fill, dtype=s.dtype))
-    s.release()
+    s.write(np.full(s.shape, fill, dtype=s.dtype))  # the initial frame: the claim is free after it
     return s
 
 

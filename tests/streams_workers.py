@@ -55,8 +55,9 @@ def role_writer(name: str, frames: int, period_s: float = 0.0, create: bool = Fa
 
 
 def role_forever_writer(name: str, period_s: float = 0.001, shape=(19,)) -> None:
-    """Create ``name`` and write frames until killed."""
+    """Create ``name``, hold its writer claim, and write frames until killed."""
     s = streams.create(name, tuple(shape), np.float32)
+    s.claim()
     x = np.zeros(shape, np.float32)
     s.write(x)
     say(event="ready", pid=os.getpid())
@@ -136,6 +137,7 @@ def role_dies_mid_write(name: str, size: int = 64) -> None:
     import signal
     from streams import layout as L
     s = streams.create(name, (size,), np.uint64)
+    s.claim()
     buf = np.empty(size, np.uint64)
     make_frame(1, buf)
     s.write(buf)
