@@ -362,3 +362,25 @@ def test_a_full_shm_is_a_clear_error_at_creation_naming_the_stream_and_the_bytes
     with pytest.raises(ParamError, match="cannot reserve"):
         ParamBlock.create("lp", "p", [Param("v", 0.0, 0.0, 1.0, doc="v", size=200_000)])
     streams.remove("fits")
+
+
+def test_the_creators_initial_frame_leaves_the_claim_free_and_its_next_write_takes_it(shm):
+    name = shm.name()
+    w = streams.create(name, (3,), np.float32)
+    with w.writing() as buf:  # the initial value
+        buf[:] = 1
+    assert not w.claimed and w._h[L.WORD_WRITER_STATE] == L.WRITER_NONE
+    other = streams.open(name)
+    with other.writer():  # another writer may take it now
+        other.write(np.full(3, 2.0))
+    w.write(np.full(3, 3.0))  # the creator's second write is a writer's: it claims
+    assert w.claimed and w.writer_state == "alive"
+    with pytest.raises(streams.StreamWriterError):
+        other.write(np.zeros(3))
+    w.close()
+    assert other.writer_state == "closed" and other.read().data.tolist() == [3.0] * 3
+    other.close()
+    lone = streams.create(shm.name("lone"), (2,), np.float32)
+    lone.write(np.zeros(2))
+    lone.close()  # created and closed with nobody else writing: finished, not dead
+    assert {i.name: i for i in streams.list_streams()}[shm.name("lone")].writer_state == "closed"
