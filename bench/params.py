@@ -41,7 +41,7 @@ def _per_call(fn, batches: int, per_batch: int = 100) -> np.ndarray:
 
 
 def _line(name: str, t: np.ndarray, base: float | None) -> str:
-    ratio = f"  x{np.median(t) / base:6.1f} baseline" if base else ""
+    ratio = f"  x {np.median(t) / base:6.1f} baseline" if base else ""
     return (f"{name:28s} median {np.median(t):7.3f}  p99 {np.percentile(t, 99):7.3f}  "
             f"max {t.max():8.3f} us{ratio}")
 
