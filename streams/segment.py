@@ -336,6 +336,12 @@ class Stream:
 
     def _commit(self, seq: int, source_cnt, source_time_ns, tag: int) -> int:
         h = self._h
+        try:
+            h[_TAG] = tag  # first: a bad tag abandons the frame like a failed copy
+        except (TypeError, ValueError, OverflowError):
+            h[_SEQ] = seq + 2
+            raise StreamError(f"stream {self.name!r}: tag={tag!r}; expected an int in 0..2**63-1 "
+                              "(the frame was not committed)") from None
         t = time.monotonic_ns()
         n = h[_FW] + 1
         sc = n if source_cnt is None else source_cnt
@@ -348,7 +354,6 @@ class Stream:
         h[_WT] = t
         h[_SC] = sc
         h[_ST] = st
-        h[_TAG] = tag
         h[_SEQ] = seq + 2
         if h[L.WORD_SLOTS_VERSION] != self._poster.version:  # a reader came or went: no lock taken
             self._poster.refresh(self._m.mm, h)
@@ -586,7 +591,7 @@ class Stream:
         self._release_views()
         self._attach(new)
         old.close()
-        self._owner = False
+        self._owner = self._initial = False
         self._accounted = self._announced = 0  # every frame of the new segment is new
         self._pending = 0
         self._read_since_wait = True

@@ -226,6 +226,9 @@ def test_every_read_returns_the_frames_tag_and_stamps_are_not_altered_but_backst
         out, stamps = np.zeros((4, 3), np.float32), np.zeros((4, 5), np.int64)
         got = r.read_history(0, out, stamps)
         assert got.count == 3 and stamps[:3, 2].tolist() == [10, 5, 11] and stamps[:3, 4].tolist() == [7, 8, 9]
+        with pytest.raises(streams.StreamError, match="tag=-1"):
+            w.write(np.ones(3), tag=-1)
+        assert w.cnt == 3 and w._h[L.WORD_SEQ] % 2 == 0 and w.tag == 9  # not committed
         four = np.zeros((4, 4), np.int64)  # the old four-column stamps still work
         assert r.read_history(0, out, four).count == 3 and four[:3, 0].tolist() == [1, 2, 3]
         r.close()
