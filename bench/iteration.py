@@ -63,7 +63,7 @@ def parts(conf, calls: int) -> dict:
     c.pv[ctrl.P.loop], c.pv[ctrl.P.gain], c.pv[ctrl.P.leak] = 1.0, 0.2, 0.99
     c.pv[ctrl.P.stroke_um], c.pv[ctrl.P.divergence_rad] = 10.0, 3.0
     mv = rng.normal(0, 0.01, n).astype(np.float32)
-    res["ctrl: ctrl_step"] = timed(lambda: ctrl.ctrl_step(c, mv, 0), calls)
+    res["ctrl: ctrl_step"] = timed(lambda: ctrl.ctrl_step(c, c.dmmodes[0], mv, 0), calls)
     ins = [stand_in_in((na * na,), np.float32) for _ in range(8)]
     ch = dmcomb.Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins))
     d = dmcomb.work(8, na * na, 10.0)

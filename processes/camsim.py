@@ -34,6 +34,7 @@ from rtc.fast.core import (
     C_MISSED,
     C_NEXT_HK,
     C_STAMP,
+    C_STAMP_END,
     C_T0,
     C_USER,
     R_DRY,
@@ -180,7 +181,7 @@ def cam_loop(drv, dm, outs, cals, rg, rd):
             late = (now - t_next) // period  # whole periods overslept: frames the bench lost
             t_next += late * period
             tail = (head + count) % nb
-            if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP + 4]):
+            if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP_END]):
                 return R_TORN
             rg.rel_t[tail] = t_next + ctl[C_LAT]
             ctl[C_COUNT] = count + 1

@@ -5,6 +5,12 @@ while the loop is open), write the integrator state to ``{loop}_modecmd`` and th
 control modes, clipped to the stroke) to the loop channel ``dm{NN}disp01``, both with the camera
 frame's source stamp.
 
+Calibration: new control modes are taken between frames when the loop's calibration generation
+moves (``{loop}_calgen``, `rtc.calib.products.Follower`), into a second buffer, and used from the
+first ``modeval`` frame that mvm tagged with that generation: every frame's command is made with
+the control modes of the matrix that measured it. A frame tagged with a generation ctrl has not
+taken yet makes it take that generation first.
+
 Guards: non-finite measurements and a diverging command open the loop on that very frame (the
 watchdog says why in the status block); nothing non-finite or beyond the stroke is ever written.
 On start ctrl takes up the command the last run left in ``modecmd``, so a restarted ctrl holds
@@ -26,6 +32,7 @@ import numba
 import numpy as np
 
 import streams
+from rtc.calib.products import Follower
 from rtc.config import controlled_modes
 from rtc.control import integrator as ig
 from rtc.fast import core
@@ -43,7 +50,7 @@ from rtc.fast.core import (
     R_WATCHDOG,
 )
 from rtc.fast.driver import Runner
-from rtc.fast.prims import FW
+from rtc.fast.prims import FW, TAG
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
 
@@ -78,6 +85,10 @@ C_PNEW = C_USER + 1     # 1: the parameters were just (re)loaded; stamp the next
 C_DMO_FW = C_USER + 2   # frames_written of dm{NN}disp at the last frame
 C_DMO_STILL = C_USER + 3  # frames in a row with no new DM map
 C_HELD = C_USER + 4     # 1: the command is held because the DM stopped updating
+C_ACTIVE = C_USER + 5   # which of the two control-mode buffers is in use
+C_GEN_USED = C_USER + 6   # the calibration generation of the modes in use
+C_GEN_NEXT = C_USER + 7   # the generation taken into the other buffer, waiting for its first frame (-1: none)
+C_GEN_ASKED = C_USER + 8  # the newest generation a frame asked ctrl to take
 
 
 class Work(NamedTuple):
@@ -87,7 +98,7 @@ class Work(NamedTuple):
     trial: np.ndarray      # float64 (n,): scratch for a guarded step
     mode_gain: np.ndarray  # float64 (n,)
     mode_leak: np.ndarray  # float64 (n,)
-    dmmodes: np.ndarray    # float32 (n, A, A): control modes as DM surfaces, um per rad
+    dmmodes: np.ndarray    # float32 (2, n, A, A): two buffers of control modes as DM surfaces, um per rad
     dmmap: np.ndarray      # float32 (A, A): the loop channel's map
     dmflat: np.ndarray     # float32 (A * A,): the same, flat (for the write)
     pv: np.ndarray         # float64 parameter values by `P`
@@ -95,7 +106,28 @@ class Work(NamedTuple):
 
 
 @numba.njit(nogil=True, cache=True)
-def ctrl_step(w, modeval, held):
+def modes_for(ctl, tag):
+    """Switch to the control modes of a frame of calibration generation ``tag``; 1 if ctrl must take it first.
+
+    The modes in use stay for a frame of their generation (or an older one); the modes waiting in
+    the other buffer are switched to by the first frame of their generation or a newer one; a
+    generation newer than both is asked for once (R_CALIB before the frame is read).
+    """
+    if tag <= ctl[C_GEN_USED]:
+        return 0
+    if ctl[C_GEN_NEXT] >= 0 and tag >= ctl[C_GEN_NEXT]:
+        ctl[C_ACTIVE] = 1 - ctl[C_ACTIVE]
+        ctl[C_GEN_USED] = ctl[C_GEN_NEXT]
+        ctl[C_GEN_NEXT] = -1
+        return 0
+    if tag > ctl[C_GEN_ASKED] and tag > ctl[C_GEN_NEXT]:  # newer than all ctrl has, and not asked yet
+        ctl[C_GEN_ASKED] = tag
+        return 1
+    return 0
+
+
+@numba.njit(nogil=True, cache=True)
+def ctrl_step(w, modes, modeval, held):
     """One frame's command and DM map; returns the integrator's code (`rtc.control.integrator`).
 
     Closed and not held: the guarded step. A refused step (non-finite input, divergence) opens the
@@ -105,14 +137,14 @@ def ctrl_step(w, modeval, held):
     pv = w.pv
     if pv[P.loop] != 0.0 and not held:
         code = ig.control_step(w.cmd, w.trial, modeval, pv[P.gain], pv[P.leak], w.mode_gain, w.mode_leak,
-                               w.dmmodes, pv[P.stroke_um], pv[P.divergence_rad], w.dmmap)
+                               modes, pv[P.stroke_um], pv[P.divergence_rad], w.dmmap)
         if code == ig.NONFINITE or code == ig.DIVERGED:
             pv[P.loop] = 0.0
             if code == ig.DIVERGED:
                 w.cmd[:] = 0.0
-                ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
+                ig.hold(w.cmd, modes, pv[P.stroke_um], w.dmmap)
         return code
-    ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
+    ig.hold(w.cmd, modes, pv[P.stroke_um], w.dmmap)
     return ig.OK
 
 
@@ -139,16 +171,22 @@ def ctrl_loop(drv, inp, outs, cals, w):
     if ctl[core.C_DRY] != 0:
         return R_DRY
     while True:
-        r = core.begin(drv, inp, outs, cals)
+        r = core.arrive(drv, inp, outs, cals)
         if r != R_FRAME:
             return r
+        if modes_for(ctl, inp.hdr[TAG]):  # a frame of a calibration generation not taken yet
+            return R_CALIB
+        r = core.take(drv, inp)
+        if r != R_FRAME:
+            return r
+        modes_for(ctl, ctl[C_STAMP + 4])  # the frame read (newer than the one peeked, rarely)
         if ctl[C_PNEW] != 0:  # the first frame processed with the parameters of version C_PVER
             ctl[C_PNEW] = 0
             drv.ex[X.param_version] = ctl[core.C_PVER]
             drv.ex[X.param_frame] = ctl[C_STAMP + 2]
             drv.ex[X.param_ns] = ctl[C_T0]
         held = dm_still(ctl, w)
-        code = ctrl_step(w, inp.buf, held)
+        code = ctrl_step(w, w.dmmodes[ctl[C_ACTIVE]], inp.buf, held)
         core.post(drv, outs[0], w.cmd)
         core.post(drv, outs[1], w.dmflat)
         r = core.finish(drv)
@@ -166,7 +204,7 @@ def work(n: int, dmshape, dmo: np.ndarray) -> Work:
     """ctrl's work bundle (the process and the warm-up build it here)."""
     z = np.zeros
     dmmap = z(dmshape, np.float32)
-    return Work(z(n), z(n), np.ones(n), np.ones(n), z((n, *dmshape), np.float32), dmmap, dmmap.reshape(-1),
+    return Work(z(n), z(n), np.ones(n), np.ones(n), z((2, n, *dmshape), np.float32), dmmap, dmmap.reshape(-1),
                 z(len(P)), dmo)
 
 
@@ -210,12 +248,12 @@ def main(argv=None) -> int:
     n = controlled_modes(conf)
     dmshape = (conf.optics.dm.actuators,) * 2
     modeval_s = rt.open_input(stream_name(conf, "modeval"), (n,), np.float32)
-    dmmodes_s = rt.open_or_create(stream_name(conf, "dmmodes"), (n, *dmshape), np.float32)
     dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
     dmo = DMWatch(rt.open_or_create(dm_output(conf), dmshape, np.float32))
     cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
     run = Runner(rt, modeval_s, [cmd_s, dm])
-    run.watch(dmmodes_s)
+    cal = Follower(conf, ("dmmodes",))
+    run.watch(cal.calgen)
     ctl = run.ctl
     w = work(n, dmshape, dmo.stream.header_words())
     taken = cmd_s.read().data  # take up where the last run left the DM
@@ -242,9 +280,16 @@ def main(argv=None) -> int:
         if announce:
             rt.status.set_state(loop_state(), state["held_why"])
 
-    def load_calib():  # new control modes: taken between frames
-        ctl[C_CAL] = dmmodes_s.cnt
-        dmmodes_s.read_into(w.dmmodes)
+    def load_calib(first: bool = False):  # a new generation: its control modes, into the buffer not in use
+        slot = int(ctl[C_ACTIVE]) if first else 1 - int(ctl[C_ACTIVE])
+        g = run.take_generation(cal, {"dmmodes": w.dmmodes[slot]})
+        if g is None:
+            return
+        if first or g.gen <= ctl[C_GEN_USED]:
+            ctl[C_GEN_USED] = g.gen
+            ctl[C_GEN_NEXT] = -1
+        else:  # used from the first frame mvm made with this generation's matrix
+            ctl[C_GEN_NEXT] = g.gen
 
     def watchdog():  # the loop opened on a refused step: say why, keep it open in the block
         verdict = ig.STATUS[int(ctl[C_VERDICT])]
@@ -286,7 +331,8 @@ def main(argv=None) -> int:
     def args():
         return run.drv, run.inp, run.outs, run.cals, w
 
-    load_calib()
+    ctl[C_GEN_NEXT] = -1
+    load_calib(first=True)
     w.pv[:] = 0.0
     ctl[core.C_PVER] = rt.params.version
     run.compile(ctrl_loop, args())
@@ -295,8 +341,9 @@ def main(argv=None) -> int:
     run.serve("ctrl", ctrl_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib, R_WATCHDOG: watchdog,
                                         R_EVENT: on_held})
     w = None
-    for s in (cmd_s, dm, dmo.stream, dmmodes_s, modeval_s):
+    for s in (cmd_s, dm, dmo.stream, modeval_s):
         s.close()
+    cal.close()
     rt.close()
     return 0
 

@@ -23,7 +23,7 @@ import numpy as np
 import streams
 from rtc.fast import core
 from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
-from rtc.fast.core import C_MISSED, C_STAMP, C_T0, C_USER, R_DRY, R_FRAME, R_PARAMS, R_TORN
+from rtc.fast.core import C_MISSED, C_STAMP, C_STAMP_END, C_T0, C_USER, R_DRY, R_FRAME, R_PARAMS, R_TORN
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, now_ns, read_frame
 from rtc.frame.dm import kind_of, sum_channels
@@ -88,7 +88,7 @@ def dmcomb_loop(drv, ch, outs, cals, w):
     ctl = drv.ctl
     if ctl[core.C_DRY] != 0:
         return R_DRY
-    stamp = ctl[C_STAMP:C_STAMP + 4]
+    stamp = ctl[C_STAMP:C_STAMP_END]
     stroke = w.pv[len(P)]
     while True:
         r = core.next_any(drv, ch.hdrs, w.acc)

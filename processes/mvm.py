@@ -1,9 +1,11 @@
 """mvm: the reconstructor, ``modeval = cmat @ wfssig``.
 
 Per frame (compiled, `mvm_loop`): wait for ``{loop}_wfssig``, reconstruct the modal residual
-with the control matrix, write ``{loop}_modeval`` with the camera frame's source stamp. A new
-control matrix written to ``{loop}_cmat`` is taken between two frames (never while a frame is
-being reconstructed); a matrix that is not finite is refused and the old one kept.
+with the control matrix, write ``{loop}_modeval`` with the camera frame's source stamp, tagged
+with the calibration generation of the matrix that made it. A new control matrix is taken
+between two frames (never while a frame is being reconstructed), when the loop's calibration
+generation moves (``{loop}_calgen``, `rtc.calib.products.Follower`); a matrix that is not finite
+is refused and the old one kept, with its generation.
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from rtc.calib.products import Follower
 from rtc.config import controlled_modes, wfs_signals
 from rtc.fast import core
 from rtc.fast.bind import slots, stand_in_drv, stand_in_in, stand_in_out
-from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME
+from rtc.fast.core import R_CALIB, R_DRY, R_FRAME
 from rtc.fast.driver import Runner
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
@@ -34,6 +37,7 @@ class Work(NamedTuple):
 
     cmat: np.ndarray     # float32 (nmodes, nsig): the matrix in use
     modeval: np.ndarray  # float32 (nmodes,): the frame's result
+    gen: np.ndarray      # int64 (1,): the calibration generation of ``cmat`` (each frame's tag)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -57,7 +61,7 @@ def mvm_loop(drv, inp, outs, cals, w):
         if r != R_FRAME:
             return r
         matvec(w.cmat, inp.buf, w.modeval)
-        core.post(drv, outs[0], w.modeval)
+        core.post(drv, outs[0], w.modeval, w.gen[0])
         drv.ex[X.residual_rms] = core.rms(w.modeval)
         r = core.finish(drv)
         if r != R_FRAME:
@@ -66,7 +70,7 @@ def mvm_loop(drv, inp, outs, cals, w):
 
 def work(nmodes: int, nsig: int) -> Work:
     """mvm's work bundle (the process and the warm-up build it here)."""
-    return Work(np.zeros((nmodes, nsig), np.float32), np.zeros(nmodes, np.float32))
+    return Work(np.zeros((nmodes, nsig), np.float32), np.zeros(nmodes, np.float32), np.zeros(1, np.int64))
 
 
 def warm(conf) -> None:
@@ -84,25 +88,31 @@ def main(argv=None) -> int:
     conf = rt.conf
     n, m = controlled_modes(conf), wfs_signals(conf)
     wfssig = rt.open_input(stream_name(conf, "wfssig"), (m,), np.float32)
-    cmat_s = rt.open_or_create(stream_name(conf, "cmat"), (n, m), np.float32)
     out = rt.create_output(stream_name(conf, "modeval"), (n,), np.float32)
     run = Runner(rt, wfssig, [out])
     w = work(n, m)
     incoming = np.zeros_like(w.cmat)
     counts = {"updates": 0, "rejected": 0}
-    run.watch(cmat_s)
+    cal = Follower(conf, ("cmat",))
+    run.watch(cal.calgen)
 
-    def take_cmat():  # between frames: take the new matrix whole, or not at all
-        run.ctl[C_CAL] = cmat_s.cnt
-        stamp = cmat_s.read_into(incoming)
-        if np.isfinite(incoming).all():
+    def take_cmat():  # between frames: take the new generation's matrix whole, or not at all
+        g = run.take_generation(cal, {"cmat": incoming})
+        if g is None:
+            return
+        if "cmat" not in cal.changed:
+            w.gen[0] = g.gen  # the same matrix, now in force as this generation's
+        elif np.isfinite(incoming).all():
             w.cmat[...] = incoming
+            w.gen[0] = g.gen
             counts["updates"] += 1
             rt.params.set_internal("cmat_updates", counts["updates"])
+            rt.log.info("calibration generation %d: took the control matrix", g.gen)
         else:
             counts["rejected"] += 1
             rt.status.set_extra("cmat_rejected", counts["rejected"])
-            rt.log.error("refused control matrix #%d: it holds non-finite values; keeping the old one", stamp.cnt)
+            rt.log.error("refused the control matrix of generation %d: it holds non-finite values; keeping the old one",
+                         g.gen)
 
     def params():  # only read-only parameters: nothing to load
         run.ctl[core.C_PVER] = rt.params.version
@@ -116,7 +126,7 @@ def main(argv=None) -> int:
     rt.running_now()
     run.serve("mvm", mvm_loop, args, {core.R_PARAMS: params, R_CALIB: take_cmat})
     out.close()
-    cmat_s.close()
+    cal.close()
     rt.close()
     return 0
 

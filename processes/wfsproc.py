@@ -3,8 +3,8 @@
 Per frame (compiled, `wfs_loop`): wait for ``{loop}_wfsim``, subtract the dark, take the
 photometry of the output spots (weighted masks, `rtc.frame.wfs.extract`), normalise by the total
 flux, subtract the reference, and write ``{loop}_wfssig`` with the camera frame's source stamp.
-New darks and references (``{loop}_wfsdark``, ``{loop}_wfsref``) are taken between frames, when
-their frame counter moves.
+New darks and references are taken between frames, when the loop's calibration generation
+moves (``{loop}_calgen``, `rtc.calib.products.Follower`): a dark and a reference of one load.
 """
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ import numba
 import numpy as np
 
 from rtc import optics
+from rtc.calib.products import Follower
 from rtc.config import wfs_signals
 from rtc.fast import core
 from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
-from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME, R_PARAMS
+from rtc.fast.core import R_CALIB, R_DRY, R_FRAME, R_PARAMS
 from rtc.fast.driver import Runner
 from rtc.frame.wfs import Photometry, Spots, extract
 from rtc.params import Param
@@ -99,22 +100,24 @@ def main(argv=None) -> int:
     m = wfs_signals(conf)
     phot = Photometry(optics.spot_masks(conf))
     wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype)
-    dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
-    ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (m,), np.float32)
     out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)
     run = Runner(rt, wfsim, [out])
     w = work(phot.spots, int(np.prod(shape)), m)
-    run.watch(dark_s, ref_s)
+    cal = Follower(conf, ("dark", "ref"))
+    spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32)}
+    run.watch(cal.calgen)
 
     def load_params():
         run.ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
         fill_slots(w.pv, P, rt.params.values())
 
-    def load_calib():
-        run.ctl[C_CAL] = dark_s.cnt
-        dark_s.read_into(w.dark.reshape(shape))
-        run.ctl[C_CAL + 1] = ref_s.cnt
-        ref_s.read_into(w.ref)
+    def load_calib():  # a new generation: its dark and reference, between frames
+        g = run.take_generation(cal, spare)
+        if g is not None and cal.changed:
+            for key, dst in (("dark", w.dark), ("ref", w.ref)):
+                if key in cal.changed:
+                    dst[:] = spare[key].reshape(-1)
+            rt.log.info("calibration generation %d: took %s", g.gen, ", ".join(cal.changed))
 
     def args():
         return run.drv, run.inp, run.outs, run.cals, w
@@ -124,8 +127,9 @@ def main(argv=None) -> int:
     run.compile(wfs_loop, args())
     rt.running_now()
     run.serve("wfsproc", wfs_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib})
-    for s in (out, dark_s, ref_s, wfsim):
+    for s in (out, wfsim):
         s.close()
+    cal.close()
     rt.close()
     return 0
 

@@ -315,11 +315,6 @@ class Stream:
         """Flat zero-copy view of the payload (the stream's dtype)."""
         return self.data.reshape(-1)
 
-    def claim(self) -> None:
-        """Name this process as the stream's writer (done by the first write; compiled writers call it first)."""
-        if not self._claimed:
-            self._claim()
-
     # ---- writing -------------------------------------------------------------------------
     def _keep(self, n: int, t: int, sc: int, st: int, tag: int) -> None:
         """Copy the payload just written, with its stamp, into ring entry (n - 1) mod depth."""

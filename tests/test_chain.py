@@ -19,6 +19,7 @@ from looptools import make_conf, process_gone, running_loop, wait_for
 
 import streams
 from rtc import optics
+from rtc.calib.products import Calibration, load_into_loop
 from rtc.config import controlled_modes, wfs_signals
 from rtc.fast.warm import warm
 from rtc.params import ParamBlock, StatusBlock
@@ -54,9 +55,8 @@ class Camera:
         self.cmat = rng.normal(0, 0.5, (n, m)).astype(np.float32)
         self.dmmodes = rng.normal(0, 0.1, (n, na, na)).astype(np.float32)
         self.ref = np.full(m, 1 / m, np.float32)
-        streams.open(stream_name(c, "cmat")).write(self.cmat)
-        streams.open(stream_name(c, "dmmodes")).write(self.dmmodes)
-        streams.open(stream_name(c, "wfsref")).write(self.ref)
+        load_into_loop(c, Calibration(ref=self.ref, cmat=self.cmat, dmmodes=self.dmmodes,
+                                      meta={"kind": "synthetic"}))
         ParamBlock.open(c.loop.name, "ctrl").set("loop", True)
 
     def frame(self, settle: bool = True) -> int:

@@ -91,9 +91,9 @@ def test_ctrl_step_closed_is_the_leaky_integrator_clipped_to_the_stroke():
     w, rng = _ctrl_work(stroke=0.1)
     modeval = rng.normal(0, 0.1, N).astype(np.float32)
     cmd0 = w.cmd.copy()
-    expect_cmd, expect_map = ref_ctrl(cmd0, modeval, 0.2, 0.99, w.mode_gain, w.mode_leak, w.dmmodes, 0.1)
-    assert np.abs(np.tensordot(expect_cmd, w.dmmodes, axes=1)).max() > 0.1  # the clip is exercised
-    code = ctrl.ctrl_step(w, modeval, 0)
+    expect_cmd, expect_map = ref_ctrl(cmd0, modeval, 0.2, 0.99, w.mode_gain, w.mode_leak, w.dmmodes[0], 0.1)
+    assert np.abs(np.tensordot(expect_cmd, w.dmmodes[0], axes=1)).max() > 0.1  # the clip is exercised
+    code = ctrl.ctrl_step(w, w.dmmodes[0], modeval, 0)
     assert ig.STATUS[code] == "clipped"
     np.testing.assert_allclose(w.cmd, expect_cmd, rtol=1e-12)
     np.testing.assert_allclose(w.dmmap, expect_map, rtol=1e-5, atol=1e-6)
@@ -104,9 +104,9 @@ def test_ctrl_step_open_or_held_holds_the_command(loop, held):
     w, rng = _ctrl_work(stroke=10.0)
     w.pv[ctrl.P.loop] = loop
     cmd0 = w.cmd.copy()
-    assert ig.STATUS[ctrl.ctrl_step(w, rng.normal(0, 0.1, N).astype(np.float32), held)] == "ok"
+    assert ig.STATUS[ctrl.ctrl_step(w, w.dmmodes[0], rng.normal(0, 0.1, N).astype(np.float32), held)] == "ok"
     np.testing.assert_array_equal(w.cmd, cmd0)
-    np.testing.assert_allclose(w.dmmap, np.tensordot(cmd0, w.dmmodes.astype(np.float64), axes=1), rtol=1e-5,
+    np.testing.assert_allclose(w.dmmap, np.tensordot(cmd0, w.dmmodes[0].astype(np.float64), axes=1), rtol=1e-5,
                                atol=1e-6)
 
 
@@ -115,7 +115,7 @@ def test_a_non_finite_measurement_opens_the_loop_and_keeps_the_command():
     modeval = rng.normal(0, 0.1, N).astype(np.float32)
     modeval[4] = np.nan
     cmd0 = w.cmd.copy()
-    assert ig.STATUS[ctrl.ctrl_step(w, modeval, 0)] == "nonfinite"
+    assert ig.STATUS[ctrl.ctrl_step(w, w.dmmodes[0], modeval, 0)] == "nonfinite"
     assert w.pv[ctrl.P.loop] == 0.0
     np.testing.assert_array_equal(w.cmd, cmd0)
     assert np.isfinite(w.dmmap).all()
@@ -123,7 +123,7 @@ def test_a_non_finite_measurement_opens_the_loop_and_keeps_the_command():
 
 def test_a_diverging_command_opens_the_loop_and_flattens_the_dm():
     w, rng = _ctrl_work(stroke=10.0)
-    assert ig.STATUS[ctrl.ctrl_step(w, np.full(N, 100.0, np.float32), 0)] == "diverged"
+    assert ig.STATUS[ctrl.ctrl_step(w, w.dmmodes[0], np.full(N, 100.0, np.float32), 0)] == "diverged"
     assert w.pv[ctrl.P.loop] == 0.0 and not w.cmd.any() and not w.dmmap.any()
 
 
@@ -136,6 +136,20 @@ def test_the_dm_counts_as_stalled_after_dm_stall_frames_without_a_new_map():
             w.dmo[FW] += 1  # the DM moves again
         seen.append(ctrl.dm_still(ctl, w))
     assert seen == [0] * 9 + [1, 1, 1] + [0, 0, 0]  # held on the 10th frame without a new map
+
+
+def test_ctrl_switches_control_modes_on_the_first_frame_of_their_generation():
+    ctl = core.new_ctl(0.2, 0)
+    ctl[ctrl.C_GEN_USED], ctl[ctrl.C_GEN_NEXT], ctl[ctrl.C_ACTIVE] = 3, -1, 0
+    assert ctrl.modes_for(ctl, 3) == 0 and ctl[ctrl.C_ACTIVE] == 0      # a frame of the modes in use
+    assert ctrl.modes_for(ctl, 4) == 1 and ctrl.modes_for(ctl, 4) == 0  # not taken: asked for once
+    ctl[ctrl.C_GEN_NEXT] = 4                                            # taken into the other buffer
+    assert ctrl.modes_for(ctl, 3) == 0 and ctl[ctrl.C_ACTIVE] == 0      # mvm still on the old matrix
+    assert ctrl.modes_for(ctl, 4) == 0                                  # its first frame switches
+    assert (ctl[ctrl.C_ACTIVE], ctl[ctrl.C_GEN_USED], ctl[ctrl.C_GEN_NEXT]) == (1, 4, -1)
+    ctl[ctrl.C_GEN_NEXT] = 6                                            # two loads: ctrl has the newest
+    assert ctrl.modes_for(ctl, 5) == 0 and ctl[ctrl.C_ACTIVE] == 1      # an older one: the modes stay
+    assert ctrl.modes_for(ctl, 6) == 0 and (ctl[ctrl.C_ACTIVE], ctl[ctrl.C_GEN_USED]) == (0, 6)
 
 
 # ---------------------------------------------------------------------------------- dmcomb
@@ -152,7 +166,7 @@ def test_dmcomb_sums_what_moved_and_stamps_the_loop_channels_source():
     chans[5, 3] = np.inf
     for c in range(8):  # the loop channel (1) carries camera frame 400; the others their own counts
         write_frame(ins[c].hdr, ins[c].pay, chans[c], 400 if c == 1 else -1, 123 if c == 1 else -1, none, 0, ts)
-    stamp = np.zeros(4, np.int64)
+    stamp = np.zeros(5, np.int64)
     assert dmcomb.take_channels(ch, w, stamp) == core.R_FRAME
     assert tuple(w.src) == (400, 123) and list(w.have) == [1] * 8
     bad, clipped = dmcomb.sum_channels(w.buf, w.kinds, 255, 1.0, w.out)

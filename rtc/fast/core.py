@@ -34,6 +34,7 @@ from rtc.fast.prims import (
     FLAGS,
     FW,
     SLOTS_VERSION,
+    STAMP_WORDS,
     TIMED_OUT,
     now_ns,
     read_frame,
@@ -44,7 +45,8 @@ from rtc.fast.prims import (
 )
 from rtc.params.block import WORD_VERSION
 
-__all__ = ["new_ctl", "next_input", "next_any", "frame_end", "missed_before", "begin", "checks", "post", "finish",
+__all__ = ["new_ctl", "next_input", "next_any", "frame_end", "missed_before", "arrive", "take", "begin", "checks",
+           "post", "finish",
            "rms", "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
            "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "R_EVENT", "REASONS"]
 
@@ -76,11 +78,12 @@ C_DRY = 6          # 1: return R_DRY at once
 C_ONE = 7          # 1: return R_DONE after the next frame
 C_T0 = 8           # ns, start of the current frame's work
 C_MISSED = 9       # frames missed before the current frame
-C_STAMP = 10       # 10..13: stamp (cnt, write time, source cnt, source time) of the last frame read
+C_STAMP = 10       # 10..14: stamp (cnt, write time, source cnt, source time, tag) of the last frame read
 C_SLOTS = 16       # 16..19: slots_version known, per output
 C_CAL = 20         # 20..27: frames_written known, per calibration stream
 C_USER = 32        # 32..63: process-specific
 CTL_SIZE = 64
+C_STAMP_END = C_STAMP + STAMP_WORDS
 MAX_OUTPUTS = C_CAL - C_SLOTS
 MAX_CALS = C_USER - C_CAL
 
@@ -157,37 +160,48 @@ def checks(drv, outs, cals):
         if outs[i].hdr[SLOTS_VERSION] != ctl[C_SLOTS + i]:
             return R_SLOTS
     for i in range(len(cals)):
-        if cals[i][FW] != ctl[C_CAL + i]:
+        if cals[i][FW] != ctl[C_CAL + i] or cals[i][FLAGS] != 0:  # written, or re-created
             return R_CALIB
     return R_FRAME
 
 
 @numba.njit(nogil=True, cache=True)
-def begin(drv, inp, outs, cals):
-    """Wait for the input's next frame, take the frame's start time, run `checks`, read it untorn.
-
-    On R_FRAME the frame is in ``inp.buf``, its stamp in ctl[C_STAMP..], the frames skipped
-    before it in ctl[C_MISSED] and the start of the work in ctl[C_T0].
-    """
-    ctl = drv.ctl
+def arrive(drv, inp, outs, cals):
+    """Wait for the input's next frame, take the frame's start time (ctl[C_T0]), run `checks`."""
     r = next_input(drv, inp.hdr)
     if r != R_FRAME:
         return r
-    ctl[C_T0] = now_ns(drv.ts)
-    r = checks(drv, outs, cals)
-    if r != R_FRAME:
-        return r
-    if not read_frame(inp.hdr, inp.pay, inp.buf, ctl[C_STAMP:C_STAMP + 4]):
+    drv.ctl[C_T0] = now_ns(drv.ts)
+    return checks(drv, outs, cals)
+
+
+@numba.njit(nogil=True, cache=True)
+def take(drv, inp):
+    """Read the input's newest frame untorn into ``inp.buf``: its stamp to ctl[C_STAMP:C_STAMP_END],
+    the frames skipped before it to ctl[C_MISSED]; R_TORN if its writer stayed mid-write."""
+    ctl = drv.ctl
+    if not read_frame(inp.hdr, inp.pay, inp.buf, ctl[C_STAMP:C_STAMP_END]):
         return R_TORN
     ctl[C_MISSED] = missed_before(ctl, ctl[C_STAMP])
     return R_FRAME
 
 
 @numba.njit(nogil=True, cache=True)
-def post(drv, out, data):
-    """Write ``data`` to ``out`` with the source stamp of the frame being processed, post its readers."""
+def begin(drv, inp, outs, cals):
+    """`arrive` then `take`: on R_FRAME the frame is in ``inp.buf`` and its stamp in ctl."""
+    r = arrive(drv, inp, outs, cals)
+    if r != R_FRAME:
+        return r
+    return take(drv, inp)
+
+
+@numba.njit(nogil=True, cache=True)
+def post(drv, out, data, tag=0):
+    """Write ``data`` to ``out`` with the source stamp of the frame being processed (and ``tag``), post
+    its readers."""
     ctl = drv.ctl
-    return write_frame(out.hdr, out.pay, data, ctl[C_STAMP + 2], ctl[C_STAMP + 3], out.sems, out.nsems[0], drv.ts)
+    return write_frame(out.hdr, out.pay, data, ctl[C_STAMP + 2], ctl[C_STAMP + 3], out.sems, out.nsems[0], drv.ts,
+                       tag)
 
 
 @numba.njit(nogil=True, cache=True)

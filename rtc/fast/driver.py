@@ -27,6 +27,7 @@ import numpy as np
 import streams
 from rtc.fast import core
 from rtc.fast.bind import In, SemTable, link_in, link_out, new_drv, stand_in_in
+from rtc.errors import RTCError
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
 from streams.liveness import pid_alive
 
@@ -73,10 +74,31 @@ class Runner:
             self.ctl[core.C_ACC] = inputs.cnt
 
     def watch(self, *cal_streams: streams.Stream) -> None:
-        """Calibration streams whose new frames the loop hands to Python (R_CALIB) before a frame."""
+        """Calibration streams whose new frames the loop hands to Python (R_CALIB) before a frame.
+
+        With none, the views of the ones watched so far are dropped (before one is re-attached).
+        """
         if len(cal_streams) > core.MAX_CALS:
             raise ValueError(f"at most {core.MAX_CALS} calibration streams, got {len(cal_streams)}")
-        self.cals = tuple(s.header_words() for s in cal_streams) or self.cals
+        self.cals = tuple(s.header_words() for s in cal_streams) or (stand_in_in((1,), np.int64).hdr,)
+
+    def take_generation(self, cal, out: dict):
+        """Take the loop's current calibration generation into ``out`` (a `rtc.calib.products.Follower`).
+
+        The loop watches calgen (ctl[C_CAL]); its view is dropped while `take` may re-attach the
+        stream. A generation that cannot be read whole is logged and skipped (the products in use
+        stay); returns the generation taken, or None.
+        """
+        self.watch()
+        try:
+            return cal.take(out)
+        except RTCError as exc:
+            self.rt.log.error("calibration not taken, the products in use stay: %s", exc)
+            cal.seen = cal.calgen.cnt
+            return None
+        finally:
+            self.ctl[core.C_CAL] = cal.seen
+            self.watch(cal.calgen)
 
     @property
     def input(self) -> streams.Stream:
