@@ -144,3 +144,48 @@ def test_a_reused_pid_is_not_mistaken_for_the_owner(loop):
     struct.pack_into("<Q", st._mm, 24, start + 1)  # same pid, another process's start time
     assert StatusBlock.open(loop, "ctrl").snapshot()["alive"] is False
     st.close()
+
+
+def test_missed_frames_are_counted_since_running_and_over_the_last_ten_seconds(loop, monkeypatch):
+    from rtc.params import status as S
+
+    clock = {"t": 1_000_000_000_000}
+    monkeypatch.setattr(S, "_now", lambda: clock["t"])
+    st = StatusBlock.create(loop, "wfsproc")
+    st.tick(1000, missed=235)  # start-up: frames missed before the process was running
+    snap = st.snapshot()
+    assert snap["missed_frames"] == 235 and snap["missed_running"] is None and snap["missed_10s"] is None
+    st.set_state("running")
+    for second in range(30):  # 3 missed in each of the first 20 s, none after
+        for _ in range(10):
+            clock["t"] += 100_000_000
+            st.tick(1000, missed=1 if second < 20 and _ < 3 else 0)
+    snap = StatusBlock.open(loop, "wfsproc").snapshot()
+    assert snap["missed_frames"] == 235 + 60
+    assert snap["missed_running"] == 60 and snap["running_s"] == pytest.approx(30.0)
+    assert snap["missed_10s"] == 0 and 10.0 <= snap["missed_10s_span_s"] < 11.5
+    for _ in range(50):  # 5 s more, 2 missed
+        clock["t"] += 100_000_000
+        st.tick(1000, missed=1 if _ in (7, 31) else 0)
+    snap = StatusBlock.open(loop, "wfsproc").snapshot()
+    assert snap["missed_10s"] == 2 and snap["missed_running"] == 62
+    json.dumps(snap, allow_nan=False)
+    st.close()
+
+
+def test_a_young_process_reports_its_misses_since_running_as_the_recent_ones(loop):
+    st = StatusBlock.create(loop, "mvm")
+    st.set_state("running")
+    st.tick(1000, missed=4)
+    snap = st.snapshot()
+    assert snap["missed_running"] == 4 and snap["missed_10s"] == 4 and snap["missed_10s_span_s"] < 5
+    st.close()
+
+
+def test_missed_since_takes_the_newest_sample_older_than_the_window():
+    from rtc.params.status import missed_since
+
+    s = np.array([[0, 0], [5, 3], [9, 4], [12, 10]], np.int64)
+    assert missed_since(s, 11, 20, 10) == (7, 11e-9)  # ref: t=9, missed 4
+    assert missed_since(s, 11, 13, 10) == (11, 13e-9)  # nothing old enough: the oldest
+    assert missed_since(np.zeros((0, 2), np.int64), 5, 10, 10) == (None, 0.0)

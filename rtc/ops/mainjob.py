@@ -42,20 +42,15 @@ def _calibrate(conf, model) -> str:
         return f"synthetic calibration from the optical model ({exc})"
 
 
-def _panel(conf, before: float, now: float, rows, t_closed: float):
-    from rich.console import Group
-    from rich.text import Text
-
-    from rtc.ops.statusview import status_table
+def _panel(conf, before: float, now: float, rows, t_closed: float, width: int | None):
+    from rtc.ops.statusview import records_from_rows, renderable
 
     frac = now / before if before > 0 else float("nan")
     expect = 1 - conf.control.gain / (1 - conf.control.leak + conf.control.gain)
-    text = Text(
-        f"loop closed for {time.monotonic() - t_closed:5.1f} s   residual (pupil phase RMS on the DM): "
-        f"open {before:.4f} rad -> closed {now:.4f} rad = {100 * frac:.1f}% "
-        f"(gain {conf.control.gain}, leak {conf.control.leak} predict {100 * expect:.1f}%)   Ctrl-C stops"
-    )
-    return Group(status_table(conf, rows), text)
+    footer = (f"loop closed for {time.monotonic() - t_closed:5.1f} s; residual (pupil phase RMS on the DM): "
+              f"open {before:.4f} rad -> closed {now:.4f} rad = {100 * frac:.1f}% (gain {conf.control.gain}, "
+              f"leak {conf.control.leak} predict {100 * expect:.1f}%); Ctrl-C stops")
+    return renderable(records_from_rows(rows), width, runctl.status_title(conf), footer)
 
 
 def run(conf, seconds: float | None, inject: str) -> int:
@@ -64,8 +59,10 @@ def run(conf, seconds: float | None, inject: str) -> int:
 
     from rtc import optics
     from rtc.control.inject import modal_surface, parse_modes, write_channel
+    from rtc.ops.statusview import terminal_width
 
-    console = Console()
+    width = terminal_width()
+    console = Console(highlight=False, width=width or 10_000)
     amps = parse_modes(inject)
     console.print(f"starting loop {conf.loop.name} ({conf.path}) ...")
     runctl.start(conf)
@@ -87,7 +84,7 @@ def run(conf, seconds: float | None, inject: str) -> int:
         with Live(console=console, refresh_per_second=4) as live:
             while not stop["now"] and (seconds is None or time.monotonic() - t_closed < seconds):
                 now = model.phase_rms(dm.read().data)
-                live.update(_panel(conf, before, now, runctl.status_rows(conf), t_closed))
+                live.update(_panel(conf, before, now, runctl.status_rows(conf), t_closed, width))
                 time.sleep(0.25)
         ctrl.close()
         dm.close()

@@ -18,6 +18,15 @@ Layout of ``/dev/shm/{loop}.{proc}.status`` (little-endian, offsets in bytes)::
     320  S    schema (extra names)
     320+S     float64[n_extra] extra values, then u64[1024] iteration times (ns) and u64[1024]
               tick times (CLOCK_MONOTONIC ns), both indexed by loop_count % 1024
+    then      the missed-frame history (format 2): u64 missed_frames when the process first
+              became "running", u64 its time (ns, 0 before), u64 samples taken K, u64 spare,
+              then SAMPLES pairs (u64 time ns, u64 missed_frames), sample k at k % SAMPLES
+
+The history gives "missed since running" and "missed over the last 10 s"
+(``snapshot()['missed_running']``, ``['missed_10s']``): the baseline is taken by `set_state` the
+first time the state is "running" (``RTProcess.running_now``); a sample is appended at most once
+per `SAMPLE_PERIOD_NS` by `sample`, which the Python loop's `tick` and `heartbeat` call and a
+compiled loop's housekeeping must call (``rt.status.sample()``, cheap when not due).
 
 One writer (the owning process); readers take no lock. Counters and rings are read without
 a seqlock: a snapshot may mix a tick with the next one, which statistics do not notice.
@@ -35,10 +44,10 @@ import numpy as np
 from rtc.params.errors import ParamError
 from rtc.params import segment as seg
 
-__all__ = ["StatusBlock", "STATES", "RING", "frame_rate"]
+__all__ = ["StatusBlock", "STATES", "RING", "SAMPLES", "SAMPLE_PERIOD_NS", "RECENT_S", "frame_rate", "missed_since"]
 
 MAGIC = b"RTCSTATE"
-FORMAT = 1
+FORMAT = 2
 STATES = ("starting", "waiting", "running", "open", "stopped", "error", "held")  # append only: codes are stored
 RING = 1024
 HEADER = 320
@@ -46,6 +55,37 @@ REASON_MAX = 240
 _LOOP, _MISSED, _BEAT, _SSEQ = 5, 6, 7, 8  # u64 indices
 _STATE = struct.Struct("<II")  # at 72: code, reason length
 _now = time.monotonic_ns
+SAMPLES = 32                     # missed-frame samples kept (~30 s at one a second)
+SAMPLE_PERIOD_NS = 1_000_000_000
+RECENT_S = 10.0                  # the window of snapshot()["missed_10s"]
+_H_BASE, _H_BASE_T, _H_K = 0, 1, 2  # u64 indices in the history region
+_HIST_WORDS = 4 + 2 * SAMPLES
+
+
+def missed_since(samples: np.ndarray, missed_now: int, now_ns: int, window_ns: int) -> tuple[int | None, float]:
+    """Frames missed over the last ``window_ns``, from (time ns, missed) samples.
+
+    Parameters
+    ----------
+    samples : ndarray (k, 2) of int64
+        The samples held, any order (time ns, missed_frames at that time).
+    missed_now : int
+        missed_frames now.
+    now_ns, window_ns : int
+        Time of the reading and the window, ns.
+
+    Returns
+    -------
+    (int or None, float)
+        Frames missed since the newest sample at least ``window_ns`` old (or, for a history
+        younger than the window, since the oldest sample), and the span it covers in s; (None, 0)
+        without a sample.
+    """
+    if len(samples) == 0:
+        return None, 0.0
+    old = samples[samples[:, 0] <= now_ns - window_ns]
+    ref = old[np.argmax(old[:, 0])] if len(old) else samples[np.argmin(samples[:, 0])]
+    return max(int(missed_now - ref[1]), 0), max(now_ns - int(ref[0]), 0) / 1e9
 
 
 def frame_rate(times: np.ndarray, n: int, started_ns: int, now_ns: int, window_ns: int = 1_000_000_000) -> float:
@@ -89,6 +129,9 @@ class StatusBlock:
         self._ex = memoryview(mm)[off:off + 8 * n].cast("d")
         self._ri = memoryview(mm)[off + 8 * n:off + 8 * (n + RING)].cast("Q")
         self._rt = memoryview(mm)[off + 8 * (n + RING):off + 8 * (n + 2 * RING)].cast("Q")
+        h0 = off + 8 * (n + 2 * RING)
+        self._h = memoryview(mm)[h0:h0 + 8 * _HIST_WORDS].cast("Q")
+        self._next_sample = 0
         self._exi = {name: i for i, name in enumerate(extra)}
         self._inode = os.fstat(fd).st_ino
 
@@ -109,7 +152,7 @@ class StatusBlock:
             raise ParamError(f"{loop}.{proc}: status extra names must be distinct non-empty strings, got {extra!r}")
         path = seg.block_path(loop, proc, "status")
         schema = seg.pack_json(list(extra))
-        size = HEADER + len(schema) + 8 * (len(extra) + 2 * RING)
+        size = HEADER + len(schema) + 8 * (len(extra) + 2 * RING + _HIST_WORDS)
 
         def fill(mm):
             pid = os.getpid()
@@ -133,7 +176,7 @@ class StatusBlock:
         """Unmap the block."""
         if self._mm is None:
             return
-        for view in (self._q, self._ex, self._ri, self._rt):
+        for view in (self._q, self._ex, self._ri, self._rt, self._h):
             view.release()
         self._mm.close()
         os.close(self._fd)
@@ -181,10 +224,32 @@ class StatusBlock:
         if missed:
             q[_MISSED] += missed
         q[_BEAT] = now
+        if now >= self._next_sample:
+            self.sample(now)
 
     def heartbeat(self) -> None:
         """Refresh the heartbeat while blocked with no frames (so the process is seen alive)."""
-        self._q[_BEAT] = _now()
+        now = _now()
+        self._q[_BEAT] = now
+        if now >= self._next_sample:
+            self.sample(now)
+
+    def sample(self, now: int | None = None) -> None:
+        """Append (now, missed_frames) to the missed-frame history, at most once per `SAMPLE_PERIOD_NS`.
+
+        Cheap when not due (one comparison): call it from any periodic place of the process (a
+        compiled loop's housekeeping; the Python loop's `tick` and `heartbeat` call it already).
+        """
+        now = _now() if now is None else now
+        if now < self._next_sample:
+            return
+        self._next_sample = now + SAMPLE_PERIOD_NS
+        h = self._h
+        k = h[_H_K]
+        i = 4 + 2 * (k % SAMPLES)
+        h[i] = now
+        h[i + 1] = self._q[_MISSED]
+        h[_H_K] = k + 1  # after the pair: a reader takes only complete samples
 
     def set_extra(self, name: str, value: float) -> None:
         """Store a process-specific value declared in ``extra`` (e.g. residual RMS)."""
@@ -200,6 +265,11 @@ class StatusBlock:
             raise ParamError(f"{self.loop}.{self.proc}: state {state!r} is not one of {', '.join(STATES)}")
         raw = str(reason).encode()[:REASON_MAX].decode(errors="ignore").encode()
         q = self._q
+        if state == "running" and self._h[_H_BASE_T] == 0:  # the baseline of "missed since running"
+            self._h[_H_BASE] = q[_MISSED]
+            self._h[_H_BASE_T] = _now()
+            self._next_sample = 0
+            self.sample()
         q[_SSEQ] += 1
         _STATE.pack_into(self._mm, 72, STATES.index(state), len(raw))
         self._mm[80:80 + len(raw)] = raw
@@ -237,7 +307,11 @@ class StatusBlock:
             ``missed_frames``, ``heartbeat_age_s`` (s), ``rate_hz`` (frames over the last ~1 s;
             the ring's span when it covers less), ``iter_us_median``, ``iter_us_p99``,
             ``iter_us_max`` (us, over the last up to 1024 frames; None before any),
-            ``extra`` {name: value}, ``started_ns`` (CLOCK_MONOTONIC ns), ``uptime_s`` (s).
+            ``extra`` {name: value}, ``started_ns`` (CLOCK_MONOTONIC ns), ``uptime_s`` (s),
+            ``running_s`` (s since the state was first "running"; None before), ``missed_running``
+            (frames missed since then; None before), ``missed_10s`` (frames missed over the last
+            `RECENT_S`, or since running when younger; None without a history sample) and
+            ``missed_10s_span_s`` (s the latter covers).
         """
         pid, ticks, started = struct.unpack_from("<qQQ", self._mm, 16)
         state, reason = self._state()
@@ -248,6 +322,12 @@ class StatusBlock:
         iters = np.array(self._ri[:k], dtype=np.float64) / 1e3 if k else np.zeros(0)
         times = np.array(self._rt[:k], dtype=np.int64) if k else np.zeros(0, np.int64)
         rate = frame_rate(times, n, started, now)
+        h = self._h
+        base, base_t, ks = h[_H_BASE], h[_H_BASE_T], min(h[_H_K], SAMPLES)
+        pairs = np.array(h[4:4 + 2 * ks], dtype=np.int64).reshape(ks, 2)
+        if base_t:  # samples before the baseline (none, as sample() runs from set_state) never count
+            pairs = np.vstack([pairs[pairs[:, 0] >= base_t], [[base_t, base]]])
+        recent, span = missed_since(pairs, missed, now, int(RECENT_S * 1e9)) if base_t else (None, 0.0)
         return {
             "pid": pid,
             "alive": seg.pid_alive(pid, ticks),
@@ -263,4 +343,8 @@ class StatusBlock:
             "extra": {name: float(self._ex[i]) for i, name in enumerate(self.extra)},
             "started_ns": started,
             "uptime_s": (now - started) / 1e9,
+            "running_s": (now - base_t) / 1e9 if base_t else None,
+            "missed_running": max(missed - base, 0) if base_t else None,
+            "missed_10s": recent,
+            "missed_10s_span_s": span,
         }

@@ -276,6 +276,11 @@ def status_rows(conf) -> list[dict]:
     return rows
 
 
+def status_title(conf) -> str:
+    """The status table's title line: the loop, its conf and the time."""
+    return f"loop {conf.loop.name} ({conf.path})  {time.strftime('%H:%M:%S')}"
+
+
 # ---------------------------------------------------------------------------- command line
 def _cmd_start(conf, args) -> int:
     procs = tuple(args.procs) if args.procs else LOOP_PROCS
@@ -297,10 +302,10 @@ def _cmd_stop(conf, args) -> int:
 
 
 def _cmd_status(conf, args) -> int:
-    from rtc.ops.statusview import print_status
+    from rtc.ops.statusview import print_status, records_from_rows
 
     rows = status_rows(conf)
-    print_status(conf, rows, as_json=args.json)
+    print_status(records_from_rows(rows), as_json=args.json, title=status_title(conf), json_value=rows)
     return 0 if rows else 1
 
 
