@@ -189,3 +189,4 @@ def test_missed_since_takes_the_newest_sample_older_than_the_window():
     assert missed_since(s, 11, 20, 10) == (7, 11e-9)  # ref: t=9, missed 4
     assert missed_since(s, 11, 13, 10) == (11, 13e-9)  # nothing old enough: the oldest
     assert missed_since(np.zeros((0, 2), np.int64), 5, 10, 10) == (None, 0.0)
+    assert missed_since(s, 11, 40, 10, stale_ns=5) == (None, 0.0)  # newest sample 28 ns old: stale

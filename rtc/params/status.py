@@ -62,7 +62,8 @@ _H_BASE, _H_BASE_T, _H_K = 0, 1, 2  # u64 indices in the history region
 _HIST_WORDS = 4 + 2 * SAMPLES
 
 
-def missed_since(samples: np.ndarray, missed_now: int, now_ns: int, window_ns: int) -> tuple[int | None, float]:
+def missed_since(samples: np.ndarray, missed_now: int, now_ns: int, window_ns: int,
+                 stale_ns: int = 5 * SAMPLE_PERIOD_NS) -> tuple[int | None, float]:
     """Frames missed over the last ``window_ns``, from (time ns, missed) samples.
 
     Parameters
@@ -73,19 +74,25 @@ def missed_since(samples: np.ndarray, missed_now: int, now_ns: int, window_ns: i
         missed_frames now.
     now_ns, window_ns : int
         Time of the reading and the window, ns.
+    stale_ns : int
+        A reference sample older than the window by more than this means the process stopped
+        sampling: the answer is unknown.
 
     Returns
     -------
     (int or None, float)
         Frames missed since the newest sample at least ``window_ns`` old (or, for a history
         younger than the window, since the oldest sample), and the span it covers in s; (None, 0)
-        without a sample.
+        without a sample or with a stale one.
     """
     if len(samples) == 0:
         return None, 0.0
     old = samples[samples[:, 0] <= now_ns - window_ns]
     ref = old[np.argmax(old[:, 0])] if len(old) else samples[np.argmin(samples[:, 0])]
-    return max(int(missed_now - ref[1]), 0), max(now_ns - int(ref[0]), 0) / 1e9
+    span = max(now_ns - int(ref[0]), 0)
+    if span > window_ns + stale_ns:  # no sample for a while: the process does not sample (unknown)
+        return None, 0.0
+    return max(int(missed_now - ref[1]), 0), span / 1e9
 
 
 def frame_rate(times: np.ndarray, n: int, started_ns: int, now_ns: int, window_ns: int = 1_000_000_000) -> float:
@@ -297,6 +304,13 @@ class StatusBlock:
         """Frames processed so far."""
         return self._q[_LOOP]
 
+    def tick_times(self) -> np.ndarray:
+        """CLOCK_MONOTONIC ns of the last up to `RING` frames processed, oldest first."""
+        n = self._q[_LOOP]
+        k = min(n, RING)
+        t = np.array(self._rt[:k], dtype=np.int64)
+        return np.sort(t)
+
     def snapshot(self) -> dict:
         """JSON-ready status, as the gateway publishes it.
 
@@ -308,6 +322,7 @@ class StatusBlock:
             the ring's span when it covers less), ``iter_us_median``, ``iter_us_p99``,
             ``iter_us_max`` (us, over the last up to 1024 frames; None before any),
             ``extra`` {name: value}, ``started_ns`` (CLOCK_MONOTONIC ns), ``uptime_s`` (s),
+            ``running_ns`` (CLOCK_MONOTONIC ns when the state was first "running"; None before),
             ``running_s`` (s since the state was first "running"; None before), ``missed_running``
             (frames missed since then; None before), ``missed_10s`` (frames missed over the last
             `RECENT_S`, or since running when younger; None without a history sample) and
@@ -343,6 +358,7 @@ class StatusBlock:
             "extra": {name: float(self._ex[i]) for i, name in enumerate(self.extra)},
             "started_ns": started,
             "uptime_s": (now - started) / 1e9,
+            "running_ns": base_t or None,
             "running_s": (now - base_t) / 1e9 if base_t else None,
             "missed_running": max(missed - base, 0) if base_t else None,
             "missed_10s": recent,

@@ -21,12 +21,15 @@ from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
 
-__all__ = ["LOOP_PROCS", "start", "stop", "status_rows", "main", "loop_streams", "loop_pids"]
+__all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
+           "loop_pids"]
 
 # Start order: each process finds the streams it reads already there, or waits for them.
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
 HELPER_PROCS = ("disturb", "psfcam", "logger")
+RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
+_POLL = 0.01  # s between two looks at a starting process's status
 
 
 def _pid_dir(conf) -> Path:
@@ -121,14 +124,49 @@ def clean(conf, quiet: bool = False) -> list[str]:
 
 
 def ensure_model(conf) -> None:
-    """Build the optical-model cache if this conf has none (the camera never builds it)."""
-    from rtc import optics
+    """Build the optical-model cache if this conf has none (the camera never builds it).
 
-    try:
-        optics.load_model(conf)
-    except optics.ModelCacheError:
-        print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
-        optics.build_model(conf)
+    A cache file that is there is not read here (camsim and wfsproc read it, and say so if it is
+    unreadable): a start costs a stat, not a load.
+    """
+    from rtc import optics
+    from rtc.optics.cache import cache_path
+
+    if cache_path(conf).is_file():
+        return
+    print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
+    optics.build_model(conf)
+
+
+def _warm_stamp(conf) -> Path:
+    """Stamp of a warm-up done for these kernel sources and this conf's kernel types (numba's cache key)."""
+    import hashlib
+
+    import numba
+
+    from rtc.runtime import kernelcache
+
+    key = [kernelcache.STAMP.read_text().strip() if kernelcache.STAMP.exists() else "", numba.__version__,
+           sys.version, conf.optics.detector.dtype, str(tuple(conf.optics.detector.shape)),
+           str(conf.optics.dm.actuators), str(config.controlled_modes(conf)), str(bool(conf.loop.fast_path))]
+    return kernelcache.STAMP.with_name("numba-warm-" + hashlib.sha256("/".join(key).encode()).hexdigest()[:16])
+
+
+def prepare(conf) -> None:
+    """What a start needs before spawning: the optical model, and every numba kernel compiled once.
+
+    The kernels are loaded or compiled here only when the kernel sources or this conf's kernel
+    types changed since the last warm-up (a stamp beside numba's cache says so): loading them
+    all costs ~0.7 s that the processes spend again anyway.
+    """
+    from rtc.runtime import kernelcache
+
+    ensure_model(conf)
+    changed = kernelcache.ensure_fresh()
+    stamp = _warm_stamp(conf)
+    if changed or not stamp.exists():
+        warm_kernels(conf)
+        stamp.write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
 
 
 def warm_kernels(conf) -> None:
@@ -148,6 +186,8 @@ def warm_kernels(conf) -> None:
 
     if kernelcache.ensure_fresh():
         print("kernel sources changed: numba's cache cleared, compiling (once) ...", flush=True)
+    else:
+        print("compiling the loop's kernels into numba's cache (once) ...", flush=True)
     model = optics.load_model(conf)
     optics.CameraKernel(model, conf).warmup()
     Photometry(optics.spot_masks(conf)).warmup(np.dtype(conf.optics.detector.dtype))
@@ -197,7 +237,7 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
                 del pending[proc]
         if pending and time.monotonic() > deadline:
             raise RTCError(f"not ready after {timeout:.0f} s: {', '.join(pending)} (see {conf.loop.run_dir}/logs)")
-        time.sleep(0.05)
+        time.sleep(_POLL)
 
 
 def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
@@ -218,17 +258,34 @@ def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
         )
     if not running:
         clean(conf)
-    ensure_model(conf)
-    warm_kernels(conf)
+    prepare(conf)
     started = {}
     try:
         for proc in procs:
             started[proc] = spawn(conf, proc)
         wait_ready(conf, started, timeout)
     except BaseException:
-        stop(conf, quiet=True)
+        if running:  # processes added to a running loop: stop those, not the loop
+            stop(conf, list(started), quiet=True)
+        else:
+            stop(conf, quiet=True)
         raise
     return started
+
+
+def restart(conf, procs, timeout: float = 120.0) -> tuple[list[str], dict[str, int]]:
+    """Stop these processes of a running loop if they run (a crashed one is just cleaned), start them again.
+
+    Returns (the processes that were running and were stopped, {proc: new pid}).
+    """
+    procs = tuple(procs)
+    unknown = [p for p in procs if importlib.util.find_spec(f"processes.{p}") is None]
+    if unknown:
+        raise RTCError(f"no process module processes.{unknown[0]}")
+    stopped = stop(conf, procs, quiet=True)
+    for proc in procs:  # a crashed process leaves its blocks; its successor takes up the parameters
+        (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    return stopped, start(conf, procs, timeout)
 
 
 def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]:
@@ -243,13 +300,13 @@ def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]
             pass
     deadline = time.monotonic() + grace
     while any(_alive(pid) for pid in running.values()) and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(_POLL)
     for proc, pid in running.items():
         if _alive(pid):
             print(f"{proc} (pid {pid}) ignored SIGTERM for {grace:.0f} s: killing it", file=sys.stderr)
             os.kill(pid, signal.SIGKILL)
     while any(_alive(pid) for pid in running.values()):
-        time.sleep(0.02)
+        time.sleep(_POLL)
     if procs is None:
         clean(conf, quiet=True)
     else:
@@ -294,10 +351,26 @@ def _cmd_start(conf, args) -> int:
 
 def _cmd_stop(conf, args) -> int:
     stopped = stop(conf, tuple(args.procs) if args.procs else None)
-    if stopped:
+    if args.procs:
+        rest = [p for p in args.procs if p not in stopped]
+        print(f"loop {conf.loop.name}: " + "; ".join(
+            ([f"stopped {', '.join(stopped)}"] if stopped else []) + ([f"{', '.join(rest)} not running"] if rest else [])))
+    elif stopped:
         print(f"loop {conf.loop.name}: stopped {', '.join(stopped)}; no segment or semaphore left")
     else:
         print(f"loop {conf.loop.name} is not running (nothing to stop)")
+    return 0
+
+
+def _cmd_restart(conf, args) -> int:
+    if not args.procs:
+        raise RTCError("restart needs the processes to restart, e.g. scripts/restart.sh mvm")
+    t0 = time.monotonic()
+    stopped, pids = restart(conf, tuple(args.procs))
+    crashed = [p for p in args.procs if p not in stopped]
+    print(f"loop {conf.loop.name}: restarted " + ", ".join(f"{p} (pid {pid})" for p, pid in pids.items())
+          + (f"; {', '.join(crashed)} had died, " if crashed else "; ")
+          + f"running after {time.monotonic() - t0:.1f} s")
     return 0
 
 
@@ -311,7 +384,7 @@ def _cmd_status(conf, args) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rtc.runtime.runctl", description=__doc__.splitlines()[0])
-    ap.add_argument("command", choices=("start", "stop", "status", "clean"))
+    ap.add_argument("command", choices=("start", "stop", "restart", "status", "clean"))
     ap.add_argument("procs", nargs="*", help="only these processes (default: the whole loop)")
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
     ap.add_argument("--json", action="store_true")
@@ -321,7 +394,8 @@ def main(argv=None) -> int:
         if args.command == "clean":
             clean(conf)
             return 0
-        return {"start": _cmd_start, "stop": _cmd_stop, "status": _cmd_status}[args.command](conf, args)
+        return {"start": _cmd_start, "stop": _cmd_stop, "restart": _cmd_restart,
+                "status": _cmd_status}[args.command](conf, args)
     except RTCError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
