@@ -141,27 +141,29 @@ def ensure_model(conf) -> None:
 def _warm_stamp(conf) -> Path:
     """Stamp of a warm-up done for these kernel sources and this conf's kernel types (numba's cache key)."""
     import hashlib
-
-    import numba
+    from importlib.metadata import version  # not `import numba`: a restart should not pay its import
 
     from rtc.runtime import kernelcache
 
-    key = [kernelcache.STAMP.read_text().strip() if kernelcache.STAMP.exists() else "", numba.__version__,
+    key = [kernelcache.STAMP.read_text().strip() if kernelcache.STAMP.exists() else "", version("numba"),
            sys.version, conf.optics.detector.dtype, str(tuple(conf.optics.detector.shape)),
            str(conf.optics.dm.actuators), str(config.controlled_modes(conf)), str(bool(conf.loop.fast_path))]
     return kernelcache.STAMP.with_name("numba-warm-" + hashlib.sha256("/".join(key).encode()).hexdigest()[:16])
 
 
-def prepare(conf) -> None:
+def prepare(conf, loop_running: bool = False) -> None:
     """What a start needs before spawning: the optical model, and every numba kernel compiled once.
 
     The kernels are loaded or compiled here only when the kernel sources or this conf's kernel
     types changed since the last warm-up (a stamp beside numba's cache says so): loading them
-    all costs ~0.7 s that the processes spend again anyway.
+    all costs ~0.7 s that the processes spend again anyway. When the loop is already running
+    (a restart, a helper added) its model exists: checking it would import the optics package
+    (~0.3 s, scipy and numba), so it is not checked.
     """
     from rtc.runtime import kernelcache
 
-    ensure_model(conf)
+    if not loop_running:
+        ensure_model(conf)
     changed = kernelcache.ensure_fresh()
     stamp = _warm_stamp(conf)
     if changed or not stamp.exists():
@@ -258,7 +260,7 @@ def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
         )
     if not running:
         clean(conf)
-    prepare(conf)
+    prepare(conf, loop_running=bool(running))
     started = {}
     try:
         for proc in procs:
