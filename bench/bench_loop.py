@@ -329,11 +329,7 @@ def main(argv=None) -> int:
     prio = conf.loop.rt_priority
     rate = conf.loop.rate_hz
     frames = int(rate * min(a.seconds, 20.0))
-    if "fast" in paths:
-        from rtc.fast.warm import warm
-
-        print("compiling the fast loops (numba cache) ...", flush=True)
-        warm(conf)
+    runctl.prepare(conf)  # as start does: the optical model first (a fresh clone has none), then the kernels
     print(f"C relay, 4 hops, {rate:.0f} Hz, {frames} frames (before) ...", flush=True)
     c_before = c_relay(a.c_relay, rate, frames, prio)
     runs = {}

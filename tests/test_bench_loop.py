@@ -67,3 +67,25 @@ def test_pins_name_loop_processes_and_online_cpus_or_the_option_is_refused():
     for bad in ("camsim", "nosuch=0", "camsim=x", "camsim=4096"):
         with pytest.raises(ValueError, match="--pin"):
             parse_pin(bad)
+
+
+@pytest.mark.slow
+def test_the_bench_runs_on_a_clean_checkout_with_no_model_cache(tmp_path):
+    """scripts/bench.sh on a fresh clone: the optical model is built first, as start does (it once
+    stopped with ModelCacheError before anything built it). A short run, not a measurement."""
+    import shutil
+    import subprocess
+
+    from tests.looptools import make_conf
+
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler (cc) for the C relay")
+    conf = make_conf(tmp_path, overrides={"loop.cache_dir": str(tmp_path / "empty_cache")})
+    relay = tmp_path / "c_relay"
+    subprocess.run(["cc", "-O2", "-o", str(relay), "bench/c_relay.c", "-pthread"], check=True, timeout=120)
+    p = subprocess.run([sys.executable, "-m", "bench.bench_loop", "--conf", str(conf.path), "--c-relay", str(relay),
+                        "--seconds", "1", "--no-search", "--paths", "fast"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert "building the optical model" in p.stdout and "loop (fast) end to end" in p.stdout
+    assert list((tmp_path / "empty_cache").glob("optics_*.npz"))
