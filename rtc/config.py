@@ -62,6 +62,8 @@ SCHEMA: dict[str, Any] = {
         "camsim_cpus": Key("list[int]", 0, 4095, doc="CPUs camsim runs on ([]: any)", default=()),
         "chain_cpus": Key("list[int]", 0, 4095, doc="CPUs the other real-time processes run on ([]: any)",
                           default=()),
+        "supervise": Key("bool", doc="a supervisor process restarts a dead RT process by itself (processes/supervise.py)",
+                         default=False),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),

@@ -8,6 +8,8 @@ behind: no process, no stream segment, no semaphore, no parameter or status bloc
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import importlib.util
 import os
 import signal
@@ -26,7 +28,7 @@ __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "sta
 
 # Start order: each process finds the streams it reads already there, or waits for them.
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
-HELPER_PROCS = ("disturb", "psfcam", "logger")
+HELPER_PROCS = ("disturb", "psfcam", "logger", "supervise")
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
 _POLL = 0.01  # s between two looks at a starting process's status
@@ -34,6 +36,50 @@ _POLL = 0.01  # s between two looks at a starting process's status
 
 def _pid_dir(conf) -> Path:
     return Path(conf.loop.run_dir) / "pids"
+
+
+def loop_procs(conf) -> tuple[str, ...]:
+    """The processes a start of the whole loop runs: `LOOP_PROCS`, and the supervisor if the conf asks."""
+    return (*LOOP_PROCS, "supervise") if conf.loop.supervise else LOOP_PROCS
+
+
+_held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
+
+
+@contextlib.contextmanager
+def loop_lock(conf, abort=None):
+    """Hold the loop's start/stop lock (``{run_dir}/pids/.lock``): one start, stop or restart at a time.
+
+    A restart by hand and one by the supervisor then never run together. Re-entrant in one
+    process. ``abort``, if given, is polled while waiting; when it returns True, RTCError.
+    """
+    path = str(_pid_dir(conf) / ".lock")
+    if path in _held:
+        fd, depth = _held[path]
+        _held[path] = (fd, depth + 1)
+        try:
+            yield
+        finally:
+            _held[path] = (fd, _held[path][1] - 1)
+        return
+    _pid_dir(conf).mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | (fcntl.LOCK_NB if abort else 0))
+                break
+            except BlockingIOError:
+                if abort():
+                    raise RTCError(f"gave up waiting for the lock of loop {conf.loop.name} ({path})") from None
+                time.sleep(_POLL)
+        _held[path] = (fd, 1)
+        try:
+            yield
+        finally:
+            del _held[path]
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _alive(pid: int) -> bool:
@@ -242,8 +288,13 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
         time.sleep(_POLL)
 
 
-def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
-    """Start the loop's processes; refuse if any is already running; clean a crashed run first."""
+def start(conf, procs=None, timeout: float = 120.0) -> dict[str, int]:
+    """Start the loop's processes (default `loop_procs`); refuse if any is already running; clean a crashed run first."""
+    with loop_lock(conf):
+        return _start(conf, loop_procs(conf) if procs is None else tuple(procs), timeout)
+
+
+def _start(conf, procs, timeout: float) -> dict[str, int]:
     running = loop_pids(conf)
     clash = {p: pid for p, pid in running.items() if p in procs}
     if clash:
@@ -284,14 +335,20 @@ def restart(conf, procs, timeout: float = 120.0) -> tuple[list[str], dict[str, i
     unknown = [p for p in procs if importlib.util.find_spec(f"processes.{p}") is None]
     if unknown:
         raise RTCError(f"no process module processes.{unknown[0]}")
-    stopped = stop(conf, procs, quiet=True)
-    for proc in procs:  # a crashed process leaves its blocks; its successor takes up the parameters
-        (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
-    return stopped, start(conf, procs, timeout)
+    with loop_lock(conf):
+        stopped = stop(conf, procs, quiet=True)
+        for proc in procs:  # a crashed process leaves its blocks; its successor takes up the parameters
+            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+        return stopped, start(conf, procs, timeout)
 
 
 def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]:
     """Stop the loop's processes (SIGTERM, then SIGKILL after `grace` s) and clean up after them."""
+    with loop_lock(conf):
+        return _stop(conf, procs, grace)
+
+
+def _stop(conf, procs, grace: float) -> list[str]:
     running = loop_pids(conf)
     if procs is not None:
         running = {p: pid for p, pid in running.items() if p in procs}
@@ -342,7 +399,7 @@ def status_title(conf) -> str:
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_start(conf, args) -> int:
-    procs = tuple(args.procs) if args.procs else LOOP_PROCS
+    procs = tuple(args.procs) if args.procs else loop_procs(conf)
     t0 = time.monotonic()
     pids = start(conf, procs)
     print(f"loop {conf.loop.name} running ({time.monotonic() - t0:.1f} s): "

@@ -1,0 +1,58 @@
+"""The supervisor (loop.supervise): a real loop, kill -9 of RT processes, restarted by itself, counted and logged."""
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import streams
+from rtc.params import StatusBlock
+from rtc.runtime import runctl
+from rtc.runtime.proc import dm_output
+from tests.looptools import RT_PROCS, running_loop, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+def _snap(conf, proc):
+    try:
+        return StatusBlock.open(conf.loop.name, proc).snapshot()
+    except Exception:
+        return None
+
+
+def _replaced(conf, proc, old_pid):
+    s = _snap(conf, proc)
+    return s if s and s["pid"] != old_pid and s["alive"] and s["loop_count"] > 0 else None
+
+
+def test_a_killed_process_is_restarted_by_the_supervisor_counted_logged_and_the_dm_held(tmp_path):
+    with running_loop(tmp_path, procs=(*RT_PROCS, "supervise"), overrides={"loop.supervise": True}) as conf:
+        dm = streams.open(dm_output(conf))
+        for proc in ("mvm", "dmcomb"):
+            old = _snap(conf, proc)["pid"]
+            os.kill(old, signal.SIGKILL)
+            new = wait_for(lambda: _replaced(conf, proc, old), 90, f"a new {proc} processing frames")
+            assert new["pid"] != old
+            assert np.isfinite(dm.read().data).all()
+        sup = wait_for(lambda: (s := _snap(conf, "supervise")) and s["extra"]["restarts"] >= 2 and s, 10,
+                       "the supervisor's count")
+        assert sup["extra"]["restarts"] == 2
+        assert sup["extra"]["restarts_mvm"] == 1 and sup["extra"]["restarts_dmcomb"] == 1
+        assert sup["extra"]["failed_restarts"] == 0 and 0 < sup["extra"]["last_restart_s"] < 90
+        # while dmcomb was away ctrl held its command (the DM did not update for more than 10 frames)
+        assert wait_for(lambda: _snap(conf, "ctrl")["extra"]["dm_holds"] >= 1, 10, "ctrl's hold count")
+        log = (Path(conf.loop.run_dir) / "logs" / "supervise.log").read_text()
+        assert "mvm (pid" in log and "restarted mvm" in log and "restarted dmcomb" in log
+        # a restart by hand is a clean stop: not a crash, not counted
+        runctl.restart(conf, ("wfsproc",))
+        time.sleep(1.0)
+        assert _snap(conf, "supervise")["extra"]["restarts"] == 2
+        dm.close()
+    # stop took the supervisor down with the loop: nothing restarted behind it
+    time.sleep(0.5)
+    assert runctl.loop_pids(conf) == {}
+    assert not [f for f in os.listdir("/dev/shm") if f.startswith(conf.loop.name + ".")]
