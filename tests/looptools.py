@@ -37,14 +37,15 @@ def _free_dm_index(start: int) -> int:
     raise RuntimeError("every DM index 10..99 is in use in /dev/shm")
 
 
-def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None) -> config.Section:
-    """Write a copy of conf/plwfs.yaml with a private loop name, DM, run folder and port; load it.
+def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
+              base: Path | str | None = None) -> config.Section:
+    """Write a copy of conf/plwfs.yaml (or `base`) with a private loop name, DM, run folder and port; load it.
 
     `overrides` maps dotted keys to values, e.g. ``{"optics.detector.noise": False}``.
     """
     n = next(_counter)
     name = name or f"t{os.getpid() % 10000}x{n}"
-    data = yaml.safe_load(config.DEFAULT_CONF.read_text())
+    data = yaml.safe_load(Path(base or config.DEFAULT_CONF).read_text())
     data["loop"]["name"] = name
     data["loop"]["dm_index"] = _free_dm_index(os.getpid() + n)
     data["loop"]["run_dir"] = str(tmp / name)

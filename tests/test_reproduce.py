@@ -1,0 +1,45 @@
+"""scripts/reproduce.sh --quick: every experiment of the paper on its own (private) loop, measured, one report."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rtc import config
+from rtc.ops.reproduce import PLAN
+from tests.looptools import make_conf
+
+pytestmark = pytest.mark.slow
+
+
+def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(tmp_path):
+    confs = {key: make_conf(tmp_path, base=config.PROJECT_ROOT / path) for key, path, _ in PLAN}
+    out = tmp_path / "report"
+    args = [a for key, c in confs.items() for a in ("--conf", f"{key}={c.path}")]
+    p = subprocess.run([sys.executable, "-m", "rtc.ops.reproduce", "--quick", "--out", str(out), *args],
+                       capture_output=True, text=True, timeout=1800, cwd=str(config.PROJECT_ROOT))
+    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+    # a progress line per step, with the time spent and left
+    progress = [ln for ln in p.stdout.splitlines() if re.match(r"\[\s*\d+/\d+\] \d+:\d\d spent, ~\d+:\d\d left: ", ln)]
+    assert len(progress) == 4 * 3 + 5, p.stdout
+    page = (out / "index.html").read_text()
+    md = (out / "report.md").read_text()
+    for name in ("latency", "static", "lwe", "dynamic", "stability"):
+        assert (out / "figs" / f"{name}.png").stat().st_size > 1000, name
+        assert f"figs/{name}.png" in page and f"figs/{name}.png" in md
+    # the paper's numbers beside the model's and ours, for every experiment
+    for quantity in ("loop latency", "static correction fraction", "LWE degrees of freedom sensed",
+                     "0 dB of the rejection, gain 0.2", "selfRM err"):
+        row = next(ln for ln in md.splitlines() if ln.startswith(f"| {quantity}"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert len(cells) == 4 and cells[1] not in ("", "-") and cells[3] not in ("", "-"), row
+    # the calibration was measured on each loop, not the model's
+    assert "synthetic" not in md.split("Calibration used by each experiment:")[1].splitlines()[0]
+    # what the experiments printed, and the environment
+    assert "lwe:" in md and "static scan" in md
+    for key in ("commit", "machine", "RLIMIT_MEMLOCK", "wall time"):
+        assert key in page
+    for c in confs.values():
+        assert f"conf {c.path}" in md
