@@ -33,7 +33,7 @@ def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(tmp_pat
     for quantity in ("loop latency", "static correction fraction", "LWE degrees of freedom sensed",
                      "0 dB of the rejection, gain 0.2", "selfRM err"):
         row = next(ln for ln in md.splitlines() if ln.startswith(f"| {quantity}"))
-        cells = [c.strip() for c in row.strip("|").split("|")]
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", row.strip("|"))]
         assert len(cells) == 4 and cells[1] not in ("", "-") and cells[3] not in ("", "-"), row
     # the calibration was measured on each loop, not the model's
     assert "synthetic" not in md.split("Calibration used by each experiment:")[1].splitlines()[0]

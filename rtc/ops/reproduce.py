@@ -296,6 +296,10 @@ def _calibration_kind(steps: list[Step]) -> dict[str, str]:
     return kinds
 
 
+def _md_row(cells) -> str:
+    return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+
 def write_report(out: Path, steps: list[Step], env: dict, quick: bool) -> None:
     """``out/index.html`` and ``out/report.md``: figures, numbers, the experiments' text, environment."""
     rows = numbers(steps)
@@ -316,7 +320,7 @@ def write_report(out: Path, steps: list[Step], env: dict, quick: bool) -> None:
     # Markdown
     md = [f"# {title}", "", "## The paper's numbers, the model's and ours", "",
           "| quantity | the paper | the model | this bench |", "| --- | --- | --- | --- |"]
-    md += [f"| {q} | {p} | {m} | {o} |" for q, p, m, o in rows] or ["| (no result) | | | |"]
+    md += [_md_row(r) for r in rows] or ["| (no result) | | | |"]
     md += ["", "Calibration used by each experiment: " + (", ".join(f"{k}: {v}" for k, v in calib.items()) or "-"),
            "", "## Figures", ""]
     md += [f"![{name}]({path})" for name, path in figs]
@@ -325,8 +329,8 @@ def write_report(out: Path, steps: list[Step], env: dict, quick: bool) -> None:
         if s.output and s.kind not in ("start", "stop"):
             md += [f"### {s.label}", "", "```", s.output.rstrip(), "```", ""]
     md += ["## Steps", "", "| step | result | time |", "| --- | --- | --- |"]
-    md += [f"| {a} | {b} | {c} |" for a, b, c in steprows]
-    md += ["", "## Environment", "", "| | |", "| --- | --- |"] + [f"| {k} | {v} |" for k, v in envrows]
+    md += [_md_row(r) for r in steprows]
+    md += ["", "## Environment", "", "| | |", "| --- | --- |"] + [_md_row(r) for r in envrows]
     (out / "report.md").write_text("\n".join(md) + "\n")
     # HTML
     e = html.escape

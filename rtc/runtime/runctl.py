@@ -185,15 +185,15 @@ def ensure_model(conf) -> None:
 
 
 def _warm_stamp(conf) -> Path:
-    """Stamp of a warm-up done for these kernel sources and this conf's kernel types (numba's cache key)."""
+    """Stamp of a warm-up done for these kernel sources and this conf's kernel types."""
     import hashlib
     from importlib.metadata import version  # not `import numba`: a restart should not pay its import
 
     from rtc.runtime import kernelcache
 
+    # numba keys a compiled function on its argument types (dtype, dimensions, layout), not on sizes
     key = [kernelcache.STAMP.read_text().strip() if kernelcache.STAMP.exists() else "", version("numba"),
-           sys.version, conf.optics.detector.dtype, str(tuple(conf.optics.detector.shape)),
-           str(conf.optics.dm.actuators), str(config.controlled_modes(conf)), str(bool(conf.loop.fast_path))]
+           sys.version, conf.optics.detector.dtype, str(bool(conf.loop.fast_path))]
     return kernelcache.STAMP.with_name("numba-warm-" + hashlib.sha256("/".join(key).encode()).hexdigest()[:16])
 
 
@@ -235,7 +235,7 @@ def warm_kernels(conf) -> None:
     if kernelcache.ensure_fresh():
         print("kernel sources changed: numba's cache cleared, compiling (once) ...", flush=True)
     else:
-        print("compiling the loop's kernels into numba's cache (once) ...", flush=True)
+        print("loading the loop's kernels, compiling those numba's cache lacks ...", flush=True)
     model = optics.load_model(conf)
     optics.CameraKernel(model, conf).warmup()
     Photometry(optics.spot_masks(conf)).warmup(np.dtype(conf.optics.detector.dtype))
