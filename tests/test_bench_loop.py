@@ -70,6 +70,7 @@ def test_pins_name_loop_processes_and_online_cpus_or_the_option_is_refused():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_the_bench_runs_on_a_clean_checkout_with_no_model_cache(tmp_path):
     """scripts/bench.sh on a fresh clone: the optical model is built first, as start does (it once
     stopped with ModelCacheError before anything built it). A short run, not a measurement."""

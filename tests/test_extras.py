@@ -19,7 +19,7 @@ from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel, stream_name
 from tests.looptools import RT_PROCS, running_loop
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 # the extras each RT process declares, as its status block carries them (read from the running loop)
 _declared: dict[str, tuple[str, ...]] = {}

@@ -11,7 +11,7 @@ from rtc import config
 from rtc.ops.reproduce import PLAN
 from tests.looptools import make_conf
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 
 def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(tmp_path):

@@ -11,7 +11,7 @@ from rtc.params import StatusBlock
 from rtc.runtime import runctl
 from tests.looptools import RT_PROCS, running_loop, wait_for
 
-pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]
 SCRIPTS = config.PROJECT_ROOT / "scripts"
 
 

@@ -14,7 +14,7 @@ from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 from tests.looptools import RT_PROCS, running_loop, wait_for
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 
 def _snap(conf, proc):
