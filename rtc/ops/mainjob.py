@@ -86,6 +86,8 @@ def run(conf, seconds: float | None, inject: str) -> int:
                 now = model.phase_rms(dm.read().data)
                 live.update(_panel(conf, before, now, runctl.status_rows(conf), t_closed, width))
                 time.sleep(0.25)
+        if width is None:  # piped: rich leaves the last table without its line end
+            console.print()
         ctrl.close()
         dm.close()
     finally:
