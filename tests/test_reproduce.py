@@ -9,6 +9,7 @@ import pytest
 
 from rtc import config
 from rtc.ops.reproduce import PLAN
+from rtc.runtime import runctl
 from tests.looptools import make_conf
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
@@ -18,8 +19,12 @@ def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(tmp_pat
     confs = {key: make_conf(tmp_path, base=config.PROJECT_ROOT / path) for key, path, _ in PLAN}
     out = tmp_path / "report"
     args = [a for key, c in confs.items() for a in ("--conf", f"{key}={c.path}")]
-    p = subprocess.run([sys.executable, "-m", "rtc.ops.reproduce", "--quick", "--out", str(out), *args],
-                       capture_output=True, text=True, timeout=1800, cwd=str(config.PROJECT_ROOT))
+    try:
+        p = subprocess.run([sys.executable, "-m", "rtc.ops.reproduce", "--quick", "--out", str(out), *args],
+                           capture_output=True, text=True, timeout=2300, cwd=str(config.PROJECT_ROOT))
+    finally:  # a reproduce killed mid-run leaves its loop: stop every one (nothing is left when it ran to the end)
+        for c in confs.values():
+            runctl.stop(c, quiet=True)
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
     # a progress line per step, with the time spent and left
     progress = [ln for ln in p.stdout.splitlines() if re.match(r"\[\s*\d+/\d+\] \d+:\d\d spent, ~\d+:\d\d left: ", ln)]

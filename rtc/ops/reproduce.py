@@ -23,6 +23,7 @@ import os
 import platform
 import resource
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -378,6 +379,7 @@ def main(argv=None) -> int:
         if not Path(path).is_file():
             ap.error(f"--conf {item!r}: no file {path}")
         confs[key] = path
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a SIGTERM stops the loop it started, as Ctrl-C
     try:
         for key, default, _ in PLAN:  # every conf loads before anything starts
             config.load(confs.get(key, default))
