@@ -307,10 +307,9 @@ def main(argv=None) -> int:
     prio = conf.loop.rt_priority
     rate = conf.loop.rate_hz
     frames = int(rate * min(a.seconds, 20.0))
-    for c in confs:
-        runctl.ensure_model(c)  # a fresh clone has no optical-model cache yet
-        print(f"compiling the loops of {Path(c.path).name} (numba cache) ...", flush=True)
-        runctl.warm_kernels(c)
+    for c in confs:  # as start does: the optical model first (a fresh clone has none), then the kernels
+        print(f"preparing the loop of {Path(c.path).name} (optical model, numba cache) ...", flush=True)
+        runctl.prepare(c)
     print(f"C relay, 4 hops, {rate:.0f} Hz, {frames} frames (before) ...", flush=True)
     c_before = c_relay(a.c_relay, rate, frames, prio)
     runs = {}

@@ -28,7 +28,7 @@ PARAMS = (
     Param("nmodes", 5, min=1, max=2500, readonly=True, doc="reconstructed modes (rows of cmat)"),
     Param("cmat_updates", 0, min=0, max=2**53, readonly=True, doc="control matrices taken so far"),
 )
-EXTRAS = ("residual_rms", "cmat_rejected")
+EXTRAS = ("residual_rms",)
 X = slots(EXTRAS)
 
 
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     run = Runner(rt, wfssig, [out])
     w = work(n, m)
     incoming = np.zeros_like(w.cmat)
-    counts = {"updates": 0, "rejected": 0}
+    counts = {"updates": 0}
     cal = Follower(conf, ("cmat",))
     run.watch(cal.calgen)
 
@@ -108,9 +108,7 @@ def main(argv=None) -> int:
             counts["updates"] += 1
             rt.params.set_internal("cmat_updates", counts["updates"])
             rt.log.info("calibration generation %d: took the control matrix", g.gen)
-        else:
-            counts["rejected"] += 1
-            rt.status.set_extra("cmat_rejected", counts["rejected"])
+        else:  # load_into_loop refuses such a matrix: this guards against a stream written by hand
             rt.log.error("refused the control matrix of generation %d: it holds non-finite values; keeping the old one",
                          g.gen)
 

@@ -66,6 +66,8 @@ SCHEMA: dict[str, Any] = {
                           default=()),
         "shm_group": Key("str", pattern=r"([a-z_][a-z0-9_-]{0,31})?", default="",
                          doc="group sharing the loop's streams, blocks and semaphores (0660); empty: 0600, owner only"),
+        "supervise": Key("bool", doc="a supervisor process restarts a dead RT process by itself (processes/supervise.py)",
+                         default=False),
         "run_dir": Key("path", doc="pid files, logs, recordings"),
         "calib_dir": Key("path", doc="calibration products"),
         "cache_dir": Key("path", doc="optical-model cache"),

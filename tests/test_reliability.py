@@ -12,8 +12,11 @@ import pytest
 from looptools import RT_PROCS, ClosedLoop, make_conf, running_loop, wait_for
 
 import streams
+from rtc.calib.products import Calibration, load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.errors import CalibrationError
 from rtc.ops.smoke import leftovers
-from rtc.params import StatusBlock
+from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, stream_name
 from streams.liveness import pid_alive
@@ -67,13 +70,16 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
 def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(tmp_path):
     with running_loop(tmp_path) as conf:
         loop = ClosedLoop(conf)
-        cmat = streams.open(stream_name(conf, "cmat"))
-        cmat.write(np.full(cmat.shape, np.nan, np.float32))
-        mvm = StatusBlock.open(conf.loop.name, "mvm")
-        wait_for(lambda: mvm.snapshot()["extra"].get("cmat_rejected", 0) >= 1, 5, "mvm to refuse the matrix")
+        good = synthetic_calibration(conf, loop.model)
+        bad = Calibration(cmat=np.full_like(good.cmat, np.nan), dmmodes=good.dmmodes, meta={"kind": "synthetic"})
+        updates = ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates")
+        with pytest.raises(CalibrationError, match="finite"):
+            load_into_loop(conf, bad)  # refused whole: nothing written
+        with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
+            cmat.write(np.full(cmat.shape, np.nan, np.float32))
         time.sleep(0.5)
+        assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
         assert loop.converged() and np.isfinite(loop.dm.read().data).all()
-        cmat.close()
         loop.close()
 
 

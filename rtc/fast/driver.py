@@ -191,7 +191,9 @@ class Runner:
         self.ctl[core.C_ONE] = 1
 
     def housekeep(self) -> None:
-        """Periodic work off the hot path: free the slots of output readers that died, then the process's own."""
+        """Periodic work off the hot path: a missed-frame sample of the status (the last 10 s), the slots of
+        output readers that died (without waiting for their lock), then the process's own."""
+        self.rt.status.sample()
         for t in self.tables:
             s = t.stream
             if any(not pid_alive(info.pid) for info in s.readers()):

@@ -8,6 +8,8 @@ behind: no process, no stream segment, no semaphore, no parameter or status bloc
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import importlib.util
 import os
 import signal
@@ -21,16 +23,63 @@ from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
 
-__all__ = ["LOOP_PROCS", "start", "stop", "status_rows", "main", "loop_streams", "loop_pids"]
+__all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
+           "loop_pids"]
 
 # Start order: each process finds the streams it reads already there, or waits for them.
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
-HELPER_PROCS = ("disturb", "psfcam", "logger")
+HELPER_PROCS = ("disturb", "psfcam", "logger", "supervise")
+RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
+_POLL = 0.01  # s between two looks at a starting process's status
 
 
 def _pid_dir(conf) -> Path:
     return Path(conf.loop.run_dir) / "pids"
+
+
+def loop_procs(conf) -> tuple[str, ...]:
+    """The processes a start of the whole loop runs: `LOOP_PROCS`, and the supervisor if the conf asks."""
+    return (*LOOP_PROCS, "supervise") if conf.loop.supervise else LOOP_PROCS
+
+
+_held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
+
+
+@contextlib.contextmanager
+def loop_lock(conf, abort=None):
+    """Hold the loop's start/stop lock (``{run_dir}/pids/.lock``): one start, stop or restart at a time.
+
+    A restart by hand and one by the supervisor then never run together. Re-entrant in one
+    process. ``abort``, if given, is polled while waiting; when it returns True, RTCError.
+    """
+    path = str(_pid_dir(conf) / ".lock")
+    if path in _held:
+        fd, depth = _held[path]
+        _held[path] = (fd, depth + 1)
+        try:
+            yield
+        finally:
+            _held[path] = (fd, _held[path][1] - 1)
+        return
+    _pid_dir(conf).mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | (fcntl.LOCK_NB if abort else 0))
+                break
+            except BlockingIOError:
+                if abort():
+                    raise RTCError(f"gave up waiting for the lock of loop {conf.loop.name} ({path})") from None
+                time.sleep(_POLL)
+        _held[path] = (fd, 1)
+        try:
+            yield
+        finally:
+            del _held[path]
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _alive(pid: int) -> bool:
@@ -121,14 +170,51 @@ def clean(conf, quiet: bool = False) -> list[str]:
 
 
 def ensure_model(conf) -> None:
-    """Build the optical-model cache if this conf has none (the camera never builds it)."""
-    from rtc import optics
+    """Build the optical-model cache if this conf has none (the camera never builds it).
 
-    try:
-        optics.load_model(conf)
-    except optics.ModelCacheError:
-        print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
-        optics.build_model(conf)
+    A cache file that is there is not read here (camsim and wfsproc read it, and say so if it is
+    unreadable): a start costs a stat, not a load.
+    """
+    from rtc import optics
+    from rtc.optics.cache import cache_path
+
+    if cache_path(conf).is_file():
+        return
+    print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
+    optics.build_model(conf)
+
+
+def _warm_stamp(conf) -> Path:
+    """Stamp of a warm-up done for these kernel sources and this conf's kernel types."""
+    import hashlib
+    from importlib.metadata import version  # not `import numba`: a restart should not pay its import
+
+    from rtc.runtime import kernelcache
+
+    # numba keys a compiled function on its argument types (dtype, dimensions, layout), not on sizes
+    key = [kernelcache.STAMP.read_text().strip() if kernelcache.STAMP.exists() else "", version("numba"),
+           sys.version, conf.optics.detector.dtype]
+    return kernelcache.STAMP.with_name("numba-warm-" + hashlib.sha256("/".join(key).encode()).hexdigest()[:16])
+
+
+def prepare(conf, loop_running: bool = False) -> None:
+    """What a start needs before spawning: the optical model, and every numba kernel compiled once.
+
+    The kernels are loaded or compiled here only when the kernel sources or this conf's kernel
+    types changed since the last warm-up (a stamp beside numba's cache says so): loading them
+    all costs ~0.7 s that the processes spend again anyway. When the loop is already running
+    (a restart, a helper added) its model exists: checking it would import the optics package
+    (~0.3 s, scipy and numba), so it is not checked.
+    """
+    from rtc.runtime import kernelcache
+
+    if not loop_running:
+        ensure_model(conf)
+    changed = kernelcache.ensure_fresh()
+    stamp = _warm_stamp(conf)
+    if changed or not stamp.exists():
+        warm_kernels(conf)
+        stamp.write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
 
 
 def warm_kernels(conf) -> None:
@@ -180,11 +266,16 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
                 del pending[proc]
         if pending and time.monotonic() > deadline:
             raise RTCError(f"not ready after {timeout:.0f} s: {', '.join(pending)} (see {conf.loop.run_dir}/logs)")
-        time.sleep(0.05)
+        time.sleep(_POLL)
 
 
-def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
-    """Start the loop's processes; refuse if any is already running; clean a crashed run first."""
+def start(conf, procs=None, timeout: float = 120.0) -> dict[str, int]:
+    """Start the loop's processes (default `loop_procs`); refuse if any is already running; clean a crashed run first."""
+    with loop_lock(conf):
+        return _start(conf, loop_procs(conf) if procs is None else tuple(procs), timeout)
+
+
+def _start(conf, procs, timeout: float) -> dict[str, int]:
     running = loop_pids(conf)
     clash = {p: pid for p, pid in running.items() if p in procs}
     if clash:
@@ -201,21 +292,44 @@ def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
         )
     if not running:
         clean(conf)
-    ensure_model(conf)
-    warm_kernels(conf)
+    prepare(conf, loop_running=bool(running))
     started = {}
     try:
         for proc in procs:
             started[proc] = spawn(conf, proc)
         wait_ready(conf, started, timeout)
     except BaseException:
-        stop(conf, quiet=True)
+        if running:  # processes added to a running loop: stop those, not the loop
+            stop(conf, list(started), quiet=True)
+        else:
+            stop(conf, quiet=True)
         raise
     return started
 
 
+def restart(conf, procs, timeout: float = 120.0) -> tuple[list[str], dict[str, int]]:
+    """Stop these processes of a running loop if they run (a crashed one is just cleaned), start them again.
+
+    Returns (the processes that were running and were stopped, {proc: new pid}).
+    """
+    procs = tuple(procs)
+    unknown = [p for p in procs if importlib.util.find_spec(f"processes.{p}") is None]
+    if unknown:
+        raise RTCError(f"no process module processes.{unknown[0]}")
+    with loop_lock(conf):
+        stopped = stop(conf, procs, quiet=True)
+        for proc in procs:  # a crashed process leaves its blocks; its successor takes up the parameters
+            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+        return stopped, start(conf, procs, timeout)
+
+
 def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]:
     """Stop the loop's processes (SIGTERM, then SIGKILL after `grace` s) and clean up after them."""
+    with loop_lock(conf):
+        return _stop(conf, procs, grace)
+
+
+def _stop(conf, procs, grace: float) -> list[str]:
     running = loop_pids(conf)
     if procs is not None:
         running = {p: pid for p, pid in running.items() if p in procs}
@@ -226,13 +340,13 @@ def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]
             pass
     deadline = time.monotonic() + grace
     while any(_alive(pid) for pid in running.values()) and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(_POLL)
     for proc, pid in running.items():
         if _alive(pid):
             print(f"{proc} (pid {pid}) ignored SIGTERM for {grace:.0f} s: killing it", file=sys.stderr)
             os.kill(pid, signal.SIGKILL)
     while any(_alive(pid) for pid in running.values()):
-        time.sleep(0.02)
+        time.sleep(_POLL)
     if procs is None:
         clean(conf, quiet=True)
     else:
@@ -259,9 +373,14 @@ def status_rows(conf) -> list[dict]:
     return rows
 
 
+def status_title(conf) -> str:
+    """The status table's title line: the loop, its conf and the time."""
+    return f"loop {conf.loop.name} ({conf.path})  {time.strftime('%H:%M:%S')}"
+
+
 # ---------------------------------------------------------------------------- command line
 def _cmd_start(conf, args) -> int:
-    procs = tuple(args.procs) if args.procs else LOOP_PROCS
+    procs = tuple(args.procs) if args.procs else loop_procs(conf)
     t0 = time.monotonic()
     pids = start(conf, procs)
     print(f"loop {conf.loop.name} running ({time.monotonic() - t0:.1f} s): "
@@ -272,24 +391,40 @@ def _cmd_start(conf, args) -> int:
 
 def _cmd_stop(conf, args) -> int:
     stopped = stop(conf, tuple(args.procs) if args.procs else None)
-    if stopped:
+    if args.procs:
+        rest = [p for p in args.procs if p not in stopped]
+        print(f"loop {conf.loop.name}: " + "; ".join(
+            ([f"stopped {', '.join(stopped)}"] if stopped else []) + ([f"{', '.join(rest)} not running"] if rest else [])))
+    elif stopped:
         print(f"loop {conf.loop.name}: stopped {', '.join(stopped)}; no segment or semaphore left")
     else:
         print(f"loop {conf.loop.name} is not running (nothing to stop)")
     return 0
 
 
+def _cmd_restart(conf, args) -> int:
+    if not args.procs:
+        raise RTCError("restart needs the processes to restart, e.g. scripts/restart.sh mvm")
+    t0 = time.monotonic()
+    stopped, pids = restart(conf, tuple(args.procs))
+    crashed = [p for p in args.procs if p not in stopped]
+    print(f"loop {conf.loop.name}: restarted " + ", ".join(f"{p} (pid {pid})" for p, pid in pids.items())
+          + (f"; {', '.join(crashed)} had died, " if crashed else "; ")
+          + f"running after {time.monotonic() - t0:.1f} s")
+    return 0
+
+
 def _cmd_status(conf, args) -> int:
-    from rtc.ops.statusview import print_status
+    from rtc.ops.statusview import print_status, records_from_rows
 
     rows = status_rows(conf)
-    print_status(conf, rows, as_json=args.json)
+    print_status(records_from_rows(rows), as_json=args.json, title=status_title(conf), json_value=rows)
     return 0 if rows else 1
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rtc.runtime.runctl", description=__doc__.splitlines()[0])
-    ap.add_argument("command", choices=("start", "stop", "status", "clean"))
+    ap.add_argument("command", choices=("start", "stop", "restart", "status", "clean"))
     ap.add_argument("procs", nargs="*", help="only these processes (default: the whole loop)")
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
     ap.add_argument("--json", action="store_true")
@@ -299,7 +434,8 @@ def main(argv=None) -> int:
         if args.command == "clean":
             clean(conf)
             return 0
-        return {"start": _cmd_start, "stop": _cmd_stop, "status": _cmd_status}[args.command](conf, args)
+        return {"start": _cmd_start, "stop": _cmd_stop, "restart": _cmd_restart,
+                "status": _cmd_status}[args.command](conf, args)
     except RTCError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
