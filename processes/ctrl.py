@@ -38,7 +38,6 @@ from rtc.control import integrator as ig
 from rtc.fast import core
 from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
 from rtc.fast.core import (
-    C_CAL,
     C_STAMP,
     C_T0,
     C_USER,

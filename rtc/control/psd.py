@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import welch
 
 __all__ = ["psd", "rejection_from_psd"]
 
@@ -27,6 +26,8 @@ def psd(series: np.ndarray, rate_hz: float, nperseg: int = 1024) -> tuple[np.nda
     p : ndarray, shape (nperseg // 2 + 1,) or (nperseg // 2 + 1, nmodes)
         rad^2 / Hz.
     """
+    from scipy.signal import welch  # here, not at import: ctrl imports rtc.control and not this (0.5 s)
+
     x = np.asarray(series, dtype=np.float64)
     if x.ndim not in (1, 2) or x.shape[0] < nperseg:
         raise ValueError(f"time series of shape {x.shape} needs at least nperseg={nperseg} frames "

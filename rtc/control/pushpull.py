@@ -8,7 +8,6 @@ even (quadratic) part of the sensor's response, the one that dominates the error
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import hadamard
 
 __all__ = ["response_matrix", "hadamard_probes", "hadamard_decode"]
 
@@ -57,6 +56,8 @@ def hadamard_probes(n: int) -> np.ndarray:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"number of zonal elements n={n!r} must be an int >= 1")
     order = 1 << (int(n) - 1).bit_length()
+    from scipy.linalg import hadamard  # here: ctrl imports rtc.control, never this
+
     return hadamard(order).astype(np.float64)[:, :n]
 
 

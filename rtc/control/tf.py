@@ -11,7 +11,6 @@ the latency. The measured rejection is the ratio of closed- to open-loop PSDs, |
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import brentq
 
 __all__ = ["rejection", "static_rejection", "zero_db_frequency"]
 
@@ -80,6 +79,8 @@ def zero_db_frequency(gain: float, leak: float, Te: float, tau: float) -> float:
     ValueError
         If |h_rej| never reaches 1 below Nyquist.
     """
+    from scipy.optimize import brentq  # here: ctrl imports rtc.control, never this (scipy costs its start)
+
     _check(gain, leak, Te, tau)
 
     def excess(f: float) -> float:

@@ -25,9 +25,9 @@ import time
 import numpy as np
 
 import streams
+from rtc.errors import RTCError
 from rtc.fast import core
 from rtc.fast.bind import In, SemTable, link_in, link_out, new_drv, stand_in_in
-from rtc.errors import RTCError
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
 from streams.liveness import pid_alive
 

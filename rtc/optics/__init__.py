@@ -2,18 +2,34 @@
 
 Build (hcipy, once per conf) with `build_model` or ``rtc model build --conf FILE``; at run time
 `load_model` reads the cache with numpy only, and `CameraKernel` renders detector frames.
+
+`modes`, `CameraKernel` and `OpticalModel` are loaded on first use (PEP 562): wfsproc needs only
+the spot masks, not the kernel and the lantern's scipy (half a second of its start).
 """
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rtc.optics import modes
 from rtc.optics.cache import ModelCacheError, cache_key, cache_path, load_arrays
 from rtc.optics.detector import spot_masks, spot_positions
-from rtc.optics.kernel import CameraKernel
-from rtc.optics.model import OpticalModel
+
+if TYPE_CHECKING:
+    from rtc.optics.model import OpticalModel
+
+_LAZY = {"modes": ("rtc.optics.modes", None), "CameraKernel": ("rtc.optics.kernel", "CameraKernel"),
+         "OpticalModel": ("rtc.optics.model", "OpticalModel")}
+
+
+def __getattr__(name: str):
+    try:
+        module, attr = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'rtc.optics' has no attribute {name!r}") from None
+    m = importlib.import_module(module)
+    return m if attr is None else getattr(m, attr)
 
 __all__ = ["build_model", "load_model", "OpticalModel", "CameraKernel", "ModelCacheError", "modes",
            "spot_positions", "spot_masks", "cache_key", "cache_path"]
@@ -53,4 +69,6 @@ def load_model(conf: Any, build: bool = False, cache_dir: str | Path | None = No
         if not build:
             raise
         return build_model(conf, cache_dir)
+    from rtc.optics.model import OpticalModel
+
     return OpticalModel(arrays, meta, path)
