@@ -395,13 +395,17 @@ class Stream:
         frame is written under a claim for itself only, and the next write claims. A process
         that creates a stream to keep writing it may call ``claim()`` at once instead.
         """
-        if self._initial and not self._claimed:
-            return self._initialise(self.write, array, source_cnt=source_cnt,
-                                    source_time_ns=source_time_ns, tag=tag)
+        if not self._claimed:
+            if self._initial:
+                return self._initialise(self.write, array, source_cnt=source_cnt,
+                                        source_time_ns=source_time_ns, tag=tag)
+            self.claim()
         if array is not self._in_obj:
             self._in_obj, self._in_mv = array, self._bind(array, False)
-        seq = self._begin()
         h = self._h
+        seq = h[_SEQ]  # _begin, inlined: this is every writer's hot path
+        seq -= seq & 1
+        h[_SEQ] = seq + 1
         try:
             if self._in_mv is not None:
                 self._payload[:] = self._in_mv
