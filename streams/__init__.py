@@ -12,9 +12,10 @@ The public package surface is intentionally small::
     h = streams.create("pl0_modeval", (12,), "float32", history=2000)  # keeps its last 2000 frames
     got = h.read_history(after, frames, stamps)        # every frame since `after`, and how many were lost
 
-One writer per stream at a time: the creator, or the first handle that writes, holds the writer
-claim until it closes the handle or calls ``release()`` (``with s.writer(): ...`` for a block);
-a second writer gets StreamWriterError naming the holder's pid. Files are 0600 unless
+One writer per stream at a time: the first write through a handle (``claim()`` explicitly)
+takes the writer claim until the handle is closed or ``release()``d (``with s.writer(): ...`` for
+a block), except the creator's first frame, an initial value that leaves the claim free; a
+second writer gets StreamWriterError naming the holder's pid. Files are 0600 unless
 ``streams.access.configure(group)`` (conf ``loop.shm_group``, env ``PLWFS_SHM_GROUP``) says 0660.
 
 The byte layout is documented in docs/streams.md; the CLI is ``python -m streams``.
