@@ -81,7 +81,13 @@ def _snapshot(path: str) -> StreamInfo:
     try:
         static = read_static(buf, path, size)
     except StreamError as exc:
-        return StreamInfo(name, path, size_bytes=size, error=str(exc))
+        if len(buf) < L.HEADER_BYTES or bytes(buf[0:8]) != L.MAGIC:
+            return StreamInfo(name, path, size_bytes=size, error=str(exc))
+        # another format version: writer_pid and writer_start have kept their place since version 1,
+        # so `rm --stale` can still remove a dead writer's segment left by an older release
+        wpid, wstart = memoryview(buf).cast("Q")[L.WORD_WRITER_PID:L.WORD_WRITER_START + 1].tolist()
+        return StreamInfo(name, path, size_bytes=size, writer_pid=wpid, writer_alive=pid_alive(wpid, wstart),
+                          error=str(exc))
     words = memoryview(buf).cast("Q")
     readers = [ReaderInfo(s.slot, s.pid, s.sem_name, s.last_cnt, pid_alive(s.pid))
                for s in active_slots(buf, words)]
@@ -148,7 +154,7 @@ def remove_stale(prefix: str = "") -> list[str]:
     """
     removed = []
     for info in list_streams():
-        if info.name.startswith(prefix) and info.error is None and not info.writer_alive:
+        if info.name.startswith(prefix) and (info.error is None or info.writer_pid) and not info.writer_alive:
             remove(info.name, missing_ok=True)
             removed.append(info.name)
     for entry in sorted(os.listdir(L.SHM_DIR)):

@@ -387,3 +387,17 @@ def test_the_creators_initial_frame_leaves_the_claim_free_and_its_next_write_tak
     lone.write(np.zeros(2))
     lone.close()  # created and closed with nobody else writing: finished, not dead
     assert {i.name: i for i in streams.list_streams()}[shm.name("lone")].writer_state == "closed"
+
+
+def test_rm_stale_removes_a_dead_writers_segment_of_an_older_format(shm):
+    name = shm.name()
+    p = shm.spawn("forever_writer", name=name)
+    shm.expect_line(p, "ready")
+    _dead(p)
+    with open(L.stream_path(name), "r+b") as f:  # what a segment of format 2 (this code's predecessor) says
+        f.seek(8)
+        f.write((2).to_bytes(4, "little"))
+    info = {i.name: i for i in streams.list_streams()}[name]
+    assert "version 2" in info.error and info.writer_pid == p.pid and not info.writer_alive
+    assert name in streams.remove_stale(prefix=shm.prefix)
+    assert not os.path.exists(L.stream_path(name))
