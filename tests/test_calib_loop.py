@@ -190,8 +190,6 @@ def test_rtc_calib_cm_refuses_a_response_matrix_of_another_basis(noisy_loop, tmp
     assert _cmat(conf)[0] == cnt0
 
 
-@pytest.mark.xfail(strict=True, reason="mvm takes a calibration when {loop}_calgen moves (rtc.calib.products.Follower): "
-                                       "wired by the lead's loop rewrite (issue #13); remove this mark then")
 def test_mvm_takes_a_calibration_loaded_into_a_re_created_cmat_stream(noisy_loop):
     # the fault: mvm holds the old segment of {loop}_cmat; a later calibration in a re-created
     # stream is silently ignored (its counter never moves in mvm's mapping)
