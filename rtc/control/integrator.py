@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["integrate", "modes_to_dm", "clip_stroke", "all_finite", "control_step", "LeakyIntegrator",
-           "STATUS"]
+__all__ = ["integrate", "modes_to_dm", "clip_stroke", "all_finite", "control_step", "accept_and_write",
+           "write_guarded", "LeakyIntegrator", "STATUS"]
 
 # what LeakyIntegrator.step reports; ctrl opens the loop on "nonfinite" and "diverged"
 STATUS = ("ok", "clipped", "nonfinite", "diverged")
@@ -69,30 +69,29 @@ def all_finite(x):
 
 
 @njit(nogil=True, cache=True)
-def control_step(cmd, trial, modeval, gain, leak, mode_gain, mode_leak, dmmodes, stroke, divergence, out):
-    """One guarded frame, fused into one call: returns a STATUS code, fills ``out``.
+def accept_and_write(cmd, trial, divergence, dmmodes, stroke, out):
+    """The guards of every control law, after a proposed command ``trial``: returns a STATUS code.
 
-    The update is made into ``trial``; it replaces ``cmd`` only if ``modeval`` is finite and
-    the RMS of the new command does not exceed ``divergence``. ``out`` is always written from
-    the (possibly unchanged) ``cmd`` and is never non-finite: a non-finite DM map (bad
-    ``dmmodes``) is replaced by zeros.
+    ``trial`` replaces ``cmd`` unless its RMS exceeds ``divergence`` (or is not finite); then
+    ``out`` is written from the (possibly unchanged) ``cmd``, never non-finite (a non-finite DM
+    map, from bad ``dmmodes``, is replaced by zeros) and clipped to +-``stroke``.
     """
     code = OK
-    if not all_finite(modeval):
-        code = NONFINITE
+    ss = 0.0
+    for i in range(trial.shape[0]):
+        ss += trial[i] * trial[i]
+    n = max(trial.shape[0], 1)
+    if not np.isfinite(ss) or np.sqrt(ss / n) > divergence:
+        code = DIVERGED
     else:
         for i in range(cmd.shape[0]):
-            trial[i] = cmd[i]
-        integrate(trial, modeval, gain, leak, mode_gain, mode_leak)
-        ss = 0.0
-        for i in range(trial.shape[0]):
-            ss += trial[i] * trial[i]
-        n = max(trial.shape[0], 1)
-        if not np.isfinite(ss) or np.sqrt(ss / n) > divergence:
-            code = DIVERGED
-        else:
-            for i in range(cmd.shape[0]):
-                cmd[i] = trial[i]
+            cmd[i] = trial[i]
+    return write_guarded(cmd, dmmodes, stroke, out, code)
+
+
+@njit(nogil=True, cache=True)
+def write_guarded(cmd, dmmodes, stroke, out, code):
+    """``out`` = the DM map of ``cmd``, zeros if not finite (NONFINITE), clipped (CLIPPED if ``code`` was OK)."""
     modes_to_dm(cmd, dmmodes, out)
     if not all_finite(out):
         out[:, :] = 0.0
@@ -100,6 +99,23 @@ def control_step(cmd, trial, modeval, gain, leak, mode_gain, mode_leak, dmmodes,
     if clip_stroke(out, stroke) > 0 and code == OK:
         code = CLIPPED
     return code
+
+
+@njit(nogil=True, cache=True)
+def control_step(cmd, trial, modeval, gain, leak, mode_gain, mode_leak, dmmodes, stroke, divergence, out):
+    """One guarded frame, fused into one call: returns a STATUS code, fills ``out``.
+
+    The update is made into ``trial``; it replaces ``cmd`` only if ``modeval`` is finite and
+    the RMS of the new command does not exceed ``divergence`` (`accept_and_write`). ``out`` is
+    always written from the (possibly unchanged) ``cmd`` and is never non-finite: a non-finite
+    DM map (bad ``dmmodes``) is replaced by zeros.
+    """
+    if not all_finite(modeval):
+        return write_guarded(cmd, dmmodes, stroke, out, NONFINITE)
+    for i in range(cmd.shape[0]):
+        trial[i] = cmd[i]
+    integrate(trial, modeval, gain, leak, mode_gain, mode_leak)
+    return accept_and_write(cmd, trial, divergence, dmmodes, stroke, out)
 
 
 class LeakyIntegrator:
