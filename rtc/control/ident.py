@@ -95,6 +95,29 @@ def _whittle(theta, w_cos, w_cos2, per, order):
     return float(np.sum(np.log(s) + per / s))
 
 
+def _starts(x: np.ndarray, order: int) -> list[np.ndarray]:
+    """Starting points of the Whittle fit: noise-free modified Yule-Walker (lags >= 2), two noise levels."""
+    T = len(x)
+    r = np.array([np.dot(x[k:], x[:T - k]) / T for k in range(5)])
+    if order == 1:
+        a1, a2 = np.clip(r[2] / r[1] if r[1] != 0 else 0.0, -0.9999, 0.9999), 0.0
+    else:  # r3 = a1 r2 + a2 r1, r4 = a1 r3 + a2 r2: white noise only touches r0
+        try:
+            a1, a2 = np.linalg.solve([[r[2], r[1]], [r[3], r[2]]], [r[3], r[4]])
+        except np.linalg.LinAlgError:
+            a1, a2 = 0.0, 0.0
+    k2 = float(np.clip(a2, -0.9999, 0.9999))
+    k1 = float(np.clip(a1 / (1 - k2), -0.9999, 0.9999))
+    k = [np.arctanh(k1)] + ([np.arctanh(k2)] if order == 2 else [])
+    a1, a2 = k1 * (1 - k2), k2
+    den = (1 + a2) * ((1 - a2) ** 2 - a1 ** 2) / (1 - a2)  # var x = q / den
+    starts = []
+    for noise in (0.5, 0.05, 0.001):  # fraction of r0 taken as measurement noise
+        q = max(r[0] * (1 - noise) * den, 1e-30)
+        starts.append(np.array(k + [np.log(q), np.log(noise * r[0] + 1e-30)]))
+    return starts
+
+
 def fit_ar(pol: np.ndarray, order: int = 1) -> ARModel:
     """AR(``order``) plus white noise per mode, fitted to pseudo-open-loop series by Whittle likelihood.
 
@@ -117,16 +140,10 @@ def fit_ar(pol: np.ndarray, order: int = 1) -> ARModel:
     wc, wc2 = np.cos(w), np.cos(2 * w)
     out = np.zeros((4, x.shape[1]))
     for j in range(x.shape[1]):
-        v = x[:, j].var()
-        r1 = np.dot(x[1:, j], x[:-1, j]) / (T * v)
-        k1 = np.clip(r1, -0.9999, 0.9999)
-        theta0 = [np.arctanh(k1)] + ([0.0] if order == 2 else []) + [np.log(v * (1 - k1 ** 2) * 0.9 + 1e-30),
-                                                                    np.log(0.1 * v + 1e-30)]
         best = None
-        for start_noise in (0.1, 0.001):  # two starts: noise-dominated and disturbance-dominated
-            theta0[-1] = np.log(start_noise * v + 1e-30)
-            res = optimize.minimize(_whittle, np.array(theta0), args=(wc, wc2, per[:, j], order), method="Nelder-Mead",
-                                    options={"xatol": 1e-7, "fatol": 1e-6, "maxiter": 4000, "maxfev": 8000})
+        for theta0 in _starts(x[:, j], order):
+            res = optimize.minimize(_whittle, theta0, args=(wc, wc2, per[:, j], order), method="Nelder-Mead",
+                                    options={"xatol": 1e-8, "fatol": 1e-7, "maxiter": 6000, "maxfev": 12000})
             if best is None or res.fun < best.fun:
                 best = res
         out[:, j] = _ar_from_params(best.x, order)

@@ -35,7 +35,8 @@ Per frame, ctrl calls (all ``njit(nogil=True, cache=True)``):
 * loop open or held: ``law_hold(law, modeval, dmmodes, stroke, out)`` (filters keep observing,
   the command is held and recorded);
 
-and, between frames, `set_law`, `set_gains`, `load_lqg`, `load_predictor`, `zero`.
+and, between frames, `set_law`, `set_gains`, `load_lqg`, `load_predictor`, `zero` (and `take_up`
+at start).
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ from numba import njit
 from rtc.control.integrator import NONFINITE, accept_and_write, all_finite, write_guarded
 
 __all__ = ["LAWS", "INTEGRATOR", "LQG", "PREDICTIVE", "LawState", "make_law", "set_law", "set_gains",
-           "load_lqg", "load_predictor", "zero", "law_step", "law_observe", "law_commit", "law_control_step",
+           "load_lqg", "load_predictor", "take_up", "zero", "law_step", "law_observe", "law_commit", "law_control_step",
            "law_hold", "law_id"]
 
 LAWS = ("integrator", "lqg", "predictive")
@@ -147,6 +148,15 @@ def load_predictor(st: LawState, coef: np.ndarray) -> None:
     st.coef[...] = coef
 
 
+def take_up(st: LawState, cmd: np.ndarray) -> None:
+    """Start from a command already on the DM (ctrl's start: the last run's ``modecmd``)."""
+    cmd = np.asarray(cmd, np.float64)
+    if cmd.shape != st.cmd.shape or not np.all(np.isfinite(cmd)):
+        raise ValueError(f"take_up: command of shape {cmd.shape} must be finite {st.cmd.shape}")
+    st.cmd[:] = cmd
+    st.uhist[:] = cmd
+
+
 def zero(st: LawState) -> None:
     """Zero the command (ctrl's one-shot ``zero``); the ring keeps what the DM really had."""
     st.cmd[:] = 0.0
@@ -160,13 +170,9 @@ def law_observe(st, modeval):
     m = cfg[C_FRAME]
     H = cfg[C_HIST]
     D = cfg[C_DELAY]
-    if m >= D:
-        row = (m - D) % H
-        for i in range(n):
-            st.pol[i] = modeval[i] - st.uhist[row, i]
-    else:  # the ring is not filled yet: the commands before the start were those in place (cmd)
-        for i in range(n):
-            st.pol[i] = modeval[i] - st.cmd[i]
+    row = (m - D) % H  # before D frames were committed: the rows `take_up` filled
+    for i in range(n):
+        st.pol[i] = modeval[i] - st.uhist[row, i]
     prow = m % cfg[C_ORDER]
     A, K, x = st.A, st.K, st.xhat
     for i in range(n):

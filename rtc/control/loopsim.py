@@ -14,7 +14,7 @@ from numba import njit
 
 from rtc.control import laws
 
-__all__ = ["Run", "simulate", "ar_series"]
+__all__ = ["Run", "simulate", "replay", "ar_series"]
 
 
 class Run(NamedTuple):
@@ -87,3 +87,30 @@ def simulate(st, x: np.ndarray, v: np.ndarray, switch: dict | None = None, diver
     rec = Run(np.empty((T, n)), np.empty((T, n)), np.empty((T, n)), np.empty(T, np.int64))
     _close(st, x, v, at, to, int(st.cfg[laws.C_RAMP]), float(divergence), *rec)
     return rec
+
+
+@njit(nogil=True, cache=True)
+def _replay(st, modeval, modecmd, proposed):
+    y = np.zeros(modeval.shape[1], np.float32)
+    trial = np.zeros(modeval.shape[1])
+    for k in range(modeval.shape[0]):
+        y[:] = modeval[k]
+        laws.law_step(st, y, trial)
+        proposed[k] = trial
+        st.cmd[:] = modecmd[k]
+        laws.law_commit(st)
+
+
+def replay(st, modeval: np.ndarray, modecmd: np.ndarray) -> np.ndarray:
+    """Run a law on recorded telemetry: the command it proposes after each frame (frames, n).
+
+    Each frame the law sees the recorded ``modeval`` and then takes the recorded ``modecmd`` as
+    the command applied (so its pseudo-open loop is that of the recording, whatever law made it).
+    """
+    y = np.ascontiguousarray(modeval, np.float64)
+    u = np.ascontiguousarray(modecmd, np.float64)
+    if y.shape != u.shape or y.ndim != 2 or y.shape[1] != st.cmd.shape[0]:
+        raise ValueError(f"replay: modeval {y.shape} and modecmd {u.shape} must be (frames, {st.cmd.shape[0]})")
+    out = np.empty_like(y)
+    _replay(st, y, u, out)
+    return out
