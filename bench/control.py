@@ -3,7 +3,9 @@
 Prints median / p99 / max per call (us) of ``LeakyIntegrator.step`` (guards, integration,
 modes -> DM, stroke clip, fused in one numba call) for the paper's 12 modes on a 50x50 DM,
 beside a baseline measured in the same run: the same arithmetic written in plain numpy
-(no guards).
+(no guards). Then each control law of `rtc.control.laws` (integrator, lqg, predictive of order
+``--order`` per mode and across modes) through ``law_control_step``, the guarded call ctrl makes,
+timed inside a compiled loop (CLOCK_MONOTONIC around each call: no Python call overhead).
 """
 
 from __future__ import annotations
@@ -13,7 +15,42 @@ import time
 
 import numpy as np
 
+import numba
+
+from rtc.control import laws
 from rtc.control.integrator import LeakyIntegrator
+from rtc.fast.prims import now_ns
+
+
+@numba.njit(nogil=True, cache=True)
+def _time_law(st, trial, modevals, dmmodes, out, times):
+    ts = np.zeros(2, np.int64)
+    for k in range(times.shape[0]):
+        y = modevals[k % modevals.shape[0]]
+        t0 = now_ns(ts)
+        laws.law_control_step(st, trial, y, dmmodes, 1.0, 1e9, out)
+        times[k] = now_ns(ts) - t0
+
+
+def law_times(k: int, frames: int, order: int, dmmodes: np.ndarray) -> dict[str, np.ndarray]:
+    """us per guarded step of each law (12 modes by default) on a 50x50 DM."""
+    rng = np.random.default_rng(1)
+    modevals = (0.01 * rng.standard_normal((1000, k))).astype(np.float32)
+    out = np.zeros((50, 50), np.float32)
+    res = {}
+    for name, across in (("integrator", False), ("lqg", False), ("predictive", False), ("predictive", True)):
+        st = laws.make_law(k, 3, order=order, law=name, ramp=0)
+        a = np.zeros((k, 2, 2))
+        a[:, 0, 0], a[:, 1, 0] = 0.999, 1.0
+        laws.load_lqg(st, a, np.full((k, 2), 0.2), np.full((k, 2), 0.99))
+        coef = 0.01 * rng.standard_normal((k, order, k))
+        if not across:
+            coef *= np.eye(k)[:, None, :]
+        laws.load_predictor(st, coef)
+        times = np.zeros(frames, np.int64)
+        _time_law(st, np.zeros(k), modevals, dmmodes, out, times)
+        res[name + (f" P={order} across" if across else f" P={order}" if name == "predictive" else "")] = times / 1e3
+    return res
 
 
 def _times(fn, n: int) -> np.ndarray:
@@ -35,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.control", description=__doc__.splitlines()[0])
     ap.add_argument("--modes", type=int, default=12, help="controlled modes")
     ap.add_argument("--frames", type=int, default=5000, help="calls per measurement")
+    ap.add_argument("--order", type=int, default=8, help="predictor order P")
     args = ap.parse_args(argv)
     k = args.modes
     rng = np.random.default_rng(0)
@@ -56,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     print(_line(f"numpy baseline ({k} modes, 50x50)", base, None))
     step = _times(lambda: li.step(modeval, 0.2, 0.99, ones, ones, dmmodes, 1.0, out), args.frames)
     print(_line("LeakyIntegrator.step", step, float(np.median(base))))
+    law_times(k, 100, args.order, dmmodes)  # compile / load the cache
+    for name, t in law_times(k, args.frames, args.order, dmmodes).items():
+        print(_line(f"law_control_step {name}", t, float(np.median(step))))
+    print("(laws: ratio to LeakyIntegrator.step's median, which includes a Python call)")
     return 0
 
 

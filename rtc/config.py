@@ -128,6 +128,27 @@ SCHEMA: dict[str, Any] = {
                        doc="frames kept in each logged stream's history ring: recordings lose no frame "
                            "unless the recorder falls this far behind (0: no ring)"),
     },
+    "aores": {  # first-stage AO residuals (rtc.atmo, processes.aores); every key has a default (conf/aores.yaml)
+        "r0_m": Key("float", 0.01, 10.0, default=0.2, doc="Fried parameter at 500 nm, m"),
+        "L0_m": Key("float", 0.1, 1e4, default=10.0, doc="outer scale, m"),
+        "heights_m": Key("list[float]", 0.0, 1e5, default=(500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0),
+                         doc="layer heights, m"),
+        "cn2_weights": Key("list[float]", 0.0, 1.0, default=(0.2283, 0.0883, 0.0666, 0.1458, 0.3350, 0.1350),
+                           doc="relative Cn2 per layer"),
+        "wind_mps": Key("list[float]", 0.0, 200.0, default=(10.0,) * 6, doc="wind speed per layer, m/s"),
+        "wind_deg": Key("list[float]", -360.0, 360.0, default=(0.0, 90.0, 180.0, 270.0, 0.0, 90.0),
+                        doc="wind direction per layer, deg from +x (multiples of 90)"),
+        "fs_modes": Key("int", 0, 100000, default=1590, doc="first-stage controlled modes (0: no first stage)"),
+        "fs_rate_hz": Key("float", 10.0, 1e5, default=2000.0, doc="first-stage loop rate, Hz"),
+        "fs_gain": Key("float", 0.0, 2.0, default=0.5, doc="first-stage integrator gain"),
+        "fs_leak": Key("float", 0.0, 1.0, default=0.99, doc="first-stage leak"),
+        "fs_delay_frames": Key("float", 0.0, 20.0, default=1.5, doc="first-stage latency, its frames"),
+        "ncpa_modes": Key("int", 0, 200, default=10, doc="Zernikes (Noll 2..) of the NCPA drift"),
+        "ncpa_rms_nm": Key("float", 0.0, 1000.0, default=20.0, doc="NCPA drift RMS, nm of wavefront"),
+        "ncpa_tc_s": Key("float", 0.01, 1e6, default=30.0, doc="NCPA drift decorrelation time, s"),
+        "screen_length_px": Key("int", 64, 1 << 20, default=16384, doc="screen length along the wind, pupil pixels"),
+        "screen_width_px": Key("int", 32, 8192, default=256, doc="screen width across the wind, pupil pixels"),
+    },
     "psfcam": {
         "rate_hz": Key("float", 0.1, 1000.0, doc="Hz"),
         "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
@@ -316,6 +337,10 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
         dotted = f"{prefix}{k}"
         if k not in data and isinstance(spec, Key) and spec.default is not None:
             values[k] = spec.default
+            continue
+        if k not in data and isinstance(spec, dict) and all(isinstance(v, Key) and v.default is not None
+                                                            for v in spec.values()):
+            values[k] = _build(spec, {}, dotted + ".", where, root)  # a section added later: all defaults
             continue
         if k not in data:
             raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
