@@ -179,11 +179,17 @@ class AOResidual:
         rad_per_nm = 2 * np.pi / (wavelength_um * 1e3)
         if self._nz > 0:
             self._zern = _zernikes(N, diameter_m, self._nz, self.index, self.weight)
-            amp = params.ncpa_rms_nm * rad_per_nm / np.sqrt(self._nz)
-            self._ncpa = AR1(self._nz, params.ncpa_tc_s * self.rate_hz, amp, [self.seed, _SEED_TAG, 1])
+            self._ncpa_amp = params.ncpa_rms_nm * rad_per_nm / np.sqrt(self._nz)
         self._coef = np.zeros(max(self._nz, 1), np.float32)
         self._extra = np.zeros(self.index.size, np.float32)
+        self.restart()
+
+    def restart(self) -> None:
+        """Back to frame 0: the same sequence as a fresh generator (flow and NCPA drift)."""
         self.frame = 0
+        if self._nz > 0:
+            self._ncpa = AR1(self._nz, self.params.ncpa_tc_s * self.rate_hz, self._ncpa_amp,
+                             [self.seed, _SEED_TAG, 1])
 
     def step(self, out: np.ndarray) -> None:
         """Write the next frame's pupil phase (N, N) float32 rad into ``out``; advance one camera frame."""
@@ -200,6 +206,18 @@ class AOResidual:
         flat[:] = 0.0
         flat[self.index] = self._buf
         self.frame += 1
+
+    def skip(self, frames: int) -> None:
+        """Advance ``frames`` camera frames without computing them (frames the caller missed)."""
+        for _ in range(max(int(frames), 0)):
+            if self._nz > 0:
+                self._ncpa.step()
+        self.frame += max(int(frames), 0)
+
+    @property
+    def pupil_phase(self) -> np.ndarray:
+        """The last frame's phase on the pupil pixels (npup,), rad (a view: copy to keep)."""
+        return self._buf
 
     def run(self, frames: int) -> np.ndarray:
         """The next ``frames`` pupil phases on the pupil pixels only (frames, npup), rad (tests, experiments)."""
