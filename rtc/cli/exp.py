@@ -18,6 +18,7 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
     "static": ("rtc.exp.static:main", "correction vs injected static Zernike, stable range, cross-talk (Fig. 2)"),
     "lwe": ("rtc.exp.lwe:main", "LWE degrees of freedom sensed, segment-piston correction (Fig. 4; conf/lwe.yaml)"),
     "dynamic": ("rtc.exp.dynamic:main", "rejection transfer function under AR(1) vs the model (Fig. 3; conf/dynamic.yaml)"),
+    "control": ("rtc.exp.control:main", "integrator (best gain), LQG, predictor vs their models and the min-variance bound"),
     "stability": ("rtc.exp.stability:main", "closed-loop selfRM err after a lantern drift vs the model (conf/stability.yaml)"),
 }
 

@@ -1,0 +1,287 @@
+"""Control laws compared (issue 17): integrator at its best gain, LQG, predictor, and the min-variance bound.
+
+Under the paper's AR(1) disturbance (appendix A: t_c = 1000 frames, 0.05 rad RMS on Noll 2..8,
+written by ``processes.disturb`` as in the dynamic experiment), the loop runs the leaky
+integrator at a scan of gains; the pseudo-open loop of the best gain's run (`rtc.control.ident`,
+pol = modeval - modecmd delayed by D frames) gives the disturbance model (AR(1) plus
+measurement noise, Whittle fit), the LQG gains (Riccati) and the predictor (least squares on the
+last ``--fit-seconds``), and the minimum-variance bound. Each law's residual, ``modeval`` RMS per
+mode and in total, is set beside its model (`rtc.control.lawmodel`: the law's own filters on the
+identified model) and its rejection |h_rej|^2 = PSD(modeval) / PSD(pol) (exact for every law
+here: modeval = h_rej pol) beside the model's.
+
+Where the laws run: ``measured`` when ctrl has the live parameter ``law`` (the law is switched
+on the running loop and its telemetry recorded); otherwise ``simulated``: the law runs in
+`rtc.control.loopsim` on the identified model with the loop's delay, and the result says so.
+``--sim`` does everything in process on the paper's AR(1) with ``--noise-rad`` of white
+measurement noise (no loop needed). D is the latency experiment's ``loop_delay_frames``
+(``{run_dir}/exp/latency/latency.json``), else floor(readout_latency_frames) + 1.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtc.config import Section
+from rtc.control import ident, lawmodel, laws, lawstreams, loopsim
+from rtc.control.psd import psd
+from rtc.exp.common import ExperimentError, out_dir, write_result
+
+__all__ = ["loop_delay", "run_sim", "run_loop", "analyse", "plot", "summary", "main"]
+
+NAME = "control"
+GAINS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
+ORDER = 12           # predictor order P
+NPERSEG = 2048
+
+
+def loop_delay(conf: Section) -> tuple[int, str]:
+    """D, frames, and where it came from."""
+    path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
+    if path.is_file():
+        d = json.loads(path.read_text()).get("loop_delay_frames")
+        if isinstance(d, int) and d >= 1:
+            return d, f"{path} (loop_delay_frames)"
+    return int(np.floor(conf.loop.readout_latency_frames)) + 1, "conf: floor(loop.readout_latency_frames) + 1"
+
+
+def _fit(series: dict, D: int, rate: float, fit_seconds: float):
+    """Best integrator run, its pseudo-open loop, the fitted model and the laws' matrices."""
+    runs = {k: v for k, v in series.items() if k.startswith("integrator")}
+    best = min(runs, key=lambda k: float(np.mean(runs[k][0] ** 2)))
+    y, u = runs[best]
+    pol = ident.pseudo_open_loop(y, u, D)
+    model = ident.fit_ar(pol, order=1)
+    lqg = ident.lqg_gains(model, D)[:3]
+    tail = pol[-int(fit_seconds * rate):] if fit_seconds > 0 else pol
+    coef = ident.fit_predictor(tail, D, ORDER)
+    return best, pol, model, lqg, coef
+
+
+def _law_state(n: int, D: int, law: str, gain: float, leak: float, lqg, coef):
+    st = laws.make_law(n, D, order=ORDER, gain=gain, leak=leak, law=law, ramp=0)
+    if lqg is not None:
+        laws.load_lqg(st, *lqg)
+    if coef is not None:
+        laws.load_predictor(st, coef)
+    return st
+
+
+def run_sim(conf: Section, seconds: float = 60.0, noise_rad: float = 0.01, modes: int = 7, gains=GAINS,
+            leak: float = 0.99, fit_seconds: float = 30.0, seed: int | None = None) -> dict:
+    """Everything in process (`rtc.control.loopsim`): the paper's AR(1) on ``modes`` modes."""
+    from rtc.exp.dynamic import AMPLITUDE_RAD, TC_FRAMES
+
+    rate = conf.loop.rate_hz
+    D, d_from = loop_delay(conf)
+    frames = int(seconds * rate)
+    true = ident.ARModel.ar1(TC_FRAMES, AMPLITUDE_RAD, noise_rad, modes)
+    seed = conf.loop.seed if seed is None else seed
+    series = {}
+    for i, g in enumerate(gains):
+        x, v = loopsim.ar_series(true, frames, [seed, i])
+        run = loopsim.simulate(_law_state(modes, D, "integrator", g, leak, None, None), x, v)
+        series[f"integrator {g:g}"] = (run.modeval, run.modecmd)
+    best, _, model, lqg, coef = _fit(series, D, rate, fit_seconds)
+    for j, law in enumerate(("lqg", "predictive")):
+        x, v = loopsim.ar_series(true, frames, [seed, 100 + j])
+        run = loopsim.simulate(_law_state(modes, D, law, 0.0, leak, lqg, coef), x, v)
+        series[law] = (run.modeval, run.modecmd)
+    return {"mode": "sim", "how": {"integrator": "simulated", "lqg": "simulated", "predictive": "simulated"},
+            "disturbance": f"AR(1) t_c {TC_FRAMES:g} frames, {AMPLITUDE_RAD} rad RMS x {modes} modes, "
+                           f"noise {noise_rad} rad", "true_model": true._asdict(),
+            "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
+            "seconds": seconds, "fit_seconds": fit_seconds, "series": series}
+
+
+def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: float = 20.0, settle_s: float = 2.0,
+             calib: str = "auto") -> dict:
+    """On the running loop: the integrator's gain scan measured; lqg/predictive measured if ctrl has ``law``."""
+    from rtc import optics
+    from rtc.exp.common import Loop, load_calibration
+    from rtc.exp.dynamic import _disturbance
+    from rtc.ops.record import record
+
+    model = optics.load_model(conf)
+    cal = load_calibration(conf, model, calib)
+    loop = Loop(conf)
+    rate = loop.rate_hz
+    leak = float(loop.ctrl.get("leak"))
+    D, d_from = loop_delay(conf)
+    has_law = "law" in loop.ctrl.names()
+    series, how = {}, {}
+    dist, stop = _disturbance(conf)
+
+    def take(label: str):
+        recs = record(conf, ["modeval", "modecmd"], seconds=seconds)
+        y, u = recs[f"{conf.loop.name}_modeval"], recs[f"{conf.loop.name}_modecmd"]
+        common, iy, iu = np.intersect1d(y.source_cnt, u.source_cnt, return_indices=True)
+        if len(common) < 0.9 * seconds * rate or np.any(np.diff(common) != 1):
+            raise ExperimentError(f"control: {label}: {len(common)} aligned frames of modeval/modecmd in "
+                                  f"{seconds} s (gaps in the recording)")
+        series[label] = (np.asarray(y.data, float)[iy], np.asarray(u.data, float)[iu])
+
+    try:
+        for g in gains:
+            loop.close_loop(gain=g, leak=leak, zero=True)
+            time.sleep(settle_s)
+            print(f"control: integrator gain {g}: recording {seconds:g} s", flush=True)
+            take(f"integrator {g:g}")
+            if not loop.is_closed():
+                raise ExperimentError(f"control: the watchdog opened the loop at gain {g}")
+        how["integrator"] = "measured"
+        best, _, fitted, lqg, coef = _fit(series, D, rate, fit_seconds)
+        if has_law:  # phase 2: the laws on the running loop (matrices through laws.publish)
+            lawstreams.publish(conf, lqg, coef)
+            for law in ("lqg", "predictive"):
+                loop.ctrl.set("law", law)
+                time.sleep(settle_s)
+                print(f"control: {law}: recording {seconds:g} s", flush=True)
+                take(law)
+                how[law] = "measured"
+            loop.ctrl.set("law", "integrator")
+        else:
+            n = series[best][0].shape[1]
+            frames = int(seconds * rate)
+            for j, law in enumerate(("lqg", "predictive")):
+                x, v = loopsim.ar_series(fitted, frames, [conf.loop.seed, 200 + j])
+                run = loopsim.simulate(_law_state(n, D, law, 0.0, leak, lqg, coef), x, v)
+                series[law] = (run.modeval, run.modecmd)
+                how[law] = "simulated on the identified model (ctrl has no 'law' parameter yet)"
+    finally:
+        stop()
+        loop.ctrl.set("gain", conf.control.gain)
+        loop.open_loop(zero=True)
+        loop.close()
+    return {"mode": "loop", "how": how, "disturbance": dist, "calibration": cal.meta.get("source"),
+            "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
+            "seconds": seconds, "fit_seconds": fit_seconds, "series": series}
+
+
+def _bins(f, p, nbins=30):
+    from rtc.exp.dynamic import log_bins
+
+    return log_bins(f, p, nbins)
+
+
+def analyse(res: dict) -> dict:
+    """Per law: modeval RMS per mode and total, measured and modelled; rejection curves; the bound."""
+    series, D, rate, leak = res["series"], res["delay_frames"], res["rate_hz"], res["leak"]
+    best, pol, model, lqg, coef = _fit(series, D, rate, res["fit_seconds"])
+    n = pol.shape[1]
+    bound = ident.min_variance(model, D)
+    out = {"best_integrator": best, "model": {k: np.asarray(v) for k, v in model._asdict().items()},
+           "bound_rms_rad": np.sqrt(bound + model.r), "bound_residual_rms_rad": np.sqrt(bound),
+           "bound_total_rad": float(np.sqrt(np.sum(bound + model.r))), "laws": {}}
+    g_model, _ = lawmodel.best_integrator_gain(model, D, leak=leak)
+    out["best_gain_model"] = g_model
+    for label, (y, u) in series.items():
+        law = label.split()[0]
+        gain = float(label.split()[1]) if law == "integrator" else 0.0
+        st = _law_state(n, D, law, gain, leak, lqg, coef)
+        model_var = np.array([lawmodel.residual_variance(lawmodel.law_tfs(st, i), model, i) for i in range(n)])
+        meas = np.asarray(y[D:], float)
+        rms = np.sqrt(np.mean(meas ** 2, axis=0))
+        mrms = np.sqrt(model_var + model.r)
+        p_pol = ident.pseudo_open_loop(y, u, D)
+        f, py = psd(meas, rate, min(NPERSEG, len(meas) // 4))
+        _, pp = psd(p_pol, rate, min(NPERSEG, len(meas) // 4))
+        fb, ratio = _bins(f[1:], (py[1:].sum(1) / pp[1:].sum(1))[:, None])
+        hrej = lawmodel.law_tfs(st, 0)[0]
+        out["laws"][label] = {
+            "law": law, "gain": gain, "how": res["how"].get(law, "?"),
+            "rms_rad": rms, "model_rms_rad": mrms, "total_rad": float(np.sqrt(np.sum(rms ** 2))),
+            "model_total_rad": float(np.sqrt(np.sum(mrms ** 2))),
+            "ratio_to_model": float(np.sqrt(np.sum(rms ** 2) / np.sum(mrms ** 2))),
+            "ratio_to_bound": float(np.sqrt(np.sum(rms ** 2) / np.sum(bound + model.r))),
+            # the noise-free residual e = modeval - v: its variance is var(modeval) - r
+            "residual_total_rad": float(np.sqrt(max(np.sum(rms ** 2 - model.r), 0.0))),
+            "residual_ratio_to_bound": float(np.sqrt(max(np.sum(rms ** 2 - model.r), 0.0) / np.sum(bound))),
+            "f_hz": fb, "rejection": ratio[:, 0], "rejection_model_mode0": lawmodel.rejection_power(hrej, fb, rate)}
+    return out
+
+
+def plot(res: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    an = res["analysis"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    labels = list(an["laws"])
+    x = np.arange(len(labels))
+    a1.bar(x, [an["laws"][k]["total_rad"] for k in labels], color="C0", alpha=0.7, label="measured")
+    a1.plot(x, [an["laws"][k]["model_total_rad"] for k in labels], "kd", label="model")
+    a1.axhline(an["bound_total_rad"], color="C3", ls="--", label="min-variance bound")
+    a1.set_xticks(x, [k + ("*" if an["laws"][k]["how"] != "measured" else "") for k in labels], rotation=30,
+                  fontsize=7)
+    a1.set_ylabel("modeval RMS, all modes, rad")
+    a1.set_ylim(0.9 * an["bound_total_rad"], None)
+    a1.set_title(f"{res['mode']}: D = {res['delay_frames']} frames (* simulated)", fontsize=8)
+    a1.legend(fontsize=7)
+    for i, k in enumerate([best for best in [an["best_integrator"]]] + ["lqg", "predictive"]):
+        if k not in an["laws"]:
+            continue
+        L = an["laws"][k]
+        a2.loglog(L["f_hz"], L["rejection"], "-", color=f"C{i}", label=f"{k} measured")
+        a2.loglog(L["f_hz"], L["rejection_model_mode0"], "--", color=f"C{i}", lw=0.8)
+    a2.axhline(1.0, color="grey", lw=0.5)
+    a2.set_xlabel("frequency, Hz")
+    a2.set_ylabel("|h_rej|^2 = PSD(modeval) / PSD(pol)")
+    a2.legend(fontsize=7)
+    a2.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary(res: dict) -> str:
+    an = res["analysis"]
+    noise = float(np.sqrt(np.sum(an["model"]["r"])))
+    lines = [f"control ({res['mode']}): D = {res['delay_frames']} frames ({res['delay_from']}); "
+             f"min-variance bound {an['bound_total_rad']:.5f} rad (all modes, modeval), "
+             f"{float(np.sqrt(np.sum(an['bound_residual_rms_rad'] ** 2))):.5f} rad without the "
+             f"measurement noise ({noise:.5f} rad identified)"]
+    for k, L in an["laws"].items():
+        lines.append(f"  {k:16s} modeval {L['total_rad']:.5f} rad  model {L['model_total_rad']:.5f} "
+                     f"(x{L['ratio_to_model']:.3f})  bound x{L['ratio_to_bound']:.3f}; noise-free residual "
+                     f"{L['residual_total_rad']:.5f} = bound x{L['residual_ratio_to_bound']:.3f}  [{L['how']}]")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``rtc exp control --conf CONF [--sim] [--seconds S] [--noise-rad R] [--calib ...]``."""
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(prog="rtc exp control", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default="conf/dynamic.yaml")
+    ap.add_argument("--sim", action="store_true", help="in process, no loop: the paper's AR(1) through loopsim")
+    ap.add_argument("--seconds", type=float, default=None, help="s per law (default 60 sim, 30 loop)")
+    ap.add_argument("--noise-rad", type=float, default=0.01, help="--sim: white measurement noise, rad RMS")
+    ap.add_argument("--fit-seconds", type=float, default=20.0, help="s of pseudo-open loop for the predictor fit")
+    ap.add_argument("--calib", default="auto", help="auto | synthetic | measured | a calibration folder")
+    args = ap.parse_args(argv)
+    conf = config.load(args.conf)
+    if args.sim:
+        res = run_sim(conf, seconds=args.seconds or 60.0, noise_rad=args.noise_rad, fit_seconds=args.fit_seconds)
+    else:
+        res = run_loop(conf, seconds=args.seconds or 30.0, fit_seconds=args.fit_seconds, calib=args.calib)
+    res["analysis"] = analyse(res)
+    series = res.pop("series")
+    res["frames"] = {k: int(len(v[0])) for k, v in series.items()}
+    path = write_result(conf, NAME, res)
+    plot(res, out_dir(conf, NAME) / f"{NAME}.png")
+    print(summary(res))
+    print(f"numbers in {path}, figure in {path.parent / (NAME + '.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
