@@ -62,7 +62,7 @@ def test_status_reports_the_strehl_and_off_writes_zeros(loop):
     st = StatusBlock.open(conf.loop.name, "aores")
     out = streams.open(f"{conf.loop.name}_pupphase")
     try:
-        snap = wait_for(lambda: (s := st.snapshot()).get("strehl") and s, 20.0, "aores strehl in status")
+        snap = wait_for(lambda: (s := st.snapshot()["extra"]).get("strehl") and s, 20.0, "aores strehl in status")
         assert 0.5 < snap["strehl"] <= 1.0 and 0.5 < snap["expected_strehl"] <= 1.0, snap
         assert abs(snap["strehl"] - snap["expected_strehl"]) < 0.1, snap
         pb.set("on", False)

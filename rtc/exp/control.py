@@ -49,8 +49,10 @@ def loop_delay(conf: Section) -> tuple[int, str]:
     return int(np.floor(conf.loop.readout_latency_frames)) + 1, "conf: floor(loop.readout_latency_frames) + 1"
 
 
-def _fit(series: dict, D: int, rate: float, fit_seconds: float):
-    """Best integrator run, its pseudo-open loop, the fitted model and the laws' matrices."""
+def _fit(series: dict, D: int, rate: float, fit_seconds: float, cache: dict | None = None):
+    """Best integrator run, its pseudo-open loop, the fitted model and the laws' matrices (kept in ``cache``)."""
+    if cache is not None and "fit" in cache:
+        return cache["fit"]
     runs = {k: v for k, v in series.items() if k.startswith("integrator")}
     best = min(runs, key=lambda k: float(np.mean(runs[k][0] ** 2)))
     y, u = runs[best]
@@ -59,6 +61,8 @@ def _fit(series: dict, D: int, rate: float, fit_seconds: float):
     lqg = ident.lqg_gains(model, D)[:3]
     tail = pol[-int(fit_seconds * rate):] if fit_seconds > 0 else pol
     coef = ident.fit_predictor(tail, D, ORDER)
+    if cache is not None:
+        cache["fit"] = (best, pol, model, lqg, coef)
     return best, pol, model, lqg, coef
 
 
@@ -86,7 +90,8 @@ def run_sim(conf: Section, seconds: float = 60.0, noise_rad: float = 0.01, modes
         x, v = loopsim.ar_series(true, frames, [seed, i])
         run = loopsim.simulate(_law_state(modes, D, "integrator", g, leak, None, None), x, v)
         series[f"integrator {g:g}"] = (run.modeval, run.modecmd)
-    best, _, model, lqg, coef = _fit(series, D, rate, fit_seconds)
+    cache: dict = {}
+    best, _, model, lqg, coef = _fit(series, D, rate, fit_seconds, cache)
     for j, law in enumerate(("lqg", "predictive")):
         x, v = loopsim.ar_series(true, frames, [seed, 100 + j])
         run = loopsim.simulate(_law_state(modes, D, law, 0.0, leak, lqg, coef), x, v)
@@ -95,7 +100,7 @@ def run_sim(conf: Section, seconds: float = 60.0, noise_rad: float = 0.01, modes
             "disturbance": f"AR(1) t_c {TC_FRAMES:g} frames, {AMPLITUDE_RAD} rad RMS x {modes} modes, "
                            f"noise {noise_rad} rad", "true_model": true._asdict(),
             "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
-            "seconds": seconds, "fit_seconds": fit_seconds, "series": series}
+            "seconds": seconds, "fit_seconds": fit_seconds, "series": series, "_cache": cache}
 
 
 def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: float = 20.0, settle_s: float = 2.0,
@@ -134,7 +139,8 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
             if not loop.is_closed():
                 raise ExperimentError(f"control: the watchdog opened the loop at gain {g}")
         how["integrator"] = "measured"
-        best, _, fitted, lqg, coef = _fit(series, D, rate, fit_seconds)
+        cache: dict = {}
+        best, _, fitted, lqg, coef = _fit(series, D, rate, fit_seconds, cache)
         if has_law:  # phase 2: the laws on the running loop (matrices through laws.publish)
             lawstreams.publish(conf, lqg, coef)
             for law in ("lqg", "predictive"):
@@ -159,7 +165,7 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
         loop.close()
     return {"mode": "loop", "how": how, "disturbance": dist, "calibration": cal.meta.get("source"),
             "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
-            "seconds": seconds, "fit_seconds": fit_seconds, "series": series}
+            "seconds": seconds, "fit_seconds": fit_seconds, "series": series, "_cache": cache}
 
 
 def _bins(f, p, nbins=30):
@@ -171,7 +177,7 @@ def _bins(f, p, nbins=30):
 def analyse(res: dict) -> dict:
     """Per law: modeval RMS per mode and total, measured and modelled; rejection curves; the bound."""
     series, D, rate, leak = res["series"], res["delay_frames"], res["rate_hz"], res["leak"]
-    best, pol, model, lqg, coef = _fit(series, D, rate, res["fit_seconds"])
+    best, pol, model, lqg, coef = _fit(series, D, rate, res["fit_seconds"], res.get("_cache"))
     n = pol.shape[1]
     bound = ident.min_variance(model, D)
     out = {"best_integrator": best, "model": {k: np.asarray(v) for k, v in model._asdict().items()},
@@ -275,6 +281,7 @@ def main(argv=None) -> int:
         res = run_loop(conf, seconds=args.seconds or 30.0, fit_seconds=args.fit_seconds, calib=args.calib)
     res["analysis"] = analyse(res)
     series = res.pop("series")
+    res.pop("_cache", None)
     res["frames"] = {k: int(len(v[0])) for k, v in series.items()}
     path = write_result(conf, NAME, res)
     plot(res, out_dir(conf, NAME) / f"{NAME}.png")
