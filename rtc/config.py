@@ -146,7 +146,7 @@ SCHEMA: dict[str, Any] = {
         "ncpa_modes": Key("int", 0, 200, default=10, doc="Zernikes (Noll 2..) of the NCPA drift"),
         "ncpa_rms_nm": Key("float", 0.0, 1000.0, default=20.0, doc="NCPA drift RMS, nm of wavefront"),
         "ncpa_tc_s": Key("float", 0.01, 1e6, default=30.0, doc="NCPA drift decorrelation time, s"),
-        "screen_length_px": Key("int", 64, 1 << 20, default=16384, doc="screen length along the wind, pupil pixels"),
+        "screen_length_px": Key("int", 64, 1 << 20, default=8192, doc="screen length along the wind, pupil pixels"),
         "screen_width_px": Key("int", 32, 8192, default=256, doc="screen width across the wind, pupil pixels"),
     },
     "psfcam": {

@@ -72,13 +72,15 @@ def params_from_conf(conf) -> AtmoParams:
 
 
 @njit(nogil=True, cache=True, fastmath=True)
-def _sample(screens, iu, iw, shift, extra, buf):
-    """buf[j] = extra[j] + sum over layers l of S_l(iu[l, j] - shift[l], iw[l, j]).
+def _sample(screens, iu, iw, order, shift, extra, buf):
+    """buf[order[l, j]] += S_l(iu[l, j] - shift[l], iw[l, j]) over layers l and pixels j, from buf = extra.
 
     ``screens`` (layers, K, length, width): screen k of a layer is the layer moved by k / K pixel
     along u (exactly, in Fourier space), so a frozen-flow position u - s is a blend of two of them
     at one integer index, with one weight for every pixel: no spatial interpolation, no smoothing
-    (the blend between positions 1/K pixel apart is a time interpolation). ``shift`` in [0, length).
+    (the blend between positions 1/K pixel apart is a time interpolation). Each layer's pixels
+    come sorted by (u, w) (``order`` maps them back), so the reads run along memory.
+    ``shift`` in [0, length).
     """
     nl, K, length, _ = screens.shape
     for j in range(buf.shape[0]):
@@ -106,7 +108,7 @@ def _sample(screens, iu, iw, shift, extra, buf):
                 mb += length
             r = iw[l, j]
             va = a[m, r]
-            buf[j] += va + beta * (b[mb, r] - va)
+            buf[order[l, j]] += va + beta * (b[mb, r] - va)
 
 
 def _zernikes(samples: int, diameter_m: float, n: int, index: np.ndarray, weight: np.ndarray) -> np.ndarray:
@@ -164,12 +166,15 @@ class AOResidual:
         start = rng.integers(0, L, nl)
         self._iu = np.zeros((nl, self.index.size), np.int64)
         self._iw = np.zeros((nl, self.index.size), np.int64)
+        self._order = np.zeros((nl, self.index.size), np.int64)
         for l, deg in enumerate(params.wind_deg):
             q = int(round(deg / 90.0)) % 4  # 0: +x, 1: +y, 2: -x, 3: -y
             along, across = (ix, iy) if q % 2 == 0 else (iy, ix)
             sign = 1 if q < 2 else -1
-            self._iu[l] = (sign * along + start[l]) % L
-            self._iw[l] = across + (W - N) // 2
+            iu = (sign * along + start[l]) % L
+            iw = across + (W - N) // 2
+            self._order[l] = np.lexsort((iw, iu))  # by u, then w: along memory
+            self._iu[l], self._iw[l] = iu[self._order[l]], iw[self._order[l]]
         self._step_px = np.asarray(params.wind_mps, float) / (self.pixel_m * self.rate_hz)
         self._length = L
         self._shift = np.zeros(nl)
@@ -201,7 +206,7 @@ class AOResidual:
             self._coef[:] = self._ncpa.z
             np.dot(self._coef, self._zern, out=self._extra)
             self._ncpa.step()
-        _sample(self.screens, self._iu, self._iw, self._shift, self._extra, self._buf)
+        _sample(self.screens, self._iu, self._iw, self._order, self._shift, self._extra, self._buf)
         flat = out.reshape(-1)
         flat[:] = 0.0
         flat[self.index] = self._buf
