@@ -3,9 +3,9 @@
 Paced by the camera: it waits on ``{loop}_wfsim`` and writes one step of `rtc.control.disturb` (static
 offsets plus the AR(1) process of Lin et al., appendix A) to ``dm{NN}disp03`` after each frame,
 so the process advances exactly one step per frame (a frame it missed still advances the process,
-so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal coefficients of each step go to
-``{loop}_distmodes`` (nmodes,) float32, rad, with the same source stamp as the DM write: the
-camera frame after which the step was written. With the camera's readout latency L (frames), the
+so t_c stays in camera frames: step n of the process goes with camera frame k0 + n). The true modal
+coefficients of each step go to ``{loop}_distmodes`` (nmodes,) float32, rad, with the same source
+stamp as the DM write: the camera frame after which the step was written. With the camera's readout latency L (frames), the
 step written after frame k is first seen by frame k + floor(L) + 1.
 
 Parameters: ``on``, ``tc_frames``, ``amplitude[n]`` (rad RMS of each mode's AR(1) part),
@@ -35,9 +35,10 @@ def make_params(conf):
     return (
         Param("on", True, doc="write the disturbance (false: the channel is flat, the process is held)"),
         Param("tc_frames", 1000.0, min=1.0, max=1e9, unit="frames", doc="AR(1) decorrelation time t_c"),
-        Param("amplitude", 0.0, min=0.0, max=AMP_MAX, size=n, unit="rad",
+        Param("amplitude", 0.0, min=0.0, max=AMP_MAX, remote_max=0.5, size=n, unit="rad",
               doc="stationary RMS of each mode's AR(1) part (0: mode not driven)"),
-        Param("static", 0.0, min=-AMP_MAX, max=AMP_MAX, size=n, unit="rad", doc="static offset of each mode"),
+        Param("static", 0.0, min=-AMP_MAX, max=AMP_MAX, remote_min=-0.5, remote_max=0.5, size=n, unit="rad",
+              doc="static offset of each mode"),
         Param("restart", False, doc="true: start the process again from the seed (reset to false)"),
         Param("steps", 0, min=0, max=2**53, readonly=True, doc="steps written since start"),
     )

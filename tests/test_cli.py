@@ -43,6 +43,9 @@ def test_a_value_is_parsed_as_json_and_a_bare_word_stays_a_string(text, value):
     (["frobnicate"], 2, "invalid choice"),
     (["get", "ctrl.gain", "--timeout", "0"], 2, "must be > 0"),
     (["set", "ctrl.gain", "NaN"], 1, "not finite"),
+    (["set", "ctrl.gain", "1" + "0" * 5000], 1, "VALUE of 5001 characters refused"),
+    (["get", "ctrl.gain", "--connect", "tcp/127.0.0.1:99999"], 2, "--connect 'tcp/127.0.0.1:99999': port"),
+    (["get", "ctrl.gain", "--connect", "ftp/127.0.0.1:21"], 2, "scheme 'ftp' is not one of"),
 ])
 def test_a_bad_command_line_is_one_line_and_a_non_zero_exit(env, capsys, argv, code, match):
     got, out, err = run(env, *argv, capsys=capsys)
@@ -92,6 +95,8 @@ def test_set_then_get_shows_the_new_value_and_the_old_one(loop_env, capsys):
     (["set", "ctrl.nmodes", "3"], "read-only"),
     (["get", "ctrl.gian"], "no parameter 'gian'"),
     (["params", "camsim"], "no process 'camsim'"),
+    (["set", "ctrl.gain", "1" + "0" * 400], "(401 characters) refused: expected a finite number in [0.0, 2.0] (out of range)"),
+    (["set", "ctrl.mode_gain", "[1, 1, 1e999, 1, 1]"], "not finite"),
 ])
 def test_a_refused_request_is_one_line_exit_1_and_changes_nothing(loop_env, capsys, argv, match):
     code, out, err = run(loop_env, *argv, capsys=capsys)
@@ -119,3 +124,21 @@ def test_watch_json_prints_one_telemetry_record_per_line(loop_env, capsys):
 def test_watch_draws_the_table_until_its_deadline(loop_env, capsys):
     code, out, _ = run(loop_env, "watch", "--seconds", "0.5", capsys=capsys)
     assert code == 0 and "ctrl" in out and "gateway" in out
+
+
+def test_access_init_makes_private_credential_files_and_overwrites_nothing(tmp_path, capsys):
+    import stat
+
+    conf = ROOT / "conf" / "secure.yaml"
+    assert main(["access", "init", "--conf", str(conf), "--dir", str(tmp_path / "c")]) == 0
+    made = {p.name: p for p in (tmp_path / "c").iterdir()}
+    assert sorted(made) == ["gateway.login", "operator.login", "users", "viewer.login"]
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in made.values())
+    assert stat.S_IMODE((tmp_path / "c").stat().st_mode) == 0o700
+    users = dict(line.split(":", 1) for line in made["users"].read_text().split())
+    assert made["viewer.login"].read_text().strip() == f"viewer:{users['viewer']}" and len(users["viewer"]) >= 24
+    before = made["users"].read_text()
+    capsys.readouterr()
+    assert main(["access", "init", "--conf", str(conf), "--dir", str(tmp_path / "c")]) == 1
+    assert "exists; remove it first (nothing was written)" in capsys.readouterr().err
+    assert made["users"].read_text() == before
