@@ -1,9 +1,15 @@
-"""ctrl: the leaky integrator, ``cmd = leak * cmd - gain * modeval`` per mode, onto the DM.
+"""ctrl: the control law (leaky integrator ``cmd = leak * cmd - gain * modeval``, LQG or predictor) onto the DM.
 
-Per frame (compiled, `ctrl_loop`): wait for ``{loop}_modeval``, integrate (or hold the command
-while the loop is open), write the integrator state to ``{loop}_modecmd`` and the DM map (cmd x
-control modes, clipped to the stroke) to the loop channel ``dm{NN}disp01``, both with the camera
-frame's source stamp.
+Per frame (compiled, `ctrl_loop`): wait for ``{loop}_modeval``, run the law (or hold the command
+while the loop is open), write the command to ``{loop}_modecmd`` and the DM map (cmd x control
+modes, clipped to the stroke) to the loop channel ``dm{NN}disp01``, both with the camera frame's
+source stamp. The law (`rtc.control.laws`) is the parameter ``law`` (0 integrator, 1 lqg,
+2 predictive; ``control.law`` at start), switched between frames without a jump: every law's
+filters observe the pseudo-open loop on every frame, the integrator is incremental, and a switch
+to lqg/predictive ramps over ``control.law_ramp_frames``. Their matrices come from the streams
+``{loop}_lawlqg`` and ``{loop}_lawpred`` (`rtc.control.lawstreams`, written by ``rtc exp control``
+or any re-fit), taken between frames like new control modes; the loop delay D they assume is
+`rtc.control.lawstreams.loop_delay`.
 
 Guards: non-finite measurements and a diverging command open the loop on that very frame (the
 watchdog says why in the status block); nothing non-finite or beyond the stroke is ever written.
@@ -28,6 +34,7 @@ import numpy as np
 import streams
 from rtc.config import controlled_modes
 from rtc.control import integrator as ig
+from rtc.control import laws, lawstreams
 from rtc.fast import core
 from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
 from rtc.fast.core import (
@@ -64,11 +71,14 @@ def make_params(conf):
               doc="command RMS above which the watchdog opens the loop"),
         Param("dm_stall_frames", 10, min=1, max=1_000_000, remote_max=100, unit="frame",
               doc="frames without a new DM map (dmcomb down) after which the command is held"),
+        Param("law", laws.law_id(conf.control.law), min=0, max=len(laws.LAWS) - 1,
+              doc="control law: " + ", ".join(f"{i} {name}" for i, name in enumerate(laws.LAWS))),
     )
 
 
 # the scalar parameters the compiled loop reads, rows of `make_params` (`fill_slots` refuses a name it lacks)
 P = slots(("loop", "gain", "leak", "stroke_um", "divergence_rad", "dm_stall_frames"))
+assert P.leak == P.gain + 1  # `work` hands the law pv[P.gain:P.gain + 2] as [gain, leak]
 EXTRAS = ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds")
 X = slots(EXTRAS)
 
@@ -92,27 +102,30 @@ class Work(NamedTuple):
     dmflat: np.ndarray     # float32 (A * A,): the same, flat (for the write)
     pv: np.ndarray         # float64 parameter values by `P`
     dmo: np.ndarray        # int64 header of dm{NN}disp: is the DM moving?
+    law: laws.LawState     # the control law's state (shares cmd, mode_gain, mode_leak)
 
 
 @numba.njit(nogil=True, cache=True)
 def ctrl_step(w, modeval, held):
-    """One frame's command and DM map; returns the integrator's code (`rtc.control.integrator`).
+    """One frame's command and DM map; returns the guard's code (`rtc.control.integrator.STATUS`).
 
-    Closed and not held: the guarded step. A refused step (non-finite input, divergence) opens the
-    loop here (``pv[P.loop] = 0``; Python confirms it in the block), and a diverged command is
-    zeroed: no shape to hold. Open or held: the command is held.
+    Closed and not held: the law's guarded step (`rtc.control.laws.law_control_step`). A refused
+    step (non-finite input, divergence) opens the loop here (``pv[P.loop] = 0``; Python confirms
+    it in the block), and a diverged command is zeroed: no shape to hold. Open or held: the
+    command is held while the law's filters keep observing.
     """
     pv = w.pv
     if pv[P.loop] != 0.0 and not held:
-        code = ig.control_step(w.cmd, w.trial, modeval, pv[P.gain], pv[P.leak], w.mode_gain, w.mode_leak,
-                               w.dmmodes, pv[P.stroke_um], pv[P.divergence_rad], w.dmmap)
+        code = laws.law_control_step(w.law, w.trial, modeval, w.dmmodes, pv[P.stroke_um], pv[P.divergence_rad],
+                                     w.dmmap)
         if code == ig.NONFINITE or code == ig.DIVERGED:
             pv[P.loop] = 0.0
             if code == ig.DIVERGED:
                 w.cmd[:] = 0.0
+                laws.law_amend(w.law)
                 ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
         return code
-    ig.hold(w.cmd, w.dmmodes, pv[P.stroke_um], w.dmmap)
+    laws.law_hold(w.law, modeval, w.dmmodes, pv[P.stroke_um], w.dmmap)
     return ig.OK
 
 
@@ -162,12 +175,26 @@ def ctrl_loop(drv, inp, outs, cals, w):
             return r
 
 
-def work(n: int, dmshape, dmo: np.ndarray) -> Work:
-    """ctrl's work bundle (the process and the warm-up build it here)."""
+def work(n: int, dmshape, dmo: np.ndarray, delay: int = 3, order: int = 12, law: str = "integrator",
+         ramp: int = 50) -> Work:
+    """ctrl's work bundle (the process and the warm-up build it here; `law_args` gives the law's from a conf).
+
+    The law's gain and leak are a view of ``pv`` (one copy of each parameter), its command and
+    per-mode multipliers are the bundle's own arrays.
+    """
     z = np.zeros
     dmmap = z(dmshape, np.float32)
-    return Work(z(n), z(n), np.ones(n), np.ones(n), z((n, *dmshape), np.float32), dmmap, dmmap.reshape(-1),
-                z(len(P)), dmo)
+    cmd, mode_gain, mode_leak, pv = z(n), np.ones(n), np.ones(n), z(len(P))
+    st = laws.make_law(n, delay, order=order, law=law, ramp=ramp, cmd=cmd, mode_gain=mode_gain, mode_leak=mode_leak)
+    st = st._replace(fpar=pv[P.gain:P.gain + 2])  # [gain, leak], the order laws.F_GAIN, F_LEAK read
+    return Work(cmd, z(n), mode_gain, mode_leak, z((n, *dmshape), np.float32), dmmap, dmmap.reshape(-1), pv, dmo,
+                st)
+
+
+def law_args(conf) -> tuple:
+    """(delay, order, law, ramp) of `work` from a conf."""
+    c = conf.control
+    return lawstreams.loop_delay(conf)[0], c.predictor_order, c.law, c.law_ramp_frames
 
 
 def warm(conf) -> None:
@@ -177,8 +204,8 @@ def warm(conf) -> None:
     ctl[core.C_DRY] = 1
     hdr = stand_in_in((1,), np.int64).hdr
     outs = (stand_in_out((n,), np.float32), stand_in_out((na * na,), np.float32))
-    assert ctrl_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in((n,), np.float32), outs, (hdr,),
-                     work(n, (na, na), hdr)) == R_DRY
+    assert ctrl_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in((n,), np.float32), outs, (hdr, hdr, hdr),
+                     work(n, (na, na), hdr, *law_args(conf))) == R_DRY
 
 
 class DMWatch:
@@ -214,12 +241,17 @@ def main(argv=None) -> int:
     dm = rt.open_or_create(dm_channel(conf, 1), dmshape, np.float32)
     dmo = DMWatch(rt.open_or_create(dm_output(conf), dmshape, np.float32))
     cmd_s = _open_state(rt, stream_name(conf, "modecmd"), n)
+    order = conf.control.predictor_order
+    lqg_s = rt.open_or_create(stream_name(conf, lawstreams.LQG_STREAM), (n, 6), np.float64)
+    pred_s = rt.open_or_create(stream_name(conf, lawstreams.PRED_STREAM), (n, order, n), np.float64)
     run = Runner(rt, modeval_s, [cmd_s, dm])
-    run.watch(dmmodes_s)
+    cal_streams = (dmmodes_s, lqg_s, pred_s)
+    run.watch(*cal_streams)
     ctl = run.ctl
-    w = work(n, dmshape, dmo.stream.header_words())
+    w = work(n, dmshape, dmo.stream.header_words(), *law_args(conf))
+    rt.log.info("law %s, loop delay D = %d frames (%s)", conf.control.law, *lawstreams.loop_delay(conf))
     taken = cmd_s.read().data  # take up where the last run left the DM
-    w.cmd[:] = taken if np.isfinite(taken).all() else 0.0
+    laws.take_up(w.law, taken if np.isfinite(taken).all() else np.zeros(n))
     ctl[C_DMO_FW] = dmo.stream.cnt
     state = {"loop": False, "held_why": "", "trips": 0, "holds": 0, "quiet_until": 0.0, "unlogged": 0}
 
@@ -232,8 +264,9 @@ def main(argv=None) -> int:
         ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
         p = rt.params.values()
         fill_slots(w.pv, P, p)
-        w.mode_gain[:] = p.mode_gain
+        w.mode_gain[:] = p.mode_gain  # the law's arrays too; its gain and leak are w.pv's
         w.mode_leak[:] = p.mode_leak
+        laws.set_law(w.law, laws.LAWS[int(p.law)])
         ctl[C_PNEW] = 1
         if p.zero:
             w.cmd[:] = 0.0
@@ -242,9 +275,28 @@ def main(argv=None) -> int:
         if announce:
             rt.status.set_state(loop_state(), state["held_why"])
 
-    def load_calib():  # new control modes: taken between frames
-        ctl[C_CAL] = dmmodes_s.cnt
-        dmmodes_s.read_into(w.dmmodes)
+    lqg_rows, pred_coef = np.zeros((n, 6)), np.zeros((n, order, n))
+
+    def load_calib():  # new control modes or law matrices: taken between frames
+        for i, s in enumerate(cal_streams):
+            if ctl[C_CAL + i] == s.cnt:
+                continue
+            ctl[C_CAL + i] = s.cnt
+            try:
+                if s is dmmodes_s:
+                    s.read_into(w.dmmodes)
+                elif s is lqg_s:
+                    s.read_into(lqg_rows)
+                    if s.cnt > 1 or lqg_rows.any():
+                        laws.load_lqg(w.law, *lawstreams.unpack_lqg(lqg_rows))
+                        rt.log.info("new LQG matrices (frame %d of %s)", s.cnt, s.name)
+                else:
+                    s.read_into(pred_coef)
+                    if s.cnt > 1 or pred_coef.any():
+                        laws.load_predictor(w.law, pred_coef)
+                        rt.log.info("new predictor weights (frame %d of %s)", s.cnt, s.name)
+            except ValueError as exc:  # not finite, wrong shape: keep the previous ones
+                rt.log.error("%s refused: %s", s.name, exc)
 
     def watchdog():  # the loop opened on a refused step: say why, keep it open in the block
         verdict = ig.STATUS[int(ctl[C_VERDICT])]
@@ -295,7 +347,7 @@ def main(argv=None) -> int:
     run.serve("ctrl", ctrl_loop, args, {R_PARAMS: load_params, R_CALIB: load_calib, R_WATCHDOG: watchdog,
                                         R_EVENT: on_held})
     w = None
-    for s in (cmd_s, dm, dmo.stream, dmmodes_s, modeval_s):
+    for s in (cmd_s, dm, dmo.stream, dmmodes_s, lqg_s, pred_s, modeval_s):
         s.close()
     rt.close()
     return 0

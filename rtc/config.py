@@ -105,6 +105,13 @@ SCHEMA: dict[str, Any] = {
         "gain": Key("float", 0.0, 2.0, doc="integrator gain"),
         "leak": Key("float", 0.0, 1.0, doc="integrator leak"),
         "divergence_rad": Key("float", 0.01, 100.0, doc="watchdog threshold, rad RMS"),
+        "law": Key("str", choices=("integrator", "lqg", "predictive"), default="integrator",
+                   doc="control law at start (ctrl param law: 0 integrator, 1 lqg, 2 predictive)"),
+        "delay_frames": Key("int", 0, 16, default=0,
+                            doc="loop delay D the laws assume, frames (0: the latency experiment's, else "
+                                "floor(readout_latency_frames) + 1)"),
+        "predictor_order": Key("int", 1, 64, default=12, doc="predictive law: past frames per mode"),
+        "law_ramp_frames": Key("int", 0, 100000, default=50, doc="frames a switch to lqg/predictive ramps over"),
     },
     "calibration": {
         "amplitude_rad": Key("float", 1e-4, 2.0, doc="rad RMS per probe"),

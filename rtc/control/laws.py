@@ -50,7 +50,7 @@ from rtc.control.integrator import NONFINITE, accept_and_write, all_finite, writ
 
 __all__ = ["LAWS", "INTEGRATOR", "LQG", "PREDICTIVE", "LawState", "make_law", "set_law", "set_gains",
            "load_lqg", "load_predictor", "take_up", "zero", "law_step", "law_observe", "law_commit", "law_control_step",
-           "law_hold", "law_id"]
+           "law_hold", "law_amend", "law_id"]
 
 LAWS = ("integrator", "lqg", "predictive")
 INTEGRATOR, LQG, PREDICTIVE = range(3)
@@ -86,7 +86,8 @@ def law_id(name: str) -> int:
 
 
 def make_law(nmodes: int, delay: int, order: int = 8, gain: float = 0.2, leak: float = 0.99,
-             law: str = "integrator", ramp: int = 50, max_delay: int = 16) -> LawState:
+             law: str = "integrator", ramp: int = 50, max_delay: int = 16, cmd: np.ndarray | None = None,
+             mode_gain: np.ndarray | None = None, mode_leak: np.ndarray | None = None) -> LawState:
     """A fresh law state: integrator at ``gain``/``leak``; LQG and predictor not loaded (zero gains).
 
     Parameters
@@ -100,7 +101,10 @@ def make_law(nmodes: int, delay: int, order: int = 8, gain: float = 0.2, leak: f
     ramp : int
         Frames over which a switch to an absolute law approaches its command (0: at once).
     max_delay : int
-        Length H of the command ring (largest D `set_delay` can take later).
+        Length H of the command ring (the largest D).
+    cmd, mode_gain, mode_leak : ndarray (n,) float64, optional
+        Arrays to hold the command and the per-mode multipliers (shared with the caller's
+        bundle, as ctrl's); new ones if None.
     """
     for name, v, lo in (("nmodes", nmodes, 1), ("delay", delay, 1), ("order", order, 1), ("ramp", ramp, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -109,7 +113,14 @@ def make_law(nmodes: int, delay: int, order: int = 8, gain: float = 0.2, leak: f
         raise ValueError(f"make_law: delay = {delay} frames exceeds max_delay = {max_delay}")
     n, P = int(nmodes), int(order)
     cfg = np.array([law_id(law), delay, 0, ramp, 0, P, max_delay], np.int64)
-    st = LawState(cfg, np.array([gain, leak], np.float64), np.ones(n), np.ones(n), np.zeros(n),
+    def own(a, fill):
+        if a is None:
+            return np.full(n, fill)
+        if a.shape != (n,) or a.dtype != np.float64:
+            raise ValueError(f"make_law: a shared array has shape {a.shape} {a.dtype}; expected ({n},) float64")
+        return a
+
+    st = LawState(cfg, np.array([gain, leak], np.float64), own(mode_gain, 1.0), own(mode_leak, 1.0), own(cmd, 0.0),
                   np.zeros((max_delay, n)), np.zeros(n), np.zeros((P, n)), np.zeros((n, 2, 2)), np.zeros((n, 2)),
                   np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, P, n)))
     return st
@@ -226,6 +237,15 @@ def law_commit(st):
     for i in range(st.cmd.shape[0]):
         st.uhist[row, i] = st.cmd[i]
     cfg[C_FRAME] += 1
+
+
+@njit(nogil=True, cache=True)
+def law_amend(st):
+    """The command of the frame just committed was changed after the fact (a watchdog zeroed it): re-record it."""
+    cfg = st.cfg
+    row = (cfg[C_FRAME] - 1) % cfg[C_HIST]
+    for i in range(st.cmd.shape[0]):
+        st.uhist[row, i] = st.cmd[i]
 
 
 @njit(nogil=True, cache=True)

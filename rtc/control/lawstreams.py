@@ -11,9 +11,28 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LQG_STREAM", "PRED_STREAM", "pack_lqg", "unpack_lqg", "publish"]
+__all__ = ["LQG_STREAM", "PRED_STREAM", "pack_lqg", "unpack_lqg", "publish", "loop_delay"]
 
 LQG_STREAM, PRED_STREAM = "lawlqg", "lawpred"
+
+
+def loop_delay(conf) -> tuple[int, str]:
+    """The loop delay D (frames) the laws assume, and where it came from.
+
+    ``control.delay_frames`` if set; else the latency experiment's ``loop_delay_frames``
+    (``{run_dir}/exp/latency/latency.json``); else floor(loop.readout_latency_frames) + 1.
+    """
+    import json
+    from pathlib import Path
+
+    if conf.control.delay_frames:
+        return int(conf.control.delay_frames), "conf: control.delay_frames"
+    path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
+    if path.is_file():
+        d = json.loads(path.read_text()).get("loop_delay_frames")
+        if isinstance(d, int) and d >= 1:
+            return d, f"{path} (loop_delay_frames)"
+    return int(conf.loop.readout_latency_frames) + 1, "conf: floor(loop.readout_latency_frames) + 1"
 
 
 def pack_lqg(A: np.ndarray, K: np.ndarray, G: np.ndarray) -> np.ndarray:

@@ -15,7 +15,8 @@ on the running loop and its telemetry recorded); otherwise ``simulated``: the la
 `rtc.control.loopsim` on the identified model with the loop's delay, and the result says so.
 ``--sim`` does everything in process on the paper's AR(1) with ``--noise-rad`` of white
 measurement noise (no loop needed). D is the latency experiment's ``loop_delay_frames``
-(``{run_dir}/exp/latency/latency.json``), else floor(readout_latency_frames) + 1.
+(``{run_dir}/exp/latency/latency.json``), else floor(readout_latency_frames) + 1
+(`rtc.control.lawstreams.loop_delay`; ``control.delay_frames`` overrides).
 """
 
 from __future__ import annotations
@@ -28,28 +29,19 @@ import numpy as np
 
 from rtc.config import Section
 from rtc.control import ident, lawmodel, laws, lawstreams, loopsim
+from rtc.control.lawstreams import loop_delay
 from rtc.control.psd import psd
 from rtc.exp.common import ExperimentError, out_dir, write_result
 
-__all__ = ["loop_delay", "run_sim", "run_loop", "analyse", "plot", "summary", "main"]
+__all__ = ["loop_delay", "run_sim", "run_loop", "telemetry", "analyse", "plot", "summary", "main"]
 
 NAME = "control"
 GAINS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
-ORDER = 12           # predictor order P
+ORDER = 12           # predictor order P when no predictor is given (unused weights)
 NPERSEG = 2048
 
 
-def loop_delay(conf: Section) -> tuple[int, str]:
-    """D, frames, and where it came from."""
-    path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
-    if path.is_file():
-        d = json.loads(path.read_text()).get("loop_delay_frames")
-        if isinstance(d, int) and d >= 1:
-            return d, f"{path} (loop_delay_frames)"
-    return int(np.floor(conf.loop.readout_latency_frames)) + 1, "conf: floor(loop.readout_latency_frames) + 1"
-
-
-def _fit(series: dict, D: int, rate: float, fit_seconds: float, cache: dict | None = None):
+def _fit(series: dict, D: int, rate: float, fit_seconds: float, order: int, cache: dict | None = None):
     """Best integrator run, its pseudo-open loop, the fitted model and the laws' matrices (kept in ``cache``)."""
     if cache is not None and "fit" in cache:
         return cache["fit"]
@@ -60,14 +52,20 @@ def _fit(series: dict, D: int, rate: float, fit_seconds: float, cache: dict | No
     model = ident.fit_ar(pol, order=1)
     lqg = ident.lqg_gains(model, D)[:3]
     tail = pol[-int(fit_seconds * rate):] if fit_seconds > 0 else pol
-    coef = ident.fit_predictor(tail, D, ORDER)
+    coef = ident.fit_predictor(tail, D, order)
     if cache is not None:
         cache["fit"] = (best, pol, model, lqg, coef)
     return best, pol, model, lqg, coef
 
 
+def res_order(conf: Section) -> int:
+    """The predictor order P: the conf's ``control.predictor_order`` (what ctrl's law stream holds)."""
+    return int(conf.control.predictor_order)
+
+
 def _law_state(n: int, D: int, law: str, gain: float, leak: float, lqg, coef):
-    st = laws.make_law(n, D, order=ORDER, gain=gain, leak=leak, law=law, ramp=0)
+    order = ORDER if coef is None else coef.shape[1]
+    st = laws.make_law(n, D, order=order, gain=gain, leak=leak, law=law, ramp=0)
     if lqg is not None:
         laws.load_lqg(st, *lqg)
     if coef is not None:
@@ -91,7 +89,7 @@ def run_sim(conf: Section, seconds: float = 60.0, noise_rad: float = 0.01, modes
         run = loopsim.simulate(_law_state(modes, D, "integrator", g, leak, None, None), x, v)
         series[f"integrator {g:g}"] = (run.modeval, run.modecmd)
     cache: dict = {}
-    best, _, model, lqg, coef = _fit(series, D, rate, fit_seconds, cache)
+    best, _, model, lqg, coef = _fit(series, D, rate, fit_seconds, res_order(conf), cache)
     for j, law in enumerate(("lqg", "predictive")):
         x, v = loopsim.ar_series(true, frames, [seed, 100 + j])
         run = loopsim.simulate(_law_state(modes, D, law, 0.0, leak, lqg, coef), x, v)
@@ -100,7 +98,8 @@ def run_sim(conf: Section, seconds: float = 60.0, noise_rad: float = 0.01, modes
             "disturbance": f"AR(1) t_c {TC_FRAMES:g} frames, {AMPLITUDE_RAD} rad RMS x {modes} modes, "
                            f"noise {noise_rad} rad", "true_model": true._asdict(),
             "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
-            "seconds": seconds, "fit_seconds": fit_seconds, "series": series, "_cache": cache}
+            "seconds": seconds, "fit_seconds": fit_seconds, "order": res_order(conf), "series": series,
+            "_cache": cache}
 
 
 def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: float = 20.0, settle_s: float = 2.0,
@@ -109,7 +108,6 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
     from rtc import optics
     from rtc.exp.common import Loop, load_calibration
     from rtc.exp.dynamic import _disturbance
-    from rtc.ops.record import record
 
     model = optics.load_model(conf)
     cal = load_calibration(conf, model, calib)
@@ -122,13 +120,11 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
     dist, stop = _disturbance(conf)
 
     def take(label: str):
-        recs = record(conf, ["modeval", "modecmd"], seconds=seconds)
-        y, u = recs[f"{conf.loop.name}_modeval"], recs[f"{conf.loop.name}_modecmd"]
-        common, iy, iu = np.intersect1d(y.source_cnt, u.source_cnt, return_indices=True)
-        if len(common) < 0.9 * seconds * rate or np.any(np.diff(common) != 1):
-            raise ExperimentError(f"control: {label}: {len(common)} aligned frames of modeval/modecmd in "
+        y, u = telemetry(conf, seconds)
+        if len(y) < 0.9 * seconds * rate:
+            raise ExperimentError(f"control: {label}: only {len(y)} frames in a row of modeval/modecmd in "
                                   f"{seconds} s (gaps in the recording)")
-        series[label] = (np.asarray(y.data, float)[iy], np.asarray(u.data, float)[iu])
+        series[label] = (y, u)
 
     try:
         for g in gains:
@@ -140,16 +136,16 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
                 raise ExperimentError(f"control: the watchdog opened the loop at gain {g}")
         how["integrator"] = "measured"
         cache: dict = {}
-        best, _, fitted, lqg, coef = _fit(series, D, rate, fit_seconds, cache)
+        best, _, fitted, lqg, coef = _fit(series, D, rate, fit_seconds, res_order(conf), cache)
         if has_law:  # phase 2: the laws on the running loop (matrices through laws.publish)
             lawstreams.publish(conf, lqg, coef)
             for law in ("lqg", "predictive"):
-                loop.ctrl.set("law", law)
+                loop.ctrl.set("law", laws.law_id(law))
                 time.sleep(settle_s)
                 print(f"control: {law}: recording {seconds:g} s", flush=True)
                 take(law)
                 how[law] = "measured"
-            loop.ctrl.set("law", "integrator")
+            loop.ctrl.set("law", laws.law_id("integrator"))
         else:
             n = series[best][0].shape[1]
             frames = int(seconds * rate)
@@ -165,7 +161,23 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
         loop.close()
     return {"mode": "loop", "how": how, "disturbance": dist, "calibration": cal.meta.get("source"),
             "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
-            "seconds": seconds, "fit_seconds": fit_seconds, "series": series, "_cache": cache}
+            "seconds": seconds, "fit_seconds": fit_seconds, "order": res_order(conf), "series": series,
+            "_cache": cache}
+
+
+def telemetry(conf: Section, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """modeval and modecmd recorded frame by frame (matched by source stamp): the longest gap-free run."""
+    from rtc.ops.record import record
+
+    recs = record(conf, ["modeval", "modecmd"], seconds=seconds)
+    y, u = recs[f"{conf.loop.name}_modeval"], recs[f"{conf.loop.name}_modecmd"]
+    common, iy, iu = np.intersect1d(np.asarray(y.source_cnt), np.asarray(u.source_cnt), return_indices=True)
+    if len(common) == 0:
+        raise ExperimentError("control: no frame of modeval and modecmd with the same source stamp")
+    cuts = np.flatnonzero(np.diff(common) != 1) + 1
+    pieces = np.split(np.arange(len(common)), cuts)
+    best = max(pieces, key=len)
+    return np.asarray(y.data, float)[iy[best]], np.asarray(u.data, float)[iu[best]]
 
 
 def _bins(f, p, nbins=30):
@@ -177,7 +189,7 @@ def _bins(f, p, nbins=30):
 def analyse(res: dict) -> dict:
     """Per law: modeval RMS per mode and total, measured and modelled; rejection curves; the bound."""
     series, D, rate, leak = res["series"], res["delay_frames"], res["rate_hz"], res["leak"]
-    best, pol, model, lqg, coef = _fit(series, D, rate, res["fit_seconds"], res.get("_cache"))
+    best, pol, model, lqg, coef = _fit(series, D, rate, res["fit_seconds"], res["order"], res.get("_cache"))
     n = pol.shape[1]
     bound = ident.min_variance(model, D)
     out = {"best_integrator": best, "model": {k: np.asarray(v) for k, v in model._asdict().items()},

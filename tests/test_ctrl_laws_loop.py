@@ -1,0 +1,75 @@
+"""ctrl's control laws on the real processes: identify from the integrator's telemetry, switch to LQG and
+the predictor live, bumplessly, under the AR(1) disturbance; every law corrects and no guard trips."""
+
+import time
+
+import numpy as np
+import pytest
+
+from looptools import RT_PROCS, make_conf, running_loop, wait_for
+from rtc import optics
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.control import ident, laws, lawstreams
+from rtc.exp.control import telemetry
+from rtc.params import ParamBlock, StatusBlock
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(900)]
+
+D = 3
+
+
+@pytest.fixture(scope="module")
+def loop(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("laws")
+    conf = make_conf(tmp, overrides={"control.delay_frames": D, "control.predictor_order": 6,
+                                     "control.law_ramp_frames": 20, "disturb.modes": 5,
+                                     "disturb.tc_frames": 200.0, "disturb.amplitude_rad": 0.1,
+                                     "logger.history": 5000})  # a loaded machine: records without gaps
+    with running_loop(tmp, conf=conf, procs=RT_PROCS + ("disturb",)):
+        model = optics.load_model(conf)
+        load_into_loop(conf, synthetic_calibration(conf, model))
+        ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+        status = StatusBlock.open(conf.loop.name, "ctrl")
+        yield conf, ctrl, status
+        ctrl.set("loop", False)
+        ctrl.close()
+        status.close()
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(x ** 2)))
+
+
+def test_each_law_corrects_and_switches_without_a_jump(loop):
+    conf, ctrl, status = loop
+    trips = lambda: status.snapshot()["extra"].get("watchdog_trips", 0)  # noqa: E731
+    y_open, _ = telemetry(conf, 2.0)
+    ctrl.set("law", laws.law_id("integrator"))
+    ctrl.set("gain", 0.3)
+    ctrl.set("zero", True)
+    ctrl.set("loop", True)
+    time.sleep(1.0)
+    y, u = telemetry(conf, 6.0)
+    assert len(y) > 1000
+    rms = {"open": _rms(y_open), "integrator": _rms(y)}
+    pol = ident.pseudo_open_loop(y, u, D)
+    model = ident.fit_ar(pol, order=1)
+    lawstreams.publish(conf, ident.lqg_gains(model, D)[:3], ident.fit_predictor(pol, D, 6))
+    time.sleep(0.3)  # ctrl takes the matrices between frames
+    jumps = {}
+    for law in ("lqg", "predictive", "integrator"):
+        before = np.asarray(telemetry(conf, 0.5)[1])
+        steps = np.abs(np.diff(before, axis=0)).max()
+        ctrl.set("law", laws.law_id(law))
+        time.sleep(0.05)
+        y, u = telemetry(conf, 3.0)
+        jumps[law] = (float(np.abs(np.diff(u[:200], axis=0)).max()), float(steps))
+        rms[law] = _rms(y[200:])
+        assert bool(ctrl.get("loop")), f"the loop opened under {law}"
+    print("modeval RMS", rms, "switch jumps (max step, typical)", jumps)
+    assert trips() == 0
+    for law in ("integrator", "lqg", "predictive"):
+        assert rms[law] < 0.5 * rms["open"], rms       # every law corrects the disturbance
+    for law, (jump, typical) in jumps.items():
+        assert jump < 5 * typical + 0.02, (law, jump, typical)   # no jump at the switch
