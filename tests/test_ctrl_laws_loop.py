@@ -44,14 +44,14 @@ def _rms(x):
 def test_each_law_corrects_and_switches_without_a_jump(loop):
     conf, ctrl, status = loop
     trips = lambda: status.snapshot()["extra"].get("watchdog_trips", 0)  # noqa: E731
-    y_open, _ = telemetry(conf, 2.0)
+    y_open, _, _ = telemetry(conf, 2.0)
     ctrl.set("law", laws.law_id("integrator"))
     ctrl.set("gain", 0.3)
     ctrl.set("zero", True)
     ctrl.set("loop", True)
     time.sleep(1.0)
-    y, u = telemetry(conf, 6.0)
-    assert len(y) > 1000
+    y, u, filled = telemetry(conf, 6.0)
+    assert len(y) > 5000 and filled < 0.1 * len(y)
     rms = {"open": _rms(y_open), "integrator": _rms(y)}
     pol = ident.pseudo_open_loop(y, u, D)
     model = ident.fit_ar(pol, order=1)
@@ -59,11 +59,11 @@ def test_each_law_corrects_and_switches_without_a_jump(loop):
     time.sleep(0.3)  # ctrl takes the matrices between frames
     jumps = {}
     for law in ("lqg", "predictive", "integrator"):
-        before = np.asarray(telemetry(conf, 0.5)[1])
+        before = telemetry(conf, 0.5)[1]
         steps = np.abs(np.diff(before, axis=0)).max()
         ctrl.set("law", laws.law_id(law))
         time.sleep(0.05)
-        y, u = telemetry(conf, 3.0)
+        y, u, _ = telemetry(conf, 3.0)
         jumps[law] = (float(np.abs(np.diff(u[:200], axis=0)).max()), float(steps))
         rms[law] = _rms(y[200:])
         assert bool(ctrl.get("loop")), f"the loop opened under {law}"

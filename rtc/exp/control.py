@@ -115,16 +115,18 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
     rate = loop.rate_hz
     leak = float(loop.ctrl.get("leak"))
     D, d_from = loop_delay(conf)
-    has_law = "law" in loop.ctrl.names()
+    has_law = "law" in loop.ctrl.names
     series, how = {}, {}
     dist, stop = _disturbance(conf)
 
+    filled = {}
+
     def take(label: str):
-        y, u = telemetry(conf, seconds)
-        if len(y) < 0.9 * seconds * rate:
-            raise ExperimentError(f"control: {label}: only {len(y)} frames in a row of modeval/modecmd in "
-                                  f"{seconds} s (gaps in the recording)")
-        series[label] = (y, u)
+        y, u, nfill = telemetry(conf, seconds)
+        if nfill > 0.1 * len(y):
+            raise ExperimentError(f"control: {label}: {nfill} of {len(y)} frames missing from modeval in "
+                                  f"{seconds} s (the loop or the recorder dropped them)")
+        series[label], filled[label] = (y, u), nfill
 
     try:
         for g in gains:
@@ -160,24 +162,32 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
         loop.open_loop(zero=True)
         loop.close()
     return {"mode": "loop", "how": how, "disturbance": dist, "calibration": cal.meta.get("source"),
+            "filled_frames": filled,
             "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
             "seconds": seconds, "fit_seconds": fit_seconds, "order": res_order(conf), "series": series,
             "_cache": cache}
 
 
-def telemetry(conf: Section, seconds: float) -> tuple[np.ndarray, np.ndarray]:
-    """modeval and modecmd recorded frame by frame (matched by source stamp): the longest gap-free run."""
+def telemetry(conf: Section, seconds: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """modeval and modecmd on the camera's frame grid, and the number of frames filled in.
+
+    Frames the loop (or the recorder) missed are filled: modecmd by the command last written
+    (ctrl held it: that is what the DM had), modeval by linear interpolation (as
+    `rtc.exp.common.regular_series` does for the PSDs).
+    """
     from rtc.ops.record import record
 
     recs = record(conf, ["modeval", "modecmd"], seconds=seconds)
     y, u = recs[f"{conf.loop.name}_modeval"], recs[f"{conf.loop.name}_modecmd"]
-    common, iy, iu = np.intersect1d(np.asarray(y.source_cnt), np.asarray(u.source_cnt), return_indices=True)
-    if len(common) == 0:
-        raise ExperimentError("control: no frame of modeval and modecmd with the same source stamp")
-    cuts = np.flatnonzero(np.diff(common) != 1) + 1
-    pieces = np.split(np.arange(len(common)), cuts)
-    best = max(pieces, key=len)
-    return np.asarray(y.data, float)[iy[best]], np.asarray(u.data, float)[iu[best]]
+    cy, cu = np.asarray(y.source_cnt, np.int64), np.asarray(u.source_cnt, np.int64)
+    if len(cy) < 2 or len(cu) < 2:
+        raise ExperimentError("control: no modeval/modecmd frames recorded")
+    grid = np.arange(max(cy[0], cu[0]), min(cy[-1], cu[-1]) + 1)
+    yd = np.asarray(y.data, float).reshape(len(cy), -1)
+    ud = np.asarray(u.data, float).reshape(len(cu), -1)
+    yg = np.stack([np.interp(grid, cy, yd[:, j]) for j in range(yd.shape[1])], axis=1)
+    last = np.searchsorted(cu, grid, side="right") - 1  # the command in place at each frame
+    return yg, ud[last], int(len(grid) - np.isin(grid, cy).sum())
 
 
 def _bins(f, p, nbins=30):
