@@ -25,7 +25,7 @@ __all__ = ["LOOP_PROCS", "start", "stop", "status_rows", "main", "loop_streams",
 
 # Start order: each process finds the streams it reads already there, or waits for them.
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
-HELPER_PROCS = ("disturb", "psfcam", "logger")
+HELPER_PROCS = ("disturb", "psfcam", "logger", "aores")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
 
 
