@@ -29,7 +29,6 @@ from rtc.errors import RTCError
 from rtc.fast import core
 from rtc.fast.bind import In, SemTable, link_in, link_out, new_drv, stand_in_in
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
-from streams.liveness import pid_alive
 
 __all__ = ["Runner", "STOP_SIGNALS", "SIGMASK"]
 
@@ -67,6 +66,7 @@ class Runner:
         self.single = isinstance(inputs, streams.Stream)
         self.inp: In | None = link_in(inputs, buf) if self.single else None
         self.cals = (stand_in_in((1,), np.int64).hdr,)  # headers of the calibration streams watched (`watch`)
+        self._watched: tuple = ()
         self.periodic: list = []  # the process's own housekeeping, after the shared one
         self.back_state = lambda: "running"  # the state a process returns to after a gap
         self.refresh_slots()
@@ -80,15 +80,18 @@ class Runner:
         """
         if len(cal_streams) > core.MAX_CALS:
             raise ValueError(f"at most {core.MAX_CALS} calibration streams, got {len(cal_streams)}")
+        if cal_streams:
+            self._watched = cal_streams
         self.cals = tuple(s.header_words() for s in cal_streams) or (stand_in_in((1,), np.int64).hdr,)
 
     def take_generation(self, cal, out: dict):
         """Take the loop's current calibration generation into ``out`` (a `rtc.calib.products.Follower`).
 
-        The loop watches calgen (ctl[C_CAL]); its view is dropped while `take` may re-attach the
-        stream. A generation that cannot be read whole is logged and skipped (the products in use
-        stay); returns the generation taken, or None.
+        The loop watches calgen (the first stream given to `watch`: ctl[C_CAL]); the views are
+        dropped while `take` may re-attach it. A generation that cannot be read whole is logged and
+        skipped (the products in use stay); returns the generation taken, or None.
         """
+        watched = self._watched
         self.watch()
         try:
             return cal.take(out)
@@ -98,7 +101,7 @@ class Runner:
             return None
         finally:
             self.ctl[core.C_CAL] = cal.seen
-            self.watch(cal.calgen)
+            self.watch(*watched)
 
     @property
     def input(self) -> streams.Stream:
@@ -195,9 +198,7 @@ class Runner:
         output readers that died (without waiting for their lock), then the process's own."""
         self.rt.status.sample()
         for t in self.tables:
-            s = t.stream
-            if any(not pid_alive(info.pid) for info in s.readers()):
-                s.reclaim_dead_readers()
+            t.stream.reclaim_dead_readers()  # lock-free unless a reader died; never waits for the lock
         for f in self.periodic:
             f()
 

@@ -132,6 +132,7 @@ class RTProcess:
         self.args = ap.parse_args(argv)
         self.name = name
         self.conf = config.load(self.args.conf)  # ConfigError: caught by run_main
+        streams.access.configure(self.conf.loop.shm_group)  # the mode and group of every file made from now
         self.loop = self.conf.loop.name
         self.alive = True
         self._in_gap = False
@@ -226,14 +227,7 @@ class RTProcess:
         what is already there (a held DM command, a loaded calibration) is kept. A stream created
         here gets the history the conf asks for (`stream_history`).
         """
-        try:
-            return streams.open(name, shape=shape, dtype=dtype)
-        except streams.StreamNotFoundError:
-            s = streams.create(name, shape, dtype, replace=False, history=self.history(name))
-            s.write(np.full(shape, fill, dtype=dtype))
-            return s
-        except streams.StreamExistsError:  # lost a creation race: the other one wins
-            return streams.open(name, shape=shape, dtype=dtype)
+        return streams.open_or_create(name, shape, dtype, fill=fill, history=self.history(name))
 
     def input_gap(self, reader: streams.Reader, res: streams.WaitResult) -> None:
         """Handle a wait that brought no frame: say so in the status, re-attach re-created inputs.

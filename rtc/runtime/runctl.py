@@ -28,7 +28,7 @@ __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "sta
 
 # Start order: each process finds the streams it reads already there, or waits for them.
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
-HELPER_PROCS = ("disturb", "psfcam", "logger", "supervise")
+HELPER_PROCS = ("disturb", "psfcam", "logger", "supervise", "aores")
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
 _POLL = 0.01  # s between two looks at a starting process's status
