@@ -13,8 +13,13 @@ Render order: the sample only copies the DM (a few us); the render of each sampl
 sample order whenever no release is due within the time of a render (the longest of the recent
 ones), and in any case before its own release, so samples and releases stay on the grid whenever
 the CPU is there at all. Same kernel, same noise state, same order of renders: the same frames
-bit for bit for the same seed and DM input. Parameters (rate, latency, source, drift) are taken
-when the parameter block's version moves; a new rate or drift restarts the grid.
+bit for bit for the same seed and DM input.
+
+An extra pupil-plane phase, when ``{loop}_pupphase`` exists (first-stage AO residuals, finer than
+the DM: `processes.aores`), is sampled with the DM and added to its phase in the kernel.
+
+Parameters (rate, latency, source, drift) are taken when the parameter block's version moves; a
+new rate or drift restarts the grid.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import numba
 import numpy as np
 from numba import types
 
+import streams
 from rtc import optics
 from rtc.fast import core
 from rtc.fast.bind import In, slots, stand_in_drv, stand_in_in, stand_in_out
@@ -45,9 +51,9 @@ from rtc.fast.core import (
     R_TORN,
 )
 from rtc.fast.driver import Runner
-from rtc.fast.prims import now_ns, read_frame, stop_pending, write_frame
+from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, stop_pending, write_frame
 from rtc.optics.drift import drifted_transfer
-from rtc.optics.kernel import Camera, render
+from rtc.optics.kernel import NO_PHASE, Camera, render
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_output, run_main, stream_name
 
@@ -75,6 +81,7 @@ C_COUNT = C_USER + 4       # frames queued (sampled, not yet released)
 C_NREND = C_USER + 5       # of the queued frames, how many are rendered (the oldest ones)
 C_K = C_USER + 6           # samples since the start (the flux extra every 100)
 C_NRT = C_USER + 7         # renders timed so far (index into the render-time ring)
+C_PUP = C_USER + 8         # 1: a pupil-phase stream is attached (sampled with the DM)
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -92,6 +99,11 @@ class Ring(NamedTuple):
     bufs_flat: np.ndarray   # (nb, H * W) view
     rel_t: np.ndarray       # int64 (nb,): release time, ns
     rtimes: np.ndarray      # int64 (RENDER_WINDOW,): recent render times, ns
+    pups: np.ndarray        # float32 (nb, N, N): the extra pupil phase sampled with each queued frame
+    pups_flat: np.ndarray   # (nb, N * N) view
+    use_pup: np.ndarray     # int64 (nb,): 1 if that frame has one
+    pstamp: np.ndarray      # int64 (STAMP_WORDS,): scratch stamp of the pupil-phase read
+    no_pup: np.ndarray      # float32 (0, 0): `render`'s "no extra phase"
 
 
 class Render(NamedTuple):
@@ -107,11 +119,13 @@ def ring_size(latency_max: float) -> int:
     return int(math.ceil(latency_max)) + 2
 
 
-def ring(nb: int, dm_shape, shape, dtype) -> Ring:
+def ring(nb: int, dm_shape, shape, dtype, phase_shape) -> Ring:
     surfs = np.zeros((nb, *dm_shape), np.float32)
     bufs = np.zeros((nb, *shape), dtype)
+    pups = np.zeros((nb, *phase_shape), np.float32)
     return Ring(surfs, surfs.reshape(nb, -1), bufs, bufs.reshape(nb, -1), np.zeros(nb, np.int64),
-                np.zeros(RENDER_WINDOW, np.int64))
+                np.zeros(RENDER_WINDOW, np.int64), pups, pups.reshape(nb, -1), np.zeros(nb, np.int64),
+                np.zeros(STAMP_WORDS, np.int64), NO_PHASE)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -127,7 +141,8 @@ def render_next(ctl, rg, rd, ts):
     """Render the oldest queued frame not yet rendered (from its own DM sample); time it."""
     j = (ctl[C_HEAD] + ctl[C_NREND]) % rg.bufs.shape[0]
     t0 = now_ns(ts)
-    render(rg.surfs[j], rd.cam, rd.pv[0] * rd.pv[1], rd.port_flux, rg.bufs[j])
+    pup = rg.pups[j] if rg.use_pup[j] != 0 else rg.no_pup
+    render(rg.surfs[j], pup, rd.cam, rd.pv[0] * rd.pv[1], rd.port_flux, rg.bufs[j])
     ctl[C_NREND] += 1
     rg.rtimes[ctl[C_NRT] % rg.rtimes.size] = now_ns(ts) - t0
     ctl[C_NRT] += 1
@@ -153,7 +168,7 @@ def render_fits(ctl, rg, now):
 
 
 @numba.njit(nogil=True, cache=True)
-def cam_loop(drv, dm, outs, cals, rg, rd):
+def cam_loop(drv, dm, pup, outs, cals, rg, rd):
     """Samples and releases until Python must act; returns a `rtc.fast.core` code."""
     ctl = drv.ctl
     if ctl[core.C_DRY] != 0:
@@ -183,6 +198,9 @@ def cam_loop(drv, dm, outs, cals, rg, rd):
             tail = (head + count) % nb
             if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP_END]):
                 return R_TORN
+            rg.use_pup[tail] = 0
+            if ctl[C_PUP] != 0 and read_frame(pup.hdr, pup.pay, rg.pups_flat[tail], rg.pstamp):
+                rg.use_pup[tail] = 1
             rg.rel_t[tail] = t_next + ctl[C_LAT]
             ctl[C_COUNT] = count + 1
             if count + 1 >= nb:  # latency longer than the ring: release the oldest now
@@ -211,11 +229,11 @@ def cam_loop(drv, dm, outs, cals, rg, rd):
 def warm(conf) -> None:
     """Compile `cam_loop` for ``conf``'s model and frame dtype on stand-in bundles (`rtc.fast.warm`)."""
     kern = optics.CameraKernel(optics.load_model(conf), conf)
-    rg = ring(2, kern.model.dm_shape, kern.shape, kern.dtype)
+    rg = ring(2, kern.model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
-    dm = stand_in_in(kern.model.dm_shape, np.float32)
-    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, (stand_in_out(kern.shape, kern.dtype),), (dm.hdr,), rg,
+    dm, pup = stand_in_in(kern.model.dm_shape, np.float32), stand_in_in(kern.camera.phase.shape, np.float32)
+    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, pup, (stand_in_out(kern.shape, kern.dtype),), (dm.hdr,), rg,
                     Render(kern.camera, kern.port_flux, np.zeros(2))) == R_DRY
 
 
@@ -233,9 +251,34 @@ def main(argv=None) -> int:
              kern.dtype)
     run = Runner(rt, None, [out], timeout=MAX_SLEEP_NS * 1e-9)
     ctl = run.ctl
-    rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype)
+    rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
     rd = Render(kern.camera, kern.port_flux, np.zeros(2))
     dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0])
+    pup_name, pup_shape = stream_name(conf, "pupphase"), kern.camera.phase.shape
+    extra = {"stream": None, "bundle": stand_in_in(pup_shape, np.float32)}
+
+    def follow_pupphase():  # the extra pupil phase: attached when its writer (aores) creates it
+        nonlocal pup
+        s = extra["stream"]
+        if s is not None and not s.obsolete:
+            return
+        ctl[C_PUP] = 0
+        pup = extra["bundle"]
+        if s is not None:
+            s.close()
+            extra["stream"] = None
+        try:
+            s = streams.open(pup_name, shape=pup_shape, dtype=np.float32)
+        except streams.StreamError:
+            return  # none (yet): the DM's phase alone
+        extra["stream"] = s
+        pup = In(s.header_words(), s.payload_flat(), rg.pups_flat[0])
+        ctl[C_PUP] = 1
+        log.info("adding the pupil phase of %s", pup_name)
+
+    pup = extra["bundle"]
+    follow_pupphase()
+    run.periodic.append(follow_pupphase)
     u0 = model.transfer.copy()
     state = {"period": 0, "drift": 0.0}
 
@@ -262,14 +305,16 @@ def main(argv=None) -> int:
         ctl[C_TNEXT] += ctl[C_PERIOD]
 
     def args():
-        return run.drv, dm, run.outs, run.cals, rg, rd
+        return run.drv, dm, pup, run.outs, run.cals, rg, rd
 
     run.compile(cam_loop, args())
     rt.running_now(priority_offset=1)  # the clock outranks the chain it drives
     ctl[C_NEXT_HK] = 0
     load_params()  # after running_now (locking memory takes tens of ms): the grid starts here
     run.serve("camsim", cam_loop, args, {R_PARAMS: load_params, R_TORN: torn})
-    dm = None
+    dm = pup = None
+    if extra["stream"] is not None:
+        extra["stream"].close()
     out.close()
     dm_s.close()
     rt.close()

@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     model.psf(surface, out=img)  # warm-up, and checks the model's PSF shape against the conf
     p = rt.params.values()
     version = rt.params.version
+    extra = _PupilPhase(stream_name(conf, "pupphase"), model.amplitude.shape)
 
     rt.running_now()
     try:  # a monitor, not a loop process: give the cores back to the loop
@@ -66,15 +67,43 @@ def main(argv=None) -> int:
             continue
         t0 = time.monotonic_ns()
         stamp = dm.read_into(surface)
-        model.psf(surface, out=img)
+        pup = extra.latest()
+        model.psf(surface, out=img, extra_phase=pup)
         out.write(img, source_cnt=stamp.source_cnt, source_time_ns=stamp.source_time_ns)
         rt.status.set_extra("strehl", float(img.max()))
         rt.status.set_extra("residual_rad", model.phase_rms(surface))
         rt.status.tick(time.monotonic_ns() - t0)
     out.close()
     dm.close()
+    extra.close()
     rt.close()
     return 0
+
+
+class _PupilPhase:
+    """The extra pupil phase (first-stage AO residuals), when its writer (aores) has created it."""
+
+    def __init__(self, name: str, shape):
+        self.name, self.shape = name, shape
+        self.stream = None
+        self.buf = np.zeros(shape, np.float32)
+
+    def latest(self) -> np.ndarray | None:
+        """Its latest frame, or None while there is none."""
+        if self.stream is not None and self.stream.obsolete:
+            self.close()
+        if self.stream is None:
+            try:
+                self.stream = streams.open(self.name, shape=self.shape, dtype=np.float32)
+            except streams.StreamError:
+                return None
+        self.stream.read_into(self.buf)
+        return self.buf
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+            self.stream = None
 
 
 if __name__ == "__main__":

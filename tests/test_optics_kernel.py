@@ -164,7 +164,7 @@ _ALLOC_PROBE = """
 import sys, numba, numpy as np
 from numba.core.runtime import rtsys
 from rtc import config, optics
-from rtc.optics.kernel import render
+from rtc.optics.kernel import NO_PHASE, render
 conf = config.load()
 kern = optics.CameraKernel(optics.load_model(conf, cache_dir=sys.argv[1]), conf)
 out = np.empty(kern.shape, kern.dtype)
@@ -173,7 +173,7 @@ surface = np.full(kern.model.dm_shape, 0.01, np.float32)
 @numba.njit
 def frames(n, surface, cam, scale, flux, out):  # calls the kernel from numba: no argument unboxing per frame
     for _ in range(n):
-        render(surface, cam, scale, flux, out)
+        render(surface, NO_PHASE, cam, scale, flux, out)
 
 args = (kern.camera, kern.scale, kern.port_flux)
 frames(1, surface, *args, out)
@@ -201,3 +201,18 @@ def test_render_allocates_no_memory_per_frame(optics_model, optics_cache):
 def test_footprints_integrate_to_one():
     windows, _ = detector.spot_footprints(config.load())
     np.testing.assert_allclose(windows.sum(axis=(1, 2)), 1.0, atol=1e-4)
+
+
+def test_an_extra_pupil_phase_renders_as_the_dm_surface_of_the_same_phase(optics_model, surface):
+    """camsim's pupil-phase input (first-stage AO residuals) adds to the DM's phase inside the kernel."""
+    from rtc.optics.kernel import NO_PHASE, render
+
+    kern = optics.CameraKernel(optics_model, conf_with(noise=False))
+    by_dm, by_phase = np.empty(kern.shape, np.float32), np.empty(kern.shape, np.float32)
+    render(surface, NO_PHASE, kern.camera, kern.scale, kern.port_flux, by_dm)
+    flux_dm = kern.port_flux.copy()
+    pup = optics_model.phase_from_surface(surface).astype(np.float32)
+    render(np.zeros_like(surface), pup, kern.camera, kern.scale, kern.port_flux, by_phase)
+    np.testing.assert_allclose(kern.port_flux, flux_dm, rtol=1e-4, atol=1e-3 * flux_dm.max())
+    np.testing.assert_allclose(by_phase, by_dm, rtol=1e-4, atol=1e-2)
+    assert not np.allclose(flux_dm, optics_model.ports(np.zeros_like(surface)) * kern.scale, rtol=1e-2)

@@ -92,6 +92,7 @@ class Camera(NamedTuple):
 
 
 DET_DARK, DET_READ_NOISE, DET_NOISE, DET_INT = range(4)
+NO_PHASE = np.zeros((0, 0), np.float32)  # `render`'s ``pup`` when there is no extra pupil phase
 
 
 @nb.njit(nogil=True, cache=True)
@@ -132,13 +133,19 @@ def _frame(port_flux, cam, out):
 
 
 @nb.njit(nogil=True, cache=True)
-def render(surface, cam, scale, port_flux, out):
+def render(surface, pup, cam, scale, port_flux, out):
     """One detector frame ``out`` of DM surface ``surface`` (um); ``scale`` photons per |a|^2 (0: source off).
 
-    ``port_flux`` gets the ports' photons of the frame.
+    ``pup`` is an extra pupil-plane phase (rad, on the phase grid: first-stage AO residuals, finer
+    than the DM), added to the DM's phase; an empty array adds nothing. ``port_flux`` gets the
+    ports' photons of the frame.
     """
     np.dot(surface, cam.bt, cam.tmp)
     np.dot(cam.b, cam.tmp, cam.phase)
+    if pup.size == cam.phase.size:
+        ph, extra = cam.phase_flat, pup.reshape(-1)
+        for i in range(ph.size):
+            ph[i] += extra[i]
     _gather(cam.phase_flat, cam.index, cam.buf)  # phase_flat: 1-D view of phase (ravel() would copy in numba)
     _sincos(cam.buf, cam.er, cam.ei)
     _ports(cam.mr, cam.mi, cam.er, cam.ei, cam.amps)
@@ -222,4 +229,4 @@ class CameraKernel:
                              f"got {surface_um.dtype} {surface_um.shape}")
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
-        render(surface_um, self.camera, self.scale if source_on else 0.0, self.port_flux, out)
+        render(surface_um, NO_PHASE, self.camera, self.scale if source_on else 0.0, self.port_flux, out)

@@ -127,13 +127,18 @@ class OpticalModel:
         return (dp - (p0 / total)[:, None] * dp.sum(axis=0)[None, :]) / total
 
     # -- PSF camera -----------------------------------------------------------------------
-    def psf(self, surface_um: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def psf(self, surface_um: np.ndarray, out: np.ndarray | None = None,
+            extra_phase: np.ndarray | None = None) -> np.ndarray:
         """Focal-plane image for the PSF camera, in units of the flat PSF's peak.
 
         Shape conf.psfcam.shape, sampled at conf.psfcam.pixels_per_lambda_over_d, the optical
-        axis on pixel (H//2, W//2).
+        axis on pixel (H//2, W//2). ``extra_phase`` (N, N) rad is added to the DM's phase (the
+        first-stage AO residuals of ``{loop}_pupphase``).
         """
-        field = self.amplitude * np.exp(1j * self.phase_from_surface(surface_um))
+        phase = self.phase_from_surface(surface_um)
+        if extra_phase is not None:
+            phase = phase + extra_phase
+        field = self.amplitude * np.exp(1j * phase)
         img = np.abs(self.psf_my @ field.astype(np.complex64) @ self.psf_mx.T) ** 2 / self._flat_psf_peak
         if out is None:
             return img.astype(np.float32)
