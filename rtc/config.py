@@ -68,6 +68,11 @@ SCHEMA: dict[str, Any] = {
     },
     "optics": {
         "wavelength_um": Key("float", 0.3, 5.0, doc="um"),
+        "band_um": Key("list[float]", 0.3, 5.0, doc="um, sub-band centres of the source's spectrum (rtc.optics.broadband)",
+                       default=(1.51, 1.53, 1.55, 1.57, 1.59)),
+        "band_weights": Key("list[float]", 0.0, 1e6, doc="relative photon weight of each sub-band (normalised)",
+                            default=(1.0, 1.0, 1.0, 1.0, 1.0)),
+        "exposure_samples": Key("int", 1, 64, doc="DM samples integrated within one camera exposure", default=1),
         "pupil_samples": Key("int", 32, 512, doc="pupil samples across the diameter"),
         "pupil_diameter_m": Key("float", 0.01, 50.0, doc="m"),
         "dm": {
@@ -83,6 +88,10 @@ SCHEMA: dict[str, Any] = {
             "offset_lambda_over_d": Key("list[float]", -5.0, 5.0, length=2, doc="lambda/D"),
             "transfer": Key("str", doc='"haar" or a path to a .npy 19x19 complex unitary'),
             "drift_per_day": Key("float", 0.0, 10.0, doc="rad/day, norm of the drift generator"),
+            "dispersion_length_mm": Key("float", 0.0, 1000.0, default=10.0,
+                                        doc="mm over which the LP modes dephase with their own propagation constants"),
+            "model": Key("str", choices=("ideal", "taper"), default="ideal",
+                         doc="ideal: unitary transfer; taper: coupled-mode taper with loss (rtc.optics.taper)"),
         },
         "detector": {
             "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
@@ -93,6 +102,8 @@ SCHEMA: dict[str, Any] = {
             "dark_e": Key("float", 0.0, 1e6, doc="e- per pixel per frame"),
             "noise": Key("bool", doc="photon and read noise on"),
             "dtype": Key("str", choices=("float32", "uint16"), doc="frame dtype"),
+            "spectral_channels": Key("int", 1, 64, default=1, doc="spectral channels per port (1: undispersed)"),
+            "channel_pitch_px": Key("float", 1.0, 100.0, default=3.0, doc="px between a port's spectral channels (x)"),
         },
     },
     "control": {

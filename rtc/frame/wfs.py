@@ -44,7 +44,7 @@ class Photometry:
     ----------
     masks : ndarray, (nports, H, W)
         Photometry weights per port (e.g. `rtc.optics.spot_masks`). Weights below
-        ``threshold`` times a mask's peak are dropped.
+        ``threshold`` times a mask's largest |weight| are dropped.
     """
 
     def __init__(self, masks: np.ndarray, threshold: float = 1e-3):
@@ -54,7 +54,7 @@ class Photometry:
         start = [0]
         index, weight = [], []
         for m in masks.reshape(self.nports, -1):
-            keep = np.flatnonzero(m > threshold * m.max())
+            keep = np.flatnonzero(np.abs(m) > threshold * np.abs(m).max())  # demixing weights can be < 0
             index.append(keep)
             weight.append(m[keep])
             start.append(start[-1] + keep.size)

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["hex_points", "spot_positions", "spot_footprints", "spot_masks", "FOOTPRINT_SIGMAS"]
+__all__ = ["hex_points", "spot_positions", "spot_footprints", "spot_masks", "FOOTPRINT_SIGMAS", "nsignals"]
 
 FOOTPRINT_SIGMAS = 4.0  # a spot's footprint window reaches this many sigma (beyond: < 4e-5 of its flux)
 
@@ -41,8 +41,17 @@ def _geometry(conf: Any) -> tuple[int, int, float, float, int]:
     return h, w, float(det.spot_pitch_px), float(det.spot_sigma_px), int(conf.optics.lantern.ports)
 
 
+def nsignals(conf: Any) -> int:
+    """Photometric signals of the camera: ports x spectral channels."""
+    return int(conf.optics.lantern.ports) * int(conf.optics.detector.spectral_channels)
+
+
 def spot_positions(conf: Any) -> np.ndarray:
-    """Pixel centres (row, col) of the output spots, (ports, 2) float64.
+    """Pixel centres (row, col) of the output spots, (ports * channels, 2) float64.
+
+    With ``optics.detector.spectral_channels`` K > 1 each port is dispersed along x (columns)
+    into K spots ``channel_pitch_px`` apart, centred on the port's position; spot index
+    c * ports + k (channel c of port k), channel 0 the bluest.
 
     Raises
     ------
@@ -51,6 +60,16 @@ def spot_positions(conf: Any) -> np.ndarray:
     """
     h, w, pitch, sigma, ports = _geometry(conf)
     pos = hex_points(ports) * pitch + np.array([(h - 1) / 2, (w - 1) / 2])
+    det = conf.optics.detector
+    nch = int(det.spectral_channels)
+    if nch > 1:
+        cp = float(det.channel_pitch_px)
+        pos = np.concatenate([pos + np.array([0.0, (c - (nch - 1) / 2) * cp]) for c in range(nch)])
+        dist = np.sqrt(((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)) + np.eye(len(pos)) * 1e9
+        if dist.min() < 3 * sigma:
+            raise ValueError(f"optics.detector: {nch} spectral channels {cp} px apart overlap the neighbouring "
+                             f"port's spectrum (spots {dist.min():.2f} px apart < 3 spot_sigma_px = {3 * sigma}); "
+                             f"raise spot_pitch_px to at least {nch * cp + 3 * sigma:.1f}")
     half = math.ceil(FOOTPRINT_SIGMAS * sigma + 0.5)
     lo = np.rint(pos).min(axis=0) - half
     hi = np.rint(pos).max(axis=0) + half
@@ -73,13 +92,13 @@ def spot_footprints(conf: Any) -> tuple[np.ndarray, np.ndarray]:
     """
     from scipy.special import ndtr
 
-    _, _, _, sigma, ports = _geometry(conf)
+    _, _, _, sigma, _ = _geometry(conf)
     pos = spot_positions(conf)
     half = math.ceil(FOOTPRINT_SIGMAS * sigma + 0.5)
     n = 2 * half + 1
     origins = np.rint(pos).astype(np.int64) - half
-    windows = np.empty((ports, n, n), dtype=np.float64)
-    for k in range(ports):
+    windows = np.empty((len(pos), n, n), dtype=np.float64)
+    for k in range(len(pos)):
         edges_y = origins[k, 0] + np.arange(n + 1) - 0.5
         edges_x = origins[k, 1] + np.arange(n + 1) - 0.5
         py = np.diff(ndtr((edges_y - pos[k, 0]) / sigma))
@@ -89,18 +108,24 @@ def spot_footprints(conf: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def spot_masks(conf: Any) -> np.ndarray:
-    """Photometry weights (ports, H, W) float32: flux_k = sum(mask_k * (frame - dark)).
+    """Photometry weights (spots, H, W) float32: flux_k = sum(mask_k * (frame - dark)).
 
     The weights are the matched filter w_k = f_k / sum(f_k^2) of the footprint f_k, so a
     noiseless isolated spot of N photons gives exactly N; it is also the minimum-variance linear
-    estimate of N under uniform (read/dark) noise.
+    estimate of N under uniform (read/dark) noise. Dispersed spots (spectral_channels > 1) whose
+    footprints overlap get the least-squares demixing weights instead (the pseudo-inverse of the
+    footprints), which still recover every spot's N exactly from a noiseless frame.
     """
-    h, w, _, _, ports = _geometry(conf)
+    h, w, _, _, _ = _geometry(conf)
     windows, origins = spot_footprints(conf)
     n = windows.shape[1]
-    masks = np.zeros((ports, h, w), dtype=np.float32)
-    for k in range(ports):
-        f = windows[k].astype(np.float64)
+    nspots = windows.shape[0]
+    foot = np.zeros((nspots, h, w), dtype=np.float64)
+    for k in range(nspots):
         r, c = origins[k]
-        masks[k, r:r + n, c:c + n] = f / np.sum(f * f)
-    return masks
+        foot[k, r:r + n, c:c + n] = windows[k]
+    if int(conf.optics.detector.spectral_channels) == 1:
+        masks = foot / np.sum(foot * foot, axis=(1, 2))[:, None, None]
+    else:
+        masks = np.linalg.pinv(foot.reshape(nspots, -1).T).reshape(nspots, h, w)
+    return masks.astype(np.float32)

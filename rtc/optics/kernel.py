@@ -128,6 +128,9 @@ class CameraKernel:
 
     def __init__(self, model: Any, conf: Any):
         det = conf.optics.detector
+        if int(det.spectral_channels) != 1:
+            raise ValueError(f"optics.detector.spectral_channels = {det.spectral_channels}: a dispersing camera "
+                             "is rtc.optics.bandkernel.BandCamera (CameraKernel renders one channel per port)")
         self.model = model
         self.shape = (int(det.shape[0]), int(det.shape[1]))
         self.dtype = np.dtype(det.dtype)
