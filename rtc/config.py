@@ -90,8 +90,6 @@ SCHEMA: dict[str, Any] = {
             "drift_per_day": Key("float", 0.0, 10.0, doc="rad/day, norm of the drift generator"),
             "dispersion_length_mm": Key("float", 0.0, 1000.0, default=10.0,
                                         doc="mm over which the LP modes dephase with their own propagation constants"),
-            "model": Key("str", choices=("ideal", "taper"), default="ideal",
-                         doc="ideal: unitary transfer; taper: coupled-mode taper with loss (rtc.optics.taper)"),
         },
         "detector": {
             "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
