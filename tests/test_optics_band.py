@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import yaml
-
 from rtc import config, optics
-from rtc.optics import broadband, detector
+from rtc.optics import broadband, detector, simloop
 from rtc.optics.bandkernel import BandCamera, exposure_weights
 from rtc.frame.wfs import Photometry, extract_ports
 
@@ -15,15 +13,7 @@ pytest.importorskip("hcipy")
 
 
 def conf_with(**kw):
-    """The default conf with optics values changed: key "a.b" -> optics.a.b."""
-    raw = yaml.safe_load(config.DEFAULT_CONF.read_text())
-    for k, v in kw.items():
-        node = raw["optics"]
-        *path, last = k.split(".")
-        for p in path:
-            node = node[p]
-        node[last] = v
-    return config.loads(yaml.safe_dump(raw))
+    return simloop.derived_conf(None, **kw)
 
 
 @pytest.fixture(scope="module")

@@ -138,3 +138,36 @@ def static_point(chain: Chain, recon_factory: Callable[[], Callable], mode: int,
 def tikhonov(chain: Chain, reg: float = 0.1) -> np.ndarray:
     """The loop's control matrix from the chain's own push-pull response."""
     return tikhonov_pinv(chain.response(), reg)
+
+
+def derived_conf(conf_path: Any, **optics: Any):
+    """The conf file ``conf_path`` (None: the default) with optics values changed, "a.b" -> optics.a.b."""
+    import yaml
+    from pathlib import Path
+
+    from rtc import config
+
+    path = Path(conf_path) if conf_path is not None else config.DEFAULT_CONF
+    raw = yaml.safe_load(path.read_text())
+    for key, value in optics.items():
+        node = raw["optics"]
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node[p]
+        node[last] = value
+    return config.loads(yaml.safe_dump(raw), source=f"{path} with {optics}")
+
+
+def noise_gain(gain: float, leak: float, delay: int = 3, taps: int = 4000) -> float:
+    """Residual variance per unit variance of white measurement noise on a mode, for `Chain.run`'s loop.
+
+    There the command after frame k is c[k] = leak c[k-1] - gain (c[k-delay] + d + n[k]) and the
+    residual is d + c[k-delay]; the residual's noise variance is the sum of the squared impulse
+    response of c to n, summed here numerically.
+    """
+    c = np.zeros(taps)
+    for k in range(taps):
+        prev = c[k - 1] if k >= 1 else 0.0
+        back = c[k - delay] if k >= delay else 0.0
+        c[k] = leak * prev - gain * back - gain * (1.0 if k == 0 else 0.0)
+    return float(np.sum(c ** 2))
