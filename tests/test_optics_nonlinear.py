@@ -19,7 +19,7 @@ def setup(optics_model):
     return conf, z, chain, simloop.tikhonov(chain, conf.control.regularisation)
 
 
-def test_the_reduced_model_follows_the_full_one_to_2_rad(optics_model, setup):
+def test_the_reduced_model_follows_the_full_one_to_2_rad_within_6_percent(optics_model, setup):
     _, z, _, _ = setup
     gm, _ = nonlinear.build_gn(optics_model, z)
     rng = np.random.default_rng(11)
@@ -27,7 +27,7 @@ def test_the_reduced_model_follows_the_full_one_to_2_rad(optics_model, setup):
         a = rng.uniform(-1, 1, 5)
         a *= 2.0 / np.linalg.norm(a)
         p = optics_model.ports(np.tensordot(a, z, 1))
-        assert np.abs(nonlinear.forward(gm, a) - p / p.sum()).max() < 0.03 * (p / p.sum()).max()
+        assert np.abs(nonlinear.forward(gm, a) - p / p.sum()).max() < 0.06 * (p / p.sum()).max()
 
 
 def test_gauss_newton_recovers_aberrations_from_noiseless_fluxes_in_one_frame(optics_model, setup):

@@ -18,6 +18,7 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
     "static": ("rtc.exp.static:main", "correction vs injected static Zernike, stable range, cross-talk (Fig. 2)"),
     "flux": ("rtc.exp.flux:main", "closed-loop residual and noise vs photon flux, limiting magnitude (model chain)"),
     "alignment": ("rtc.exp.alignment:main", "range, correction, sensed modes vs lantern offset and defocus (model chain)"),
+    "band": ("rtc.exp.band:main", "broadband light and spectral dispersion: range, sensed modes, more modes than ports"),
     "lwe": ("rtc.exp.lwe:main", "LWE degrees of freedom sensed, segment-piston correction (Fig. 4; conf/lwe.yaml)"),
     "dynamic": ("rtc.exp.dynamic:main", "rejection transfer function under AR(1) vs the model (Fig. 3; conf/dynamic.yaml)"),
     "stability": ("rtc.exp.stability:main", "closed-loop selfRM err after a lantern drift vs the model (conf/stability.yaml)"),

@@ -28,9 +28,14 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
-__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward"]
+__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward", "reconstruct", "LINEAR", "NONLINEAR",
+           "library_points"]
 
-BIN = 4  # pupil pixels binned per axis in the reconstructor's model (128 -> 32 across)
+BIN = 8  # pupil pixels binned per axis in the reconstructor's model (128 -> 16 across: 212 blocks; 5 % model error
+         # at 2 rad, the closed-loop range unchanged against 4 (804 blocks, 2 %), 2.3x faster)
+LIBRARY_SKIP = 1e-4  # |y - f|^2 of the warm start below which the library is not searched (~20x the
+                     # photon noise of the default flux: the warm start is then in the right basin)
+CONVERGED_RAD = 1e-4  # iterations stop once a step is below this
 
 
 class GNModel(NamedTuple):
@@ -60,10 +65,9 @@ class GNState(NamedTuple):
     g: np.ndarray        # (n,) gradient
     step: np.ndarray     # (n,)
     cs: np.ndarray       # (blocks, 2) cos/sin of the block phases
-    par: np.ndarray      # (3,) iterations, damping mu, max step (rad)
+    par: np.ndarray      # (5,) iterations, damping mu, max step (rad), library-skip fit, converged step (rad)
     lib_a: np.ndarray    # (nlib, n) library of modal amplitudes (initial guesses)
     lib_f: np.ndarray    # (nlib, ports) their model fluxes, normalised
-    keep: np.ndarray     # (n,) the warm start, saved while the library's guess is tried
 
 
 def build_gn(model: Any, mode_surfaces: np.ndarray, iterations: int = 2, damping: float = 1e-3,
@@ -93,8 +97,8 @@ def build_gn(model: Any, mode_surfaces: np.ndarray, iterations: int = 2, damping
     st = GNState(np.zeros(nm), np.zeros(ports), np.zeros((ports, 2)), np.zeros((ports, nb_)), np.zeros((ports, nb_)),
                  np.ascontiguousarray(z.T), np.zeros((ports, nm)), np.zeros((ports, nm)), np.zeros(nb_),
                  np.zeros((ports, nm)), np.zeros(ports), np.zeros((nm, nm)), np.zeros(nm), np.zeros(nm),
-                 np.zeros((nb_, 2)), np.array([iterations, damping, max_step], dtype=np.float64),
-                 lib_a, _library_fluxes(gm, lib_a), np.zeros(nm))
+                 np.zeros((nb_, 2)), np.array([iterations, damping, max_step, LIBRARY_SKIP, CONVERGED_RAD], dtype=np.float64),
+                 lib_a, _library_fluxes(gm, lib_a))
     return gm, st
 
 
@@ -219,19 +223,19 @@ def gn_reconstruct(gm, st, sig, out):
                 st.a[j] = 0.0
             break
     # the library's nearest guess replaces the warm start when it fits the measurement better
+    err_warm = _eval(gm, st, False)
     best = 0
     bestd = np.inf
-    for j in range(st.lib_f.shape[0]):
-        d = 0.0
-        for k in range(ports):
-            d += (st.lib_f[j, k] - st.y[k]) ** 2
-        if d < bestd:
-            bestd = d
-            best = j
-    err_warm = _eval(gm, st, False)
+    if err_warm > st.par[3]:
+        for j in range(st.lib_f.shape[0]):
+            d = 0.0
+            for k in range(ports):
+                d += (st.lib_f[j, k] - st.y[k]) ** 2
+            if d < bestd:
+                bestd = d
+                best = j
     if bestd < err_warm:
         for i in range(nm):
-            st.keep[i] = st.a[i]
             st.a[i] = st.lib_a[best, i]
     iters = int(st.par[0])
     mu = st.par[1]
@@ -260,6 +264,8 @@ def gn_reconstruct(gm, st, sig, out):
         f = 1.0 if big <= max_step else max_step / big
         for i in range(nm):
             st.a[i] += f * st.step[i]
+        if big < st.par[4]:
+            break
     for i in range(nm):
         out[i] = st.a[i]
     return err
@@ -271,3 +277,26 @@ def forward(gm: GNModel, a: np.ndarray) -> np.ndarray:
     c = (gm.mr + 1j * gm.mi) @ np.exp(1j * ph)
     p = np.abs(c) ** 2
     return p / p.sum()
+
+
+LINEAR, NONLINEAR = 0, 1  # reconstructor kinds (mvm's parameter `reconstructor`)
+
+
+@nb.njit(nogil=True, cache=True)
+def reconstruct(kind, cmat, gm, st, sig, out):
+    """mvm's per-frame reconstruction, live-switchable: ``kind`` LINEAR (out = cmat @ sig) or NONLINEAR.
+
+    The linear path keeps the nonlinear solver's warm start on its own estimate, so a switch to
+    NONLINEAR starts where the linear reconstructor is (no jump); the nonlinear path leaves the
+    linear one nothing to carry. Returns the nonlinear fit's |y - f|^2 (0.0 on the linear path).
+    """
+    if kind == LINEAR:
+        n, m = cmat.shape
+        for i in range(n):
+            acc = 0.0
+            for j in range(m):
+                acc += np.float64(cmat[i, j]) * sig[j]
+            out[i] = acc
+            st.a[i] = acc
+        return 0.0
+    return gn_reconstruct(gm, st, sig, out)
