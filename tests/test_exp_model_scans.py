@@ -74,3 +74,19 @@ def test_the_clis_write_their_numbers_and_figures(conf_file):
         res = json.loads((d / "result.json").read_text())
         assert (d / f"{name}.png").is_file()
         assert res
+
+
+def test_band_cli_and_the_dispersed_chain_uses_19_k_signals(conf_file, optics_model):
+    from rtc import optics
+    from rtc.exp import band
+    from rtc.optics import broadband
+    from rtc.optics.bandkernel import BandCamera
+
+    c = band.dispersed_conf(conf_file, 2)
+    bm = broadband.load_band(c, build=True, mono=optics_model)
+    chain = simloop.Chain(c, BandCamera(bm, c), optics.modes.zernike(optics_model, 3))
+    assert chain.nsig == 38 and simloop.tikhonov(chain).shape == (3, 38)
+    assert band.main(["--conf", str(conf_file), "--quick", "--modes", "21"]) == 0
+    res = json.loads((Path(config.load(conf_file).loop.run_dir) / "exp" / "band" / "result.json").read_text())
+    k1, k5 = res["many_modes"]["points"]
+    assert k5["signals"] == 95 and k5["sensed"] > k1["sensed"]
