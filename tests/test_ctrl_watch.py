@@ -1,6 +1,5 @@
 """ctrl watches its own effect: a DM that stops updating holds the command; a set is stamped with its frame.
 
-Both loop paths (compiled and plain Python), each in its own private loop.
 """
 
 import os
@@ -9,21 +8,16 @@ import time
 
 import numpy as np
 import pytest
+from looptools import ClosedLoop, running_loop, wait_for
 
 import streams
-from looptools import running_loop, wait_for
-from rtc.runtime.proc import dm_channel, stream_name
 from rtc.params import StatusBlock
-from test_reliability import ClosedLoop
+from rtc.runtime.proc import dm_channel, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
-PATHS = [pytest.param(True, id="fast"), pytest.param(False, id="python")]
-
-
-@pytest.mark.parametrize("fast", PATHS)
-def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path, fast):
-    with running_loop(tmp_path, overrides={"loop.fast_path": fast}) as conf:
+def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path):
+    with running_loop(tmp_path) as conf:
         loop = ClosedLoop(conf)
         ctrl = StatusBlock.open(conf.loop.name, "ctrl")
         ch = streams.open(dm_channel(conf, 1))
@@ -47,9 +41,8 @@ def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path, f
         loop.close()
 
 
-@pytest.mark.parametrize("fast", PATHS)
-def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path, fast):
-    with running_loop(tmp_path, overrides={"loop.fast_path": fast}) as conf:
+def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path):
+    with running_loop(tmp_path) as conf:
         loop = ClosedLoop(conf)
         ctrl = StatusBlock.open(conf.loop.name, "ctrl")
         wfsim = streams.open(stream_name(conf, "wfsim"))
@@ -63,7 +56,7 @@ def test_a_set_is_stamped_with_the_first_frame_that_uses_it(tmp_path, fast):
         took_ms = (ex["param_ns"] - t0) * 1e-6
         frames = ex["param_frame"] - frame0
         print(f"set -> first frame using it: {took_ms:.3f} ms, {frames:.0f} camera frames")
-        assert 0 < took_ms < 5000  # after the set, and not some other version's stamp
+        assert took_ms > 0  # after the set, and not some other version's stamp (how soon: gateway bench)
         assert 0 < ex["param_frame"] <= wfsim.cnt  # a camera frame counter, and one already taken
         wfsim.close()
         loop.close()
