@@ -1,9 +1,13 @@
-"""mvm: the reconstructor, ``modeval = cmat @ wfssig``.
+"""mvm: the reconstructor, ``modeval = cmat @ wfssig``, or the nonlinear model-based solve.
 
 Per frame (compiled, `mvm_loop`): wait for ``{loop}_wfssig``, reconstruct the modal residual
 with the control matrix, write ``{loop}_modeval`` with the camera frame's source stamp. A new
 control matrix written to ``{loop}_cmat`` is taken between two frames (never while a frame is
 being reconstructed); a matrix that is not finite is refused and the old one kept.
+Parameter ``reconstructor`` switches live between the linear one (0) and the nonlinear one (1):
+damped Gauss-Newton on the optical model's forward kernel (`rtc.optics.nonlinear`), built at
+start from the model cache and the conf's control basis; a switch takes effect on the next frame
+and starts from the linear estimate (`rtc.optics.nonlinear.reconstruct`).
 """
 
 from __future__ import annotations
@@ -18,12 +22,15 @@ from rtc.fast import core
 from rtc.fast.bind import slots, stand_in_drv, stand_in_in, stand_in_out
 from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME
 from rtc.fast.driver import Runner
+from rtc.optics.nonlinear import GNModel, GNState, LINEAR, matvec, reconstruct, stand_in_gn  # noqa: F401 (matvec: mvm's)
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
 
 PARAMS = (
     Param("nmodes", 5, min=1, max=2500, readonly=True, doc="reconstructed modes (rows of cmat)"),
     Param("cmat_updates", 0, min=0, max=2**53, readonly=True, doc="control matrices taken so far"),
+    Param("reconstructor", 0, min=0, max=1,
+          doc="0: linear (cmat @ wfssig); 1: nonlinear (Gauss-Newton on the model, rtc.optics.nonlinear)"),
 )
 EXTRAS = ("residual_rms", "cmat_rejected")
 X = slots(EXTRAS)
@@ -34,17 +41,9 @@ class Work(NamedTuple):
 
     cmat: np.ndarray     # float32 (nmodes, nsig): the matrix in use
     modeval: np.ndarray  # float32 (nmodes,): the frame's result
-
-
-@numba.njit(nogil=True, cache=True)
-def matvec(cmat, sig, out):
-    """``out = cmat @ sig`` (float64 accumulation, cast to out's dtype)."""
-    n, m = cmat.shape
-    for i in range(n):
-        acc = 0.0
-        for j in range(m):
-            acc += np.float64(cmat[i, j]) * sig[j]
-        out[i] = acc
+    kind: np.ndarray     # int64 (1,): the reconstructor (parameter ``reconstructor``)
+    gm: GNModel          # the nonlinear reconstructor's reduced model (a stand-in when not built)
+    st: GNState          # and its state
 
 
 @numba.njit(nogil=True, cache=True)
@@ -56,7 +55,7 @@ def mvm_loop(drv, inp, outs, cals, w):
         r = core.begin(drv, inp, outs, cals)
         if r != R_FRAME:
             return r
-        matvec(w.cmat, inp.buf, w.modeval)
+        reconstruct(w.kind[0], w.cmat, w.gm, w.st, inp.buf, w.modeval)
         core.post(drv, outs[0], w.modeval)
         drv.ex[X.residual_rms] = core.rms(w.modeval)
         r = core.finish(drv)
@@ -64,9 +63,32 @@ def mvm_loop(drv, inp, outs, cals, w):
             return r
 
 
-def work(nmodes: int, nsig: int) -> Work:
-    """mvm's work bundle (the process and the warm-up build it here)."""
-    return Work(np.zeros((nmodes, nsig), np.float32), np.zeros(nmodes, np.float32))
+def work(nmodes: int, nsig: int, gn: tuple | None = None) -> Work:
+    """mvm's work bundle (the process and the warm-up build it here); ``gn`` = (GNModel, GNState) or a stand-in."""
+    gm, st = gn if gn is not None else stand_in_gn(nmodes, nsig)
+    return Work(np.zeros((nmodes, nsig), np.float32), np.zeros(nmodes, np.float32), np.zeros(1, np.int64), gm, st)
+
+
+def nonlinear_for(conf, log=None) -> tuple | None:
+    """The nonlinear reconstructor of ``conf`` (model cache, control basis), or None with the reason logged."""
+    why = None
+    if conf.control.svd_modes:
+        why = "control.svd_modes is set (the nonlinear reconstructor solves for the basis modes)"
+    elif wfs_signals(conf) != conf.optics.lantern.ports:
+        why = "the camera is dispersed (the nonlinear reconstructor models the undispersed ports)"
+    if why is None:
+        from rtc import optics
+        from rtc.optics.nonlinear import build_gn
+
+        try:
+            model = optics.load_model(conf)
+        except optics.ModelCacheError as exc:
+            why = str(exc)
+        else:
+            return build_gn(model, optics.modes.basis(model, conf.control.basis, conf.control.nmodes))
+    if log is not None:
+        log.warning("nonlinear reconstructor unavailable: %s", why)
+    return None
 
 
 def warm(conf) -> None:
@@ -87,7 +109,8 @@ def main(argv=None) -> int:
     cmat_s = rt.open_or_create(stream_name(conf, "cmat"), (n, m), np.float32)
     out = rt.create_output(stream_name(conf, "modeval"), (n,), np.float32)
     run = Runner(rt, wfssig, [out])
-    w = work(n, m)
+    gn = nonlinear_for(conf, rt.log)
+    w = work(n, m, gn)
     incoming = np.zeros_like(w.cmat)
     counts = {"updates": 0, "rejected": 0}
     run.watch(cmat_s)
@@ -104,8 +127,15 @@ def main(argv=None) -> int:
             rt.status.set_extra("cmat_rejected", counts["rejected"])
             rt.log.error("refused control matrix #%d: it holds non-finite values; keeping the old one", stamp.cnt)
 
-    def params():  # only read-only parameters: nothing to load
+    def params():
         run.ctl[core.C_PVER] = rt.params.version
+        kind = int(rt.params.values().reconstructor)
+        if kind != LINEAR and gn is None:
+            rt.log.error("reconstructor = %d refused: the nonlinear reconstructor is unavailable (see the start "
+                         "log); staying linear", kind)
+            rt.params.set_internal("reconstructor", LINEAR)
+            kind = LINEAR
+        w.kind[0] = kind
 
     def args():
         return run.drv, run.inp, run.outs, run.cals, w

@@ -602,8 +602,9 @@ def section_hash(conf: Section, *sections: str) -> str:
 
 
 def wfs_signals(conf: Section) -> int:
-    """Signals the WFS gives per frame (wfssig's length, cmat's columns): one per lantern port."""
-    return conf.optics.lantern.ports
+    """Signals the WFS gives per frame (wfssig's length, cmat's columns): one per lantern port and
+    spectral channel (`optics.detector.spectral_channels`, rtc.optics.detector)."""
+    return conf.optics.lantern.ports * conf.optics.detector.spectral_channels
 
 
 def controlled_modes(conf: Section) -> int:

@@ -7,7 +7,7 @@ import pytest
 from rtc import config, optics
 from rtc.optics import broadband, detector, simloop
 from rtc.optics.bandkernel import BandCamera, exposure_weights
-from rtc.frame.wfs import Photometry, extract_ports
+from rtc.frame.wfs import Photometry
 
 pytest.importorskip("hcipy")
 
@@ -159,17 +159,17 @@ def test_dispersed_channel_sums_equal_the_undispersed_ports(band, optics_model, 
                       "detector.shape": [80, 100], "detector.noise": False})
     c1 = conf_with(**{"detector.noise": False})
     cam_d, cam_1 = BandCamera(band, cd), BandCamera(band, c1)
-    assert cam_d.nsignals == detector.nsignals(cd) == 19 * channels
+    assert cam_d.nsignals == config.wfs_signals(cd) == 19 * channels
     rng = np.random.default_rng(8)
     s = (0.1 * rng.standard_normal(optics_model.dm_shape)).astype(np.float32)
     fd, f1 = np.empty(cam_d.shape, np.float32), np.empty(cam_1.shape, np.float32)
     cam_d.render(s, fd)
     cam_1.render(s, f1)
     dark = cd.optics.detector.dark_e
-    per_spot = extract_ports(detector.spot_masks(cd), fd, dark)
+    per_spot = np.tensordot(detector.spot_masks(cd).astype(np.float64), fd - dark, axes=2)
     np.testing.assert_allclose(per_spot, cam_d.spot_flux, rtol=1e-4, atol=1e-3)  # demixing recovers every spot
     summed = per_spot.reshape(channels, 19).sum(axis=0)
-    np.testing.assert_allclose(summed, extract_ports(detector.spot_masks(c1), f1, dark), rtol=1e-4)
+    np.testing.assert_allclose(summed, np.tensordot(detector.spot_masks(c1).astype(np.float64), f1 - dark, axes=2), rtol=1e-4)
     np.testing.assert_allclose(band.signals(s.astype(np.float64), channels).reshape(channels, 19).sum(0),
                                band.ports(s.astype(np.float64)), rtol=1e-12)
     phot = Photometry(detector.spot_masks(cd))

@@ -42,7 +42,7 @@ def signal_noise_model(chain, flux: float) -> np.ndarray:
     chain.mean_signal(np.zeros(chain.modes.shape[1:], np.float32), 1, noise=False)
     cam = chain.cam
     n = np.asarray(cam.port_flux if hasattr(cam, "port_flux") else cam.spot_flux, dtype=np.float64)
-    lam = np.asarray(cam._lam, dtype=np.float64).ravel()  # expected e- per pixel of the last frame
+    lam = np.asarray(cam.camera.lam, dtype=np.float64).ravel()  # expected e- per pixel of the last frame
     var_px = lam + det.read_noise_e ** 2
     c_n = (masks * var_px[None, :]) @ masks.T
     total = n.sum()

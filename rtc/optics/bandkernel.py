@@ -16,56 +16,63 @@ costs what its distinct DM states cost: a DM written once per frame gives at mos
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
 
 from rtc.optics import detector, rng
-from rtc.optics.kernel import _frame, _gather, _ports, _sincos
+from rtc.optics.kernel import DET_NOISE, Camera, _frame, _gather, _ports, _sincos
 
-__all__ = ["BandCamera", "merge_states", "exposure_weights", "band_render", "MAX_STATES"]
+__all__ = ["BandCamera", "Band", "merge_states", "exposure_weights", "band_render", "MAX_STATES"]
 
 MAX_STATES = 64  # DM states one exposure can integrate (conf optics.exposure_samples is at most this)
 
 
+class Band(NamedTuple):
+    """The sub-bands' arrays (beside the kernel's `Camera` bundle, whose mr/mi hold the centre band)."""
+
+    scales: np.ndarray        # float32 (K,): lambda0 / lambda_b, the DM phase's scale
+    mr: np.ndarray            # float32 (K, nports, npup): Re M_b
+    mi: np.ndarray            # float32 (K, nports, npup): Im M_b
+    sbuf: np.ndarray          # float32 (npup,): the scaled phase
+    flux: np.ndarray          # float64 (K,): photons per |a|^2 of each sub-band (0: source off)
+    spot_of_band: np.ndarray  # int64 (K,): spectral channel of each sub-band
+
+
 @nb.njit(nogil=True, cache=True)
-def _accumulate(surface, tw, b, bt, tmp, phase, phase_flat, index, buf, sbuf, er, ei, scales, mr, mi, amps,
-                band_flux, spot_of_band, nports, spot_flux):
-    """Add one DM state's photons (weight tw of the exposure) to spot_flux, all sub-bands."""
-    np.dot(surface, bt, tmp)
-    np.dot(b, tmp, phase)
-    _gather(phase_flat, index, buf)
-    for band in range(scales.size):
-        s = scales[band]
+def _accumulate(surface, tw, cam, band, spot_flux):
+    """Add one DM state's photons (share tw of the exposure) to spot_flux, all sub-bands."""
+    np.dot(surface, cam.bt, cam.tmp)
+    np.dot(cam.b, cam.tmp, cam.phase)
+    _gather(cam.phase_flat, cam.index, cam.buf)
+    nports = cam.amps.shape[0]
+    for b in range(band.scales.size):
+        s = band.scales[b]
         if s == np.float32(1.0):
-            _sincos(buf, er, ei)
+            _sincos(cam.buf, cam.er, cam.ei)
         else:
-            for j in range(buf.size):
-                sbuf[j] = s * buf[j]
-            _sincos(sbuf, er, ei)
-        _ports(mr[band], mi[band], er, ei, amps)
-        f = tw * band_flux[band]
-        off = spot_of_band[band] * nports
+            for j in range(cam.buf.size):
+                band.sbuf[j] = s * cam.buf[j]
+            _sincos(band.sbuf, cam.er, cam.ei)
+        _ports(band.mr[b], band.mi[b], cam.er, cam.ei, cam.amps)
+        f = tw * band.flux[b]
+        off = band.spot_of_band[b] * nports
         for k in range(nports):
-            spot_flux[off + k] += f * (np.float64(amps[k, 0]) ** 2 + np.float64(amps[k, 1]) ** 2)
+            spot_flux[off + k] += f * (np.float64(cam.amps[k, 0]) ** 2 + np.float64(cam.amps[k, 1]) ** 2)
 
 
 @nb.njit(nogil=True, cache=True)
-def band_render(surfaces, tweights, nstates, optics_args, frame_args, spot_flux, out):
+def band_render(surfaces, tweights, nstates, cam, band, spot_flux, out):
     """Render one frame: ``nstates`` DM states (surfaces[i], share tweights[i]) -> ``out``.
 
-    ``optics_args`` and ``frame_args`` are the tuples `BandCamera.kernel_args` gives (buffers,
-    matrices, footprints, noise state); ``spot_flux`` (ports * channels,) receives the photons.
+    ``cam`` is the kernel's `Camera` bundle (buffers, footprints, noise), ``band`` the sub-bands;
+    ``spot_flux`` (ports * channels,) receives the photons.
     """
-    b, bt, tmp, phase, phase_flat, index, buf, sbuf, er, ei, scales, mr, mi, amps, band_flux, spot_of_band, \
-        nports = optics_args
-    windows, origins, dark, read_noise, noise, is_int, state, lam = frame_args
     spot_flux[:] = 0.0
     for i in range(nstates):
-        _accumulate(surfaces[i], tweights[i], b, bt, tmp, phase, phase_flat, index, buf, sbuf, er, ei, scales, mr,
-                    mi, amps, band_flux, spot_of_band, nports, spot_flux)
-    _frame(spot_flux, windows, origins, dark, read_noise, noise, is_int, state, lam, out)
+        _accumulate(surfaces[i], tweights[i], cam, band, spot_flux)
+    _frame(spot_flux, cam, out)
 
 
 @nb.njit(nogil=True, cache=True)
@@ -116,53 +123,40 @@ class BandCamera:
     """
 
     def __init__(self, band: Any, conf: Any):
+        from rtc.optics.kernel import CameraKernel
+
         det = conf.optics.detector
-        mono = band.mono
-        self.band = band
+        self.model = band
         self.channels = int(det.spectral_channels)
         self.nsignals = band.nports * self.channels
         self.samples = int(conf.optics.exposure_samples)
         self.shape = (int(det.shape[0]), int(det.shape[1]))
         self.dtype = np.dtype(det.dtype)
         self.flux_photons = float(det.flux_photons)
-        self._windows, self._origins = detector.spot_footprints(conf)
-        self._state = rng.seed_state(conf.loop.seed)
-        b = np.where(mono.influence > 1e-30, mono.influence, 0.0)
-        self._b = np.ascontiguousarray((4 * np.pi / mono.wavelength_um) * b, dtype=np.float32)
-        self._bt = np.ascontiguousarray(b.T, dtype=np.float32)
-        n, nact = self._b.shape
-        self._tmp = np.empty((nact, n), dtype=np.float32)
-        self._phase = np.empty((n, n), dtype=np.float32)
-        npup = mono.pupil_index.size
-        self._index = np.ascontiguousarray(mono.pupil_index, dtype=np.int64)
-        self._buf, self._sbuf, self._er, self._ei = (np.empty(npup, dtype=np.float32) for _ in range(4))
-        self._scales = band.phase_scale.astype(np.float32)
-        self._mr = np.empty((band.nbands, band.nports, npup), dtype=np.float32)
-        self._mi = np.empty_like(self._mr)
-        self._amps = np.empty((band.nports, 2), dtype=np.float32)
-        self._spot_of_band = band.channel_of(self.channels).astype(np.int64)
-        self._lam = np.empty(self.shape, dtype=np.float64)
+        # the monochromatic kernel's bundle, with the footprints of all the spots
+        mono = CameraKernel(band.mono, conf, windows=detector.spot_footprints(conf))
+        self.camera = mono.camera
+        npup = self.camera.index.size
+        self.band = Band(band.phase_scale.astype(np.float32), np.empty((band.nbands, band.nports, npup), np.float32),
+                         np.empty((band.nbands, band.nports, npup), np.float32), np.empty(npup, np.float32),
+                         np.zeros(band.nbands), band.channel_of(self.channels).astype(np.int64))
+        self._off = self.band._replace(flux=np.zeros(band.nbands))
         self.spot_flux = np.zeros(self.nsignals, dtype=np.float64)
+        nact = band.dm_shape[0]
         self.surfaces = np.zeros((MAX_STATES, nact, nact), dtype=np.float32)  # DM states of one exposure
         self.tweights = np.zeros(MAX_STATES, dtype=np.float64)
-        self._frame_consts = (float(det.dark_e), float(det.read_noise_e), bool(det.noise), self.dtype == np.uint16)
         self.set_transfer(band._u0)
+
+    @property
+    def noise(self) -> bool:
+        return bool(self.camera.det[DET_NOISE])
 
     def set_transfer(self, u0: np.ndarray) -> None:
         """Change the lantern's unitary at lambda0 (all sub-bands follow); not for the per-frame path."""
-        self.band.set_transfer(u0)
-        self._mr[...] = self.band.matrices.real
-        self._mi[...] = self.band.matrices.imag
-        self._band_flux = self.band.weights * self.flux_photons / self.band.coupling_efficiency
-
-    def kernel_args(self, source_on: bool = True) -> tuple:
-        """(optics_args, frame_args) of `band_render`."""
-        flux = self._band_flux if source_on else np.zeros_like(self._band_flux)
-        optics_args = (self._b, self._bt, self._tmp, self._phase, self._phase.reshape(-1), self._index, self._buf,
-                       self._sbuf, self._er, self._ei, self._scales, self._mr, self._mi, self._amps, flux,
-                       self._spot_of_band, self.band.nports)
-        dark, rn, noise, is_int = self._frame_consts
-        return optics_args, (self._windows, self._origins, dark, rn, noise, is_int, self._state, self._lam)
+        self.model.set_transfer(u0)
+        self.band.mr[...] = self.model.matrices.real
+        self.band.mi[...] = self.model.matrices.imag
+        self.band.flux[:] = self.model.weights * self.flux_photons / self.model.coupling_efficiency
 
     def render(self, surface_um: np.ndarray, out: np.ndarray, source_on: bool = True) -> None:
         """One frame of one DM state (the whole exposure)."""
@@ -175,9 +169,10 @@ class BandCamera:
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
         n = merge_states(self.surfaces, self.tweights, nstates)
-        band_render(self.surfaces, self.tweights, n, *self.kernel_args(source_on), self.spot_flux, out)
+        band_render(self.surfaces, self.tweights, n, self.camera, self.band if source_on else self._off,
+                    self.spot_flux, out)
 
     def warmup(self) -> None:
-        state = self._state.copy()
-        self.render(np.zeros(self.band.dm_shape, np.float32), np.empty(self.shape, self.dtype))
-        self._state[...] = state
+        state = self.camera.state.copy()
+        self.render(np.zeros(self.model.dm_shape, np.float32), np.empty(self.shape, self.dtype))
+        self.camera.state[...] = state

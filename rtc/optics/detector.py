@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["hex_points", "spot_positions", "spot_footprints", "spot_masks", "FOOTPRINT_SIGMAS", "nsignals"]
+__all__ = ["hex_points", "spot_positions", "spot_footprints", "spot_masks", "FOOTPRINT_SIGMAS"]
 
 FOOTPRINT_SIGMAS = 4.0  # a spot's footprint window reaches this many sigma (beyond: < 4e-5 of its flux)
 
@@ -39,11 +39,6 @@ def _geometry(conf: Any) -> tuple[int, int, float, float, int]:
     det = conf.optics.detector
     h, w = (int(v) for v in det.shape)
     return h, w, float(det.spot_pitch_px), float(det.spot_sigma_px), int(conf.optics.lantern.ports)
-
-
-def nsignals(conf: Any) -> int:
-    """Photometric signals of the camera: ports x spectral channels."""
-    return int(conf.optics.lantern.ports) * int(conf.optics.detector.spectral_channels)
 
 
 def spot_positions(conf: Any) -> np.ndarray:

@@ -156,11 +156,14 @@ class CameraKernel:
         The loaded optical model (`rtc.optics.load_model`).
     conf : rtc.config.Section
         The loop conf: optics.detector values and loop.seed (noise seed) are read here.
+    windows : (windows, origins), optional
+        The spots' footprints (`detector.spot_footprints`), for a camera with more spots than ports
+        (`rtc.optics.bandkernel.BandCamera` renders the dispersed spots with this bundle).
     """
 
-    def __init__(self, model: Any, conf: Any):
+    def __init__(self, model: Any, conf: Any, windows: tuple | None = None):
         det = conf.optics.detector
-        if int(det.spectral_channels) != 1:
+        if int(det.spectral_channels) != 1 and windows is None:
             raise ValueError(f"optics.detector.spectral_channels = {det.spectral_channels}: a dispersing camera "
                              "is rtc.optics.bandkernel.BandCamera (CameraKernel renders one channel per port)")
         self.model = model
@@ -181,7 +184,7 @@ class CameraKernel:
         phase = np.empty((n, n), dtype=np.float32)
         index = np.ascontiguousarray(model.pupil_index, dtype=np.int64)
         npup = index.size
-        windows, origins = detector.spot_footprints(conf)
+        windows, origins = detector.spot_footprints(conf) if windows is None else windows
         e = np.empty
         self.camera = Camera(b, bt, e((nact, n), np.float32), phase, phase.reshape(-1), index,
                              e(npup, np.float32), e(npup, np.float32), e(npup, np.float32),

@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
-__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward", "reconstruct", "LINEAR", "NONLINEAR",
+__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward", "reconstruct", "matvec", "LINEAR", "NONLINEAR", "stand_in_gn",
            "library_points"]
 
 BIN = 8  # pupil pixels binned per axis in the reconstructor's model (128 -> 16 across: 212 blocks; 5 % model error
@@ -283,6 +283,28 @@ LINEAR, NONLINEAR = 0, 1  # reconstructor kinds (mvm's parameter `reconstructor`
 
 
 @nb.njit(nogil=True, cache=True)
+def matvec(cmat, sig, out):
+    """``out = cmat @ sig`` (float64 accumulation, cast to out's dtype): the linear reconstructor."""
+    n, m = cmat.shape
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += np.float64(cmat[i, j]) * sig[j]
+        out[i] = acc
+
+
+def stand_in_gn(nmodes: int, ports: int) -> tuple[GNModel, GNState]:
+    """A (GNModel, GNState) of the right types and mode count, for a process without the model
+    (mvm's warm-up, or a model cache it cannot read): only the linear path may run on it."""
+    gm = GNModel(np.zeros((ports, 1)), np.zeros((ports, 1)), np.zeros((nmodes, 1)), np.zeros(ports))
+    z = np.zeros
+    st = GNState(z(nmodes), z(ports), z((ports, 2)), z((ports, 1)), z((ports, 1)), z((1, nmodes)), z((ports, nmodes)),
+                 z((ports, nmodes)), z(1), z((ports, nmodes)), z(ports), z((nmodes, nmodes)), z(nmodes), z(nmodes),
+                 z((1, 2)), np.array([0.0, 1e-3, 0.5, LIBRARY_SKIP, CONVERGED_RAD]), z((1, nmodes)), z((1, ports)))
+    return gm, st
+
+
+@nb.njit(nogil=True, cache=True)
 def reconstruct(kind, cmat, gm, st, sig, out):
     """mvm's per-frame reconstruction, live-switchable: ``kind`` LINEAR (out = cmat @ sig) or NONLINEAR.
 
@@ -291,12 +313,8 @@ def reconstruct(kind, cmat, gm, st, sig, out):
     linear one nothing to carry. Returns the nonlinear fit's |y - f|^2 (0.0 on the linear path).
     """
     if kind == LINEAR:
-        n, m = cmat.shape
-        for i in range(n):
-            acc = 0.0
-            for j in range(m):
-                acc += np.float64(cmat[i, j]) * sig[j]
-            out[i] = acc
-            st.a[i] = acc
+        matvec(cmat, sig, out)
+        for i in range(out.size):
+            st.a[i] = out[i]
         return 0.0
     return gn_reconstruct(gm, st, sig, out)

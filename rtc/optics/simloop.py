@@ -54,16 +54,12 @@ class Chain:
             self._noise(keep)
 
     def _noise(self, on: bool) -> bool:
-        """Switch the camera's noise (both kernels keep it in their frame arguments)."""
-        cam = self.cam
-        if hasattr(cam, "_frame_consts"):
-            old = cam._frame_consts[2]
-            d, r, _, i = cam._frame_consts
-            cam._frame_consts = (d, r, on, i)
-        else:
-            old = cam.noise
-            cam.noise = on
-            cam._args_on, cam._args_off = cam.kernel_args(True), cam.kernel_args(False)
+        """Switch the camera's noise (both kernels keep it in their `Camera` bundle); returns the old state."""
+        from rtc.optics.kernel import DET_NOISE
+
+        det = self.cam.camera.det
+        old = bool(det[DET_NOISE])
+        det[DET_NOISE] = float(on)
         return old
 
     def response(self, amplitude: float = 0.05) -> np.ndarray:
