@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
-from rtc.optics import detector, rng
+from rtc.optics import detector
 from rtc.optics.kernel import DET_NOISE, Camera, _frame, _gather, _ports, _sincos
 
 __all__ = ["BandCamera", "Band", "merge_states", "exposure_weights", "band_render", "MAX_STATES"]
