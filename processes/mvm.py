@@ -25,7 +25,7 @@ from rtc.fast import core
 from rtc.fast.bind import slots, stand_in_drv, stand_in_in, stand_in_out
 from rtc.fast.core import R_CALIB, R_DRY, R_FRAME
 from rtc.fast.driver import Runner
-from rtc.optics.nonlinear import GNModel, GNState, LINEAR, matvec, reconstruct, stand_in_gn  # noqa: F401 (matvec: mvm's)
+from rtc.optics.nonlinear import LINEAR, GNModel, GNState, matvec, reconstruct, stand_in_gn  # noqa: F401 (matvec: mvm's)
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
 
