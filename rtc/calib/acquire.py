@@ -24,7 +24,7 @@ import numpy as np
 
 from rtc.calib.progress import progress_bar
 from rtc.calib.session import LoopSession
-from rtc.config import Section
+from rtc.config import Section, wfs_signals
 from rtc.errors import CalibrationError
 from rtc.control.pushpull import response_matrix
 
@@ -106,7 +106,7 @@ def measure_rm(s: LoopSession, probes: np.ndarray, settings: Settings, quiet: bo
     open_and_flatten(s)
     a = settings.amplitude_rad
     nprobe = probes.shape[0]
-    plus = np.zeros((nprobe, settings.cycles, 19))
+    plus = np.zeros((nprobe, settings.cycles, wfs_signals(s.conf)))
     minus = np.zeros_like(plus)
     with progress_bar(label, nprobe, quiet=quiet or not sys.stderr.isatty()) as advance:
         for k in range(nprobe):

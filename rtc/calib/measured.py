@@ -23,7 +23,7 @@ from rtc.calib.products import Calibration, load_into_loop, product_hdu, read_pr
 from rtc.calib.session import LoopSession
 from rtc.calib.synthetic import control_from_rm
 from rtc.calib.zonal import HadamardPlan
-from rtc.config import Section
+from rtc.config import Section, wfs_signals
 from rtc.errors import CalibrationError
 
 __all__ = ["run_dark", "run_ref", "run_rm", "run_cm", "basis_modes", "read_rm"]
@@ -133,7 +133,7 @@ def read_rm(conf: Section, folder=None) -> tuple[np.ndarray, dict]:
     folder = _folder(conf, folder)
     cal = read_products(folder, conf, keys=("rm",))  # CalibrationError if missing, another conf or basis
     path = folder / "rm.fits"
-    want = (19, conf.control.nmodes)
+    want = (wfs_signals(conf), conf.control.nmodes)
     if cal.rm.shape != want:
         raise CalibrationError(f"{path}: response matrix of shape {cal.rm.shape}; this conf controls "
                                f"{conf.control.basis!r} {conf.control.nmodes} modes, shape {want}: "

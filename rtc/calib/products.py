@@ -52,7 +52,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rtc.config import Section, controlled_modes, section_hash
+from rtc.config import Section, controlled_modes, section_hash, wfs_signals
 from rtc.durable import create_exclusive, fsync_dir, swap_dir, tmp_name
 from rtc.errors import CalibrationError
 
@@ -60,7 +60,6 @@ __all__ = ["Calibration", "write_products", "read_products", "load_into_loop", "
            "control_hash", "Generation", "Follower", "current", "read_generation", "calgen_name", "CALGEN",
            "CALGEN_WORDS", "KINDS"]
 
-NPORTS = 19
 FILES = {"dark": "dark.fits", "ref": "ref.fits", "rm": "rm.fits", "cmat": "cmat.fits",
          "dmmodes": "dmmodes.fits", "sv": "sv.fits"}
 STREAMS = {"dark": "wfsdark", "ref": "wfsref", "cmat": "cmat", "dmmodes": "dmmodes"}
@@ -106,8 +105,8 @@ def expected_shapes(conf: Section) -> dict[str, tuple]:
     a = conf.optics.dm.actuators
     return {
         "dark": tuple(conf.optics.detector.shape),
-        "ref": (NPORTS,),
-        "cmat": (n, NPORTS),
+        "ref": (wfs_signals(conf),),
+        "cmat": (n, wfs_signals(conf)),
         "dmmodes": (n, a, a),
     }
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 import streams
-from rtc.config import Section
+from rtc.config import Section, wfs_signals
 from rtc.errors import CalibrationError
 from rtc.params import ParamBlock
 from rtc.runtime.proc import dm_channel, stream_name
@@ -88,7 +88,7 @@ class LoopSession:
                     raise CalibrationError(f"the probe channel {name} has another writer ({exc}); "
                                            "is another calibration or experiment running?") from None
             self._flat = np.zeros(shape, np.float32)
-            self._open_input("wfssig", (19,), np.float32)
+            self._open_input("wfssig", (wfs_signals(self.conf),), np.float32)
             self._open_input("wfsim", tuple(self.conf.optics.detector.shape),
                              np.dtype(self.conf.optics.detector.dtype))
         except BaseException:

@@ -43,7 +43,6 @@ __all__ = ["measure", "run", "figure", "load", "report", "main", "PAPER_MS"]
 NAME = "latency"
 PAPER_MS = 2.7  # Lin et al.: measured with CACAO on SCExAO at 1 kHz
 PROBE = 4
-NPORTS = 19
 
 
 def _stats(x) -> dict:
