@@ -55,6 +55,7 @@ import numpy as np
 from rtc.config import Section, controlled_modes, section_hash, wfs_signals
 from rtc.durable import create_exclusive, fsync_dir, swap_dir, tmp_name
 from rtc.errors import CalibrationError
+from streams.liveness import pid_alive
 
 __all__ = ["Calibration", "write_products", "read_products", "load_into_loop", "expected_shapes", "identity",
            "control_hash", "Generation", "Follower", "current", "read_generation", "calgen_name", "CALGEN",
@@ -152,16 +153,6 @@ def _set_lock(folder: Path):
         os.close(fd)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _remove_leftovers(folder: Path) -> None:
     """Remove the staging folders (and old sets) that killed writers left beside `folder`."""
     prefix = f".{folder.name}.new-"
@@ -172,7 +163,7 @@ def _remove_leftovers(folder: Path) -> None:
             pid = int(p.name[len(prefix):].split("-")[0])
         except ValueError:
             continue
-        if pid != os.getpid() and not _pid_alive(pid):
+        if pid != os.getpid() and not pid_alive(pid):
             shutil.rmtree(p, ignore_errors=True)
 
 
@@ -433,7 +424,6 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
     calibration as it was. The new generation number is in ``cal.meta["generation"]``.
     """
     import streams
-
     from rtc.runtime.proc import stream_history, stream_name
 
     kind = cal.meta.get("kind")
@@ -511,7 +501,6 @@ class Follower:
 
     def __init__(self, conf: Section, keys=("cmat",)):
         import streams
-
         from rtc.runtime.proc import stream_name
 
         self.conf = conf
@@ -533,7 +522,6 @@ class Follower:
 
     def _handle(self, key: str, ident: int):
         import streams
-
         from rtc.runtime.proc import stream_name
 
         h = self.handles[key]

@@ -24,6 +24,8 @@ from rtc.params.errors import ParamError
 from streams import access
 from streams import layout as _layout
 from streams.errors import StreamError
+from streams.liveness import pid_alive
+from streams.liveness import process_start as pid_start_ticks
 
 __all__ = ["block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
            "pid_alive", "list_processes", "remove_blocks", "read_owner", "pack_json", "KINDS"]
@@ -51,27 +53,6 @@ def pack_json(obj: object) -> bytes:
     """Compact JSON, utf-8, zero-padded to a multiple of 8 bytes."""
     raw = json.dumps(obj, separators=(",", ":")).encode()
     return raw + b"\0" * (-len(raw) % 8)
-
-
-def pid_start_ticks(pid: int) -> int:
-    """Start time of ``pid`` in clock ticks since boot (``/proc/PID/stat`` field 22), 0 if gone."""
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as f:
-            stat = f.read()
-    except OSError:
-        return 0
-    fields = stat[stat.rindex(b")") + 2:].split()
-    if fields[0] in (b"Z", b"X"):  # a zombie is dead, even before its parent reaps it
-        return 0
-    return int(fields[19])
-
-
-def pid_alive(pid: int, start_ticks: int) -> bool:
-    """True if process ``pid`` exists, is not a zombie, and started at ``start_ticks``."""
-    if pid <= 0:
-        return False
-    now = pid_start_ticks(pid)
-    return now != 0 and (start_ticks == 0 or now == start_ticks)
 
 
 def read_owner(path: str) -> tuple[bytes, int, int, int] | None:

@@ -22,6 +22,7 @@ import streams
 from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
+from streams.liveness import pid_alive
 
 __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
            "loop_pids"]
@@ -82,20 +83,6 @@ def loop_lock(conf, abort=None):
         os.close(fd)  # releases the lock
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie is dead for our purposes
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def _cmdline(pid: int) -> list[str]:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -115,7 +102,7 @@ def loop_pids(conf) -> dict[str, int]:
         if "-m" in args and "--conf" in args:
             mod = args[args.index("-m") + 1] if args.index("-m") + 1 < len(args) else ""
             cpath = args[args.index("--conf") + 1] if args.index("--conf") + 1 < len(args) else ""
-            if mod.startswith("processes.") and _same_file(cpath, conf_path) and _alive(int(pid_s)):
+            if mod.startswith("processes.") and _same_file(cpath, conf_path) and pid_alive(int(pid_s)):
                 found[mod.split(".", 1)[1]] = int(pid_s)
     return found
 
@@ -254,7 +241,7 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
     pending = dict(procs)
     while pending:
         for proc, pid in list(pending.items()):
-            if not _alive(pid):
+            if not pid_alive(pid):
                 log = Path(conf.loop.run_dir) / "logs" / f"{proc}.out"
                 tail = log.read_text(errors="replace").strip().splitlines()[-5:] if log.exists() else []
                 raise RTCError(f"{proc} (pid {pid}) died while starting; last lines of {log}:\n  " + "\n  ".join(tail))
@@ -339,13 +326,13 @@ def _stop(conf, procs, grace: float) -> list[str]:
         except ProcessLookupError:
             pass
     deadline = time.monotonic() + grace
-    while any(_alive(pid) for pid in running.values()) and time.monotonic() < deadline:
+    while any(pid_alive(pid) for pid in running.values()) and time.monotonic() < deadline:
         time.sleep(_POLL)
     for proc, pid in running.items():
-        if _alive(pid):
+        if pid_alive(pid):
             print(f"{proc} (pid {pid}) ignored SIGTERM for {grace:.0f} s: killing it", file=sys.stderr)
             os.kill(pid, signal.SIGKILL)
-    while any(_alive(pid) for pid in running.values()):
+    while any(pid_alive(pid) for pid in running.values()):
         time.sleep(_POLL)
     if procs is None:
         clean(conf, quiet=True)
