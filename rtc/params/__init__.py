@@ -6,10 +6,10 @@ changes. Any other process (the zenoh gateway, the CLI, tests) opens them by
 ``(loop, proc)`` alone.
 """
 
+from rtc.params.block import ParamBlock
 from rtc.params.errors import ParamError
 from rtc.params.param import Param
-from rtc.params.block import ParamBlock
-from rtc.params.status import StatusBlock, STATES
 from rtc.params.segment import list_processes, remove_blocks
+from rtc.params.status import STATES, StatusBlock
 
 __all__ = ["Param", "ParamBlock", "StatusBlock", "ParamError", "STATES", "list_processes", "remove_blocks"]

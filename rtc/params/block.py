@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from rtc.params import segment as seg
 from rtc.params.errors import ParamError
 from rtc.params.param import Param
-from rtc.params import segment as seg
 
 __all__ = ["ParamBlock"]
 
@@ -60,7 +60,7 @@ class _BlockLock:
 
     __slots__ = ("block",)
 
-    def __init__(self, block: "ParamBlock"):
+    def __init__(self, block: ParamBlock):
         self.block = block
 
     def __enter__(self) -> None:
@@ -77,14 +77,14 @@ class _BlockLock:
         b._tlock.release()
 
 
-class ParamBlock:
+class ParamBlock(seg.SharedBlock):
     """Named, typed, bounded parameters of one process, readable and settable by any process.
 
     Use ``ParamBlock.create`` in the owning process and ``ParamBlock.open`` elsewhere.
     """
 
     def __init__(self, loop: str, proc: str, path: str, fd: int, mm, params: tuple[Param, ...], owner: bool):
-        self.loop, self.proc, self.path = loop, proc, path
+        super().__init__(loop, proc, path, fd, mm, owner)
         self.params = params
         self._by_name = {p.name: p for p in params}
         self._slot = {}
@@ -92,17 +92,21 @@ class ParamBlock:
         for p in params:
             self._slot[p.name] = slice(i, i + p.nvalues)
             i += p.nvalues
-        self._fd, self._mm, self._owner = fd, mm, owner
         self._hdr = memoryview(mm)[:HEADER].cast("Q")  # item reads/stores ~50 ns (numpy: ~200)
         schema_len = struct.unpack_from("<I", mm, 12)[0]
         self._vals = np.frombuffer(mm, dtype="<f8", count=i, offset=HEADER + schema_len)
-        self._inode = os.fstat(fd).st_ino
+        self._views = (self._hdr,)
         self._tlock = threading.Lock()
+
+    def close(self) -> None:
+        """Unmap the block (other processes keep theirs)."""
+        self._vals = None
+        super().close()
 
     # ------------------------------------------------------------------ life cycle
     @classmethod
     def create(cls, loop: str, proc: str, params: Iterable[Param],
-               initial: Mapping[str, Any] | None = None) -> "ParamBlock":
+               initial: Mapping[str, Any] | None = None) -> ParamBlock:
         """Create (or replace a dead process's) parameter block for ``loop.proc``.
 
         Parameters
@@ -146,7 +150,7 @@ class ParamBlock:
         return cls(loop, proc, path, fd, mm, params, owner=True)
 
     @classmethod
-    def open(cls, loop: str, proc: str) -> "ParamBlock":
+    def open(cls, loop: str, proc: str) -> ParamBlock:
         """Open the parameter block of ``loop.proc``, knowing nothing else about it.
 
         Raises
@@ -165,54 +169,6 @@ class ParamBlock:
             os.close(fd)
             raise ParamError(f"{path}: unreadable schema ({exc})") from None
         return cls(loop, proc, path, fd, mm, params, owner=False)
-
-    def close(self) -> None:
-        """Unmap the block (other processes keep theirs)."""
-        if self._mm is None:
-            return
-        self._hdr.release()
-        self._hdr = self._vals = None
-        try:
-            self._mm.close()
-        except BufferError:  # a view is still alive somewhere; the GC unmaps it later
-            pass
-        os.close(self._fd)
-        self._mm = None
-
-    def __del__(self) -> None:
-        # a block opened for one look (``StatusBlock.open(...).snapshot()``) must not keep its
-        # file descriptor: a long-lived tool polling status would run out of them
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    def unlink(self) -> None:
-        """Remove the block from ``/dev/shm`` if it is still this one (not a newer process's)."""
-        if self.is_current():
-            os.unlink(self.path)
-
-    def is_current(self) -> bool:
-        """True while ``/dev/shm`` still holds the block this object maps (not removed or re-created)."""
-        try:
-            return os.stat(self.path).st_ino == self._inode
-        except FileNotFoundError:
-            return False
-
-    def owner_pid(self) -> int:
-        """Pid of the process that created the block."""
-        return struct.unpack_from("<q", self._mm, 16)[0]
-
-    def owner_alive(self) -> bool:
-        """True if the creating process is still running."""
-        pid, ticks = struct.unpack_from("<qQ", self._mm, 16)
-        return seg.pid_alive(pid, ticks)
-
-    def __enter__(self) -> "ParamBlock":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"ParamBlock({self.loop}.{self.proc}, {len(self.params)} params, version {self.version})"
@@ -282,7 +238,7 @@ class ParamBlock:
         return [self.record(n) for n in self._by_name]
 
     # ------------------------------------------------------------------ writing
-    def _locked(self) -> "_BlockLock":
+    def _locked(self) -> _BlockLock:
         return _BlockLock(self)
 
     def _write(self, name: str, value: Any, internal: bool) -> Any:

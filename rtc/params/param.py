@@ -269,7 +269,7 @@ class Param:
                 "remote_min": self.remote_min, "remote_max": self.remote_max}
 
     @classmethod
-    def from_schema(cls, d: dict) -> "Param":
+    def from_schema(cls, d: dict) -> Param:
         """Rebuild a declaration from its ``schema()`` dict."""
         return cls(d["name"], d["default"], min=d["min"], max=d["max"], unit=d["unit"], doc=d["doc"],
                    readonly=d["readonly"], size=d["size"], type=d["type"],

@@ -27,7 +27,7 @@ from streams.errors import StreamError
 from streams.liveness import pid_alive
 from streams.liveness import process_start as pid_start_ticks
 
-__all__ = ["block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
+__all__ = ["SharedBlock", "block_path", "check_name", "create_segment", "open_segment", "pid_start_ticks",
            "pid_alive", "list_processes", "remove_blocks", "read_owner", "pack_json", "KINDS"]
 
 KINDS = ("params", "status")
@@ -170,3 +170,66 @@ def remove_blocks(loop: str, proc: str | None = None) -> list[str]:
             except FileNotFoundError:
                 pass
     return removed
+
+
+class SharedBlock:
+    """What a parameter block and a status block share: a mapped segment with an owner, its life cycle.
+
+    A subclass sets ``_views`` to the memoryviews it holds on the mapping (released by `close`).
+    The owner (pid, start time) is at offset 16 of every block (`OWNER`).
+    """
+
+    def __init__(self, loop: str, proc: str, path: str, fd: int, mm, owner: bool):
+        self.loop, self.proc, self.path = loop, proc, path
+        self._fd, self._mm, self._owner = fd, mm, owner
+        self._inode = os.fstat(fd).st_ino
+        self._views: tuple = ()
+
+    def close(self) -> None:
+        """Unmap the block (other processes keep theirs)."""
+        if self._mm is None:
+            return
+        for view in self._views:
+            view.release()
+        self._views = ()
+        try:
+            self._mm.close()
+        except BufferError:  # a numpy view is still alive somewhere; the GC unmaps it later
+            pass
+        os.close(self._fd)
+        self._mm = None
+
+    def __del__(self) -> None:
+        # a block opened for one look (``StatusBlock.open(...).snapshot()``) must not keep its
+        # file descriptor: a long-lived tool polling status would run out of them
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def unlink(self) -> None:
+        """Remove the block from ``/dev/shm`` if it is still this one (not a newer process's)."""
+        if self.is_current():
+            os.unlink(self.path)
+
+    def is_current(self) -> bool:
+        """True while ``/dev/shm`` still holds the block this object maps (not removed or re-created)."""
+        try:
+            return os.stat(self.path).st_ino == self._inode
+        except FileNotFoundError:
+            return False
+
+    def owner_pid(self) -> int:
+        """Pid of the process that created the block."""
+        return struct.unpack_from("<q", self._mm, 16)[0]
+
+    def owner_alive(self) -> bool:
+        """True if the creating process is still running."""
+        pid, ticks = struct.unpack_from("<qQ", self._mm, 16)
+        return pid_alive(pid, ticks)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

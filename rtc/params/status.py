@@ -38,13 +38,12 @@ import json
 import os
 import struct
 import time
-
 from typing import NamedTuple
 
 import numpy as np
 
-from rtc.params.errors import ParamError
 from rtc.params import segment as seg
+from rtc.params.errors import ParamError
 
 __all__ = ["StatusBlock", "StatusViews", "STATES", "RING", "WORD_LOOP", "WORD_MISSED", "WORD_BEAT", "SAMPLES",
            "SAMPLE_PERIOD_NS", "RECENT_S", "frame_rate", "missed_since"]
@@ -134,13 +133,12 @@ class StatusViews(NamedTuple):
     extras: np.ndarray  # float64[n_extra], in the order of ``extra``
 
 
-class StatusBlock:
+class StatusBlock(seg.SharedBlock):
     """Status of one process, written by it once per frame and read by anyone."""
 
     def __init__(self, loop: str, proc: str, path: str, fd: int, mm, extra: tuple[str, ...], owner: bool):
-        self.loop, self.proc, self.path = loop, proc, path
+        super().__init__(loop, proc, path, fd, mm, owner)
         self.extra = extra
-        self._fd, self._mm, self._owner = fd, mm, owner
         schema_len = struct.unpack_from("<I", mm, 12)[0]
         off = HEADER + schema_len
         n = len(extra)
@@ -153,11 +151,11 @@ class StatusBlock:
         self._h = memoryview(mm)[h0:h0 + 8 * _HIST_WORDS].cast("Q")
         self._next_sample = 0
         self._exi = {name: i for i, name in enumerate(extra)}
-        self._inode = os.fstat(fd).st_ino
+        self._views = (self._q, self._ex, self._ri, self._rt, self._h)
 
     # ------------------------------------------------------------------ life cycle
     @classmethod
-    def create(cls, loop: str, proc: str, extra: tuple[str, ...] | list[str] = ()) -> "StatusBlock":
+    def create(cls, loop: str, proc: str, extra: tuple[str, ...] | list[str] = ()) -> StatusBlock:
         """Create (or replace a dead process's) status block for ``loop.proc``, in state "starting".
 
         Parameters
@@ -184,49 +182,13 @@ class StatusBlock:
         return cls(loop, proc, path, fd, mm, extra, owner=True)
 
     @classmethod
-    def open(cls, loop: str, proc: str) -> "StatusBlock":
+    def open(cls, loop: str, proc: str) -> StatusBlock:
         """Open the status block of ``loop.proc``; ParamError naming the running processes if absent."""
         path = seg.block_path(loop, proc, "status")
         fd, mm = seg.open_segment(path, MAGIC, FORMAT, loop, proc, "status")
         schema_len = struct.unpack_from("<I", mm, 12)[0]
         extra = tuple(json.loads(bytes(mm[HEADER:HEADER + schema_len]).rstrip(b"\0")))
         return cls(loop, proc, path, fd, mm, extra, owner=False)
-
-    def close(self) -> None:
-        """Unmap the block."""
-        if self._mm is None:
-            return
-        for view in (self._q, self._ex, self._ri, self._rt, self._h):
-            view.release()
-        self._mm.close()
-        os.close(self._fd)
-        self._mm = None
-
-    def __del__(self) -> None:
-        # a block opened for one look (``StatusBlock.open(...).snapshot()``) must not keep its
-        # file descriptor: a long-lived tool polling status would run out of them
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    def unlink(self) -> None:
-        """Remove the block from ``/dev/shm`` if it is still this one."""
-        if self.is_current():
-            os.unlink(self.path)
-
-    def is_current(self) -> bool:
-        """True while ``/dev/shm`` still holds the block this object maps."""
-        try:
-            return os.stat(self.path).st_ino == self._inode
-        except FileNotFoundError:
-            return False
-
-    def __enter__(self) -> "StatusBlock":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def views(self) -> StatusViews:
         """Numpy views of the header, the rings and the extras (independent of this object's views;
