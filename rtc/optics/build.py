@@ -25,9 +25,8 @@ from rtc.optics.model import OpticalModel
 
 __all__ = ["build_model", "build_arrays", "FOCAL_Q", "FOCAL_MARGIN", "CACHED_ZERNIKES"]
 
-FOCAL_Q = 8          # focal-plane samples per lambda/D for the LP-mode overlap
 CACHED_ZERNIKES = 100  # Noll 2..101 sampled on the actuators, so modes.zernike needs no hcipy
-FOCAL_MARGIN = 4.0   # focal field computed out to this many core radii around the lantern
+FOCAL_Q, FOCAL_MARGIN = cache.FOCAL_Q, cache.FOCAL_MARGIN  # numerical choices of the build, in the cache key
 
 
 def _focal_grid(conf: Any, core_radius_m: float):

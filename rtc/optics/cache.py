@@ -22,6 +22,9 @@ __all__ = ["ModelCacheError", "MODEL_VERSION", "cache_key", "cache_path", "save_
            "transfer_path", "KEY_SECTIONS"]
 
 MODEL_VERSION = 3  # bump when the cache's content or meaning changes
+# numerical choices of the build (rtc.optics.build), part of the key
+FOCAL_Q = 8          # focal-plane samples per lambda/D for the LP-mode overlap
+FOCAL_MARGIN = 4.0   # focal field computed out to this many core radii around the lantern
 
 # The conf values the cached matrices depend on (dotted names for rtc.config.section_hash).
 KEY_SECTIONS = (
@@ -57,8 +60,6 @@ def transfer_path(conf: Any) -> Path | None:
 def cache_key(conf: Any) -> str:
     """A 16-hex-digit key of everything the cached model depends on."""
     from rtc.config import section_hash
-
-    from rtc.optics.build import FOCAL_MARGIN, FOCAL_Q  # numerical choices of the build
 
     parts = [section_hash(conf, *KEY_SECTIONS), f"v{MODEL_VERSION}", f"q{FOCAL_Q}", f"m{FOCAL_MARGIN}"]
     tp = transfer_path(conf)
