@@ -89,3 +89,9 @@ zenoh:
   streams:                      # streams the gateway republishes on rtc/{loop}/stream/{name}
     - {name: modeval, mode: batch, batch: 100, history: 2000}  # every frame, 100 a message; history: frames kept in the stream for the gateway (2 s at 1 kHz)
     - {name: wfssig, mode: decimate, every: 50}  # one frame in 50
+    - {name: modecmd, mode: batch, batch: 100, history: 2000}  # the integrator state, every frame (dashboard strip charts)
+
+dashboard:                      # scripts/dashboard.sh: the live web page (docs/dashboard.md), a zenoh client of the gateway
+  listen: 127.0.0.1:8765        # host:port of its web server; loopback only unless you mean otherwise
+  image_hz: 10.0                # Hz, camera and DM images the gateway publishes while a dashboard is subscribed
+  views: [wfsim, dmdisp]        # streams published as images: loop streams without the prefix; dmdisp = the DM (dm{NN}disp)

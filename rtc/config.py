@@ -139,6 +139,15 @@ SCHEMA: dict[str, Any] = {
         "telemetry_hz": Key("float", 0.1, 100.0, doc="Hz"),
         "streams": Key("streams", doc="streams to republish"),
     },
+    "dashboard": {  # scripts/dashboard.sh (rtc/dashboard); optional: a conf without it gets these defaults
+        "listen": Key("str", pattern=r"[^\s:/]+:\d+", default="127.0.0.1:8765",
+                      doc="host:port of the dashboard's web server (loopback unless you mean otherwise)"),
+        "image_hz": Key("float", 1.0, 50.0, default=10.0,
+                        doc="Hz, camera and DM images the gateway publishes while a dashboard watches"),
+        "views": Key("list[str]", default=("wfsim", "dmdisp"),
+                     doc="streams the gateway publishes as images (latest frame at image_hz): a loop stream "
+                         "without its prefix, dmdisp (the DM) or dmdispCC (a DM channel)"),
+    },
 }
 
 
@@ -317,6 +326,9 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
         if k not in data and isinstance(spec, Key) and spec.default is not None:
             values[k] = spec.default
             continue
+        if k not in data and isinstance(spec, dict) and all(getattr(v, "default", None) is not None
+                                                            for v in spec.values()):
+            data = {**data, k: {}}  # a section added after confs were written: all its defaults
         if k not in data:
             raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
         if isinstance(spec, dict):

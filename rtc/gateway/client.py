@@ -20,7 +20,7 @@ import zenoh
 
 from rtc.gateway import streamcodec, telemetry
 from rtc.gateway.errors import NoAnswerError, RefusedError, UnreachableError
-from rtc.gateway.keys import liveliness_key, param_key, split_proc_key, stream_key, telemetry_key
+from rtc.gateway.keys import action_key, liveliness_key, param_key, split_proc_key, stream_key, telemetry_key, view_key
 from rtc.gateway.session import client_config, zenoh_message
 
 __all__ = ["Client"]
@@ -178,3 +178,24 @@ class Client:
             liveliness_key(self.loop, "*"), zenoh.handlers.FifoChannel(capacity), history=True)
         self._subs.append(sub)
         return sub
+
+    # ------------------------------------------------------------------ views and actions (rtc/gateway/views.py, actions.py)
+    def view(self, name: str) -> tuple[dict, np.ndarray]:
+        """The latest frame of a loop stream (``wfsim``, ``dmdisp``, ``dmdisp02``, ...): (header, frame)."""
+        head, frames = streamcodec.decode(self.query(view_key(self.loop, name))[0][1])
+        return head, frames[0]
+
+    def action(self, name: str, **args: Any) -> dict:
+        """Run an action on the RTC machine (``inject``, ``clear``, ``start``, ``calib``); its status record.
+
+        Raises
+        ------
+        RefusedError
+            Unknown action, bad arguments, already running, or what it needs is missing: nothing done.
+        """
+        body = json.dumps(args, allow_nan=False).encode()
+        return json.loads(self.query(action_key(self.loop, name), body)[0][1])
+
+    def action_status(self, name: str) -> dict:
+        """An action's status record (``state`` idle/running/done/failed, ``progress``, ``message``, ...)."""
+        return json.loads(self.query(action_key(self.loop, name))[0][1])

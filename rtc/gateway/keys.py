@@ -7,9 +7,11 @@ Every key the gateway and its clients use is built here, so the naming lives in 
 ``rtc/{loop}/{proc}/param/{n}``  queryable: get = read, get with ``{"value": V}`` = set
 ``rtc/{loop}/{proc}``            liveliness token while the process lives
 ``rtc/{loop}/stream/{name}``     a republished stream (decimated or full-rate batches)
+``rtc/{loop}/view/{name}``       queryable: the latest frame of one loop stream (rtc/gateway/views.py)
+``rtc/{loop}/action/{name}``     queryable: an action run on the RTC machine (rtc/gateway/actions.py)
 ===============================  ==========================================================
 
-``stream`` is therefore not a valid process name (it would collide with the stream keys).
+``stream``, ``view`` and ``action`` are therefore not valid process names (it would collide with the stream keys).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ __all__ = [
     "param_key",
     "liveliness_key",
     "stream_key",
+    "view_key",
+    "action_key",
     "split_param_key",
     "split_proc_key",
     "check_chunk",
@@ -73,6 +77,16 @@ def liveliness_key(loop: str, proc: str = "*") -> str:
 def stream_key(loop: str, name: str = "*") -> str:
     """``rtc/{loop}/stream/{name}``: a republished stream."""
     return f"{ROOT}/{check_chunk('loop', loop)}/stream/{check_chunk('stream', name, wildcard=True)}"
+
+
+def view_key(loop: str, name: str = "*") -> str:
+    """``rtc/{loop}/view/{name}``: a get answers the latest frame of a loop stream."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/view/{check_chunk('view', name, wildcard=True)}"
+
+
+def action_key(loop: str, name: str = "*") -> str:
+    """``rtc/{loop}/action/{name}``: a get reads an action's status; with a JSON payload it runs it."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/action/{check_chunk('action', name, wildcard=True)}"
 
 
 def split_param_key(key: str) -> tuple[str, str, str]:

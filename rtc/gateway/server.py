@@ -19,7 +19,7 @@ from collections.abc import Callable
 import zenoh
 
 import streams
-from rtc.gateway import telemetry
+from rtc.gateway import actions, telemetry, views
 from rtc.gateway.keys import param_key, telemetry_key
 from rtc.gateway.paramquery import handle_query
 from rtc.gateway.registry import Registry
@@ -119,6 +119,7 @@ class Gateway:
                 pubs = [StreamPublisher(session, s.loop, spec, stop) for spec in s.streams]
                 for p in pubs:
                     p.start()
+                declared += views.register(session, s, stop) + actions.register(session, s)  # dashboard
                 status.set_state("running")
                 self._run(session, registry, status, pubs, dm, stop, lambda: on_ready and on_ready(session))
             finally:  # every step, even if one fails: the session must close (zenoh hangs otherwise)

@@ -59,6 +59,9 @@ class GatewaySettings:
         Streams to republish (conf.zenoh.streams).
     dm_index : int
         DM number NN of the ``dm{NN}disp`` stream, read for the end-to-end latency.
+    conf : Section or None
+        The loop conf the settings came from (the dashboard's views and actions need it); None
+        for settings made by hand, which then serve no views and no actions.
     """
 
     loop: str
@@ -67,6 +70,7 @@ class GatewaySettings:
     telemetry_hz: float = 10.0
     streams: tuple[StreamSpec, ...] = ()
     dm_index: int = 0
+    conf: Any = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         check_chunk("loop", self.loop)
@@ -88,6 +92,7 @@ class GatewaySettings:
             telemetry_hz=float(z.telemetry_hz),
             streams=tuple(specs),
             dm_index=int(conf.loop.dm_index),
+            conf=conf,
         )
 
 
