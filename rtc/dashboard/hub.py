@@ -1,0 +1,335 @@
+"""The dashboard's one zenoh client: everything the pages show, gathered in one thread.
+
+One `Hub` per dashboard server, whatever the number of open pages: it subscribes to the loop's
+telemetry, to the images the gateway publishes for viewers (``conf.dashboard.views``, see
+rtc/gateway/views.py) and to the batched modal streams (``modeval``, ``modecmd`` of
+``conf.zenoh.streams``); it polls the parameters the controls show, the liveliness tokens, the
+chosen DM channels and the dark (for the port fluxes); and every few seconds it computes the
+modal PSDs of the current regime. Pages read `snapshot`-style accessors under the hub's lock and
+act through `set` and `action` (the gateway's validated paths, as ``rtc set`` does).
+
+The client is opened by `rtc.dashboard.access.open_client`, the CLI's own path, so the zenoh
+credentials and the role come from the conf. When the gateway goes away the hub says so
+(`link`), and reconnects when it comes back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from rtc.config import controlled_modes
+from rtc.dashboard import access
+from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
+from rtc.gateway import telemetry
+
+__all__ = ["Hub", "Regime", "MODAL", "CTRL_PARAMS", "STALE_S"]
+
+MODAL = ("modeval", "modecmd")  # batched modal streams shown as strip charts (modeval also gives the PSDs)
+CTRL_PARAMS = ("loop", "gain", "leak", "mode_gain", "mode_leak")
+HELPER_PARAMS = (("disturb", "on"), ("logger", "record"))
+STALE_S = 1.0  # s: telemetry older than this means the process (or the gateway) stopped talking
+RING_S = 20.0  # s of modal frames kept
+PSD_NPERSEG = 1024  # frames per Welch segment (about 1 Hz resolution at 1 kHz)
+PSD_MAX_S = 8.0  # s of frames in one PSD
+PSD_EVERY_S = 2.0  # s between PSD updates
+SETTLE_S = 0.5  # s after a regime change before its frames count
+_PARAM_EVERY_S = 0.5
+_LIVE_EVERY_S = 1.0
+_CHANNEL_EVERY_S = 0.5
+_DARK_EVERY_S = 5.0
+_RECONNECT_S = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Regime:
+    """What the loop's PSD depends on: closed or open, the gains and leaks, the disturbance."""
+
+    closed: bool
+    gain: float
+    leak: float
+    mode_gain: tuple
+    mode_leak: tuple
+    disturb: bool
+
+
+class Hub:
+    """The loop as the dashboard sees it (thread-safe; `start` once, `close` at the end).
+
+    Parameters
+    ----------
+    conf : Section
+        The loop conf (loop name, gateway endpoint, credentials, streams, rate, geometry).
+    connect : list of str, optional
+        Zenoh endpoints (the gateway or a router) instead of the conf's ``zenoh.listen``.
+    """
+
+    def __init__(self, conf: Any, connect: list[str] | None = None):
+        self.conf = conf
+        self.loop = conf.loop.name
+        self.rate_hz = float(conf.loop.rate_hz)
+        self.nmodes = controlled_modes(conf)
+        self._connect = connect
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._client = None
+        self._opened = 0.0
+        self.role, self.role_from = "unknown", ""
+        self.link = "connecting"  # connected | unreachable: <why> | connecting
+        self.last_error = ""  # the last failed poll (shown on the page), e.g. a query timeout
+        self.telemetry: dict[str, tuple[dict, float]] = {}  # proc -> (record, monotonic time received)
+        self.live: set[str] = set()
+        self.images: dict[str, tuple[int, dict, np.ndarray]] = {}  # view -> (version, header, frame)
+        self.rings = {n: ModalRing(int(RING_S * self.rate_hz)) for n in MODAL}
+        self.params: dict[tuple[str, str], Any] = {}
+        self.param_records: dict[tuple[str, str], dict] = {}
+        self.wanted_channels: dict[int, int] = {}  # DM channel -> pages showing it
+        self.dark: np.ndarray | None = None
+        self.calib: dict | None = None
+        self.regime: Regime | None = None
+        self.regime_cnt = 0  # frames of the current regime count from this counter on
+        self.closed_psd: Spectrum | None = None
+        self.open_psd: Spectrum | None = None
+        self.open_regime: Regime | None = None
+        self.psd_version = 0
+        self.stream_messages = 0
+        self.fluxes: np.ndarray | None = None  # port fluxes of the latest camera frame (dark subtracted)
+        from rtc.exp.dynamic import loop_latency
+        from rtc.optics.detector import spot_masks, spot_positions
+
+        self.spots = spot_positions(conf)  # (ports, 2) row, col: the lantern's outputs on the camera
+        self.masks = spot_masks(conf)
+        self.tau_s, self.tau_from = loop_latency(conf)  # the appendix-B model's latency
+        self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
+
+    # ------------------------------------------------------------------ life
+    def start(self) -> "Hub":
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._drop_client()
+
+    def _drop_client(self) -> None:
+        client, self._client = self._client, None
+        if client is not None:
+            try:
+                client.close()
+            except Exception:
+                pass
+
+    def _open(self) -> bool:
+        try:
+            client = access.open_client(self.conf, self._connect)
+        except Exception as exc:
+            with self.lock:
+                self.link = f"unreachable: {exc}"
+            return False
+        self._subs = {"telemetry": client.subscribe_telemetry("*", capacity=256)}
+        for name in (*self.conf.dashboard.views, *MODAL):
+            self._subs[name] = client.subscribe_stream(name, capacity=256)
+        with self.lock:
+            self._client = client
+            self._opened = time.monotonic()
+            self.role, self.role_from = access.role(client)
+            self.link = "connected"
+        return True
+
+    def _run(self) -> None:
+        due: dict[str, float] = {}
+        while not self._stop.is_set():
+            if self._client is None and not self._open():
+                self._stop.wait(_RECONNECT_S)
+                continue
+            now = time.monotonic()
+            got = self._step("receive", self._drain) or 0
+            for what, every, fn in (("params", _PARAM_EVERY_S, self._poll_params),
+                                    ("live", _LIVE_EVERY_S, self._poll_live),
+                                    ("channels", _CHANNEL_EVERY_S, self._poll_channels),
+                                    ("dark", _DARK_EVERY_S, self._poll_dark),
+                                    ("psd", PSD_EVERY_S, self._update_psd)):
+                if now >= due.get(what, 0.0):
+                    due[what] = now + every
+                    self._step(what, fn)
+            if self._silent_for() > 3 * _RECONNECT_S:  # gateway gone (or restarted): a fresh session
+                self._drop_client()
+                with self.lock:
+                    self.link = "unreachable: no telemetry from the gateway"
+                continue
+            if not got:
+                self._stop.wait(0.02)
+
+    def _step(self, what: str, fn) -> Any:
+        """Run one part of the cycle; a failure (a query timing out on a busy machine, a bad message)
+        is kept in `last_error` and the cycle goes on: only silence means the gateway is gone."""
+        try:
+            return fn()
+        except Exception as exc:
+            with self.lock:
+                self.last_error = f"{what}: {type(exc).__name__}: {exc}"
+            return None
+
+    def _silent_for(self) -> float:
+        with self.lock:
+            newest = max((t for _, t in self.telemetry.values()), default=self._opened)
+        return time.monotonic() - max(newest, self._opened)
+
+    # ------------------------------------------------------------------ receiving
+    def _drain(self) -> int:
+        client, n = self._client, 0
+        sub = self._subs["telemetry"]
+        while (sample := sub.try_recv()) is not None:
+            rec = telemetry.decode(sample.payload.to_bytes())
+            with self.lock:
+                self.telemetry[rec["proc"]] = (rec, time.monotonic())
+            n += 1
+        for name in self.conf.dashboard.views:
+            while (sample := self._subs[name].try_recv()) is not None:
+                head, frames = client.decode_stream(sample)
+                self._put_image(name, head, frames[-1])
+                n += 1
+        for name in MODAL:
+            while (sample := self._subs[name].try_recv()) is not None:
+                head, frames = client.decode_stream(sample)
+                with self.lock:
+                    self.rings[name].append(int(head["first_cnt"]), frames.reshape(len(frames), -1))
+                    self.stream_messages += 1
+                n += 1
+        return n
+
+    def _put_image(self, name: str, head: dict, frame: np.ndarray) -> None:
+        frame = np.array(frame, np.float32)
+        flux = None
+        if name == "wfsim":
+            from rtc.frame.wfs import extract_ports
+
+            flux = extract_ports(self.masks, frame, self.dark)
+        with self.lock:
+            version = self.images.get(name, (0,))[0] + 1
+            self.images[name] = (version, head, frame)
+            if flux is not None:
+                self.fluxes = flux
+
+    def _poll_params(self) -> None:
+        client = self._client
+        recs = {}
+        for name in CTRL_PARAMS:
+            try:
+                recs[("ctrl", name)] = client.get("ctrl", name)
+            except Exception:
+                pass
+        for proc, name in HELPER_PARAMS:
+            if proc in self.live:
+                try:
+                    recs[(proc, name)] = client.get(proc, name)
+                except Exception:
+                    pass
+        calib = None
+        try:
+            calib = client.action_status("calib")
+        except Exception:
+            pass
+        with self.lock:
+            self.param_records.update(recs)
+            for key, rec in recs.items():
+                self.params[key] = rec["value"]
+            for proc, name in HELPER_PARAMS:
+                if proc not in self.live:
+                    self.params.pop((proc, name), None)
+            self.calib = calib
+            self._track_regime()
+
+    def _poll_live(self) -> None:
+        live = set(self._client.live())
+        with self.lock:
+            self.live = live
+
+    def _poll_channels(self) -> None:
+        with self.lock:
+            wanted = [c for c, n in self.wanted_channels.items() if n > 0]
+        for ch in wanted:
+            name = f"dmdisp{ch:02d}"
+            try:
+                head, frame = self._client.view(name)
+            except Exception:
+                continue
+            self._put_image(name, head, frame)
+
+    def _poll_dark(self) -> None:
+        try:
+            _, frame = self._client.view("wfsdark")
+        except Exception:
+            return
+        with self.lock:
+            self.dark = np.array(frame, np.float64)
+
+    # ------------------------------------------------------------------ PSDs
+    def _track_regime(self) -> None:
+        """(Under the lock.) A change of loop state, gain, leak or disturbance starts a new regime."""
+        p = self.params
+        if ("ctrl", "loop") not in p:
+            return
+        closed = bool(p[("ctrl", "loop")]) and self._ctrl_state() == "running"
+        regime = Regime(closed, float(p[("ctrl", "gain")]), float(p[("ctrl", "leak")]),
+                        tuple(p[("ctrl", "mode_gain")]), tuple(p[("ctrl", "mode_leak")]),
+                        bool(p.get(("disturb", "on"), False)) and "disturb" in self.live)
+        if regime != self.regime:
+            self.regime = regime
+            self.regime_cnt = self.rings["modeval"].last_cnt + int(SETTLE_S * self.rate_hz)
+            self.closed_psd = None
+
+    def _ctrl_state(self) -> str:
+        rec = self.telemetry.get("ctrl")
+        return rec[0].get("state", "") if rec else ""
+
+    def _update_psd(self) -> None:
+        with self.lock:
+            if self.regime is None:
+                return
+            cnt, vals = self.rings["modeval"].run(self.regime_cnt)
+            regime = self.regime
+        spec = spectrum(cnt, vals, self.rate_hz, PSD_NPERSEG, int(PSD_MAX_S * self.rate_hz))
+        if spec is None:
+            return
+        with self.lock:
+            if regime != self.regime:
+                return
+            if regime.closed:
+                self.closed_psd = spec
+            else:  # open loop: the reference of the rejection (kept when the loop closes)
+                self.open_psd, self.open_regime = spec, regime
+            self.psd_version += 1
+
+    # ------------------------------------------------------------------ for the pages
+    def want_channel(self, channel: int, delta: int) -> None:
+        """A page starts (+1) or stops (-1) showing DM channel `channel`."""
+        with self.lock:
+            self.wanted_channels[channel] = max(0, self.wanted_channels.get(channel, 0) + delta)
+
+    def client(self):
+        """The current client, or raise if the gateway is unreachable."""
+        client = self._client
+        if client is None:
+            from rtc.gateway.errors import UnreachableError
+
+            raise UnreachableError(f"the gateway of loop {self.loop} is unreachable ({self.link})")
+        return client
+
+    def set(self, proc: str, name: str, value: Any) -> dict:
+        """`Client.set` (validated by the gateway: the same path as ``rtc set``); the applied record."""
+        rec = self.client().set(proc, name, value)
+        with self.lock:
+            self.params[(proc, name)] = rec["value"]
+            self.param_records[(proc, name)] = rec
+            self._track_regime()
+        return rec
+
+    def action(self, name: str, **args: Any) -> dict:
+        """`Client.action`: an action on the RTC machine; its status record."""
+        return self.client().action(name, **args)

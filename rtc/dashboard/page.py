@@ -1,0 +1,525 @@
+"""One dashboard page (a Bokeh document): what the hub knows, drawn and refreshed at 10 Hz.
+
+Every page reads the server's one `Hub` and never talks to zenoh itself; its controls call
+`Hub.set` (the gateway's validated parameter path, as ``rtc set``) and `Hub.action` in a worker
+thread, and show the answer, or the refusal and its reason, in the message line. Widgets carry
+CSS classes ``dash-*`` (the browser tests find them by those).
+"""
+
+from __future__ import annotations
+
+import html
+import time
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from typing import Any
+
+import numpy as np
+from bokeh.layouts import column, row
+from bokeh.models import (Button, ColorBar, ColumnDataSource, DataRange1d, Div, LabelSet, LinearColorMapper,
+                          Range1d, Select, TextInput)
+from bokeh.palettes import Category10_10, Greys256, RdBu11, interp_palette
+from bokeh.plotting import figure
+
+from rtc.cli.params import parse_value
+from rtc.dashboard import access
+from rtc.dashboard.analysis import measured_rejection, model_rejection
+from rtc.dashboard.hub import MODAL, STALE_S, Hub
+
+__all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
+
+PERIOD_MS = 100  # page refresh (telemetry comes at 10 Hz)
+STRIP_S = 5.0  # s shown by the strip charts
+STRIP_BIN_FRAMES = 20  # frames averaged per strip-chart point (50 points/s at 1 kHz)
+CHANNELS = {0: "flat", 1: "loop (ctrl)", 2: "injection", 3: "disturbance", 4: "calibration probe",
+            5: "free", 6: "free", 7: "free"}
+_COLOURS = {"running": "#1a7f37", "closed": "#1a7f37", "open": "#0969da", "waiting": "#bf8700",
+            "held": "#d4670a", "starting": "#6e7781", "error": "#cf222e", "stopped": "#cf222e",
+            "watchdog": "#cf222e", "dead": "#cf222e", "silent": "#cf222e"}
+_DIVERGING = interp_palette(RdBu11[::-1], 256)  # blue negative, red positive
+_EXECUTOR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dash-control")
+_CSS = """<style>
+table.dash {border-collapse: collapse; font: 13px monospace;}
+table.dash td, table.dash th {padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: right;}
+table.dash td:first-child, table.dash th:first-child {text-align: left;}
+.badge {color: white; padding: 1px 6px; border-radius: 3px; font-weight: bold;}
+</style>"""
+
+
+def state_view(proc: str, rec: dict | None, age: float | None, token: bool) -> tuple[str, str]:
+    """(label, colour key) of a process at a glance: closed/open for ctrl, watchdog, held, silent, dead."""
+    if rec is None:
+        return ("no telemetry", "silent") if token else ("dead", "dead")
+    if age is not None and age > STALE_S:
+        return f"stopped (silent {age:.1f} s)", "silent"
+    if not rec.get("alive") or not token:
+        return "dead", "dead"
+    state, reason = rec.get("state", "?"), rec.get("reason") or ""
+    if "watchdog" in reason:
+        return "WATCHDOG (opened)", "watchdog"
+    if proc == "ctrl" and state in ("running", "open"):
+        return ("closed", "closed") if state == "running" else ("open", "open")
+    return state, state if state in _COLOURS else "starting"
+
+
+def _num(v: Any, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _badge(text: str, key: str) -> str:
+    return f'<span class="badge" style="background:{_COLOURS.get(key, "#6e7781")}">{html.escape(text)}</span>'
+
+
+class Page:
+    """The widgets and figures of one document, and their refresh."""
+
+    def __init__(self, hub: Hub, doc: Any):
+        self.hub, self.doc, self.conf = hub, doc, hub.conf
+        conf = self.conf
+        self.stroke = float(conf.optics.dm.stroke_um)
+        self.tau_s, self.tau_from = hub.tau_s, hub.tau_from
+        self.spots = hub.spots
+        self.nports = len(self.spots)
+        self._seen: dict[str, int] = {}
+        self._strip_cnt = {n: 0 for n in MODAL}
+        self._psd_version = -1
+        self._channel = 1
+        self._quiet = False  # set while the page itself rewrites an input box
+        self._html: dict[str, str] = {}
+        hub.want_channel(self._channel, +1)
+        self.root = column(self._header(), self._procs(), row(self._wfs(), self._dm()),
+                           row(self._strips(), self._spectra()), self._controls())
+        doc.add_root(self.root)
+        doc.title = f"plwfs-rtc {hub.loop}"
+        doc.add_periodic_callback(self.tick, PERIOD_MS)
+        doc.on_session_destroyed(lambda ctx: hub.want_channel(self._channel, -1))
+
+    # ------------------------------------------------------------------ layout
+    def _header(self):
+        self.header = Div(text="", css_classes=["dash-header"], width=900)
+        self.residual = Div(text="", css_classes=["dash-residual"], width=300)
+        return row(self.header, self.residual)
+
+    def _procs(self):
+        self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300)
+        return self.proc_div
+
+    def _image_fig(self, title: str, h: int, w: int, mapper, css: str, units: str):
+        fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
+                     tools="hover,reset,save", toolbar_location="right", match_aspect=True,
+                     css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, "@image")])
+        src = ColumnDataSource({"image": [np.zeros((h, w), np.float32)]})
+        fig.image(image="image", x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=src)  # row 0 at the top
+        fig.add_layout(ColorBar(color_mapper=mapper, title=units, width=10), "right")
+        return fig, src
+
+    def _wfs(self):
+        h, w = (int(v) for v in self.conf.optics.detector.shape)
+        self.wfs_mapper = LinearColorMapper(palette=Greys256, low=0, high=1)
+        fig, self.wfs_src = self._image_fig("WFS camera (ADU) and the lantern's ports", h, w, self.wfs_mapper,
+                                            "dash-wfs", "ADU")
+        sigma = float(self.conf.optics.detector.spot_sigma_px)
+        ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5,
+                                  "label": [str(k) for k in range(self.nports)]})
+        fig.circle(x="x", y="y", radius=2.5 * sigma, fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
+        fig.add_layout(LabelSet(x="x", y="y", text="label", source=ports, text_color="#ff8080", text_font_size="8pt",
+                                x_offset=4, y_offset=4))
+        self.flux_src = ColumnDataSource({"port": list(range(self.nports)), "flux": [0.0] * self.nports})
+        ff = figure(title="port fluxes (photo-electrons, dark subtracted)", width=360, height=340,
+                    tools="hover,save", toolbar_location="right", css_classes=["dash-flux"],
+                    tooltips=[("port", "@port"), ("flux", "@flux{0.0}")])
+        ff.vbar(x="port", top="flux", width=0.8, source=self.flux_src, color="#d4670a")
+        ff.xaxis.axis_label = "port"
+        return row(fig, ff)
+
+    def _dm(self):
+        n = int(self.conf.optics.dm.actuators)
+        s = self.stroke
+        # colour scales symmetric about 0 and fitted to each map (a 10 nm shape on a 1 um stroke shows);
+        # the stroke limits are in the titles and the peak line
+        self.dm_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
+        self.ch_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
+        tot, self.dm_src = self._image_fig(f"DM total (um; stroke +-{s:g} um)", n, n, self.dm_mapper, "dash-dm", "um")
+        ch, self.ch_src = self._image_fig("DM channel", n, n, self.ch_mapper, "dash-dmch", "um")
+        self.tot_fig, self.ch_fig = tot, ch
+        self.channel_select = Select(title="DM channel", value=f"{self._channel:02d}", width=200,
+                                     options=[(f"{c:02d}", f"{c:02d} {what}") for c, what in CHANNELS.items()],
+                                     css_classes=["dash-channel"])
+        self.channel_select.on_change("value", self._on_channel)
+        self.dm_info = Div(text="", css_classes=["dash-dminfo"], width=300)
+        return column(row(tot, ch), row(self.channel_select, self.dm_info))
+
+    def _strip(self, title: str, y_label: str, css: str, columns: list[str]):
+        fig = figure(title=title, width=420, height=230, x_range=DataRange1d(follow="end", follow_interval=STRIP_S,
+                                                                             range_padding=0),
+                     tools="save,reset", css_classes=[css])
+        src = ColumnDataSource({"t": [], **{c: [] for c in columns}})
+        for k, c in enumerate(columns):
+            legend = {"legend_label": c} if len(columns) > 1 else {}
+            fig.line(x="t", y=c, source=src, color=Category10_10[k % 10], **legend)
+        fig.xaxis.axis_label = "s (camera clock)"
+        fig.yaxis.axis_label = y_label
+        if len(columns) > 1:
+            fig.legend.location, fig.legend.label_text_font_size = "top_left", "7pt"
+            fig.legend.orientation = "horizontal"
+        return fig, src
+
+    def _strips(self):
+        cols = [f"m{k}" for k in range(self.hub.nmodes)]
+        self.strip_figs, self.strip_srcs = {}, {}
+        for name, what in (("modeval", "modal residual (modeval)"), ("modecmd", "modal command (modecmd)")):
+            fig, src = self._strip(what, "rad", f"dash-{name}", cols)
+            self.strip_figs[name], self.strip_srcs[name] = fig, src
+        self.rms_fig, self.rms_src = self._strip("residual RMS (modeval)", "rad RMS", "dash-rms", ["rms"])
+        return column(self.strip_figs["modeval"], self.strip_figs["modecmd"], self.rms_fig)
+
+    def _spectra(self):
+        self.psd_mode = Select(title="PSD of", value="mean", width=200, css_classes=["dash-psdmode"],
+                               options=[("mean", "mean of the modes")] + [(str(k), f"mode {k}")
+                                                                          for k in range(self.hub.nmodes)])
+        self.psd_mode.on_change("value", lambda attr, old, new: self._draw_psd(force=True))
+        self.psd_src = ColumnDataSource({"f": [], "closed": [], "open": []})
+        self.rej_src = ColumnDataSource({"f": [], "measured": [], "model": []})
+        pf = figure(title="closed-loop modal PSD (modeval)", width=460, height=330, x_axis_type="log",
+                    y_axis_type="log", tools="save,reset,hover", css_classes=["dash-psd"])
+        pf.line("f", "closed", source=self.psd_src, color="#1a7f37", legend_label="this regime")
+        pf.line("f", "open", source=self.psd_src, color="#6e7781", legend_label="open loop (last)")
+        pf.xaxis.axis_label, pf.yaxis.axis_label = "Hz", "rad^2/Hz"
+        rf = figure(title="rejection |h_rej|^2 = PSD closed / PSD open", width=460, height=330, x_axis_type="log",
+                    y_axis_type="log", tools="save,reset,hover", css_classes=["dash-rej"])
+        rf.line("f", "measured", source=self.rej_src, color="#d4670a", legend_label="measured")
+        rf.line("f", "model", source=self.rej_src, color="black", line_dash="dashed", legend_label="model (app. B)")
+        rf.xaxis.axis_label = "Hz"
+        for f in (pf, rf):
+            f.legend.location, f.legend.label_text_font_size = "bottom_left", "8pt"
+        self.psd_info = Div(text="waiting for a few seconds of modal telemetry ...", width=460, css_classes=["dash-psdinfo"])
+        return column(self.psd_mode, pf, rf, self.psd_info)
+
+    def _controls(self):
+        b = {}
+        for key, label, kind in (("close", "close loop", "success"), ("open", "open loop", "primary"),
+                                 ("zero", "zero integrator", "warning"), ("inject", "inject", "default"),
+                                 ("clear", "clear channel 02", "default"), ("dist_on", "start disturbance", "default"),
+                                 ("dist_off", "stop disturbance", "default"), ("record", "start recording", "default"),
+                                 ("calib", "run calibration", "danger")):
+            b[key] = Button(label=label, button_type=kind, width=150, css_classes=[f"dash-{key}"])
+        b["close"].on_click(lambda: self._do("close loop", self.hub.set, "ctrl", "loop", True))
+        b["open"].on_click(lambda: self._do("open loop", self.hub.set, "ctrl", "loop", False))
+        b["zero"].on_click(lambda: self._do("zero integrator", self.hub.set, "ctrl", "zero", True))
+        b["inject"].on_click(self._on_inject)
+        b["clear"].on_click(lambda: self._do("clear channel 02", self.hub.action, "clear"))
+        b["dist_on"].on_click(lambda: self._do("start disturbance", self._disturb, True))
+        b["dist_off"].on_click(lambda: self._do("stop disturbance", self._disturb, False))
+        b["record"].on_click(lambda: self._do("start recording", self._record))
+        b["calib"].on_click(lambda: self._do("run calibration", self.hub.action, "calib"))
+        self.buttons = b
+        self.inputs = {}
+        for key, title in (("gain", "gain"), ("leak", "leak"), ("mode_gain", "mode gain x"),
+                           ("mode_leak", "mode leak x"), ("amplitude", "amplitude (rad RMS)")):
+            box = TextInput(title=title, value="", width=150, css_classes=[f"dash-{key}"])
+            box.on_change("value", partial(self._on_box, key))
+            self.inputs[key] = box
+        self.inputs["amplitude"].value = "0.1"
+        self.mode_select = Select(title="mode", value="0", width=90, css_classes=["dash-mode"],
+                                  options=[str(k) for k in range(self.hub.nmodes)])
+        self.mode_select.on_change("value", lambda attr, old, new: self._refresh_boxes(force=True))
+        self.noll_select = Select(title="Zernike (Noll)", value="2", width=120, css_classes=["dash-noll"],
+                                  options=[str(k) for k in range(2, 22)])
+        self.msg = Div(text='<span id="msg">ready</span>', width=900, css_classes=["dash-msg"])
+        self.calib_div = Div(text="", width=420, css_classes=["dash-calibprog"])
+        self.role_div = Div(text="", width=400, css_classes=["dash-role"])
+        return column(
+            Div(text="<b>controls</b> (each through the gateway's validated parameter path, as <tt>rtc set</tt>)"),
+            row(b["close"], b["open"], b["zero"], self.inputs["gain"], self.inputs["leak"]),
+            row(self.mode_select, self.inputs["mode_gain"], self.inputs["mode_leak"], self.noll_select,
+                self.inputs["amplitude"], b["inject"], b["clear"]),
+            row(b["dist_on"], b["dist_off"], b["record"], b["calib"], self.calib_div),
+            self.msg, self.role_div)
+
+    # ------------------------------------------------------------------ controls
+    def _controls_enabled(self, enabled: bool) -> None:
+        for w in [*self.buttons.values(), *self.inputs.values(), self.mode_select, self.noll_select]:
+            if w.disabled == enabled:
+                w.disabled = not enabled
+
+    def _show(self, text: str, ok: bool) -> None:
+        colour = "#1a7f37" if ok else "#cf222e"
+        cls = "ok" if ok else "refused"
+        self.msg.text = f'<span id="msg" class="{cls}" style="color:{colour}">{html.escape(text)}</span>'
+
+    def _do(self, what: str, fn, *args, after=None) -> None:
+        """Run a control in a worker thread; show its answer or refusal on this page."""
+        if not access.may_act(self.hub.role):
+            self._show(f"{what}: refused: role {self.hub.role} may not act", False)
+            return
+        self._show(f"{what} ...", True)
+
+        def work():
+            try:
+                out = fn(*args)
+                text, ok = f"{what}: {self._describe(out)}", True
+            except Exception as exc:
+                text, ok = f"{what}: refused: {exc}", False
+            self.doc.add_next_tick_callback(partial(self._done, text, ok, after))
+        _EXECUTOR.submit(work)
+
+    def _done(self, text: str, ok: bool, after) -> None:
+        self._show(text, ok)
+        if after is not None:
+            after(ok)
+
+    @staticmethod
+    def _describe(out: Any) -> str:
+        if isinstance(out, dict) and "value" in out and "name" in out:
+            return f"{out['name']} = {out['value']}"
+        if isinstance(out, dict) and "state" in out:
+            return f"{out['state']} {out.get('message') or ''}".strip()
+        return str(out)
+
+    def _on_box(self, key: str, attr, old, new) -> None:
+        if self._quiet or key == "amplitude" or new.strip() == "":
+            return
+        try:
+            value = parse_value(new.strip())  # what `rtc set` does with its VALUE
+        except Exception as exc:
+            self._show(f"{key}: refused: {exc}", False)
+            self._refresh_boxes(force=True)
+            return
+        if key in ("gain", "leak"):
+            self._do(f"set ctrl.{key}", self.hub.set, "ctrl", key, value, after=lambda ok: self._refresh_boxes(force=True))
+        else:
+            k = int(self.mode_select.value)
+            vec = list(self.hub.params.get(("ctrl", key)) or [])
+            if k >= len(vec):
+                self._show(f"{key}: refused: ctrl.{key} is not known yet", False)
+                return
+            vec[k] = value
+            self._do(f"set ctrl.{key}[{k}]", self.hub.set, "ctrl", key, vec,
+                     after=lambda ok: self._refresh_boxes(force=True))
+
+    def _on_inject(self) -> None:
+        try:
+            amp = float(self.inputs["amplitude"].value)
+        except ValueError:
+            self._show(f"inject: refused: amplitude {self.inputs['amplitude'].value!r} is not a number", False)
+            return
+        self._do("inject", self.hub.action, "inject", mode=int(self.noll_select.value), amplitude=amp)
+
+    def _disturb(self, on: bool) -> dict:
+        if "disturb" in self.hub.live:
+            return self.hub.set("disturb", "on", on)
+        if not on:
+            return {"state": "done", "message": "the disturbance is not running"}
+        return self.hub.action("start", proc="disturb")
+
+    def _record(self) -> dict:
+        if "logger" not in self.hub.live:
+            self.hub.action("start", proc="logger")
+            deadline = time.monotonic() + 10.0
+            while "logger" not in self.hub.client().live() and time.monotonic() < deadline:
+                time.sleep(0.1)
+        rec = self.hub.set("logger", "record", True)
+        return {"state": "recording", "message": f"{rec['name']} = {rec['value']} (files under the run folder's rec/)"}
+
+    def _on_channel(self, attr, old, new) -> None:
+        self.hub.want_channel(self._channel, -1)
+        self._channel = int(new)
+        self.hub.want_channel(self._channel, +1)
+        self._seen.pop(f"dmdisp{self._channel:02d}", None)
+
+    def _refresh_boxes(self, force: bool = False) -> None:
+        """Show the current values in the boxes the user is not typing in (all of them when forced)."""
+        p = self.hub.params
+        k = int(self.mode_select.value)
+        want = {"gain": p.get(("ctrl", "gain")), "leak": p.get(("ctrl", "leak"))}
+        for key in ("mode_gain", "mode_leak"):
+            vec = p.get(("ctrl", key))
+            want[key] = vec[k] if vec is not None and k < len(vec) else None
+        self._quiet = True
+        try:
+            for key, v in want.items():
+                box = self.inputs[key]
+                text = "" if v is None else f"{v:.6g}"
+                box.title = f"{key.replace('_', ' ')} (now {text or '?'})"
+                if force or box.value == "":
+                    box.value = text
+        finally:
+            self._quiet = False
+
+    # ------------------------------------------------------------------ refresh
+    def _set_html(self, div: Div, key: str, text: str) -> None:
+        if self._html.get(key) != text:
+            self._html[key] = text
+            div.text = text
+
+    def tick(self) -> None:
+        hub = self.hub
+        now = time.monotonic()
+        with hub.lock:
+            tele = {p: (dict(r), now - t) for p, (r, t) in hub.telemetry.items()}
+            live, link, role, role_from = set(hub.live), hub.link, hub.role, hub.role_from
+            images = dict(hub.images)
+            calib = hub.calib
+            fluxes = hub.fluxes
+        self._draw_header(tele, live, link, role, role_from)
+        self._draw_procs(tele, live)
+        self._draw_images(images, fluxes)
+        self._draw_strips()
+        self._draw_psd()
+        self._draw_calib(calib)
+        self._controls_enabled(access.may_act(role) and link == "connected")
+        self._refresh_boxes()
+
+    def _draw_header(self, tele, live, link, role, role_from) -> None:
+        ages = [age for _, age in tele.values()]
+        newest = min(ages) if ages else None
+        rt = [p for p in ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")]
+        running = [p for p in rt if p in tele and tele[p][1] <= STALE_S and tele[p][0].get("alive") and p in live]
+        if link != "connected" and (newest is None or newest > STALE_S):
+            banner, key = f"STOPPED: gateway unreachable ({link})", "stopped"
+        elif newest is None:
+            banner, key = "waiting for telemetry ...", "starting"
+        elif newest > STALE_S:
+            banner, key = f"STOPPED: no telemetry for {newest:.1f} s", "stopped"
+        elif len(running) < len(rt):
+            missing = ", ".join(p for p in rt if p not in running)
+            banner, key = f"LOOP STOPPED: {missing} not running", "stopped"
+        else:
+            ctrl = state_view("ctrl", tele["ctrl"][0], tele["ctrl"][1], True)[0]
+            banner, key = f"LIVE: loop {ctrl}", "running"
+        role_text = (f"role <b>{html.escape(role)}</b> ({html.escape(role_from)})"
+                     + ("" if access.may_act(role) else ": controls disabled"))
+        text = (f'{_CSS}<span style="font-size:20px">plwfs-rtc &mdash; loop <b id="loopname">{html.escape(self.hub.loop)}'
+                f'</b></span> &nbsp; <span id="banner" data-state="{key}">{_badge(banner, key)}</span>'
+                f' &nbsp; <span id="role">{role_text}</span>')
+        self._set_html(self.header, "header", text)
+        res = tele.get("ctrl", ({}, 0))[0].get("extra", {}).get("residual_rms")
+        self._set_html(self.residual, "residual", f"residual (ctrl) {_num(res, '.4f')} rad RMS")
+
+    def _draw_procs(self, tele, live) -> None:
+        head = ("process", "state", "Hz", "iter us med/p99/max", "missed", "latency ms", "frames", "age s", "reason")
+        rows = []
+        for proc in sorted(set(tele) | live):
+            rec, age = tele.get(proc, (None, None))
+            label, key = state_view(proc, rec, age, proc in live)
+            rec = rec or {}
+            lat = rec.get("latency_ms", (rec.get("extra") or {}).get("latency_ms"))
+            iters = "/".join(_num(rec.get(k)) for k in ("iter_us_median", "iter_us_p99", "iter_us_max"))
+            cells = (_num(rec.get("rate_hz")), iters, str(rec.get("missed_frames", "-")), _num(lat, ".2f"),
+                     str(rec.get("loop_count", "-")), _num(age, ".1f"), html.escape(rec.get("reason") or ""))
+            rows.append(f'<tr data-proc="{proc}" data-state="{key}"><td>{proc}</td><td>{_badge(label, key)}</td>'
+                        + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+        text = (f'<table class="dash" id="procs"><tr>{"".join(f"<th>{h}</th>" for h in head)}</tr>'
+                + "".join(rows) + "</table>")
+        self._set_html(self.proc_div, "procs", _CSS + text)
+
+    def _draw_images(self, images, fluxes) -> None:
+        got = images.get("wfsim")
+        if got is not None and self._seen.get("wfsim") != got[0]:
+            self._seen["wfsim"] = got[0]
+            frame = got[2]
+            self.wfs_src.data = {"image": [frame]}
+            lo, hi = float(np.percentile(frame, 1)), float(frame.max())
+            self.wfs_mapper.update(low=lo, high=max(hi, lo + 1e-6))
+            if fluxes is not None:
+                self.flux_src.data = {"port": list(range(self.nports)), "flux": [float(v) for v in fluxes]}
+        got = images.get("dmdisp")
+        if got is not None and self._seen.get("dmdisp") != got[0]:
+            self._seen["dmdisp"] = got[0]
+            self.dm_src.data = {"image": [got[2]]}
+            peak = float(np.abs(got[2]).max())
+            self.dm_mapper.update(low=-max(peak, 1e-4), high=max(peak, 1e-4))
+            self.tot_fig.title.text = f"DM total, um (colour +-{peak:.3g}; stroke +-{self.stroke:g})"
+            warn = peak > 0.8 * self.stroke
+            self._set_html(self.dm_info, "dminfo",
+                           f'<span id="dmpeak" style="color:{"#cf222e" if warn else "black"}">DM peak {peak:.3f} um '
+                           f'of the stroke +-{self.stroke:g} um</span>')
+        name = f"dmdisp{self._channel:02d}"
+        got = images.get(name)
+        if got is not None and self._seen.get(name) != got[0]:
+            self._seen[name] = got[0]
+            self.ch_src.data = {"image": [got[2]]}
+            peak = float(np.abs(got[2]).max())
+            self.ch_mapper.update(low=-max(peak, 1e-4), high=max(peak, 1e-4))
+            self.ch_fig.title.text = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, peak {peak:.3g}"
+
+    def _draw_strips(self) -> None:
+        hub, rate = self.hub, self.hub.rate_hz
+        for name in MODAL:
+            with hub.lock:
+                ring = hub.rings[name]
+                cnt, vals = ring.binned_since(self._strip_cnt[name], STRIP_BIN_FRAMES)
+                if name == "modeval":
+                    _, sq = ring.binned_since(self._strip_cnt[name], STRIP_BIN_FRAMES, squares=True)
+            if not len(cnt):
+                continue
+            if self._strip_cnt[name] and cnt[0] - self._strip_cnt[name] > STRIP_S * rate:  # a long gap: start afresh
+                self.strip_srcs[name].data = {k: [] for k in self.strip_srcs[name].data}
+            self._strip_cnt[name] = int(cnt[-1])
+            t = (cnt / rate).tolist()
+            keep = int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10
+            new = {"t": t, **{f"m{k}": vals[:, k].tolist() for k in range(min(vals.shape[1], hub.nmodes))}}
+            self.strip_srcs[name].stream(new, rollover=keep)
+            if name == "modeval":
+                self.rms_src.stream({"t": t, "rms": np.sqrt(sq.sum(axis=1)).tolist()}, rollover=keep)
+
+    def _draw_psd(self, force: bool = False) -> None:
+        hub = self.hub
+        with hub.lock:
+            version, closed, open_, regime = hub.psd_version, hub.closed_psd, hub.open_psd, hub.regime
+            open_regime = hub.open_regime
+        if version == self._psd_version and not force:
+            return
+        self._psd_version = version
+        pick = self.psd_mode.value
+        sel = slice(None) if pick == "mean" else int(pick)
+
+        def curve(spec):
+            if spec is None:
+                return None
+            p = spec.p[1:, sel]
+            return p.mean(axis=1) if p.ndim == 2 else p
+
+        main = closed if closed is not None else (open_ if regime is not None and not regime.closed else None)
+        ref = curve(open_)
+        f = (main or open_).f[1:] if (main or open_) is not None else np.zeros(0)
+        c = curve(main)
+        self.psd_src.data = {"f": f.tolist(), "closed": (c if c is not None else np.full(len(f), np.nan)).tolist(),
+                             "open": (ref if ref is not None and len(ref) == len(f) else np.full(len(f), np.nan)).tolist()}
+        info = []
+        if regime is not None:
+            g = np.asarray(regime.mode_gain, float) * regime.gain
+            lk = np.asarray(regime.mode_leak, float) * regime.leak
+            gk, lk_ = (float(g.mean()), float(lk.mean())) if pick == "mean" else (float(g[int(pick)]), float(lk[int(pick)]))
+            state = "closed" if regime.closed else "open"
+            info.append(f"now: loop {state}, gain {gk:.3g}, leak {lk_:.4g}, tau {1e3 * self.tau_s:.2f} ms "
+                        f"({html.escape(self.tau_from)})")
+        if closed is not None and open_ is not None and regime is not None and regime.closed:
+            fr, ratio = measured_rejection(closed, open_)
+            r = ratio[:, sel]
+            r = r.mean(axis=1) if r.ndim == 2 else r
+            model = model_rejection(fr, gk, lk_, hub.rate_hz, self.tau_s)
+            self.rej_src.data = {"f": fr.tolist(), "measured": r.tolist(),
+                                 "model": (model if model is not None else np.full(len(fr), np.nan)).tolist()}
+            info.append(f"closed PSD from {closed.frames} frames; open-loop reference from {open_.frames} frames "
+                        f"(gain {open_regime.gain:g}, disturbance {'on' if open_regime.disturb else 'off'})")
+        else:
+            self.rej_src.data = {"f": [], "measured": [], "model": []}
+            info.append("rejection: needs an open-loop PSD (open the loop for a few seconds) and then a closed one")
+        self._set_html(self.psd_info, "psdinfo", "<br>".join(info))
+
+    def _draw_calib(self, calib: dict | None) -> None:
+        if not calib or calib.get("state") == "idle":
+            text = '<span id="calib">calibration: idle</span>'
+        else:
+            pct = 100 * float(calib.get("progress") or 0)
+            text = (f'<span id="calib" data-state="{calib["state"]}">calibration {calib["state"]}: {calib.get("step", "")} '
+                    f'{pct:.0f}% ({_num(calib.get("elapsed_s"))} s)</span>'
+                    f'<div style="width:300px;height:8px;background:#ddd"><div style="width:{pct:.0f}%;height:8px;'
+                    f'background:#0969da"></div></div><small>{html.escape(calib.get("message") or "")}</small>')
+        self._set_html(self.calib_div, "calib", text)
+
+
+def build(hub: Hub, doc: Any) -> None:
+    """Bokeh FunctionHandler body: make one page of `hub` in `doc`."""
+    Page(hub, doc)
