@@ -66,14 +66,17 @@ class Hub:
         The loop conf (loop name, gateway endpoint, credentials, streams, rate, geometry).
     connect : list of str, optional
         Zenoh endpoints (the gateway or a router) instead of the conf's ``zenoh.listen``.
+    viewer : bool
+        View only: the role is ``viewer`` whatever the session's (a wall display).
     """
 
-    def __init__(self, conf: Any, connect: list[str] | None = None):
+    def __init__(self, conf: Any, connect: list[str] | None = None, viewer: bool = False):
         self.conf = conf
         self.loop = conf.loop.name
         self.rate_hz = float(conf.loop.rate_hz)
         self.nmodes = controlled_modes(conf)
         self._connect = connect
+        self._viewer = viewer
         self.lock = threading.Lock()
         self._stop = threading.Event()
         self._client = None
@@ -137,7 +140,7 @@ class Hub:
         with self.lock:
             self._client = client
             self._opened = time.monotonic()
-            self.role, self.role_from = access.role(client)
+            self.role, self.role_from = ("viewer", "view-only dashboard (--viewer)") if self._viewer else access.role(client)
             self.link = "connected"
         return True
 

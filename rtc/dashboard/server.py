@@ -40,8 +40,11 @@ def url(host: str, port: int) -> str:
 
 
 def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None,
-          on_ready: Callable[[str], None] | None = None) -> int:
-    """Serve the dashboard of `conf`'s loop until SIGTERM/SIGINT; return the exit code."""
+          on_ready: Callable[[str], None] | None = None, viewer: bool = False) -> int:
+    """Serve the dashboard of `conf`'s loop until SIGTERM/SIGINT; return the exit code.
+
+    ``viewer``: a view-only dashboard (every control disabled), whatever the session's role.
+    """
     from bokeh.application import Application
     from bokeh.application.handlers.function import FunctionHandler
     from bokeh.server.server import Server
@@ -51,7 +54,7 @@ def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None
     from rtc.dashboard.page import build
 
     host, port = parse_listen(listen or conf.dashboard.listen)
-    hub = Hub(conf, connect).start()
+    hub = Hub(conf, connect, viewer=viewer).start()
     try:
         origins = ["*"] if host in ("0.0.0.0", "::", "") else [f"{host}:{port}"]
         if host in _LOOPBACK:
@@ -84,11 +87,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--listen", default=None, help="HOST:PORT of the web server (default the conf's dashboard.listen)")
     ap.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                     help="zenoh endpoint of the gateway or a router (default the conf's zenoh.listen); repeatable")
+    ap.add_argument("--viewer", action="store_true", help="view only: every control disabled")
     args = ap.parse_args(argv)
+    import faulthandler
+
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 PID` prints every thread's stack (a stuck page)
     from rtc import config
 
     try:
-        return serve(config.load(args.conf), args.listen, args.connect)
+        return serve(config.load(args.conf), args.listen, args.connect, viewer=args.viewer)
     except (RTCError, OSError) as exc:
         print(f"dashboard: {exc}", file=sys.stderr)
         return 1

@@ -104,7 +104,8 @@ def validate_args(action: str, payload: bytes) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError):
         raise GatewayError(f"action {action}: payload {payload[:60]!r} is not a JSON object") from None
     if not isinstance(obj, dict):
-        raise GatewayError(f"action {action}: payload must be a JSON object with keys {sorted(spec.args) or 'none'}")
+        raise GatewayError(f"action {action}: payload {obj!r:.60} is not a JSON object; it takes "
+                           f"{', '.join(spec.args) or 'no arguments'}")
     missing, unknown = sorted(set(spec.args) - set(obj)), sorted(set(obj) - set(spec.args))
     if missing or unknown:
         what = f"missing {', '.join(missing)}" if missing else f"unknown key {unknown[0]!r}"

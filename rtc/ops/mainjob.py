@@ -58,7 +58,7 @@ def _panel(conf, before: float, now: float, rows, t_closed: float):
     return Group(status_table(conf, rows), text)
 
 
-def run(conf, seconds: float | None, inject: str) -> int:
+def run(conf, seconds: float | None, inject: str, dashboard: bool = False) -> int:
     from rich.console import Console
     from rich.live import Live
 
@@ -69,10 +69,16 @@ def run(conf, seconds: float | None, inject: str) -> int:
     amps = parse_modes(inject)
     console.print(f"starting loop {conf.loop.name} ({conf.path}) ...")
     runctl.start(conf)
+    dash = None
     stop = {"now": False}
     signal.signal(signal.SIGINT, lambda *a: stop.update(now=True))
     signal.signal(signal.SIGTERM, lambda *a: stop.update(now=True))
     try:
+        if dashboard:  # the live page (docs/dashboard.md), a zenoh client of the gateway just started
+            from rtc.dashboard import launch
+
+            dash, url = launch.start(conf)
+            console.print(f"dashboard at {url}")
         model = optics.load_model(conf)
         console.print(_calibrate(conf, model))
         zern = optics.modes.zernike(model, max(amps) - 1)
@@ -93,6 +99,10 @@ def run(conf, seconds: float | None, inject: str) -> int:
         dm.close()
     finally:
         console.print("stopping ...")
+        if dash is not None:
+            from rtc.dashboard import launch
+
+            launch.stop(dash)
         runctl.stop(conf, quiet=True)
     console.print(f"loop {conf.loop.name} stopped; nothing left behind")
     return 0
@@ -104,9 +114,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="stop after this long (default: Ctrl-C)")
     ap.add_argument("--inject", default=f"2:{0.3 / np.sqrt(2):.4f},4:{0.3 / np.sqrt(2):.4f}",
                     help="static Zernike injection on channel 02, NOLL:RAD,... (default tilt + defocus)")
+    ap.add_argument("--dashboard", action="store_true", help="also serve the live dashboard (docs/dashboard.md)")
     args = ap.parse_args(argv)
     try:
-        return run(config.load(args.conf), args.seconds, args.inject)
+        return run(config.load(args.conf), args.seconds, args.inject, dashboard=args.dashboard)
     except (RTCError, ValueError) as exc:
         print(f"run: error: {exc}", file=sys.stderr)
         return 2

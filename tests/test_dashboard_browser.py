@@ -1,0 +1,162 @@
+"""The dashboard in a real headless browser (Debian's chromium via playwright) on a real loop.
+
+One loop (the RT processes and the gateway, synthetic calibration) and one dashboard serve the
+tests of this module, in order: the page loads with the loop's name and asks nothing of any
+address but its own; "close loop" closes ctrl (checked with the CLI's client); a gain of 5 is
+refused on the page and the gain stays; an injection and the disturbance started from the page
+reach the DM, and the camera image and the DM map change between two screenshots a second
+apart; a view-only dashboard has its controls disabled; a stopped loop shows as stopped.
+
+``PLWFS_DASH_SHOTS=docs/figures`` also writes the screenshots of the docs there
+(dashboard_open.png, dashboard_closed.png, dashboard_dynamic.png).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from dashtools import browser, dashboard, free_port, open_page, skip_reason, wait_text
+from looptools import RT_PROCS, make_conf, running_loop, wait_for
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(1800)]
+
+_WHY = skip_reason()
+if _WHY:
+    pytest.skip(f"browser tests skipped: {_WHY}", allow_module_level=True)
+
+
+class Bench:
+    """What the tests share: the conf, a client, the page, the requests it made, the shots folder."""
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    from rtc.calib.products import load_into_loop
+    from rtc.calib.synthetic import synthetic_calibration
+    from rtc.gateway import Client, client_endpoint
+
+    tmp = tmp_path_factory.mktemp("dash")
+    # time-shared RT processes: on a loaded 2-core machine the page and the browser get the CPU too
+    conf = make_conf(tmp, overrides={"dashboard.listen": f"127.0.0.1:{free_port()}", "loop.rt_priority": 0})
+    with running_loop(tmp, conf=conf, procs=(*RT_PROCS, "gateway")):
+        load_into_loop(conf, synthetic_calibration(conf))
+        with dashboard(conf) as url, browser() as b, Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)],
+                                                             timeout=5.0) as client:
+            t = Bench()
+            t.conf, t.url, t.browser, t.client, t.requests = conf, url, b, client, []
+            t.page = open_page(b, url, t.requests)
+            t.shots = Path(os.environ.get("PLWFS_DASH_SHOTS", "")) if os.environ.get("PLWFS_DASH_SHOTS") else None
+            t.tmp = tmp
+            yield t
+
+
+def _shot(t: Bench, name: str) -> Path:
+    path = t.tmp / name
+    t.page.screenshot(path=str(path), full_page=True)
+    if t.shots is not None:
+        t.shots.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, t.shots / name)
+    return path
+
+
+def _live(t: Bench, what: str) -> str:
+    return wait_text(t.page, "#banner", lambda s: s.startswith("LIVE") and what in s, 60, f"the banner to say LIVE ({what})")
+
+
+def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
+    t = bench
+    assert t.page.locator("#loopname").inner_text() == t.conf.loop.name
+    assert t.page.title() == f"plwfs-rtc {t.conf.loop.name}"
+    _live(t, "loop open")
+    wait_text(t.page, "#procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the table")
+    time.sleep(3)  # strip charts and PSD fill in
+    _shot(t, "dashboard_open.png")
+    host = t.url.split("//")[1].split("/")[0]
+    assert t.requests, "the page made no request at all"
+    foreign = [u for u in t.requests if u.split("//")[1].split("/")[0] != host]
+    assert not foreign, f"requests left {host}: {foreign[:5]}"
+    assert any("/static/js/bokeh" in u for u in t.requests), "BokehJS was not served by the dashboard itself"
+
+
+def test_close_loop_button_closes_ctrl(bench):
+    t = bench
+    assert t.client.get("ctrl", "loop")["value"] is False
+    t.page.locator(".dash-close button").click()
+    wait_for(lambda: t.client.status()["ctrl"]["state"] == "running" and t.client.get("ctrl", "loop")["value"],
+             60, "ctrl closed (state running, loop true) after the click")
+    _live(t, "loop closed")
+    wait_text(t.page, "#msg", lambda s: "loop = True" in s, 30, "the page to confirm the set")
+
+
+def test_gain_of_5_is_refused_and_the_gain_stays(bench):
+    t = bench
+    before = t.client.get("ctrl", "gain")["value"]
+    box = t.page.locator(".dash-gain input")
+    box.fill("5")
+    box.press("Enter")
+    msg = wait_text(t.page, "#msg", lambda s: "refused" in s, 60, "the refusal of gain 5")
+    assert "gain" in msg and "5" in msg and "[0.0, 2.0]" in msg, msg
+    assert t.page.locator("#msg.refused").count() == 1
+    assert t.client.get("ctrl", "gain")["value"] == before
+    wait_for(lambda: box.input_value() == f"{before:.6g}", 30, "the gain box back to the gain in use")
+
+
+def _canvas(t: Bench, css: str) -> bytes:
+    return t.page.locator(f".{css} canvas").first.screenshot()
+
+
+def test_injection_and_disturbance_from_the_page_move_the_images(bench):
+    t = bench
+    t.page.locator(".dash-amplitude input").fill("0.3")
+    t.page.locator(".dash-noll select").select_option("4")
+    t.page.locator(".dash-inject button").click()
+    wait_text(t.page, "#msg", lambda s: "inject: done" in s, 60, "the injection's answer")
+    _, ch02 = t.client.view("dmdisp02")
+    assert abs(ch02).max() > 0.01, "channel 02 is still flat after the page's injection"
+    time.sleep(4)  # the loop corrects the static aberration
+    _shot(t, "dashboard_closed.png")
+    t.page.locator(".dash-dist_on button").click()
+    wait_for(lambda: "disturb" in t.client.live(), 180, "the disturb process started from the page")
+    wait_for(lambda: t.client.get("disturb", "on")["value"], 30, "the disturbance on")
+    time.sleep(2)
+    wfs0, dm0 = _canvas(t, "dash-wfs"), _canvas(t, "dash-dm")
+    time.sleep(1.0)
+    wfs1, dm1 = _canvas(t, "dash-wfs"), _canvas(t, "dash-dm")
+    assert wfs0 != wfs1, "the camera image did not change in a second"
+    assert dm0 != dm1, "the DM map did not change in a second (disturbance on)"
+    # the rejection as the paper measures it: the disturbed loop open (the reference PSD), then closed
+    t.page.locator(".dash-open button").click()
+    wait_for(lambda: t.client.status()["ctrl"]["state"] == "open", 60, "ctrl open")
+    time.sleep(10)
+    t.page.locator(".dash-close button").click()
+    wait_for(lambda: t.client.status()["ctrl"]["state"] == "running", 60, "ctrl closed again")
+    wait_text(t.page, ".dash-psdinfo", lambda s: "open-loop reference" in s, 90, "the measured rejection")
+    _shot(t, "dashboard_dynamic.png")
+
+
+def test_view_only_dashboard_disables_every_control(bench):
+    t = bench
+    conf = t.conf
+    with dashboard(conf, "--viewer", "--listen", f"127.0.0.1:{free_port()}") as url:
+        page = open_page(t.browser, url)
+        wait_text(page, "#role", lambda s: "viewer" in s and "controls disabled" in s, 60, "the viewer role shown")
+        wait_for(lambda: page.locator(".dash-close button").is_disabled(), 30, "close loop disabled")
+        for css in ("dash-open button", "dash-zero button", "dash-gain input", "dash-calib button", "dash-inject button"):
+            assert page.locator(f".{css}").is_disabled(), f"{css} is enabled for a viewer"
+        page.close()
+
+
+def test_stopped_loop_shows_as_stopped(bench):
+    t = bench
+    from rtc.runtime import runctl
+
+    runctl.stop(t.conf, quiet=True)
+    text = wait_text(t.page, "#banner", lambda s: s.startswith("STOPPED") or s.startswith("LOOP STOPPED"), 60,
+                     "the page to show the loop stopped")
+    assert t.page.locator("#banner").get_attribute("data-state") == "stopped", text
+    wait_for(lambda: t.page.locator(".dash-close button").is_disabled(), 30, "controls disabled without a gateway")

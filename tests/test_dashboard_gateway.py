@@ -1,0 +1,105 @@
+"""The gateway's views and actions (rtc/gateway/views.py, actions.py) on a real loop, through `Client`."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from looptools import RT_PROCS, running_loop, wait_for
+from rtc.gateway import Client, RefusedError, client_endpoint
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
+
+
+@pytest.fixture(scope="module")
+def loop(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dashgw")
+    with running_loop(tmp, procs=(*RT_PROCS, "gateway"), overrides={"loop.rt_priority": 0}) as conf:
+        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as client:
+            yield conf, client
+
+
+def test_views_answer_the_latest_frame_of_loop_streams(loop):
+    conf, c = loop
+    head, frame = c.view("wfsim")
+    assert head["stream"] == f"{conf.loop.name}_wfsim" and head["mode"] == "view"
+    assert frame.shape == tuple(conf.optics.detector.shape) and frame.max() > frame.min()
+    later, _ = c.view("wfsim")
+    assert later["first_cnt"] > head["first_cnt"]  # the latest frame, not a cached one
+    head, frame = c.view("dmdisp")
+    assert head["stream"] == f"dm{conf.loop.dm_index:02d}disp" and frame.shape == (50, 50)
+    with pytest.raises(RefusedError, match="no stream"):
+        c.view("nosuchstream")
+    with pytest.raises(RefusedError, match="channels are 0..7"):
+        c.view("dmdisp12")
+    status = c.status()  # a wildcard telemetry query is not answered by the views or actions
+    assert {"ctrl", "gateway"} <= set(status)
+
+
+def test_views_are_published_while_subscribed(loop):
+    conf, c = loop
+    sub = c.subscribe_stream("wfsim", capacity=64)
+    heads = []
+    deadline = time.monotonic() + 30
+    while len(heads) < 5 and time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.02)
+            continue
+        heads.append(c.decode_stream(s)[0])
+    assert len(heads) == 5, f"{len(heads)} wfsim images in 30 s"
+    seqs = [h["seq"] for h in heads]
+    assert seqs == sorted(seqs) and len(set(seqs)) == 5
+    assert all(b["first_cnt"] > a["first_cnt"] for a, b in zip(heads, heads[1:]))
+
+
+def test_inject_and_clear_channel_02_and_refusals_change_nothing(loop):
+    conf, c = loop
+    rec = c.action("inject", mode=4, amplitude=0.2)
+    assert rec["state"] == "done" and "Zernike 4" in rec["message"]
+    _, ch = c.view("dmdisp02")
+    peak = float(np.abs(ch).max())
+    assert 0.005 < peak < conf.optics.dm.stroke_um
+    for bad, words in (({"mode": 4, "amplitude": 9.0}, "beyond the DM stroke"),
+                       ({"mode": 1, "amplitude": 0.1}, "[2, 101]"),
+                       ({"mode": 4}, "missing amplitude")):
+        with pytest.raises(RefusedError, match=words.replace("[", r"\[").replace("]", r"\]")):
+            c.action("inject", **bad)
+    _, again = c.view("dmdisp02")
+    assert np.array_equal(again, ch), "a refused injection changed channel 02"
+    assert c.action("clear")["state"] == "done"
+    _, flat = c.view("dmdisp02")
+    assert not flat.any()
+
+
+def test_start_a_helper_and_refuse_it_twice(loop):
+    conf, c = loop
+    rec = c.action("start", proc="disturb")
+    wait_for(lambda: c.action_status("start")["state"] != "running", 180, "disturb to start")
+    rec = c.action_status("start")
+    assert rec["state"] == "done", rec
+    assert "disturb" in c.live()
+    with pytest.raises(RefusedError, match="disturb is already running"):
+        c.action("start", proc="disturb")
+    c.set("disturb", "on", False)
+
+
+def test_calibration_runs_with_its_progress(loop):
+    conf, c = loop
+    rec = c.action("calib")  # a child process measuring 1000 frames at least: longer than the reply's 1 s
+    assert rec["state"] == "running", rec
+    with pytest.raises(RefusedError, match="calib is already running"):
+        c.action("calib")
+    seen = []
+    wait_for(lambda: seen.append(c.action_status("calib")) or seen[-1]["state"] != "running", 300,
+             "the calibration to end")
+    last = seen[-1]
+    assert last["state"] == "done", last
+    assert last["progress"] == 1.0 and last["step"] == "loaded"
+    assert any(line.startswith("control matrix:") for line in last["log"]), last["log"]
+    progress = [s["progress"] for s in seen]
+    assert progress == sorted(progress)
+    _, ref = c.view("wfsref")
+    assert ref.shape == (conf.optics.lantern.ports,) and ref.sum() == pytest.approx(1.0, rel=1e-3)

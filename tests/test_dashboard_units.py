@@ -1,0 +1,144 @@
+"""The dashboard's pieces that need no process: modal rings, PSD and rejection, argument checks, names."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rtc import config
+from rtc.control.tf import rejection
+from rtc.dashboard.analysis import ModalRing, measured_rejection, model_rejection, spectrum
+from rtc.dashboard.page import state_view
+from rtc.dashboard.server import parse_listen, url
+from rtc.errors import ConfigError
+from rtc.gateway.actions import ACTIONS, validate_args
+from rtc.gateway.errors import GatewayError
+from rtc.gateway.views import aimed_at, resolve_view
+
+
+def _ramp(first: int, n: int, modes: int = 2) -> np.ndarray:
+    c = np.arange(first, first + n, dtype=np.float32)
+    return np.stack([c, -c][:modes], axis=1)
+
+
+def test_ring_keeps_the_newest_contiguous_run():
+    r = ModalRing(50)
+    r.append(1, _ramp(1, 30))
+    cnt, vals = r.run()
+    assert cnt.tolist() == list(range(1, 31)) and vals[:, 0].tolist() == list(range(1, 31))
+    r.append(41, _ramp(41, 5))  # frames 31..40 lost: a new run
+    cnt, _ = r.run()
+    assert cnt.tolist() == list(range(41, 46))
+    r.append(46, _ramp(46, 60))  # longer than the ring: its newest 50 frames
+    cnt, vals = r.run()
+    assert cnt.tolist() == list(range(56, 106)) and vals[-1, 1] == -105
+    assert r.run(min_cnt=100)[0].tolist() == list(range(100, 106))
+
+
+def test_bins_are_whole_aligned_and_never_repeated():
+    r = ModalRing(1000)
+    r.append(1, _ramp(1, 35))
+    cnt, means = r.binned_since(0, 10)
+    assert cnt.tolist() == [19, 29]  # bin 0..9 lacks frame 0; bin 30..39 is not whole yet
+    assert means[:, 0].tolist() == [14.5, 24.5]
+    r.append(36, _ramp(36, 10))
+    cnt, means = r.binned_since(29, 10)
+    assert cnt.tolist() == [39] and means[0, 0] == 34.5
+    assert r.binned_since(39, 10)[0].size == 0
+    _, sq = r.binned_since(29, 10, squares=True)
+    assert sq[0, 0] == pytest.approx(np.mean(np.arange(30, 40.0) ** 2))
+
+
+def test_rejection_is_the_ratio_of_the_psds():
+    rng = np.random.default_rng(1)
+    rate, n = 1000.0, 16384
+    x = rng.standard_normal((n + 1, 3))
+    y = x[1:] - x[:-1]  # first difference: |H|^2 = 4 sin^2(pi f / rate)
+    cnt = np.arange(1, n + 1)
+    open_ = spectrum(cnt, x[1:], rate, 1024, n)
+    closed = spectrum(cnt, y, rate, 1024, n)
+    f, ratio = measured_rejection(closed, open_)
+    want = 4 * np.sin(np.pi * f / rate) ** 2
+    band = (f > 20) & (f < 450)
+    assert np.allclose(ratio[band], want[band, None], rtol=0.25)
+    assert spectrum(cnt[:2000], x[:2000], rate, 1024, n) is None  # under two segments
+
+
+def test_model_is_appendix_b():
+    f = np.linspace(1, 400, 50)
+    got = model_rejection(f, 0.2, 0.99, 1000.0, 2.7e-3)
+    assert np.allclose(got, np.abs(rejection(f, 0.2, 0.99, 1e-3, 2.7e-3)) ** 2)
+    assert model_rejection(f, 0.0, 0.99, 1000.0, 2.7e-3) is None
+
+
+@pytest.mark.parametrize("name, payload, words", [
+    ("inject", {"mode": 1, "amplitude": 0.1}, ["mode = 1", "[2, 101]"]),
+    ("inject", {"mode": 2}, ["missing amplitude"]),
+    ("inject", {"mode": 2, "amplitude": 0.1, "x": 1}, ["unknown key 'x'"]),
+    ("inject", {"mode": True, "amplitude": 0.1}, ["not a number"]),
+    ("inject", {"mode": 2.5, "amplitude": 0.1}, ["not an integer"]),
+    ("inject", {"mode": 2, "amplitude": 11}, ["amplitude = 11", "[-10.0, 10.0]"]),
+    ("start", {"proc": "camsim"}, ["proc = 'camsim'", "disturb, logger, psfcam"]),
+    ("launch", {}, ["no action 'launch'", "inject"]),
+])
+def test_action_arguments_are_checked(name, payload, words):
+    with pytest.raises(GatewayError) as exc:
+        validate_args(name, json.dumps(payload).encode())
+    for w in words:
+        assert w in str(exc.value), str(exc.value)
+
+
+def test_action_arguments_pass():
+    assert validate_args("inject", b'{"mode": 4, "amplitude": -0.3}') == {"mode": 4, "amplitude": -0.3}
+    assert validate_args("calib", b"{}") == {}
+    with pytest.raises(GatewayError, match="not a JSON object"):
+        validate_args("calib", b"[1]")
+    with pytest.raises(GatewayError, match="finite"):
+        validate_args("inject", b'{"mode": 4, "amplitude": NaN}')
+    assert set(ACTIONS) == {"inject", "clear", "start", "calib"}
+
+
+def test_view_names_and_query_aim():
+    conf = config.load()
+    assert resolve_view(conf, "wfsim") == f"{conf.loop.name}_wfsim"
+    assert resolve_view(conf, "dmdisp") == f"dm{conf.loop.dm_index:02d}disp"
+    assert resolve_view(conf, "dmdisp03") == f"dm{conf.loop.dm_index:02d}disp03"
+    with pytest.raises(GatewayError, match="channels are 0..7"):
+        resolve_view(conf, "dmdisp09")
+    with pytest.raises(GatewayError, match="not a valid key chunk"):
+        resolve_view(conf, "a b")
+    assert aimed_at("rtc/pl0/view/wfsim", "view") and aimed_at("rtc/pl0/action/*", "action")
+    assert not aimed_at("rtc/pl0/*/telemetry", "view") and not aimed_at("rtc/pl0/**", "action")
+
+
+def test_listen_address():
+    assert parse_listen("127.0.0.1:8765") == ("127.0.0.1", 8765)
+    assert url("0.0.0.0", 9000) == "http://127.0.0.1:9000/"
+    for bad in ("8765", "host:", "h:99999", "h:0"):
+        with pytest.raises(ConfigError, match="HOST:PORT"):
+            parse_listen(bad)
+
+
+def test_conf_without_a_dashboard_section_gets_the_defaults(tmp_path):
+    text = config.DEFAULT_CONF.read_text()
+    head, _, tail = text.partition("\ndashboard:")
+    rest = tail.split("\n\n", 1)[1] if "\n\n" in tail else ""
+    conf = config.loads(head + "\n" + rest)
+    assert conf.dashboard.listen == "127.0.0.1:8765" and conf.dashboard.image_hz == 10.0
+    assert tuple(conf.dashboard.views) == ("wfsim", "dmdisp")
+    with pytest.raises(ConfigError, match="dashboard.image_hz"):
+        config.loads(text.replace("image_hz: 10.0", "image_hz: 500.0"))
+
+
+def test_state_at_a_glance():
+    rec = {"alive": True, "state": "running", "reason": ""}
+    assert state_view("ctrl", rec, 0.1, True) == ("closed", "closed")
+    assert state_view("ctrl", dict(rec, state="open"), 0.1, True) == ("open", "open")
+    assert state_view("ctrl", dict(rec, state="open", reason="watchdog: diverged"), 0.1, True)[1] == "watchdog"
+    assert state_view("ctrl", dict(rec, state="held", reason="dm not updated"), 0.1, True) == ("held", "held")
+    assert state_view("mvm", dict(rec, state="waiting"), 0.1, True) == ("waiting", "waiting")
+    assert state_view("mvm", rec, 2.5, True)[1] == "silent"
+    assert state_view("mvm", dict(rec, alive=False), 0.1, True) == ("dead", "dead")
+    assert state_view("mvm", None, None, False) == ("dead", "dead")
