@@ -140,24 +140,29 @@ def stats(xs: list[float]) -> dict:
             "max": round(float(a.max()), 3)}
 
 
-def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
+def start_closed_on_tilt(conf) -> None:
+    """Start the RT processes, load the synthetic calibration, inject a tilt on channel 02, close, settle."""
     from rtc import optics
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
     from rtc.control.inject import modal_surface, write_channel
     from rtc.params import ParamBlock
 
+    runctl.start(conf, RT_PROCS, timeout=180)
+    model = optics.load_model(conf)
+    load_into_loop(conf, synthetic_calibration(conf, model))
+    write_channel(conf, 2, modal_surface(optics.modes.zernike(model, 3), {2: 0.2}, first_index=2))
+    ParamBlock.open(conf.loop.name, "ctrl").set("loop", True)
+    time.sleep(2.0)  # settle (the integrator's e-folding time is ~5 frames)
+
+
+def run(seconds: float, nsets: int, stall_s: float = 1.0) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="gwbench"))
     conf = private_conf(tmp, streams_conf=BENCH_STREAMS)
     conf_tel = private_conf(tmp, streams_conf=[], tag="_telemetry")
     res: dict = {"conf": str(conf.path), "rate_hz": conf.loop.rate_hz}
     try:
-        runctl.start(conf, RT_PROCS, timeout=180)
-        model = optics.load_model(conf)
-        load_into_loop(conf, synthetic_calibration(conf, model))
-        write_channel(conf, 2, modal_surface(optics.modes.zernike(model, 3), {2: 0.2}, first_index=2))
-        ParamBlock.open(conf.loop.name, "ctrl").set("loop", True)
-        time.sleep(2.0)  # settle (the integrator's e-folding time is ~5 frames)
+        start_closed_on_tilt(conf)
         res["no_gateway"] = phase(conf, seconds)
         gw = start_gateway(conf_tel)
         res["gateway_telemetry_only"] = phase(conf, seconds, gw.pid)

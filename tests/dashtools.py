@@ -8,28 +8,15 @@ the browser tests cannot run here, for ``pytest.skip``.
 from __future__ import annotations
 
 import contextlib
-import os
 import socket
 import time
 from pathlib import Path
 
 from rtc import config
+from rtc.dashboard.browser import launch, open_page, unavailable  # noqa: F401 (open_page: for the tests)
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-LOAD_TIMEOUT_MS = 300_000  # the first load on a loaded 2-core machine took up to minutes (a GET alone 6-10 s)
-
-
-def skip_reason() -> str | None:
-    """Why the browser tests cannot run here, or None."""
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        return "the playwright package is not installed (pip install -e '.[test]')"
-    if not os.access(CHROMIUM, os.X_OK):
-        return f"no {CHROMIUM} (scripts/test.sh installs Debian's chromium with apt when run as root)"
-    return None
+browser = launch  # a headless chromium: rtc.dashboard.browser
+skip_reason = unavailable
 
 
 def free_port() -> int:
@@ -57,41 +44,16 @@ def dashboard(conf: config.Section, *args: str, timeout: float = 300.0):
         launch.stop(proc)
 
 
-@contextlib.contextmanager
-def browser():
-    """A headless chromium (playwright), closed after the block."""
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-        try:
-            yield b
-        finally:
-            b.close()
-
-
-def open_page(b, url: str, requests: list[str] | None = None):
-    """A new page on `url`, loaded (the loop's name shown); every request URL appended to `requests`."""
-    page = b.new_page(viewport={"width": 1400, "height": 1500})
-    page.set_default_timeout(LOAD_TIMEOUT_MS)
-    if requests is not None:
-        page.on("request", lambda r: requests.append(r.url))
-        page.on("websocket", lambda ws: requests.append(ws.url))
-    page.goto(url, timeout=LOAD_TIMEOUT_MS)
-    page.wait_for_selector("#loopname", timeout=LOAD_TIMEOUT_MS)
-    return page
-
-
 def wait_text(page, selector: str, predicate, timeout: float, what: str) -> str:
     """Poll the inner text of `selector` until `predicate(text)`; return it, or fail naming `what`."""
     deadline = time.monotonic() + timeout
-    text = ""
+    text, error = "", ""
     while time.monotonic() < deadline:
         try:
-            text = page.locator(selector).inner_text(timeout=5000)
-        except Exception:
-            text = ""
+            text, error = page.locator(selector).inner_text(timeout=5000), ""
+        except Exception as exc:  # not there at this instant (a Div being re-rendered)
+            text, error = "", f" ({type(exc).__name__}: {str(exc).splitlines()[0]})"
         if predicate(text):
             return text
         time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; {selector} says {text!r}")
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; {selector} says {text!r}{error}")
