@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from rtc import config
-from rtc.dashboard.browser import launch, open_page, unavailable  # noqa: F401 (open_page: for the tests)
+from rtc.dashboard.browser import element, launch, open_page, unavailable  # noqa: F401 (for the tests)
 
 browser = launch  # a headless chromium: rtc.dashboard.browser
 skip_reason = unavailable
@@ -44,16 +44,14 @@ def dashboard(conf: config.Section, *args: str, timeout: float = 300.0):
         launch.stop(proc)
 
 
-def wait_text(page, selector: str, predicate, timeout: float, what: str) -> str:
-    """Poll the inner text of `selector` until `predicate(text)`; return it, or fail naming `what`."""
+def wait_text(page, id_: str, predicate, timeout: float, what: str) -> str:
+    """Poll the text of element `id_` until `predicate(text)`; return it, or fail naming `what`."""
     deadline = time.monotonic() + timeout
-    text, error = "", ""
+    text = ""
     while time.monotonic() < deadline:
-        try:
-            text, error = page.locator(selector).inner_text(timeout=5000), ""
-        except Exception as exc:  # not there at this instant (a Div being re-rendered)
-            text, error = "", f" ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+        found = element(page, id_)
+        text = found["text"] if found else ""
         if predicate(text):
             return text
         time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; {selector} says {text!r}{error}")
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; #{id_} says {text!r}")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from dashtools import browser, dashboard, free_port, open_page, skip_reason, wait_text
+from dashtools import browser, dashboard, element, free_port, open_page, skip_reason, wait_text
 from looptools import RT_PROCS, make_conf, running_loop, wait_for
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(1800)]
@@ -28,6 +28,12 @@ pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(1800)
 _WHY = skip_reason()
 if _WHY:
     pytest.skip(f"browser tests skipped: {_WHY}", allow_module_level=True)
+
+
+# On this shared 2-core machine (load 10-20, other loops at SCHED_FIFO) a headless chromium redrawing
+# the page at 10 Hz fell minutes behind the server; the tests refresh at 2 Hz (bench.dashboard
+# measures the default 10 Hz).
+SLOW = "?period_ms=500"
 
 
 class Bench:
@@ -49,7 +55,7 @@ def bench(tmp_path_factory):
                                                              timeout=5.0) as client:
             t = Bench()
             t.conf, t.url, t.browser, t.client, t.requests = conf, url, b, client, []
-            t.page = open_page(b, url, t.requests)
+            t.page = open_page(b, url + SLOW, t.requests)
             t.shots = Path(os.environ.get("PLWFS_DASH_SHOTS", "")) if os.environ.get("PLWFS_DASH_SHOTS") else None
             t.tmp = tmp
             yield t
@@ -65,15 +71,15 @@ def _shot(t: Bench, name: str) -> Path:
 
 
 def _live(t: Bench, what: str) -> str:
-    return wait_text(t.page, "#banner", lambda s: s.startswith("LIVE") and what in s, 60, f"the banner to say LIVE ({what})")
+    return wait_text(t.page, "banner", lambda s: s.startswith("LIVE") and what in s, 60, f"the banner to say LIVE ({what})")
 
 
 def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
     t = bench
-    assert t.page.locator("#loopname").inner_text() == t.conf.loop.name
+    assert element(t.page, "loopname")["text"] == t.conf.loop.name
     assert t.page.title() == f"plwfs-rtc {t.conf.loop.name}"
     _live(t, "loop open")
-    wait_text(t.page, "#procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the table")
+    wait_text(t.page, "procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the table")
     time.sleep(3)  # strip charts and PSD fill in
     _shot(t, "dashboard_open.png")
     host = t.url.split("//")[1].split("/")[0]
@@ -90,7 +96,7 @@ def test_close_loop_button_closes_ctrl(bench):
     wait_for(lambda: t.client.status()["ctrl"]["state"] == "running" and t.client.get("ctrl", "loop")["value"],
              60, "ctrl closed (state running, loop true) after the click")
     _live(t, "loop closed")
-    wait_text(t.page, "#msg", lambda s: "loop = True" in s, 30, "the page to confirm the set")
+    wait_text(t.page, "msg", lambda s: "loop = True" in s, 30, "the page to confirm the set")
 
 
 def test_gain_of_5_is_refused_and_the_gain_stays(bench):
@@ -99,9 +105,9 @@ def test_gain_of_5_is_refused_and_the_gain_stays(bench):
     box = t.page.locator(".dash-gain input")
     box.fill("5")
     box.press("Enter")
-    msg = wait_text(t.page, "#msg", lambda s: "refused" in s, 60, "the refusal of gain 5")
+    msg = wait_text(t.page, "msg", lambda s: "refused" in s, 60, "the refusal of gain 5")
     assert "gain" in msg and "5" in msg and "[0.0, 2.0]" in msg, msg
-    assert t.page.locator("#msg.refused").count() == 1
+    assert element(t.page, "msg")["cls"] == "refused"
     assert t.client.get("ctrl", "gain")["value"] == before
     wait_for(lambda: box.input_value() == f"{before:.6g}", 30, "the gain box back to the gain in use")
 
@@ -115,7 +121,7 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     t.page.locator(".dash-amplitude input").fill("0.3")
     t.page.locator(".dash-noll select").select_option("4")
     t.page.locator(".dash-inject button").click()
-    wait_text(t.page, "#msg", lambda s: "inject: done" in s, 60, "the injection's answer")
+    wait_text(t.page, "msg", lambda s: "inject: done" in s, 60, "the injection's answer")
     _, ch02 = t.client.view("dmdisp02")
     assert abs(ch02).max() > 0.01, "channel 02 is still flat after the page's injection"
     time.sleep(4)  # the loop corrects the static aberration
@@ -135,7 +141,7 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     time.sleep(10)
     t.page.locator(".dash-close button").click()
     wait_for(lambda: t.client.status()["ctrl"]["state"] == "running", 60, "ctrl closed again")
-    wait_text(t.page, ".dash-psdinfo", lambda s: "open-loop reference" in s, 90, "the measured rejection")
+    wait_text(t.page, "psdinfo", lambda s: "open-loop reference" in s, 90, "the measured rejection")
     _shot(t, "dashboard_dynamic.png")
 
 
@@ -143,8 +149,8 @@ def test_view_only_dashboard_disables_every_control(bench):
     t = bench
     conf = t.conf
     with dashboard(conf, "--viewer", "--listen", f"127.0.0.1:{free_port()}") as url:
-        page = open_page(t.browser, url)
-        wait_text(page, "#role", lambda s: "viewer" in s and "controls disabled" in s, 60, "the viewer role shown")
+        page = open_page(t.browser, url + SLOW)
+        wait_text(page, "role", lambda s: "viewer" in s and "controls disabled" in s, 60, "the viewer role shown")
         wait_for(lambda: page.locator(".dash-close button").is_disabled(), 30, "close loop disabled")
         for css in ("dash-open button", "dash-zero button", "dash-gain input", "dash-calib button", "dash-inject button"):
             assert page.locator(f".{css}").is_disabled(), f"{css} is enabled for a viewer"
@@ -156,7 +162,7 @@ def test_stopped_loop_shows_as_stopped(bench):
     from rtc.runtime import runctl
 
     runctl.stop(t.conf, quiet=True)
-    text = wait_text(t.page, "#banner", lambda s: s.startswith("STOPPED") or s.startswith("LOOP STOPPED"), 60,
+    text = wait_text(t.page, "banner", lambda s: s.startswith("STOPPED") or s.startswith("LOOP STOPPED"), 60,
                      "the page to show the loop stopped")
-    assert t.page.locator("#banner").get_attribute("data-state") == "stopped", text
+    assert element(t.page, "banner")["state"] == "stopped", text
     wait_for(lambda: t.page.locator(".dash-close button").is_disabled(), 30, "controls disabled without a gateway")

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["CHROMIUM", "FLAGS", "LOAD_TIMEOUT_MS", "unavailable", "launch", "open_page"]
+__all__ = ["CHROMIUM", "FLAGS", "LOAD_TIMEOUT_MS", "unavailable", "launch", "open_page", "element"]
 
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -51,5 +52,29 @@ def open_page(browser: Any, url: str, requests: list[str] | None = None, timeout
         page.on("request", lambda r: requests.append(r.url))
         page.on("websocket", lambda ws: requests.append(ws.url))
     page.goto(url, timeout=timeout_ms)
-    page.wait_for_selector("#loopname", timeout=timeout_ms)
+    deadline = time.monotonic() + timeout_ms / 1000
+    while element(page, "loopname") is None:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{url}: no loop name on the page after {timeout_ms / 1000:.0f} s")
+        time.sleep(0.2)
     return page
+
+
+# Bokeh draws each widget in its own shadow root: look for an id through all of them
+_FIND = """(id) => {
+  function walk(root) {
+    const el = root.querySelector('#' + id);
+    if (el) return el;
+    for (const e of root.querySelectorAll('*')) {
+      if (e.shadowRoot) { const r = walk(e.shadowRoot); if (r) return r; }
+    }
+    return null;
+  }
+  const el = walk(document);
+  return el ? {text: el.innerText, state: el.getAttribute('data-state'), cls: el.className} : null;
+}"""
+
+
+def element(page: Any, id_: str) -> dict | None:
+    """{text, state (its data-state), cls} of the page's element with id `id_`, or None."""
+    return page.evaluate(_FIND, id_)

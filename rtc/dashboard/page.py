@@ -91,8 +91,17 @@ class Page:
                            row(self._strips(), self._spectra()), self._controls())
         doc.add_root(self.root)
         doc.title = f"plwfs-rtc {hub.loop}"
-        doc.add_periodic_callback(self.tick, PERIOD_MS)
+        doc.add_periodic_callback(self.tick, self._period_ms(doc))
         doc.on_session_destroyed(lambda ctx: hub.want_channel(self._channel, -1))
+
+    @staticmethod
+    def _period_ms(doc: Any) -> int:
+        """The page's refresh period: `PERIOD_MS`, or ``?period_ms=N`` (100..5000) for a slow link or browser."""
+        try:
+            raw = doc.session_context.request.arguments.get("period_ms", [b""])[0]
+            return min(5000, max(PERIOD_MS, int(raw))) if raw else PERIOD_MS
+        except (AttributeError, ValueError, TypeError):
+            return PERIOD_MS
 
     # ------------------------------------------------------------------ layout
     def _header(self):
@@ -192,7 +201,7 @@ class Page:
         rf.xaxis.axis_label = "Hz"
         for f in (pf, rf):
             f.legend.location, f.legend.label_text_font_size = "bottom_left", "8pt"
-        self.psd_info = Div(text="waiting for a few seconds of modal telemetry ...", width=460, css_classes=["dash-psdinfo"])
+        self.psd_info = Div(text='<span id="psdinfo">waiting for a few seconds of modal telemetry ...</span>', width=460, css_classes=["dash-psdinfo"])
         return column(self.psd_mode, pf, rf, self.psd_info)
 
     def _controls(self):
@@ -506,7 +515,7 @@ class Page:
         else:
             self.rej_src.data = {"f": [], "measured": [], "model": []}
             info.append("rejection: needs an open-loop PSD (open the loop for a few seconds) and then a closed one")
-        self._set_html(self.psd_info, "psdinfo", "<br>".join(info))
+        self._set_html(self.psd_info, "psdinfo", f'<span id="psdinfo">{"<br>".join(info)}</span>')
 
     def _draw_calib(self, calib: dict | None) -> None:
         if not calib or calib.get("state") == "idle":
