@@ -27,10 +27,9 @@ from rtc.dashboard import access
 from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
 from rtc.gateway import telemetry
 
-__all__ = ["Hub", "Regime", "MODAL", "CTRL_PARAMS", "STALE_S"]
+__all__ = ["Hub", "Regime", "MODAL", "STALE_S"]
 
 MODAL = ("modeval", "modecmd")  # batched modal streams shown as strip charts (modeval also gives the PSDs)
-CTRL_PARAMS = ("loop", "gain", "leak", "mode_gain", "mode_leak")
 HELPER_PARAMS = (("disturb", "on"), ("logger", "record"))
 STALE_S = 1.0  # s: telemetry older than this means the process (or the gateway) stopped talking
 RING_S = 20.0  # s of modal frames kept
@@ -222,17 +221,11 @@ class Hub:
     def _poll_params(self) -> None:
         client = self._client
         recs = {}
-        for name in CTRL_PARAMS:
+        for proc in ("ctrl", *(p for p, _ in HELPER_PARAMS if p in self.live)):  # one query per process
             try:
-                recs[("ctrl", name)] = client.get("ctrl", name)
+                recs.update({(proc, r["name"]): r for r in client.params(proc)})
             except Exception:
                 pass
-        for proc, name in HELPER_PARAMS:
-            if proc in self.live:
-                try:
-                    recs[(proc, name)] = client.get(proc, name)
-                except Exception:
-                    pass
         calib = None
         try:
             calib = client.action_status("calib")
