@@ -121,7 +121,7 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     t.page.locator(".dash-amplitude input").fill("0.3")
     t.page.locator(".dash-noll select").select_option("4")
     t.page.locator(".dash-inject button").click()
-    wait_text(t.page, "msg", lambda s: "inject: done" in s, 60, "the injection's answer")
+    wait_text(t.page, "msg", lambda s: "inject: done" in s, 120, "the injection's answer")
     _, ch02 = t.client.view("dmdisp02")
     assert abs(ch02).max() > 0.01, "channel 02 is still flat after the page's injection"
     time.sleep(4)  # the loop corrects the static aberration

@@ -256,7 +256,7 @@ class Page:
         cls = "ok" if ok else "refused"
         self.msg.text = f'<span id="msg" class="{cls}" style="color:{colour}">{html.escape(text)}</span>'
 
-    def _do(self, what: str, fn, *args, after=None) -> None:
+    def _do(self, what: str, fn, *args, after=None, **kwargs) -> None:
         """Run a control in a worker thread; show its answer or refusal on this page."""
         if not access.may_act(self.hub.role):
             self._show(f"{what}: refused: role {self.hub.role} may not act", False)
@@ -265,7 +265,7 @@ class Page:
 
         def work():
             try:
-                out = fn(*args)
+                out = fn(*args, **kwargs)
                 text, ok = f"{what}: {self._describe(out)}", True
             except Exception as exc:
                 text, ok = f"{what}: refused: {exc}", False
