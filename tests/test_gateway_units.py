@@ -51,7 +51,8 @@ def test_settings_come_from_the_default_conf():
     s = GatewaySettings.from_conf(load())
     assert s.loop == "pl0" and s.listen == ("tcp/127.0.0.1:7447",) and s.connect == ()
     assert s.telemetry_hz == 10.0
-    assert s.streams == (StreamSpec("modeval", "batch", 100), StreamSpec("wfssig", "decimate", 50))
+    assert s.streams == (StreamSpec("modeval", "batch", 100), StreamSpec("wfssig", "decimate", 50),
+                         StreamSpec("modecmd", "batch", 100))
 
 
 def test_a_wildcard_listen_host_is_reached_on_loopback():
@@ -76,8 +77,9 @@ def test_a_batched_stream_gets_the_history_the_conf_asks_for_and_only_it():
     conf = load()
     assert stream_history(conf, "pl0_modeval") == 2000  # conf/plwfs.yaml: 2 s at 1 kHz
     assert stream_history(conf, "pl0_wfsim") == 0  # neither batched nor logged
-    # decimated (wfssig) or not republished (modecmd): only the logger's ring (logger.streams)
-    assert stream_history(conf, "pl0_wfssig") == conf.logger.history == stream_history(conf, "pl0_modecmd")
+    assert stream_history(conf, "pl0_modecmd") == 2000  # batched for the dashboard's strip charts
+    # decimated (wfssig): only the logger's ring (logger.streams)
+    assert stream_history(conf, "pl0_wfssig") == conf.logger.history
     conf = _streams_conf([{"name": "modecmd", "mode": "batch", "batch": 50},
                           {"name": "dm00disp", "mode": "batch", "batch": 10, "history": 0}])
     assert stream_history(conf, "pl0_modecmd") == 50 * STREAM_HISTORY_BATCHES  # the default
