@@ -152,7 +152,7 @@ class Actions:
         self._runs = {n: _Run(n) for n in ACTIONS}
         self._lock = threading.Lock()
         self._model = None
-        self._child: subprocess.Popen | None = None
+        self._children: list[subprocess.Popen] = []  # calibration or helper start running
         self._q = session.declare_queryable(action_key(conf.loop.name, "*"), self._answer)
 
     # ------------------------------------------------------------------ queries
@@ -250,54 +250,58 @@ class Actions:
             raise GatewayError(f"action start: {proc} is already running (pid {running[proc]})")
         if "mvm" not in running:
             raise GatewayError(f"action start: loop {self.conf.loop.name} is not running; start it first")
-
-        def work(run: _Run) -> str:
-            pids = runctl.start(self.conf, (proc,))
-            return f"{proc} started (pid {pids[proc]})"
-        return work
+        # as scripts/start.sh CONF PROC, in a child: its kernel warm-up must not take the gateway's GIL
+        cmd = ["-m", "rtc.runtime.runctl", "start", proc, "--conf", str(self.conf.path)]
+        return lambda run: self._child(run, cmd, f"start {proc}")
 
     def _prepare_calib(self) -> Callable[[_Run], str]:
         from rtc.runtime import runctl
 
         if "mvm" not in runctl.loop_pids(self.conf):
             raise GatewayError(f"action calib: loop {self.conf.loop.name} is not running; start it first")
-        return self._calibrate
+        cmd = ["-m", "rtc.cli", "calib", "all", "--conf", str(self.conf.path), "--quiet"]
+        return lambda run: self._child(run, cmd, "rtc calib all", self._calib_progress)
 
-    def _calibrate(self, run: _Run) -> str:
-        cmd = [sys.executable, "-m", "rtc.cli", "calib", "all", "--conf", str(self.conf.path), "--quiet"]
+    @staticmethod
+    def _calib_progress(run: _Run, line: str) -> None:
+        done = sum(1 for prefix, _ in CALIB_STEPS if any(x.startswith(prefix) for x in run.log))
+        run.progress = done / len(CALIB_STEPS)
+        run.step = CALIB_STEPS[done][1] if done < len(CALIB_STEPS) else "loaded"
+
+    def _child(self, run: _Run, args: list[str], what: str, on_line=None) -> str:
+        """Run ``python ARGS`` as a child of the gateway; its output lines go to ``run.log``."""
         from rtc.config import PROJECT_ROOT
 
-        env = dict(os.environ, PYTHONUNBUFFERED="1")  # each step's line as it ends, not at exit
-        self._child = child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                               stdin=subprocess.DEVNULL, cwd=str(PROJECT_ROOT), bufsize=1, env=env)
-        done = 0
-        run.step = CALIB_STEPS[0][1]
-        for line in child.stdout:
-            line = line.rstrip()
-            if not line:
-                continue
-            run.log.append(line)
-            if done < len(CALIB_STEPS) and line.startswith(CALIB_STEPS[done][0]):
-                done += 1
-                run.progress = done / len(CALIB_STEPS)
-                run.step = CALIB_STEPS[done][1] if done < len(CALIB_STEPS) else "loaded"
-        rc = child.wait()
-        self._child = None
+        env = dict(os.environ, PYTHONUNBUFFERED="1")  # each line as it is printed, not at exit
+        self._children.append(child := subprocess.Popen(
+            [sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            stdin=subprocess.DEVNULL, cwd=str(PROJECT_ROOT), bufsize=1, env=env))
+        if on_line is not None:
+            on_line(run, "")
+        try:
+            for line in child.stdout:
+                if line.strip():
+                    run.log.append(line.rstrip())
+                    if on_line is not None:
+                        on_line(run, line)
+            rc = child.wait()
+        finally:
+            self._children.remove(child)
         if rc != 0:
-            raise RuntimeError(f"rtc calib all exited with code {rc} at the {run.step} step: "
+            raise RuntimeError(f"{what} exited with code {rc}{f' at the {run.step} step' if run.step else ''}: "
                                f"{run.log[-1] if run.log else 'no output'}")
-        return run.log[-1] if run.log else "calibrated"
+        return run.log[-1] if run.log else f"{what} done"
 
     def undeclare(self) -> None:
-        """Undeclare the queryable; an unfinished calibration is interrupted (it restores the loop)."""
+        """Undeclare the queryable; an unfinished child is interrupted (a calibration restores the loop)."""
         self._q.undeclare()
-        child = self._child
-        if child is not None and child.poll() is None:
-            child.terminate()
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
+        for child in list(self._children):
+            if child.poll() is None:
+                child.terminate()
+                try:
+                    child.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    child.kill()
 
 
 def register(session: zenoh.Session, settings: Any, stop: threading.Event | None = None) -> list[Any]:
