@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 def loop(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dashgw")
     with running_loop(tmp, procs=(*RT_PROCS, "gateway"), overrides={"loop.rt_priority": 0}) as conf:
-        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=5.0) as client:
+        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=15.0) as client:  # a loaded machine
             yield conf, client
 
 
@@ -39,16 +39,18 @@ def test_views_answer_the_latest_frame_of_loop_streams(loop):
 
 
 def test_views_are_published_while_subscribed(loop):
-    conf, c = loop
-    sub = c.subscribe_stream("wfsim", capacity=64)
-    heads = []
-    deadline = time.monotonic() + 30
-    while len(heads) < 5 and time.monotonic() < deadline:
-        s = sub.try_recv()
-        if s is None:
-            time.sleep(0.02)
-            continue
-        heads.append(c.decode_stream(s)[0])
+    conf, _ = loop
+    # a client of its own: a full FIFO subscriber left behind would stall the shared client's session
+    with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=15.0) as c:
+        sub = c.subscribe_stream("wfsim", capacity=64)
+        heads = []
+        deadline = time.monotonic() + 30
+        while len(heads) < 5 and time.monotonic() < deadline:
+            s = sub.try_recv()
+            if s is None:
+                time.sleep(0.02)
+                continue
+            heads.append(c.decode_stream(s)[0])
     assert len(heads) == 5, f"{len(heads)} wfsim images in 30 s"
     seqs = [h["seq"] for h in heads]
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
