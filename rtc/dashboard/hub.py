@@ -134,8 +134,9 @@ class Hub:
                 self.link = f"unreachable: {exc}"
             return False
         self._subs = {"telemetry": client.subscribe_telemetry("*", capacity=256)}
+        # FIFO subscribers block the session when full: room for a minute of messages, drained every cycle
         for name in (*self.conf.dashboard.views, *MODAL):
-            self._subs[name] = client.subscribe_stream(name, capacity=256)
+            self._subs[name] = client.subscribe_stream(name, capacity=1024)
         with self.lock:
             self._client = client
             self._opened = time.monotonic()
