@@ -151,7 +151,9 @@ class Actions:
         self.conf = conf
         self._runs = {n: _Run(n) for n in ACTIONS}
         self._lock = threading.Lock()
-        self._model = None
+        self._zern: np.ndarray | None = None  # Noll 2..101 as DM surfaces, loaded in the background
+        self._zern_ready = threading.Event()
+        threading.Thread(target=self._load_zernikes, name="action-zernikes", daemon=True).start()
         self._children: list[subprocess.Popen] = []  # calibration or helper start running
         self._q = session.declare_queryable(action_key(conf.loop.name, "*"), self._answer)
 
@@ -210,12 +212,22 @@ class Actions:
             run.done.set()
 
     # ------------------------------------------------------------------ the actions
-    def _zernikes(self, n: int) -> np.ndarray:
+    def _load_zernikes(self) -> None:
+        """The model's Zernikes, once, at start (a first injection must not wait for the model)."""
         from rtc import optics
 
-        if self._model is None:
-            self._model = optics.load_model(self.conf)
-        return optics.modes.zernike(self._model, n)
+        try:
+            hi = ACTIONS["inject"].args["mode"][2]
+            self._zern = optics.modes.zernike(optics.load_model(self.conf), hi - 1)
+        except Exception as exc:  # no model cache for this conf: injections say so
+            self._zern_error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self._zern_ready.set()
+
+    def _zernikes(self, n: int) -> np.ndarray:
+        if not self._zern_ready.wait(30.0) or self._zern is None:
+            raise GatewayError(f"no Zernikes to inject: {getattr(self, '_zern_error', 'the model is still loading')}")
+        return self._zern[:n]
 
     def _prepare_inject(self, mode: int, amplitude: float) -> Callable[[_Run], str]:
         from rtc.control.inject import modal_surface
