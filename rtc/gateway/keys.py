@@ -9,12 +9,14 @@ Every key the gateway and its clients use is built here, so the naming lives in 
 ``rtc/{loop}/action/{name}``     queryable: run an action (calibrate, record, ...; operators only)
 ``rtc/{loop}/{proc}``            liveliness token while the process lives
 ``rtc/{loop}/stream/{name}``     a republished stream (decimated or full-rate batches)
+``rtc/{loop}/view/{name}``       queryable: the latest frame of one loop stream (rtc/gateway/views.py)
+``rtc/{loop}/action/{name}``     queryable: an action run on the RTC machine (rtc/gateway/actions.py)
 ===============================  ==========================================================
 
 Reads and sets have their own keys because zenoh's access control filters by key expression
 and message kind, and cannot tell a query with a payload from one without (`read_keys`,
 `set_keys` and `action_keys` are the patterns the access-control rules are built from).
-``stream`` and ``action`` are therefore not valid process names.
+``stream``, ``view`` and ``action`` are therefore not valid process names.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ __all__ = [
     "stream_key",
     "set_key",
     "action_key",
+    "view_key",
     "read_keys",
     "set_keys",
     "action_keys",
@@ -41,7 +44,7 @@ __all__ = [
 ]
 
 ROOT = "rtc"
-RESERVED_PROCS = ("stream", "action")  # chunks that would make a process key collide with another kind
+RESERVED_PROCS = ("stream", "action", "view")  # chunks that would make a process key collide with another kind
 # A chunk is one '/'-separated piece of a key; zenoh reserves * $ # ? and '/' splits chunks.
 _CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
 
@@ -95,8 +98,8 @@ def action_key(loop: str, name: str = "*") -> str:
 
 
 def read_keys(loop: str) -> list[str]:
-    """What a viewer may query or subscribe to: parameters, telemetry, streams."""
-    return [param_key(loop, "*", "**"), telemetry_key(loop, "*"), stream_key(loop, "**")]
+    """What a viewer may query or subscribe to: parameters, telemetry, streams, the dashboard's views."""
+    return [param_key(loop, "*", "**"), telemetry_key(loop, "*"), stream_key(loop, "**"), view_key(loop, "**")]
 
 
 def liveliness_keys(loop: str) -> list[str]:
@@ -117,6 +120,11 @@ def action_keys(loop: str) -> list[str]:
 def stream_key(loop: str, name: str = "*") -> str:
     """``rtc/{loop}/stream/{name}``: a republished stream."""
     return f"{ROOT}/{check_chunk('loop', loop)}/stream/{check_chunk('stream', name, wildcard=True)}"
+
+
+def view_key(loop: str, name: str = "*") -> str:
+    """``rtc/{loop}/view/{name}``: a get answers the latest frame of a loop stream."""
+    return f"{ROOT}/{check_chunk('loop', loop)}/view/{check_chunk('view', name, wildcard=True)}"
 
 
 def split_param_key(key: str, kind: str = "param") -> tuple[str, str, str]:

@@ -65,6 +65,9 @@ class GatewaySettings:
         Access control, TLS, the insecure switch (conf.zenoh.access, tls, insecure).
     source : str
         The conf file, for error messages.
+    conf : Section or None
+        The loop conf the settings came from (the dashboard's views and actions need it); None
+        for settings made by hand, which then serve no views and no actions.
 
     Raises
     ------
@@ -81,6 +84,7 @@ class GatewaySettings:
     dm_index: int = 0
     security: Security = Security()
     source: str = ""
+    conf: Any = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         check_chunk("loop", self.loop)
@@ -111,6 +115,7 @@ class GatewaySettings:
             dm_index=int(conf.loop.dm_index),
             security=Security.from_conf(conf),
             source=str(conf.path) if "path" in conf else "",
+            conf=conf,
         )
 
 
