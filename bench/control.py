@@ -13,9 +13,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 import numba
+import numpy as np
 
 from rtc.control import laws
 from rtc.control.integrator import LeakyIntegrator

@@ -121,7 +121,8 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
 
 def run(seconds: float) -> dict:
     from rtc.dashboard import launch
-    from rtc.dashboard.browser import launch as browser, open_page
+    from rtc.dashboard.browser import launch as browser
+    from rtc.dashboard.browser import open_page
 
     base = yaml.safe_load(config.DEFAULT_CONF.read_text())
     full_streams = base["zenoh"]["streams"]

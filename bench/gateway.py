@@ -37,13 +37,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from rtc import config
-from rtc.runtime import runctl
 from bench.gateway_set import start_setter, time_set
 from bench.gateway_stall import Tally, stall
+from rtc import config
 from rtc.gateway.client import Client
 from rtc.gateway.settings import client_endpoint
 from rtc.params import StatusBlock
+from rtc.runtime import runctl
 
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 BENCH_STREAMS = [  # the same gateway with (modeval) and without (modecmd) a history

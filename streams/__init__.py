@@ -24,8 +24,15 @@ The byte layout is documented in docs/streams.md; the CLI is ``python -m streams
 from . import access
 from .access import StreamPermissionError
 from .admin import ReaderInfo, StreamInfo, list_streams, remove, remove_stale
-from .errors import (StreamClosedError, StreamError, StreamExistsError, StreamFormatError,
-                     StreamMismatchError, StreamNotFoundError, StreamWriterError)
+from .errors import (
+                     StreamClosedError,
+                     StreamError,
+                     StreamExistsError,
+                     StreamFormatError,
+                     StreamMismatchError,
+                     StreamNotFoundError,
+                     StreamWriterError,
+)
 from .reader import OK, RECREATED, TIMEOUT, WRITER_DEAD, Reader, Status, WaitResult
 from .segment import Frame, History, Stamp, Stream, create, open_or_create
 from .segment import open_stream as open  # noqa: A001 - streams.open is the documented name

@@ -9,8 +9,7 @@ import struct
 import numpy as np
 import posix_ipc
 
-from . import access
-from . import claim
+from . import access, claim
 from . import layout as L
 from .errors import StreamExistsError, StreamFormatError, StreamNotFoundError, StreamWriterError
 from .liveness import pid_alive, process_start

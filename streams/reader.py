@@ -13,7 +13,8 @@ import itertools
 import os
 import time
 import weakref
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import posix_ipc
 
@@ -289,7 +290,7 @@ class Reader:
     def closed(self) -> bool:
         return not self._finalizer.alive
 
-    def __enter__(self) -> "Reader":
+    def __enter__(self) -> Reader:
         return self
 
     def __exit__(self, *exc) -> None:

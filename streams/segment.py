@@ -5,7 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from typing import Iterator, NamedTuple
+from collections.abc import Iterator
+from typing import NamedTuple
 
 import numpy as np
 
@@ -295,7 +296,7 @@ class Stream:
             claim.unlock(self._m.fd)
 
     @contextlib.contextmanager
-    def writer(self, wait: float = 0.0) -> Iterator["Stream"]:
+    def writer(self, wait: float = 0.0) -> Iterator[Stream]:
         """``with s.writer(): s.write(x)``: hold the claim for the block only (tools that write in turn)."""
         self.claim(wait)
         try:
@@ -645,7 +646,7 @@ class Stream:
         except Exception:
             pass
 
-    def __enter__(self) -> "Stream":
+    def __enter__(self) -> Stream:
         return self
 
     def __exit__(self, *exc) -> None:

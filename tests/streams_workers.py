@@ -135,6 +135,7 @@ def role_reattacher(name: str) -> None:
 def role_dies_mid_write(name: str, size: int = 64) -> None:
     """Create ``name``, write frame 1, start writing frame 2 (seq odd, half a payload), and die (SIGKILL)."""
     import signal
+
     from streams import layout as L
     s = streams.create(name, (size,), np.uint64)
     s.claim()

@@ -4,10 +4,9 @@ import time
 
 import numpy as np
 import pytest
+from looptools import make_conf, running_loop, wait_for
 
 import streams
-
-from looptools import make_conf, running_loop, wait_for
 from rtc import optics
 from rtc.atmo import AOResidual, params_from_conf
 from rtc.ops.record import record

@@ -1,11 +1,8 @@
 """The loop benchmark's arithmetic (bench/bench_loop.py): grid jitter, per-hop join, percentiles."""
 
 import sys
-from pathlib import Path
 
 import numpy as np
-
-
 import pytest  # noqa: E402
 
 from bench.bench_loop import hop_latencies, jitter_us, miss_causes, parse_pin, pct  # noqa: E402

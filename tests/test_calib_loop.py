@@ -11,9 +11,9 @@ import sys
 
 import numpy as np
 import pytest
+from looptools import make_conf, running_loop, wait_for
 
 import streams
-from looptools import make_conf, running_loop, wait_for
 from rtc import cli, optics
 from rtc.calib import measured
 from rtc.calib.acquire import Settings

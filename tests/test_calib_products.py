@@ -3,8 +3,6 @@
 Real files, real processes (a writer killed with SIGKILL), real shared-memory streams.
 """
 
-import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -13,9 +11,9 @@ import time
 import numpy as np
 import pytest
 import yaml
+from looptools import make_conf
 
 import streams
-from looptools import make_conf, wait_for
 from rtc import cli
 from rtc.calib import products
 from rtc.calib.products import Calibration, load_into_loop, read_products, write_products

@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-
 from looptools import make_conf
+
 from rtc import optics
-from rtc.calib import measured
+from rtc.calib import measured, products
 from rtc.calib.acquire import Settings
-from rtc.calib import products
 from rtc.calib.products import Calibration, write_products
 from rtc.calib.session import LoopSession
 from rtc.calib.zonal import HadamardPlan, pupil_actuators

@@ -6,10 +6,10 @@ import subprocess
 import sys
 
 import pytest
+from test_gateway_support import ROOT, env  # noqa: F401  (env is a fixture)
 
 from rtc.cli import COMMANDS, main
 from rtc.cli.params import parse_value
-from test_gateway_support import ROOT, env  # noqa: F401  (env is a fixture)
 
 
 def run(env, *argv, capsys):

@@ -1,7 +1,6 @@
 """The conf loader: the default conf loads, and every kind of bad file stops with one clear line."""
 
 import re
-from pathlib import Path
 
 import pytest
 import yaml

@@ -4,11 +4,11 @@ import os
 
 import pytest
 import yaml
-
 from looptools import make_conf, running_loop
+
 from rtc import config
-from rtc.runtime import runctl
 from rtc.errors import ConfigError
+from rtc.runtime import runctl
 
 CPUS = sorted(os.sched_getaffinity(0))
 

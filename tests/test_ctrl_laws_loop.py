@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 import pytest
+from looptools import RT_PROCS, make_conf, running_loop
 
-from looptools import RT_PROCS, make_conf, running_loop, wait_for
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration

@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from dashtools import browser, dashboard, element, free_port, open_page, skip_reason, wait_text
 from looptools import RT_PROCS, make_conf, running_loop, wait_for
 

@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 import pytest
-
 from looptools import RT_PROCS, running_loop, wait_for
+
 from rtc.gateway import Client, RefusedError, client_endpoint
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]

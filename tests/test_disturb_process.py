@@ -2,15 +2,15 @@
 
 import numpy as np
 import pytest
+from looptools import make_conf, running_loop, wait_for
 
 import streams
-from looptools import make_conf, running_loop, wait_for
 from rtc import optics
-from rtc.runtime import runctl
 from rtc.control.disturb import ModalDisturbance
-from rtc.params import ParamBlock
-from rtc.runtime.proc import dm_channel
 from rtc.ops.record import record
+from rtc.params import ParamBlock
+from rtc.runtime import runctl
+from rtc.runtime.proc import dm_channel
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 

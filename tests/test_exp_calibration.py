@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from looptools import make_conf
 
 import streams
-from looptools import make_conf
 from rtc import cli, optics
 from rtc.calib import products
 from rtc.calib.products import Calibration, write_products

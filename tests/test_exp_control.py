@@ -3,8 +3,8 @@
 import json
 
 import numpy as np
-
 from looptools import make_conf
+
 from rtc.exp import control
 
 

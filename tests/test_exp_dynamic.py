@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from looptools import running_loop
+
 from rtc.control.tf import rejection
 from rtc.exp import dynamic
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from looptools import running_loop
+
 from rtc.exp import stability
 
 
@@ -25,6 +25,7 @@ def test_the_selfrm_fit_recovers_a_known_matrix_from_loop_like_telemetry():
 
 def test_the_models_selfrm_is_the_identity_without_drift(tmp_path):
     from looptools import make_conf
+
     from rtc import optics
     conf = make_conf(tmp_path)
     model = optics.load_model(conf)

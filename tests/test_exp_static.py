@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from looptools import running_loop
+
 from rtc.exp import static
 from rtc.exp.common import expected_fraction
 

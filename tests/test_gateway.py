@@ -2,16 +2,15 @@
 
 import json
 import signal
-import time
 
 import numpy as np
 import pytest
 import zenoh
+from test_gateway_support import env, wait_for  # noqa: F401  (env is a fixture)
 
 from rtc.gateway import Client, RefusedError
 from rtc.gateway.session import client_config, open_session
 from rtc.params import StatusBlock, list_processes
-from test_gateway_support import env, wait_for  # noqa: F401  (env is a fixture)
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(90)]
 

@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 import pytest
-
 from looptools import RT_PROCS, running_loop, wait_for
-from rtc.runtime import runctl
+
 from rtc.gateway import Client, client_endpoint
 from rtc.params import StatusBlock
+from rtc.runtime import runctl
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 

@@ -11,15 +11,15 @@ import signal
 import numpy as np
 import pytest
 import zenoh
+from looptools import RT_PROCS, running_loop, wait_for
 
 import streams
-from looptools import RT_PROCS, running_loop, wait_for
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.cli import main
-from rtc.gateway import Client, client_endpoint
 from rtc.control.inject import modal_surface, write_channel
+from rtc.gateway import Client, client_endpoint
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_output
 

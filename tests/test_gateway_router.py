@@ -7,9 +7,9 @@ through the router.
 """
 
 import pytest
+from test_gateway_support import env, free_port, wait_for  # noqa: F401  (env is a fixture)
 
 from rtc.gateway import Client, RefusedError
-from test_gateway_support import env, free_port, wait_for  # noqa: F401  (env is a fixture)
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(90)]
 

@@ -11,13 +11,20 @@ import time
 
 import pytest
 import zenoh
+from test_gateway_support import env, free_port, wait_for, zenoh_segments  # noqa: F401  (env is a fixture)
 
 from rtc.cli import main as rtc_main
 from rtc.gateway import Client, RefusedError, UnreachableError
-from rtc.gateway.security import ENV_CREDENTIALS, Credentials, SecurityError, access_control, make_credentials, read_credentials
+from rtc.gateway.security import (
+    ENV_CREDENTIALS,
+    Credentials,
+    SecurityError,
+    access_control,
+    make_credentials,
+    read_credentials,
+)
 from rtc.gateway.session import client_config, open_session
 from rtc.params import ParamBlock, StatusBlock
-from test_gateway_support import env, free_port, wait_for, zenoh_segments  # noqa: F401  (env is a fixture)
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(120)]
 

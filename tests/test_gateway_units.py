@@ -13,8 +13,7 @@ import yaml
 
 from rtc.config import STREAM_HISTORY_BATCHES, load, loads
 from rtc.errors import ConfigError
-from rtc.gateway import GatewayError, GatewaySettings, StreamSpec, client_endpoint
-from rtc.gateway import keys, streamcodec, telemetry
+from rtc.gateway import GatewayError, GatewaySettings, StreamSpec, client_endpoint, keys, streamcodec, telemetry
 from rtc.gateway.batcher import Batcher
 from rtc.gateway.paramquery import answer, parse_set_payload
 from rtc.gateway.registry import Registry

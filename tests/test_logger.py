@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 import pytest
+from looptools import make_conf
 
 import streams
-from looptools import make_conf
-from rtc.ops import record as rec
 from rtc.errors import RTCError
+from rtc.ops import record as rec
 
 
 def _writer(s, write_all, timeout=30.0):

@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 import pytest
+from looptools import make_conf, wait_for
 
 import streams
-from looptools import make_conf, wait_for
 from rtc.ops import record as rec
 from rtc.params import ParamBlock
 from rtc.runtime import runctl

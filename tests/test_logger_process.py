@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-
 from looptools import make_conf, running_loop, wait_for
+
 from rtc import optics
-from rtc.params import ParamBlock, StatusBlock
-from rtc.ops.record import load
 from rtc.frame.wfs import Photometry
+from rtc.ops.record import load
+from rtc.params import ParamBlock, StatusBlock
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 

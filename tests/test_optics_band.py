@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from rtc import config, optics
+from rtc.frame.wfs import Photometry
 from rtc.optics import broadband, detector, simloop
 from rtc.optics.bandkernel import BandCamera, exposure_weights
-from rtc.frame.wfs import Photometry
 
 pytest.importorskip("hcipy")
 

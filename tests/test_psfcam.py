@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from looptools import make_conf, running_loop, wait_for
 
 import streams
-from looptools import make_conf, running_loop, wait_for
 from rtc import optics
 from rtc.control.inject import modal_surface, write_channel
 from rtc.params import StatusBlock

@@ -11,11 +11,11 @@ import time
 
 import numpy as np
 import pytest
+from streams_workers import check_frame, make_frame
 
 import streams
 from streams import access
 from streams import layout as L
-from streams_workers import check_frame, make_frame
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -30,7 +30,7 @@ def _dead(p: subprocess.Popen) -> None:
 # ---- 1. a writer that died mid-write -----------------------------------------------------------
 @pytest.mark.multiproc
 def test_a_new_writer_repairs_the_sequence_a_dead_writer_left_odd_and_readers_get_its_frame(shm):
-    from rtc.fast.prims import read_frame, write_frame
+    from rtc.fast.prims import read_frame
 
     name = shm.name()
     p = shm.spawn("dies_mid_write", name=name, size=SIZE)
@@ -265,7 +265,7 @@ def _other_group() -> int:
 
 
 def test_segments_semaphores_and_blocks_are_created_owner_only(shm):
-    from rtc.params import ParamBlock, Param
+    from rtc.params import Param, ParamBlock
 
     old = os.umask(0)  # whatever the umask, the mode is set exactly
     try:
@@ -317,7 +317,7 @@ def test_a_segment_another_user_created_is_refused_on_open(shm):
 
 
 def test_a_planted_symlink_at_the_temporary_name_is_not_followed(shm, tmp_path):
-    from rtc.params import ParamBlock, Param
+    from rtc.params import Param, ParamBlock
     from rtc.params.segment import block_path
 
     victim = tmp_path / "victim"
@@ -353,7 +353,7 @@ def small_tmpfs(tmp_path, monkeypatch):
 
 
 def test_a_full_shm_is_a_clear_error_at_creation_naming_the_stream_and_the_bytes(small_tmpfs):
-    from rtc.params import ParamBlock, Param, ParamError
+    from rtc.params import Param, ParamBlock, ParamError
 
     with streams.create("fits", (100, 100), np.float32) as s:  # 40 kB: fits, and is allocated now
         assert os.stat(s.path).st_blocks * 512 >= s.data.nbytes

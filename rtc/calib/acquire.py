@@ -25,8 +25,8 @@ import numpy as np
 from rtc.calib.progress import progress_bar
 from rtc.calib.session import LoopSession
 from rtc.config import Section, wfs_signals
-from rtc.errors import CalibrationError
 from rtc.control.pushpull import response_matrix
+from rtc.errors import CalibrationError
 
 __all__ = ["Settings", "measure_dark", "measure_ref", "measure_rm", "open_and_flatten", "check_finite"]
 
@@ -41,7 +41,7 @@ class Settings:
     average_frames: int
 
     @classmethod
-    def from_conf(cls, conf: Section, **overrides) -> "Settings":
+    def from_conf(cls, conf: Section, **overrides) -> Settings:
         c = conf.calibration
         vals = {"amplitude_rad": c.amplitude_rad, "cycles": c.cycles, "settle_frames": c.settle_frames,
                 "average_frames": c.average_frames}

@@ -219,7 +219,7 @@ def product_hdu(conf: Section, key: str, arr: np.ndarray, meta: dict):
     for k, v in identity(conf, key).items():
         hdu.header[k] = v
     hdu.header["PRODUCT"] = key
-    hdu.header["DATE"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    hdu.header["DATE"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     return hdu
 
 

@@ -69,7 +69,7 @@ class LoopSession:
         self._old_sched = None
 
     # ------------------------------------------------------------------ life cycle
-    def __enter__(self) -> "LoopSession":
+    def __enter__(self) -> LoopSession:
         for sig in (signal.SIGTERM, signal.SIGINT):
             self._old_handlers[sig] = signal.signal(sig, _raise_interrupted)
         self._raise_priority()

@@ -7,8 +7,8 @@ import json
 import math
 from typing import Any
 
-from rtc.cli.table import console
 from rtc.cli.common import add_common, open_client, print_json, split_target
+from rtc.cli.table import console
 
 __all__ = ["register_get", "register_set", "register_params", "parse_value", "format_value"]
 

@@ -40,7 +40,7 @@ class ARModel(NamedTuple):
         return self.q * (1 - a2) / ((1 + a2) * ((1 - a2) ** 2 - a1 ** 2))
 
     @classmethod
-    def ar1(cls, tc_frames, rms_rad, noise_rad=0.0, n: int = 1) -> "ARModel":
+    def ar1(cls, tc_frames, rms_rad, noise_rad=0.0, n: int = 1) -> ARModel:
         """The paper's AR(1) (appendix A): a = exp(-1/t_c), stationary RMS ``rms_rad``, noise RMS."""
         a = np.full(n, np.exp(-1.0 / np.asarray(tc_frames, float)))
         q = np.broadcast_to(np.asarray(rms_rad, float) ** 2 * (1 - a ** 2), (n,)).copy()

@@ -109,7 +109,7 @@ class Hub:
         self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
 
     # ------------------------------------------------------------------ life
-    def start(self) -> "Hub":
+    def start(self) -> Hub:
         self._thread.start()
         return self
 

@@ -16,8 +16,18 @@ from typing import Any
 
 import numpy as np
 from bokeh.layouts import column, row
-from bokeh.models import (Button, ColorBar, ColumnDataSource, DataRange1d, Div, LabelSet, LinearColorMapper,
-                          Range1d, Select, TextInput)
+from bokeh.models import (
+    Button,
+    ColorBar,
+    ColumnDataSource,
+    DataRange1d,
+    Div,
+    LabelSet,
+    LinearColorMapper,
+    Range1d,
+    Select,
+    TextInput,
+)
 from bokeh.palettes import Category10_10, Greys256, RdBu11, interp_palette
 from bokeh.plotting import figure
 

@@ -18,7 +18,7 @@ import streams
 from rtc.config import Section
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
-from rtc.runtime.proc import dm_channel, dm_output, stream_name
+from rtc.runtime.proc import dm_channel, dm_output
 
 __all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "regular_series", "project",
            "load_calibration", "calibration_fields", "save_figure", "add_calib_option", "zero_channel",

@@ -21,9 +21,7 @@ measurement noise (no loop needed). D is the latency experiment's ``loop_delay_f
 
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import numpy as np
 

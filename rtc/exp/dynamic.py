@@ -22,8 +22,18 @@ import numpy as np
 from rtc.config import Section
 from rtc.control.psd import psd
 from rtc.control.tf import rejection, zero_db_frequency
-from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, ExperimentError, \
-    load_calibration, Loop, out_dir, regular_series, save_figure, write_result
+from rtc.exp.common import (
+    CALIB_DEFAULT,
+    ExperimentError,
+    Loop,
+    add_calib_option,
+    calibration_fields,
+    load_calibration,
+    out_dir,
+    regular_series,
+    save_figure,
+    write_result,
+)
 
 __all__ = ["run_dynamic", "analyse", "plot", "loop_latency", "log_bins", "zero_db_crossing"]
 
@@ -70,8 +80,8 @@ def zero_db_crossing(f: np.ndarray, ratio: np.ndarray, fmin: float = 1.0) -> flo
 
 def _disturbance(conf: Section):
     """Drive processes.disturb (started here if it is not running); returns (how, stop function)."""
-    from rtc.runtime import runctl
     from rtc.params import ParamBlock
+    from rtc.runtime import runctl
 
     started = ()
     if "disturb" not in runctl.loop_pids(conf):

@@ -34,9 +34,9 @@ import numpy as np
 
 import streams
 from rtc.exp.common import ExperimentError, out_dir, save_figure
-from rtc.runtime.proc import dm_channel, dm_output, stream_name
 from rtc.exp.latency_figure import figure, report
 from rtc.ops.record import record
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 __all__ = ["measure", "run", "figure", "load", "report", "main", "PAPER_MS"]
 

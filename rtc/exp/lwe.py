@@ -22,8 +22,19 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, expected_fraction, \
-    ExperimentError, load_calibration, Loop, out_dir, save_figure, write_result, zero_channel
+from rtc.exp.common import (
+    CALIB_DEFAULT,
+    ExperimentError,
+    Loop,
+    add_calib_option,
+    calibration_fields,
+    expected_fraction,
+    load_calibration,
+    out_dir,
+    save_figure,
+    write_result,
+    zero_channel,
+)
 from rtc.exp.static import OFF_LINE, scan_point
 
 __all__ = ["run_lwe", "dof_sensed", "phase_projection", "PISTONS"]

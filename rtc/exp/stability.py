@@ -28,8 +28,18 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, ExperimentError, \
-    load_calibration, Loop, out_dir, save_figure, write_result, zero_channel
+from rtc.exp.common import (
+    CALIB_DEFAULT,
+    ExperimentError,
+    Loop,
+    add_calib_option,
+    calibration_fields,
+    load_calibration,
+    out_dir,
+    save_figure,
+    write_result,
+    zero_channel,
+)
 
 __all__ = ["run_stability", "selfrm", "fit_selfrm", "model_selfrm", "numerical_jacobian"]
 

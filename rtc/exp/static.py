@@ -18,8 +18,20 @@ import time
 import numpy as np
 
 from rtc.config import Section
-from rtc.exp.common import CALIB_DEFAULT, add_calib_option, calibration_fields, expected_fraction, \
-    ExperimentError, load_calibration, Loop, out_dir, project, save_figure, write_result, zero_channel
+from rtc.exp.common import (
+    CALIB_DEFAULT,
+    ExperimentError,
+    Loop,
+    add_calib_option,
+    calibration_fields,
+    expected_fraction,
+    load_calibration,
+    out_dir,
+    project,
+    save_figure,
+    write_result,
+    zero_channel,
+)
 
 __all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES"]
 

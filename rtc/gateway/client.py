@@ -23,8 +23,16 @@ import zenoh
 
 from rtc.gateway import streamcodec, telemetry
 from rtc.gateway.errors import NoAnswerError, RefusedError, UnreachableError
-from rtc.gateway.keys import (action_key, liveliness_key, param_key, set_key, split_proc_key, stream_key,
-                              telemetry_key, view_key)
+from rtc.gateway.keys import (
+    action_key,
+    liveliness_key,
+    param_key,
+    set_key,
+    split_proc_key,
+    stream_key,
+    telemetry_key,
+    view_key,
+)
 from rtc.gateway.security import ENV_CREDENTIALS, Credentials, TlsFiles, client_credentials
 from rtc.gateway.server import GATEWAY_PROC
 from rtc.gateway.session import client_config, zenoh_message
@@ -86,7 +94,7 @@ class Client:
         self._subs: list[Any] = []
 
     @classmethod
-    def from_conf(cls, conf: Any, connect: Sequence[str] | None = None, timeout: float = 2.0) -> "Client":
+    def from_conf(cls, conf: Any, connect: Sequence[str] | None = None, timeout: float = 2.0) -> Client:
         """A client of the loop of `conf`: its name, its gateway's endpoint (or `connect`), the
         credentials of ``$RTC_ZENOH_CREDENTIALS`` or ``zenoh.access.credentials``, its TLS files."""
         from rtc.gateway.settings import client_endpoint
@@ -102,7 +110,7 @@ class Client:
         if not self.session.is_closed():
             self.session.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc) -> None:

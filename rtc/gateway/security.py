@@ -151,7 +151,7 @@ class TlsFiles:
     mtls: bool = False
 
     @classmethod
-    def from_conf(cls, conf: Any) -> "TlsFiles | None":
+    def from_conf(cls, conf: Any) -> TlsFiles | None:
         t = conf.zenoh.tls
         if not t.root_ca:
             return None
@@ -255,7 +255,7 @@ class Security:
     insecure: bool = False
 
     @classmethod
-    def from_conf(cls, conf: Any) -> "Security":
+    def from_conf(cls, conf: Any) -> Security:
         """Read the conf's security keys; files are read (and checked) only when access control is on."""
         a = conf.zenoh.access
         own = None

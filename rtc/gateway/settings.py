@@ -99,7 +99,7 @@ class GatewaySettings:
                 "(the router's zenoh id, whose link the gateway trusts); docs/telemetry.md, \"Security\"")
 
     @classmethod
-    def from_conf(cls, conf: Any) -> "GatewaySettings":
+    def from_conf(cls, conf: Any) -> GatewaySettings:
         """Build the settings from a conf tree loaded by `rtc.config.load`."""
         z = conf.zenoh
         specs = []

@@ -32,7 +32,7 @@ PACE_MAX_S = 0.02  # s, longest sleep between two history reads of a batch strea
 _PACE_MIN_S = 0.002  # s, shorter sleeps are not worth it: wait for the next frame instead
 
 
-def resolve_stream(loop: str, name: str) -> "streams.Stream | None":
+def resolve_stream(loop: str, name: str) -> streams.Stream | None:
     """Open ``{loop}_{name}``, else ``{name}`` (e.g. ``dm00disp``); None if neither exists."""
     for candidate in (f"{loop}_{name}", name):
         try:
@@ -92,7 +92,7 @@ class StreamPublisher(threading.Thread):
             self.messages += 1
         self.frames_sent, self.gaps = self._base_frames + batcher.frames_sent, self._base_gaps + batcher.gaps
 
-    def _pump(self, stream: "streams.Stream") -> None:
+    def _pump(self, stream: streams.Stream) -> None:
         self._base_frames, self._base_gaps = self.frames_sent, self.gaps
         batcher = Batcher(self.spec, stream.name, tuple(stream.shape), stream.dtype, seq=self.messages)
         reader = streams.Reader(stream)
@@ -105,7 +105,7 @@ class StreamPublisher(threading.Thread):
         finally:
             reader.close()
 
-    def _pump_decimated(self, stream: "streams.Stream", reader: "streams.Reader", batcher: Batcher) -> None:
+    def _pump_decimated(self, stream: streams.Stream, reader: streams.Reader, batcher: Batcher) -> None:
         while not self._halt.is_set():
             res = reader.wait(_WAIT_S)
             if res.status is streams.TIMEOUT:
@@ -118,7 +118,7 @@ class StreamPublisher(threading.Thread):
             stamp = stream.read_into(batcher.row)
             self._send(batcher.push(stamp.cnt, stamp.write_time_ns, stamp.source_cnt), batcher)
 
-    def _pump_batches(self, stream: "streams.Stream", reader: "streams.Reader", batcher: Batcher) -> None:
+    def _pump_batches(self, stream: streams.Stream, reader: streams.Reader, batcher: Batcher) -> None:
         # frames written before the gateway came are not its to send; a re-created stream's are
         self._after = 0 if self._from_start else stream.cnt
         self._from_start = False
@@ -145,7 +145,7 @@ class StreamPublisher(threading.Thread):
                 if pace >= _PACE_MIN_S:
                     self._halt.wait(pace)
 
-    def _read_all(self, stream: "streams.Stream", batcher: Batcher) -> None:
+    def _read_all(self, stream: streams.Stream, batcher: Batcher) -> None:
         """Every frame since the last one read, a batch's worth at a time, into messages."""
         while True:
             room = len(batcher.free_rows)

@@ -21,9 +21,9 @@ import numpy as np
 
 import streams
 from rtc import config
-from rtc.runtime import runctl
 from rtc.errors import CalibrationError, RTCError
 from rtc.params import ParamBlock
+from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
 __all__ = ["main"]

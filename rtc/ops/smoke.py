@@ -24,9 +24,9 @@ import numpy as np
 
 import streams
 from rtc import config
-from rtc.runtime import runctl
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock, list_processes
+from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
 __all__ = ["main", "run_smoke", "save_figures"]

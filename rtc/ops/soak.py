@@ -22,11 +22,11 @@ import numpy as np
 
 import streams
 from rtc import config
-from rtc.runtime import runctl
 from rtc.errors import RTCError
-from rtc.params import ParamBlock, StatusBlock
-from rtc.runtime.proc import dm_channel, dm_output, stream_name
 from rtc.ops.smoke import save_figures
+from rtc.params import ParamBlock, StatusBlock
+from rtc.runtime import runctl
+from rtc.runtime.proc import dm_channel, dm_output, stream_name
 
 __all__ = ["main", "run_soak"]
 

@@ -20,7 +20,8 @@ import math
 import shutil
 import sys
 import textwrap
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 __all__ = ["COLUMNS", "HIDDEN_EXTRAS", "records_from_rows", "lines", "render", "terminal_width",
            "print_status", "renderable"]

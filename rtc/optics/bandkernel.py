@@ -22,7 +22,7 @@ import numba as nb
 import numpy as np
 
 from rtc.optics import detector
-from rtc.optics.kernel import DET_NOISE, Camera, _frame, _gather, _ports, _sincos
+from rtc.optics.kernel import DET_NOISE, _frame, _gather, _ports, _sincos
 
 __all__ = ["BandCamera", "Band", "merge_states", "exposure_weights", "band_render", "MAX_STATES"]
 

@@ -124,7 +124,7 @@ def _band_arrays(conf: Any, mono: Any) -> tuple[dict, dict]:
     return arrays, meta
 
 
-def build_band(conf: Any, cache_dir: str | Path | None = None, mono: Any = None) -> "BandModel":
+def build_band(conf: Any, cache_dir: str | Path | None = None, mono: Any = None) -> BandModel:
     """Build (hcipy) and cache the band model of ``conf``; the monochromatic model is loaded or built."""
     from rtc import optics
 
@@ -138,7 +138,7 @@ def build_band(conf: Any, cache_dir: str | Path | None = None, mono: Any = None)
     return BandModel(mono, arrays, meta)
 
 
-def load_band(conf: Any, build: bool = False, cache_dir: str | Path | None = None, mono: Any = None) -> "BandModel":
+def load_band(conf: Any, build: bool = False, cache_dir: str | Path | None = None, mono: Any = None) -> BandModel:
     """Load the cached band model (numpy only); ``build=True`` builds it when missing or stale."""
     from rtc import optics
 

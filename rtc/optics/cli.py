@@ -16,7 +16,7 @@ __all__ = ["main"]
 
 def _build(args: argparse.Namespace) -> int:
     from rtc import config
-    from rtc.optics import build_model, cache_path, load_model, ModelCacheError
+    from rtc.optics import ModelCacheError, build_model, cache_path, load_model
 
     conf = config.load(args.conf)
     path = cache_path(conf, args.cache_dir)

@@ -12,7 +12,8 @@ processes, their timing and missed frames; the running-loop experiments measure 
 from __future__ import annotations
 
 from collections import deque
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -138,8 +139,9 @@ def tikhonov(chain: Chain, reg: float = 0.1) -> np.ndarray:
 
 def derived_conf(conf_path: Any, **optics: Any):
     """The conf file ``conf_path`` (None: the default) with optics values changed, "a.b" -> optics.a.b."""
-    import yaml
     from pathlib import Path
+
+    import yaml
 
     from rtc import config
 
