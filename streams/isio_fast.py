@@ -1,0 +1,216 @@
+"""Compiled per-frame primitives on ImageStreamIO streams: wait, read untorn, write and post.
+
+Everything here is ``numba.njit(nogil=True, cache=True)`` and callable from a compiled loop with
+no Python per frame; `streams.isio` calls the same functions for its Python API, so the
+protocol is written once. A stream is seen through an `IsioView` (made by
+`streams.isio.IsioStream.view`): numpy views of the mapped file and the addresses of its
+semaphores, which libc posts and waits on by pointer (``sem_post``, ``sem_clockwait``).
+
+The protocol (libImageStreamIO's ``ImageStreamIO_UpdateIm`` order, and what its readers rely on):
+
+* write: ``write = 1``; copy the data; writetime (CLOCK_TAI) and atime (the origin of the data);
+  the stream proc trace entry 0 (this process, the source frame counter); ``cnt1 = 0``;
+  ``cnt0 += 1``; ``write = 0``; then post each semaphore whose value is below SEMAPHORE_MAXVAL
+  (recording this pid in semWritePID), and the semlog semaphore.
+* read: take ``cnt0`` with ``write == 0``, copy, and keep the copy only if ``write`` is still 0
+  and ``cnt0`` unchanged (else copy again): never a torn frame from a writer that raises the
+  write flag or counts its frames.
+
+Stamps are the project's (`streams.Stamp` order: cnt, write time, source cnt, source time, all
+CLOCK_MONOTONIC ns): ISIO's CLOCK_TAI times are converted with the TAI - MONOTONIC offset read at
+the same instant. A frame's source is its atime and, when the writer filled the trace entry 0,
+that entry's cnt0 (else the frame's own cnt0).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from numba import types
+
+from rtc.fast.prims import INTERRUPTED, POSTED, TIMED_OUT, fence, now_ns, wait_sem
+from streams import isio_layout as IL
+
+__all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "now_tai",
+           "cnt", "read", "write", "post_all", "wait", "wait_new", "POSTED", "TIMED_OUT", "INTERRUPTED"]
+
+_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
+_sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))
+_sem_getvalue = types.ExternalFunction("sem_getvalue", types.int32(types.intp, types.intp))
+_sched_yield = types.ExternalFunction("sched_yield", types.int32())
+_usleep = types.ExternalFunction("usleep", types.int32(types.uint32))
+
+_SPIN_YIELD = 100
+_SPIN_GIVE_UP = 20000  # then sleeps of 100 us: ~2 s before a read gives up (writer died mid-write)
+_G = 1_000_000_000
+
+# meta words of an IsioView
+M_PID = 0       # this process's pid (written into semWritePID and the trace)
+M_SEMLOG = 1    # address of the semlog sem_t
+M_TRACE = 2     # byte offset of proc trace entry 0
+M_WRITEPID = 3  # byte offset of semWritePID[0]
+M_READPID = 4   # byte offset of semReadPID[0]
+META_SIZE = 8
+
+_W_ATIME, _W_WT, _W_CNT0, _W_CNT1 = IL.W_ATIME, IL.W_WRITETIME, IL.W_CNT0, IL.W_CNT1
+_B_WRITE = IL.MD_WRITE
+_MAXVAL = IL.SEM_MAXVAL
+
+
+class IsioView(NamedTuple):
+    """What the compiled code needs of one mapped ImageStreamIO stream.
+
+    w : int64 view of the whole file (``w[W_CNT0]`` is cnt0)
+    b : uint8 view of the whole file (``b[MD_WRITE]`` is the write flag)
+    i32 : int32 view of the whole file (pids)
+    data : flat view of the data, in the stream's dtype
+    sems : int64 addresses of the stream's sem_t, one per semaphore index
+    meta : int64[META_SIZE], the ``M_*`` words
+    tmp : int32[2] scratch (sem_getvalue)
+    """
+
+    w: np.ndarray
+    b: np.ndarray
+    i32: np.ndarray
+    data: np.ndarray
+    sems: np.ndarray
+    meta: np.ndarray
+    tmp: np.ndarray
+
+
+@numba.njit(nogil=True, cache=True)
+def now_tai(ts):
+    """CLOCK_TAI (libImageStreamIO's CLOCK_ISIO) in ns; ``ts`` is an int64[2] scratch timespec."""
+    _clock_gettime(IL.CLOCK_TAI, ts.ctypes.data)
+    return ts[0] * _G + ts[1]
+
+
+@numba.njit(nogil=True, cache=True)
+def cnt(v):
+    """cnt0: frames written so far."""
+    return v.w[_W_CNT0]
+
+
+@numba.njit(nogil=True, cache=True)
+def read(v, dst, stamp, ts):
+    """Copy the latest frame into ``dst`` (flat, same size; cast to its dtype), never torn.
+
+    ``stamp`` (int64[4]) gets cnt0, write time, source cnt, source time (CLOCK_MONOTONIC ns).
+    Returns False if the write flag stayed up for ~2 s (the writer probably died mid-write).
+    """
+    w, b, data = v.w, v.b, v.data
+    trace = v.meta[M_TRACE]
+    n = dst.shape[0]
+    spins = 0
+    while True:
+        c = w[_W_CNT0]
+        if b[_B_WRITE] != 0:
+            spins += 1
+            if spins > _SPIN_GIVE_UP:
+                return False
+            if spins > _SPIN_YIELD:
+                _usleep(100)
+            else:
+                _sched_yield()
+            continue
+        fence()
+        for i in range(n):
+            dst[i] = data[i]
+        wt = w[_W_WT] * _G + w[_W_WT + 1]
+        at = w[_W_ATIME] * _G + w[_W_ATIME + 1]
+        tpid = v.i32[(trace + IL.TRACE_PID) // 4]
+        tcnt = w[(trace + IL.TRACE_CNT0) // 8]
+        fence()
+        if b[_B_WRITE] == 0 and w[_W_CNT0] == c:
+            break
+        spins += 1
+    off = now_tai(ts)
+    off -= now_ns(ts)
+    stamp[0] = c
+    stamp[1] = wt - off if wt > 0 else 0
+    stamp[2] = tcnt if tpid > 0 else c
+    stamp[3] = at - off if at > 0 else stamp[1]
+    return True
+
+
+@numba.njit(nogil=True, cache=True)
+def post_all(v):
+    """Post every semaphore whose value is below SEMAPHORE_MAXVAL, then semlog (as ImageStreamIO_sempost(-1))."""
+    sems, tmp = v.sems, v.tmp
+    pid = v.meta[M_PID]
+    wp = v.meta[M_WRITEPID] // 4
+    for i in range(sems.shape[0]):
+        _sem_getvalue(sems[i], tmp.ctypes.data)
+        if tmp[0] < _MAXVAL:
+            _sem_post(sems[i])
+            v.i32[wp + i] = pid
+    log = v.meta[M_SEMLOG]
+    _sem_getvalue(log, tmp.ctypes.data)
+    if tmp[0] < _MAXVAL:
+        _sem_post(log)
+
+
+@numba.njit(nogil=True, cache=True)
+def write(v, src, source_cnt, source_time_ns, ts):
+    """Write ``src`` (flat, same size; cast to the stream's dtype) as the next frame and post.
+
+    ``source_cnt`` / ``source_time_ns`` (CLOCK_MONOTONIC ns) name the frame's origin; negative
+    makes the frame its own origin (its cnt0, its write time). Returns the new cnt0.
+    """
+    w, b, data = v.w, v.b, v.data
+    b[_B_WRITE] = 1
+    fence()
+    for i in range(data.shape[0]):
+        data[i] = src[i]
+    fence()
+    tai = now_tai(ts)
+    off = tai - now_ns(ts)
+    n = w[_W_CNT0] + 1
+    sc = n if source_cnt < 0 else source_cnt
+    at = tai if source_time_ns < 0 else source_time_ns + off
+    w[_W_WT] = tai // _G
+    w[_W_WT + 1] = tai % _G
+    w[_W_ATIME] = at // _G
+    w[_W_ATIME + 1] = at % _G
+    tr = v.meta[M_TRACE]
+    v.i32[(tr + IL.TRACE_PID) // 4] = v.meta[M_PID]
+    w[(tr + IL.TRACE_PROCSTART) // 8] = at // _G
+    w[(tr + IL.TRACE_PROCSTART) // 8 + 1] = at % _G
+    w[(tr + IL.TRACE_UPDATE) // 8] = tai // _G
+    w[(tr + IL.TRACE_UPDATE) // 8 + 1] = tai % _G
+    w[(tr + IL.TRACE_CNT0) // 8] = sc
+    w[_W_CNT1] = 0
+    fence()
+    w[_W_CNT0] = n
+    fence()
+    b[_B_WRITE] = 0
+    fence()
+    post_all(v)
+    return n
+
+
+@numba.njit(nogil=True, cache=True)
+def wait(v, semindex, timeout_ns, ts):
+    """Wait on semaphore ``semindex`` at most ``timeout_ns``: POSTED, TIMED_OUT or INTERRUPTED."""
+    return wait_sem(v.sems[semindex], timeout_ns, ts)
+
+
+@numba.njit(nogil=True, cache=True)
+def wait_new(v, semindex, last, timeout_ns, ts):
+    """Until cnt0 passes ``last`` (the last frame consumed): POSTED, or TIMED_OUT / INTERRUPTED.
+
+    A frame already there returns at once (the semaphore's count it left is absorbed by a later
+    call); a post with no new frame (a semaphore flushed late, a writer re-posting) waits again.
+    """
+    deadline = now_ns(ts) + timeout_ns
+    while True:
+        if v.w[_W_CNT0] > last:
+            return POSTED
+        left = deadline - now_ns(ts)
+        if left <= 0:
+            return TIMED_OUT
+        r = wait_sem(v.sems[semindex], left, ts)
+        if r == INTERRUPTED:
+            return r

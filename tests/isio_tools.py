@@ -1,0 +1,134 @@
+"""Fixtures of the ImageStreamIO tests: the real libImageStreamIO built from ../shared/peers, the
+project's C peer (bench/isio_peer.c) linked against it, and a private $MILK_SHM_DIR per test.
+
+Import the fixtures into a test module: ``from isio_tools import isio_lib, milk, peer``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PEERS = REPO.parent / "shared" / "peers"
+BUILD = PEERS / "build-imagestreamio.sh"
+PEER_SRC = REPO / "bench" / "isio_peer.c"
+OFFSETS_SRC = REPO / "tests" / "c" / "isio_offsets.c"
+_dirs = itertools.count()
+
+
+@dataclass(frozen=True)
+class IsioLib:
+    """The built library and the programs linked against it."""
+
+    lib: Path        # libImageStreamIO.so
+    include: Path
+    peer: str        # bench/isio_peer.c
+    offsets: str     # tests/c/isio_offsets.c
+
+
+def build_isio(out: Path) -> IsioLib:
+    """Build libImageStreamIO and the C peers into ``out``; pytest.skip naming what is missing."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler (cc/gcc) on this machine: the tests against libImageStreamIO need one")
+    if not BUILD.is_file():
+        pytest.skip(f"{BUILD} is missing (the real libImageStreamIO is in ../shared/peers beside the repo)")
+    subprocess.run(["bash", str(BUILD), str(out)], check=True, capture_output=True, timeout=300)
+    inc = out / "include"
+    peer, offsets = out / "isio_peer", out / "isio_offsets"
+    subprocess.run([cc, "-O2", "-o", str(peer), str(PEER_SRC), f"-I{inc}", f"-L{out}", "-lImageStreamIO",
+                    f"-Wl,-rpath,{out}", "-lpthread", "-lm"], check=True, timeout=300)
+    subprocess.run([cc, "-o", str(offsets), str(OFFSETS_SRC), f"-I{inc}"], check=True, timeout=300)
+    return IsioLib(out / "libImageStreamIO.so", inc, str(peer), str(offsets))
+
+
+@pytest.fixture(scope="session")
+def isio_lib(tmp_path_factory) -> IsioLib:
+    return build_isio(tmp_path_factory.mktemp("isio_lib"))
+
+
+@dataclass
+class Milk:
+    """A private $MILK_SHM_DIR (on tmpfs) and the peer processes of one test."""
+
+    dir: Path
+    lib: IsioLib | None = None
+    procs: list = field(default_factory=list)
+
+    def peer(self, *args, **kw) -> subprocess.Popen:
+        """Start ``isio_peer ARGS`` (stdout a pipe of text lines)."""
+        p = subprocess.Popen([self.lib.peer, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, **kw)
+        self.procs.append(p)
+        return p
+
+    def run(self, *args, timeout: float = 60) -> dict:
+        """Run ``isio_peer ARGS`` to its end; its last JSON line."""
+        p = subprocess.run([self.lib.peer, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+        assert p.returncode == 0, f"isio_peer {args} failed (rc {p.returncode}): {p.stderr}"
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
+    @staticmethod
+    def line(p: subprocess.Popen, event: str, timeout: float = 60) -> dict:
+        """Read the peer's stdout until the JSON line whose "event" is ``event``."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            text = p.stdout.readline()
+            if not text:
+                raise AssertionError(f"isio_peer exited (rc {p.wait()}) before {event!r}: {p.stderr.read()}")
+            msg = json.loads(text)
+            if msg.get("event") == event:
+                return msg
+        raise AssertionError(f"no {event!r} from isio_peer within {timeout} s")
+
+    @staticmethod
+    def result(p: subprocess.Popen, timeout: float = 60) -> dict:
+        out, err = p.communicate(timeout=timeout)
+        assert p.returncode == 0, f"isio_peer failed (rc {p.returncode}): {err}"
+        return json.loads(out.strip().splitlines()[-1])
+
+    def files(self) -> list[str]:
+        return sorted(os.listdir(self.dir))
+
+    def cleanup(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGKILL)
+            try:
+                p.communicate(timeout=10)
+            except (subprocess.TimeoutExpired, ValueError):
+                pass
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def new_milk_dir() -> Path:
+    d = Path("/dev/shm") / f"plwfs-isio-{os.getpid()}-{next(_dirs)}"
+    d.mkdir()
+    return d
+
+
+@pytest.fixture
+def milk(monkeypatch) -> Milk:
+    """$MILK_SHM_DIR set to a fresh folder (inherited by every process the test starts); removed,
+    with every stream in it and every peer process killed, at the end."""
+    m = Milk(new_milk_dir())
+    monkeypatch.setenv("MILK_SHM_DIR", str(m.dir))
+    yield m
+    m.cleanup()
+
+
+@pytest.fixture
+def peer(milk, isio_lib) -> Milk:
+    """``milk`` with the real library's peers available (``peer.peer(...)``, ``peer.run(...)``)."""
+    milk.lib = isio_lib
+    return milk
