@@ -18,43 +18,18 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-PEERS = REPO.parent / "shared" / "peers"
-BUILD = PEERS / "build-imagestreamio.sh"
-PEER_SRC = REPO / "bench" / "isio_peer.c"
-OFFSETS_SRC = REPO / "tests" / "c" / "isio_offsets.c"
+from bench.isio_build import IsioLib, IsioUnavailable, build
+
 _dirs = itertools.count()
-
-
-@dataclass(frozen=True)
-class IsioLib:
-    """The built library and the programs linked against it."""
-
-    lib: Path        # libImageStreamIO.so
-    include: Path
-    peer: str        # bench/isio_peer.c
-    offsets: str     # tests/c/isio_offsets.c
-
-
-def build_isio(out: Path) -> IsioLib:
-    """Build libImageStreamIO and the C peers into ``out``; pytest.skip naming what is missing."""
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        pytest.skip("no C compiler (cc/gcc) on this machine: the tests against libImageStreamIO need one")
-    if not BUILD.is_file():
-        pytest.skip(f"{BUILD} is missing (the real libImageStreamIO is in ../shared/peers beside the repo)")
-    subprocess.run(["bash", str(BUILD), str(out)], check=True, capture_output=True, timeout=300)
-    inc = out / "include"
-    peer, offsets = out / "isio_peer", out / "isio_offsets"
-    subprocess.run([cc, "-O2", "-o", str(peer), str(PEER_SRC), f"-I{inc}", f"-L{out}", "-lImageStreamIO",
-                    f"-Wl,-rpath,{out}", "-lpthread", "-lm"], check=True, timeout=300)
-    subprocess.run([cc, "-o", str(offsets), str(OFFSETS_SRC), f"-I{inc}"], check=True, timeout=300)
-    return IsioLib(out / "libImageStreamIO.so", inc, str(peer), str(offsets))
 
 
 @pytest.fixture(scope="session")
 def isio_lib(tmp_path_factory) -> IsioLib:
-    return build_isio(tmp_path_factory.mktemp("isio_lib"))
+    """libImageStreamIO and bench/isio_peer.c built once per session; skips naming what is missing."""
+    try:
+        return build(tmp_path_factory.mktemp("isio_lib"))
+    except IsioUnavailable as exc:
+        pytest.skip(f"the tests against the real libImageStreamIO need it built: {exc}")
 
 
 @dataclass
