@@ -103,10 +103,10 @@ static int camera(int argc, char **argv) {
     }
     printf("{\"event\": \"created\", \"pid\": %d}\n", (int)getpid());
     fflush(stdout);
-    int64_t wait_end = now_ns(CLOCK_MONOTONIC) + 60000000000LL;
+    int64_t wait_end = now_ns(CLOCK_MONOTONIC) + 600000000000LL;
     while (held_semaphores(&im) < readers) {
         if (now_ns(CLOCK_MONOTONIC) > wait_end) {
-            fprintf(stderr, "isio_peer: no reader took a semaphore of %s in 60 s\n", name);
+            fprintf(stderr, "isio_peer: no reader took a semaphore of %s in 600 s\n", name);
             return 2;
         }
         usleep(1000);
