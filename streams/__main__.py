@@ -1,8 +1,10 @@
 """``python -m streams``: list, show, watch and remove shared-memory streams.
 
     python -m streams list                 name, shape, dtype, frames, rate, writer, readers
+                                           (and the ImageStreamIO streams of $MILK_SHM_DIR)
     python -m streams show NAME            header fields and a summary of the latest frame
     python -m streams watch NAME [-n S]    live rate and latency, one line a second
+                                           (NAME or isio:NAME: an ImageStreamIO stream)
     python -m streams rm NAME [NAME ...]   delete streams (segment and reader semaphores)
     python -m streams rm --stale [--prefix P]  delete every stream whose writer is dead
 """
@@ -15,7 +17,7 @@ import time
 
 import numpy as np
 
-from . import admin
+from . import admin, isio_admin
 from .errors import StreamError
 from .reader import OK, RECREATED, TIMEOUT, WRITER_DEAD, Reader
 from .segment import open_stream
@@ -30,11 +32,19 @@ def _writer(pid: int, alive: bool) -> str:
 def cmd_list(args: argparse.Namespace) -> int:
     """One line per stream; the rate is counted over RATE_WINDOW_S."""
     first = {i.name: i.frames_written for i in admin.list_streams()}
+    isio_first = isio_admin.counters()
     t0 = time.monotonic()
-    if first and not args.no_rate:
+    if (first or isio_first) and not args.no_rate:
         time.sleep(RATE_WINDOW_S)
     infos = admin.list_streams()
     dt = time.monotonic() - t0
+    try:
+        return _list_native(args, infos, first, dt)
+    finally:
+        isio_admin.print_list(isio_first, dt, args.no_rate)
+
+
+def _list_native(args, infos, first, dt) -> int:
     if not infos:
         print("no streams in /dev/shm")
         return 0
@@ -67,6 +77,8 @@ def _find(name: str) -> admin.StreamInfo:
 
 def cmd_show(args: argparse.Namespace) -> int:
     """Every header field of NAME, its readers, and min/max/mean/rms of its latest frame."""
+    if (isio_name := isio_admin.resolve(args.name)) is not None:
+        return isio_admin.show(isio_name)
     i = _find(args.name)
     now = time.monotonic_ns()
     age = f"{(now - i.write_time_ns) / 1e6:.3f} ms ago" if i.write_time_ns else "never written"
@@ -93,6 +105,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def cmd_watch(args: argparse.Namespace) -> int:
     """Each second: frames received, missed, rate, and latency from write and from source."""
+    if (isio_name := isio_admin.resolve(args.name)) is not None:
+        return isio_admin.watch(isio_name, args.seconds, _watch_line)
     end = None if args.seconds is None else time.monotonic() + args.seconds
     with open_stream(args.name) as s, Reader(s) as rd:
         out = np.empty(s.shape, s.dtype)

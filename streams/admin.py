@@ -159,7 +159,11 @@ def payload_summary(name: str) -> dict:
     """min, max, mean, rms and NaN count of the latest frame of stream ``name``."""
     from .segment import open_stream
     with open_stream(name) as s:
-        a = s.read().data
+        return summary(s.read().data)
+
+
+def summary(a: np.ndarray) -> dict:
+    """min, max, mean, rms and NaN count of array ``a`` (of its modulus if complex)."""
     a = (np.abs(a) if np.iscomplexobj(a) else a).astype(np.float64, copy=False)
     finite = np.isfinite(a)
     good = a[finite] if not finite.all() else a

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import isio_fast as F
 from . import isio_layout as IL
 from .errors import (StreamClosedError, StreamError, StreamExistsError, StreamFormatError,
                      StreamMismatchError, StreamNotFoundError)
@@ -42,6 +41,12 @@ _libc = ctypes.CDLL("libc.so.6", use_errno=True)
 _libc.sem_init.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint]
 _libc.sem_trywait.argtypes = [ctypes.c_void_p]
 _libc.sem_getvalue.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
+
+
+def _fast():
+    """streams.isio_fast, imported on first use (numba), so that listing streams does not load it."""
+    from . import isio_fast
+    return isio_fast
 
 
 class Status(enum.IntEnum):
@@ -128,6 +133,7 @@ class IsioStream:
     """
 
     def __init__(self, name: str, path: str, fd: int, mm: mmap.mmap, md: _Md, expect, owner: bool):
+        F = _fast()
         self.name, self.path = name, path
         self._fd, self._mm, self._md = fd, mm, md
         self._expect = expect
@@ -155,7 +161,7 @@ class IsioStream:
         self.sem_status = np.frombuffer(mm, np.uint32, md.nsem, lay["semstatus"])
 
     # ---- header fields -------------------------------------------------------------------
-    def _live(self) -> F.IsioView:
+    def _live(self):
         if self._mm is None:
             raise StreamClosedError(f"ImageStreamIO stream {self.name!r} is closed")
         return self.view
@@ -204,7 +210,7 @@ class IsioStream:
         ``source_cnt`` / ``source_time_ns`` (CLOCK_MONOTONIC ns) name its origin, carried in the
         trace entry 0 and in atime; None makes the frame its own origin.
         """
-        return int(F.write(self._live(), self._flat(array), -1 if source_cnt is None else source_cnt,
+        return int(_fast().write(self._live(), self._flat(array), -1 if source_cnt is None else source_cnt,
                            -1 if source_time_ns is None else source_time_ns, self._ts))
 
     def read_into(self, out: np.ndarray) -> Stamp:
@@ -212,7 +218,7 @@ class IsioStream:
         if out.size != self._md.nelement or not out.flags.c_contiguous:
             raise StreamMismatchError(f"ImageStreamIO stream {self.name!r}: read_into needs a C-contiguous "
                                       f"array of {self._md.nelement} elements, got {out.shape}")
-        if not F.read(self._live(), out.reshape(-1), self._stamp, self._ts):
+        if not _fast().read(self._live(), out.reshape(-1), self._stamp, self._ts):
             raise StreamError(f"ImageStreamIO stream {self.name!r}: its write flag stayed up for 2 s "
                               f"(writer pid {self.writer_pid} died mid-write?)")
         return Stamp(*(int(x) for x in self._stamp))
@@ -325,6 +331,7 @@ class IsioReader:
         that were not waited for. On a timeout the file is checked (re-created or removed).
         """
         s = self.stream
+        F = _fast()
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.isio_build import IsioLib, IsioUnavailable, build
+from bench.isio_build import REPO, IsioLib, IsioUnavailable, build
 
 _dirs = itertools.count()
 
