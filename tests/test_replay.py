@@ -1,0 +1,106 @@
+"""Camera replay (rtc.replay): cubes from a recording, a .npy and a FITS file, paced once or looping."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from rtc import config
+from rtc.errors import RTCError
+from rtc.ops import record
+from rtc.replay import Replay, load_cube
+
+
+def _frames(n=6, shape=(4, 5), dtype=np.uint16, seed=5):
+    return np.random.default_rng(seed).integers(0, 4000, (n, *shape)).astype(dtype)
+
+
+def _stamps(n, t0=1_000_000_000, dt=2_000_000, cnt0=100):
+    cnt = np.arange(cnt0, cnt0 + n, dtype=np.int64)
+    t = t0 + dt * np.arange(n, dtype=np.int64)
+    return np.stack([cnt, t, cnt, t], axis=1)
+
+
+class Sleeps:
+    """time.sleep that records what it was asked (the replay's schedule)."""
+
+    def __init__(self):
+        self.asked = []
+
+    def __call__(self, s):
+        self.asked.append(s)
+        time.sleep(s)
+
+
+def test_a_recording_folder_is_replayed_with_the_frames_own_counters(tmp_path):
+    f = _frames(8)
+    recs = {"pl0_wfsim": record.Recording("pl0_wfsim", f, _stamps(8)),
+            "pl0_wfssig": record.Recording("pl0_wfssig", f[:, 0, :].astype(np.float32), _stamps(8))}
+    folder = record.save(config.load(), recs, tmp_path / "rec")
+    cube = load_cube(folder)  # the *_wfsim stream, found by name
+    assert cube.shape == (4, 5) and len(cube) == 8 and cube.source.endswith("pl0_wfsim")
+    played = list(Replay(cube, 500.0, loop=False, shape=(4, 5)).frames(sleep=Sleeps()))
+    assert [p.source_cnt for p in played] == list(range(100, 108))
+    assert all(np.array_equal(p.data, f[p.index]) for p in played)
+    assert np.all(np.diff([p.time_ns for p in played]) >= 0)
+    with pytest.raises(RTCError, match="no stream 'nope'.*pl0_wfsim"):
+        load_cube(folder, stream="nope")
+
+
+def test_a_npy_cube_loops_and_keeps_the_conf_rate(tmp_path):
+    f = _frames(5, dtype=np.float32)
+    np.save(tmp_path / "cube.npy", f)
+    cube = load_cube(tmp_path / "cube.npy")
+    assert cube.stamps is None
+    sl = Sleeps()
+    it = Replay(cube, 1000.0, loop=True).frames(sleep=sl)
+    played = [next(it) for _ in range(12)]
+    assert [p.index for p in played] == [0, 1, 2, 3, 4] * 2 + [0, 1]
+    assert [p.lap for p in played] == [0] * 5 + [1] * 5 + [2] * 2
+    assert [p.source_cnt for p in played[:6]] == [1, 2, 3, 4, 5, 1]  # index + 1 without stamps
+    assert all(0 < s <= 1e-3 for s in sl.asked)  # deadlines one period apart, never more
+
+
+def test_the_recorded_intervals_pace_a_replay_without_a_rate(tmp_path):
+    f = _frames(4)
+    np.save(tmp_path / "c.npy", f)
+    st = _stamps(4, dt=50_000_000)  # 50 ms apart
+    st[3, 1] += 100_000_000         # the last one 150 ms after the third
+    np.save(tmp_path / "c_stamps.npy", st)
+    sl = Sleeps()
+    played = list(Replay(load_cube(tmp_path / "c.npy"), None, loop=False).frames(sleep=sl))
+    assert len(played) == 4 and len(sl.asked) == 3
+    assert 0.04 < sl.asked[0] <= 0.05 and 0.14 < sl.asked[2] <= 0.15
+
+
+def test_a_fits_cube_of_lantern_frames(tmp_path):
+    from astropy.io import fits
+    f = _frames(3, shape=(40, 40))
+    fits.PrimaryHDU(f).writeto(tmp_path / "lantern.fits")
+    cube = load_cube(tmp_path / "lantern.fits")
+    assert cube.shape == (40, 40) and np.array_equal(cube.frames, f)
+
+
+def test_bad_cubes_are_refused_naming_the_file_and_the_fault(tmp_path):
+    with pytest.raises(RTCError, match="does not exist"):
+        load_cube(tmp_path / "none.npy")
+    np.save(tmp_path / "flat.npy", np.zeros((4, 5)))
+    with pytest.raises(RTCError, match=r"flat.npy: a camera cube is \(N, ny, nx\)"):
+        load_cube(tmp_path / "flat.npy")
+    np.save(tmp_path / "s.npy", _frames(3))
+    np.save(tmp_path / "s_stamps.npy", np.zeros((2, 4), np.int64))
+    with pytest.raises(RTCError, match=r"stamps of shape \(2, 4\); expected \(3, 4\)"):
+        load_cube(tmp_path / "s.npy")
+    (tmp_path / "x.txt").write_text("hello")
+    with pytest.raises(RTCError, match="neither a recording folder"):
+        load_cube(tmp_path / "x.txt")
+    np.save(tmp_path / "ok.npy", _frames(3))
+    cube = load_cube(tmp_path / "ok.npy")
+    with pytest.raises(RTCError, match=r"frames of \(4, 5\), but the camera's are \(40, 40\)"):
+        Replay(cube, 1000.0, loop=False, shape=(40, 40))
+    with pytest.raises(RTCError, match="no recorded stamps"):
+        Replay(cube, None, loop=False)
+    with pytest.raises(RTCError, match="rate_hz=-1"):
+        Replay(cube, -1, loop=False)
