@@ -132,6 +132,27 @@ SCHEMA: dict[str, Any] = {
         "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
         "pixels_per_lambda_over_d": Key("float", 0.5, 32.0, doc="sampling"),
     },
+    "camera": {  # the loop's camera input (rtc/edges.py; docs/cacao.md)
+        "source": Key("str", choices=("camsim", "isio", "replay"), default="camsim",
+                      doc="what wfsproc reads: camsim's {loop}_wfsim, the ImageStreamIO stream camera.stream, "
+                          "or a replay of camera.replay into {loop}_wfsim"),
+        "simulate": Key("bool", default=True,
+                        doc="run camsim; with source isio it writes camera.stream (false: a camera driver does)"),
+        "stream": Key("str", pattern=r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,78}", default="plcam",
+                      doc="ImageStreamIO camera stream ($MILK_SHM_DIR/NAME.im.shm)"),
+        "semindex": Key("int", -1, 999, default=-1,
+                        doc="ImageStreamIO semaphore wfsproc asks for (-1: the first free one)"),
+        "replay": Key("str", default="", doc="cube replayed with source replay: a recording folder, .npy or FITS"),
+        "replay_stream": Key("str", default="", doc="stream of a recording folder to replay ('': its *_wfsim)"),
+        "replay_loop": Key("bool", default=True, doc="replay again from the first frame after the last"),
+        "replay_recorded_rate": Key("bool", default=False,
+                                    doc="pace a replay at its recorded intervals instead of loop.rate_hz"),
+    },
+    "dm": {  # the loop's DM output (rtc/edges.py; docs/cacao.md)
+        "isio": Key("bool", default=False,
+                    doc="dmcomb also writes the ImageStreamIO dm{NN}disp and sums ImageStreamIO channels "
+                        "dm{NN}disp00..07; camsim reads the ImageStreamIO dm{NN}disp"),
+    },
     "zenoh": {
         "listen": Key("str", pattern=r"(tcp|udp)/[^\s]+:\d+", doc="zenoh endpoint"),
         "connect": Key("list[str]", doc="endpoints to connect to"),
@@ -315,6 +336,10 @@ def _build(schema: dict, data: Any, prefix: str, where: _Where, root: Path) -> S
         dotted = f"{prefix}{k}"
         if k not in data and isinstance(spec, Key) and spec.default is not None:
             values[k] = spec.default
+            continue
+        if k not in data and isinstance(spec, dict) and all(
+                isinstance(v, Key) and v.default is not None for v in spec.values()):
+            values[k] = _build(spec, {}, dotted + ".", where, root)  # a section added after confs were written
             continue
         if k not in data:
             raise where.error(name, f"missing key '{dotted}'" + (f" ({spec.doc})" if isinstance(spec, Key) else ""))
