@@ -27,9 +27,9 @@ import numba
 import numpy as np
 from numba import types
 
-from rtc import optics
+from rtc import edges, optics
 from rtc.fast import core
-from rtc.fast.bind import In, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.bind import In, IsioIn, IsioOut, slots, stand_in_drv, stand_in_in, stand_in_isio, stand_in_out
 from rtc.fast.core import (
     C_MISSED,
     C_NEXT_HK,
@@ -44,7 +44,7 @@ from rtc.fast.core import (
     R_TORN,
 )
 from rtc.fast.driver import Runner
-from rtc.fast.prims import now_ns, read_frame, stop_pending, write_frame
+from rtc.fast.prims import now_ns, stop_pending
 from rtc.optics.drift import drifted_transfer
 from rtc.optics.kernel import Camera, render
 from rtc.params import Param
@@ -169,7 +169,7 @@ def cam_loop(drv, dm, outs, cals, rg, rd):
             ctl[C_HEAD] = (head + 1) % nb
             ctl[C_COUNT] = count - 1
             ctl[C_NREND] -= 1
-            write_frame(out.hdr, out.pay, rg.bufs_flat[head], -1, -1, out.sems, out.nsems[0], drv.ts)
+            core.write_out(drv, out, rg.bufs_flat[head], -1, -1)
             _sched_yield()  # a reader woken on this CPU with our priority would wait for our next sleep
             drv.ex[X.late_us] = (now - rg.rel_t[head]) * 1e-3
             continue
@@ -179,7 +179,7 @@ def cam_loop(drv, dm, outs, cals, rg, rd):
             late = (now - t_next) // period  # whole periods overslept: frames the bench lost
             t_next += late * period
             tail = (head + count) % nb
-            if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP + 4]):
+            if not core.read_in(drv, dm, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP + 4]):
                 return R_TORN
             rg.rel_t[tail] = t_next + ctl[C_LAT]
             ctl[C_COUNT] = count + 1
@@ -213,7 +213,12 @@ def warm(conf) -> None:
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
     dm = stand_in_in(kern.model.dm_shape, np.float32)
-    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, (stand_in_out(kern.shape, kern.dtype),), (dm.hdr,), rg,
+    cals = (dm.hdr,)
+    if edges.dm_isio(conf):
+        dm = IsioIn(stand_in_isio(kern.model.dm_shape, np.float32), dm.buf)
+    out = stand_in_out(kern.shape, kern.dtype) if edges.camera_isio(conf) is None else \
+        IsioOut(stand_in_isio(kern.shape, kern.dtype))
+    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, (out,), cals, rg,
                     Render(kern.camera, kern.port_flux, np.zeros(2))) == R_DRY
 
 
@@ -225,15 +230,23 @@ def main(argv=None) -> int:
     model = optics.load_model(conf)
     kern = optics.CameraKernel(model, conf)
     kern.warmup()
-    dm_s = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
-    out = rt.create_output(stream_name(conf, "wfsim"), kern.shape, kern.dtype)  # a ring if logged or batched
+    if edges.dm_isio(conf):  # the DM map as a DM driver sees it (conf/cacao.yaml)
+        dm_s = edges.open_or_create_isio(conf, dm_output(conf), model.dm_shape, np.float32)
+    else:
+        dm_s = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
+    cam = edges.camera_isio(conf)
+    if cam is None:
+        out = rt.create_output(stream_name(conf, "wfsim"), kern.shape, kern.dtype)  # a ring if logged or batched
+    else:  # the camera as a CACAO camera driver writes it
+        out = edges.create_isio(conf, cam, kern.shape, kern.dtype)
     log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, kern.shape,
              kern.dtype)
     run = Runner(rt, None, [out], timeout=MAX_SLEEP_NS * 1e-9)
     ctl = run.ctl
     rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype)
     rd = Render(kern.camera, kern.port_flux, np.zeros(2))
-    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0])
+    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0]) if not edges.dm_isio(conf) else \
+        IsioIn(dm_s.view, rg.surfs_flat[0])
     u0 = model.transfer.copy()
     state = {"period": 0, "drift": 0.0}
 

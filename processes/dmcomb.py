@@ -21,8 +21,9 @@ import numba
 import numpy as np
 
 import streams
+from rtc import edges
 from rtc.fast import core
-from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.bind import IsioIn, IsioOut, fill_slots, slots, stand_in_drv, stand_in_in, stand_in_isio, stand_in_out
 from rtc.fast.core import C_MISSED, C_STAMP, C_T0, C_USER, R_DRY, R_FRAME, R_PARAMS, R_TORN
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, now_ns, read_frame
@@ -42,13 +43,18 @@ X = slots(EXTRAS)
 
 C_LOOPCNT = C_USER      # loop-channel frames_written last summed
 C_NLAT = C_USER + 1     # loop frames whose latency is in the ring
+C_ISIO = C_USER + 2     # 1: conf dm.isio, the ImageStreamIO channels are summed and dm{NN}disp written there too
+ISIO_SLICE_S = 0.02     # s, dmcomb's wait slice with ImageStreamIO channels (their writes post no semaphore of ours)
 
 
 class Chans(NamedTuple):
-    """The eight channel streams (rebuilt when one is re-created)."""
+    """The eight channel streams (rebuilt when one is re-created), and with conf dm.isio the eight
+    ImageStreamIO channels and the ImageStreamIO dm{NN}disp (stand-ins otherwise)."""
 
     hdrs: tuple   # int64 header views
     pays: tuple   # float32 flat payloads
+    ich: tuple    # IsioIn of ImageStreamIO dm{NN}disp00..07, summed as channels NCHANNELS + c
+    iout: IsioOut  # ImageStreamIO dm{NN}disp
 
 
 class Work(NamedTuple):
@@ -62,6 +68,22 @@ class Work(NamedTuple):
     out: np.ndarray    # float32 (npix,): the sum
     pv: np.ndarray     # float64 parameter values by `P`, then the stroke (um)
     lat: np.ndarray    # float64 (NLAT,): us, camera frame -> DM write, of recent loop frames
+
+
+@numba.njit(nogil=True, cache=True)
+def take_isio_channels(drv, ch, w, stamp):
+    """`take_channels` for the ImageStreamIO channels (rows NCHANNELS.. of the copies)."""
+    n0 = len(ch.hdrs)
+    for c in range(len(ch.ich)):
+        k = n0 + c
+        if core.in_cnt(ch.ich[c]) != w.have[k]:
+            if not core.read_in(drv, ch.ich[c], w.buf[k], stamp):
+                return R_TORN
+            w.have[k] = stamp[0]
+            w.kinds[k] = kind_of(w.buf[k])
+        if w.have[k] > w.acc[k]:
+            w.acc[k] = w.have[k]
+    return R_FRAME
 
 
 @numba.njit(nogil=True, cache=True)
@@ -99,9 +121,12 @@ def dmcomb_loop(drv, ch, outs, cals, w):
         if r != R_FRAME:
             return r
         r = take_channels(ch, w, stamp)
+        if r == R_FRAME and ctl[C_ISIO] != 0:
+            r = take_isio_channels(drv, ch, w, stamp)
         if r != R_FRAME:
             return r
-        bad, clipped = sum_channels(w.buf, w.kinds, np.int64(w.pv[P.enabled]), stroke, w.out)
+        enabled = np.int64(w.pv[P.enabled])
+        bad, clipped = sum_channels(w.buf, w.kinds, enabled | (enabled << NCHANNELS), stroke, w.out)
         have = w.have[LOOP_CHANNEL]
         loop_frame = have > ctl[C_LOOPCNT]  # the loop channel brought this update
         ctl[C_MISSED] = max(have - ctl[C_LOOPCNT] - 1, 0) if loop_frame else 0
@@ -110,6 +135,8 @@ def dmcomb_loop(drv, ch, outs, cals, w):
         stamp[2] = w.src[0]  # the newest loop frame in the sum is the output's source
         stamp[3] = w.src[1]
         core.post(drv, outs[0], w.out)
+        if ctl[C_ISIO] != 0:  # the DM driver's copy, same map, same stamp
+            core.write_out(drv, ch.iout, w.out, stamp[2], stamp[3])
         if loop_frame:
             k = ctl[C_NLAT]
             w.lat[k % NLAT] = (now_ns(drv.ts) - w.src[1]) * 1e-3
@@ -124,8 +151,16 @@ def dmcomb_loop(drv, ch, outs, cals, w):
             return r
 
 
-def chans(streams_) -> Chans:
-    return Chans(tuple(s.header_words() for s in streams_), tuple(s.payload_flat() for s in streams_))
+def chans(streams_, isio_ch=None, isio_out=None) -> Chans:
+    """The channels' bundle; without ImageStreamIO streams, stand-ins of the same types (never touched)."""
+    npix = streams_[0].payload_flat().size
+    if isio_ch is None:
+        ich = tuple(IsioIn(stand_in_isio((npix,), np.float32), np.zeros(npix, np.float32)) for _ in streams_)
+        iout = IsioOut(stand_in_isio((npix,), np.float32))
+    else:
+        ich = tuple(IsioIn(s.view, np.zeros(npix, np.float32)) for s in isio_ch)
+        iout = IsioOut(isio_out.view)
+    return Chans(tuple(s.header_words() for s in streams_), tuple(s.payload_flat() for s in streams_), ich, iout)
 
 
 def work(nch: int, npix: int, stroke: float) -> Work:
@@ -143,9 +178,10 @@ def warm(conf) -> None:
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
     ins = [stand_in_in((npix,), np.float32) for _ in range(NCHANNELS)]
-    ch = Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins))
+    ich = tuple(IsioIn(stand_in_isio((npix,), np.float32), np.zeros(npix, np.float32)) for _ in range(NCHANNELS))
+    ch = Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins), ich, IsioOut(stand_in_isio((npix,), np.float32)))
     assert dmcomb_loop(stand_in_drv(ctl, len(EXTRAS)), ch, (stand_in_out((npix,), np.float32),),
-                       (ins[0].hdr,), work(NCHANNELS, npix, 1.0)) == R_DRY
+                       (ins[0].hdr,), work(2 * NCHANNELS, npix, 1.0)) == R_DRY
 
 
 def main(argv=None) -> int:
@@ -155,10 +191,17 @@ def main(argv=None) -> int:
     npix = shape[0] * shape[1]
     channels = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
     out = rt.open_or_create(dm_output(conf), shape, np.float32)  # readers keep their handles across a restart
-    run = Runner(rt, channels, [out])
+    isio_on = edges.dm_isio(conf)
+    if isio_on:  # CACAO's side: channels any ImageStreamIO writer offsets the DM with, and the DM driver's map
+        ich = [edges.open_or_create_isio(conf, dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
+        iout = edges.open_or_create_isio(conf, dm_output(conf), shape, np.float32)
+    else:
+        ich, iout = None, None
+    run = Runner(rt, channels, [out], timeout=ISIO_SLICE_S if isio_on else 0.2)
     ctl = run.ctl
-    w = work(NCHANNELS, npix, conf.optics.dm.stroke_um)
-    ch = chans(channels)
+    ctl[C_ISIO] = int(isio_on)
+    w = work(2 * NCHANNELS, npix, conf.optics.dm.stroke_um)
+    ch = chans(channels, ich, iout)
 
     def load_params():
         ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
@@ -178,7 +221,7 @@ def main(argv=None) -> int:
         nonlocal ch
         gone = [s for s in channels if s.obsolete]
         rt.input_gap(run.reader, streams.WaitResult(streams.RECREATED, gone, 0))
-        ch = chans(channels)
+        ch = chans(channels, ich, iout)
         take_up([s for s in gone if not s.obsolete])
         rt.status.heartbeat()
 
@@ -189,6 +232,11 @@ def main(argv=None) -> int:
                              s.name, s.writer_pid, s.cnt)
                 w.have[c] = w.acc[c] = s.cnt
                 break
+
+    def idle():  # no project channel written within the slice: an ImageStreamIO channel may have been
+        rt.status.heartbeat()
+        if isio_on and any(s.cnt != w.have[NCHANNELS + c] for c, s in enumerate(ich)):
+            w.acc[0] = -1  # sum at once on re-entry
 
     def latency_stats():
         nlat = int(ctl[C_NLAT])
@@ -209,13 +257,13 @@ def main(argv=None) -> int:
     w.acc[0] = -1  # a first sum of what the channels hold now, at once
     rt.running_now()
     run.serve("dmcomb", dmcomb_loop, args, {
-        core.R_TIMEOUT: rt.status.heartbeat,  # no channel written: nothing to do (the DM holds)
+        core.R_TIMEOUT: idle,  # no channel written: nothing to do (the DM holds), unless an ImageStreamIO one was
         core.R_RECREATED: recreated,
         R_TORN: torn,
         R_PARAMS: load_params,
     })
     ch = None
-    for s in (out, *channels):
+    for s in (out, *channels, *(ich or ()), *((iout,) if iout else ())):
         s.close()
     rt.close()
     return 0

@@ -14,10 +14,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from rtc import optics
+from rtc import edges, optics
 from rtc.config import wfs_signals
 from rtc.fast import core
-from rtc.fast.bind import fill_slots, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.bind import IsioIn, fill_slots, slots, stand_in_drv, stand_in_in, stand_in_isio, stand_in_out
 from rtc.fast.core import C_CAL, R_CALIB, R_DRY, R_FRAME, R_PARAMS
 from rtc.fast.driver import Runner
 from rtc.frame.wfs import Photometry, Spots, extract
@@ -87,7 +87,9 @@ def warm(conf) -> None:
     ctl[core.C_DRY] = 1
     hdr = stand_in_in((1,), np.int64).hdr
     spots = Spots(np.zeros(m + 1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.float64))
-    assert wfs_loop(stand_in_drv(ctl, len(EXTRAS)), stand_in_in(shape, dtype), (stand_in_out((m,), np.float32),),
+    inp = stand_in_in(shape, dtype) if edges.camera_isio(conf) is None else \
+        IsioIn(stand_in_isio(shape, dtype), np.zeros(int(np.prod(shape)), dtype))
+    assert wfs_loop(stand_in_drv(ctl, len(EXTRAS)), inp, (stand_in_out((m,), np.float32),),
                     (hdr, hdr), work(spots, int(np.prod(shape)), m)) == R_DRY
 
 
@@ -98,11 +100,16 @@ def main(argv=None) -> int:
     dtype = np.dtype(conf.optics.detector.dtype)
     m = wfs_signals(conf)
     phot = Photometry(optics.spot_masks(conf))
-    wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype)
+    cam = edges.camera_isio(conf)  # an ImageStreamIO camera (a driver's, or camsim's in conf/cacao.yaml)
+    wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype) if cam is None else \
+        edges.open_isio_input(rt, cam, shape, dtype)
+    if wfsim is None:  # stopped while waiting for the camera
+        rt.close()
+        return 0
     dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
     ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (m,), np.float32)
     out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)
-    run = Runner(rt, wfsim, [out])
+    run = Runner(rt, wfsim, [out], semindex=None if conf.camera.semindex < 0 else conf.camera.semindex)
     w = work(phot.spots, int(np.prod(shape)), m)
     run.watch(dark_s, ref_s)
 

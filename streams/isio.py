@@ -35,7 +35,8 @@ from .liveness import pid_alive
 from .segment import Stamp
 
 __all__ = ["IsioStream", "IsioReader", "IsioInfo", "create", "open", "remove", "exists", "list_isio",
-           "Status", "OK", "TIMEOUT", "RECREATED", "GONE"]
+           "Status", "OK", "TIMEOUT", "RECREATED", "GONE", "StreamError", "StreamNotFoundError",
+           "StreamFormatError", "StreamMismatchError"]
 
 _libc = ctypes.CDLL("libc.so.6", use_errno=True)
 _libc.sem_init.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint]

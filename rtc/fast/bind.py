@@ -27,12 +27,14 @@ import numpy as np
 
 import streams
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
+from streams import isio_fast as _IF
 from rtc.params import status as _status
 from rtc.params.block import HEADER as _PARAM_HEADER
 from streams import layout as L
 
-__all__ = ["Drv", "In", "Out", "SemTable", "slots", "fill_slots", "new_drv", "link_in", "link_out",
-           "stand_in_drv", "stand_in_in", "stand_in_out", "MAX_SEMS", "SIGSET_WORDS"]
+__all__ = ["Drv", "In", "Out", "IsioIn", "IsioOut", "SemTable", "slots", "fill_slots", "new_drv", "link_in",
+           "link_out", "link_isio_in", "link_isio_out", "stand_in_drv", "stand_in_in", "stand_in_out",
+           "stand_in_isio", "MAX_SEMS", "SIGSET_WORDS"]
 
 MAX_SEMS = L.SLOT_COUNT
 SIGSET_WORDS = 16  # glibc sigset_t: 1024 bits
@@ -67,6 +69,19 @@ class Out(NamedTuple):
     pay: np.ndarray
     sems: np.ndarray      # int64[MAX_SEMS] sem_t * of the active readers
     nsems: np.ndarray     # int64[1]
+
+
+class IsioIn(NamedTuple):
+    """An ImageStreamIO input (a camera, the DM; `streams.isio`) and the process's copy of its latest frame."""
+
+    v: _IF.IsioView
+    buf: np.ndarray
+
+
+class IsioOut(NamedTuple):
+    """An ImageStreamIO output: a write posts every semaphore of the file (no reader table)."""
+
+    v: _IF.IsioView
 
 
 def slots(names) -> tuple:
@@ -109,6 +124,16 @@ def link_out(s: streams.Stream, table: SemTable) -> Out:
     return Out(s.header_words(), s.payload_flat(), table.ptrs, table.n)
 
 
+def link_isio_in(s, buf: np.ndarray | None = None) -> IsioIn:
+    """An input bundle of ImageStreamIO stream ``s`` (`streams.isio.IsioStream`)."""
+    buf = np.zeros(s.shape, s.dtype) if buf is None else buf
+    return IsioIn(s.view, buf.reshape(-1))
+
+
+def link_isio_out(s) -> IsioOut:
+    return IsioOut(s.view)
+
+
 # ---------------------------------------------------------------------------- stand-ins
 def stand_in_drv(ctl: np.ndarray, n_extras: int) -> Drv:
     """A driver bundle of the same types as `new_drv`'s, on private arrays (for compiling)."""
@@ -126,6 +151,14 @@ def stand_in_in(shape, dtype) -> In:
 def stand_in_out(shape, dtype) -> Out:
     return Out(np.zeros(L.HEADER_BYTES // 8, np.int64), np.zeros(int(np.prod(shape)), dtype),
                np.zeros(MAX_SEMS, np.int64), np.zeros(1, np.int64))
+
+
+def stand_in_isio(shape, dtype) -> _IF.IsioView:
+    """An `streams.isio_fast.IsioView` of the same types as a mapped stream's, on private arrays."""
+    n = int(np.prod(shape))
+    z = np.zeros
+    return _IF.IsioView(z(64, np.int64), z(512, np.uint8), z(128, np.int32), z(n, dtype), z(1, np.int64),
+                        z(_IF.META_SIZE, np.int64), z(2, np.int32))
 
 
 # ---------------------------------------------------------------------------- reader semaphores

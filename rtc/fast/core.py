@@ -29,7 +29,10 @@ import math
 
 import numba
 import numpy as np
+from numba.core import types as _nbt
+from numba.extending import overload
 
+from rtc.fast.bind import IsioIn, IsioOut
 from rtc.fast.prims import (
     FLAGS,
     FW,
@@ -43,8 +46,10 @@ from rtc.fast.prims import (
     write_frame,
 )
 from rtc.params.block import WORD_VERSION
+from streams import isio_fast as _IF
+from streams import isio_layout as _IL
 
-__all__ = ["new_ctl", "next_input", "next_any", "frame_end", "missed_before", "begin", "checks", "post", "finish",
+__all__ = ["new_ctl", "next_input", "in_cnt", "read_in", "write_out", "next_any", "frame_end", "missed_before", "begin", "checks", "post", "finish",
            "rms", "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
            "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "R_EVENT", "REASONS"]
 
@@ -94,22 +99,86 @@ def new_ctl(timeout_s: float, sigmask: int, hk_period_s: float = 0.25) -> np.nda
     return ctl
 
 
+# ---------------------------------------------------------------- the edges: a project stream or ImageStreamIO
+# An input bundle is an `In` (a project stream) or an `IsioIn` (an ImageStreamIO camera or DM), an
+# output an `Out` or an `IsioOut`; these four choose at compile time, so each loop is written once.
+def _isio(t, cls) -> bool:
+    return isinstance(t, _nbt.BaseNamedTuple) and t.instance_class is cls
+
+
+def in_cnt(inp):
+    """Frames written to input ``inp`` (frames_written, cnt0)."""
+
+
+def in_obsolete(inp):
+    """Non-zero once input ``inp`` was re-created or removed (an ImageStreamIO file says so only to a stat)."""
+
+
+def read_in(drv, inp, dst, stamp):
+    """Untorn copy of input ``inp``'s latest frame into ``dst``, its stamp into ``stamp``; False if torn."""
+
+
+def write_out(drv, out, data, source_cnt, source_time_ns):
+    """Write ``data`` to output ``out`` with that source stamp and post its readers."""
+
+
+def out_slots(out, known):
+    """The reader-table version of ``out`` (an ImageStreamIO output has none: ``known``)."""
+
+
+@overload(in_cnt, jit_options={"nogil": True, "cache": True})
+def _in_cnt(inp):
+    if _isio(inp, IsioIn):
+        return lambda inp: inp.v.w[_IL.W_CNT0]
+    return lambda inp: inp.hdr[FW]
+
+
+@overload(in_obsolete, jit_options={"nogil": True, "cache": True})
+def _in_obsolete(inp):
+    if _isio(inp, IsioIn):
+        return lambda inp: 0
+    return lambda inp: inp.hdr[FLAGS]
+
+
+@overload(read_in, jit_options={"nogil": True, "cache": True})
+def _read_in(drv, inp, dst, stamp):
+    if _isio(inp, IsioIn):
+        return lambda drv, inp, dst, stamp: _IF.read(inp.v, dst, stamp, drv.ts)
+    return lambda drv, inp, dst, stamp: read_frame(inp.hdr, inp.pay, dst, stamp)
+
+
+@overload(write_out, jit_options={"nogil": True, "cache": True})
+def _write_out(drv, out, data, source_cnt, source_time_ns):
+    if _isio(out, IsioOut):
+        return lambda drv, out, data, source_cnt, source_time_ns: _IF.write(out.v, data, source_cnt, source_time_ns,
+                                                                            drv.ts)
+    return lambda drv, out, data, source_cnt, source_time_ns: write_frame(
+        out.hdr, out.pay, data, source_cnt, source_time_ns, out.sems, out.nsems[0], drv.ts)
+
+
+@overload(out_slots, jit_options={"nogil": True, "cache": True})
+def _out_slots(out, known):
+    if _isio(out, IsioOut):
+        return lambda out, known: known
+    return lambda out, known: out.hdr[SLOTS_VERSION]
+
+
 @numba.njit(nogil=True, cache=True)
-def next_input(drv, hdr):
-    """Until the input (header ``hdr``, woken through ``drv.sem``) holds a frame newer than ctl[C_ACC].
+def next_input(drv, inp):
+    """Until input ``inp`` (woken through ``drv.sem``) holds a frame newer than ctl[C_ACC].
 
     Returns R_FRAME, or R_STOP / R_TIMEOUT / R_RECREATED for Python.
     """
     ctl = drv.ctl
     while True:
-        if hdr[FLAGS] != 0:
+        if in_obsolete(inp) != 0:
             return R_RECREATED
-        if hdr[FW] > ctl[C_ACC]:
+        if in_cnt(inp) > ctl[C_ACC]:
             return R_FRAME
         r = wait_sem(drv.sem[0], ctl[C_TIMEOUT], drv.ts)
         if stop_pending(drv.sigset, ctl[C_SIGMASK]):
             return R_STOP
-        if r == TIMED_OUT and hdr[FW] <= ctl[C_ACC] and hdr[FLAGS] == 0:
+        if r == TIMED_OUT and in_cnt(inp) <= ctl[C_ACC] and in_obsolete(inp) == 0:
             return R_TIMEOUT
 
 
@@ -154,7 +223,7 @@ def checks(drv, outs, cals):
     if drv.par[WORD_VERSION] != ctl[C_PVER]:
         return R_PARAMS
     for i in range(len(outs)):
-        if outs[i].hdr[SLOTS_VERSION] != ctl[C_SLOTS + i]:
+        if out_slots(outs[i], ctl[C_SLOTS + i]) != ctl[C_SLOTS + i]:
             return R_SLOTS
     for i in range(len(cals)):
         if cals[i][FW] != ctl[C_CAL + i]:
@@ -170,14 +239,14 @@ def begin(drv, inp, outs, cals):
     before it in ctl[C_MISSED] and the start of the work in ctl[C_T0].
     """
     ctl = drv.ctl
-    r = next_input(drv, inp.hdr)
+    r = next_input(drv, inp)
     if r != R_FRAME:
         return r
     ctl[C_T0] = now_ns(drv.ts)
     r = checks(drv, outs, cals)
     if r != R_FRAME:
         return r
-    if not read_frame(inp.hdr, inp.pay, inp.buf, ctl[C_STAMP:C_STAMP + 4]):
+    if not read_in(drv, inp, inp.buf, ctl[C_STAMP:C_STAMP + 4]):
         return R_TORN
     ctl[C_MISSED] = missed_before(ctl, ctl[C_STAMP])
     return R_FRAME
@@ -187,7 +256,7 @@ def begin(drv, inp, outs, cals):
 def post(drv, out, data):
     """Write ``data`` to ``out`` with the source stamp of the frame being processed, post its readers."""
     ctl = drv.ctl
-    return write_frame(out.hdr, out.pay, data, ctl[C_STAMP + 2], ctl[C_STAMP + 3], out.sems, out.nsems[0], drv.ts)
+    return write_out(drv, out, data, ctl[C_STAMP + 2], ctl[C_STAMP + 3])
 
 
 @numba.njit(nogil=True, cache=True)

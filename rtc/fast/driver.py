@@ -26,8 +26,9 @@ import numpy as np
 
 import streams
 from rtc.fast import core
-from rtc.fast.bind import In, SemTable, link_in, link_out, new_drv, stand_in_in
+from rtc.fast.bind import In, SemTable, link_in, link_isio_in, link_isio_out, link_out, new_drv, stand_in_in
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
+from streams import isio
 from streams.liveness import pid_alive
 
 __all__ = ["Runner", "STOP_SIGNALS", "SIGMASK"]
@@ -53,18 +54,26 @@ class Runner:
         s, one wait at most before the loop returns to Python (the gap checks).
     """
 
-    def __init__(self, rt, inputs=None, outputs=(), buf: np.ndarray | None = None, timeout: float = 0.2):
+    def __init__(self, rt, inputs=None, outputs=(), buf: np.ndarray | None = None, timeout: float = 0.2,
+                 semindex: int | None = None):
         self.rt = rt
-        self.reader = streams.Reader(inputs) if inputs is not None else None
+        self.isio = isinstance(inputs, isio.IsioStream)  # an ImageStreamIO input: wait on one of its semaphores
+        self.semindex = semindex
+        if self.isio:
+            self.reader = inputs.reader(semindex)
+            self._sem = 0  # the semaphore lives in the stream's file: nothing to close
+        else:
+            self.reader = streams.Reader(inputs) if inputs is not None else None
+            self._sem = sem_open_ptr(self.reader.sem_name) if self.reader else 0
         self.ctl = core.new_ctl(timeout, SIGMASK)
-        self._sem = sem_open_ptr(self.reader.sem_name) if self.reader else 0
-        self.drv = new_drv(self.ctl, self._sem, rt.params, rt.status)
+        self.drv = new_drv(self.ctl, self.reader.sem if self.isio else self._sem, rt.params, rt.status)
         if len(outputs) > core.MAX_OUTPUTS:
             raise ValueError(f"at most {core.MAX_OUTPUTS} outputs, got {len(outputs)}")
-        self.tables = [SemTable(s) for s in outputs]
-        self.outs = tuple(link_out(s, t) for s, t in zip(outputs, self.tables))
-        self.single = isinstance(inputs, streams.Stream)
-        self.inp: In | None = link_in(inputs, buf) if self.single else None
+        # an ImageStreamIO output has no reader table: its writes post every semaphore of its file
+        self.tables = [None if isinstance(s, isio.IsioStream) else SemTable(s) for s in outputs]
+        self.outs = tuple(link_isio_out(s) if t is None else link_out(s, t) for s, t in zip(outputs, self.tables))
+        self.single = isinstance(inputs, streams.Stream) or self.isio
+        self.inp: In | None = (link_isio_in if self.isio else link_in)(inputs, buf) if self.single else None
         self.cals = (stand_in_in((1,), np.int64).hdr,)  # headers of the calibration streams watched (`watch`)
         self.periodic: list = []  # the process's own housekeeping, after the shared one
         self.back_state = lambda: "running"  # the state a process returns to after a gap
@@ -80,7 +89,7 @@ class Runner:
 
     @property
     def input(self) -> streams.Stream:
-        return self.reader.streams[0]
+        return self.reader.stream if self.isio else self.reader.streams[0]
 
     # ------------------------------------------------------------------ calling the loop
     def call(self, loop, args) -> int:
@@ -122,14 +131,17 @@ class Runner:
     def refresh_slots(self) -> None:
         """Re-open the semaphores of every output's readers."""
         for i, t in enumerate(self.tables):
-            t.refresh()
-            self.ctl[core.C_SLOTS + i] = t.version
+            if t is not None:
+                t.refresh()
+                self.ctl[core.C_SLOTS + i] = t.version
 
     def handle(self, code: int) -> bool:
         """Act on a code every process shares; False if the code is the process's to handle."""
         rt = self.rt
         if code == core.R_STOP:
             rt.alive = False
+        elif code == core.R_TIMEOUT and self.isio:
+            self._isio_gap()
         elif code == core.R_TIMEOUT:
             res = self.reader.check_idle() or streams.WaitResult(streams.TIMEOUT, None, 0)
             rt.input_gap(self.reader, res)
@@ -158,6 +170,38 @@ class Runner:
             self.inp = link_in(self.input, self.inp.buf)
             self.ctl[core.C_ACC] = 0
 
+    def _isio_gap(self) -> None:
+        """No frame from the ImageStreamIO input: say so; if its file was re-created (a driver restart) or
+        removed, wait for it (state ``waiting``) and follow the new one."""
+        rt, s = self.rt, self.reader.stream
+        rt.status.heartbeat()
+        self.ctl[core.C_ONE] = 1  # tell us when frames are back
+        why = s.recreated()
+        if why is None:
+            rt._gap("waiting", f"no frame from ImageStreamIO stream {s.name}; holding the last output")
+            return
+        rt._gap("waiting", f"for ImageStreamIO stream {s.name} ({'re-created' if why is isio.RECREATED else 'removed'})")
+        self.reader.close()
+        while rt.alive:
+            try:
+                s.reattach()
+                break
+            except (isio.StreamNotFoundError, isio.StreamFormatError):
+                rt.status.heartbeat()
+                time.sleep(0.05)
+            except isio.StreamMismatchError as exc:
+                rt.log.error("%s; waiting for a stream of the conf's shape and dtype", exc)
+                rt.status.heartbeat()
+                time.sleep(0.5)
+        if not rt.alive:
+            self.reader = s.reader(self.semindex)  # released by `release`
+            return
+        self.reader = s.reader(self.semindex)
+        self.drv.sem[0] = self.reader.sem
+        self.inp = link_isio_in(s, self.inp.buf)
+        self.ctl[core.C_ACC] = 0  # every frame of the new stream is new
+        rt.log.info("ImageStreamIO stream %s re-attached (semaphore %d)", s.name, self.reader.semindex)
+
     def torn(self) -> None:
         """The input's writer stayed mid-write (~2 s): drop that frame, say so, wait for the next."""
         s = self.input
@@ -170,7 +214,7 @@ class Runner:
 
     def housekeep(self) -> None:
         """Periodic work off the hot path: free the slots of output readers that died, then the process's own."""
-        for t in self.tables:
+        for t in filter(None, self.tables):
             s = t.stream
             if any(not pid_alive(info.pid) for info in s.readers()):
                 s.reclaim_dead_readers()
@@ -180,9 +224,10 @@ class Runner:
     # ------------------------------------------------------------------ tear-down
     def release(self) -> None:
         """Close the semaphore pointers and the reader, drop the views of the blocks (before they are closed)."""
-        for t in self.tables:
+        for t in filter(None, self.tables):
             t.close()
-        sem_close_ptr(self._sem)
+        if self._sem:
+            sem_close_ptr(self._sem)
         self._sem = 0
         if self.reader is not None:
             self.reader.close()

@@ -27,6 +27,7 @@ __all__ = ["LOOP_PROCS", "start", "stop", "status_rows", "main", "loop_streams",
 LOOP_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl", "gateway")
 HELPER_PROCS = ("disturb", "psfcam", "logger")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
+ISIO_WAIT = "for ImageStreamIO stream"  # a process waiting for a camera driver's stream is up (rtc/edges.py)
 
 
 def _pid_dir(conf) -> Path:
@@ -115,6 +116,8 @@ def clean(conf, quiet: bool = False) -> list[str]:
     if pdir.is_dir():
         for f in pdir.glob("*.pid"):
             f.unlink(missing_ok=True)
+    from rtc import edges
+    removed += [f"ImageStreamIO {p}" for p in edges.remove_created(conf)]  # never a stream it only opened
     if removed and not quiet:
         print(f"removed what was left of loop {conf.loop.name}: " + ", ".join(removed))
     return removed
@@ -176,15 +179,23 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
                 snap = StatusBlock.open(conf.loop.name, proc).snapshot()
             except Exception:
                 continue
-            if snap["pid"] == pid and snap["state"] in READY_STATES:
+            if snap["pid"] == pid and (snap["state"] in READY_STATES or (
+                    snap["state"] == "waiting" and snap["reason"].startswith(ISIO_WAIT))):
                 del pending[proc]
         if pending and time.monotonic() > deadline:
             raise RTCError(f"not ready after {timeout:.0f} s: {', '.join(pending)} (see {conf.loop.run_dir}/logs)")
         time.sleep(0.05)
 
 
-def start(conf, procs=LOOP_PROCS, timeout: float = 120.0) -> dict[str, int]:
-    """Start the loop's processes; refuse if any is already running; clean a crashed run first."""
+def loop_procs(conf) -> tuple[str, ...]:
+    """The loop's processes for ``conf``: no camsim with a camera driver or a replay (`rtc.edges`)."""
+    from rtc import edges
+    return tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
+
+
+def start(conf, procs=None, timeout: float = 120.0) -> dict[str, int]:
+    """Start the loop's processes (default `loop_procs`); refuse if any is already running; clean a crashed run first."""
+    procs = loop_procs(conf) if procs is None else procs
     running = loop_pids(conf)
     clash = {p: pid for p, pid in running.items() if p in procs}
     if clash:
@@ -261,7 +272,7 @@ def status_rows(conf) -> list[dict]:
 
 # ---------------------------------------------------------------------------- command line
 def _cmd_start(conf, args) -> int:
-    procs = tuple(args.procs) if args.procs else LOOP_PROCS
+    procs = tuple(args.procs) if args.procs else loop_procs(conf)
     t0 = time.monotonic()
     pids = start(conf, procs)
     print(f"loop {conf.loop.name} running ({time.monotonic() - t0:.1f} s): "

@@ -1,0 +1,119 @@
+"""The loop's edges: where the camera frames come from and where the DM map goes (conf ``camera``, ``dm``).
+
+    camera.source camsim   camsim writes {loop}_wfsim (the project's stream), wfsproc reads it
+    camera.source isio     wfsproc reads the ImageStreamIO stream camera.stream ($MILK_SHM_DIR), written by
+                           camsim (camera.simulate) or by a camera driver
+    camera.source replay   a replay of camera.replay writes {loop}_wfsim (`rtc.replay`)
+    dm.isio                dmcomb also writes the ImageStreamIO dm{NN}disp (for a DM driver) and sums the
+                           ImageStreamIO channels dm{NN}disp00..07 with the project's; camsim reads the
+                           ImageStreamIO dm{NN}disp
+
+ImageStreamIO streams a loop process creates are listed in ``{run_dir}/isio-created`` (one name a
+line); `remove_created` (run by the loop's stop) removes those and never a stream the loop only
+opened (a camera driver's).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtc.errors import RTCError
+from streams import isio
+from streams.errors import StreamExistsError, StreamFormatError, StreamNotFoundError
+
+__all__ = ["camera_isio", "dm_isio", "runs_camsim", "open_isio_input", "create_isio", "open_or_create_isio",
+           "remove_created", "CREATED_FILE"]
+
+CREATED_FILE = "isio-created"
+
+
+def camera_isio(conf) -> str | None:
+    """The ImageStreamIO camera stream wfsproc reads, or None (a project stream)."""
+    return conf.camera.stream if conf.camera.source == "isio" else None
+
+
+def dm_isio(conf) -> bool:
+    return bool(conf.dm.isio)
+
+
+def runs_camsim(conf) -> bool:
+    """Does the loop run camsim? Not with a camera driver (isio, simulate false) nor a replay."""
+    return conf.camera.source == "camsim" or (conf.camera.source == "isio" and conf.camera.simulate)
+
+
+def _note(conf, name: str) -> None:
+    d = Path(conf.loop.run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / CREATED_FILE, "a") as f:
+        f.write(f"{isio.IL.path(name)}\n")
+
+
+def create_isio(conf, name: str, shape, dtype, replace: bool = True) -> isio.IsioStream:
+    """Create (or re-create) ImageStreamIO stream ``name`` this loop writes; noted for the loop's stop."""
+    s = isio.create(name, shape, dtype, replace=replace)
+    _note(conf, name)
+    return s
+
+
+def open_or_create_isio(conf, name: str, shape, dtype) -> isio.IsioStream:
+    """Open ImageStreamIO stream ``name`` (a DM channel another tool may write) or create it, zero-filled.
+
+    A stream of that name but another shape or dtype is an error naming both (never replaced:
+    it may be a CACAO process's).
+    """
+    try:
+        return isio.open(name, shape, dtype)
+    except StreamNotFoundError:
+        pass
+    try:
+        s = create_isio(conf, name, shape, dtype, replace=False)
+    except StreamExistsError:  # lost a creation race (camsim and dmcomb both want dm{NN}disp): the other wins
+        return isio.open(name, shape, dtype)
+    s.write(np.zeros(shape, dtype))
+    return s
+
+
+def open_isio_input(rt, name: str, shape, dtype) -> isio.IsioStream | None:
+    """Open the ImageStreamIO input ``name``, waiting (state ``waiting``, naming it) until it exists.
+
+    Waits as long as the process lives (a camera driver may start after the loop); None if the
+    process was asked to stop meanwhile. A stream of another shape or dtype stops the process
+    with an error naming both.
+    """
+    where = isio.IL.shm_dir()
+    said = False
+    while rt.alive:
+        try:
+            return isio.open(name, shape, dtype)
+        except (StreamNotFoundError, StreamFormatError) as exc:
+            if not said:
+                rt.status.set_state("waiting", f"for ImageStreamIO stream {name} in {where}")
+                rt.log.info("waiting for ImageStreamIO stream %s in %s (%s)", name, where, exc)
+                said = True
+            rt.status.heartbeat()
+            time.sleep(0.05)
+        except isio.StreamMismatchError as exc:
+            raise RTCError(f"{rt.name}: {exc} (conf optics.detector / optics.dm)") from None
+    return None
+
+
+def remove_created(conf) -> list[str]:
+    """Remove the ImageStreamIO streams the loop of ``conf`` created (``{run_dir}/isio-created``)."""
+    f = Path(conf.loop.run_dir) / CREATED_FILE
+    try:
+        paths = sorted(set(f.read_text().split()))
+    except FileNotFoundError:
+        return []
+    removed = []
+    for p in paths:
+        try:
+            os.unlink(p)
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+    f.unlink()
+    return removed
