@@ -1,13 +1,14 @@
 /* A camera, a DM driver and a probe that use the real libImageStreamIO (milk/CACAO), not the
  * project's code: the other side of the project's ImageStreamIO streams in tests and benchmarks.
  *
- *   isio_peer camera NAME DTYPE NX NY NFRAMES RATE_HZ [READERS [sync]]
+ *   isio_peer camera NAME DTYPE NX NY NFRAMES RATE_HZ [READERS [sync|signal]]
  *       create NAME (ImageStreamIO_createIm, DTYPE u16 or f32), wait until READERS (default 0)
  *       semaphores are held (semReadPID), then write NFRAMES frames at RATE_HZ: pixel k of frame
  *       c (cnt0 after the write) = (c * 7 + k) mod 4096; write flag, ImageStreamIO_UpdateIm
  *       (times, cnt0, every semaphore). With "sync", a frame is written only once the readers
  *       took the previous one's post (their semaphores are back to 0; at most 1 s), so that a
- *       reader descheduled on a loaded machine loses no frame. Prints {"event": "created"}
+ *       reader descheduled on a loaded machine loses no frame. With "signal", the first frame
+ *       waits for SIGUSR1 (the reader says it is ready). Prints {"event": "created"}
  *       then {"frames": N, ...}. The stream is left in place (the test removes it).
  *   isio_peer dm NAME NFRAMES TIMEOUT_S STROKE [SEMINDEX]
  *       a DM driver: open NAME (waiting up to TIMEOUT_S for it), take a semaphore
@@ -28,6 +29,7 @@
 #include <math.h>
 #include <sched.h>
 #include <semaphore.h>
+#include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -94,6 +96,11 @@ static int camera(int argc, char **argv) {
     double rate = atof(argv[7]);
     int readers = argc > 8 ? atoi(argv[8]) : 0;
     int sync = argc > 9 && !strcmp(argv[9], "sync");
+    int go_signal = argc > 9 && !strcmp(argv[9], "signal");
+    sigset_t usr1;
+    sigemptyset(&usr1);
+    sigaddset(&usr1, SIGUSR1);
+    if (go_signal) sigprocmask(SIG_BLOCK, &usr1, NULL);  /* before "created": no signal is lost */
     IMAGE im;
     memset(&im, 0, sizeof im);
     if (ImageStreamIO_createIm(&im, name, 2, size, f32 ? _DATATYPE_FLOAT : _DATATYPE_UINT16, 1, 0, 0)
@@ -110,6 +117,10 @@ static int camera(int argc, char **argv) {
             return 2;
         }
         usleep(1000);
+    }
+    if (go_signal) {
+        int sig;
+        sigwait(&usr1, &sig);
     }
     uint64_t n = im.md->nelement;
     int64_t period = (int64_t)(1e9 / rate);

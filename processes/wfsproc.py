@@ -100,15 +100,17 @@ def main(argv=None) -> int:
     dtype = np.dtype(conf.optics.detector.dtype)
     m = wfs_signals(conf)
     phot = Photometry(optics.spot_masks(conf))
+    dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
+    ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (m,), np.float32)
+    out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)  # before the camera: mvm opens it
     cam = edges.camera_isio(conf)  # an ImageStreamIO camera (a driver's, or camsim's in conf/cacao.yaml)
     wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype) if cam is None else \
         edges.open_isio_input(rt, cam, shape, dtype)
     if wfsim is None:  # stopped while waiting for the camera
+        for s in (out, dark_s, ref_s):
+            s.close()
         rt.close()
         return 0
-    dark_s = rt.open_or_create(stream_name(conf, "wfsdark"), shape, np.float32)
-    ref_s = rt.open_or_create(stream_name(conf, "wfsref"), (m,), np.float32)
-    out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)
     run = Runner(rt, wfsim, [out], semindex=None if conf.camera.semindex < 0 else conf.camera.semindex)
     w = work(phot.spots, int(np.prod(shape)), m)
     run.watch(dark_s, ref_s)

@@ -1,0 +1,113 @@
+"""The loop on ImageStreamIO edges (conf/cacao.yaml, conf/cacao-hw.yaml) with a camera and a DM driver
+that use the real libImageStreamIO (bench/isio_peer.c), in real processes."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from isio_tools import isio_lib, milk, peer  # noqa: F401 - fixtures
+from looptools import ClosedLoop, make_conf, running_loop, wait_for
+from rtc import config, edges
+from rtc.params import StatusBlock
+from rtc.runtime import runctl
+from rtc.runtime.proc import dm_channel, dm_output
+from streams import isio
+
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
+
+
+def isio_conf(tmp: Path, camera: dict, dm: bool = True) -> config.Section:
+    """A private loop conf (tests/looptools.make_conf) with ImageStreamIO edges."""
+    c = make_conf(Path(tmp))
+    data = yaml.safe_load(Path(c.path).read_text())
+    data["camera"] = camera
+    data["dm"] = {"isio": dm}
+    Path(c.path).write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(c.path)
+
+
+def _status(conf, proc: str) -> dict:
+    st = StatusBlock.open(conf.loop.name, proc)
+    try:
+        return st.snapshot()
+    finally:
+        st.close()
+
+
+def _procs(conf) -> tuple:
+    return tuple(p for p in runctl.loop_procs(conf) if p != "gateway")
+
+
+def test_the_shipped_confs_name_their_edges():
+    sim, hw = config.load(config.PROJECT_ROOT / "conf" / "cacao.yaml"), config.load(config.PROJECT_ROOT / "conf" / "cacao-hw.yaml")
+    assert edges.camera_isio(sim) == edges.camera_isio(hw) == "plcam"
+    assert edges.runs_camsim(sim) and not edges.runs_camsim(hw)
+    assert edges.dm_isio(sim) and edges.dm_isio(hw) and dm_output(sim) == "dm00disp"
+    assert tuple(sim.optics.detector.shape) == (40, 40) and sim.optics.dm.actuators == 50
+
+
+def test_cacao_hw_runs_on_a_library_camera_and_drives_a_library_dm(peer, tmp_path):
+    conf = isio_conf(tmp_path, {"source": "isio", "simulate": False, "stream": "plcam"})
+    dmname = dm_output(conf)
+    stroke = conf.optics.dm.stroke_um
+    with running_loop(tmp_path, procs=_procs(conf), conf=conf):
+        snap = _status(conf, "wfsproc")  # no camera yet: wfsproc is up and says what it waits for
+        assert snap["state"] == "waiting" and "plcam" in snap["reason"], snap
+        n = 2000
+        cam = peer.peer("camera", "plcam", "f32", 40, 40, n, 1000, 1, "signal")  # a 1 kHz camera driver
+        peer.line(cam, "created")
+        wait_for(lambda: _status(conf, "wfsproc")["state"] == "running", 120, "wfsproc on the camera")
+        drv = peer.peer("dm", dmname, 10 ** 6, 20, stroke)  # woken by every write of the ImageStreamIO DM
+        peer.line(drv, "ready")
+        cam.send_signal(signal.SIGUSR1)  # frames from now on: wfsproc holds a semaphore and runs
+        done = peer.result(cam, timeout=120)
+        assert done["cnt0"] == n
+        # counted by both sides: every camera frame processed or counted missed by wfsproc
+        wait_for(lambda: (s := _status(conf, "wfsproc"))["loop_count"] + s["missed_frames"] >= n, 30,
+                 "wfsproc to account for every camera frame")
+        snap = _status(conf, "wfsproc")
+        assert snap["loop_count"] + snap["missed_frames"] == n, snap
+        print(f"camera frames {n}: processed {snap['loop_count']}, missed {snap['missed_frames']} (loaded machine)")
+
+        # a CACAO tool offsets the DM through an ImageStreamIO channel: seen in the sum (loop open)
+        peer.run("write", dm_channel(conf, 2), 0.05)
+        with isio.open(dmname) as dm:
+            wait_for(lambda: abs(float(dm.read()[0].mean()) - 0.05) < 1e-6, 10, "the offset in the ImageStreamIO DM")
+
+        # a driver restart re-creates the camera stream: wfsproc follows it
+        before = _status(conf, "wfsproc")["loop_count"]
+        peer.result(peer.peer("camera", "plcam", "f32", 40, 40, 300, 1000), timeout=120)
+        wait_for(lambda: _status(conf, "wfsproc")["loop_count"] > before + 100, 30, "frames of the new camera stream")
+        with isio.open(dmname) as dm:
+            last = dm.cnt
+    out = peer.result(drv, timeout=90)  # it ends 20 s after the last post
+    # the DM driver was woken by its semaphore for the loop's DM writes (each camera frame makes one),
+    # saw the last one, and every map it read was finite and within the stroke
+    assert out["last_cnt0"] == last and out["frames"] > 0.5 * n, out
+    assert out["bad"] == 0 and out["max_abs"] <= stroke
+    files = set(peer.files())
+    assert "plcam.im.shm" in files  # the camera driver's: never removed by the loop's stop
+    assert not any(f.startswith(dmname) for f in files)  # the loop's own: removed
+
+
+def test_cacao_closes_on_a_static_tilt_with_both_edges_isio(milk, tmp_path):
+    conf = isio_conf(tmp_path, {"source": "isio", "simulate": True, "stream": "simcam"})
+    with running_loop(tmp_path, procs=_procs(conf), conf=conf):
+        loop = ClosedLoop(conf)  # converges to within 10% of the tilt, as on the default conf
+        try:
+            r = loop.residual()
+            assert r < 0.1 * 0.2
+            with isio.open(dm_output(conf)) as dm, isio.open("simcam") as cam:
+                c0, k0 = dm.cnt, cam.cnt
+                wait_for(lambda: dm.cnt > c0 + 100 and cam.cnt > k0 + 100, 10, "both ImageStreamIO edges moving")
+                isio_map = dm.read()[0]
+                assert np.all(np.isfinite(isio_map)) and np.abs(isio_map).max() <= conf.optics.dm.stroke_um
+                assert loop.model.phase_rms(isio_map) < 0.1 * 0.2  # the DM driver's map is the corrected one
+        finally:
+            loop.close()
+    assert not list(milk.dir.iterdir())  # every ImageStreamIO stream was the loop's: all removed
