@@ -104,3 +104,36 @@ def test_bad_cubes_are_refused_naming_the_file_and_the_fault(tmp_path):
         Replay(cube, None, loop=False)
     with pytest.raises(RTCError, match="rate_hz=-1"):
         Replay(cube, -1, loop=False)
+
+
+@pytest.mark.multiproc
+@pytest.mark.slow
+def test_a_loop_runs_on_a_replayed_cube(tmp_path):
+    """camera.source replay: processes.replay takes camsim's place; wfsproc processes the cube's frames."""
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    import streams
+    sys.path.insert(0, str(Path(__file__).parent))
+    from looptools import make_conf, running_loop, wait_for
+
+    f = np.random.default_rng(9).uniform(0, 50, (50, 40, 40)).astype(np.float32)
+    np.save(tmp_path / "cube.npy", f)
+    np.save(tmp_path / "cube_stamps.npy", _stamps(50, cnt0=7000))
+    c = make_conf(tmp_path)
+    data = yaml.safe_load(Path(c.path).read_text())
+    data["camera"] = {"source": "replay", "replay": str(tmp_path / "cube.npy"), "replay_loop": True}
+    Path(c.path).write_text(yaml.safe_dump(data, sort_keys=False))
+    conf = config.load(c.path)
+    from rtc.runtime import runctl
+    procs = runctl.loop_procs(conf)
+    assert "camsim" not in procs and "replay" in procs
+    with running_loop(tmp_path, procs=tuple(p for p in procs if p != "gateway"), conf=conf):
+        with streams.open(f"{conf.loop.name}_wfsim") as cam, streams.open(f"{conf.loop.name}_wfssig") as sig:
+            wait_for(lambda: cam.cnt > 120 and sig.cnt > 100, 60, "replayed frames through wfsproc")
+            fr = cam.read()
+            assert 7000 <= fr.source_cnt < 7050  # the frame's own counter in the recording
+            assert np.array_equal(fr.data, f[fr.source_cnt - 7000])
+            assert 7000 <= sig.read().source_cnt < 7050  # carried on by wfsproc

@@ -188,9 +188,10 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
 
 
 def loop_procs(conf) -> tuple[str, ...]:
-    """The loop's processes for ``conf``: no camsim with a camera driver or a replay (`rtc.edges`)."""
+    """The loop's processes for ``conf``: no camsim with a camera driver, replay instead with a replay (`rtc.edges`)."""
     from rtc import edges
-    return tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
+    procs = tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
+    return procs + ("replay",) if conf.camera.source == "replay" else procs
 
 
 def start(conf, procs=None, timeout: float = 120.0) -> dict[str, int]:
