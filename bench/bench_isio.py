@@ -1,6 +1,6 @@
 """ImageStreamIO: the project's native implementation against libImageStreamIO, same streams, same run.
 
-    python -m bench.bench_isio [--frames N] [--json FILE]
+    python -m bench.bench_isio [--frames N] [--loop S] [--json FILE]
 
 Write + post (in this process, a 40x40 uint16 stream with 10 semaphores, each taken between two
 frames as readers would, so that every write posts all 10):
@@ -13,7 +13,8 @@ latency = time after the untorn copy - the frame's writetime):
   native-njit   isio_fast.wait_new + isio_fast.read in a compiled loop
   lib-njit      ImageStreamIO_semwait + cnt0/write-flag checked memcpy in a compiled loop
   lib-ctypes    ImageStreamIO_semtimedwait through ctypes + memmove, from Python
-Prints median, p99, max (us), frames missed, and each variant's ratio to native-njit.
+Prints median, p99, max (us), frames missed, and each variant's ratio to native-njit. With
+``--loop S``, the loop itself on native edges and on ImageStreamIO edges (conf/cacao.yaml), S s each.
 """
 
 from __future__ import annotations
@@ -254,6 +255,51 @@ def _ctypes_reads(lib, buf, idx, last, total, w, mdv, raw, dst, lat):
     return lat.shape[0], missed
 
 
+def _private_conf(src: Path, tmp: Path, name: str, port: int):
+    """A copy of conf ``src`` with its own loop name, DM index, run folder and zenoh port."""
+    import yaml
+
+    from rtc import config
+    data = yaml.safe_load(src.read_text())
+    used = {f[2:4] for f in os.listdir("/dev/shm") if f.startswith("dm") and f[2:4].isdigit()}
+    data["loop"].update(name=name, dm_index=next(i for i in range(60, 100) if f"{i:02d}" not in used),
+                        run_dir=str(tmp / name), calib_dir=str(tmp / name / "calib"),
+                        cache_dir=str(config.PROJECT_ROOT / "cache"))
+    data["zenoh"]["listen"] = f"tcp/127.0.0.1:{port}"
+    data["optics"]["detector"]["dtype"] = "float32"  # the same camera on both edges (and one model cache)
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(path)
+
+
+def bench_loops(seconds: float) -> dict:
+    """The loop on conf/plwfs.yaml's edges and on conf/cacao.yaml's (ImageStreamIO), one after the other:
+    dmcomb's camera-frame -> DM latency (median, p99 over its last 1000 loop frames) and missed frames."""
+    from rtc import config
+    from rtc.params import StatusBlock
+    from rtc.runtime import runctl
+    res = {}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_isio_loop_"))
+    for label, src in (("native", "plwfs.yaml"), ("isio", "cacao.yaml")):
+        conf = _private_conf(config.PROJECT_ROOT / "conf" / src, tmp, f"bi{label[:3]}{os.getpid() % 1000}",
+                             21000 + os.getpid() % 1000 + len(res))
+        procs = tuple(p for p in runctl.loop_procs(conf) if p != "gateway")
+        try:
+            runctl.start(conf, procs, timeout=600)
+            time.sleep(2.0)
+            s0 = {p: StatusBlock.open(conf.loop.name, p).snapshot() for p in procs}
+            time.sleep(seconds)
+            s1 = {p: StatusBlock.open(conf.loop.name, p).snapshot() for p in procs}
+        finally:
+            runctl.stop(conf, quiet=True)
+        d = s1["dmcomb"]
+        res[label] = {"e2e_median_us": d["latency_us_median"], "e2e_p99_us": d["latency_us_p99"],
+                      "frames": s1["wfsproc"]["loop_count"] - s0["wfsproc"]["loop_count"],
+                      "missed": {p: s1[p]["missed_frames"] - s0[p]["missed_frames"] for p in procs}}
+    shutil.rmtree(tmp, ignore_errors=True)
+    return res
+
+
 def _table(title: str, res: dict) -> None:
     base = res["native-njit"]["median_us"]
     print(f"\n{title}")
@@ -267,6 +313,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=3000, help="frames per variant (default 3000)")
     ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--loop", type=float, default=0.0, metavar="S",
+                    help="also run the loop S s on conf/plwfs.yaml's edges and on conf/cacao.yaml's, one after "
+                         "the other, and compare their end-to-end latency and missed frames")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bench_isio_"))
     shm = Path(tempfile.mkdtemp(prefix="bench_isio_", dir="/dev/shm"))
@@ -275,6 +324,8 @@ def main(argv=None) -> int:
         built = build(tmp)
         lib = Lib(built.lib)
         res = {"writes": bench_writes(lib, args.frames), "reads": bench_reads(lib, built.peer, args.frames)}
+        if args.loop > 0:
+            res["loop"] = bench_loops(args.loop)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(shm, ignore_errors=True)
@@ -282,6 +333,13 @@ def main(argv=None) -> int:
           f"{os.getloadavg()[0]:.2f}")
     _table("write + post 10 semaphores (in process)", res["writes"])
     _table("wait + read, camera in C on libImageStreamIO at 1 kHz (latency from its writetime)", res["reads"])
+    if "loop" in res:
+        nat = res["loop"]["native"]["e2e_median_us"]
+        print(f"\nthe loop, {args.loop:.0f} s at 1 kHz each (camera frame -> DM write, dmcomb's last 1000 loop frames)")
+        print(f"  {'edges':8s} {'median us':>10s} {'p99 us':>9s} {'x native':>9s} {'frames':>7s}  missed per process")
+        for k, r in res["loop"].items():
+            print(f"  {k:8s} {r['e2e_median_us']:10.1f} {r['e2e_p99_us']:9.1f} {r['e2e_median_us'] / nat:9.2f} "
+                  f"{r['frames']:7d}  {r['missed']}")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
     return 0
