@@ -293,7 +293,7 @@ def bench_loops(seconds: float) -> dict:
         finally:
             runctl.stop(conf, quiet=True)
         d = s1["dmcomb"]
-        res[label] = {"e2e_median_us": d["latency_us_median"], "e2e_p99_us": d["latency_us_p99"],
+        res[label] = {"e2e_median_us": d["extra"]["latency_us_median"], "e2e_p99_us": d["extra"]["latency_us_p99"],
                       "frames": s1["wfsproc"]["loop_count"] - s0["wfsproc"]["loop_count"],
                       "missed": {p: s1[p]["missed_frames"] - s0[p]["missed_frames"] for p in procs}}
     shutil.rmtree(tmp, ignore_errors=True)
