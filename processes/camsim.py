@@ -33,9 +33,9 @@ import numpy as np
 from numba import types
 
 import streams
-from rtc import optics
+from rtc import edges, optics
 from rtc.fast import core
-from rtc.fast.bind import In, slots, stand_in_drv, stand_in_in, stand_in_out
+from rtc.fast.bind import In, IsioIn, IsioOut, slots, stand_in_drv, stand_in_in, stand_in_isio, stand_in_out
 from rtc.fast.core import (
     C_MISSED,
     C_NEXT_HK,
@@ -51,7 +51,7 @@ from rtc.fast.core import (
     R_TORN,
 )
 from rtc.fast.driver import Runner
-from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, stop_pending, write_frame
+from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, stop_pending
 from rtc.optics.drift import drifted_transfer
 from rtc.optics.kernel import NO_PHASE, Camera, render
 from rtc.params import Param
@@ -186,7 +186,7 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             ctl[C_HEAD] = (head + 1) % nb
             ctl[C_COUNT] = count - 1
             ctl[C_NREND] -= 1
-            write_frame(out.hdr, out.pay, rg.bufs_flat[head], -1, -1, out.sems, out.nsems[0], drv.ts)
+            core.write_out(drv, out, rg.bufs_flat[head], -1, -1, 0)
             _sched_yield()  # a reader woken on this CPU with our priority would wait for our next sleep
             drv.ex[X.late_us] = (now - rg.rel_t[head]) * 1e-3
             continue
@@ -196,7 +196,7 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             late = (now - t_next) // period  # whole periods overslept: frames the bench lost
             t_next += late * period
             tail = (head + count) % nb
-            if not read_frame(dm.hdr, dm.pay, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP_END]):
+            if not core.read_in(drv, dm, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP_END]):
                 return R_TORN
             rg.use_pup[tail] = 0
             if ctl[C_PUP] != 0 and read_frame(pup.hdr, pup.pay, rg.pups_flat[tail], rg.pstamp):
@@ -232,8 +232,14 @@ def warm(conf) -> None:
     rg = ring(2, kern.model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
-    dm, pup = stand_in_in(kern.model.dm_shape, np.float32), stand_in_in(kern.camera.phase.shape, np.float32)
-    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, pup, (stand_in_out(kern.shape, kern.dtype),), (dm.hdr,), rg,
+    dm = stand_in_in(kern.model.dm_shape, np.float32)
+    pup = stand_in_in(kern.camera.phase.shape, np.float32)
+    cals = (dm.hdr,)
+    if edges.dm_isio(conf):
+        dm = IsioIn(stand_in_isio(kern.model.dm_shape, np.float32), dm.buf)
+    out = stand_in_out(kern.shape, kern.dtype) if edges.camera_isio(conf) is None else \
+        IsioOut(stand_in_isio(kern.shape, kern.dtype))
+    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, pup, (out,), cals, rg,
                     Render(kern.camera, kern.port_flux, np.zeros(2))) == R_DRY
 
 
@@ -245,15 +251,23 @@ def main(argv=None) -> int:
     model = optics.load_model(conf)
     kern = optics.CameraKernel(model, conf)
     kern.warmup()
-    dm_s = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
-    out = rt.create_output(stream_name(conf, "wfsim"), kern.shape, kern.dtype)  # a ring if logged or batched
+    if edges.dm_isio(conf):  # the DM map as a DM driver sees it (conf/cacao.yaml)
+        dm_s = edges.open_or_create_isio(conf, dm_output(conf), model.dm_shape, np.float32)
+    else:
+        dm_s = rt.open_or_create(dm_output(conf), model.dm_shape, np.float32)
+    cam = edges.camera_isio(conf)
+    if cam is None:
+        out = rt.create_output(stream_name(conf, "wfsim"), kern.shape, kern.dtype)  # a ring if logged or batched
+    else:  # the camera as a CACAO camera driver writes it
+        out = edges.create_isio(conf, cam, kern.shape, kern.dtype)
     log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, kern.shape,
              kern.dtype)
     run = Runner(rt, None, [out], timeout=MAX_SLEEP_NS * 1e-9)
     ctl = run.ctl
     rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
     rd = Render(kern.camera, kern.port_flux, np.zeros(2))
-    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0])
+    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0]) if not edges.dm_isio(conf) else \
+        IsioIn(dm_s.view, rg.surfs_flat[0])
     pup_name, pup_shape = stream_name(conf, "pupphase"), kern.camera.phase.shape
     extra = {"stream": None, "bundle": stand_in_in(pup_shape, np.float32)}
 

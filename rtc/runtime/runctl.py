@@ -33,6 +33,7 @@ HELPER_PROCS = ("disturb", "psfcam", "logger", "supervise", "aores")
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 READY_STATES = ("running", "open", "held")  # held: ctrl is up, waiting for the DM (dmcomb)
 _POLL = 0.01  # s between two looks at a starting process's status
+ISIO_WAIT = "for ImageStreamIO stream"  # a process waiting for a camera driver's stream is up (rtc/edges.py)
 
 
 def _pid_dir(conf) -> Path:
@@ -40,8 +41,14 @@ def _pid_dir(conf) -> Path:
 
 
 def loop_procs(conf) -> tuple[str, ...]:
-    """The processes a start of the whole loop runs: `LOOP_PROCS`, and the supervisor if the conf asks."""
-    return (*LOOP_PROCS, "supervise") if conf.loop.supervise else LOOP_PROCS
+    """The processes a start of the whole loop runs: `LOOP_PROCS` (no camsim with a camera driver, replay
+    instead with a replay: `rtc.edges`), and the supervisor if the conf asks."""
+    from rtc import edges
+
+    procs = tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
+    if conf.camera.source == "replay":
+        procs += ("replay",)
+    return (*procs, "supervise") if conf.loop.supervise else procs
 
 
 _held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
@@ -151,6 +158,8 @@ def clean(conf, quiet: bool = False) -> list[str]:
     if pdir.is_dir():
         for f in pdir.glob("*.pid"):
             f.unlink(missing_ok=True)
+    from rtc import edges
+    removed += [f"ImageStreamIO {p}" for p in edges.remove_created(conf)]  # never a stream it only opened
     if removed and not quiet:
         print(f"removed what was left of loop {conf.loop.name}: " + ", ".join(removed))
     return removed
@@ -249,7 +258,8 @@ def wait_ready(conf, procs: dict[str, int], timeout: float) -> None:
                 snap = StatusBlock.open(conf.loop.name, proc).snapshot()
             except Exception:
                 continue
-            if snap["pid"] == pid and snap["state"] in READY_STATES:
+            if snap["pid"] == pid and (snap["state"] in READY_STATES or (
+                    snap["state"] == "waiting" and snap["reason"].startswith(ISIO_WAIT))):
                 del pending[proc]
         if pending and time.monotonic() > deadline:
             raise RTCError(f"not ready after {timeout:.0f} s: {', '.join(pending)} (see {conf.loop.run_dir}/logs)")
