@@ -154,11 +154,13 @@ def test_ctrl_switches_control_modes_on_the_first_frame_of_their_generation():
 
 # ---------------------------------------------------------------------------------- dmcomb
 def test_dmcomb_sums_what_moved_and_stamps_the_loop_channels_source():
-    from rtc.fast.bind import stand_in_in
+    from rtc.fast.bind import IsioIn, IsioOut, stand_in_in, stand_in_isio
     from rtc.fast.prims import write_frame
     npix = 16
     ins = [stand_in_in((npix,), np.float32) for _ in range(8)]
-    ch = dmcomb.Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins))
+    no_isio = tuple(IsioIn(stand_in_isio((npix,), np.float32), np.zeros(npix, np.float32)) for _ in ins)
+    ch = dmcomb.Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins), no_isio,
+                      IsioOut(stand_in_isio((npix,), np.float32)))
     w = dmcomb.work(8, npix, 1.0)
     ts, none = np.zeros(2, np.int64), np.zeros(1, np.int64)
     rng = np.random.default_rng(9)
