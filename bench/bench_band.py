@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     cam_k = BandCamera(band, _dispersed(args.conf, band.nbands))
     surfaces = _surfaces(mono, args.frames + 1, conf.loop.seed)
 
-    def two_states(s, out, _i=[0]):
+    def two_states(s, out, _i=[0]):  # noqa: B006 (a counter kept across calls, on purpose)
         cam.surfaces[0] = s
         cam.surfaces[1] = surfaces[(_i[0] + 1) % len(surfaces)]
         _i[0] += 1

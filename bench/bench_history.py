@@ -54,7 +54,7 @@ def measure(shape, depth: int, rounds: int, calls: int) -> dict[str, np.ndarray]
         write_frame(hdr, pay, flat, -1, -1, sems, 0, ts)
         return {
             "Stream.write": per_call_us(lambda: w.write(x), rounds, calls),
-            "write_frame": per_call_us(lambda: write_frame(hdr, pay, flat, -1, -1, sems, 0, ts), rounds, calls),
+            "write_frame": per_call_us(lambda h=hdr, p=pay: write_frame(h, p, flat, -1, -1, sems, 0, ts), rounds, calls),
             "read_into": per_call_us(lambda: r.read_into(out[0]), rounds, calls),
             "read_history 1": per_call_us(lambda: r.read_history(w.cnt - 1, out, st), rounds, calls),
             "read_history 100": per_call_us(lambda: r.read_history(w.cnt - 100, out, st), rounds, calls),

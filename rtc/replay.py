@@ -19,9 +19,9 @@ latencies stay meaningful while every product of a replayed frame can be traced 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 

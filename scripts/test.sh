@@ -9,4 +9,6 @@ if [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/
     { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } >&2 \
         || echo "test.sh: could not install chromium; the browser tests will skip" >&2
 fi
+# lint first (configured in pyproject.toml): a tree that does not pass ruff does not get tested
+ruff check --quiet . || { echo "test.sh: ruff found problems (above); fix them or run: ruff check --fix ." >&2; exit 1; }
 python -m pytest "$@"

@@ -29,8 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import isio_layout as IL
-from .errors import (StreamClosedError, StreamError, StreamExistsError, StreamFormatError,
-                     StreamMismatchError, StreamNotFoundError)
+from .errors import StreamClosedError, StreamError, StreamExistsError, StreamFormatError, StreamMismatchError, StreamNotFoundError
 from .liveness import pid_alive
 from .segment import Stamp
 
@@ -229,7 +228,7 @@ class IsioStream:
         out = np.empty(self.shape, self.dtype)
         return out, self.read_into(out)
 
-    def reader(self, semindex: int | None = None) -> "IsioReader":
+    def reader(self, semindex: int | None = None) -> IsioReader:
         """Hold one of the stream's semaphores to wait for frames (see IsioReader)."""
         return IsioReader(self, semindex)
 
@@ -261,7 +260,7 @@ class IsioStream:
     def closed(self) -> bool:
         return self._mm is None
 
-    def __enter__(self) -> "IsioStream":
+    def __enter__(self) -> IsioStream:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -355,7 +354,7 @@ class IsioReader:
             s.read_pids[self.semindex] = 0
         self.stream = None
 
-    def __enter__(self) -> "IsioReader":
+    def __enter__(self) -> IsioReader:
         return self
 
     def __exit__(self, *exc) -> None:

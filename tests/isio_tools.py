@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.isio_build import REPO, IsioLib, IsioUnavailable, build
+from bench.isio_build import REPO, IsioLib, IsioUnavailable, build  # noqa: F401 (REPO: the tests take it from here)
 
 _dirs = itertools.count()
 

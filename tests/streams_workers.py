@@ -153,7 +153,7 @@ def role_tool_writer(name: str, frames: int = 1, hold_s: float = 0.0, size: int 
     s = streams.open(name, (size,), np.uint64)
     buf = np.empty(size, np.uint64)
     try:
-        for k in range(1, frames + 1):
+        for _k in range(1, frames + 1):
             make_frame(s.cnt + 1, buf)
             s.write(buf)
     except streams.StreamError as exc:

@@ -140,7 +140,7 @@ def test_a_writer_killed_at_any_moment_leaves_the_old_set_or_the_new_one_never_a
     write_products(conf, _products(conf, 0.0), folder)
     rng = np.random.default_rng(20261215)
     last = 0
-    for trial in range(12):
+    for _trial in range(12):
         child = subprocess.Popen([sys.executable, "-c", WRITER, str(conf.path), str(folder), str(last)],
                                  cwd=PROJECT_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:

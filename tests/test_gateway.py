@@ -173,7 +173,7 @@ def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env,
                 msgs.append(c.decode_stream(s))
             return len(msgs) >= 12
         wait_for(enough, 20, "12 stream messages")
-    for (h0, f0), (h1, f1) in zip(msgs, msgs[1:]):
+    for (h0, _f0), (h1, _f1) in zip(msgs, msgs[1:]):
         assert h1["seq"] == h0["seq"] + 1
         assert h1["first_cnt"] == h0["first_cnt"] + h0["count"] + h1["gap"]
     for h, frames in msgs:

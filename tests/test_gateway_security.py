@@ -153,10 +153,10 @@ def test_an_operator_session_serves_an_action_that_only_operators_reach(secure):
             time.sleep(0.3)
             with Client(env.loop, [env.endpoint], credentials=_login(creds, "viewer")) as v:
                 with pytest.raises(RefusedError, match="action 'calibrate' refused by the gateway's access control"):
-                    v.action("calibrate", {"modes": 5})
+                    v.action("calibrate", modes=5)
             assert calls == []
             with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as o:
-                assert o.action("calibrate", {"modes": 5}) == [{"started": True}]
+                assert o.action("calibrate", modes=5) == {"started": True}
             assert calls == [b'{"modes": 5}']
         finally:
             qbl.undeclare()

@@ -10,10 +10,9 @@ import time
 import numba
 import numpy as np
 import pytest
-
 from isio_tools import isio_lib, milk, peer  # noqa: F401 - fixtures
-from streams import StreamError, StreamExistsError, StreamFormatError, StreamMismatchError, StreamNotFoundError
-from streams import isio
+
+from streams import StreamError, StreamExistsError, StreamFormatError, StreamMismatchError, StreamNotFoundError, isio
 from streams import isio_fast as F
 from streams import isio_layout as IL
 

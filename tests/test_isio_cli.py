@@ -7,8 +7,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from isio_tools import REPO, isio_lib, milk, peer  # noqa: F401 - fixtures
+
 from streams import isio
 
 

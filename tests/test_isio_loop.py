@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from isio_tools import isio_lib, milk, peer  # noqa: F401 - fixtures
 from looptools import ClosedLoop, make_conf, running_loop, wait_for
+
 from rtc import config, edges
 from rtc.params import StatusBlock
 from rtc.runtime import runctl

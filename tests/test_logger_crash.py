@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,7 +43,7 @@ def bench(tmp_path):
         streams.remove(stream_name(conf, SHORT), missing_ok=True)
 
 
-def _start_recording(conf, box) -> tuple[int, "Path"]:
+def _start_recording(conf, box) -> tuple[int, Path]:
     """Start the logger (scripts/start.sh CONF logger), a paced writer on the stream, then a recording."""
     runctl.start(conf, ("logger",), timeout=120.0)  # start cleans the loop's leftovers: the stream comes after
     pid = runctl.loop_pids(conf)["logger"]

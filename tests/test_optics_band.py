@@ -100,7 +100,7 @@ def test_the_band_jacobian_equals_central_differences(band):
     jac = band.jacobian(z, channels=5)
     h = 1e-4
     for i in range(3):
-        def f(a):
+        def f(a, i=i):
             s = band.signals(a * z[i].astype(np.float64), 5)
             return s / s.sum()
         np.testing.assert_allclose((f(h) - f(-h)) / (2 * h), jac[:, i], atol=2e-7)

@@ -35,7 +35,7 @@ def test_a_killed_process_is_restarted_by_the_supervisor_counted_logged_and_the_
         for proc in ("mvm", "dmcomb"):
             old = _snap(conf, proc)["pid"]
             os.kill(old, signal.SIGKILL)
-            new = wait_for(lambda: _replaced(conf, proc, old), 90, f"a new {proc} processing frames")
+            new = wait_for(lambda proc=proc, old=old: _replaced(conf, proc, old), 90, f"a new {proc} processing frames")
             assert new["pid"] != old
             assert np.isfinite(dm.read().data).all()
         sup = wait_for(lambda: (s := _snap(conf, "supervise")) and s["extra"]["restarts"] >= 2 and s, 10,

@@ -140,7 +140,8 @@ class Hub:
         with self.lock:
             self._client = client
             self._opened = time.monotonic()
-            self.role, self.role_from = ("viewer", "view-only dashboard (--viewer)") if self._viewer else access.role(client, self.conf)
+            self.role, self.role_from = (("viewer", "view-only dashboard (--viewer)") if self._viewer
+                                         else access.role(client, self.conf))
             self.link = "connected"
         return True
 

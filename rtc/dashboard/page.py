@@ -211,7 +211,8 @@ class Page:
         rf.xaxis.axis_label = "Hz"
         for f in (pf, rf):
             f.legend.location, f.legend.label_text_font_size = "bottom_left", "8pt"
-        self.psd_info = Div(text='<span id="psdinfo">waiting for a few seconds of modal telemetry ...</span>', width=460, css_classes=["dash-psdinfo"])
+        self.psd_info = Div(text='<span id="psdinfo">waiting for a few seconds of modal telemetry ...</span>', width=460,
+                            css_classes=["dash-psdinfo"])
         return column(self.psd_mode, pf, rf, self.psd_info)
 
     def _controls(self):

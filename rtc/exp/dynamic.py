@@ -2,7 +2,8 @@
 
 The loop controls 12 SVD control modes of 20 Zernikes (conf/dynamic.yaml). An AR(1) disturbance
 (appendix A: t_c = 1000 frames, 0.05 rad RMS on each of Noll 2..8) runs on DM channel 03, written
-by ``processes.disturb`` (started for the experiment and stopped after, if it was not running). ``{loop}_modeval`` is recorded at full rate with the loop open (the
+by ``processes.disturb`` (started for the experiment and stopped after, if it was not running).
+``{loop}_modeval`` is recorded at full rate with the loop open (the
 disturbance as the sensor sees it) and closed at each gain; |h|^2 = PSD_closed / PSD_open (Welch)
 is compared with the model of appendix B at Te = 1 / frame rate and tau = the loop's measured
 latency: ``model_tau_ms`` of {run_dir}/exp/latency/latency.json (the latency experiment's loop delay

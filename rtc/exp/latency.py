@@ -248,7 +248,7 @@ def measure(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None
             for state in (0, 1, 0):               # baselines: off, on, off
                 write(state)
                 frames(settle + baseline_frames)
-            for i in range(pokes):
+            for _i in range(pokes):
                 k, t_rel = frames(period)
                 sample = t_rel - int(L * T_ns)    # when the camera sampled the DM for frame k
                 target = sample + int((np.floor((time.monotonic_ns() + 200_000 - sample) / T_ns) + 1

@@ -182,7 +182,7 @@ def selfrm(conf: Section, loop: Loop, dmmodes: np.ndarray, amplitude: float, hal
     """
     chunks, retried, gaps = [], 0, 0
     for i in range(len(dmmodes)):
-        for attempt in range(tries):
+        for _attempt in range(tries):
             ch = _probe_mode(conf, loop, dmmodes, i, amplitude, half_period, cycles, settle_frames)
             if ch["gaps"] <= max_gap_fraction * 2 * ch["frames"]:
                 break

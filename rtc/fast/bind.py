@@ -27,9 +27,9 @@ import numpy as np
 
 import streams
 from rtc.fast.libc import sem_close_ptr, sem_open_ptr
-from streams import isio_fast as _IF
 from rtc.params import status as _status
 from rtc.params.block import HEADER as _PARAM_HEADER
+from streams import isio_fast as _IF
 from streams import layout as L
 
 __all__ = ["Drv", "In", "Out", "IsioIn", "IsioOut", "SemTable", "slots", "fill_slots", "new_drv", "link_in",

@@ -170,21 +170,6 @@ class Client:
             self._denied(f"set of {proc}.{name}", lambda: f"; {proc}.{name} is still {self.get(proc, name)['value']!r}")
             raise
 
-    def action(self, name: str, args: dict | None = None) -> list[dict]:
-        """Run an action of the loop (``rtc/{loop}/action/{name}``, operators only); its JSON replies.
-
-        Raises
-        ------
-        RefusedError
-            The action refused (its reason), or access control dropped it.
-        """
-        body = json.dumps(args or {}, allow_nan=False).encode()
-        try:
-            return [json.loads(p) for _, p in self.query(action_key(self.loop, name), body)]
-        except NoAnswerError:
-            self._denied(f"action {name!r}", lambda: "")
-            raise
-
     def may_set(self) -> bool:
         """True if this session's login may set and run actions (the operator role, or no access control).
 
@@ -281,10 +266,15 @@ class Client:
         Raises
         ------
         RefusedError
-            Unknown action, bad arguments, already running, or what it needs is missing: nothing done.
+            Unknown action, bad arguments, already running, or what it needs is missing: nothing done;
+            or access control dropped it (a viewer's login).
         """
         body = json.dumps(args, allow_nan=False).encode()
-        return json.loads(self.query(action_key(self.loop, name), body)[0][1])
+        try:
+            return json.loads(self.query(action_key(self.loop, name), body)[0][1])
+        except NoAnswerError:  # access control drops an action a viewer asks for: say so
+            self._denied(f"action {name!r}", lambda: "")
+            raise
 
     def action_status(self, name: str) -> dict:
         """An action's status record (``state`` idle/running/done/failed, ``progress``, ``message``, ...)."""

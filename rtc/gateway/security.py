@@ -9,7 +9,8 @@ Everything here uses zenoh's own mechanisms (docs/telemetry.md, "Security"):
 - **access control**: zenoh's ``access_control``, default deny. A ``viewer`` may query
   parameters and telemetry, subscribe to telemetry and streams, and see liveliness tokens; an
   ``operator`` may also query the set and action keys (`rtc.gateway.keys.set_keys`,
-  `action_keys`), and serve actions (declare an action queryable, as the dashboard does). A query the ACL denies is dropped by zenoh: the client sees no answer (the
+  `action_keys`), and serve actions (declare an action queryable, as the dashboard does). A query
+  the ACL denies is dropped by zenoh: the client sees no answer (the
   `rtc.gateway.Client` turns that into a clear refusal);
 - **TLS** for ``tls/`` endpoints (a link off the machine), from the PEM files of ``zenoh.tls``.
 
@@ -212,7 +213,8 @@ def access_control(loop: str, viewers: tuple[str, ...], operators: tuple[str, ..
     ]
     subjects, policies = [], []
     read_rules = ["read-in", "read-out", "live-in", "live-out"]
-    for sid, users, rule_ids in (("viewers", viewers, read_rules), ("operators", operators, read_rules + ["set-in", "set-out", "serve-in", "serve-out"]),
+    operator_rules = read_rules + ["set-in", "set-out", "serve-in", "serve-out"]
+    for sid, users, rule_ids in (("viewers", viewers, read_rules), ("operators", operators, operator_rules),
                                  ("trusted-users", trusted_users, ["trusted"])):
         if users:
             subjects.append({"id": sid, "usernames": list(users)})

@@ -144,7 +144,7 @@ def resolve_names(conf, names: Sequence[str]) -> list[str]:
 # ----------------------------------------------------------------------------- .npy on the fly
 def _npy_header(dtype: np.dtype, shape: tuple) -> bytes:
     """A version-1.0 .npy header padded to HEADER_BYTES (so it can be rewritten in place)."""
-    d = "{'descr': %r, 'fortran_order': False, 'shape': %r, }" % (np.lib.format.dtype_to_descr(dtype), tuple(shape))
+    d = f"{{'descr': {np.lib.format.dtype_to_descr(dtype)!r}, 'fortran_order': False, 'shape': {tuple(shape)!r}, }}"
     body = d.encode("latin1")
     pad = HEADER_BYTES - 10 - len(body) - 1
     if pad < 0:

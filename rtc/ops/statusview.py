@@ -138,7 +138,7 @@ def lines(records: dict[str, dict], width: int | None = None, title: str = "") -
         return _SEP.join(row[i].rjust(w) if COLUMNS[i][2] else row[i].ljust(w) for i, w in zip(keep, widths))
 
     out.append((fmt(head) + (_SEP + "notes" if inline else ""), None))
-    for p, row, note in zip(procs, cells[1:], notes):
+    for _p, row, note in zip(procs, cells[1:], notes):
         style = "red" if row[2] == "DEAD" else None
         if inline:
             out.append(((fmt(row) + _SEP + note).rstrip(), style))

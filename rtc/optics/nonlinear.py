@@ -28,7 +28,8 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
-__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward", "reconstruct", "matvec", "LINEAR", "NONLINEAR", "stand_in_gn",
+__all__ = ["BIN", "GNModel", "GNState", "build_gn", "gn_reconstruct", "forward", "reconstruct", "matvec", "LINEAR", "NONLINEAR",
+           "stand_in_gn",
            "library_points"]
 
 BIN = 8  # pupil pixels binned per axis in the reconstructor's model (128 -> 16 across: 212 blocks; 5 % model error

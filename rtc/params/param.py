@@ -90,7 +90,8 @@ class Param:
         if kind not in TYPES:
             raise ParamError(f"parameter {self.name!r}: type {kind!r} is not one of {TYPES}")
         object.__setattr__(self, "type", kind)
-        for attr in ("min", "max", "default", "remote_min", "remote_max"):  # numpy scalars (e.g. from a conf array) -> Python, for JSON
+        # numpy scalars (e.g. from a conf array) -> Python, for JSON
+        for attr in ("min", "max", "default", "remote_min", "remote_max"):
             v = getattr(self, attr)
             if isinstance(v, np.generic):
                 object.__setattr__(self, attr, v.item())

@@ -272,7 +272,7 @@ class StatusBlock(seg.SharedBlock):
     # ------------------------------------------------------------------ reading (anyone)
     def _state(self) -> tuple[str, str]:
         q = self._q
-        for attempt in range(1000):
+        for _attempt in range(1000):
             s1 = q[_SSEQ]
             if not s1 & 1:
                 code, n = _STATE.unpack_from(self._mm, 72)

@@ -22,8 +22,8 @@ PACKAGES = ("rtc", "streams", "processes")
 STAMP = ROOT / "rtc" / "__pycache__" / "numba-sources.sha256"
 
 
-_IMPORT = re.compile(r"^\s*(?:from\s+(%s)(?:\.[\w.]+)?\s+import\s+([\w, ]+)|import\s+((?:%s)[\w.]*))"
-                     % ("|".join(PACKAGES), "|".join(PACKAGES)), re.M)
+_PKGS = "|".join(PACKAGES)
+_IMPORT = re.compile(rf"^\s*(?:from\s+({_PKGS})(?:\.[\w.]+)?\s+import\s+([\w, ]+)|import\s+((?:{_PKGS})[\w.]*))", re.M)
 
 
 def _module_files(root: Path, dotted: str) -> list[Path]:
