@@ -82,8 +82,8 @@ def test_the_bench_runs_on_a_clean_checkout_with_no_model_cache(tmp_path):
     relay = tmp_path / "c_relay"
     subprocess.run(["cc", "-O2", "-o", str(relay), "bench/c_relay.c", "-pthread"], check=True, timeout=120)
     p = subprocess.run([sys.executable, "-m", "bench.bench_loop", "--conf", str(conf.path), "--c-relay", str(relay),
-                        "--seconds", "1", "--no-search", "--paths", "fast"],
+                        "--seconds", "1", "--no-search"],
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
-    assert "building the optical model" in p.stdout and "loop (fast) end to end" in p.stdout
+    assert "building the optical model" in p.stdout and f"loop {conf.loop.name}: end to end" in p.stdout
     assert list((tmp_path / "empty_cache").glob("optics_*.npz"))
