@@ -34,7 +34,8 @@ def main(loop: str, proc: str, rate_hz: float, history: int = 0) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     pb = ParamBlock.create(loop, proc, PARAMS)
     st = StatusBlock.create(loop, proc, extra=("residual_rms", "gain_used", "param_frame", "param_time_ns"))
-    out = streams.create(f"{loop}_modeval", (5,), "float32", history=history)
+    # one writer per stream: ctrl's stand-in writes modeval, another process its own output
+    out = streams.create(f"{loop}_modeval" if proc == "ctrl" else f"{loop}_{proc}out", (5,), "float32", history=history)
     frame = np.zeros(5, np.float32)
     period = 1.0 / rate_hz
     last_version, p = -1, None
