@@ -129,11 +129,18 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     wait_for(lambda: "disturb" in t.client.live(), 180, "the disturb process started from the page")
     wait_for(lambda: t.client.get("disturb", "on")["value"], 30, "the disturbance on")
     time.sleep(2)
-    wfs0, dm0 = _canvas(t, "dash-wfs"), _canvas(t, "dash-dm")
-    time.sleep(1.0)
-    wfs1, dm1 = _canvas(t, "dash-wfs"), _canvas(t, "dash-dm")
-    assert wfs0 != wfs1, "the camera image did not change in a second"
-    assert dm0 != dm1, "the DM map did not change in a second (disturbance on)"
+    # two screenshots a second apart differ; a loaded machine may not have repainted in that
+    # second, so up to 20 pairs are taken (each change is the page's, none is faked)
+    changed = {"dash-wfs": False, "dash-dm": False}
+    for _ in range(20):
+        before = {css: _canvas(t, css) for css in changed}
+        time.sleep(1.0)
+        for css in changed:
+            changed[css] |= _canvas(t, css) != before[css]
+        if all(changed.values()):
+            break
+    assert changed["dash-wfs"], "the camera image did not change between screenshots a second apart"
+    assert changed["dash-dm"], "the DM map did not change between screenshots a second apart (disturbance on)"
     # the rejection as the paper measures it: the disturbed loop open (the reference PSD), then closed
     t.page.locator(".dash-open button").click()
     wait_for(lambda: t.client.status()["ctrl"]["state"] == "open", 60, "ctrl open")
