@@ -258,7 +258,6 @@ class Stream:
         self._claimed = True
         self._initial = False
 
-    _claim = claim  # the name rtc/fast uses
 
     def release(self) -> None:
         """Hand the stream over: mark it closed cleanly and free the claim for the next writer.

@@ -9,10 +9,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from looptools import json_event, json_result
 
 REPO = Path(__file__).resolve().parents[1]
 SHM = Path("/dev/shm")
@@ -61,23 +61,12 @@ class ShmSandbox:
     @staticmethod
     def expect_line(p: subprocess.Popen, word: str, timeout: float = 120.0) -> dict:
         """Read the worker's stdout until a JSON line with "event" == word; return it."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            line = p.stdout.readline()
-            if not line:
-                raise AssertionError(f"worker exited (rc {p.wait()}) before '{word}': "
-                                     f"{p.stderr.read()}")
-            msg = json.loads(line)
-            if msg.get("event") == word:
-                return msg
-        raise AssertionError(f"no '{word}' from worker within {timeout} s")
+        return json_event(p, word, timeout, "worker")
 
     @staticmethod
     def result(p: subprocess.Popen, timeout: float = 240.0) -> dict:
         """Wait for the worker to finish; return its last JSON line (fails on a non-zero exit)."""
-        out, err = p.communicate(timeout=timeout)
-        assert p.returncode == 0, f"worker failed (rc {p.returncode}): {err}"
-        return json.loads(out.strip().splitlines()[-1])
+        return json_result(p, timeout, "worker")
 
     def cleanup(self) -> set[str]:
         """Kill workers, remove this test's streams and its workers' semaphores; return what of

@@ -12,11 +12,11 @@ import os
 import shutil
 import signal
 import subprocess
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from looptools import json_event, json_result
 
 from bench.isio_build import REPO, IsioLib, IsioUnavailable, build  # noqa: F401 (REPO: the tests take it from here)
 
@@ -56,21 +56,11 @@ class Milk:
     @staticmethod
     def line(p: subprocess.Popen, event: str, timeout: float = 60) -> dict:
         """Read the peer's stdout until the JSON line whose "event" is ``event``."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            text = p.stdout.readline()
-            if not text:
-                raise AssertionError(f"isio_peer exited (rc {p.wait()}) before {event!r}: {p.stderr.read()}")
-            msg = json.loads(text)
-            if msg.get("event") == event:
-                return msg
-        raise AssertionError(f"no {event!r} from isio_peer within {timeout} s")
+        return json_event(p, event, timeout, "isio_peer")
 
     @staticmethod
     def result(p: subprocess.Popen, timeout: float = 60) -> dict:
-        out, err = p.communicate(timeout=timeout)
-        assert p.returncode == 0, f"isio_peer failed (rc {p.returncode}): {err}"
-        return json.loads(out.strip().splitlines()[-1])
+        return json_result(p, timeout, "isio_peer")
 
     def files(self) -> list[str]:
         return sorted(os.listdir(self.dir))

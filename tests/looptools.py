@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import json
 import os
+import subprocess
 import time
 from pathlib import Path
 
@@ -80,6 +82,26 @@ def running_loop(tmp: Path, name: str | None = None, procs=RT_PROCS, overrides: 
         yield conf
     finally:
         runctl.stop(conf, quiet=True)
+
+
+def json_event(p: subprocess.Popen, event: str, timeout: float, who: str) -> dict:
+    """Read a spawned helper's stdout until its JSON line whose "event" is ``event``; return it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        text = p.stdout.readline()
+        if not text:
+            raise AssertionError(f"{who} exited (rc {p.wait()}) before {event!r}: {p.stderr.read()}")
+        msg = json.loads(text)
+        if msg.get("event") == event:
+            return msg
+    raise AssertionError(f"no {event!r} from {who} within {timeout} s")
+
+
+def json_result(p: subprocess.Popen, timeout: float, who: str) -> dict:
+    """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit)."""
+    out, err = p.communicate(timeout=timeout)
+    assert p.returncode == 0, f"{who} failed (rc {p.returncode}): {err}"
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def process_gone(pid: int) -> bool:
