@@ -60,28 +60,18 @@ def main(argv=None) -> int:
     zeros = np.zeros(shape, np.float32)
     out.write(zeros)
     p = rt.params.values()
-    version = rt.params.version
-    steps, last_cnt, written_zero = 0, None, True
+    steps, written_zero = 0, True
+
+    def on_params() -> bool:
+        nonlocal p
+        p = rt.params.values()
+        if p.restart:
+            gen.restart()
+            rt.params.set_internal("restart", False)
+        return p.restart
+
     rt.running_now()
-    while rt.alive:
-        res = reader.wait(0.2)
-        if res.status != streams.OK:
-            rt.input_gap(reader, res)
-            continue
-        rt.input_back()
-        t_start = time.monotonic_ns()
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
-            if p.restart:
-                gen.restart()
-                last_cnt = None
-                rt.params.set_internal("restart", False)
-        src_cnt, src_t = wfsim.cnt, wfsim.write_time_ns
-        advance = 1 if last_cnt is None else src_cnt - last_cnt
-        if advance < 1:
-            continue
-        last_cnt = src_cnt
+    for advance, src_cnt, src_t in rt.camera_steps(reader, wfsim, on_params):
         if p.on:
             gen.skip(advance - 1)
             gen.step(phase)
@@ -98,7 +88,6 @@ def main(argv=None) -> int:
         elif not written_zero:
             out.write(zeros, source_cnt=src_cnt, source_time_ns=src_t)
             written_zero = True
-        rt.status.tick(time.monotonic_ns() - t_start, missed=res.missed)
     out.write(zeros)  # never leave a residual behind
     rt.params.set_internal("steps", steps)
     reader.close()

@@ -15,8 +15,6 @@ the conf's ``disturb`` section; the seed from ``loop.seed``. On exit the channel
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 import streams
@@ -71,35 +69,23 @@ def main(argv=None) -> int:
     coeffs = np.zeros(d.nmodes)
     surface = np.zeros(shape, np.float32)
     flat = np.zeros(shape, np.float32)
-    version = rt.params.version
     steps = clipped = 0
-    last_cnt = None
     written_flat = False
     rt.log.info("basis %s, %d modes, %d driven at %.3g rad, t_c %.0f frames", d.basis, d.nmodes,
                 int(np.count_nonzero(p.amplitude)), float(np.max(p.amplitude, initial=0)), p.tc_frames)
 
+    def on_params() -> bool:
+        nonlocal p
+        p = rt.params.values()
+        dist.retune(p.tc_frames, p.amplitude)
+        dist.set_static(p.static)
+        if p.restart:
+            dist.restart()
+            rt.params.set_internal("restart", False)
+        return p.restart
+
     rt.running_now()
-    while rt.alive:
-        res = reader.wait(0.2)  # SIGTERM during the wait returns TIMEOUT; rt.alive says what to do
-        if res.status != streams.OK:
-            rt.input_gap(reader, res)
-            continue
-        rt.input_back()
-        t0 = time.monotonic_ns()
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
-            dist.retune(p.tc_frames, p.amplitude)
-            dist.set_static(p.static)
-            if p.restart:
-                dist.restart()
-                last_cnt = None
-                rt.params.set_internal("restart", False)
-        src_cnt, src_t = wfsim.cnt, wfsim.write_time_ns
-        advance = 1 if last_cnt is None else src_cnt - last_cnt  # camera frames since the last step
-        if advance < 1:  # a frame already taken (its wake-up came after we read it): nothing new
-            continue
-        last_cnt = src_cnt
+    for advance, src_cnt, src_t in rt.camera_steps(reader, wfsim, on_params):
         if p.on:
             for _ in range(advance - 1):  # frames this process did not see still advance the process
                 dist.step(coeffs, surface)
@@ -120,7 +106,6 @@ def main(argv=None) -> int:
             out.write(np.zeros(d.nmodes), source_cnt=src_cnt, source_time_ns=src_t)
             rt.status.set_extra("rms_rad", 0.0)
             written_flat = True
-        rt.status.tick(time.monotonic_ns() - t0, missed=res.missed)
     chan.write(flat)  # never leave a disturbance on the DM behind
     out.write(np.zeros(d.nmodes))
     rt.params.set_internal("steps", steps)

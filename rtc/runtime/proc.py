@@ -251,6 +251,36 @@ class RTProcess:
         self._in_gap = True
         self.status.set_state(state, reason)
 
+    def camera_steps(self, reader: streams.Reader, camera: streams.Stream, on_params):
+        """The loop of a Python helper that steps once per camera frame (disturb, aores), written once.
+
+        Yields ``(advance, source_cnt, source_time_ns)`` for each new camera frame: ``advance`` is the
+        camera frames since the last step (>= 1; frames the helper did not see still count).
+        Before a frame, a new parameter version calls ``on_params()``; a true answer restarts the
+        count (the helper's process starts again from its seed). Gaps are reported as for the RT
+        processes, and each step is ticked in the status when the caller resumes the generator.
+        """
+        version = self.params.version
+        last_cnt = None
+        while self.alive:
+            res = reader.wait(0.2)  # SIGTERM during the wait returns TIMEOUT; self.alive says what to do
+            if res.status != streams.OK:
+                self.input_gap(reader, res)
+                continue
+            self.input_back()
+            t0 = time.monotonic_ns()
+            if self.params.version != version:
+                version = self.params.version
+                if on_params():
+                    last_cnt = None
+            src_cnt, src_t = camera.cnt, camera.write_time_ns
+            advance = 1 if last_cnt is None else src_cnt - last_cnt
+            if advance < 1:  # a frame already taken (its wake-up came after we read it): nothing new
+                continue
+            last_cnt = src_cnt
+            yield advance, src_cnt, src_t
+            self.status.tick(time.monotonic_ns() - t0, missed=res.missed)
+
     def input_back(self, state: str = "running") -> None:
         """After a gap: back to `state` (cheap no-op when there was no gap)."""
         if self._in_gap:
