@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rtc.control import rejection, static_rejection, zero_db_frequency
+from rtc.control import integrate, rejection, static_rejection, static_residual, tikhonov_pinv, zero_db_frequency
 
 TE = 1e-3  # s, 1 kHz frames
 
@@ -16,6 +16,23 @@ def test_at_zero_frequency_it_is_the_static_rejection(gain, leak):
 
 def test_the_papers_loop_leaves_under_five_percent_of_a_static_error():
     assert 1 - static_rejection(0.2, 0.99) == pytest.approx(0.952, abs=1e-3)  # ~95% correction
+
+
+def test_the_modal_static_residual_is_the_fixed_point_of_the_integrator_on_the_loops_matrices():
+    rng = np.random.default_rng(7)
+    rm = rng.normal(size=(19, 5)) * np.array([1.0, 0.8, 0.5, 0.3, 0.2])  # weak modes: the regularisation shows
+    cmat = tikhonov_pinv(rm, 0.3)
+    a = rng.normal(size=5) * 0.2
+    gain, leak = 0.2, 0.99
+    cmd, ones = np.zeros(5), np.ones(5)
+    for _ in range(5000):  # the loop: measure the residual through rm, reconstruct through cmat, integrate
+        integrate(cmd, cmat @ (rm @ (a + cmd)), gain, leak, ones, ones)
+    r = static_residual(gain, leak, cmat, rm, a)
+    np.testing.assert_allclose(a + cmd, r, rtol=1e-9, atol=1e-12)
+    assert not np.allclose(r, static_rejection(gain, leak) * a, rtol=0.05)  # cmat rm != I leaves more
+    np.testing.assert_allclose(static_residual(gain, leak, np.linalg.pinv(rm), rm, a), static_rejection(gain, leak) * a)
+    with pytest.raises(ValueError, match="must be square"):
+        static_residual(gain, leak, cmat, rm, a[:3])
 
 
 def simulate_rejection(f, gain, leak, delay_frames, nframes=20000):

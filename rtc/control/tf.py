@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rejection", "static_rejection", "zero_db_frequency"]
+__all__ = ["rejection", "static_rejection", "static_residual", "zero_db_frequency"]
 
 
 def _check(gain: float, leak: float, Te: float | None = None, tau: float | None = None) -> None:
@@ -62,6 +62,30 @@ def static_rejection(gain: float, leak: float) -> float:
     """h_rej(0) = (1 - l) / (1 - l + g): the fraction of a static error left by the loop."""
     _check(gain, leak)
     return (1 - leak) / (1 - leak + gain)
+
+
+def static_residual(gain: float, leak: float, cmat: np.ndarray, rm: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """The modal residual the leaky integrator leaves of a static aberration ``a``, with the loop's matrices.
+
+    The loop measures ``s = rm (a + c)`` and commands ``c <- l c - g cmat s``; its fixed point leaves
+    ``r = a + c = (1 - l) ((1 - l) I + g cmat rm)^-1 a``. With ``cmat rm = I`` it is
+    `static_rejection` times ``a``; a regularised ``cmat`` (``cmat rm != I``) leaves more.
+
+    Parameters
+    ----------
+    cmat : ndarray (nmodes, nsig)
+        The control matrix the loop runs with (modes per signal unit).
+    rm : ndarray (nsig, nmodes)
+        The interaction (response) matrix: signal per rad RMS of each control mode.
+    a : ndarray (nmodes,)
+        The aberration in the control modes, rad RMS each.
+    """
+    _check(gain, leak)
+    cr = np.asarray(cmat, np.float64) @ np.asarray(rm, np.float64)
+    if cr.shape[0] != cr.shape[1] or cr.shape[0] != np.size(a):
+        raise ValueError(f"cmat {np.shape(cmat)} @ rm {np.shape(rm)} must be square of the size of a ({np.size(a)})")
+    n = cr.shape[0]
+    return (1 - leak) * np.linalg.solve((1 - leak) * np.eye(n) + gain * cr, np.asarray(a, np.float64))
 
 
 def zero_db_frequency(gain: float, leak: float, Te: float, tau: float) -> float:
