@@ -134,7 +134,8 @@ class ClosedLoop:
     def __init__(self, conf):
         self.conf = conf
         self.model = optics.load_model(conf)
-        load_into_loop(conf, synthetic_calibration(conf, self.model))
+        self.cal = synthetic_calibration(conf, self.model)  # what the loop runs with (cmat, rm, dmmodes)
+        load_into_loop(conf, self.cal)
         zern = optics.modes.zernike(self.model, 1)
         write_channel(conf, 2, modal_surface(zern, {2: TILT}, first_index=2))
         self.dm = streams.open(dm_output(conf))

@@ -4,15 +4,19 @@ that use the real libImageStreamIO (bench/isio_peer.c), in real processes."""
 from __future__ import annotations
 
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 from isio_tools import isio_lib, milk, peer  # noqa: F401 - fixtures
-from looptools import ClosedLoop, make_conf, running_loop, wait_for
+from looptools import TILT, ClosedLoop, make_conf, running_loop, wait_for
 
+import streams
 from rtc import config, edges
+from rtc.control import static_residual
+from rtc.exp.common import project
 from rtc.params import StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, dm_output
@@ -95,19 +99,41 @@ def test_cacao_hw_runs_on_a_library_camera_and_drives_a_library_dm(peer, tmp_pat
     assert not any(f.startswith(dmname) for f in files)  # the loop's own: removed
 
 
-def test_cacao_closes_on_a_static_tilt_with_both_edges_isio(milk, tmp_path):
-    conf = isio_conf(tmp_path, {"source": "isio", "simulate": True, "stream": "simcam"})
+def mean_isio_map(name: str, frames: int, timeout: float) -> np.ndarray:
+    """The mean of the next ``frames`` maps of ImageStreamIO stream ``name``, each woken by its semaphore."""
+    with isio.open(name) as s, s.reader() as rd:
+        buf, acc, n = np.empty(s.shape, np.float64), np.zeros(s.shape, np.float64), 0
+        deadline = time.monotonic() + timeout
+        while n < frames:
+            assert time.monotonic() < deadline, f"{n} of {frames} frames of {name} in {timeout} s"
+            if rd.wait(1.0) is isio.OK:
+                s.read_into(buf)
+                acc += buf
+                n += 1
+    return acc / n
+
+
+def test_cacao_closes_on_a_static_tilt_to_the_integrators_residual(milk, tmp_path):
+    conf = make_conf(tmp_path, base=config.PROJECT_ROOT / "conf" / "cacao.yaml")  # private names and $MILK_SHM_DIR
+    assert edges.camera_isio(conf) == "plcam" and edges.runs_camsim(conf) and edges.dm_isio(conf)
     with running_loop(tmp_path, procs=_procs(conf), conf=conf):
-        loop = ClosedLoop(conf)  # converges to within 10% of the tilt, as on the default conf
+        loop = ClosedLoop(conf)  # calibrated, a static tilt on channel 02, the loop closed and converging
         try:
-            r = loop.residual()
-            assert r < 0.1 * 0.2
-            with isio.open(dm_output(conf)) as dm, isio.open("simcam") as cam:
-                c0, k0 = dm.cnt, cam.cnt
-                wait_for(lambda: dm.cnt > c0 + 100 and cam.cnt > k0 + 100, 10, "both ImageStreamIO edges moving")
-                isio_map = dm.read()[0]
-                assert np.all(np.isfinite(isio_map)) and np.abs(isio_map).max() <= conf.optics.dm.stroke_um
-                assert loop.model.phase_rms(isio_map) < 0.1 * 0.2  # the DM driver's map is the corrected one
+            cal, model = loop.cal, loop.model
+            with streams.open(dm_channel(conf, 2)) as ch2:
+                a = project(ch2.read().data, cal.dmmodes)  # the aberration in the control modes
+            gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
+            # the integrator's fixed point on the loop's own control matrix and interaction matrix
+            predicted = model.phase_rms(np.tensordot(static_residual(gain, leak, cal.cmat, cal.rm, a), cal.dmmodes, 1))
+            time.sleep(0.5)  # settled: the residual decays by (1 - l + g) a frame
+            with isio.open("plcam") as cam:
+                k0 = cam.cnt
+                dm = mean_isio_map(dm_output(conf), 500, 30)  # the map the DM driver sees, noise averaged out
+                assert cam.cnt > k0 + 400  # the ImageStreamIO camera drove those frames
+            measured = model.phase_rms(dm)
+            print(f"static tilt {TILT} rad: residual {measured:.5f} rad, the integrator's {predicted:.5f} rad")
+            assert measured == pytest.approx(predicted, rel=0.1)
+            assert np.all(np.isfinite(dm)) and np.abs(dm).max() <= conf.optics.dm.stroke_um
         finally:
             loop.close()
     assert not list(milk.dir.iterdir())  # every ImageStreamIO stream was the loop's: all removed
