@@ -7,13 +7,18 @@ streams' source stamps (no instrumentation inside the processes):
   (``dm{NN}disp`` write time minus its source time), median, p99, p99.9, max;
 - per hop (wfsim -> wfssig -> modeval -> dm{NN}disp01 -> dm{NN}disp), joined on the camera
   frame counter each stream carries;
+- with ImageStreamIO edges (conf/cacao.yaml: `hop_streams`), the same definition on the streams a
+  CACAO camera and DM driver see: the camera hop is the ImageStreamIO ``camera.stream`` (its
+  ``writetime``, its ``cnt0``) and the DM hop the ImageStreamIO ``dm{NN}disp`` (its ``writetime``
+  minus its ``atime``, the camera frame's write time; its trace entry names that frame's ``cnt0``);
 - the C relay of the same number of hops at the same rate, before and after, and the ratios;
 - camsim's frame-period jitter (deviation of the wfsim write times from the frame grid);
 - missed frames per process; CPU per process (from /proc) and in total;
 - the highest camera rate the loop sustains for 10 s with no missed frame (a search).
 
 A recorder process (this one, at a lower real-time priority than the loop) holds one semaphore
-on the five streams and keeps each frame's stamps. Run it through scripts/bench.sh.
+on the project's streams (one thread) and one of each ImageStreamIO stream (a thread each) and
+keeps each frame's stamps. Run it through scripts/bench.sh.
 """
 
 from __future__ import annotations
@@ -31,13 +36,15 @@ import numpy as np
 
 import streams
 from bench.bench_streams import run_c
-from rtc import config
+from rtc import config, edges
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
+from streams import isio
 from streams import layout as L
+from streams.isio_admin import PREFIX as ISIO
 
 RT = ("camsim", "wfsproc", "mvm", "ctrl", "dmcomb")
 _SEQ, _WT, _SC, _ST = L.WORD_SEQ, L.WORD_WRITE_TIME, L.WORD_SOURCE_CNT, L.WORD_SOURCE_TIME
@@ -53,47 +60,84 @@ def pct(x_us: np.ndarray) -> dict:
             "p999_us": float(np.percentile(x_us, 99.9)), "max_us": float(x_us.max())}
 
 
+def hop_streams(conf) -> dict[str, str]:
+    """The stream each hop of HOPS is read off; ``isio:NAME`` for an ImageStreamIO edge of the conf."""
+    cam, dm = edges.camera_isio(conf), dm_output(conf)
+    return {"wfsim": ISIO + cam if cam else stream_name(conf, "wfsim"), "wfssig": stream_name(conf, "wfssig"),
+            "modeval": stream_name(conf, "modeval"), "loopch": dm_channel(conf, 1),
+            "dm": ISIO + dm if edges.dm_isio(conf) else dm}
+
+
 class StampRecorder:
-    """Keeps (source_cnt, write_time_ns, source_time_ns) of every frame of several streams."""
+    """Keeps (source_cnt, write_time_ns, source_time_ns) of every frame of several streams.
+
+    ``names``: hop -> stream name, ``isio:NAME`` for an ImageStreamIO stream. The project's streams
+    are waited on together (one semaphore, `streams.Reader`); each ImageStreamIO stream on one of
+    its own semaphores, in a thread of its own.
+    """
 
     def __init__(self, names: dict[str, str], capacity: int):
-        self.handles = {k: streams.open(n) for k, n in names.items()}
+        self.handles = {k: streams.open(n) for k, n in names.items() if not n.startswith(ISIO)}
+        self.isio = {k: isio.open(n[len(ISIO):]) for k, n in names.items() if n.startswith(ISIO)}
         self.rec = {k: np.zeros((capacity, 3), np.int64) for k in names}
         self.n = {k: 0 for k in names}
         self.lost = {k: 0 for k in names}
         self.stop = threading.Event()
-        self.reader = streams.Reader(list(self.handles.values()))
+        self.reader = streams.Reader(list(self.handles.values())) if self.handles else None
         self._key = {id(s): k for k, s in self.handles.items()}
+
+    def _keep(self, k: str, stamp) -> None:
+        i = self.n[k]
+        if i < self.rec[k].shape[0]:
+            self.rec[k][i] = stamp
+            self.n[k] = i + 1
 
     def run(self, prio: int = 0) -> None:
         if prio:  # below the loop's priority: it never delays the loop, and keeps up with it
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        cap = next(iter(self.rec.values())).shape[0]
-        while not self.stop.is_set():
+        threads = [threading.Thread(target=self._run_isio, args=(k, prio), daemon=True) for k in self.isio]
+        for t in threads:
+            t.start()
+        while self.reader is not None and not self.stop.is_set():
             res = self.reader.wait(0.2)
             if res.status != streams.OK:
                 continue
             for s in res.stream:
                 k = self._key[id(s)]
-                i = self.n[k]
                 h = s._h
                 seq = h[_SEQ]
                 stamp = (h[_SC], h[_WT], h[_ST])
                 if seq & 1 or h[_SEQ] != seq:  # written again while we read its header: count it lost
                     self.lost[k] += 1
                     continue
-                if i < cap:
-                    self.rec[k][i] = stamp
-                    self.n[k] = i + 1
+                self._keep(k, stamp)
             if res.missed:
                 self.lost["missed_by_recorder"] = self.lost.get("missed_by_recorder", 0) + res.missed
+        for t in threads:
+            t.join()
+
+    def _run_isio(self, k: str, prio: int) -> None:
+        if prio:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        s = self.isio[k]
+        buf = np.empty(s.shape, s.dtype)
+        with s.reader() as rd:
+            while not self.stop.is_set():
+                if rd.wait(0.2) is not isio.OK:
+                    continue
+                st = s.read_into(buf)  # never torn; times on CLOCK_MONOTONIC, as the project's stamps
+                # frames written between two reads (before this wake, or during this copy) left no stamps here
+                self.lost[k] += rd.missed + st.cnt - rd.last
+                rd.last = st.cnt
+                self._keep(k, (st.source_cnt, st.write_time_ns, st.source_time_ns))
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: v[: self.n[k]] for k, v in self.rec.items()}
 
     def close(self) -> None:
-        self.reader.close()
-        for s in self.handles.values():
+        if self.reader is not None:
+            self.reader.close()
+        for s in (*self.handles.values(), *self.isio.values()):
             s.close()
 
 
@@ -147,8 +191,7 @@ def miss_causes(rec: dict[str, np.ndarray], rate_hz: float) -> dict:
 
 def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
     """One run of the closed loop: stamps, missed frames and CPU over `seconds`."""
-    names = {"wfsim": stream_name(conf, "wfsim"), "wfssig": stream_name(conf, "wfssig"),
-             "modeval": stream_name(conf, "modeval"), "loopch": dm_channel(conf, 1), "dm": dm_output(conf)}
+    names = hop_streams(conf)
     pids = runctl.loop_pids(conf)
     if rate_hz is not None:
         cam = ParamBlock.open(conf.loop.name, "camsim")

@@ -4,8 +4,11 @@ import sys
 
 import numpy as np
 import pytest  # noqa: E402
+from isio_tools import milk  # noqa: F401 - fixture
 
-from bench.bench_loop import hop_latencies, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
+from bench.bench_loop import StampRecorder, hop_latencies, hop_streams, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
+from rtc import config
+from streams import isio
 
 
 def _stamps(cnt, t_ns):
@@ -64,6 +67,48 @@ def test_pins_name_loop_processes_and_online_cpus_or_the_option_is_refused():
     for bad in ("camsim", "nosuch=0", "camsim=x", "camsim=4096"):
         with pytest.raises(ValueError, match="--pin"):
             parse_pin(bad)
+
+
+def test_the_hops_of_a_loop_on_imagestreamio_edges_are_read_off_the_imagestreamio_streams():
+    sim, native = (config.load(config.PROJECT_ROOT / "conf" / c) for c in ("cacao.yaml", "plwfs.yaml"))
+    assert hop_streams(sim) == {"wfsim": "isio:plcam", "wfssig": "cacao_wfssig", "modeval": "cacao_modeval",
+                                "loopch": "dm00disp01", "dm": "isio:dm00disp"}
+    assert hop_streams(native)["wfsim"] == "pl0_wfsim" and hop_streams(native)["dm"] == "dm00disp"
+
+
+def test_the_recorder_keeps_the_stamps_of_imagestreamio_streams_on_the_project_clock(milk):
+    """A camera and a DM map written as camsim and dmcomb write them (the DM's source: the camera frame),
+    recorded as the bench records conf/cacao.yaml: the DM frame's source is the camera frame's cnt0 and write time."""
+    import threading
+    import time
+
+    cam, dm = isio.create("cam", (4, 4), "uint16"), isio.create("dm", (5, 5), "float32")
+    rec = StampRecorder({"wfsim": "isio:cam", "dm": "isio:dm"}, 1000)
+    th = threading.Thread(target=rec.run, daemon=True)
+    th.start()
+    time.sleep(0.3)  # both readers hold their semaphores
+    t_cam = {}
+    for _ in range(50):
+        k = cam.write(np.zeros((4, 4), np.uint16))
+        t_cam[k] = cam.read()[1].write_time_ns
+        time.sleep(0.001)
+        dm.write(np.zeros((5, 5), np.float32), source_cnt=k, source_time_ns=t_cam[k])
+        time.sleep(0.002)
+    time.sleep(0.3)
+    rec.stop.set()
+    th.join(5)
+    arr = rec.arrays()
+    rec.close()
+    cam.close()
+    dm.close()
+    for k in ("wfsim", "dm"):  # every frame kept or counted lost, never twice
+        assert arr[k].shape[0] + rec.lost[k] == 50 and len(set(arr[k][:, 0])) == arr[k].shape[0]
+    assert arr["dm"].shape[0] >= 25  # a loaded machine may wake the recorder late, not that late
+    for src, wt, st in arr["dm"]:
+        # the camera frame's time, on the project clock (each side converts CLOCK_TAI: within a few us)
+        assert abs(st - t_cam[src]) < 100_000 and 0.5e6 < wt - st < 1e9
+    np.testing.assert_array_equal(arr["wfsim"][:, 1], arr["wfsim"][:, 2])  # a camera frame is its own source
+    assert set(arr["wfsim"][:, 0]) <= set(t_cam)
 
 
 @pytest.mark.slow
