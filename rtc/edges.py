@@ -8,9 +8,9 @@
                            ImageStreamIO channels dm{NN}disp00..07 with the project's; camsim reads the
                            ImageStreamIO dm{NN}disp
 
-ImageStreamIO streams a loop process creates are listed in ``{run_dir}/isio-created`` (one name a
-line); `remove_created` (run by the loop's stop) removes those and never a stream the loop only
-opened (a camera driver's).
+ImageStreamIO streams a loop process creates are listed in ``{run_dir}/isio-created`` (one path and
+inode a line); `remove_created` (run by the loop's stop) removes those and never a stream the loop
+only opened (a camera driver's), nor one another process re-created at that path since.
 """
 
 from __future__ import annotations
@@ -45,17 +45,17 @@ def runs_camsim(conf) -> bool:
     return conf.camera.source == "camsim" or (conf.camera.source == "isio" and conf.camera.simulate)
 
 
-def _note(conf, name: str) -> None:
+def _note(conf, s: isio.IsioStream) -> None:
     d = Path(conf.loop.run_dir)
     d.mkdir(parents=True, exist_ok=True)
     with open(d / CREATED_FILE, "a") as f:
-        f.write(f"{isio.IL.path(name)}\n")
+        f.write(f"{s.path} {s.inode}\n")
 
 
 def create_isio(conf, name: str, shape, dtype, replace: bool = True) -> isio.IsioStream:
     """Create (or re-create) ImageStreamIO stream ``name`` this loop writes; noted for the loop's stop."""
     s = isio.create(name, shape, dtype, replace=replace)
-    _note(conf, name)
+    _note(conf, s)
     return s
 
 
@@ -102,17 +102,24 @@ def open_isio_input(rt, name: str, shape, dtype) -> isio.IsioStream | None:
 
 
 def remove_created(conf) -> list[str]:
-    """Remove the ImageStreamIO streams the loop of ``conf`` created (``{run_dir}/isio-created``)."""
+    """Remove the ImageStreamIO streams the loop of ``conf`` created (``{run_dir}/isio-created``), each
+    only if its file is still the one the loop made (same inode)."""
     f = Path(conf.loop.run_dir) / CREATED_FILE
     try:
-        paths = sorted(set(f.read_text().split()))
+        lines = f.read_text().splitlines()
     except FileNotFoundError:
         return []
+    made: dict[str, set[int]] = {}
+    for line in lines:
+        path, _, inode = line.partition(" ")
+        if path:
+            made.setdefault(path, set()).add(int(inode or -1))
     removed = []
-    for p in paths:
+    for p, inodes in sorted(made.items()):
         try:
-            os.unlink(p)
-            removed.append(p)
+            if os.stat(p).st_ino in inodes or -1 in inodes:  # -1: a list written before inodes were kept
+                os.unlink(p)
+                removed.append(p)
         except FileNotFoundError:
             pass
     f.unlink()

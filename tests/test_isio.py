@@ -257,6 +257,25 @@ def test_bad_input_is_refused_naming_what_is_wrong(milk):
 
 
 
+def test_the_loops_stop_removes_the_streams_it_created_and_never_one_it_only_opened(milk, tmp_path):
+    from looptools import make_conf
+
+    from rtc import edges
+
+    conf = make_conf(tmp_path)
+    theirs = isio.create("dm98disp02", (5, 5), "float32")  # a CACAO tool's channel, made before the loop
+    ours = [edges.open_or_create_isio(conf, n, (5, 5), np.float32) for n in ("dm98disp02", "dm98disp03")]
+    ours.append(edges.create_isio(conf, "dm98disp", (5, 5), np.float32))
+    ours.append(edges.create_isio(conf, "cam", (4, 4), np.uint16))
+    again = isio.create("cam", (4, 4), "uint16", replace=True)  # a driver re-created it since: no longer the loop's
+    for s in (theirs, *ours, again):
+        s.close()
+    removed = edges.remove_created(conf)
+    assert sorted(os.path.basename(p) for p in removed) == ["dm98disp.im.shm", "dm98disp03.im.shm"]
+    assert milk.files() == ["cam.im.shm", "dm98disp02.im.shm"]
+    assert edges.remove_created(conf) == []  # the list went with them
+
+
 def test_the_directory_is_chosen_as_the_library_chooses_it(monkeypatch, tmp_path):
     monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path))
     assert IL.shm_dir() == str(tmp_path) and IL.path("x") == str(tmp_path / "x.im.shm")
