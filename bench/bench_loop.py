@@ -347,6 +347,10 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     conf = config.load(a.conf)
     confs = [conf] + [config.load(c) for c in a.also.split(",") if c]
+    for c in confs:
+        if not edges.runs_camsim(c):
+            ap.error(f"{c.path}: camera.source {c.camera.source!r}, camera.simulate {c.camera.simulate}: no camsim runs, "
+                     "and the bench needs it (the clock it measures against); bench conf/cacao.yaml, not conf/cacao-hw.yaml")
     prio = conf.loop.rt_priority
     rate = conf.loop.rate_hz
     frames = int(rate * min(a.seconds, 20.0))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest  # noqa: E402
 from isio_tools import milk  # noqa: F401 - fixture
 
-from bench.bench_loop import StampRecorder, hop_latencies, hop_streams, jitter_us, miss_causes, parse_pin, pct  # noqa: E402
+from bench.bench_loop import StampRecorder, hop_latencies, hop_streams, jitter_us, main, miss_causes, parse_pin, pct  # noqa: E402
 from rtc import config
 from streams import isio
 
@@ -74,6 +74,12 @@ def test_the_hops_of_a_loop_on_imagestreamio_edges_are_read_off_the_imagestreami
     assert hop_streams(sim) == {"wfsim": "isio:plcam", "wfssig": "cacao_wfssig", "modeval": "cacao_modeval",
                                 "loopch": "dm00disp01", "dm": "isio:dm00disp"}
     assert hop_streams(native)["wfsim"] == "pl0_wfsim" and hop_streams(native)["dm"] == "dm00disp"
+
+
+def test_a_loop_without_camsim_is_refused_naming_the_conf(capsys):
+    with pytest.raises(SystemExit):
+        main(["--conf", "conf/plwfs.yaml", "--c-relay", "unused", "--also", "conf/cacao-hw.yaml"])
+    assert "cacao-hw.yaml: camera.source 'isio', camera.simulate False: no camsim runs" in capsys.readouterr().err
 
 
 def test_the_recorder_keeps_the_stamps_of_imagestreamio_streams_on_the_project_clock(milk):
