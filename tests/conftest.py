@@ -121,3 +121,43 @@ def optics_model(optics_cache):
     from rtc import config, optics
 
     return optics.build_model(config.load(), cache_dir=optics_cache)
+
+
+# --- the paper's experiments on real loops: scripts/reproduce.sh --quick, run once per session ---------
+class Reproduced:
+    """One ``python -m rtc.ops.reproduce --quick`` over private copies of the paper's confs.
+
+    tests/test_reproduce.py checks its report; each experiment's tests (test_exp_*.py) check the
+    physics of the result it wrote, so every experiment runs once on its own measured loop.
+    """
+
+    def __init__(self, tmp: Path):
+        from looptools import make_conf
+
+        from rtc import config
+        from rtc.ops.reproduce import PLAN
+        from rtc.runtime import runctl
+
+        self.confs = {key: make_conf(tmp, base=config.PROJECT_ROOT / path) for key, path, _ in PLAN}
+        self.out = tmp / "report"
+        args = [a for key, c in self.confs.items() for a in ("--conf", f"{key}={c.path}")]
+        try:
+            self.proc = subprocess.run([sys.executable, "-m", "rtc.ops.reproduce", "--quick", "--out", str(self.out),
+                                        *args], capture_output=True, text=True, timeout=1500, cwd=str(REPO))
+        finally:  # a reproduce killed mid-run leaves its loop: stop every one (nothing is left when it ran to the end)
+            for c in self.confs.values():
+                runctl.stop(c, quiet=True)
+
+    def log(self) -> str:
+        return self.proc.stdout[-4000:] + self.proc.stderr[-2000:]
+
+    def result(self, key: str, name: str) -> dict:
+        """The result.json that experiment ``name`` wrote on the loop of conf ``key``."""
+        f = Path(self.confs[key].loop.run_dir) / "exp" / name / "result.json"
+        assert f.exists(), f"reproduce wrote no {f}:\n{self.log()}"
+        return json.loads(f.read_text())
+
+
+@pytest.fixture(scope="session")
+def reproduced(tmp_path_factory):
+    return Reproduced(tmp_path_factory.mktemp("reproduce"))

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from looptools import running_loop
 
 from rtc.control.tf import rejection
 from rtc.exp import dynamic
@@ -29,12 +28,13 @@ def test_without_a_latency_measurement_tau_comes_from_the_conf_and_says_so(tmp_p
     assert "conf" in src
 
 
-@pytest.mark.multiproc
 @pytest.mark.slow
-@pytest.mark.timeout(900)
-def test_measured_zero_db_frequency_is_within_15_percent_of_the_model(tmp_path):
-    with running_loop(tmp_path, overrides={"control.nmodes": 20, "control.svd_modes": 12}) as conf:
-        res = dynamic.run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib="synthetic")
+@pytest.mark.multiproc
+@pytest.mark.timeout(1600)  # the first test to ask for it runs reproduce --quick
+@pytest.mark.xdist_group("reproduce")  # under pytest -n, on the worker that ran it
+def test_measured_zero_db_frequency_is_within_15_percent_of_the_model(reproduced):
+    """On conf/dynamic.yaml's loop (reproduce --quick: gain 0.2, 20 s, 2048-frame segments)."""
+    res = reproduced.result("dynamic", "dynamic")
     pg = res["per_gain"]["0.2"]
     assert pg["zero_db_hz"] == pytest.approx(pg["zero_db_hz_model"], rel=0.15)
     # the loop rejects the slow disturbance: at 1 Hz at least half the model's amplitude rejection

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from looptools import make_conf, running_loop
+from looptools import make_conf
 
 from rtc.exp import lwe
 from rtc.exp.common import ExperimentError
@@ -28,14 +28,13 @@ def test_an_lwe_experiment_on_a_zernike_loop_is_refused(tmp_path):
         lwe.run_lwe(make_conf(tmp_path))
 
 
-@pytest.mark.multiproc
 @pytest.mark.slow
-@pytest.mark.timeout(900)
-def test_the_lwe_loop_corrects_a_segment_piston_and_cannot_see_the_global_piston(tmp_path):
-    over = {"control.basis": "lwe", "control.nmodes": 12}
-    with running_loop(tmp_path, overrides=over) as conf:
-        res = lwe.run_lwe(conf, pistons=(0,), amplitudes=lwe.QUICK_AMPLITUDES, settle_s=0.4, samples=10,
-                          sample_s=0.5, calib="synthetic")
+@pytest.mark.multiproc
+@pytest.mark.timeout(1600)  # the first test to ask for it runs reproduce --quick
+@pytest.mark.xdist_group("reproduce")  # under pytest -n, on the worker that ran it
+def test_the_lwe_loop_corrects_a_segment_piston_and_cannot_see_the_global_piston(reproduced):
+    """On conf/lwe.yaml's loop (12 LWE modes), measured calibration (reproduce --quick: segment 1)."""
+    res = reproduced.result("lwe", "lwe")
     seg = res["per_segment"]["1"]
     assert seg["all_stable"]
     assert seg["fraction"] == pytest.approx(res["expected_fraction"], rel=0.1)

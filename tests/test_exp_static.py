@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from looptools import running_loop
 
 from rtc.exp import static
 from rtc.exp.common import expected_fraction
@@ -37,13 +36,13 @@ def test_analysis_measures_cross_talk_into_the_pair_mode():
     assert out["crosstalk_into"] == 6 and out["crosstalk"] == pytest.approx(0.1)
 
 
-@pytest.mark.multiproc
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_the_loop_corrects_static_tilt_by_the_leaky_integrator_fraction(tmp_path):
-    with running_loop(tmp_path) as conf:
-        res = static.run_static(conf, modes=(2,), amplitudes=static.QUICK_AMPLITUDES, settle_s=0.4,
-                                samples=10, sample_s=0.5, calib="synthetic")
+@pytest.mark.multiproc
+@pytest.mark.timeout(1600)  # the first test to ask for it runs reproduce --quick
+@pytest.mark.xdist_group("reproduce")  # under pytest -n, on the worker that ran it
+def test_the_loop_corrects_static_tilt_by_the_leaky_integrator_fraction(reproduced):
+    """On its loop, with its measured calibration (reproduce --quick: tilt, 4 small amplitudes)."""
+    res, conf = reproduced.result("plwfs", "static"), reproduced.confs["plwfs"]
     m = res["per_mode"]["2"]
     expected = expected_fraction(conf.control.gain, conf.control.leak)
     assert m["fraction"] == pytest.approx(expected, rel=0.02)

@@ -1,30 +1,15 @@
 """scripts/reproduce.sh --quick: every experiment of the paper on its own (private) loop, measured, one report."""
 
 import re
-import subprocess
-import sys
 
 import pytest
 
-from rtc import config
-from rtc.ops.reproduce import PLAN
-from rtc.runtime import runctl
-from tests.looptools import make_conf
-
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+pytestmark = [pytest.mark.slow, pytest.mark.multiproc, pytest.mark.timeout(1600), pytest.mark.xdist_group("reproduce")]
 
 
-def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(tmp_path):
-    confs = {key: make_conf(tmp_path, base=config.PROJECT_ROOT / path) for key, path, _ in PLAN}
-    out = tmp_path / "report"
-    args = [a for key, c in confs.items() for a in ("--conf", f"{key}={c.path}")]
-    try:
-        p = subprocess.run([sys.executable, "-m", "rtc.ops.reproduce", "--quick", "--out", str(out), *args],
-                           capture_output=True, text=True, timeout=2300, cwd=str(config.PROJECT_ROOT))
-    finally:  # a reproduce killed mid-run leaves its loop: stop every one (nothing is left when it ran to the end)
-        for c in confs.values():
-            runctl.stop(c, quiet=True)
-    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+def test_reproduce_quick_runs_the_five_experiments_and_writes_one_report(reproduced):
+    p, out, confs = reproduced.proc, reproduced.out, reproduced.confs
+    assert p.returncode == 0, reproduced.log()
     # a progress line per step, with the time spent and left
     progress = [ln for ln in p.stdout.splitlines() if re.match(r"\[\s*\d+/\d+\] \d+:\d\d spent, ~\d+:\d\d left: ", ln)]
     assert len(progress) == 4 * 3 + 5, p.stdout

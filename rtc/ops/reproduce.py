@@ -148,7 +148,7 @@ def run(confs: dict[str, str], quick: bool, out: Path, echo=print) -> int:
                 step.ok, step.output = False, "skipped: an earlier step on this loop failed"
             elif step.kind == "start":
                 try:
-                    runctl.start(conf, runctl.RT_PROCS)
+                    runctl.start(conf, runctl.RT_PROCS, timeout=300.0)  # generous: a loaded machine starts slowly
                     step.ok = True
                 except RTCError as exc:
                     step.ok, step.output = False, str(exc)
