@@ -224,6 +224,12 @@ class AOResidual:
         """The last frame's phase on the pupil pixels (npup,), rad (a view: copy to keep)."""
         return self._buf
 
+    @property
+    def ncpa_phase(self) -> np.ndarray:
+        """The last frame's NCPA drift on the pupil pixels (npup,), rad, part of `pupil_phase` (a view;
+        zeros without NCPA): ``pupil_phase - ncpa_phase`` is the turbulence residual alone."""
+        return self._extra
+
     def run(self, frames: int) -> np.ndarray:
         """The next ``frames`` pupil phases on the pupil pixels only (frames, npup), rad (tests, experiments)."""
         out = np.zeros(self.shape, np.float32)

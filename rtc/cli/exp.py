@@ -22,6 +22,8 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
     "lwe": ("rtc.exp.lwe:main", "LWE degrees of freedom sensed, segment-piston correction (Fig. 4; conf/lwe.yaml)"),
     "dynamic": ("rtc.exp.dynamic:main", "rejection transfer function under AR(1) vs the model (Fig. 3; conf/dynamic.yaml)"),
     "control": ("rtc.exp.control:main", "integrator (best gain), LQG, predictor vs their models and the min-variance bound"),
+    "firststage": ("rtc.exp.firststage:main", "the PLWFS behind a first-stage AO loop: low-order residual, Strehl, "
+                   "aliasing floor vs an ideal sensor (model chain)"),
     "stability": ("rtc.exp.stability:main", "closed-loop selfRM err after a lantern drift vs the model (conf/stability.yaml)"),
 }
 

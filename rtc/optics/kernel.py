@@ -218,7 +218,8 @@ class CameraKernel:
         self.render(np.zeros(self._surface_shape, np.float32), out)
         self.camera.state[...] = state  # warm-up does not consume the noise sequence
 
-    def render(self, surface_um: np.ndarray, out: np.ndarray, source_on: bool = True) -> None:
+    def render(self, surface_um: np.ndarray, out: np.ndarray, source_on: bool = True,
+               pupil_phase: np.ndarray | None = None) -> None:
         """Render one detector frame of the DM surface into ``out`` (no allocation).
 
         Parameters
@@ -229,10 +230,18 @@ class CameraKernel:
             The frame, e- (float32) or ADU = e- (uint16).
         source_on : bool
             False renders a dark frame (no photons from the source).
+        pupil_phase : ndarray (N, N) float32, rad, optional
+            An extra pupil-plane phase added to the DM's (camsim's ``{loop}_pupphase``: first-stage
+            AO residuals); after the call ``camera.buf`` holds the total phase on the pupil pixels.
         """
         if surface_um.dtype != np.float32 or surface_um.shape != self._surface_shape:
             raise ValueError(f"surface must be float32 {self._surface_shape}; "
                              f"got {surface_um.dtype} {surface_um.shape}")
         if out.dtype != self.dtype or out.shape != self.shape:
             raise ValueError(f"out must be {self.dtype} {self.shape}; got {out.dtype} {out.shape}")
-        render(surface_um, NO_PHASE, self.camera, self.scale if source_on else 0.0, self.port_flux, out)
+        if pupil_phase is None:
+            pupil_phase = NO_PHASE
+        elif pupil_phase.dtype != np.float32 or pupil_phase.shape != self.camera.phase.shape:
+            raise ValueError(f"pupil_phase must be float32 {self.camera.phase.shape}; "
+                             f"got {pupil_phase.dtype} {pupil_phase.shape}")
+        render(surface_um, pupil_phase, self.camera, self.scale if source_on else 0.0, self.port_flux, out)

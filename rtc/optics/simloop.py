@@ -41,9 +41,13 @@ class Chain:
         self.ref = np.zeros(self.nsig, np.float32)
         self.ref[:] = self.mean_signal(np.zeros(self.modes.shape[1:], np.float32), 1, noise=False)
 
-    def signal(self, surface: np.ndarray) -> np.ndarray:
-        """One frame's wfssig for a DM surface (reference subtracted)."""
-        self.cam.render(surface.astype(np.float32, copy=False), self.frame)
+    def signal(self, surface: np.ndarray, pupil_phase: np.ndarray | None = None) -> np.ndarray:
+        """One frame's wfssig for a DM surface (reference subtracted), with an extra pupil phase if given
+        (`CameraKernel.render`'s ``pupil_phase``: first-stage AO residuals)."""
+        if pupil_phase is None:
+            self.cam.render(surface.astype(np.float32, copy=False), self.frame)
+        else:
+            self.cam.render(surface.astype(np.float32, copy=False), self.frame, pupil_phase=pupil_phase)
         self.phot.compute_into(self.frame, self.dark, self.ref, self.sig)
         return self.sig
 
@@ -73,8 +77,14 @@ class Chain:
         return np.stack(cols, axis=1)
 
     def run(self, inject: np.ndarray, recon: Callable[[np.ndarray], np.ndarray], frames: int, gain: float,
-            leak: float, delay: int = 3, divergence_rad: float = 3.0, record: int = 0) -> dict:
+            leak: float, delay: int = 3, divergence_rad: float = 3.0, record: int = 0,
+            pupil_phase: Callable[[int], np.ndarray] | None = None,
+            observe: Callable[[int], None] | None = None) -> dict:
         """Close the loop from a zero command on a static ``inject``; return the last commands.
+
+        ``pupil_phase(k)``, if given, is frame k's extra pupil phase (N, N) float32 rad (first-stage
+        AO residuals, `signal`); ``observe(k)``, if given, is called after frame k is rendered
+        (the camera's ``camera.buf`` then holds the phase the sensor saw) and before ``recon``.
 
         Returns {"cmd": (record, n) the integrator's commands over the last ``record`` frames,
         "tripped": the watchdog's verdict (RMS command above divergence_rad, or non-finite),
@@ -87,7 +97,10 @@ class Chain:
         for k in range(frames):
             applied = pending.popleft()
             surface = inject + np.tensordot(applied, self.modes, axes=1)
-            m = recon(self.signal(surface))
+            sig = self.signal(surface, None if pupil_phase is None else pupil_phase(k))
+            if observe is not None:
+                observe(k)
+            m = recon(sig)
             cmd = leak * cmd - gain * m
             if not np.all(np.isfinite(cmd)) or np.sqrt(np.mean(cmd ** 2)) > divergence_rad:
                 return {"cmd": np.zeros((1, n)), "residual": np.zeros((1, n)), "tripped": True}
