@@ -258,14 +258,21 @@ class AOResidual:
         return float(np.sum(self._ncpa.amplitude ** 2)) if self._nz > 0 else 0.0
 
 
-def strehl(phase_pupil: np.ndarray, weight: np.ndarray) -> float:
-    """On-axis Strehl |sum w e^{i phi}|^2 / |sum w|^2 of a phase on the pupil pixels (weights w)."""
+def strehl(phase_pupil: np.ndarray, weight: np.ndarray):
+    """On-axis Strehl |sum w e^{i phi}|^2 / |sum w|^2 of a phase on the pupil pixels (weights w).
+
+    A stack of phases (..., npup) gives one Strehl per phase (an array); one phase, a float.
+    """
     w = np.asarray(weight, float)
-    return float(np.abs(np.sum(w * np.exp(1j * np.asarray(phase_pupil, float)))) ** 2 / np.sum(w) ** 2)
+    ph = np.asarray(phase_pupil)
+    s = ((np.cos(ph) @ w) ** 2 + (np.sin(ph) @ w) ** 2) / np.sum(w) ** 2
+    return float(s) if np.ndim(s) == 0 else s
 
 
-def pupil_rms(phase_pupil: np.ndarray, weight: np.ndarray) -> float:
-    """RMS (rad) over the pupil pixels, piston removed, weights summing to 1."""
+def pupil_rms(phase_pupil: np.ndarray, weight: np.ndarray):
+    """RMS (rad) over the pupil pixels, piston removed, weights summing to 1 (a stack: one per phase)."""
+    w = np.asarray(weight, float)
     ph = np.asarray(phase_pupil, float)
-    m = np.sum(weight * ph)
-    return float(np.sqrt(np.sum(weight * (ph - m) ** 2)))
+    m = ph @ w
+    r = np.sqrt(((ph - np.expand_dims(m, -1)) ** 2) @ w)
+    return float(r) if np.ndim(r) == 0 else r

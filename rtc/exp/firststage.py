@@ -18,6 +18,9 @@ itself (mean over frames of |sum w e^{i phi}|^2). At each level four runs see th
 - ``open``: no PLWFS loop (the Strehl of the first stage plus NCPA);
 - ``lantern``: the linear reconstructor on the lantern's signals, photon/read/dark noise on;
 - ``noiseless``: the same, noise off;
+- ``reref``: the noiseless lantern on a reference taken under the level's turbulence residual with its
+  controlled modes projected out (DM flat, no NCPA; `residual_reference`): the high orders' mean
+  effect on the signals removed;
 - ``ideal``: a perfect low-order sensor in the same loop: the true modal projection of the pupil
   phase (least squares over the pupil pixels) on the controlled modes, noiseless.
 
@@ -27,7 +30,8 @@ its square, split into its static part (time mean) and its fluctuation) and the 
 aliasing/nonlinearity floor is sqrt(noiseless^2 - ideal^2): what the lantern's linear
 reconstruction adds because the high-order residual, which it cannot separate from the low
 orders, moves its signals (a fluctuation: aliasing) and its operating point (a bias: the
-reference was taken on a flat wavefront).
+reference was taken on a flat wavefront); sqrt(reref^2 - ideal^2) is what is left of it when the
+reference is taken under the residual (the aliasing, mostly).
 """
 
 from __future__ import annotations
@@ -38,12 +42,14 @@ import numpy as np
 
 from rtc.exp.common import out_dir, write_result
 
-__all__ = ["run_firststage", "Bench", "level", "summarise", "crossing", "plot", "main", "RUNS", "STREHLS", "MODES"]
+__all__ = ["run_firststage", "Bench", "level", "summarise", "crossing", "plot", "main", "RUNS", "STREHLS", "MODES", "QUICK"]
 
 NAME = "firststage"
-RUNS = ("open", "lantern", "noiseless", "ideal")
+RUNS = ("open", "lantern", "noiseless", "reref", "ideal")
 STREHLS = (0.95, 0.9, 0.8, 0.7, 0.6, 0.5)          # targets of the scale scan (with s = 0 and s = 1)
-MODES = (1590, 800, 400, 200, 100, 50, 30)          # first-stage corrected modes of the modes scan
+QUICK = {"strehls": (0.6,), "modes": (100,), "frames": 300, "settle": 100, "var_frames": 100,
+         "screen_px": (512, 160)}                   # --quick: one level per scan besides s = 0 and 1 (tests)
+MODES = (800, 400, 200, 100, 50, 30)   # first-stage corrected modes of the modes scan (the conf's 1590 is s = 1)
 
 
 class Bench:
@@ -62,6 +68,7 @@ class Bench:
         w = self.model.pupil_weight
         self.weight = w
         self.projector = np.linalg.solve((z * w) @ z.T, z * w)                   # phase -> true coefficients
+        self.mode_phase = z.astype(np.float32)
         self.chain = simloop.Chain(self.conf, optics.CameraKernel(self.model, self.conf), self.modes)
         quiet = simloop.derived_conf(conf_path, **{"detector.noise": False})
         self.quiet = simloop.Chain(quiet, optics.CameraKernel(self.model, quiet), self.modes)
@@ -86,18 +93,29 @@ class Bench:
             raise ValueError("AOResidual's pupil pixels are not the optical model's")
         return gen
 
-    def turbulence_variance(self, gen, frames: int) -> float:
-        """Mean pupil variance (piston removed) of the turbulence residual over ``frames`` frames, s = 1."""
-        from rtc.atmo import pupil_rms
-
-        gen.restart()
+    def sequence(self, fs_modes: int | None, frames: int) -> tuple[np.ndarray, np.ndarray]:
+        """The first ``frames`` frames of the seeded residual on the pupil pixels: (turbulence, NCPA), each
+        (frames, npup) float32 rad, recorded once and replayed to every run of a level (the same frames)."""
+        gen = self.generator(fs_modes)
         out = np.zeros(gen.shape, np.float32)
-        v = 0.0
-        for _ in range(frames):
+        turb = np.empty((frames, gen.index.size), np.float32)
+        ncpa = np.empty_like(turb)
+        for k in range(frames):
             gen.step(out)
-            v += pupil_rms(gen.pupil_phase - gen.ncpa_phase, self.weight) ** 2
-        gen.restart()
-        return v / frames
+            ncpa[k] = gen.ncpa_phase
+            np.subtract(gen.pupil_phase, gen.ncpa_phase, out=turb[k])
+        return turb, ncpa
+
+    def first_stage(self, turb: np.ndarray, scale: float, chunk: int = 256) -> tuple[float, float]:
+        """Mean Strehl and mean pupil variance of the turbulence residual times ``scale``, over ``turb``'s frames."""
+        from rtc.atmo import pupil_rms, strehl
+
+        sr, var = [], []
+        for i in range(0, len(turb), chunk):
+            t = np.float32(scale) * turb[i:i + chunk]
+            sr.append(strehl(t, self.weight))
+            var.append(pupil_rms(t, self.weight) ** 2)
+        return float(np.mean(np.concatenate(sr))), float(np.mean(np.concatenate(var)))
 
 
 NCPA = ("controlled", "conf", "none")
@@ -115,38 +133,57 @@ def ncpa_choice(p, ncpa: str, nmodes: int) -> dict:
     return {}
 
 
-def _run(bench: Bench, gen, scale: float, run: str, frames: int, settle: int) -> dict:
+def residual_reference(bench: Bench, turb: np.ndarray, scale: float, step: int = 4) -> np.ndarray:
+    """The noiseless lantern's mean raw signal (wfssig + reference) under the turbulence residual's high
+    orders (its controlled modes projected out, DM flat, no NCPA), over every ``step``-th frame: the reference
+    that removes the high orders' mean effect on the signals (the ``reref`` run). Projecting the controlled
+    modes out keeps the few seconds' mean of the residual's own low orders out of the reference."""
+    chain = bench.quiet
+    phase = np.zeros(bench.model.amplitude.shape, np.float32)
+    flat, idx = phase.reshape(-1), bench.model.pupil_index
+    flat_dm = np.zeros(bench.modes.shape[1:], np.float32)
+    acc = np.zeros(chain.nsig)
+    frames = range(0, len(turb), step)
+    for k in frames:
+        t = turb[k] - (bench.projector @ turb[k]).astype(np.float32) @ bench.mode_phase
+        flat[idx] = np.float32(scale) * t
+        acc += chain.signal(flat_dm, phase)
+    return chain.ref + acc / len(frames)
+
+
+def _run(bench: Bench, seq: tuple[np.ndarray, np.ndarray], scale: float, run: str, settle: int,
+         ref: np.ndarray | None = None) -> dict:
     """One closed (or open) loop over the level's frames; the true low-order residual and Strehl per frame."""
-    from rtc.atmo import pupil_rms, strehl
+    chain = bench.chain if run == "lantern" else bench.quiet
+    if run == "reref":  # the noiseless lantern on the reference taken under the residual, then restored
+        saved = chain.ref.copy()
+        chain.ref[:] = ref
+        try:
+            return _run(bench, seq, scale, "noiseless", settle)
+        finally:
+            chain.ref[:] = saved
     from rtc.optics import simloop
 
-    chain = bench.chain if run == "lantern" else bench.quiet
-    buf = chain.cam.camera.buf                       # the phase the sensor saw, on the pupil pixels
-    n = len(bench.modes)
+    cam = chain.cam.camera                   # after a frame: buf the phase the sensor saw, er/ei its cos/sin
+    turb, ncpa = seq
+    frames, n = len(turb), len(bench.modes)
     keep = frames - settle
-    coef, sr, fs_sr, fs_var = np.zeros((keep, n)), np.zeros(keep), np.zeros(keep), np.zeros(keep)
-    phase = np.zeros(gen.shape, np.float32)
+    coef, sr = np.zeros((keep, n)), np.zeros(keep)
+    phase = np.zeros(bench.model.amplitude.shape, np.float32)
     flat = phase.reshape(-1)
-    idx = gen.index
-    gen.restart()
+    idx, w, sc = bench.model.pupil_index, bench.weight, np.float32(scale)
 
     def pupil_phase(k: int) -> np.ndarray:
-        gen.step(phase)
-        nc = gen.ncpa_phase
-        flat[idx] = np.float32(scale) * (gen.pupil_phase - nc) + nc
-        if run == "open" and k >= settle:
-            turb = flat[idx] - nc
-            fs_sr[k - settle] = strehl(turb, bench.weight)
-            fs_var[k - settle] = pupil_rms(turb, bench.weight) ** 2
+        flat[idx] = sc * turb[k] + ncpa[k]
         return phase
 
     def observe(k: int) -> None:
         if k >= settle:
-            coef[k - settle] = bench.projector @ buf
-            sr[k - settle] = strehl(buf, bench.weight)
+            coef[k - settle] = bench.projector @ cam.buf
+            sr[k - settle] = (cam.er @ w) ** 2 + (cam.ei @ w) ** 2   # rtc.atmo.strehl, on the kernel's sincos
 
     if run == "ideal":
-        recon = lambda s: bench.projector @ buf  # noqa: E731 - the true projection, noiseless
+        recon = lambda s: bench.projector @ cam.buf  # noqa: E731 - the true projection, noiseless
     else:
         recon = simloop.linear_reconstructor(bench.cmat)
     gain = 0.0 if run == "open" else bench.gain
@@ -155,26 +192,25 @@ def _run(bench: Bench, gen, scale: float, run: str, frames: int, settle: int) ->
     if out["tripped"]:
         return {"tripped": True}
     mean = coef.mean(0)
-    res = {"tripped": False, "lo_rad": float(np.sqrt(np.mean(np.sum(coef ** 2, axis=1)))),
-           "lo_static_rad": float(np.sqrt(np.sum(mean ** 2))), "lo_dynamic_rad": float(np.sqrt(np.sum(coef.var(0)))),
-           "lo_per_mode_rad": np.sqrt(np.mean(coef ** 2, axis=0)), "strehl": float(sr.mean())}
-    if run == "open":
-        res["fs_strehl"] = float(fs_sr.mean())
-        res["fs_variance_rad2"] = float(fs_var.mean())
-        res["fs_strehl_from_variance"] = float(np.exp(-fs_var.mean()))
-    return res
+    return {"tripped": False, "lo_rad": float(np.sqrt(np.mean(np.sum(coef ** 2, axis=1)))),
+            "lo_static_rad": float(np.sqrt(np.sum(mean ** 2))), "lo_dynamic_rad": float(np.sqrt(np.sum(coef.var(0)))),
+            "lo_per_mode_rad": np.sqrt(np.mean(coef ** 2, axis=0)), "strehl": float(sr.mean())}
 
 
-def level(bench: Bench, gen, scale: float, frames: int, settle: int, **label) -> dict:
+def level(bench: Bench, seq: tuple[np.ndarray, np.ndarray], scale: float, settle: int, **label) -> dict:
     """The four runs at one first-stage level (the same frames for each); the floor from their difference."""
-    runs = {r: _run(bench, gen, scale, r, frames, settle) for r in RUNS}
-    o = runs["open"]
-    p = {**label, "scale": float(scale), "fs_strehl": o["fs_strehl"], "fs_variance_rad2": o["fs_variance_rad2"],
+    ref = residual_reference(bench, seq[0], scale)
+    runs = {r: _run(bench, seq, scale, r, settle, ref) for r in RUNS}
+    fs, var = bench.first_stage(seq[0][settle:], scale)
+    o = {"fs_strehl": fs, "fs_strehl_from_variance": float(np.exp(-var))}
+    p = {**label, "scale": float(scale), "fs_strehl": fs, "fs_variance_rad2": var,
          "fs_strehl_from_variance": o["fs_strehl_from_variance"], "runs": runs}
     ok = not any(runs[r]["tripped"] for r in RUNS)
     if ok:
         nl, idl = runs["noiseless"]["lo_rad"], runs["ideal"]["lo_rad"]
         p["floor_rad"] = float(np.sqrt(max(nl ** 2 - idl ** 2, 0.0)))
+        rr = runs["reref"]["lo_rad"]
+        p["floor_reref_rad"] = float(np.sqrt(max(rr ** 2 - idl ** 2, 0.0)))  # what re-referencing leaves
         p["noise_rad"] = float(np.sqrt(max(runs["lantern"]["lo_rad"] ** 2 - nl ** 2, 0.0)))
         p["floor_dominates"] = bool(p["floor_rad"] > idl)
     line = "  ".join(f"{r} " + ("tripped" if runs[r]["tripped"] else
@@ -217,17 +253,17 @@ def run_firststage(conf_path=None, strehls=STREHLS, modes=MODES, frames: int = 3
                    var_frames: int = 1000, screen_px: tuple[int, int] | None = None, ncpa: str = "controlled") -> dict:
     """Both scans (``strehls`` for the scale scan, ``modes`` for the first-stage modes; either may be empty)."""
     bench = Bench(conf_path, screen_px, ncpa)
-    gen = bench.generator()
-    var1 = bench.turbulence_variance(gen, var_frames)
-    scales = sorted({0.0, 1.0, *(float(np.sqrt(-np.log(s) / var1)) for s in strehls)})
     out = {"scan_scale": [], "scan_modes": []}
-    for s in scales:
-        out["scan_scale"].append(level(bench, gen, s, frames, settle, scan="scale"))
-    del gen
+    var1 = None
+    if strehls:
+        seq = bench.sequence(None, frames)
+        var1 = bench.first_stage(seq[0][:var_frames], 1.0)[1]
+        for s in sorted({0.0, 1.0, *(float(np.sqrt(-np.log(s) / var1)) for s in strehls)}):
+            out["scan_scale"].append(level(bench, seq, s, settle, scan="scale"))
     for n in modes:
-        g = None  # one generator's screens at a time
-        g = bench.generator(n)
-        out["scan_modes"].append(level(bench, g, 1.0, frames, settle, scan="modes", fs_modes=int(n)))
+        seq = None  # one level's frames at a time
+        seq = bench.sequence(n, frames)
+        out["scan_modes"].append(level(bench, seq, 1.0, settle, scan="modes", fs_modes=int(n)))
     c, st = bench.conf, bench.params.stage
     return {**out, "summary_scale": summarise(out["scan_scale"]), "summary_modes": summarise(out["scan_modes"]),
             "turbulence_variance_s1_rad2": var1, "frames": frames, "settle": settle,
@@ -251,7 +287,8 @@ def plot(res: dict, path) -> None:
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.3))
     styles = {"open": ("k", "no PLWFS loop"), "lantern": ("C0", "lantern, linear"),
-              "noiseless": ("C2", "lantern, noiseless"), "ideal": ("C3", "ideal low-order sensor")}
+              "noiseless": ("C2", "lantern, noiseless"), "reref": ("C4", "lantern, noiseless, ref. under residual"),
+              "ideal": ("C3", "ideal low-order sensor")}
     for scan, mk, ls in (("scan_scale", "o", "-"), ("scan_modes", "s", "--")):
         pts = sorted((p for p in res[scan] if "floor_rad" in p), key=lambda p: p["fs_strehl"])
         if not pts:
@@ -288,10 +325,11 @@ def _table(points: list[dict], key: str) -> str:
         lab = f"{p[key]:.3g}" if key in p else "-"
         cells = [f"{r[k]['lo_rad']:.4f} / {r[k]['strehl']:.3f}" if not r[k]["tripped"] else "tripped" for k in RUNS]
         rows.append(f"| {lab} | {p['fs_strehl']:.3f} | {p['fs_strehl_from_variance']:.3f} | " + " | ".join(cells)
-                    + f" | {p.get('floor_rad', float('nan')):.4f} | {_split(r['noiseless'])} |")
+                    + f" | {p.get('floor_rad', float('nan')):.4f} | {p.get('floor_reref_rad', float('nan')):.4f} | "
+                    f"{_split(r['noiseless'])} |")
     head = (f"| {key} | first-stage S | exp(-var) | " + " | ".join(f"{k}: LO rad / S" for k in RUNS)
-            + " | floor rad | noiseless lantern: static / fluctuating rad |\n"
-            + "| --- " * (5 + len(RUNS)) + "|")
+            + " | floor rad | floor, reref, rad | noiseless lantern: static / fluctuating rad |\n"
+            + "| --- " * (6 + len(RUNS)) + "|")
     return head + "\n" + "\n".join(rows)
 
 
@@ -315,8 +353,7 @@ def main(argv=None) -> int:
     conf = config.load(args.conf)
     kw = {"frames": args.frames, "ncpa": args.ncpa}
     if args.quick:
-        kw = {"strehls": (0.6,), "modes": (100,), "frames": 400, "settle": 150, "var_frames": 200,
-              "screen_px": (512, 160), "ncpa": args.ncpa}
+        kw = {**QUICK, "ncpa": args.ncpa}
     if args.scan == "scale":
         kw["modes"] = ()
     elif args.scan == "modes":
