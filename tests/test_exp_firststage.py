@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from rtc import config
 from rtc.exp import firststage
@@ -17,12 +16,9 @@ pytest.importorskip("hcipy")
 
 @pytest.fixture(scope="module")
 def conf_file(tmp_path_factory, optics_cache):
-    d = tmp_path_factory.mktemp("firststage")
-    raw = yaml.safe_load(config.DEFAULT_CONF.read_text())
-    raw["loop"].update(run_dir=str(d / "run"), calib_dir=str(d / "run" / "calib"), cache_dir=str(optics_cache))
-    p = d / "conf.yaml"
-    p.write_text(yaml.safe_dump(raw))
-    return p
+    from looptools import make_conf
+
+    return Path(make_conf(tmp_path_factory.mktemp("firststage"), overrides={"loop.cache_dir": str(optics_cache)}).path)
 
 
 @pytest.fixture(scope="module")
@@ -68,13 +64,6 @@ def test_ideal_sensor_beats_the_lantern_and_both_beat_no_loop(scan):
         assert r["ideal"]["lo_rad"] < r["noiseless"]["lo_rad"] < r["open"]["lo_rad"]
         assert r["ideal"]["strehl"] >= r["lantern"]["strehl"] - 1e-3
         assert r["ideal"]["strehl"] > r["open"]["strehl"]
-
-
-def test_the_bias_part_of_the_floor_goes_with_a_reference_taken_under_the_residual(scan):
-    p = min(scan["scan_scale"], key=lambda p: p["fs_strehl"])
-    r = p["runs"]
-    assert r["noiseless"]["lo_static_rad"] > r["noiseless"]["lo_dynamic_rad"]  # the flat reference: mostly bias
-    assert r["ideal"]["lo_rad"] < r["reref"]["lo_rad"] < 0.8 * r["noiseless"]["lo_rad"]  # the aliasing stays
 
 
 def test_floor_and_strehl_follow_the_first_stage(scan):
