@@ -13,7 +13,7 @@ camsim adds ``{loop}_pupphase``. The first stage's level is scanned two ways:
 - ``modes``: the number of modes the first stage corrects (its control radius), scale 1.
 
 The x axis is the first-stage Strehl at the model's wavelength, measured on the turbulence residual
-itself (mean over frames of |sum w e^{i phi}|^2). At each level four runs see the same frames:
+itself (mean over frames of |sum w e^{i phi}|^2). At each level five runs see the same frames:
 
 - ``open``: no PLWFS loop (the Strehl of the first stage plus NCPA);
 - ``lantern``: the linear reconstructor on the lantern's signals, photon/read/dark noise on;
@@ -198,7 +198,7 @@ def _run(bench: Bench, seq: tuple[np.ndarray, np.ndarray], scale: float, run: st
 
 
 def level(bench: Bench, seq: tuple[np.ndarray, np.ndarray], scale: float, settle: int, **label) -> dict:
-    """The four runs at one first-stage level (the same frames for each); the floor from their difference."""
+    """The five runs at one first-stage level (the same frames for each); the floor from their difference."""
     ref = residual_reference(bench, seq[0], scale)
     runs = {r: _run(bench, seq, scale, r, settle, ref) for r in RUNS}
     fs, var = bench.first_stage(seq[0][settle:], scale)
@@ -280,35 +280,45 @@ def run_firststage(conf_path=None, strehls=STREHLS, modes=MODES, frames: int = 3
 
 
 def plot(res: dict, path) -> None:
+    """Left: the low-order residual of each run and the floor; right: each run's Strehl gain over no PLWFS loop."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.3))
-    styles = {"open": ("k", "no PLWFS loop"), "lantern": ("C0", "lantern, linear"),
+    colors = {"open": ("k", "no PLWFS loop"), "lantern": ("C0", "lantern, linear reconstructor"),
               "noiseless": ("C2", "lantern, noiseless"), "reref": ("C4", "lantern, noiseless, ref. under residual"),
-              "ideal": ("C3", "ideal low-order sensor")}
-    for scan, mk, ls in (("scan_scale", "o", "-"), ("scan_modes", "s", "--")):
+              "ideal": ("C3", "ideal low-order sensor (noiseless)")}
+    scans = {"scan_scale": ("o", "-", "scale on the residual (seeing)"),
+             "scan_modes": ("s", "--", "first-stage corrected modes")}
+    for scan, (mk, ls, _) in scans.items():
         pts = sorted((p for p in res[scan] if "floor_rad" in p), key=lambda p: p["fs_strehl"])
         if not pts:
             continue
-        x = [p["fs_strehl"] for p in pts]
-        tag = "scale" if scan == "scan_scale" else "fs modes"
-        for r, (col, lab) in styles.items():
-            a1.semilogy(x, [p["runs"][r]["lo_rad"] for p in pts], mk + ls, color=col, ms=4,
-                        label=f"{lab} ({tag})")
-            a2.plot(x, [p["runs"][r]["strehl"] for p in pts], mk + ls, color=col, ms=4, label=f"{lab} ({tag})")
-        a1.semilogy(x, [max(p["floor_rad"], 1e-5) for p in pts], mk + ":", color="C1", ms=4,
-                    label=f"floor sqrt(noiseless^2 - ideal^2) ({tag})")
+        x = np.array([p["fs_strehl"] for p in pts])
+        for r, (col, _) in colors.items():
+            a1.semilogy(x, [p["runs"][r]["lo_rad"] for p in pts], mk + ls, color=col, ms=4)
+            if r != "open":
+                a2.plot(x, [p["runs"][r]["strehl"] - p["runs"]["open"]["strehl"] for p in pts], mk + ls, color=col,
+                        ms=4)
+        fl = [(p["fs_strehl"], p["floor_rad"]) for p in pts if p["floor_rad"] > 0]
+        if fl:
+            a1.semilogy(*zip(*fl), mk + ":", color="C1", ms=6, mfc="none")
+    handles = [Line2D([], [], color=c, label=lab) for c, lab in colors.values()]
+    handles.append(Line2D([], [], color="C1", ls=":", marker="o", mfc="none", label="floor sqrt(noiseless^2 - ideal^2)"))
+    handles += [Line2D([], [], color="0.4", ls=ls, marker=mk, label=lab) for mk, ls, lab in scans.values()]
+    a1.legend(handles=handles, fontsize=6.5)
     a1.set_xlabel(f"first-stage Strehl at {res['wavelength_um']:.2f} um (turbulence residual)")
     a1.set_ylabel(f"low-order residual, {res['controlled_modes']}, rad RMS")
     a1.grid(alpha=0.3, which="both")
-    a1.legend(fontsize=6)
+    a2.axhline(0.0, color="k", lw=0.8)
     a2.set_xlabel(f"first-stage Strehl at {res['wavelength_um']:.2f} um")
-    a2.set_ylabel("Strehl (turbulence + NCPA + DM)")
+    a2.set_ylabel("Strehl with the loop - without (turbulence + NCPA)")
     a2.grid(alpha=0.3)
-    a2.set_title("scale: residual x s (o, solid); modes: first-stage modes (s, dashed)", fontsize=8)
+    a2.set_title(f"{res['frames'] - res['settle']} frames per run, flux {res['flux_photons']:.3g} ph/frame, "
+                 f"gain {res['gain']}, leak {res['leak']}", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
