@@ -96,6 +96,23 @@ SCHEMA: dict[str, Any] = {
             "drift_per_day": Key("float", 0.0, 10.0, doc="rad/day, norm of the drift generator"),
             "dispersion_length_mm": Key("float", 0.0, 1000.0, default=10.0,
                                         doc="mm over which the LP modes dephase with their own propagation constants"),
+            "model": Key("str", choices=("ideal", "realistic"), default="ideal",
+                         doc="ideal: the transfer is optics.lantern.transfer (a unitary); realistic: computed from the "
+                             "19-core taper's local modes (rtc.optics.taper, optics.lantern.taper)"),
+            "taper": {  # the realistic lantern's 19-core taper (rtc.optics.taper); lengths at the single-mode end
+                "core_diameter_um": Key("float", 0.5, 50.0, default=6.5, doc="um, single-mode cores"),
+                "core_pitch_um": Key("float", 5.0, 500.0, default=60.0, doc="um, hexagonal core spacing"),
+                "ratio": Key("float", 0.02, 0.5, default=0.1,
+                             doc="taper ratio: multimode-end size / single-mode-end size (the entrance radius fixes "
+                                 "the cladding's)"),
+                "length_mm": Key("float", 0.01, 1000.0, default=20.0, doc="mm, taper length (s linear in z)"),
+                "jacket_ratio": Key("float", 1.1, 4.0, default=1.5,
+                                    doc="capillary jacket's outer radius / the cladding's (field zero beyond)"),
+                "grid_um": Key("float", 0.2, 20.0, default=1.5, doc="um, grid cell in the cladding (single-mode end)"),
+                "stations": Key("int", 2, 200, default=16, doc="cross-sections solved along the taper"),
+                "modes_per_class": Key("int", 8, 60, default=10,
+                                       doc="local modes tracked per mirror-parity class (4 classes)"),
+            },
         },
         "detector": {
             "shape": Key("list[int]", 8, 1024, length=2, doc="pixels"),
@@ -557,6 +574,11 @@ def _cross_checks(conf: Section, where: _Where) -> None:
             f"optics.dm.actuators_across_pupil = {dm.actuators_across_pupil} exceeds optics.dm.actuators = {dm.actuators}",
         )
     _access_checks(conf.zenoh.access, where)
+    if conf.optics.lantern.model == "realistic":
+        from rtc.optics.taper import check_conf
+
+        for key, message in check_conf(conf):
+            raise where.error(key, message)
     transfer = conf.optics.lantern.transfer
     if transfer != "haar":
         p = Path(transfer)

@@ -19,6 +19,8 @@ EXPERIMENTS: dict[str, tuple[str, str]] = {
     "flux": ("rtc.exp.flux:main", "closed-loop residual and noise vs photon flux, limiting magnitude (model chain)"),
     "alignment": ("rtc.exp.alignment:main", "range, correction, sensed modes vs lantern offset and defocus (model chain)"),
     "band": ("rtc.exp.band:main", "broadband light and spectral dispersion: range, sensed modes, more modes than ports"),
+    "lantern": ("rtc.exp.lantern:main", "realistic 19-core taper vs the ideal unitary: loss, sensed modes, correction, "
+                                        "cross-talk (model chain)"),
     "lwe": ("rtc.exp.lwe:main", "LWE degrees of freedom sensed, segment-piston correction (Fig. 4; conf/lwe.yaml)"),
     "dynamic": ("rtc.exp.dynamic:main", "rejection transfer function under AR(1) vs the model (Fig. 3; conf/dynamic.yaml)"),
     "control": ("rtc.exp.control:main", "integrator (best gain), LQG, predictor vs their models and the min-variance bound"),

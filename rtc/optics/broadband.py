@@ -194,7 +194,7 @@ class BandModel:
 
     def set_transfer(self, u0: np.ndarray) -> None:
         """Set the lantern's monochromatic unitary U0 (at lambda0) and recompute M_b."""
-        self._u0 = lantern.check_unitary(u0, self.nports, "BandModel.set_transfer")
+        self._u0 = lantern.check_transfer(u0, self.nports, "BandModel.set_transfer", self.mono.lossy)
         self.matrices = np.stack([self.transfer_at(b) @ self.lp[b] for b in range(self.nbands)])
         flat = np.abs(self.matrices.sum(axis=2)) ** 2  # (K, 19)
         self.coupling_efficiency = float(np.sum(self.weights[:, None] * flat))

@@ -55,7 +55,7 @@ def psf_matrices(samples: int, shape: tuple[int, int], q: float) -> tuple[np.nda
     return my, mx
 
 
-def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def build_arrays(conf: Any, cache_dir: str | Path | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Compute every cached array of the model (uses hcipy).
 
     Returns
@@ -93,7 +93,13 @@ def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         lp_matrix[k] = np.conj(np.asarray(back.electric_field)[index]) * (grid.weights * flat[index])
 
     tp = cache.transfer_path(conf)
-    transfer = lantern.haar_unitary(ports, conf.loop.seed) if tp is None else lantern.load_unitary(tp, ports)
+    realistic = o.lantern.model == "realistic"
+    if realistic:
+        from rtc.optics import taper
+
+        transfer = taper.realistic_transfer(conf, cache_dir)
+    else:
+        transfer = lantern.haar_unitary(ports, conf.loop.seed) if tp is None else lantern.load_unitary(tp, ports)
     from rtc.optics.modes import zernike_on_actuators
 
     zern = zernike_on_actuators(o.dm.actuators, o.dm.actuators_across_pupil, d, CACHED_ZERNIKES)
@@ -130,7 +136,8 @@ def build_arrays(conf: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         "offset_lambda_over_d": list(o.lantern.offset_lambda_over_d),
         "focal_q": FOCAL_Q,
         "focal_shape": [int(s) for s in fgrid.shape],
-        "transfer_source": "haar" if tp is None else str(tp),
+        "transfer_source": "realistic" if realistic else "haar" if tp is None else str(tp),
+        "lantern_model": o.lantern.model,
         "seed": conf.loop.seed,
     }
     return arrays, meta
@@ -146,7 +153,7 @@ def build_model(conf: Any, cache_dir: str | Path | None = None) -> OpticalModel:
     cache_dir : str or Path, optional
         Overrides ``conf.loop.cache_dir``.
     """
-    arrays, meta = build_arrays(conf)
+    arrays, meta = build_arrays(conf, cache_dir)
     path = cache.cache_path(conf, cache_dir)
     cache.save_arrays(path, arrays, meta)
     return OpticalModel(arrays, meta, path)

@@ -19,7 +19,7 @@ import numpy as np
 from rtc.errors import RTCError
 
 __all__ = ["ModelCacheError", "MODEL_VERSION", "cache_key", "cache_path", "save_arrays", "load_arrays",
-           "transfer_path", "KEY_SECTIONS"]
+           "transfer_path", "KEY_SECTIONS", "read_npz"]
 
 MODEL_VERSION = 3  # bump when the cache's content or meaning changes
 # numerical choices of the build (rtc.optics.build), part of the key
@@ -62,6 +62,10 @@ def cache_key(conf: Any) -> str:
     from rtc.config import section_hash
 
     parts = [section_hash(conf, *KEY_SECTIONS), f"v{MODEL_VERSION}", f"q{FOCAL_Q}", f"m{FOCAL_MARGIN}"]
+    if conf.optics.lantern.model == "realistic":  # the taper's transfer (rtc.optics.taper) replaces U
+        from rtc.optics.taper import taper_key
+
+        parts.append(f"taper-{taper_key(conf)}-L{float(conf.optics.lantern.taper.length_mm)!r}")
     tp = transfer_path(conf)
     if tp is not None:
         try:
@@ -85,17 +89,23 @@ def save_arrays(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any])
     tmp.replace(path)
 
 
-def load_arrays(path: Path, conf_path: Any = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Read a cache file written by save_arrays; raise ModelCacheError naming the fix."""
-    hint = f"run: rtc model build --conf {conf_path or 'FILE'}"
-    if not path.is_file():
-        raise ModelCacheError(f"no optical-model cache {path} for this conf; {hint}")
+def read_npz(path: Path, hint: str = "run: rtc model build --conf FILE") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and the JSON ``meta`` of a cache file written by save_arrays; ModelCacheError if unreadable."""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays.pop("meta")))
     except (OSError, ValueError, KeyError) as exc:
         raise ModelCacheError(f"optical-model cache {path} is unreadable ({exc}); {hint}") from None
+    return arrays, meta
+
+
+def load_arrays(path: Path, conf_path: Any = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read a cache file written by save_arrays; raise ModelCacheError naming the fix."""
+    hint = f"run: rtc model build --conf {conf_path or 'FILE'}"
+    if not path.is_file():
+        raise ModelCacheError(f"no optical-model cache {path} for this conf; {hint}")
+    arrays, meta = read_npz(path, hint)
     if meta.get("version") != MODEL_VERSION:
         raise ModelCacheError(f"optical-model cache {path} has format v{meta.get('version')}, "
                               f"this code reads v{MODEL_VERSION}; {hint}")

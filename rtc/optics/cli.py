@@ -28,9 +28,22 @@ def _build(args: argparse.Namespace) -> int:
         except ModelCacheError:
             pass
     t0 = time.perf_counter()
+    if conf.optics.lantern.model == "realistic":  # the taper's stations (minutes, cached apart): show progress
+        from rtc.optics import taper
+
+        _, tm = taper.load_stations(conf, cache_dir=args.cache_dir, log=print)
+        print(f"realistic lantern: {tm['stations']} stations x 4 parity classes x {tm['modes_per_class']} modes on "
+              f"{tm['cells_per_class']} cells per class, solved in {tm['build_s']:.0f} s "
+              f"({taper.taper_path(conf, args.cache_dir)})")
     model = build_model(conf, cache_dir=args.cache_dir)
     m = model.meta
     print(f"built {path} in {time.perf_counter() - t0:.1f} s")
+    if model.lossy:
+        import numpy as np
+
+        sv = np.linalg.svd(model.transfer, compute_uv=False)
+        print(f"  transfer singular values {sv.max():.3f} .. {sv.min():.3f} (L = "
+              f"{conf.optics.lantern.taper.length_mm:g} mm; 1 = lossless)")
     print(f"  lantern: V = {m['v_number']:.3f} (19 LP modes for {m['v_interval'][0]:.3f} < V < "
           f"{m['v_interval'][1]:.3f}), core radius {m['core_radius_um']:.2f} um = "
           f"{m['core_radius_um'] / m['lambda_over_d_um']:.2f} lambda/D at F/{m['f_number']:g}")

@@ -17,7 +17,7 @@ import numpy as np
 from scipy import special
 
 __all__ = ["lp_cutoffs", "v_number_for", "core_radius_m", "haar_unitary", "load_unitary",
-           "check_unitary", "UNITARY_TOLERANCE"]
+           "check_unitary", "check_transfer", "UNITARY_TOLERANCE"]
 
 UNITARY_TOLERANCE = 1e-6  # max |U^H U - I| accepted for a transfer matrix
 SEED_STREAM_UNITARY = 3   # SeedSequence([loop.seed, 3]) draws the Haar unitary
@@ -84,6 +84,23 @@ def check_unitary(u: np.ndarray, n: int, what: str) -> np.ndarray:
     if err > UNITARY_TOLERANCE:
         raise ValueError(f"{what}: transfer matrix is not unitary (max |U^H U - I| = {err:.2e} > "
                          f"{UNITARY_TOLERANCE:g})")
+    return u
+
+
+def check_transfer(u: np.ndarray, n: int, what: str, lossy: bool = False) -> np.ndarray:
+    """Validate a transfer matrix: unitary (``lossy`` False), or a lossy lantern's contraction (``lossy``
+    True: shape (n, n), finite, largest singular value <= 1 + UNITARY_TOLERANCE: no port gains light)."""
+    if not lossy:
+        return check_unitary(u, n, what)
+    u = np.asarray(u)
+    if u.shape != (n, n):
+        raise ValueError(f"{what}: transfer matrix has shape {u.shape}; expected ({n}, {n})")
+    u = u.astype(np.complex128)
+    if not np.all(np.isfinite(u)):
+        raise ValueError(f"{what}: transfer matrix has non-finite entries")
+    top = float(np.linalg.norm(u, 2))
+    if top > 1 + UNITARY_TOLERANCE:
+        raise ValueError(f"{what}: transfer matrix amplifies light (largest singular value {top:.6f} > 1)")
     return u
 
 

@@ -46,17 +46,18 @@ class OpticalModel:
         w = self.amplitude.ravel()[self.pupil_index]
         self.pupil_weight = w / w.sum()  # open-area weights of pupil pixels, for RMS over the pupil
         self._flat_psf_peak = float(np.abs(self.amplitude.sum()) ** 2)
+        self.lossy = meta.get("lantern_model") == "realistic"  # a realistic lantern's transfer is a contraction
         self.set_transfer(arrays["transfer"])
 
     # -- lantern --------------------------------------------------------------------------
     @property
     def transfer(self) -> np.ndarray:
-        """The 19x19 complex unitary mixing LP modes into principal modes (a copy)."""
+        """The 19x19 complex matrix mixing LP modes into ports (a copy): unitary, or lossy (realistic lantern)."""
         return self._transfer.copy()
 
     def set_transfer(self, u: np.ndarray) -> None:
-        """Replace the lantern's transfer matrix (validated unitary, shape (ports, ports))."""
-        self._transfer = lantern.check_unitary(u, self.nports, "OpticalModel.set_transfer")
+        """Replace the lantern's transfer matrix (validated unitary, or a contraction for a realistic lantern)."""
+        self._transfer = lantern.check_transfer(u, self.nports, "OpticalModel.set_transfer", self.lossy)
         self.matrix = self._transfer @ self.lp_matrix  # (ports, npup): pupil exp(i phi) -> ports
         self.coupling_efficiency = float(np.sum(np.abs(self.matrix.sum(axis=1)) ** 2))
 

@@ -151,7 +151,7 @@ def derived_conf(conf_path: Any, **optics: Any):
         node = raw["optics"]
         *parents, last = key.split(".")
         for p in parents:
-            node = node[p]
+            node = node.setdefault(p, {})
         node[last] = value
     return config.loads(yaml.safe_dump(raw), source=f"{path} with {optics}")
 
