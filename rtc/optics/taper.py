@@ -388,7 +388,9 @@ def _lp_on_grid(geom: TaperGeometry, full_edges: np.ndarray, s: float) -> tuple[
     grid = hcipy.CartesianGrid(hcipy.UnstructuredCoords([xx.ravel() * 1e-6, yy.ravel() * 1e-6]), weights=w * 1e-12)
     modes = hcipy.make_lp_modes(grid, geom.v_entrance, geom.entrance_radius_um * 1e-6)
     lp = np.asarray(modes.transformation_matrix).T  # (19, cells)
-    return lp / np.sqrt((lp ** 2 * w).sum(axis=1))[:, None], w
+    # orthonormal on this grid (symmetric, Loewdin: the nearest orthonormal set), so that Q is a contraction
+    vals, vecs = np.linalg.eigh((lp * w) @ lp.T)
+    return (vecs / np.sqrt(vals)) @ vecs.T @ lp, w
 
 
 def solve_stations(conf: Any, log: Any = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
