@@ -85,9 +85,12 @@ def run_lantern(conf_path=None, lengths=(5.0, 20.0, 80.0), frames: int = 150, am
     for length in lengths:
         c = simloop.derived_conf(conf_path, **{"lantern.model": "realistic", "lantern.taper.length_mm": float(length)})
         if "taper" not in res:
-            _, meta = taper.load_stations(c, log=lambda m: print(m, flush=True))
+            st, meta = taper.load_stations(c, log=lambda m: print(m, flush=True))
+            geom = taper.TaperGeometry(c)
             res["taper"] = {k: meta[k] for k in ("build_s", "cells_per_class", "stations", "modes_per_class",
                                                  "worst_match", "entrance_power", "core_v", "cladding_radius_um")}
+            res["taper"].update(scales=st["scales"].tolist(), neff_minus_nclad=(st["beta"] / geom.k - geom.n_clad).tolist(),
+                                jacket_minus_nclad=geom.n_jacket - geom.n_clad)
         res["cases"][f"realistic, L = {length:g} mm"] = _case(c, frames, amps, piston_amps)
     for name, case in res["cases"].items():
         z = case["zernike_static"]
@@ -107,7 +110,22 @@ def plot(res: dict, path) -> None:
     import matplotlib.pyplot as plt
 
     cases = res["cases"]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.8))
+    if "taper" in res:
+        ax = axes[4]
+        neff = np.array(res["taper"]["neff_minus_nclad"]) * 1e4  # (class, station, mode)
+        labels = ("even-even", "odd x", "odd y", "odd-odd")
+        for c in range(neff.shape[0]):
+            for j in range(neff.shape[2]):
+                ax.plot(res["taper"]["scales"], neff[c, :, j], color=f"C{c}", lw=0.8,
+                        label=labels[c] if j == 0 else None)
+        ax.axhline(res["taper"]["jacket_minus_nclad"] * 1e4, color="grey", ls=":", lw=0.8)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_xscale("log")
+        ax.set_xlabel("taper scale s (1: single-mode end)")
+        ax.set_ylabel("n_eff - n_clad, 1e-4")
+        ax.set_title("local modes along the taper (dotted: jacket)", fontsize=9)
+    axes = axes[:4]
     for name, c in cases.items():
         style = "k:" if name == "ideal" else "o-"
         axes[0].plot(np.arange(1, 20), c["transfer_singular_values"], style, ms=3, label=name)
@@ -137,7 +155,7 @@ def plot(res: dict, path) -> None:
     axes[2].set_xlabel("Noll")
     axes[2].set_title("static correction, Zernikes (dashed: g/(1-l+g))", fontsize=9)
     axes[3].set_title("static correction, segment pistons", fontsize=9)
-    for ax in axes:
+    for ax in fig.axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     fig.tight_layout()
