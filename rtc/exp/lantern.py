@@ -150,7 +150,7 @@ def plot(res: dict, path) -> None:
         axes[3].set_xticks(np.arange(4), list(seg))
     for ax in axes[2:]:
         ax.axhline(res["expected_fraction"], color="grey", ls="--", lw=0.8)
-        ax.set_ylim(0.5, 1.1)
+        ax.set_ylim(0.0, 1.1)
         ax.set_ylabel("correction fraction")
     axes[2].set_xlabel("Noll")
     axes[2].set_title("static correction, Zernikes (dashed: g/(1-l+g))", fontsize=9)
