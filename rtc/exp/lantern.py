@@ -11,7 +11,8 @@ noise on), for the ideal lantern (Haar unitary, the conf's) and the realistic on
 3. the static correction of Noll 2..6 (loop on 5 Zernikes, points at +-0.2, +-0.4 rad): the correction
    fraction (expected g / (1 - l + g) = 0.952) and the cross-talk into the pair mode (tilt <-> tip,
    astigmatism 5 <-> 6) and into any other mode;
-4. the static correction of the four segment pistons (loop on the 12 LWE modes, +-0.5 rad).
+4. the static correction of the four segment pistons (loop on the 12 LWE modes, +-0.5 rad), of their
+   differential part (the global piston is invisible to any sensor and is no aberration).
 
 The taper's stations are solved once (minutes, cached); other lengths only re-integrate them.
 """
@@ -65,10 +66,16 @@ def _case(conf, frames: int, amps, piston_amps) -> dict:
     chain = simloop.Chain(conf, optics.CameraKernel(model, conf), lwe)
     cmat = simloop.tikhonov(chain, reg)
     seg = {}
+    n = np.zeros(12)
+    n[list(SEGMENT_PISTONS)] = [1.0 / np.abs(lwe[i]).max() for i in SEGMENT_PISTONS]
+    dpart = np.eye(12) - np.outer(n, n) / (n @ n)
     for i in SEGMENT_PISTONS:
         pts = [simloop.static_point(chain, lambda: simloop.linear_reconstructor(cmat), i, a, g, leak, frames)
                for a in piston_amps]
-        seg[f"P{i // 3 + 1}"] = _fit(np.array([p["amp"] for p in pts]), np.array([p["correction"] for p in pts]))
+        # the global piston is invisible and no aberration: the fraction is that of the injection's part d
+        # orthogonal to it, in the LWE coefficients (global piston: n_i = 1 / (segment i's piston height))
+        y = np.array([np.array(p["all"]) @ dpart[i] / (dpart[i] @ dpart[i]) for p in pts])
+        seg[f"P{i // 3 + 1}"] = _fit(np.array([p["amp"] for p in pts]), y)
     out["segment_piston_fraction"] = seg
     return out
 
