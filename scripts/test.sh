@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the test suite. On a fresh clone this first makes .venv and installs the project.
-# Extra arguments go to pytest, e.g. scripts/test.sh -k streams -x
+# Extra arguments go to pytest, e.g. scripts/test.sh -k streams -x (add -n 0 to run in one process)
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
 # The dashboard's browser tests drive Debian's chromium: as root, install it when missing
@@ -11,4 +11,7 @@ if [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/
 fi
 # lint first (configured in pyproject.toml): a tree that does not pass ruff does not get tested
 ruff check --quiet . || { echo "test.sh: ruff found problems (above); fix them or run: ruff check --fix ." >&2; exit 1; }
-python -m pytest "$@"
+# Two workers (pytest-xdist) on this 2-core machine: most multi-process tests wait on their loops,
+# so two run side by side in about half the time. Tests that share one session fixture (the
+# paper's experiments on reproduce --quick) go to one worker (xdist_group). `-n 0` runs serially.
+python -m pytest -n "${PLWFS_TEST_WORKERS:-2}" --dist loadgroup "$@"

@@ -19,6 +19,14 @@ SHM = Path("/dev/shm")
 _names = itertools.count()
 
 
+def pytest_sessionstart(session):
+    """Clear numba's cache of stale kernels before any test compiles one (runctl.start does it too,
+    but under pytest -n a loop started on one worker would remove what the other just compiled)."""
+    from rtc.runtime import kernelcache
+
+    kernelcache.ensure_fresh()
+
+
 def _shm_entries(pids: set[int], prefixes: set[str]) -> set[str]:
     """Entries of /dev/shm that belong to ``pids`` (reader semaphores) or start with ``prefixes``."""
     out = set()
