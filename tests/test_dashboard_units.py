@@ -142,3 +142,24 @@ def test_state_at_a_glance():
     assert state_view("mvm", rec, 2.5, True)[1] == "silent"
     assert state_view("mvm", dict(rec, alive=False), 0.1, True) == ("dead", "dead")
     assert state_view("mvm", None, None, False) == ("dead", "dead")
+
+
+def test_hub_port_fluxes_of_a_camera_frame_minus_the_dark():
+    from rtc.dashboard.hub import Hub
+    from rtc.optics.detector import spot_footprints
+
+    conf = config.load()
+    hub = Hub(conf)  # not started: no zenoh session
+    windows, origins = spot_footprints(conf)
+    n = windows.shape[1]
+    want = np.linspace(1000.0, 5000.0, len(windows))
+    dark = np.full(tuple(conf.optics.detector.shape), 30.0, np.float32)
+    frame = dark.copy()
+    for k, ((r, c), win) in enumerate(zip(origins, windows)):
+        frame[r:r + n, c:c + n] += want[k] * win
+    hub._put_image("wfsim", {}, frame[None])  # before the dark is read: raw fluxes
+    assert np.all(hub.fluxes > want)
+    hub.dark = dark
+    hub._put_image("wfsim", {}, frame[None].astype(np.uint16))  # the camera's dtype
+    np.testing.assert_allclose(hub.fluxes, want, rtol=5e-3)
+    assert hub.images["wfsim"][0] == 2 and hub.images["wfsim"][2].dtype == np.float32

@@ -25,6 +25,7 @@ import numpy as np
 from rtc.config import controlled_modes
 from rtc.dashboard import access
 from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
+from rtc.frame.wfs import Photometry
 from rtc.gateway import telemetry
 
 __all__ = ["Hub", "Regime", "MODAL", "STALE_S"]
@@ -105,6 +106,8 @@ class Hub:
 
         self.spots = spot_positions(conf)  # (ports, 2) row, col: the lantern's outputs on the camera
         self.masks = spot_masks(conf)
+        self._photometry = Photometry(self.masks)
+        self._no_ref = np.zeros(self._photometry.nports, np.float32)
         self.tau_s, self.tau_from = loop_latency(conf)  # the appendix-B model's latency
         self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
 
@@ -169,11 +172,11 @@ class Hub:
             if not got:
                 self._stop.wait(0.02)
 
-    def _step(self, what: str, fn) -> Any:
+    def _step(self, what: str, fn, *args: Any) -> Any:
         """Run one part of the cycle; a failure (a query timing out on a busy machine, a bad message)
         is kept in `last_error` and the cycle goes on: only silence means the gateway is gone."""
         try:
-            return fn()
+            return fn(*args)
         except Exception as exc:
             with self.lock:
                 self.last_error = f"{what}: {type(exc).__name__}: {exc}"
@@ -186,34 +189,52 @@ class Hub:
 
     # ------------------------------------------------------------------ receiving
     def _drain(self) -> int:
-        client, n = self._client, 0
-        sub = self._subs["telemetry"]
+        """Every message waiting, one subscriber after the other. A message that fails to decode or
+        to draw is lost alone (kept in `last_error`): the other subscribers are still drained, or
+        their FIFOs would fill and block the session."""
+        n = self._step("receive telemetry", self._drain_telemetry) or 0
+        for name in self.conf.dashboard.views:
+            n += self._step(f"receive {name}", self._drain_stream, name, self._put_image) or 0
+        for name in MODAL:
+            n += self._step(f"receive {name}", self._drain_stream, name, self._put_modal) or 0
+        return n
+
+    def _drain_telemetry(self) -> int:
+        sub, n = self._subs["telemetry"], 0
         while (sample := sub.try_recv()) is not None:
+            n += 1
             rec = telemetry.decode(sample.payload.to_bytes())
             with self.lock:
                 self.telemetry[rec["proc"]] = (rec, time.monotonic())
-            n += 1
-        for name in self.conf.dashboard.views:
-            while (sample := self._subs[name].try_recv()) is not None:
-                head, frames = client.decode_stream(sample)
-                self._put_image(name, head, frames[-1])
-                n += 1
-        for name in MODAL:
-            while (sample := self._subs[name].try_recv()) is not None:
-                head, frames = client.decode_stream(sample)
-                with self.lock:
-                    self.rings[name].append(int(head["first_cnt"]), frames.reshape(len(frames), -1))
-                    self.stream_messages += 1
-                n += 1
         return n
 
-    def _put_image(self, name: str, head: dict, frame: np.ndarray) -> None:
-        frame = np.array(frame, np.float32)
-        flux = None
-        if name == "wfsim":
-            from rtc.frame.wfs import extract_ports
+    def _drain_stream(self, name: str, put) -> int:
+        client, sub, n = self._client, self._subs[name], 0
+        while (sample := sub.try_recv()) is not None:
+            n += 1
+            head, frames = client.decode_stream(sample)
+            put(name, head, frames)
+        return n
 
-            flux = extract_ports(self.masks, frame, self.dark)
+    def _put_modal(self, name: str, head: dict, frames: np.ndarray) -> None:
+        with self.lock:
+            self.rings[name].append(int(head["first_cnt"]), frames.reshape(len(frames), -1))
+            self.stream_messages += 1
+
+    def port_fluxes(self, frame: np.ndarray) -> np.ndarray:
+        """Port fluxes of camera frame `frame` minus the loop's dark (zero until read): wfsproc's
+        photometry (`rtc.frame.wfs.Photometry`, the matched filters of `spot_masks`), not normalised."""
+        dark = self.dark
+        if dark is None or dark.shape != frame.shape:
+            dark = np.zeros(frame.shape, np.float32)
+        out = np.zeros(self._photometry.nports, np.float32)
+        total = self._photometry.compute_into(frame, dark, self._no_ref, out)  # out = flux / total - 0
+        return out * np.float32(total)
+
+    def _put_image(self, name: str, head: dict, frames: np.ndarray) -> None:
+        raw = np.ascontiguousarray(frames[-1])
+        flux = self.port_fluxes(raw) if name == "wfsim" else None
+        frame = np.array(raw, np.float32)
         with self.lock:
             version = self.images.get(name, (0,))[0] + 1
             self.images[name] = (version, head, frame)
@@ -257,7 +278,7 @@ class Hub:
                 head, frame = self._client.view(name)
             except Exception:
                 continue
-            self._put_image(name, head, frame)
+            self._put_image(name, head, frame[None])
 
     def _poll_dark(self) -> None:
         try:
@@ -265,7 +286,7 @@ class Hub:
         except Exception:
             return
         with self.lock:
-            self.dark = np.array(frame, np.float64)
+            self.dark = np.array(frame, np.float32)
 
     # ------------------------------------------------------------------ PSDs
     def _track_regime(self) -> None:
