@@ -2,6 +2,7 @@
 
 import json
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -183,6 +184,29 @@ def test_batched_stream_messages_hold_consecutive_frames_and_count_the_gaps(env,
         assert 1 <= h["count"] <= 25
     if history:  # read from the history: every frame, full batches, no gap
         assert all(h["gap"] == 0 and h["count"] == 25 for h, _ in msgs[1:])
+
+
+def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
+    env.start_standin(rate_hz=500, history=1000)
+    env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
+    env.start_gateway()
+
+    def sent() -> int:
+        return StatusBlock.open(env.loop, "gateway").snapshot()["extra"]["stream_frames"]
+
+    with Client(env.loop, [env.endpoint]) as c:
+        wait_for(lambda: "ctrl" in c.live(), 10, "the stand-in's token")
+        time.sleep(1.0)  # 500 frames written, nobody listening
+        assert sent() == 0
+        with Client(env.loop, [env.endpoint]) as listener:
+            sub = listener.subscribe_stream("modeval")
+            wait_for(lambda: sub.try_recv(), 10, "a message once subscribed")
+            head = listener.decode_stream(sub.recv())[0]
+            assert head["count"] == 25 and sent() > 0
+        time.sleep(0.5)  # the publisher sees the subscriber gone within 0.2 s
+        before = sent()
+        time.sleep(0.5)
+        assert sent() == before
 
 
 def test_a_decimated_stream_sends_one_frame_in_n(env):

@@ -28,7 +28,7 @@ def test_a_client_reaches_the_gateway_through_a_router(env):
     router = f"tcp/127.0.0.1:{free_port()}"
     r = env.children.start("-c", ROUTER, router)
     env.children.wait_line(r, "router")
-    env.reconf(connect=[router])
+    env.reconf(connect=[router], stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
     env.start_standin()
     env.start_gateway()
     assert router != env.endpoint
@@ -44,3 +44,5 @@ def test_a_client_reaches_the_gateway_through_a_router(env):
         sub = c.subscribe_telemetry("ctrl")
         msg = wait_for(lambda: c.recv_telemetry(sub, 0.5), 10, "ctrl telemetry through the router")
         assert msg["proc"] == "ctrl" and msg["extra"]["gain_used"] == pytest.approx(0.05)
+        stream = c.subscribe_stream("modeval")  # the gateway publishes a stream only while one matches: across the router too
+        wait_for(lambda: stream.try_recv(), 10, "a modeval message through the router")

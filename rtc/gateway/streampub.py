@@ -7,15 +7,22 @@ re-opens it when its writer dies or re-creates it, and never touches the loop's 
 In batch mode it reads the stream's history (`streams.Stream.read_history`): every frame since
 the last one it published, so a late gateway loses nothing unless it falls more than the
 history's depth behind (the loss is then exact, in the messages' ``gap`` and the gateway's
-``stream_gaps``). With a history it also paces itself: after a read it sleeps until about
-`PACE_MAX_S` of frames (at most a quarter of the history) have piled up, instead of waking at
-every frame. A stream created without history is read as before (the latest frame at each
-wake-up; frames overwritten meanwhile are gaps).
+``stream_gaps``). With a history it also paces itself: after a read it sleeps until the batch
+should be full (at the frame period measured off the write times; at most `PACE_MAX_S` and a
+quarter of the history), instead of waking at every frame: one wake-up per message. A stream
+created without history is read as before (the latest frame at each wake-up; frames overwritten
+meanwhile are gaps).
+
+It reads and publishes only while a subscriber matches its key (zenoh's matching status, checked
+every `MATCH_EVERY_S`): with nobody listening it neither opens the stream nor wakes on its
+frames. A subscriber that comes gets the frames from then on (batches: from the frame after
+the one current when it came); one that goes stops the reading within `MATCH_EVERY_S`.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
 import zenoh
 
@@ -28,8 +35,9 @@ __all__ = ["StreamPublisher", "resolve_stream"]
 
 _WAIT_S = 0.2  # s, longest block on the semaphore, so stop requests are seen quickly
 _RETRY_S = 0.5  # s, between attempts to open a stream that does not exist yet
-PACE_MAX_S = 0.02  # s, longest sleep between two history reads of a batch stream
+PACE_MAX_S = 0.1  # s, longest sleep between two history reads of a batch stream (a 100-frame batch at 1 kHz)
 _PACE_MIN_S = 0.002  # s, shorter sleeps are not worth it: wait for the next frame instead
+MATCH_EVERY_S = 0.2  # s, between two checks that a subscriber still matches
 
 
 def resolve_stream(loop: str, name: str) -> streams.Stream | None:
@@ -68,10 +76,22 @@ class StreamPublisher(threading.Thread):
         self.gaps = 0
         self.error: str | None = None
         self._from_start = False  # the stream was re-created: every frame of the new one is news
+        self._checked = 0.0  # monotonic time of the last matching check
+        self._watched = False
+
+    def watched(self, now: float | None = None) -> bool:
+        """True while a subscriber matches (asked of zenoh at most every `MATCH_EVERY_S`)."""
+        now = time.monotonic() if now is None else now
+        if now - self._checked >= MATCH_EVERY_S:
+            self._checked, self._watched = now, bool(self._pub.matching_status.matching)
+        return self._watched
 
     def run(self) -> None:
         try:
             while not self._halt.is_set():
+                if not self.watched():
+                    self._halt.wait(MATCH_EVERY_S)  # nobody listens: read nothing
+                    continue
                 stream = resolve_stream(self.loop, self.spec.name)
                 if stream is None:
                     self._halt.wait(_RETRY_S)
@@ -80,7 +100,8 @@ class StreamPublisher(threading.Thread):
                     self._pump(stream)
                 finally:
                     stream.close()
-                self._halt.wait(_RETRY_S)  # writer dead or stream re-created: give it time to come back
+                if self._watched:
+                    self._halt.wait(_RETRY_S)  # writer dead or stream re-created: give it time to come back
         except Exception as exc:  # keep the gateway serving params and telemetry; report it in status
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
@@ -106,7 +127,7 @@ class StreamPublisher(threading.Thread):
             reader.close()
 
     def _pump_decimated(self, stream: streams.Stream, reader: streams.Reader, batcher: Batcher) -> None:
-        while not self._halt.is_set():
+        while not self._halt.is_set() and self.watched():
             res = reader.wait(_WAIT_S)
             if res.status is streams.TIMEOUT:
                 self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
@@ -124,7 +145,7 @@ class StreamPublisher(threading.Thread):
         self._from_start = False
         self._last = (0, self._after)  # write time (ns) and counter of the newest frame read
         self._period = 0.0  # s between frames, estimated from their write times
-        while not self._halt.is_set():
+        while not self._halt.is_set() and self.watched():
             res = reader.wait(_WAIT_S)
             if res.status is streams.TIMEOUT:
                 self._send(batcher.flush(), batcher)  # the stream paused: do not sit on frames
