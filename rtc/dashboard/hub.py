@@ -38,7 +38,7 @@ PSD_NPERSEG = 1024  # frames per Welch segment (about 1 Hz resolution at 1 kHz)
 PSD_MAX_S = 8.0  # s of frames in one PSD
 PSD_EVERY_S = 2.0  # s between PSD updates
 SETTLE_S = 0.5  # s after a regime change before its frames count
-_PARAM_EVERY_S = 0.5
+_PARAM_EVERY_S = 2.0  # s: a set made elsewhere (rtc set) shows within this; the page's own sets at once
 _LIVE_EVERY_S = 1.0
 _CHANNEL_EVERY_S = 0.5
 _DARK_EVERY_S = 5.0
@@ -205,7 +205,10 @@ class Hub:
             n += 1
             rec = telemetry.decode(sample.payload.to_bytes())
             with self.lock:
+                moved = rec["proc"] == "ctrl" and rec.get("state") != self._ctrl_state()
                 self.telemetry[rec["proc"]] = (rec, time.monotonic())
+                if moved:  # ctrl opened or closed (the page, the CLI, the watchdog): a new regime now
+                    self._track_regime()
         return n
 
     def _drain_stream(self, name: str, put) -> int:
