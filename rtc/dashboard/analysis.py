@@ -59,6 +59,8 @@ class ModalRing:
         if self.values is None:
             return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
         k = min(self.n - self.run_start, self.capacity)
+        if min_cnt > 0:  # counters of a run are consecutive: only its newest frames can be >= min_cnt
+            k = min(k, max(0, self.last_cnt - int(min_cnt) + 1))
         idx = (self.n - k + np.arange(k)) % self.capacity
         cnt, vals = self.cnt[idx], self.values[idx]
         keep = cnt >= min_cnt
@@ -72,7 +74,7 @@ class ModalRing:
         Bins are aligned on counters (a bin holds counters ``b*bin .. b*bin + bin - 1``), so two
         callers get the same points. Returns (bin end counters, means (nbins, nmodes)).
         """
-        cnt, vals = self.run()
+        cnt, vals = self.run(after_cnt + 1)  # copies only the frames not yet binned
         if not len(cnt):
             return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
         b = int(bin_frames)
