@@ -27,21 +27,37 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def dashboard(conf: config.Section, *args: str, timeout: float = 300.0):
-    """Run ``python -m rtc.dashboard --conf CONF ARGS`` until the block ends; yield its URL.
+def dashboards(conf: config.Section, *specs: tuple[tuple[str, ...], dict[str, str] | None], timeout: float = 300.0):
+    """Run one ``python -m rtc.dashboard --conf CONF ARGS`` per spec ``(ARGS, env added)``, started at
+    the same time (Bokeh's import is the long part of a start), until the block ends; yield their URLs.
 
-    Its output goes to ``{run_dir}/logs/dashboard*.out``; it is stopped (SIGTERM, then SIGKILL)
-    even if the test fails.
+    Their output goes to ``{run_dir}/logs/dashboard*.out``; every one is stopped (SIGTERM, then
+    SIGKILL) even if the test or another start fails.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from rtc.dashboard import launch
 
-    tag = "-".join(a.strip("-") for a in args if a.startswith("--"))
-    log = Path(conf.loop.run_dir) / "logs" / f"dashboard{'-' + tag if tag else ''}.out"
-    proc, url = launch.start(conf, *args, log=log, timeout=timeout)
+    def start(args, env):
+        tag = "-".join([*(a.strip("-") for a in args if a.startswith("--")), *(["env"] if env else [])])
+        log = Path(conf.loop.run_dir) / "logs" / f"dashboard{'-' + tag if tag else ''}.out"
+        return launch.start(conf, *args, log=log, timeout=timeout, env=env)
+
+    with ThreadPoolExecutor(len(specs)) as pool:
+        futures = [pool.submit(start, args, env) for args, env in specs]
     try:
-        yield url
+        yield [f.result()[1] for f in futures]
     finally:
-        launch.stop(proc)
+        for f in futures:
+            if f.exception() is None:
+                launch.stop(f.result()[0])
+
+
+@contextlib.contextmanager
+def dashboard(conf: config.Section, *args: str, timeout: float = 300.0, env: dict[str, str] | None = None):
+    """One dashboard (`dashboards` of one spec); yield its URL."""
+    with dashboards(conf, (args, env), timeout=timeout) as (url,):
+        yield url
 
 
 def wait_text(page, id_: str, predicate, timeout: float, what: str) -> str:

@@ -1,11 +1,14 @@
 """The dashboard in a real headless browser (Debian's chromium via playwright) on a real loop.
 
-One loop (the RT processes and the gateway, synthetic calibration) and one dashboard serve the
-tests of this module, in order: the page loads with the loop's name and asks nothing of any
-address but its own; "close loop" closes ctrl (checked with the CLI's client); a gain of 5 is
-refused on the page and the gain stays; an injection and the disturbance started from the page
-reach the DM, and the camera image and the DM map change between two screenshots a second
-apart; a view-only dashboard has its controls disabled; a stopped loop shows as stopped.
+One loop (the RT processes and the gateway, synthetic calibration) with zenoh's access control
+on (a viewer and an operator login, files made in a tmp folder, never on a command line) and one
+dashboard logged in as the operator serve the tests of this module, in order: the page loads
+with the loop's name and the operator role and asks nothing of any address but its own;
+"close loop" closes ctrl (checked with ``rtc status``); a gain of 5 is refused on the page and
+the gain stays; an injection and the disturbance started from the page reach the DM, and the
+camera image and the DM map change between two screenshots a second apart; a dashboard logged
+in as the viewer shows the loop live with its controls disabled (and ``--viewer`` forces that
+role on an operator's login); a stopped loop shows as stopped.
 
 ``PLWFS_DASH_SHOTS=docs/figures`` also writes the screenshots of the docs there
 (dashboard_open.png, dashboard_closed.png, dashboard_dynamic.png).
@@ -13,13 +16,16 @@ apart; a view-only dashboard has its controls disabled; a stopped loop shows as 
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 import os
 import shutil
 import time
 from pathlib import Path
 
 import pytest
-from dashtools import browser, dashboard, element, free_port, open_page, skip_reason, wait_text
+from dashtools import browser, dashboards, element, free_port, open_page, skip_reason, wait_text
 from looptools import RT_PROCS, make_conf, running_loop, wait_for
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(1800)]
@@ -43,17 +49,24 @@ class Bench:
 def bench(tmp_path_factory):
     from rtc.calib.products import load_into_loop
     from rtc.calib.synthetic import synthetic_calibration
-    from rtc.gateway import Client, client_endpoint
+    from rtc.gateway import Client
+    from rtc.gateway.security import ENV_CREDENTIALS, make_credentials
 
     tmp = tmp_path_factory.mktemp("dash")
+    creds = make_credentials(tmp / "creds", ["viewer", "operator"])
+    access = {"enabled": True, "users": str(creds["users"]), "viewers": ["viewer"], "operators": ["operator"],
+              "credentials": str(creds["operator"])}  # this conf's clients log in as the operator
     # time-shared RT processes: on a loaded 2-core machine the page and the browser get the CPU too
-    conf = make_conf(tmp, overrides={"dashboard.listen": f"127.0.0.1:{free_port()}", "loop.rt_priority": 0})
-    with running_loop(tmp, conf=conf, procs=(*RT_PROCS, "gateway")):
+    conf = make_conf(tmp, overrides={"dashboard.listen": f"127.0.0.1:{free_port()}", "loop.rt_priority": 0,
+                                     "zenoh.access": access})
+    with pytest.MonkeyPatch.context() as mp, running_loop(tmp, conf=conf, procs=(*RT_PROCS, "gateway")):
+        mp.delenv(ENV_CREDENTIALS, raising=False)  # an ambient login must not replace the conf's
         load_into_loop(conf, synthetic_calibration(conf))
-        with dashboard(conf) as url, browser() as b, Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)],
-                                                             timeout=5.0) as client:
+        viewer = {ENV_CREDENTIALS: str(creds["viewer"])}  # the same conf, the viewer's login
+        with dashboards(conf, ((), None), ((), viewer)) as (url, viewer_url), browser() as b, \
+                Client.from_conf(conf, timeout=5.0) as client:
             t = Bench()
-            t.conf, t.url, t.browser, t.client, t.requests = conf, url, b, client, []
+            t.conf, t.url, t.browser, t.client, t.requests, t.viewer_url = conf, url, b, client, [], viewer_url
             t.page = open_page(b, url + SLOW, t.requests)
             t.shots = Path(os.environ.get("PLWFS_DASH_SHOTS", "")) if os.environ.get("PLWFS_DASH_SHOTS") else None
             t.tmp = tmp
@@ -69,8 +82,19 @@ def _shot(t: Bench, name: str) -> Path:
     return path
 
 
-def _live(t: Bench, what: str) -> str:
-    return wait_text(t.page, "banner", lambda s: s.startswith("LIVE") and what in s, 60, f"the banner to say LIVE ({what})")
+def _live(t: Bench, what: str, page=None) -> str:
+    return wait_text(page or t.page, "banner", lambda s: s.startswith("LIVE") and what in s, 60,
+                     f"the banner to say LIVE ({what})")
+
+
+def _rtc_status(t: Bench) -> dict:
+    """``rtc status --json`` of the loop (the CLI logs in with the conf's credentials file)."""
+    from rtc.cli import main as rtc_main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert rtc_main(["status", "--conf", str(t.conf.path), "--json", "--timeout", "10"]) == 0  # a loaded machine
+    return json.loads(out.getvalue())
 
 
 def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
@@ -78,6 +102,7 @@ def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
     assert element(t.page, "loopname")["text"] == t.conf.loop.name
     assert t.page.title() == f"plwfs-rtc {t.conf.loop.name}"
     _live(t, "loop open")
+    wait_text(t.page, "role", lambda s: "operator" in s and "this login may set" in s, 30, "the operator role")
     wait_text(t.page, "procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the table")
     time.sleep(3)  # strip charts and PSD fill in
     _shot(t, "dashboard_open.png")
@@ -91,9 +116,10 @@ def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
 def test_close_loop_button_closes_ctrl(bench):
     t = bench
     assert t.client.get("ctrl", "loop")["value"] is False
+    assert _rtc_status(t)["ctrl"]["state"] == "open"
     t.page.locator(".dash-close button").click()
-    wait_for(lambda: t.client.status()["ctrl"]["state"] == "running" and t.client.get("ctrl", "loop")["value"],
-             60, "ctrl closed (state running, loop true) after the click")
+    wait_for(lambda: _rtc_status(t)["ctrl"]["state"] == "running" and t.client.get("ctrl", "loop")["value"],
+             60, "ctrl closed (rtc status: running; loop true) after the operator's click")
     _live(t, "loop closed")
     wait_text(t.page, "msg", lambda s: "loop = True" in s, 30, "the page to confirm the set")
 
@@ -104,19 +130,21 @@ def test_gain_of_5_is_refused_and_the_gain_stays(bench):
     box = t.page.locator(".dash-gain input")
     box.fill("5")
     box.press("Enter")
-    msg = wait_text(t.page, "msg", lambda s: "refused" in s, 60, "the refusal of gain 5")
+    msg = wait_text(t.page, "msg", lambda s: "refused" in s, 120, "the refusal of gain 5")
     assert "gain" in msg and "5" in msg and "[0.0, 2.0]" in msg, msg
     assert element(t.page, "msg")["cls"] == "refused"
     assert t.client.get("ctrl", "gain")["value"] == before
     wait_for(lambda: box.input_value() == f"{before:.6g}", 30, "the gain box back to the gain in use")
 
 
+def _canvas_of(page, css: str) -> bytes:
+    return page.locator(f".{css} canvas").first.screenshot()
+
+
 def _canvas(t: Bench, css: str) -> bytes:
-    return t.page.locator(f".{css} canvas").first.screenshot()
+    return _canvas_of(t.page, css)
 
 
-@pytest.mark.skip(reason="issue #16, open: since the merges into main the page's camera image stops refreshing "
-                         "(the gateway's view answers fresh frames; the published view does not reach the page)")
 def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     t = bench
     t.page.locator(".dash-amplitude input").fill("0.3")
@@ -153,16 +181,30 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     _shot(t, "dashboard_dynamic.png")
 
 
-def test_view_only_dashboard_disables_every_control(bench):
+def test_a_viewer_login_sees_the_loop_live_with_every_control_disabled(bench):
     t = bench
-    conf = t.conf
-    with dashboard(conf, "--viewer", "--listen", f"127.0.0.1:{free_port()}") as url:
-        page = open_page(t.browser, url + SLOW)
-        wait_text(page, "role", lambda s: "viewer" in s and "controls disabled" in s, 60, "the viewer role shown")
-        wait_for(lambda: page.locator(".dash-close button").is_disabled(), 30, "close loop disabled")
-        for css in ("dash-open button", "dash-zero button", "dash-gain input", "dash-calib button", "dash-inject button"):
+    from rtc.dashboard.hub import Hub
+
+    page = open_page(t.browser, t.viewer_url + SLOW)
+    try:
+        wait_text(page, "role", lambda s: "viewer" in s and "may read, not set" in s and "controls disabled" in s,
+                  60, "the viewer role, from the gateway's access control")
+        _live(t, "loop ", page)  # telemetry and liveliness reach a viewer
+        wait_text(page, "procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the viewer's table")
+        wait_text(page, "dmpeak", lambda s: "DM peak" in s, 30, "the DM view on the viewer's page")
+        first = _canvas_of(page, "dash-wfs")
+        wait_for(lambda: _canvas_of(page, "dash-wfs") != first, 30, "the camera image to refresh on the viewer's page")
+        for css in ("dash-close button", "dash-open button", "dash-zero button", "dash-gain input",
+                    "dash-calib button", "dash-inject button"):
             assert page.locator(f".{css}").is_disabled(), f"{css} is enabled for a viewer"
+    finally:
         page.close()
+    hub = Hub(t.conf, viewer=True).start()  # --viewer: view only on the operator's login (in process, no page)
+    try:
+        wait_for(lambda: hub.link == "connected", 60, "the --viewer hub connected")
+        assert hub.role == "viewer" and "--viewer" in hub.role_from
+    finally:
+        hub.close()
 
 
 def test_stopped_loop_shows_as_stopped(bench):

@@ -160,6 +160,6 @@ def test_hub_port_fluxes_of_a_camera_frame_minus_the_dark():
     hub._put_image("wfsim", {}, frame[None])  # before the dark is read: raw fluxes
     assert np.all(hub.fluxes > want)
     hub.dark = dark
-    hub._put_image("wfsim", {}, frame[None].astype(np.uint16))  # the camera's dtype
+    hub._put_image("wfsim", {}, np.round(frame)[None].astype(np.uint16))  # a uint16 camera
     np.testing.assert_allclose(hub.fluxes, want, rtol=5e-3)
     assert hub.images["wfsim"][0] == 2 and hub.images["wfsim"][2].dtype == np.float32

@@ -108,6 +108,7 @@ class Hub:
         self.masks = spot_masks(conf)
         self._photometry = Photometry(self.masks)
         self._no_ref = np.zeros(self._photometry.nports, np.float32)
+        self.port_fluxes(np.zeros(self.masks.shape[1:], np.float32))  # compiled (or off numba's cache) now, not live
         self.tau_s, self.tau_from = loop_latency(conf)  # the appendix-B model's latency
         self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
 
@@ -235,9 +236,8 @@ class Hub:
         return out * np.float32(total)
 
     def _put_image(self, name: str, head: dict, frames: np.ndarray) -> None:
-        raw = np.ascontiguousarray(frames[-1])
-        flux = self.port_fluxes(raw) if name == "wfsim" else None
-        frame = np.array(raw, np.float32)
+        frame = np.array(frames[-1], np.float32)  # a writable copy (a decoded message is read-only)
+        flux = self.port_fluxes(frame) if name == "wfsim" else None
         with self.lock:
             version = self.images.get(name, (0,))[0] + 1
             self.images[name] = (version, head, frame)

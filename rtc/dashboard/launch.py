@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -15,10 +16,12 @@ __all__ = ["start", "stop", "READY"]
 READY = " at http://"  # the line the server prints once it listens: "dashboard: loop NAME at URL (...)"
 
 
-def start(conf: Any, *args: str, log: Path | None = None, timeout: float = 300.0) -> tuple[subprocess.Popen, str]:
+def start(conf: Any, *args: str, log: Path | None = None, timeout: float = 300.0,
+          env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
     """Run ``python -m rtc.dashboard --conf CONF ARGS``; return (process, URL) once it listens.
 
-    Its output goes to `log` (default ``{run_dir}/logs/dashboard.out``).
+    Its output goes to `log` (default ``{run_dir}/logs/dashboard.out``). `env` adds to this
+    process's environment, e.g. ``RTC_ZENOH_CREDENTIALS`` naming another login's file.
 
     Raises
     ------
@@ -31,7 +34,7 @@ def start(conf: Any, *args: str, log: Path | None = None, timeout: float = 300.0
     log.parent.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen([sys.executable, "-m", "rtc.dashboard", "--conf", str(conf.path), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-                            cwd=str(PROJECT_ROOT))
+                            cwd=str(PROJECT_ROOT), env={**os.environ, **(env or {})})
     lines: list[str] = []
     ready = threading.Event()
 
