@@ -7,7 +7,7 @@ measures four phases of `--seconds` each:
 1. ``gateway_alone``: the gateway of the conf without what the dashboard needs (``zenoh.streams``
    without ``modecmd``, no ``dashboard.views``), nobody subscribed;
 2. ``dashboard_streams``: the gateway restarted with them (modecmd batched, camera and DM views),
-   still nobody subscribed (the views cost nothing until someone watches);
+   still nobody subscribed (streams and views are read only while someone subscribes);
 3. ``dashboard``: the dashboard server running (its hub subscribes to everything), no browser;
 4. ``dashboard_browser``: the same with a headless chromium on the page.
 
@@ -182,10 +182,11 @@ def _print(res: dict) -> None:
         print(f"{key:20s} {r['gateway_cpu_pct']:9.1f} {r.get('dashboard_cpu_pct', 0):7.1f} "
               f"{r.get('browser_cpu_pct', 0):9.1f} {r['missed_total']:7d} {lat.get('median', float('nan')):8.3f} "
               f"{lat.get('p99', float('nan')):7.3f} {lat.get('max', float('nan')):7.3f}")
-    extra = res["dashboard"]["gateway_cpu_pct"] - res["gateway_alone"]["gateway_cpu_pct"]
-    total = extra + res["dashboard"]["dashboard_cpu_pct"]
-    print(f"dashboard's extra cost without a browser: gateway +{extra:.1f}% + server "
-          f"{res['dashboard']['dashboard_cpu_pct']:.1f}% = {total:.1f}% of a core (target < 10%)")
+    for key, what in (("dashboard", "without a browser"), ("dashboard_browser", "with a browser on the page")):
+        extra = res[key]["gateway_cpu_pct"] - res["gateway_alone"]["gateway_cpu_pct"]
+        total = extra + res[key]["dashboard_cpu_pct"]
+        print(f"dashboard's extra cost {what}: gateway {extra:+.1f}% + server "
+              f"{res[key]['dashboard_cpu_pct']:.1f}% = {total:.1f}% of a core (target < 10%; the browser apart)")
 
 
 def main(argv=None) -> int:
