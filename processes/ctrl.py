@@ -8,8 +8,9 @@ source stamp. The law (`rtc.control.laws`) is the parameter ``law`` (0 integrato
 filters observe the pseudo-open loop on every frame, the integrator is incremental, and a switch
 to lqg/predictive ramps over ``control.law_ramp_frames``. Their matrices come from the streams
 ``{loop}_lawlqg`` and ``{loop}_lawpred`` (`rtc.control.lawstreams`, written by ``rtc exp control``
-or any re-fit), taken between frames like new control modes; the loop delay D they assume is
-`rtc.control.lawstreams.loop_delay`.
+or any re-fit), taken between frames like new control modes (started on lqg/predictive with empty
+streams, ctrl first writes the conf's AR(1) model's, `rtc.control.lawstreams.conf_laws`); the
+loop delay D they assume is `rtc.control.lawstreams.loop_delay`.
 
 Calibration: new control modes are taken between frames when the loop's calibration generation
 moves (``{loop}_calgen``, `rtc.calib.products.Follower`), into a second buffer, and used from the
@@ -284,6 +285,10 @@ def main(argv=None) -> int:
     run = Runner(rt, modeval_s, [cmd_s, dm])
     cal = Follower(conf, ("dmmodes",))
     law_streams = (lqg_s, pred_s)
+    if conf.control.law != "integrator" and not (lqg_s.read().data.any() or pred_s.read().data.any()):
+        lawstreams.publish(conf, *lawstreams.conf_laws(conf, n, lawstreams.loop_delay(conf)[0], order))
+        rt.log.info("law %s: no identified matrices in %s/%s: the conf's AR(1) model's written there",
+                    conf.control.law, lqg_s.name, pred_s.name)
     run.watch(cal.calgen, *law_streams)  # calgen first: `Runner.take_generation` keeps ctl[C_CAL] for it
     ctl = run.ctl
     w = work(n, dmshape, dmo.stream.header_words(), *law_args(conf))

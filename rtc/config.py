@@ -142,6 +142,9 @@ SCHEMA: dict[str, Any] = {
                                 "floor(readout_latency_frames) + 1)"),
         "predictor_order": Key("int", 1, 64, default=12, doc="predictive law: past frames per mode"),
         "law_ramp_frames": Key("int", 0, 100000, default=50, doc="frames a switch to lqg/predictive ramps over"),
+        "law_noise_rad": Key("float", 0.0, 10.0, default=0.01,
+                             doc="measurement noise RMS of the model ctrl starts lqg/predictive on when no "
+                                 "identified matrices are in the law streams (with disturb.tc_frames, amplitude_rad)"),
     },
     "calibration": {
         "amplitude_rad": Key("float", 1e-4, 2.0, doc="rad RMS per probe"),

@@ -64,7 +64,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
         node = data
         *parents, leaf = dotted.split(".")
         for k in parents:
-            node = node[k]
+            node = node.setdefault(k, {})  # a section the base conf leaves to its defaults
         node[leaf] = value
     tmp.mkdir(parents=True, exist_ok=True)
     path = tmp / f"{name}.yaml"

@@ -5,13 +5,18 @@
 control``, a re-fit on demand); ctrl compares the streams' frame counters with the last it
 loaded, as for ``{loop}_dmmodes``, and calls `rtc.control.laws.load_lqg` / `load_predictor`
 between frames: a re-fit never stops the loop.
+
+A ctrl started with ``control.law: lqg | predictive`` whose law streams hold no matrices yet
+writes `conf_laws` into them first (the conf's AR(1), ``disturb.tc_frames`` and
+``disturb.amplitude_rad`` on every controlled mode, with ``control.law_noise_rad`` of noise), so
+the conf alone gives a working law until an identification publishes better ones.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LQG_STREAM", "PRED_STREAM", "pack_lqg", "unpack_lqg", "publish", "loop_delay"]
+__all__ = ["LQG_STREAM", "PRED_STREAM", "pack_lqg", "unpack_lqg", "publish", "loop_delay", "conf_model", "conf_laws"]
 
 LQG_STREAM, PRED_STREAM = "lawlqg", "lawpred"
 
@@ -33,6 +38,23 @@ def loop_delay(conf) -> tuple[int, str]:
         if isinstance(d, int) and d >= 1:
             return d, f"{path} (loop_delay_frames)"
     return int(conf.loop.readout_latency_frames) + 1, "conf: floor(loop.readout_latency_frames) + 1"
+
+
+def conf_model(conf, n: int):
+    """The `rtc.control.ident.ARModel` a conf describes: disturb's AR(1) on ``n`` modes plus control.law_noise_rad."""
+    from rtc.control import ident
+
+    return ident.ARModel.ar1(conf.disturb.tc_frames, conf.disturb.amplitude_rad, conf.control.law_noise_rad, n)
+
+
+def conf_laws(conf, n: int, delay: int, order: int, seconds: float = 20.0):
+    """LQG matrices (A, K, G) and predictor weights (n, P, n) of `conf_model`: the Riccati solution, and the
+    least-squares predictor on ``seconds`` of a seeded series of that model (loop.seed)."""
+    from rtc.control import ident, loopsim
+
+    model = conf_model(conf, n)
+    x, v = loopsim.ar_series(model, int(seconds * conf.loop.rate_hz), [conf.loop.seed, 7])
+    return ident.lqg_gains(model, delay)[:3], ident.fit_predictor(x + v, delay, order)
 
 
 def pack_lqg(A: np.ndarray, K: np.ndarray, G: np.ndarray) -> np.ndarray:

@@ -79,24 +79,18 @@ def zero_db_crossing(f: np.ndarray, ratio: np.ndarray, fmin: float = 1.0) -> flo
     return float("nan")
 
 
-def _disturbance(conf: Section):
-    """Drive processes.disturb (started here if it is not running); returns (how, stop function)."""
+def drive(conf: Section, proc: str, values: dict) -> tuple[str, object]:
+    """Start the helper ``proc`` (processes.disturb, processes.aores) if it is not running, set its parameters
+    ``values`` and ``on``; returns (how, stop function: ``on`` false, and the process stopped if started here)."""
     from rtc.params import ParamBlock
     from rtc.runtime import runctl
 
     started = ()
-    if "disturb" not in runctl.loop_pids(conf):
-        started = tuple(runctl.start(conf, ("disturb",)))
-    pb = ParamBlock.open(conf.loop.name, "disturb")
-    n = conf.disturb.nmodes
-    if conf.disturb.basis != "zernike" or n < DIST_MODES:
-        raise ExperimentError(f"dynamic: disturb must drive >= {DIST_MODES} Zernikes (conf disturb.basis "
-                              f"{conf.disturb.basis!r}, nmodes {n})")
-    amp = np.zeros(n)
-    amp[:DIST_MODES] = AMPLITUDE_RAD
-    pb.set("tc_frames", TC_FRAMES)
-    pb.set("amplitude", amp)
-    pb.set("static", np.zeros(n))
+    if proc not in runctl.loop_pids(conf):
+        started = tuple(runctl.start(conf, (proc,)))
+    pb = ParamBlock.open(conf.loop.name, proc)
+    for k, v in values.items():
+        pb.set(k, v)
     pb.set("on", True)
 
     def stop():
@@ -104,7 +98,18 @@ def _disturbance(conf: Section):
         pb.close()
         if started:
             runctl.stop(conf, procs=started, quiet=True)
-    return "processes.disturb" + (" (started by the experiment)" if started else ""), stop
+    return f"processes.{proc}" + (" (started by the experiment)" if started else ""), stop
+
+
+def _disturbance(conf: Section):
+    """Drive processes.disturb with the paper's AR(1) (started here if it is not running); returns (how, stop)."""
+    n = conf.disturb.nmodes
+    if conf.disturb.basis != "zernike" or n < DIST_MODES:
+        raise ExperimentError(f"dynamic: disturb must drive >= {DIST_MODES} Zernikes (conf disturb.basis "
+                              f"{conf.disturb.basis!r}, nmodes {n})")
+    amp = np.zeros(n)
+    amp[:DIST_MODES] = AMPLITUDE_RAD
+    return drive(conf, "disturb", {"tc_frames": TC_FRAMES, "amplitude": amp, "static": np.zeros(n)})
 
 
 def _record(conf: Section, seconds: float) -> tuple[np.ndarray, int]:
