@@ -335,12 +335,17 @@ def plot(res: dict, path) -> None:
     labels = list(an["laws"])
     x = np.arange(len(labels))
     a1.bar(x, [an["laws"][k]["total_rad"] for k in labels], color="C0", alpha=0.7, label="measured")
-    a1.plot(x, [an["laws"][k]["model_total_rad"] for k in labels], "kd", label="model")
+    top = 1.6 * max(max(an["laws"][k]["total_rad"] for k in labels), an["bound_total_rad"])
+    models = np.array([an["laws"][k]["model_total_rad"] for k in labels])
+    a1.plot(x, np.minimum(models, 0.97 * top), "kd", label="model (value written: off the scale)")
+    for xi, m in zip(x, models):
+        if m > 0.97 * top:
+            a1.annotate(f"{m:.3g}", (xi, 0.97 * top), xytext=(4, -2), textcoords="offset points", fontsize=6)
     a1.axhline(an["bound_total_rad"], color="C3", ls="--", label="min-variance bound")
     a1.set_xticks(x, [k + ("*" if an["laws"][k]["how"] != "measured" else "") for k in labels], rotation=30,
                   fontsize=7)
     a1.set_ylabel("modeval RMS, all modes, rad")
-    a1.set_ylim(0.9 * an["bound_total_rad"], None)
+    a1.set_ylim(0.9 * min(an["bound_total_rad"], min(an["laws"][k]["total_rad"] for k in labels)), top)
     a1.set_title(f"{res['mode']}, {res.get('disturbance_kind', 'ar1')}: D = {res['delay_frames']} frames "
                  f"(* simulated); LQG on AR({res.get('ar_order', 1)})", fontsize=8)
     a1.legend(fontsize=7)
