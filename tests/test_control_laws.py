@@ -240,3 +240,24 @@ def test_kalman_and_riccati_do_not_depend_on_scipy_alone():
     Pn = A[0] @ Pf @ A[0].T + ident.ar_matrices(model)[1][0]
     np.testing.assert_allclose(Pn, P[0], rtol=1e-6, atol=1e-16)
     assert linalg.norm(P[0] - P[0].T) < 1e-15
+
+
+def test_conf_laws_are_the_conf_models_lqg_and_a_near_optimal_predictor(tmp_path):
+    """What ctrl writes at start on law lqg/predictive with empty law streams (`lawstreams.conf_laws`)."""
+    from looptools import make_conf
+
+    from rtc.control import lawstreams
+
+    conf = make_conf(tmp_path, overrides={"control.law": "lqg", "control.law_noise_rad": NOISE,
+                                          "disturb.tc_frames": TC, "disturb.amplitude_rad": AMP})
+    (A, K, G), coef = lawstreams.conf_laws(conf, 2, D, 8)
+    model = ident.ARModel.ar1(TC, AMP, NOISE, 2)
+    A0, K0, G0, _ = ident.lqg_gains(model, D)
+    assert np.allclose(A, A0) and np.allclose(K, K0) and np.allclose(G, G0)
+    for law, how in (("lqg", (A, K, G)), ("predictive", coef)):  # each near the bound on a fresh series
+        st = laws.make_law(2, D, order=8, law=law, ramp=0)
+        laws.load_lqg(st, A, K, G) if law == "lqg" else laws.load_predictor(st, how)
+        x, v = loopsim.ar_series(model, 30_000, seed=5)
+        run = loopsim.simulate(st, x, v)
+        var = np.mean(run.residual[1000:] ** 2, axis=0)
+        assert np.all(var < 1.15 * ident.min_variance(model, D)), (law, var, ident.min_variance(model, D))
