@@ -40,12 +40,19 @@ def test_analysis_measures_cross_talk_into_the_pair_mode():
 @pytest.mark.multiproc
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_the_loop_corrects_static_tilt_by_the_leaky_integrator_fraction(tmp_path):
+def test_the_loop_corrects_static_tilt_by_the_fraction_and_the_nonlinear_reconstructor_goes_further(tmp_path):
+    amps = static.QUICK_AMPLITUDES + (static.QUICK_BEYOND,)
+    quick = dict(modes=(2,), amplitudes=amps, settle_s=0.4, samples=10, sample_s=0.5, calib="synthetic")
     with running_loop(tmp_path) as conf:
-        res = static.run_static(conf, modes=(2,), amplitudes=static.QUICK_AMPLITUDES, settle_s=0.4,
-                                samples=10, sample_s=0.5, calib="synthetic")
-    m = res["per_mode"]["2"]
+        res = static.run_static(conf, **quick)
+        nl = static.run_static(conf, reconstructor="nonlinear", **quick)  # same loop, mvm switched live
     expected = expected_fraction(conf.control.gain, conf.control.leak)
+    m = res["per_mode"]["2"]
+    assert res["reconstructor"] == "linear"
     assert m["fraction"] == pytest.approx(expected, rel=0.02)
-    assert m["stable_range_rad"] == [min(static.QUICK_AMPLITUDES), max(static.QUICK_AMPLITUDES)]
+    assert m["stable_range_rad"] == [min(static.QUICK_AMPLITUDES), max(static.QUICK_AMPLITUDES)]  # +1.6 lost
     assert abs(m["crosstalk"]) < 0.05
+    n = nl["per_mode"]["2"]
+    assert nl["reconstructor"] == "nonlinear"
+    assert n["stable_range_rad"] == [min(amps), static.QUICK_BEYOND]
+    assert n["fraction"] == pytest.approx(m["fraction"], rel=0.01)  # the linear range's correction unchanged

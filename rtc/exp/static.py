@@ -9,6 +9,10 @@ the pair mode (tilt pair 2/3, astigmatism pair 5/6).
 
 A point is unstable if the watchdog opened the loop, or the mean correction is off the line
 y = f x by more than 25% of |x| + 0.05 rad.
+
+``--reconstructor linear|nonlinear|both`` selects mvm's reconstructor for the scan (its live
+parameter ``reconstructor``, `processes.mvm`); ``both`` runs the scan with each in turn on the
+same loop and draws them side by side. mvm's setting is restored afterwards.
 """
 
 from __future__ import annotations
@@ -33,10 +37,13 @@ from rtc.exp.common import (
     zero_channel,
 )
 
-__all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES"]
+__all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES", "RECONSTRUCTORS"]
 
 FULL_AMPLITUDES = tuple(np.round(np.linspace(-2.0, 2.0, 21), 3))
 QUICK_AMPLITUDES = (-0.3, -0.15, 0.15, 0.3)
+QUICK_BEYOND = 1.6  # rad: the quick comparison's point past the linear reconstructor's range (tilt: +1.0)
+RECONSTRUCTORS = {"linear": 0, "nonlinear": 1}  # mvm's parameter ``reconstructor``
+SWITCH_WAIT_S = 0.5  # mvm takes a parameter between frames, and sets a refused one back within this
 PAIRS = {2: 3, 3: 2, 5: 6, 6: 5}
 LINEAR_RAD = 0.5
 OFF_LINE = 0.25
@@ -69,9 +76,47 @@ def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray
     return {"mean": corr.mean(0), "std": corr.std(0), "residual_rad": float(np.mean(resid)), "tripped": tripped}
 
 
+class _Reconstructor:
+    """mvm's reconstructor set to ``name`` for the scan (checked: mvm refuses one it cannot build), then restored."""
+
+    def __init__(self, conf: Section, name: str):
+        from rtc.params import ParamBlock
+
+        if name not in RECONSTRUCTORS:
+            raise ExperimentError(f"static scan: reconstructor {name!r}; allowed: {', '.join(RECONSTRUCTORS)}")
+        self.name, self.want = name, RECONSTRUCTORS[name]
+        try:
+            self.mvm = ParamBlock.open(conf.loop.name, "mvm")
+        except Exception as exc:
+            raise ExperimentError(f"static scan: mvm of loop {conf.loop.name} is not running ({exc})") from None
+        self.before = int(self.mvm.get("reconstructor"))
+
+    def __enter__(self):
+        try:
+            self.mvm.set("reconstructor", self.want)
+            time.sleep(SWITCH_WAIT_S)
+            got = int(self.mvm.get("reconstructor"))
+        except BaseException:
+            self.__exit__()
+            raise
+        if got != self.want:
+            self.__exit__()
+            raise ExperimentError(f"static scan: mvm refused reconstructor = {self.want} ({self.name}); it is {got}: "
+                                  "see mvm's log (the nonlinear one needs the model cache, the conf's control basis "
+                                  "without svd_modes, an undispersed camera)")
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            self.mvm.set("reconstructor", self.before)
+        finally:
+            self.mvm.close()
+
+
 def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES, settle_s: float = 1.0,
-               samples: int = 20, sample_s: float = 2.0, calib: str = CALIB_DEFAULT) -> dict:
-    """Run the scan on the running loop of `conf`; return the raw points and the analysis."""
+               samples: int = 20, sample_s: float = 2.0, calib: str = CALIB_DEFAULT,
+               reconstructor: str = "linear") -> dict:
+    """Run the scan on the running loop of `conf` with mvm's ``reconstructor``; the raw points and the analysis."""
     from rtc import optics
     from rtc.control.inject import modal_surface
 
@@ -84,22 +129,25 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
     gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
     points = []
     try:
-        zero_channel(conf, 3)
-        for noll in modes:
-            for amp in amplitudes:
-                surf = modal_surface(basis, {noll: float(amp)}, first_index=2)
-                if np.abs(surf).max() > conf.optics.dm.stroke_um:
-                    points.append({"noll": noll, "amp": float(amp), "skipped": "beyond the DM stroke"})
-                    continue
-                p = scan_point(loop, conf, surf, basis, settle_s, samples, sample_s, model)
-                points.append({"noll": noll, "amp": float(amp), **p})
-                print(f"static: Noll {noll} {amp:+.2f} rad -> correction {p['mean'][noll - 2]:+.3f} "
-                      f"+- {p['std'][noll - 2]:.3f}{'  (watchdog)' if p['tripped'] else ''}", flush=True)
+        with _Reconstructor(conf, reconstructor):
+            zero_channel(conf, 3)
+            for noll in modes:
+                for amp in amplitudes:
+                    surf = modal_surface(basis, {noll: float(amp)}, first_index=2)
+                    if np.abs(surf).max() > conf.optics.dm.stroke_um:
+                        points.append({"noll": noll, "amp": float(amp), "skipped": "beyond the DM stroke"})
+                        continue
+                    p = scan_point(loop, conf, surf, basis, settle_s, samples, sample_s, model)
+                    points.append({"noll": noll, "amp": float(amp), **p})
+                    print(f"static ({reconstructor}): Noll {noll} {amp:+.2f} rad -> correction "
+                          f"{p['mean'][noll - 2]:+.3f} +- {p['std'][noll - 2]:.3f}"
+                          f"{'  (watchdog)' if p['tripped'] else ''}", flush=True)
     finally:
         zero_channel(conf, 2)
         loop.open_loop(zero=True)
         loop.close()
-    res = {"gain": gain, "leak": leak, "expected_fraction": expected_fraction(gain, leak),
+    res = {"reconstructor": reconstructor, "gain": gain, "leak": leak,
+           "expected_fraction": expected_fraction(gain, leak),
            **calibration_fields(cal), "modes": list(modes), "amplitudes": list(amplitudes),
            "settle_s": settle_s, "samples": samples, "sample_s": sample_s, "points": points}
     res.update(analyse(res))
@@ -147,40 +195,57 @@ def analyse(res: dict) -> dict:
 
 def plot(res: dict, path) -> None:
     """Correction vs injection per mode, the line y = f x, unstable points hatched."""
+    plot_runs({res.get("reconstructor", "linear"): res}, path)
+
+
+def plot_runs(runs: dict, path) -> None:
+    """`plot` of one or more scans (by reconstructor) side by side on the same axes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    modes = res["modes"]
+    first = next(iter(runs.values()))
+    modes = first["modes"]
     names = {2: "tilt (Z2)", 3: "tip (Z3)", 4: "defocus (Z4)", 5: "astig. (Z5)", 6: "astig. (Z6)"}
     fig, axes = plt.subplots(1, len(modes), figsize=(3.2 * len(modes), 3.4), sharey=True, squeeze=False)
-    frac = res["expected_fraction"]
+    frac = first["expected_fraction"]
+    many = len(runs) > 1
     for ax, noll in zip(axes[0], modes):
-        pts = [p for p in res["points"] if p["noll"] == noll and "skipped" not in p]
-        x = np.array([p["amp"] for p in pts])
-        y = np.array([p["mean"][noll - 2] for p in pts])
-        e = np.array([p["std"][noll - 2] for p in pts])
-        lim = max(2.0, float(np.abs(x).max(initial=0)))
+        lim = 2.0
+        for i, (label, res) in enumerate(runs.items()):
+            pts = [p for p in res["points"] if p["noll"] == noll and "skipped" not in p]
+            x = np.array([p["amp"] for p in pts])
+            y = np.array([p["mean"][noll - 2] for p in pts])
+            e = np.array([p["std"][noll - 2] for p in pts])
+            lim = max(lim, float(np.abs(x).max(initial=0)))
+            ax.errorbar(x + 0.03 * i * many, y, e, fmt="os"[i % 2], ms=3, color=f"C{i}",
+                        label=label if many else "measured")
+            if noll in PAIRS and len(pts) and PAIRS[noll] - 2 < len(pts[0]["mean"]):
+                yp = np.array([p["mean"][PAIRS[noll] - 2] for p in pts])
+                ax.plot(x, yp, "x+"[i % 2], ms=4, color=f"C{i + 2}", label=f"into Z{PAIRS[noll]}" +
+                        (f" ({label})" if many else ""))
+            for a in res["per_mode"][str(noll)]["unstable_amplitudes"]:
+                y0, y1 = (0.5 * i, 0.5 * (i + 1)) if many else (0.0, 1.0)
+                ax.axvspan(a - 0.1, a + 0.1, y0, y1, facecolor="none", hatch=("//", "\\\\")[i % 2],
+                           edgecolor=f"C{i}" if many else "0.6", lw=0, alpha=0.6)
         ax.plot([-lim, lim], [-frac * lim, frac * lim], "--", color="grey", label=f"y = {frac:.3f} x")
-        ax.errorbar(x, y, e, fmt="o", ms=3, label="measured")
-        if noll in PAIRS and len(pts) and PAIRS[noll] - 2 < len(pts[0]["mean"]):
-            yp = np.array([p["mean"][PAIRS[noll] - 2] for p in pts])
-            ax.plot(x, yp, "x", ms=4, color="C3", label=f"into Z{PAIRS[noll]}")
-        for a in res["per_mode"][str(noll)]["unstable_amplitudes"]:
-            ax.axvspan(a - 0.1, a + 0.1, facecolor="none", hatch="//", edgecolor="0.6", lw=0)
         ax.set_title(names.get(noll, f"Z{noll}"))
         ax.set_xlabel("injected, rad RMS")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("correction applied (sign flipped), rad RMS")
     axes[0][0].legend(fontsize=7, loc="upper left")
+    if many:
+        fig.suptitle("static scan, " + " vs ".join(runs) + " reconstructor (hatched: unstable; lower half "
+                     f"{list(runs)[0]}, upper half {list(runs)[-1]})", fontsize=9)
     fig.tight_layout()
-    save_figure(fig, path, res)
+    save_figure(fig, path, first)
     plt.close(fig)
 
 
 def summary(res: dict) -> str:
-    lines = [f"static scan: gain {res['gain']}, leak {res['leak']}: expected fraction {res['expected_fraction']:.4f}"]
+    lines = [f"static scan ({res.get('reconstructor', 'linear')} reconstructor): gain {res['gain']}, leak "
+             f"{res['leak']}: expected fraction {res['expected_fraction']:.4f}"]
     for noll, m in res["per_mode"].items():
         ct = f", cross-talk into Z{m['crosstalk_into']} {m['crosstalk']:+.3f}" if "crosstalk" in m else ""
         lines.append(f"  Z{noll}: fraction {m.get('fraction', float('nan')):.4f}, stable {m.get('stable_range_rad')}{ct}")
@@ -188,26 +253,39 @@ def summary(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    """``rtc exp static --conf FILE [--quick] [--calib stored|measured|synthetic|DIR]``."""
+    """``rtc exp static --conf FILE [--quick] [--calib ...] [--reconstructor linear|nonlinear|both]``."""
     import argparse
 
     from rtc import config
 
     ap = argparse.ArgumentParser(prog="rtc exp static", description=__doc__.splitlines()[0])
     ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="tilt only, 4 small amplitudes, short samples (tests)")
+    ap.add_argument("--quick", action="store_true", help="tilt only, 4 small amplitudes (and +1.6 rad when the "
+                    "nonlinear reconstructor is scanned), short samples (tests)")
+    ap.add_argument("--reconstructor", choices=(*RECONSTRUCTORS, "both"), default="linear",
+                    help="mvm's reconstructor for the scan; both: one scan with each, on the same loop")
+    ap.add_argument("--modes", type=int, nargs="+", default=None, help="Noll indices (default 2 3 4 5 6)")
     add_calib_option(ap)
     args = ap.parse_args(argv)
     conf = config.load(args.conf)
+    names = list(RECONSTRUCTORS) if args.reconstructor == "both" else [args.reconstructor]
     if args.quick:
-        res = run_static(conf, modes=(2,), amplitudes=QUICK_AMPLITUDES, settle_s=0.4, samples=10,
-                         sample_s=0.5, calib=args.calib)
+        amps = QUICK_AMPLITUDES + ((QUICK_BEYOND,) if "nonlinear" in names else ())
+        kw = dict(modes=tuple(args.modes or (2,)), amplitudes=amps, settle_s=0.4, samples=10, sample_s=0.5)
     else:
-        res = run_static(conf, calib=args.calib)
-    path = write_result(conf, "static", res)
-    plot(res, out_dir(conf, "static") / "static.png")
-    print(summary(res))
-    print(f"numbers in {path}, figure in {path.parent / 'static.png'}")
+        kw = dict(modes=tuple(args.modes or (2, 3, 4, 5, 6)))
+    runs = {}
+    calib = args.calib
+    for name in names:
+        runs[name] = run_static(conf, calib=calib, reconstructor=name, **kw)
+        calib = CALIB_DEFAULT if calib == "measured" else calib  # measured once, then the stored one
+    tag = "static" if names == ["linear"] else "static_" + "_".join(names)
+    folder = out_dir(conf, tag)
+    path = write_result(conf, tag, runs[names[0]] if len(names) == 1 else {"runs": runs})
+    plot_runs(runs, folder / "static.png")
+    for res in runs.values():
+        print(summary(res))
+    print(f"numbers in {path}, figure in {folder / 'static.png'}")
     return 0
 
 
