@@ -4,9 +4,11 @@ and the spectral channels, beside the monochromatic CameraKernel in the same run
     .venv/bin/python bench/bench_band.py [--conf FILE] [--frames N] [--json OUT]
 
 Prints median, p99 and max per frame (us, wall clock and thread CPU time) of: the monochromatic
-kernel; the band kernel over the conf's sub-bands with one DM state per frame; with two DM states
-per frame (the DM written once within the exposure, the exposure integration's usual case); and
-dispersed into as many channels as sub-bands. The DM changes every frame.
+kernel; the band kernel over the conf's sub-bands with one DM state per frame, on its general path
+(the full complex products, as before the symmetric path) and on its symmetric path (the default);
+with two DM states per frame (the DM written once within the exposure, the exposure integration's
+usual case: frame i integrates DM states i and i + 1, so the first is kept from the frame before);
+and dispersed into as many channels as sub-bands. The DM changes every frame.
 """
 
 from __future__ import annotations
@@ -47,7 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     band = broadband.load_band(conf, build=True, mono=mono)
     kern = optics.CameraKernel(mono, conf)
     cam = BandCamera(band, conf)
+    cam_g = BandCamera(band, conf, symmetric=False)
     cam_k = BandCamera(band, _dispersed(args.conf, band.nbands))
+    if not cam.symmetric:
+        print(f"the symmetric path is off: {cam.sym_reason}")
     surfaces = _surfaces(mono, args.frames + 1, conf.loop.seed)
 
     def two_states(s, out, _i=[0]):  # noqa: B006 (a counter kept across calls, on purpose)
@@ -57,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         cam.tweights[:2] = 0.5
         cam.render_states(2, out)
 
-    runs = {"mono kernel": (kern.render, kern), f"band {band.nbands}": (cam.render, cam),
+    runs = {"mono kernel": (kern.render, kern), f"band {band.nbands}, general path": (cam_g.render, cam_g),
+            f"band {band.nbands}": (cam.render, cam),
             f"band {band.nbands}, 2 DM states": (two_states, cam),
             f"band {band.nbands}, {band.nbands} channels": (cam_k.render, cam_k)}
     outs = {name: np.empty(c.shape, c.dtype) for name, (_, c) in runs.items()}

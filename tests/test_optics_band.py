@@ -38,7 +38,7 @@ def test_one_band_at_the_centre_is_todays_model(optics_model, mono_band):
 
 def test_the_band_kernel_renders_todays_frames_in_the_monochromatic_limit(optics_model, mono_band):
     c, b1 = mono_band
-    ck, bc = optics.CameraKernel(optics_model, c), BandCamera(b1, c)
+    ck, bc = optics.CameraKernel(optics_model, c), BandCamera(b1, c, symmetric=False)
     rng = np.random.default_rng(4)
     a, b = np.empty(ck.shape, np.float32), np.empty(ck.shape, np.float32)
     for _ in range(3):  # noise included: same generator, same order
@@ -46,6 +46,43 @@ def test_the_band_kernel_renders_todays_frames_in_the_monochromatic_limit(optics
         ck.render(s, a)
         bc.render(s, b)
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_symmetric_path_renders_the_general_paths_fluxes(band, optics_model):
+    """The paired half-pupil products (LP modes real, even or odd) give the full complex product's fluxes."""
+    c = conf_with(**{"detector.noise": False})
+    fast, full = BandCamera(band, c), BandCamera(band, c, symmetric=False)
+    assert fast.symmetric and not full.symmetric, fast.sym_reason
+    z = optics.modes.zernike(optics_model, 20)
+    rng = np.random.default_rng(9)
+    out = np.empty(fast.shape, fast.dtype)
+    for amp in (0.05, 2.0):  # rad RMS, in and far past the linear range
+        s = np.tensordot(amp * rng.standard_normal(20) / np.sqrt(20), z, axes=1).astype(np.float32)
+        fast.render(s, out)
+        full.render(s, out)
+        np.testing.assert_allclose(fast.spot_flux, full.spot_flux, rtol=1e-4, atol=1e-4 * full.spot_flux.max())
+
+
+def test_the_state_memo_gives_the_same_frames_as_computing_again(band, optics_model):
+    """An exposure's state kept from the frame before (`Memo`) gives the photons a fresh render gives."""
+    c = conf_with(**{"detector.noise": False})
+    a, b = BandCamera(band, c), BandCamera(band, c)
+    rng = np.random.default_rng(10)
+    s = [(0.1 * rng.standard_normal(optics_model.dm_shape)).astype(np.float32) for _ in range(3)]
+    out = np.empty(a.shape, a.dtype)
+    for i in range(2):  # frames (s0, s1) then (s1, s2): a keeps s1, b forgets before each frame
+        for cam in (a, b):
+            cam.band.memo.valid[:] = 0 if cam is b else cam.band.memo.valid
+            cam.surfaces[:2] = s[i:i + 2]
+            cam.tweights[:2] = (0.25, 0.75)
+            cam.render_states(2, out)
+        np.testing.assert_array_equal(a.spot_flux, b.spot_flux)
+    a.set_transfer(band._u0 @ np.diag(np.exp(0.1j * np.arange(19))))  # a new lantern forgets the kept states
+    a.render(s[2], out)
+    b.set_transfer(a.model._u0)
+    b.render(s[2], out)
+    np.testing.assert_array_equal(a.spot_flux, b.spot_flux)
+    b.set_transfer(band.mono.transfer)
 
 
 def test_power_is_conserved_in_every_band(band):
