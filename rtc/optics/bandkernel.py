@@ -20,7 +20,10 @@ in the focal plane with parity (-1)^l, so its back-propagation to a centrally sy
 L_bj(x) = e^{i theta_bj} R_bj(x), R real and R(-x) = +-R(x). Pairing each pupil pixel with its
 mirror, the LP amplitudes are c_bj = e^{i theta_bj} sum_{x in half} R_bj(x) (E_b(x) +- E_b(-x)),
 E_b = exp(i s_b phi): per sub-band 19 real rows of npup / 2 against two real vectors, a quarter
-of the complex product's arithmetic and bytes, then a = (U_b diag(e^{i theta_b})) c (19 x 19).
+of the complex product's arithmetic, then a = (U_b diag(e^{i theta_b})) c (19 x 19). The rows are
+held as 16-bit integers scaled by their largest value (1.1 MB for five sub-bands, an eighth of the
+general path's float32 complex matrices, so they stay in the 2 MB L2 cache; rounding moves the
+fluxes by < 1e-6).
 Exact up to the model's own departure from the symmetry (hcipy's sampled modes: at most 4e-4 of
 the band's matrix norm, in weakly coupled modes near cutoff; `SYM_TOL` refuses more: the fluxes
 then agree with the general path to 3e-5); cut-off modes (zero rows) are skipped. A lantern off
@@ -73,7 +76,8 @@ class Sym(NamedTuple):
 
     on: np.ndarray        # int64 (1,): 1 to use it
     index: np.ndarray     # int64 (npup,): pupil pixels, the half then their mirrors in the same order
-    rows: np.ndarray      # float32 (K, nmodes, h): R_bj on the half pupil
+    rows: np.ndarray      # int16 (K, nmodes, h): R_bj on the half pupil, in units of rscale (16-bit: half the bytes)
+    rscale: np.ndarray    # float32 (K, nmodes): R_bj's largest |value| / 32767
     parity: np.ndarray    # int64 (K, nmodes): +1 even, -1 odd, 0 cut off (skipped)
     qr: np.ndarray        # float32 (K, nports, nmodes): Re U_b diag(e^{i theta_b})
     qi: np.ndarray        # float32 (K, nports, nmodes): Im
@@ -129,7 +133,7 @@ def _sincos_pairs(buf, s, h, ep, em):
 
 
 @nb.njit(nogil=True, cache=True, fastmath=True)
-def _half_rows(rows, parity, ep, em, c):
+def _half_rows(rows, rscale, parity, ep, em, c):
     """c_j = sum_x R_j(x) (E(x) +- E(-x)) for the guided modes (parity 0: zero)."""
     for m in range(rows.shape[0]):
         p = parity[m]
@@ -141,10 +145,11 @@ def _half_rows(rows, parity, ep, em, c):
         re = np.float32(0.0)
         im = np.float32(0.0)
         for j in range(rows.shape[1]):
-            re += rows[m, j] * v[0, j]
-            im += rows[m, j] * v[1, j]
-        c[m, 0] = re
-        c[m, 1] = im
+            r = np.float32(rows[m, j])
+            re += r * v[0, j]
+            im += r * v[1, j]
+        c[m, 0] = re * rscale[m]
+        c[m, 1] = im * rscale[m]
 
 
 @nb.njit(nogil=True, cache=True)
@@ -157,7 +162,7 @@ def _intensities_sym(surface, pup, cam, band, unit):
     nports = cam.amps.shape[0]
     for b in range(band.scales.size):
         _sincos_pairs(cam.buf, band.scales[b], h, sy.ep, sy.em)
-        _half_rows(sy.rows[b], sy.parity[b], sy.ep, sy.em, sy.c)
+        _half_rows(sy.rows[b], sy.rscale[b], sy.parity[b], sy.ep, sy.em, sy.c)
         qr, qi, c = sy.qr[b], sy.qi[b], sy.c
         for k in range(nports):
             ar = np.float32(0.0)
@@ -202,9 +207,11 @@ def band_render(surfaces, tweights, nstates, pup, cam, band, spot_flux, out):
 
 @nb.njit(nogil=True, cache=True)
 def _same(a, b):
-    for j in range(a.size):
-        if a[j] != b[j]:
-            return False
+    """Two 2-D arrays equal, element by element."""
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
     return True
 
 
@@ -216,12 +223,11 @@ def _state_intensities(surface, pup, cam, band):
     frame before when the DM is written once per frame, so consecutive frames share it.
     """
     m = band.memo
-    s = surface.ravel()
     has_pup = pup.size == cam.phase.size
     for c in range(m.valid.size):
-        if m.valid[c] == 0 or (m.valid[c] == 2) != has_pup or not _same(m.surfs[c].ravel(), s):
+        if m.valid[c] == 0 or (m.valid[c] == 2) != has_pup or not _same(m.surfs[c], surface):
             continue
-        if has_pup and not _same(m.pups[c].ravel(), pup.ravel()):
+        if has_pup and not _same(m.pups[c], pup):
             continue
         return m.unit[c]
     c = m.next[0]
@@ -276,7 +282,8 @@ def exposure_weights(write_times_ns: np.ndarray, t_start_ns: int, t_end_ns: int,
 
 def _off_sym(nbands: int, nports: int) -> Sym:
     z = np.zeros
-    return Sym(z(1, np.int64), z(0, np.int64), z((nbands, 0, 0), np.float32), z((nbands, 0), np.int64),
+    return Sym(z(1, np.int64), z(0, np.int64), z((nbands, 0, 0), np.int16), z((nbands, 0), np.float32),
+               z((nbands, 0), np.int64),
                z((nbands, nports, 0), np.float32), z((nbands, nports, 0), np.float32), z((2, 0), np.float32),
                z((2, 0), np.float32), z((0, 2), np.float32))
 
@@ -358,7 +365,10 @@ class BandCamera:
         else:
             index, rows, parity, self._theta = form
             h, e = rows.shape[2], np.empty
-            sym = Sym(np.ones(1, np.int64), index, rows, parity, e((k, nports, rows.shape[1]), np.float32),
+            big = np.abs(rows).max(axis=2)
+            rscale = (np.where(big > 0, big, 1.0) / 32767).astype(np.float32)
+            rows_q = np.rint(rows / rscale[..., None]).astype(np.int16)
+            sym = Sym(np.ones(1, np.int64), index, rows_q, rscale, parity, e((k, nports, rows.shape[1]), np.float32),
                       e((k, nports, rows.shape[1]), np.float32), e((2, h), np.float32), e((2, h), np.float32),
                       e((rows.shape[1], 2), np.float32))
             mat = (k, nports, 0)  # the general path's matrices are not kept
