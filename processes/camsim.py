@@ -18,6 +18,15 @@ bit for bit for the same seed and DM input.
 An extra pupil-plane phase, when ``{loop}_pupphase`` exists (first-stage AO residuals, finer than
 the DM: `processes.aores`), is sampled with the DM and added to its phase in the kernel.
 
+The camera is ``optics.camera`` (`rtc.optics.bandkernel.make_camera`): ``mono``, the monochromatic
+kernel; ``band``, the band camera (the sub-bands of ``optics.band_um``, the spectral channels of
+``optics.detector.spectral_channels``), which also integrates the exposure: with
+``optics.exposure_samples`` S > 1 the DM is sampled S times per frame, a period / S apart, the
+last at the frame's sample (so the exposure is the frame period before it), and the frame sums
+the S states with equal shares (identical ones merged, the last state's photons kept for the next
+frame). A sub-sample waits for a render in progress (it is late by at most one render); the extra
+pupil phase is sampled once per frame, with the last DM sample.
+
 Parameters (rate, latency, source, drift) are taken when the parameter block's version moves; a
 new rate or drift restarts the grid.
 """
@@ -52,6 +61,7 @@ from rtc.fast.core import (
 )
 from rtc.fast.driver import Runner
 from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, stop_pending
+from rtc.optics.bandkernel import Band, band_render, make_camera, merge_states, stand_in_band
 from rtc.optics.drift import drifted_transfer
 from rtc.optics.kernel import NO_PHASE, Camera, render
 from rtc.params import Param
@@ -82,6 +92,9 @@ C_NREND = C_USER + 5       # of the queued frames, how many are rendered (the ol
 C_K = C_USER + 6           # samples since the start (the flux extra every 100)
 C_NRT = C_USER + 7         # renders timed so far (index into the render-time ring)
 C_PUP = C_USER + 8         # 1: a pupil-phase stream is attached (sampled with the DM)
+C_SUB = C_USER + 9         # ns between two DM sub-samples of an exposure (period / exposure_samples)
+C_TSUB = C_USER + 10       # ns, next sub-sample deadline
+C_ISUB = C_USER + 11       # DM states taken so far of the frame being exposed
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -93,8 +106,8 @@ _sched_yield = types.ExternalFunction("sched_yield", types.int32())
 class Ring(NamedTuple):
     """The frames camsim holds between their DM sample and their release."""
 
-    surfs: np.ndarray       # float32 (nb, A, A): the DM sample of each queued frame
-    surfs_flat: np.ndarray  # (nb, A * A) view
+    surfs: np.ndarray       # float32 (nb, S, A, A): the S DM samples of each queued frame's exposure
+    surfs_flat: np.ndarray  # (nb, S, A * A) view
     bufs: np.ndarray        # (nb, H, W) of the detector dtype: its frame
     bufs_flat: np.ndarray   # (nb, H * W) view
     rel_t: np.ndarray       # int64 (nb,): release time, ns
@@ -110,8 +123,21 @@ class Render(NamedTuple):
     """The camera kernel's bundle and what a render takes besides."""
 
     cam: Camera
-    port_flux: np.ndarray  # float64 (nports,): photons of the last frame rendered
-    pv: np.ndarray         # float64 (2,): source on (0/1), photons per |a|^2
+    port_flux: np.ndarray  # float64 (spots,): photons of the last frame rendered
+    pv: np.ndarray         # float64 (2,): source on (0/1), photons per |a|^2 (mono)
+    kind: np.ndarray       # int64 (1,): 0 mono (`render`), 1 band (`band_render`)
+    band: Band             # the band camera's sub-bands (a stand-in for mono)
+    band_off: Band         # the same with the source off
+    tw: np.ndarray         # float64 (S,): the exposure's shares, scratch
+
+
+def render_bundle(kern) -> Render:
+    """camsim's `Render` of a `CameraKernel` or a `BandCamera`."""
+    if hasattr(kern, "band"):
+        return Render(kern.camera, kern.spot_flux, np.zeros(2), np.ones(1, np.int64), kern.band, kern._off,
+                      np.zeros(kern.samples))
+    stand_in = stand_in_band(kern.model.nports, kern.model.dm_shape, kern.camera.phase.shape)
+    return Render(kern.camera, kern.port_flux, np.zeros(2), np.zeros(1, np.int64), stand_in, stand_in, np.zeros(1))
 
 
 def ring_size(latency_max: float) -> int:
@@ -119,11 +145,11 @@ def ring_size(latency_max: float) -> int:
     return int(math.ceil(latency_max)) + 2
 
 
-def ring(nb: int, dm_shape, shape, dtype, phase_shape) -> Ring:
-    surfs = np.zeros((nb, *dm_shape), np.float32)
+def ring(nb: int, dm_shape, shape, dtype, phase_shape, samples: int = 1) -> Ring:
+    surfs = np.zeros((nb, samples, *dm_shape), np.float32)
     bufs = np.zeros((nb, *shape), dtype)
     pups = np.zeros((nb, *phase_shape), np.float32)
-    return Ring(surfs, surfs.reshape(nb, -1), bufs, bufs.reshape(nb, -1), np.zeros(nb, np.int64),
+    return Ring(surfs, surfs.reshape(nb, samples, -1), bufs, bufs.reshape(nb, -1), np.zeros(nb, np.int64),
                 np.zeros(RENDER_WINDOW, np.int64), pups, pups.reshape(nb, -1), np.zeros(nb, np.int64),
                 np.zeros(STAMP_WORDS, np.int64), NO_PHASE)
 
@@ -142,7 +168,15 @@ def render_next(ctl, rg, rd, ts):
     j = (ctl[C_HEAD] + ctl[C_NREND]) % rg.bufs.shape[0]
     t0 = now_ns(ts)
     pup = rg.pups[j] if rg.use_pup[j] != 0 else rg.no_pup
-    render(rg.surfs[j], pup, rd.cam, rd.pv[0] * rd.pv[1], rd.port_flux, rg.bufs[j])
+    if rd.kind[0] == 0:
+        render(rg.surfs[j, 0], pup, rd.cam, rd.pv[0] * rd.pv[1], rd.port_flux, rg.bufs[j])
+    else:
+        ns = rg.surfs.shape[1]
+        for i in range(ns):
+            rd.tw[i] = 1.0 / ns
+        n = merge_states(rg.surfs[j], rd.tw, ns)
+        band_render(rg.surfs[j], rd.tw, n, pup, rd.cam, rd.band if rd.pv[0] != 0.0 else rd.band_off, rd.port_flux,
+                    rg.bufs[j])
     ctl[C_NREND] += 1
     rg.rtimes[ctl[C_NRT] % rg.rtimes.size] = now_ns(ts) - t0
     ctl[C_NRT] += 1
@@ -174,6 +208,7 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
     if ctl[core.C_DRY] != 0:
         return R_DRY
     nb = rg.bufs.shape[0]
+    nsub = rg.surfs.shape[1]
     out = outs[0]
     while True:
         r = core.checks(drv, outs, cals)
@@ -191,13 +226,24 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             drv.ex[X.late_us] = (now - rg.rel_t[head]) * 1e-3
             continue
         t_next = ctl[C_TNEXT]
+        if nsub > 1 and ctl[C_ISUB] < nsub - 1 and now >= ctl[C_TSUB] and now < t_next and count < nb:
+            # a DM sub-sample of the exposure (a torn read is skipped: the frame's sample fills in)
+            if core.read_in(drv, dm, rg.surfs_flat[(head + count) % nb, ctl[C_ISUB]], rg.pstamp):
+                ctl[C_ISUB] += 1
+            ctl[C_TSUB] += ctl[C_SUB]
+            continue
         if now >= t_next and count < nb:  # a DM sample is due (a full ring releases its oldest first)
             period = ctl[C_PERIOD]
             late = (now - t_next) // period  # whole periods overslept: frames the bench lost
             t_next += late * period
             tail = (head + count) % nb
-            if not core.read_in(drv, dm, rg.surfs_flat[tail], ctl[C_STAMP:C_STAMP_END]):
+            i0 = min(ctl[C_ISUB], nsub - 1)
+            if not core.read_in(drv, dm, rg.surfs_flat[tail, i0], ctl[C_STAMP:C_STAMP_END]):
                 return R_TORN
+            for i in range(i0 + 1, nsub):  # sub-samples not taken (late or torn): this sample's state
+                rg.surfs_flat[tail, i, :] = rg.surfs_flat[tail, i0]
+            ctl[C_ISUB] = 0
+            ctl[C_TSUB] = t_next + period - (nsub - 1) * ctl[C_SUB]
             rg.use_pup[tail] = 0
             if ctl[C_PUP] != 0 and read_frame(pup.hdr, pup.pay, rg.pups_flat[tail], rg.pstamp):
                 rg.use_pup[tail] = 1
@@ -221,6 +267,8 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             continue
         # sleep to whichever comes first: the next DM sample or the next release
         t_wake = t_next if count == 0 or t_next <= rg.rel_t[head] else rg.rel_t[head]
+        if nsub > 1 and ctl[C_ISUB] < nsub - 1 and count < nb:
+            t_wake = min(t_wake, ctl[C_TSUB])
         sleep_until(min(t_wake, now + MAX_SLEEP_NS), drv.ts)
         if stop_pending(drv.sigset, ctl[core.C_SIGMASK]):
             return R_STOP
@@ -228,19 +276,24 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
 
 def warm(conf) -> None:
     """Compile `cam_loop` for ``conf``'s model and frame dtype on stand-in bundles (`rtc.fast.warm`)."""
-    kern = optics.CameraKernel(optics.load_model(conf), conf)
-    rg = ring(2, kern.model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
+    kern = make_camera(conf, optics.load_model(conf))
+    dm_shape = kern.camera.bt.shape[0], kern.camera.bt.shape[0]
+    rg = ring(2, dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape, exposure_samples(conf))
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
-    dm = stand_in_in(kern.model.dm_shape, np.float32)
+    dm = stand_in_in(dm_shape, np.float32)
     pup = stand_in_in(kern.camera.phase.shape, np.float32)
     cals = (dm.hdr,)
     if edges.dm_isio(conf):
-        dm = IsioIn(stand_in_isio(kern.model.dm_shape, np.float32), dm.buf)
+        dm = IsioIn(stand_in_isio(dm_shape, np.float32), dm.buf)
     out = stand_in_out(kern.shape, kern.dtype) if edges.camera_isio(conf) is None else \
         IsioOut(stand_in_isio(kern.shape, kern.dtype))
-    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, pup, (out,), cals, rg,
-                    Render(kern.camera, kern.port_flux, np.zeros(2))) == R_DRY
+    assert cam_loop(stand_in_drv(ctl, len(EXTRAS)), dm, pup, (out,), cals, rg, render_bundle(kern)) == R_DRY
+
+
+def exposure_samples(conf) -> int:
+    """DM samples per exposure: ``optics.exposure_samples`` for the band camera, 1 for the mono one."""
+    return int(conf.optics.exposure_samples) if conf.optics.camera == "band" else 1
 
 
 def main(argv=None) -> int:
@@ -249,7 +302,7 @@ def main(argv=None) -> int:
                    description=__doc__.splitlines()[0])
     conf, log = rt.conf, rt.log
     model = optics.load_model(conf)
-    kern = optics.CameraKernel(model, conf)
+    kern = make_camera(conf, model)
     kern.warmup()
     if edges.dm_isio(conf):  # the DM map as a DM driver sees it (conf/cacao.yaml)
         dm_s = edges.open_or_create_isio(conf, dm_output(conf), model.dm_shape, np.float32)
@@ -262,12 +315,17 @@ def main(argv=None) -> int:
         out = edges.create_isio(conf, cam, kern.shape, kern.dtype)
     log.info("model: coupling %.3f, %d ports, frame %s %s", model.coupling_efficiency, model.nports, kern.shape,
              kern.dtype)
+    if conf.optics.camera == "band":
+        log.info("band camera: %d sub-bands %s um, %d spectral channels, %d DM samples per exposure, %s path",
+                 kern.model.nbands, list(kern.model.wavelengths_um), kern.channels, kern.samples,
+                 "symmetric" if kern.symmetric else f"general ({kern.sym_reason})")
     run = Runner(rt, None, [out], timeout=MAX_SLEEP_NS * 1e-9)
     ctl = run.ctl
-    rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape)
-    rd = Render(kern.camera, kern.port_flux, np.zeros(2))
-    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0]) if not edges.dm_isio(conf) else \
-        IsioIn(dm_s.view, rg.surfs_flat[0])
+    nsub = exposure_samples(conf)
+    rg = ring(ring_size(LATENCY_MAX), model.dm_shape, kern.shape, kern.dtype, kern.camera.phase.shape, nsub)
+    rd = render_bundle(kern)
+    dm = In(dm_s.header_words(), dm_s.payload_flat(), rg.surfs_flat[0, 0]) if not edges.dm_isio(conf) else \
+        IsioIn(dm_s.view, rg.surfs_flat[0, 0])
     pup_name, pup_shape = stream_name(conf, "pupphase"), kern.camera.phase.shape
     extra = {"stream": None, "bundle": stand_in_in(pup_shape, np.float32)}
 
@@ -296,6 +354,11 @@ def main(argv=None) -> int:
     u0 = model.transfer.copy()
     state = {"period": 0, "drift": 0.0}
 
+    def restart_grid():  # the next sample one period from now, its exposure's sub-samples before it
+        ctl[C_TNEXT] = time.monotonic_ns() + ctl[C_PERIOD]
+        ctl[C_TSUB] = ctl[C_TNEXT] - (nsub - 1) * ctl[C_SUB]
+        ctl[C_ISUB] = 0
+
     def load_params() -> None:
         ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
         p = rt.params.values()
@@ -303,14 +366,15 @@ def main(argv=None) -> int:
         if period != state["period"]:
             state["period"] = period
             ctl[C_PERIOD] = period
-            ctl[C_TNEXT] = time.monotonic_ns() + period
+            ctl[C_SUB] = period // nsub
+            restart_grid()
             ctl[C_HEAD] = ctl[C_COUNT] = ctl[C_NREND] = 0  # frames of the old rate are dropped
         if p.drift_days != state["drift"]:
             state["drift"] = p.drift_days
             kern.set_transfer(drifted_transfer(u0, conf.optics.lantern.drift_per_day, p.drift_days, conf.loop.seed))
             log.info("lantern drifted to %.3f days", p.drift_days)
-            ctl[C_TNEXT] = time.monotonic_ns() + period  # the change took several periods: restart the grid
-        rd.pv[:] = (float(bool(p.source)), kern.scale)
+            restart_grid()  # the change took several periods
+        rd.pv[:] = (float(bool(p.source)), getattr(kern, "scale", 0.0))
         ctl[C_LAT] = int(p.latency_frames * period)
 
     def torn():  # the DM's writer stayed mid-write: this sample is skipped, the next period tries again

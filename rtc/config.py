@@ -79,6 +79,9 @@ SCHEMA: dict[str, Any] = {
         "band_weights": Key("list[float]", 0.0, 1e6, doc="relative photon weight of each sub-band (normalised)",
                             default=(1.0, 1.0, 1.0, 1.0, 1.0)),
         "exposure_samples": Key("int", 1, 64, doc="DM samples integrated within one camera exposure", default=1),
+        "camera": Key("str", choices=("mono", "band"), default="mono",
+                      doc="camsim's camera: mono (CameraKernel at wavelength_um) or band (BandCamera: band_um, "
+                          "exposure_samples, detector.spectral_channels; rtc.optics.bandkernel)"),
         "pupil_samples": Key("int", 32, 512, doc="pupil samples across the diameter"),
         "pupil_diameter_m": Key("float", 0.01, 50.0, doc="m"),
         "dm": {

@@ -40,8 +40,8 @@ import numpy as np
 from rtc.optics import detector
 from rtc.optics.kernel import _INV_TWO_PI, _TWO_PI, _TWO_PI_LO, DET_NOISE, NO_PHASE, _frame, _gather, _ports, _sincos
 
-__all__ = ["BandCamera", "Band", "merge_states", "exposure_weights", "band_render", "MAX_STATES", "symmetric_form",
-           "SYM_TOL"]
+__all__ = ["BandCamera", "make_camera", "stand_in_band", "Band", "merge_states", "exposure_weights", "band_render",
+           "MAX_STATES", "symmetric_form", "SYM_TOL"]
 
 MAX_STATES = 64  # DM states one exposure can integrate (conf optics.exposure_samples is at most this)
 MEMO_STATES = 2  # DM states whose intensities are kept (an exposure's first is often the frame before's last)
@@ -429,3 +429,32 @@ class BandCamera:
         state = self.camera.state.copy()
         self.render(np.zeros(self.model.dm_shape, np.float32), np.empty(self.shape, self.dtype))
         self.camera.state[...] = state
+
+
+def make_camera(conf: Any, model: Any):
+    """The camera of ``conf`` (``optics.camera``): `CameraKernel` (mono) or `BandCamera` (band) of the model.
+
+    The band model comes from its cache (`rtc model build --band`). Raises ValueError naming the key
+    when the conf asks the monochromatic camera for what only the band camera does.
+    """
+    from rtc.optics import broadband
+    from rtc.optics.kernel import CameraKernel
+
+    o = conf.optics
+    if o.camera == "mono":
+        for key, value in (("exposure_samples", o.exposure_samples), ("detector.spectral_channels",
+                                                                       o.detector.spectral_channels)):
+            if int(value) != 1:
+                raise ValueError(f"optics.{key} = {value} needs the band camera: set optics.camera: band "
+                                 "(the mono camera samples one DM state and one channel per port)")
+        return CameraKernel(model, conf)
+    return BandCamera(broadband.load_band(conf, mono=model), conf)
+
+
+def stand_in_band(nports: int, dm_shape: tuple, phase_shape: tuple) -> Band:
+    """A `Band` of size-0 arrays with the real one's types (a mono camera's bundles carry it, unused)."""
+    z = np.zeros
+    memo = Memo(z((0, *dm_shape), np.float32), z((0, *phase_shape), np.float32), z(0, np.int64),
+                z((0, 0, nports)), z(1, np.int64))
+    return Band(z(0, np.float32), z((0, nports, 0), np.float32), z((0, nports, 0), np.float32), z(0, np.float32),
+                z(0), z(0, np.int64), _off_sym(0, nports), memo)

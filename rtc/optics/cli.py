@@ -20,7 +20,8 @@ def _build(args: argparse.Namespace) -> int:
 
     conf = config.load(args.conf)
     path = cache_path(conf, args.cache_dir)
-    if path.is_file() and not args.force and not args.band:
+    with_band = args.band or conf.optics.camera == "band"  # camsim's band camera needs it
+    if path.is_file() and not args.force and not with_band:
         try:
             model = load_model(conf, cache_dir=args.cache_dir)
             print(f"up to date: {path}  ({model})")
@@ -35,7 +36,7 @@ def _build(args: argparse.Namespace) -> int:
           f"{m['v_interval'][1]:.3f}), core radius {m['core_radius_um']:.2f} um = "
           f"{m['core_radius_um'] / m['lambda_over_d_um']:.2f} lambda/D at F/{m['f_number']:g}")
     print(f"  flat-wavefront coupling efficiency: {model.coupling_efficiency:.4f}")
-    if args.band:
+    if with_band:
         from rtc.optics import broadband
 
         t1 = time.perf_counter()
@@ -58,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
     b.add_argument("--json", action="store_true", help="also print the model's parameters as JSON")
     b.add_argument("--band", action="store_true",
-                   help="also build the band model (optics.band_um, rtc.optics.broadband)")
+                   help="also build the band model (optics.band_um, rtc.optics.broadband; "
+                        "always when optics.camera is band)")
     b.set_defaults(func=_build)
     f = sub.add_parser("figures", help="draw the figures of docs/model.md and print its numbers")
     f.add_argument("--conf", default=None, help="loop conf (default conf/plwfs.yaml)")
