@@ -55,10 +55,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"the symmetric path is off: {cam.sym_reason}")
     surfaces = _surfaces(mono, args.frames + 1, conf.loop.seed)
 
-    def two_states(s, out, _i=[0]):  # noqa: B006 (a counter kept across calls, on purpose)
-        cam.surfaces[0] = s
-        cam.surfaces[1] = surfaces[(_i[0] + 1) % len(surfaces)]
-        _i[0] += 1
+    def two_states(s, out, _prev=[surfaces[-1]]):  # noqa: B006 (the frame before's DM, kept across calls)
+        cam.surfaces[0] = _prev[0]  # the DM written once within the exposure: before, then s
+        cam.surfaces[1] = s
+        _prev[0] = s
         cam.tweights[:2] = 0.5
         cam.render_states(2, out)
 
