@@ -241,3 +241,11 @@ def test_band_cache_key_follows_the_band():
     assert broadband.band_key(conf_with(**{"detector.flux_photons": 10.0})) == k0
     with pytest.raises(ValueError, match="band_weights"):
         broadband.band_of(conf_with(band_weights=[1.0, 2.0]))
+
+
+def test_the_mono_camera_refuses_what_only_the_band_camera_does(optics_model):
+    from rtc.optics.bandkernel import make_camera
+
+    with pytest.raises(ValueError, match=r"optics.exposure_samples = 4 needs the band camera"):
+        make_camera(conf_with(exposure_samples=4), optics_model)
+    assert isinstance(make_camera(conf_with(), optics_model), optics.CameraKernel)
