@@ -400,9 +400,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    # run the importable module's main, so that the bundles' classes (Ring, Render) are processes.camsim's:
-    # numba's cache pickles the classes of __main__ by value, and never found cam_loop again (a compile at
-    # every start, minutes on a loaded machine)
-    from processes import camsim as _importable
-
-    raise SystemExit(run_main(_importable.main, "camsim"))
+    raise SystemExit(run_main(main, "camsim"))

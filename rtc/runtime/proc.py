@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import gc
+import importlib
 import logging
 import os
 import signal
@@ -332,7 +333,15 @@ class RTProcess:
 
 
 def run_main(body, name: str) -> int:
-    """Run a process body, turning expected errors into one log line and exit code 2."""
+    """Run a process body, turning expected errors into one log line and exit code 2.
+
+    Run as ``python -m processes.NAME``, the body is taken from the importable module
+    ``processes.NAME`` instead of ``__main__``: numba's cache pickles the classes of ``__main__``
+    (a loop's bundles) by value and never finds the compiled loop again, so every start compiled
+    it anew (seconds; minutes on a loaded machine).
+    """
+    if getattr(body, "__module__", None) == "__main__":
+        body = getattr(importlib.import_module(f"processes.{name}"), body.__name__)
     try:
         return body() or 0
     except RTCError as exc:  # ConfigError, CalibrationError, ...
