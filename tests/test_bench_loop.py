@@ -112,7 +112,9 @@ def test_the_recorder_keeps_the_stamps_of_imagestreamio_streams_on_the_project_c
     assert arr["dm"].shape[0] >= 25  # a loaded machine may wake the recorder late, not that late
     for src, wt, st in arr["dm"]:
         # the camera frame's time, on the project clock (each side converts CLOCK_TAI: within a few us)
-        assert abs(st - t_cam[src]) < 100_000 and 0.5e6 < wt - st < 1e9
+        # (and the DM frame after it: by 1 ms, or seconds when this test's thread is stalled by a loaded
+        # machine, never by the TAI offset of 37 s that a clock mix-up would show)
+        assert abs(st - t_cam[src]) < 100_000 and 0.5e6 < wt - st < 10e9
     np.testing.assert_array_equal(arr["wfsim"][:, 1], arr["wfsim"][:, 2])  # a camera frame is its own source
     assert set(arr["wfsim"][:, 0]) <= set(t_cam)
 

@@ -38,4 +38,6 @@ def test_the_lwe_loop_corrects_a_segment_piston_and_cannot_see_the_global_piston
     seg = res["per_segment"]["1"]
     assert seg["all_stable"]
     assert seg["fraction"] == pytest.approx(res["expected_fraction"], rel=0.1)
-    assert res["dof_sensed"] <= 11 and res["sv_relative"][-1] < 1e-3  # 12 modes, 11 degrees of freedom
+    # 12 modes, 11 degrees of freedom: the global piston's singular value is the measured response's
+    # noise floor (one push-pull cycle: about 1 %), far below the sensing criterion's 0.1
+    assert res["dof_sensed"] <= 11 and res["sv_relative"][-1] < 0.03

@@ -202,7 +202,8 @@ def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
             sub = listener.subscribe_stream("modeval")
             wait_for(lambda: sub.try_recv(), 10, "a message once subscribed")
             head = listener.decode_stream(sub.recv())[0]
-            assert head["count"] == 25 and sent() > 0
+            assert head["count"] == 25
+            wait_for(lambda: sent() > 0, 5, "the gateway's count of frames sent (its status is sampled)")
         time.sleep(0.5)  # the publisher sees the subscriber gone within 0.2 s
         before = sent()
         time.sleep(0.5)

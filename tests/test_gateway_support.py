@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from looptools import wait_for  # noqa: F401  (the gateway tests import it from here)
 
 import streams
 from rtc.config import loads
@@ -34,18 +35,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(cond, timeout: float, what: str, every: float = 0.05):
-    """Return cond()'s first truthy value; fail naming `what` after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(every)
 
 
 def write_conf(path: Path, loop: str, port: int, connect: list[str] | None = None,
