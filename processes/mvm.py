@@ -74,13 +74,22 @@ def work(nmodes: int, nsig: int, gn: tuple | None = None) -> Work:
     return Work(z((nmodes, nsig), np.float32), z(nmodes, np.float32), z(1, np.int64), z(1, np.int64), gm, st)
 
 
+def nonlinear_refused(conf) -> str | None:
+    """Why ``conf`` cannot run the nonlinear reconstructor (mvm parameter ``reconstructor`` = 1), or None."""
+    if conf.optics.camera != "mono":
+        return (f"optics.camera is {conf.optics.camera!r}: the nonlinear reconstructor models the monochromatic "
+                f"lantern at optics.wavelength_um and one DM state per frame, not this camera's sub-bands and "
+                f"exposure; use the linear reconstructor (mvm reconstructor = 0) or optics.camera: mono")
+    if conf.control.svd_modes:
+        return "control.svd_modes is set (the nonlinear reconstructor solves for the basis modes)"
+    if wfs_signals(conf) != conf.optics.lantern.ports:
+        return "the camera is dispersed (the nonlinear reconstructor models the undispersed ports)"
+    return None
+
+
 def nonlinear_for(conf, log=None) -> tuple | None:
     """The nonlinear reconstructor of ``conf`` (model cache, control basis), or None with the reason logged."""
-    why = None
-    if conf.control.svd_modes:
-        why = "control.svd_modes is set (the nonlinear reconstructor solves for the basis modes)"
-    elif wfs_signals(conf) != conf.optics.lantern.ports:
-        why = "the camera is dispersed (the nonlinear reconstructor models the undispersed ports)"
+    why = nonlinear_refused(conf)
     if why is None:
         from rtc import optics
         from rtc.optics.nonlinear import build_gn
@@ -140,8 +149,8 @@ def main(argv=None) -> int:
         run.ctl[core.C_PVER] = rt.params.version
         kind = int(rt.params.values().reconstructor)
         if kind != LINEAR and gn is None:
-            rt.log.error("reconstructor = %d refused: the nonlinear reconstructor is unavailable (see the start "
-                         "log); staying linear", kind)
+            rt.log.error("reconstructor = %d refused: the nonlinear reconstructor is unavailable (%s); staying "
+                         "linear", kind, nonlinear_refused(conf) or "see the start log")
             rt.params.set_internal("reconstructor", LINEAR)
             kind = LINEAR
         w.kind[0] = kind

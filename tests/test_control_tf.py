@@ -98,3 +98,33 @@ def test_rejection_is_vectorised_over_frequency():
 def test_bad_loop_parameters_are_refused(args, expect):
     with pytest.raises(ValueError, match=expect):
         rejection(1.0, *args)
+
+
+@pytest.mark.parametrize("gain,leak,tau", [(0.2, 0.99, 2.7e-3), (0.03, 0.99, 3.1e-3), (0.5, 1.0, 0.4e-3)])
+def test_the_default_exposure_is_appendix_b_as_written(gain, leak, tau):
+    # Lin et al., appendix B: h = [1 + g sinc(Te f) exp(-pi i f (Te + 2 tau)) / (1 - l exp(-2 pi i Te f))]^-1
+    f = np.array([0.3, 1.0, 15.0, 32.0, 70.0, 400.0])
+    paper = 1 / (1 + gain * np.sin(np.pi * TE * f) / (np.pi * TE * f) * np.exp(-np.pi * 1j * f * (TE + 2 * tau))
+                 / (1 - leak * np.exp(-2 * np.pi * 1j * TE * f)))
+    np.testing.assert_allclose(rejection(f, gain, leak, TE, tau), paper, rtol=1e-12)
+
+
+@pytest.mark.parametrize("samples", [1, 2, 4, 7])
+def test_the_exposure_of_s_samples_is_their_mean_and_tends_to_the_sinc(samples):
+    from rtc.control.tf import exposure
+    f = np.array([0.0, 3.0, 30.0, 250.0, 499.0])
+    mean = np.mean([np.exp(-2j * np.pi * f * j * TE / samples) for j in range(samples)], axis=0)  # t - j Te / S
+    np.testing.assert_allclose(exposure(f, TE, samples), mean, atol=1e-12)
+    assert exposure(30.0, TE, 1) == 1.0
+    cont = np.sinc(TE * f) * np.exp(-1j * np.pi * f * TE)
+    np.testing.assert_allclose(exposure(f, TE, 4096), cont, atol=1e-6)
+    np.testing.assert_allclose(exposure(f, TE), cont, atol=1e-15)
+    with pytest.raises(ValueError, match="exposure samples=0"):
+        exposure(f, TE, 0)
+
+
+def test_without_its_sinc_appendix_b_is_a_one_sample_exposure_half_a_frame_later():
+    f = np.array([1.0, 30.0, 200.0])
+    no_sinc = 1 / (1 + 0.2 * np.exp(-np.pi * 1j * f * (TE + 2 * 2.7e-3)) / (1 - 0.99 * np.exp(-2 * np.pi * 1j * TE * f)))
+    np.testing.assert_allclose(rejection(f, 0.2, 0.99, TE, 2.7e-3 + TE / 2, samples=1), no_sinc, rtol=1e-12)
+    assert zero_db_frequency(0.2, 0.99, TE, 2.7e-3 + TE / 2, samples=1) > zero_db_frequency(0.2, 0.99, TE, 2.7e-3)

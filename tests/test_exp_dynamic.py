@@ -40,3 +40,24 @@ def test_measured_zero_db_frequency_is_within_15_percent_of_the_model(reproduced
     # the loop rejects the slow disturbance: at 1 Hz at least half the model's amplitude rejection
     assert pg["rejection_1hz_amplitude"] > 0.5 * pg["rejection_1hz_model_amplitude"]
     print(f"recorder filled {res['filled_frames']['open']} open-loop frames of {res['seconds'] * res['rate_hz']:.0f}")
+
+
+def test_the_tau_fitted_to_a_zero_db_frequency_is_the_one_that_gives_it():
+    from rtc.control.tf import zero_db_frequency
+    f0 = zero_db_frequency(0.2, 0.99, 1e-3, 2.7e-3)
+    assert dynamic.fit_tau(f0, 0.2, 0.99, 1e-3) == pytest.approx(2.7e-3, abs=1e-7)
+    assert np.isnan(dynamic.fit_tau(float("nan"), 0.2, 0.99, 1e-3))
+
+
+def test_on_an_integrating_camera_tau_is_the_measured_latency_not_the_sampling_cameras_model(tmp_path):
+    import json
+    from looptools import make_conf
+    latency = {"latency_ms": 3.3, "model_tau_ms": 2.5}
+    for camera, samples, key in (("mono", 1, "model_tau_ms"), ("band", 4, "latency_ms")):
+        conf = make_conf(tmp_path / camera, overrides={"optics.camera": camera, "optics.exposure_samples": samples})
+        path = tmp_path / camera / conf.loop.name / "exp" / "latency" / "latency.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps(latency))
+        assert dynamic.exposure_samples(conf) == samples
+        tau, src = dynamic.loop_latency(conf)
+        assert tau == pytest.approx(latency[key] * 1e-3) and key in src

@@ -6,13 +6,18 @@ with ``sinc(x) = sin(pi x) / (pi x)``, ``g`` the modal gain, ``l`` the modal lea
 integrator), ``Te`` the detector integration time and ``tau`` the loop latency. The
 sinc(Te f) exp(-i pi f Te) factor is the detector's integration over one frame; exp(-2 i pi f tau)
 the latency. The measured rejection is the ratio of closed- to open-loop PSDs, |h_rej|^2.
+
+`exposure` is that integration factor, sinc(Te f) exp(-i pi f Te), or, for a camera that sums S
+DM samples a period / S apart (camsim's band camera, ``optics.exposure_samples``), its discrete
+form, which tends to appendix B's as S grows; S = 1 (a camera that samples one instant) is 1.
+`rejection(..., samples=S)` uses it in place of appendix B's.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rejection", "static_rejection", "static_residual", "zero_db_frequency"]
+__all__ = ["exposure", "rejection", "static_rejection", "static_residual", "zero_db_frequency"]
 
 
 def _check(gain: float, leak: float, Te: float | None = None, tau: float | None = None) -> None:
@@ -26,7 +31,27 @@ def _check(gain: float, leak: float, Te: float | None = None, tau: float | None 
         raise ValueError(f"latency tau={tau!r} s must be >= 0")
 
 
-def rejection(f: float | np.ndarray, gain: float, leak: float, Te: float, tau: float) -> complex | np.ndarray:
+def exposure(f: float | np.ndarray, Te: float, samples: int | None = None) -> complex | np.ndarray:
+    """The detector's exposure as a filter on the wavefront: the mean over the exposure ending at the sample.
+
+    ``samples=None``: appendix B's continuous integration over Te, sinc(Te f) exp(-i pi f Te).
+    ``samples=S``: the mean of S samples at t - j Te / S, j = 0..S-1,
+    sin(pi f Te) / (S sin(pi f Te / S)) exp(-i pi f Te (S - 1) / S) (1 for S = 1, appendix B's as S -> inf).
+    """
+    f = np.asarray(f, dtype=np.float64)
+    if samples is None:
+        e = np.sinc(Te * f) * np.exp(-1j * np.pi * f * Te)
+    else:
+        if int(samples) != samples or samples < 1:
+            raise ValueError(f"exposure samples={samples!r} must be an integer >= 1 (or None: continuous)")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.sinc(Te * f) / np.sinc(Te * f / samples)  # = sin(pi f Te) / (S sin(pi f Te / S))
+        e = np.where(np.isfinite(a), a, 1.0) * np.exp(-1j * np.pi * f * Te * (samples - 1) / samples)
+    return complex(e) if e.ndim == 0 else e
+
+
+def rejection(f: float | np.ndarray, gain: float, leak: float, Te: float, tau: float,
+              samples: int | None = None) -> complex | np.ndarray:
     """Complex rejection transfer function h_rej(f).
 
     Parameters
@@ -41,6 +66,9 @@ def rejection(f: float | np.ndarray, gain: float, leak: float, Te: float, tau: f
         Detector integration time, s (1/frame rate; 1e-3 for the paper).
     tau : float
         Loop latency, s (2.7e-3 in the paper).
+    samples : int or None
+        The camera's exposure (`exposure`): None, appendix B's integration over Te; S, the mean of
+        S DM samples within the frame (1: one instant).
 
     Returns
     -------
@@ -51,7 +79,7 @@ def rejection(f: float | np.ndarray, gain: float, leak: float, Te: float, tau: f
     _check(gain, leak, Te, tau)
     f = np.asarray(f, dtype=np.float64)
     z = np.exp(-2j * np.pi * Te * f)
-    num = gain * np.sinc(Te * f) * np.exp(-1j * np.pi * f * (Te + 2 * tau))
+    num = gain * exposure(f, Te, samples) * np.exp(-2j * np.pi * f * tau)
     den = 1 - leak * z
     with np.errstate(divide="ignore", invalid="ignore"):
         h = den / (den + num)  # = 1 / (1 + num/den), finite where den = 0 (f = 0, l = 1)
@@ -88,7 +116,7 @@ def static_residual(gain: float, leak: float, cmat: np.ndarray, rm: np.ndarray, 
     return (1 - leak) * np.linalg.solve((1 - leak) * np.eye(n) + gain * cr, np.asarray(a, np.float64))
 
 
-def zero_db_frequency(gain: float, leak: float, Te: float, tau: float) -> float:
+def zero_db_frequency(gain: float, leak: float, Te: float, tau: float, samples: int | None = None) -> float:
     """Lowest frequency where |h_rej| = 1 (0 dB): below it the loop rejects, above it amplifies.
 
     Found by scanning up to the Nyquist frequency 1/(2 Te) and refining with Brent's method.
@@ -108,10 +136,10 @@ def zero_db_frequency(gain: float, leak: float, Te: float, tau: float) -> float:
     _check(gain, leak, Te, tau)
 
     def excess(f: float) -> float:
-        return abs(rejection(f, gain, leak, Te, tau)) - 1.0
+        return abs(rejection(f, gain, leak, Te, tau, samples)) - 1.0
 
     grid = np.linspace(0.0, 0.5 / Te, 2001)[1:]
-    vals = np.abs(rejection(grid, gain, leak, Te, tau)) - 1.0
+    vals = np.abs(rejection(grid, gain, leak, Te, tau, samples)) - 1.0
     above = np.nonzero(vals >= 0)[0]
     if len(above) == 0:
         raise ValueError(f"|h_rej| stays below 1 up to Nyquist ({0.5 / Te:g} Hz) for gain {gain}, leak {leak}")

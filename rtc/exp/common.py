@@ -20,13 +20,18 @@ from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel, dm_output
 
-__all__ = ["ExperimentError", "out_dir", "write_result", "Loop", "regular_series", "project",
+__all__ = ["ExperimentError", "exposure_samples", "out_dir", "write_result", "Loop", "regular_series", "project",
            "load_calibration", "calibration_fields", "save_figure", "add_calib_option", "zero_channel",
            "expected_fraction", "CALIB_DEFAULT"]
 
 
 class ExperimentError(RTCError):
     """An experiment cannot run (no loop, bad argument) or its run went wrong."""
+
+
+def exposure_samples(conf: Section) -> int:
+    """DM samples camsim integrates per frame: ``optics.exposure_samples`` on the band camera, 1 on the mono one."""
+    return int(conf.optics.exposure_samples) if conf.optics.camera == "band" else 1
 
 
 def out_dir(conf: Section, name: str) -> Path:

@@ -10,6 +10,12 @@ latency: ``model_tau_ms`` of {run_dir}/exp/latency/latency.json (the latency exp
 D frames as the model's tau = (D - 1/2) Te), else its mean poke-to-WFS delay; if that file is
 absent, the conf's readout latency plus half a frame (the mean wait of a poke for the next DM
 sample), and the result says so.
+
+On a camera that integrates its exposure (``optics.camera: band`` with ``optics.exposure_samples``
+S > 1) the model is appendix B as it stands, sinc(Te f) included, at tau = the latency
+experiment's measured mean ``latency_ms`` (the quantity the paper measured with CACAO); the result
+also gives, per gain, the model's 0 dB without the sinc factor (same phase) and the tau at which
+the model's 0 dB meets the measured one (``tau_fit_ms``).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from rtc.exp.common import (
     Loop,
     add_calib_option,
     calibration_fields,
+    exposure_samples,
     load_calibration,
     out_dir,
     regular_series,
@@ -45,11 +52,16 @@ AMPLITUDE_RAD = 0.05
 
 
 def loop_latency(conf: Section) -> tuple[float, str]:
-    """The loop latency tau, s, and where it came from (the latency experiment, or the conf)."""
+    """The loop latency tau, s, and where it came from (the latency experiment, or the conf).
+
+    On a camera that samples one instant, the latency experiment's ``model_tau_ms`` (the loop's whole
+    frames of delay as appendix B's tau) comes first; on one that integrates its exposure, the measured
+    mean ``latency_ms``, as the paper took CACAO's measurement."""
     path = Path(conf.loop.run_dir) / "exp" / "latency" / "latency.json"
     if path.exists():
         data = json.loads(path.read_text())
-        for key in ("model_tau_ms", "latency_ms"):
+        keys = ("model_tau_ms", "latency_ms") if exposure_samples(conf) == 1 else ("latency_ms",)
+        for key in keys:
             if isinstance(data.get(key), (int, float)):
                 return float(data[key]) * 1e-3, f"{path} ({key})"
     tau = (conf.loop.readout_latency_frames + 0.5) / conf.loop.rate_hz
@@ -155,6 +167,7 @@ def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int 
         loop.close()
     tau, tau_from = loop_latency(conf)
     res = {"rate_hz": rate, "Te_s": 1.0 / rate, "tau_s": tau, "tau_from": tau_from, "leak": leak,
+           "camera": conf.optics.camera, "exposure_samples": exposure_samples(conf),
            "gains": list(gains), "seconds": seconds, "nperseg": nperseg, "disturbance": how,
            **calibration_fields(cal), "nmodes": int(series["open"].shape[1]),
            "filled_frames": {str(k): v for k, v in filled.items()},
@@ -167,8 +180,26 @@ def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int 
     return res
 
 
+def fit_tau(zero_db_hz: float, gain: float, leak: float, Te: float) -> float:
+    """The tau, s, at which appendix B's 0 dB frequency (sinc included) is ``zero_db_hz``; nan if none in 0..10 Te."""
+    from scipy.optimize import brentq
+
+    if not np.isfinite(zero_db_hz):
+        return float("nan")
+
+    def excess(tau: float) -> float:
+        return zero_db_frequency(gain, leak, Te, tau) - zero_db_hz
+    try:
+        return float(brentq(excess, 0.0, 10.0 * Te, xtol=1e-7))
+    except ValueError:  # no sign change (or no crossing below Nyquist)
+        return float("nan")
+
+
 def analyse(res: dict) -> dict:
-    """Measured |h|^2 (first control mode, and all modes' summed PSDs), 0 dB, 1 Hz rejection, model."""
+    """Measured |h|^2 (first control mode, and all modes' summed PSDs), 0 dB, 1 Hz rejection, model.
+
+    Beside appendix B's model: its 0 dB without the sinc(Te f) factor (the phase kept) and the tau
+    that fits the measured 0 dB (first mode)."""
     f = np.asarray(res["f_hz"])
     p_open = np.asarray(res["psd_open"])
     out = {"per_gain": {}}
@@ -188,7 +219,12 @@ def analyse(res: dict) -> dict:
             "rejection_1hz_power": 1.0 / r1,
             "rejection_1hz_amplitude": 1.0 / np.sqrt(r1),
             "rejection_1hz_model_amplitude": 1.0 / abs(rejection(1.0, g, res["leak"], res["Te_s"], res["tau_s"])),
+            # appendix B without its sinc(Te f): exposure factor 1, its phase exp(-i pi f Te) moved into tau
+            "zero_db_hz_model_no_sinc": zero_db_frequency(g, res["leak"], res["Te_s"],
+                                                          res["tau_s"] + 0.5 * res["Te_s"], samples=1),
         }
+        out["per_gain"][str(g)]["tau_fit_ms"] = 1e3 * fit_tau(out["per_gain"][str(g)]["zero_db_hz"], g,
+                                                              res["leak"], res["Te_s"])
     return out
 
 
@@ -223,7 +259,9 @@ def summary(res: dict) -> str:
     lines = [f"dynamic: tau {1e3 * res['tau_s']:.2f} ms ({res['tau_from']}), disturbance by {res['disturbance']}"]
     for g in res["gains"]:
         pg = res["per_gain"][str(g)]
-        lines.append(f"  gain {g}: 0 dB {pg['zero_db_hz']:.1f} Hz (model {pg['zero_db_hz_model']:.1f}), "
+        lines.append(f"  gain {g}: 0 dB {pg['zero_db_hz']:.1f} Hz (model {pg['zero_db_hz_model']:.1f}, "
+                     f"without sinc {pg.get('zero_db_hz_model_no_sinc', float('nan')):.1f}; "
+                     f"tau fitting it {pg.get('tau_fit_ms', float('nan')):.2f} ms), "
                      f"1 Hz rejection x{pg['rejection_1hz_amplitude']:.1f} amplitude "
                      f"(model x{pg['rejection_1hz_model_amplitude']:.1f}), x{pg['rejection_1hz_power']:.0f} power")
     return "\n".join(lines)

@@ -18,6 +18,16 @@ gives ``model_tau_s``: in the closed loop, a command computed from the frame sam
 reaches the DM before tick k + D (D = floor(L + e2e/T) + 1 whole frames, e2e the camera-to-DM
 processing time read from dmcomb), and a pure delay of D frames is the model's
 ``exp(-i pi f (Te + 2 tau))`` with tau = (D - 1/2) Te.
+
+A camera that integrates its exposure (``optics.camera: band``, ``optics.exposure_samples`` S > 1:
+S DM samples a period / S apart, the last at the frame's sample) answers a poke with a ramp over
+two frames; the frame that has moved more than half-way is the first whose sub-sample floor(S/2)
+periods / S before its sample saw the poke, so the trial model's L is L + floor(S/2) / S (a mean
+of (L + 1) T for even S, as a response's centroid on an integrating camera). In the closed loop a
+command landing at phase theta = frac(L + e2e/T) of frame k + D's exposure is seen by the fraction
+w = (S - floor(theta S)) / S of its samples, and the rest the frame after: appendix B's
+``sinc(Te f) exp(-i pi f (Te + 2 tau))`` has the same centroid with tau = (D + 1/2 - w) Te
+(= (D - 1/2) Te for S = 1).
 """
 
 from __future__ import annotations
@@ -33,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 import streams
-from rtc.exp.common import ExperimentError, out_dir, save_figure
+from rtc.exp.common import ExperimentError, exposure_samples, out_dir, save_figure
 from rtc.exp.latency_figure import figure, report
 from rtc.ops.record import record
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
@@ -303,9 +313,16 @@ def _analyse(conf, sig, dm, poke, writes, nbase, settle, rate, L, e2e_s, mode, a
             continue
         hop = np.nonzero((dm.write_time_ns > t_p) & ((dmx > 0.5) == bool(state)))[0]
         trials.append((sig.write_time_ns[j] - t_p, sig.source_time_ns[j] - t_p, src[j] - k_p,
-                       _phase(t_p, writes, sig, L, T), dm.write_time_ns[hop[0]] - t_p if len(hop) else -1))
+                       _phase(t_p, writes, sig, L + _half_way(conf), T),
+                       dm.write_time_ns[hop[0]] - t_p if len(hop) else -1))
     return _summary(conf, trials, len(writes) - 3, skipped, lost, rate, L, e2e_s, mode, amp, noise,
                     gaps={"wfssig": sig.gaps, "dm": dm.gaps})
+
+
+def _half_way(conf) -> float:
+    """Frames before a frame's DM sample at which its exposure's half-way sub-sample is (0 for one sample)."""
+    S = exposure_samples(conf)
+    return (S // 2) / S
 
 
 def _phase(t_p: int, writes, sig, L: float, T: float) -> float:
@@ -316,6 +333,8 @@ def _phase(t_p: int, writes, sig, L: float, T: float) -> float:
 
 def _summary(conf, trials, pokes, skipped, lost, rate, L, e2e_s, mode, amp, noise, gaps) -> dict:
     T = 1.0 / rate
+    S = exposure_samples(conf)
+    L_loop, L = L, L + _half_way(conf)   # the loop's readout latency; the trials' (at the half-way sub-sample)
     a = np.array(trials, dtype=np.float64).reshape(-1, 5)
     delay_s, release_s, nframes, phase, hop_ns = a.T
     delay_s, release_s = 1e-9 * delay_s, 1e-9 * release_s
@@ -327,11 +346,15 @@ def _summary(conf, trials, pokes, skipped, lost, rate, L, e2e_s, mode, amp, nois
     model_release_s = ((1.0 - phase) + L + missed) * T
     resid_frames = (release_s - model_release_s) / T
     proc_s = float(np.median(delay_s - release_s)) if len(a) else 0.0
-    D = int(np.floor(L + e2e_s / T)) + 1 if np.isfinite(e2e_s) else int(np.floor(L)) + 1
+    lag = L_loop + (e2e_s / T if np.isfinite(e2e_s) else 0.0)   # frames from a DM sample to its command on the DM
+    D = int(np.floor(lag)) + 1
+    w = (S - np.floor((lag % 1.0) * S)) / S   # the share of frame k + D's samples that see the command
+    tau_model = (D + 0.5 - w) * T
     counts = {int(k): int(v) for k, v in zip(*np.unique(nframes.astype(int), return_counts=True))}
     return {
         "experiment": NAME, "loop": conf.loop.name,
-        "rate_hz": rate, "frame_ms": 1e3 * T, "readout_latency_frames": L,
+        "rate_hz": rate, "frame_ms": 1e3 * T, "readout_latency_frames": L_loop, "exposure_samples": S,
+        "half_way_frames": L - L_loop,
         "poke": {"channel": PROBE, "noll": mode, "amplitude_rad": amp, "noise_fraction": noise},
         "pokes": pokes, "valid": len(a), "skipped": skipped, "no_response": lost, "recording_gaps": gaps,
         "delay_ms": _stats(1e3 * delay_s),
@@ -350,10 +373,11 @@ def _summary(conf, trials, pokes, skipped, lost, rate, L, e2e_s, mode, amp, nois
         },
         "e2e_camera_to_dm_s": e2e_s,
         "loop_delay_frames": D,
-        "model_tau_s": (D - 0.5) * T,
+        "loop_delay_seen_first_frame": float(w),
+        "model_tau_s": tau_model,
         "latency_s": float(np.mean(delay_s)) if len(a) else float("nan"),
         "latency_ms": 1e3 * float(np.mean(delay_s)) if len(a) else float("nan"),
-        "model_tau_ms": 1e3 * (D - 0.5) * T,
+        "model_tau_ms": 1e3 * tau_model,
         "paper_ms": PAPER_MS,
         "samples": {"delay_ms": 1e3 * delay_s, "phase": phase, "frames": nframes.astype(int),
                     "release_ms": 1e3 * release_s},

@@ -18,7 +18,8 @@ def figure(result: dict):
     delay = np.asarray(smp["delay_ms"], dtype=float)
     phase = np.asarray(smp["phase"], dtype=float)
     release = np.asarray(smp["release_ms"], dtype=float)
-    T, L = result["frame_ms"], result["readout_latency_frames"]
+    T = result["frame_ms"]
+    L = result["readout_latency_frames"] + result.get("half_way_frames", 0.0)  # + on an integrating camera
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     lo, hi = L * T, (L + 1) * T
     bins = np.linspace(lo - 0.3 * T, hi + 0.5 * T, 40)
@@ -50,12 +51,13 @@ def report(res: dict) -> str:
     m = res["model"]
     return "\n".join([
         f"latency on loop {res['loop']} at {res['rate_hz']:.0f} Hz, camera readout latency L = "
-        f"{res['readout_latency_frames']:g} frames; {res['valid']} of {res['pokes']} pokes valid "
+        f"{res['readout_latency_frames']:g} frames, {res.get('exposure_samples', 1)} DM sample(s) per exposure; "
+        f"{res['valid']} of {res['pokes']} pokes valid "
         f"({res['skipped']} skipped, {res['no_response']} without response)",
         f"DM poke -> WFS signal: median {d['median']:.3f} ms, mean {d['mean']:.3f} ms, std {d['std']:.3f} ms, "
         f"range {d['min']:.3f}..{d['max']:.3f} ms",
         f"                       median {f['median']:.3f} frames, mean {f['mean']:.3f} frames "
-        f"(model: L + 0.5 + processing = {m['expected_mean_frames']:.2f} frames)",
+        f"(model: L + {res.get('half_way_frames', 0.0):g} + 0.5 + processing = {m['expected_mean_frames']:.2f} frames)",
         f"processing: DM combine {res['dm_hop_us']['median']:.0f} us, wfsproc {res['wfsproc_us']['median']:.0f} us (medians); "
         f"model residual median {m['residual_frames']['median']:+.3f} frames, "
         f"{100 * m['fraction_within_0p1_frame']:.0f}% within 0.1 frame",
