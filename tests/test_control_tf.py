@@ -117,7 +117,7 @@ def test_the_exposure_of_s_samples_is_their_mean_and_tends_to_the_sinc(samples):
     np.testing.assert_allclose(exposure(f, TE, samples), mean, atol=1e-12)
     assert exposure(30.0, TE, 1) == 1.0
     cont = np.sinc(TE * f) * np.exp(-1j * np.pi * f * TE)
-    np.testing.assert_allclose(exposure(f, TE, 4096), cont, atol=1e-6)
+    np.testing.assert_allclose(exposure(f, TE, 4096), cont, atol=1e-3)  # the phase: O(1/S)
     np.testing.assert_allclose(exposure(f, TE), cont, atol=1e-15)
     with pytest.raises(ValueError, match="exposure samples=0"):
         exposure(f, TE, 0)

@@ -51,6 +51,7 @@ def test_the_tau_fitted_to_a_zero_db_frequency_is_the_one_that_gives_it():
 
 def test_on_an_integrating_camera_tau_is_the_measured_latency_not_the_sampling_cameras_model(tmp_path):
     import json
+
     from looptools import make_conf
     latency = {"latency_ms": 3.3, "model_tau_ms": 2.5}
     for camera, samples, key in (("mono", 1, "model_tau_ms"), ("band", 4, "latency_ms")):

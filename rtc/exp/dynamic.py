@@ -188,7 +188,10 @@ def fit_tau(zero_db_hz: float, gain: float, leak: float, Te: float) -> float:
         return float("nan")
 
     def excess(tau: float) -> float:
-        return zero_db_frequency(gain, leak, Te, tau) - zero_db_hz
+        try:
+            return zero_db_frequency(gain, leak, Te, tau) - zero_db_hz
+        except ValueError:  # |h_rej| < 1 up to Nyquist (a short tau): the 0 dB is past it
+            return 0.5 / Te - zero_db_hz
     try:
         return float(brentq(excess, 0.0, 10.0 * Te, xtol=1e-7))
     except ValueError:  # no sign change (or no crossing below Nyquist)

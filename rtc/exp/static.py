@@ -103,7 +103,7 @@ class _Reconstructor:
             self.__exit__()
             raise ExperimentError(f"static scan: mvm refused reconstructor = {self.want} ({self.name}); it is {got}: "
                                   "see mvm's log (the nonlinear one needs the model cache, the conf's control basis "
-                                  "without svd_modes, an undispersed camera)")
+                                  "without svd_modes, the mono camera (optics.camera: mono), undispersed)")
         return self
 
     def __exit__(self, *exc):
