@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import time
 
 __all__ = ["register"]
 
 
 def _build(args: argparse.Namespace) -> int:
-    from rtc import config, optics
+    """rtc.optics.cli's build (one home): the model, and the band model for the band camera or --band."""
+    from rtc.optics.cli import main
 
-    conf = config.load(args.conf)
-    t0 = time.monotonic()
-    model = optics.build_model(conf)
-    print(f"built {model} in {time.monotonic() - t0:.1f} s -> {optics.cache_path(conf)}")
-    return 0
+    argv = ["build"] + (["--conf", args.conf] if args.conf else []) + (["--band"] if args.band else []) \
+        + (["--force"] if args.force else [])
+    return main(argv)
 
 
 def _show(args: argparse.Namespace) -> int:
@@ -33,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     msub = p.add_subparsers(dest="model_command", metavar="ACTION")
     b = msub.add_parser("build", help="build the model with hcipy and cache it")
     b.add_argument("--conf", default=None)
+    b.add_argument("--band", action="store_true", help="also build the band model (always when optics.camera is band)")
+    b.add_argument("--force", action="store_true", help="rebuild even if the cache is up to date")
     b.set_defaults(func=_build)
     s = msub.add_parser("show", help="load the cached model and describe it")
     s.add_argument("--conf", default=None)

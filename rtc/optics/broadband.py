@@ -145,12 +145,12 @@ def load_band(conf: Any, build: bool = False, cache_dir: str | Path | None = Non
     path = band_path(conf, cache_dir)
     try:
         if not path.is_file():
-            raise ModelCacheError(f"no band-model cache {path}; run: rtc model build --band --conf FILE")
+            raise ModelCacheError(f"no band-model cache {path}; run: rtc model build --conf FILE")
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         meta = json.loads(str(arrays.pop("meta")))
         if meta.get("band_key") != band_key(conf):
-            raise ModelCacheError(f"band-model cache {path} is stale; run: rtc model build --band --conf FILE")
+            raise ModelCacheError(f"band-model cache {path} is stale; run: rtc model build --conf FILE")
     except ModelCacheError:
         if not build:
             raise

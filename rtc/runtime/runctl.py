@@ -166,7 +166,8 @@ def clean(conf, quiet: bool = False) -> list[str]:
 
 
 def ensure_model(conf) -> None:
-    """Build the optical-model cache if this conf has none (the camera never builds it).
+    """Build the optical-model cache (and the band model's, for the band camera) if this conf has none
+    (the camera never builds it).
 
     A cache file that is there is not read here (camsim and wfsproc read it, and say so if it is
     unreadable): a start costs a stat, not a load.
@@ -174,10 +175,15 @@ def ensure_model(conf) -> None:
     from rtc import optics
     from rtc.optics.cache import cache_path
 
-    if cache_path(conf).is_file():
-        return
-    print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
-    optics.build_model(conf)
+    if not cache_path(conf).is_file():
+        print("building the optical model for this conf (once; cached under cache_dir) ...", flush=True)
+        optics.build_model(conf)
+    if conf.optics.camera == "band":  # camsim's band camera renders from the band model's cache
+        from rtc.optics import broadband
+
+        if not broadband.band_path(conf).is_file():
+            print("building the band model for this conf (once; cached under cache_dir) ...", flush=True)
+            broadband.build_band(conf)
 
 
 def _warm_stamp(conf) -> Path:
