@@ -9,7 +9,7 @@ import pytest
 
 from rtc import config
 from rtc.control.tf import rejection
-from rtc.dashboard.analysis import ModalRing, measured_rejection, model_rejection, spectrum
+from rtc.dashboard.analysis import ModalRing, StripBinner, measured_rejection, model_rejection, spectrum
 from rtc.dashboard.page import state_view
 from rtc.dashboard.server import parse_listen, url
 from rtc.errors import ConfigError
@@ -49,6 +49,27 @@ def test_bins_are_whole_aligned_and_never_repeated():
     assert r.binned_since(39, 10)[0].size == 0
     _, sq = r.binned_since(29, 10, squares=True)
     assert sq[0, 0] == pytest.approx(np.mean(np.arange(30, 40.0) ** 2))
+    assert r.binned_since(0, 10, until_cnt=38)[0].tolist() == [19, 29]  # bin 30..39 ends after 38
+
+
+def test_strip_rows_hold_one_bin_of_every_ring_and_a_stalled_ring_is_not_waited_for():
+    a, b = ModalRing(1000), ModalRing(1000)
+    strips = StripBinner(("a", "b"), 10, max_bins=100, stall_calls=2)
+    rings = {"a": a, "b": b}
+    a.append(1, _ramp(1, 45))
+    b.append(501, _ramp(501, 25))  # its own counters, two bins behind
+    cnt, got = strips.take(rings)
+    assert cnt.tolist() == [19] and got["a"][0][:, 0].tolist() == [14.5] and got["b"][0][:, 0].tolist() == [514.5]
+    assert got["a"][1][0, 0] == pytest.approx(np.mean(np.arange(10, 20.0) ** 2))
+    b.append(526, _ramp(526, 20))
+    cnt, got = strips.take(rings)  # a's extra bins waited for b's
+    assert cnt.tolist() == [29, 39] and got["b"][0][:, 0].tolist() == [524.5, 534.5]
+    a.append(46, _ramp(46, 30))
+    assert strips.take(rings)[0].size == 0  # b silent for one call: still waited for
+    cnt, got = strips.take(rings)  # silent for stall_calls calls: a goes on alone, b's points NaN
+    assert cnt.tolist() == [49, 59, 69] and np.isnan(got["b"][0][:, 0]).all()
+    cnt, got = StripBinner(("a", "b"), 10, max_bins=100).take({"a": a, "b": ModalRing(10)})
+    assert list(got) == ["a"] and cnt.tolist() == [19, 29, 39, 49, 59, 69]  # an empty ring is left out
 
 
 def test_rejection_is_the_ratio_of_the_psds():

@@ -14,7 +14,7 @@ import numpy as np
 from rtc.control.psd import psd
 from rtc.control.tf import rejection
 
-__all__ = ["ModalRing", "Spectrum", "spectrum", "model_rejection", "measured_rejection"]
+__all__ = ["ModalRing", "StripBinner", "Spectrum", "spectrum", "model_rejection", "measured_rejection"]
 
 
 class ModalRing:
@@ -66,26 +66,84 @@ class ModalRing:
         keep = cnt >= min_cnt
         return cnt[keep], vals[keep]
 
-    def binned_since(self, after_cnt: int, bin_frames: int, squares: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def binned_since(self, after_cnt: int, bin_frames: int, squares: bool = False,
+                     until_cnt: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Means of `bin_frames` consecutive frames newer than `after_cnt`, whole bins only.
 
-        ``squares``: means of the squared values (for an RMS over the bin).
+        ``squares``: means of the squared values (for an RMS over the bin). ``until_cnt``: only
+        the bins ending at or before that counter (two rings binned up to the same frame).
 
         Bins are aligned on counters (a bin holds counters ``b*bin .. b*bin + bin - 1``), so two
         callers get the same points. Returns (bin end counters, means (nbins, nmodes)).
         """
+        cnt, x = self._bins(after_cnt, bin_frames, until_cnt)
+        return cnt, (x ** 2 if squares else x).mean(axis=1)
+
+    def _bins(self, after_cnt: int, bin_frames: int, until_cnt: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """The whole bins of `binned_since`: (bin end counters, frames (nbins, bin_frames, nmodes) float64)."""
         cnt, vals = self.run(after_cnt + 1)  # copies only the frames not yet binned
-        if not len(cnt):
-            return np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
         b = int(bin_frames)
+        if not len(cnt):
+            return np.zeros(0, np.int64), np.zeros((0, b, 0))
         first = -(-max(after_cnt + 1, int(cnt[0])) // b) * b  # first whole bin not yet returned
-        end = (int(cnt[-1]) + 1) // b * b  # counters below this are in whole bins
-        keep = (cnt >= first) & (cnt < end)  # a contiguous run: a multiple of b frames
-        vals = vals[keep].astype(np.float64) ** (2 if squares else 1)
-        nb = len(vals) // b
-        if nb == 0:
-            return np.zeros(0, np.int64), np.zeros((0, vals.shape[1]), np.float32)
-        return first + b * np.arange(1, nb + 1) - 1, vals[:nb * b].reshape(nb, b, -1).mean(axis=1)
+        last = int(cnt[-1]) if until_cnt is None else min(int(cnt[-1]), int(until_cnt))
+        end = (last + 1) // b * b  # counters below this are in whole bins
+        nb = max(0, (end - first) // b)
+        i0 = max(0, first - int(cnt[0]))  # a contiguous run: frame `first` is at index first - cnt[0]
+        x = vals[i0:i0 + nb * b].astype(np.float64)
+        return first + b * np.arange(1, nb + 1) - 1, x.reshape(nb, b, vals.shape[1])
+
+
+class StripBinner:
+    """The strip-chart points of several modal rings, as rows of one table (one page's state).
+
+    Each ring is binned on its own counters (`ModalRing.binned_since`, whole bins of `bin_frames`
+    after the last one taken); `take` returns the same number of new bins of every ring, so one
+    update of the page's table holds one bin of each, and a ring's extra bins wait for the next
+    call. A ring whose frames stopped coming for `stall_calls` calls is not waited for (its points
+    are NaN) and its backlog is dropped when it comes back; at most `max_bins` pending bins of a
+    ring are kept (the newest); a ring whose counters went back (its stream re-created) starts over.
+    """
+
+    def __init__(self, names: tuple[str, ...], bin_frames: int, max_bins: int, stall_calls: int = 5):
+        self.bin_frames, self.max_bins, self.stall_calls = int(bin_frames), int(max_bins), int(stall_calls)
+        self.after = {n: 0 for n in names}  # counter of the last bin taken, per ring
+        self._idle = {n: (-1, 0) for n in names}  # (frames appended at the last call, calls since that moved)
+
+    def take(self, rings: dict[str, ModalRing]) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        """New rows: (bin end counters of the first ring that has them all, {name: (means, means of the
+        squares), each (rows, nmodes)}); an empty ring is left out. Call under the rings' lock."""
+        got, waited = {}, []
+        for name in self.after:
+            r = rings[name]
+            if not r.n:
+                continue
+            if r.last_cnt < self.after[name]:
+                self.after[name] = 0
+            seen, idle = self._idle[name]
+            idle = 0 if r.n != seen else idle + 1
+            c, x = r._bins(self.after[name], self.bin_frames, None)
+            if idle == 0 and self._idle[name][1] >= self.stall_calls and len(c):  # back after a stall
+                self.after[name], c, x = int(c[-1]), c[:0], x[:0]
+            self._idle[name] = (r.n, idle)
+            got[name] = (c[-self.max_bins:], x[-self.max_bins:])
+            if idle < self.stall_calls:
+                waited.append(len(got[name][0]))
+        n = min(waited, default=0)
+        if n == 0:
+            return np.zeros(0, np.int64), {}
+        cnt, out = None, {}
+        for name, (c, x) in got.items():
+            k = min(n, len(c))
+            means = np.full((n, x.shape[2]), np.nan)
+            sq = means.copy()
+            means[:k], sq[:k] = x[:k].mean(axis=1), (x[:k] ** 2).mean(axis=1)
+            if k:
+                self.after[name] = int(c[k - 1])
+            if cnt is None and k == n:
+                cnt = c[:n]
+            out[name] = (means, sq)
+        return cnt, out
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,6 +22,7 @@ from bokeh.models import (
     ColumnDataSource,
     DataRange1d,
     Div,
+    InlineStyleSheet,
     LabelSet,
     LinearColorMapper,
     Range1d,
@@ -33,7 +34,7 @@ from bokeh.plotting import figure
 
 from rtc.cli.params import parse_value
 from rtc.dashboard import access
-from rtc.dashboard.analysis import measured_rejection, model_rejection
+from rtc.dashboard.analysis import StripBinner, measured_rejection, model_rejection
 from rtc.dashboard.hub import MODAL, STALE_S, Hub
 
 __all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
@@ -48,12 +49,14 @@ _COLOURS = {"running": "#1a7f37", "closed": "#1a7f37", "open": "#0969da", "waiti
             "watchdog": "#cf222e", "dead": "#cf222e", "silent": "#cf222e"}
 _DIVERGING = interp_palette(RdBu11[::-1], 256)  # blue negative, red positive
 _EXECUTOR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dash-control")
-_CSS = """<style>
+_CSS = """
 table.dash {border-collapse: collapse; font: 13px monospace;}
 table.dash td, table.dash th {padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: right;}
 table.dash td:first-child, table.dash th:first-child {text-align: left;}
 .badge {color: white; padding: 1px 6px; border-radius: 3px; font-weight: bold;}
-</style>"""
+"""  # one style sheet per page, sent with the document, not with every refresh of the table
+_READOUT_S = 0.5  # s between two refreshes of a number shown beside an image (the DM peak)
+_RESCALE = 0.1  # a colour scale follows its image only when the image's range moved by more than this fraction
 
 
 def state_view(proc: str, rec: dict | None, age: float | None, token: bool) -> tuple[str, str]:
@@ -91,11 +94,15 @@ class Page:
         self.spots = hub.spots
         self.nports = len(self.spots)
         self._seen: dict[str, int] = {}
-        self._strip_cnt = {n: 0 for n in MODAL}
+        self._strips = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10)
+        self._strip_last = 0  # bin counter of the last point shown (its clock)
+        self._boxes: tuple | None = None  # what the input boxes show
+        self._dm_warn, self._dm_info_due = None, 0.0  # the DM peak readout: its warning, its next refresh
         self._psd_version = -1
         self._channel = 1
         self._quiet = False  # set while the page itself rewrites an input box
         self._html: dict[str, str] = {}
+        self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
         self.root = column(self._header(), self._procs(), row(self._wfs(), self._dm()),
                            row(self._strips(), self._spectra()), self._controls())
@@ -115,12 +122,12 @@ class Page:
 
     # ------------------------------------------------------------------ layout
     def _header(self):
-        self.header = Div(text="", css_classes=["dash-header"], width=900)
-        self.residual = Div(text="", css_classes=["dash-residual"], width=300)
-        return row(self.header, self.residual)
+        self.header = Div(text="", css_classes=["dash-header"], width=1300, stylesheets=[self.css])
+        return self.header
 
     def _procs(self):
-        self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300)
+        # the residual and the process table change at every refresh: one Div, one message
+        self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300, stylesheets=[self.css])
         return self.proc_div
 
     def _image_fig(self, title: str, h: int, w: int, mapper, css: str, units: str):
@@ -143,7 +150,8 @@ class Page:
         fig.circle(x="x", y="y", radius=2.5 * sigma, fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
         fig.add_layout(LabelSet(x="x", y="y", text="label", source=ports, text_color="#ff8080", text_font_size="8pt",
                                 x_offset=4, y_offset=4))
-        self.flux_src = ColumnDataSource({"port": list(range(self.nports)), "flux": [0.0] * self.nports})
+        self._ports = np.arange(self.nports)
+        self.flux_src = ColumnDataSource({"port": self._ports, "flux": np.zeros(self.nports, np.float32)})
         ff = figure(title="port fluxes (photo-electrons, dark subtracted)", width=360, height=340,
                     tools="hover,save", toolbar_location="right", css_classes=["dash-flux"],
                     tooltips=[("port", "@port"), ("flux", "@flux{0.0}")])
@@ -168,28 +176,30 @@ class Page:
         self.dm_info = Div(text="", css_classes=["dash-dminfo"], width=300)
         return column(row(tot, ch), row(self.channel_select, self.dm_info))
 
-    def _strip(self, title: str, y_label: str, css: str, columns: list[str]):
+    def _strip(self, title: str, y_label: str, css: str, columns: dict[str, str]):
+        """A strip chart of the page's one strip table: a line per {column: legend} of `columns`."""
         fig = figure(title=title, width=420, height=230, x_range=DataRange1d(follow="end", follow_interval=STRIP_S,
                                                                              range_padding=0),
                      tools="save,reset", css_classes=[css])
-        src = ColumnDataSource({"t": [], **{c: [] for c in columns}})
-        for k, c in enumerate(columns):
-            legend = {"legend_label": c} if len(columns) > 1 else {}
-            fig.line(x="t", y=c, source=src, color=Category10_10[k % 10], **legend)
+        for k, (col, label) in enumerate(columns.items()):
+            legend = {"legend_label": label} if len(columns) > 1 else {}
+            fig.line(x="t", y=col, source=self.strip_src, color=Category10_10[k % 10], **legend)
         fig.xaxis.axis_label = "s (camera clock)"
         fig.yaxis.axis_label = y_label
         if len(columns) > 1:
             fig.legend.location, fig.legend.label_text_font_size = "top_left", "7pt"
             fig.legend.orientation = "horizontal"
-        return fig, src
+        return fig
 
     def _strips(self):
-        cols = [f"m{k}" for k in range(self.hub.nmodes)]
-        self.strip_figs, self.strip_srcs = {}, {}
+        # one table for the three charts (a column per stream and mode, and the RMS): one message a refresh
+        self.strip_cols = [f"{name}_m{k}" for name in MODAL for k in range(self.hub.nmodes)] + ["rms"]
+        self.strip_src = ColumnDataSource({"t": [], **{c: [] for c in self.strip_cols}})
+        self.strip_figs = {}
         for name, what in (("modeval", "modal residual (modeval)"), ("modecmd", "modal command (modecmd)")):
-            fig, src = self._strip(what, "rad", f"dash-{name}", cols)
-            self.strip_figs[name], self.strip_srcs[name] = fig, src
-        self.rms_fig, self.rms_src = self._strip("residual RMS (modeval)", "rad RMS", "dash-rms", ["rms"])
+            self.strip_figs[name] = self._strip(what, "rad", f"dash-{name}",
+                                                {f"{name}_m{k}": f"m{k}" for k in range(self.hub.nmodes)})
+        self.rms_fig = self._strip("residual RMS (modeval)", "rad RMS", "dash-rms", {"rms": "rms"})
         return column(self.strip_figs["modeval"], self.strip_figs["modecmd"], self.rms_fig)
 
     def _spectra(self):
@@ -355,6 +365,10 @@ class Page:
         for key in ("mode_gain", "mode_leak"):
             vec = p.get(("ctrl", key))
             want[key] = vec[k] if vec is not None and k < len(vec) else None
+        shown = (k, tuple(want.items()), tuple(box.value == "" for box in self.inputs.values()))
+        if not force and shown == self._boxes:
+            return  # nothing new to show: no property set, no message
+        self._boxes = shown
         self._quiet = True
         try:
             for key, v in want.items():
@@ -409,12 +423,10 @@ class Page:
             banner, key = f"LIVE: loop {ctrl}", "running"
         role_text = (f"role <b>{html.escape(role)}</b> ({html.escape(role_from)})"
                      + ("" if access.may_act(role) else ": controls disabled"))
-        text = (f'{_CSS}<span style="font-size:20px">plwfs-rtc &mdash; loop <b id="loopname">{html.escape(self.hub.loop)}'
+        text = (f'<span style="font-size:20px">plwfs-rtc &mdash; loop <b id="loopname">{html.escape(self.hub.loop)}'
                 f'</b></span> &nbsp; <span id="banner" data-state="{key}">{_badge(banner, key)}</span>'
                 f' &nbsp; <span id="role">{role_text}</span>')
         self._set_html(self.header, "header", text)
-        res = tele.get("ctrl", ({}, 0))[0].get("extra", {}).get("residual_rms")
-        self._set_html(self.residual, "residual", f"residual (ctrl) {_num(res, '.4f')} rad RMS")
 
     def _draw_procs(self, tele, live) -> None:
         head = ("process", "state", "Hz", "iter us med/p99/max", "missed", "latency ms", "frames", "age s", "reason")
@@ -429,59 +441,80 @@ class Page:
                      str(rec.get("loop_count", "-")), _num(age, ".1f"), html.escape(rec.get("reason") or ""))
             rows.append(f'<tr data-proc="{proc}" data-state="{key}"><td>{proc}</td><td>{_badge(label, key)}</td>'
                         + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-        text = (f'<table class="dash" id="procs"><tr>{"".join(f"<th>{h}</th>" for h in head)}</tr>'
+        res = tele.get("ctrl", ({}, 0))[0].get("extra", {}).get("residual_rms")
+        text = (f'<div id="residual">residual (ctrl) {_num(res, ".4f")} rad RMS</div>'
+                f'<table class="dash" id="procs"><tr>{"".join(f"<th>{h}</th>" for h in head)}</tr>'
                 + "".join(rows) + "</table>")
-        self._set_html(self.proc_div, "procs", _CSS + text)
+        self._set_html(self.proc_div, "procs", text)
+
+    @staticmethod
+    def _rescale(mapper, low: float, high: float) -> bool:
+        """Fit `mapper` to [low, high] when either end moved by more than `_RESCALE` of the span (one
+        message then, none at the other frames of a steady image); True if it moved."""
+        span = max(mapper.high - mapper.low, 1e-12)
+        if abs(low - mapper.low) <= _RESCALE * span and abs(high - mapper.high) <= _RESCALE * span:
+            return False
+        mapper.update(low=low, high=high)
+        return True
+
+    def _new_image(self, images: dict, name: str) -> np.ndarray | None:
+        """The frame of view `name` if this page has not shown it yet."""
+        got = images.get(name)
+        if got is None or self._seen.get(name) == got[0]:
+            return None
+        self._seen[name] = got[0]
+        return got[2]
 
     def _draw_images(self, images, fluxes) -> None:
-        got = images.get("wfsim")
-        if got is not None and self._seen.get("wfsim") != got[0]:
-            self._seen["wfsim"] = got[0]
-            frame = got[2]
+        frame = self._new_image(images, "wfsim")
+        if frame is not None:
             self.wfs_src.data = {"image": [frame]}
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
-            self.wfs_mapper.update(low=lo, high=max(hi, lo + 1e-6))
+            self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
-                self.flux_src.data = {"port": list(range(self.nports)), "flux": [float(v) for v in fluxes]}
-        got = images.get("dmdisp")
-        if got is not None and self._seen.get("dmdisp") != got[0]:
-            self._seen["dmdisp"] = got[0]
-            self.dm_src.data = {"image": [got[2]]}
-            peak = float(np.abs(got[2]).max())
-            self.dm_mapper.update(low=-max(peak, 1e-4), high=max(peak, 1e-4))
-            self.tot_fig.title.text = f"DM total, um (colour +-{peak:.3g}; stroke +-{self.stroke:g})"
+                self.flux_src.data = {"port": self._ports, "flux": fluxes}
+        frame = self._new_image(images, "dmdisp")
+        if frame is not None:
+            self.dm_src.data = {"image": [frame]}
+            peak = float(np.abs(frame).max())
+            if self._rescale(self.dm_mapper, -max(peak, 1e-4), max(peak, 1e-4)):
+                self.tot_fig.title.text = (f"DM total, um (colour +-{self.dm_mapper.high:.3g}; "
+                                           f"stroke +-{self.stroke:g})")
             warn = peak > 0.8 * self.stroke
-            self._set_html(self.dm_info, "dminfo",
-                           f'<span id="dmpeak" style="color:{"#cf222e" if warn else "black"}">DM peak {peak:.3f} um '
-                           f'of the stroke +-{self.stroke:g} um</span>')
-        name = f"dmdisp{self._channel:02d}"
-        got = images.get(name)
-        if got is not None and self._seen.get(name) != got[0]:
-            self._seen[name] = got[0]
-            self.ch_src.data = {"image": [got[2]]}
-            peak = float(np.abs(got[2]).max())
-            self.ch_mapper.update(low=-max(peak, 1e-4), high=max(peak, 1e-4))
-            self.ch_fig.title.text = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, peak {peak:.3g}"
+            now = time.monotonic()
+            if warn != self._dm_warn or now >= self._dm_info_due:  # a readout: 2 Hz is enough, a warning at once
+                self._dm_warn, self._dm_info_due = warn, now + _READOUT_S
+                self._set_html(self.dm_info, "dminfo",
+                               f'<span id="dmpeak" style="color:{"#cf222e" if warn else "black"}">DM peak {peak:.3f} um '
+                               f'of the stroke +-{self.stroke:g} um</span>')
+        frame = self._new_image(images, f"dmdisp{self._channel:02d}")
+        if frame is not None:
+            self.ch_src.data = {"image": [frame]}
+            peak = float(np.abs(frame).max())
+            self._rescale(self.ch_mapper, -max(peak, 1e-4), max(peak, 1e-4))
+            title = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, colour +-{self.ch_mapper.high:.3g}"
+            if self.ch_fig.title.text != title:
+                self.ch_fig.title.text = title
 
     def _draw_strips(self) -> None:
+        """The new strip-chart points: one `stream` of the page's strip table (rows beyond `STRIP_S` roll off)."""
         hub, rate = self.hub, self.hub.rate_hz
+        with hub.lock:
+            cnt, got = self._strips.take(hub.rings)
+        if not len(cnt):
+            return
+        if self._strip_last and abs(int(cnt[0]) - self._strip_last) > STRIP_S * rate:  # a long gap: start afresh
+            self.strip_src.data = {k: [] for k in self.strip_src.data}
+        self._strip_last = int(cnt[-1])
+        nan = np.full(len(cnt), np.nan)
+        new = {"t": cnt / rate}
         for name in MODAL:
-            with hub.lock:
-                ring = hub.rings[name]
-                cnt, vals = ring.binned_since(self._strip_cnt[name], STRIP_BIN_FRAMES)
-                if name == "modeval":
-                    _, sq = ring.binned_since(self._strip_cnt[name], STRIP_BIN_FRAMES, squares=True)
-            if not len(cnt):
-                continue
-            if self._strip_cnt[name] and cnt[0] - self._strip_cnt[name] > STRIP_S * rate:  # a long gap: start afresh
-                self.strip_srcs[name].data = {k: [] for k in self.strip_srcs[name].data}
-            self._strip_cnt[name] = int(cnt[-1])
-            t = (cnt / rate).tolist()
-            keep = int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10
-            new = {"t": t, **{f"m{k}": vals[:, k].tolist() for k in range(min(vals.shape[1], hub.nmodes))}}
-            self.strip_srcs[name].stream(new, rollover=keep)
+            means, sq = got.get(name, (np.zeros((len(cnt), 0)), None))
+            for k in range(hub.nmodes):
+                new[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
             if name == "modeval":
-                self.rms_src.stream({"t": t, "rms": np.sqrt(sq.sum(axis=1)).tolist()}, rollover=keep)
+                new["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+        self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:
         hub = self.hub
