@@ -94,7 +94,7 @@ class Page:
         self.spots = hub.spots
         self.nports = len(self.spots)
         self._seen: dict[str, int] = {}
-        self._strips = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10)
+        self._binner = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10)
         self._strip_last = 0  # bin counter of the last point shown (its clock)
         self._boxes: tuple | None = None  # what the input boxes show
         self._dm_warn, self._dm_info_due = None, 0.0  # the DM peak readout: its warning, its next refresh
@@ -500,7 +500,7 @@ class Page:
         """The new strip-chart points: one `stream` of the page's strip table (rows beyond `STRIP_S` roll off)."""
         hub, rate = self.hub, self.hub.rate_hz
         with hub.lock:
-            cnt, got = self._strips.take(hub.rings)
+            cnt, got = self._binner.take(hub.rings)
         if not len(cnt):
             return
         if self._strip_last and abs(int(cnt[0]) - self._strip_last) > STRIP_S * rate:  # a long gap: start afresh
