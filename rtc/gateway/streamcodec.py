@@ -27,6 +27,7 @@ never hides a gap.
 from __future__ import annotations
 
 import json
+import math
 import struct
 
 import numpy as np
@@ -69,7 +70,7 @@ def decode(payload: bytes) -> tuple[dict, np.ndarray]:
     dtype = np.dtype(head["dtype"]).newbyteorder("<")
     shape = (int(head["count"]), *head["shape"])
     data = payload[8 + hlen:]
-    want = int(np.prod(shape)) * dtype.itemsize
+    want = math.prod(shape) * dtype.itemsize  # math.prod: np.prod on a small tuple costs more than the decode
     if len(data) != want:
         raise GatewayError(f"stream message {head.get('name')!r}: {len(data)} data bytes, header says {want}")
     return head, np.frombuffer(data, dtype=dtype).reshape(shape)
