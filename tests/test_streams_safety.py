@@ -176,12 +176,15 @@ def test_an_outside_process_holding_the_reader_lock_does_not_stall_the_writer(sh
 def test_the_writers_frame_path_never_reclaims_registration_and_housekeeping_do(shm):
     name = shm.name()
     with streams.create(name, (19,), np.float32) as w:
-        sem_file = _dead_reader_slot(shm, name)
+        _dead_reader_slot(shm, name)
         t_end = time.monotonic() + 1.2  # the old writer looked for dead readers once a second
         while time.monotonic() < t_end:
             w.write(np.zeros(19))
             time.sleep(0.01)
-        assert len(w.readers()) == 1 and os.path.exists(sem_file)
+        # the dead reader's slot is still registered: the frame path reclaimed nothing (its semaphore
+        # file is not checked: a loop starting beside this test, e.g. on another pytest worker, removes
+        # the semaphores of dead processes, as streams.remove_stale is meant to)
+        assert len(w.readers()) == 1
         with open(w.path, "rb") as f:  # another process's lock: housekeeping gives up at once
             fcntl.flock(f.fileno(), fcntl.LOCK_EX)
             assert w.reclaim_dead_readers() == 0

@@ -38,7 +38,7 @@ import numba as nb
 import numpy as np
 
 from rtc.optics import detector
-from rtc.optics.kernel import _INV_TWO_PI, _TWO_PI, _TWO_PI_LO, DET_NOISE, NO_PHASE, _frame, _gather, _ports, _sincos
+from rtc.optics.kernel import _INV_TWO_PI, _TWO_PI, _TWO_PI_LO, DET_NOISE, NO_PHASE, _frame, _gather, _ports, _sincos, pupil_phase
 
 __all__ = ["BandCamera", "make_camera", "stand_in_band", "Band", "merge_states", "exposure_weights", "band_render",
            "MAX_STATES", "symmetric_form", "SYM_TOL"]
@@ -89,7 +89,7 @@ class Sym(NamedTuple):
 @nb.njit(nogil=True, cache=True)
 def _intensities(surface, pup, cam, band, unit):
     """One DM state's |a_bk|^2 (unit, (K, nports)): the general path."""
-    _phase(surface, pup, cam)
+    pupil_phase(surface, pup, cam)
     _gather(cam.phase_flat, cam.index, cam.buf)
     nports = cam.amps.shape[0]
     for b in range(band.scales.size):
@@ -156,7 +156,7 @@ def _half_rows(rows, rscale, parity, ep, em, c):
 def _intensities_sym(surface, pup, cam, band, unit):
     """`_intensities` on the symmetric path."""
     sy = band.sym
-    _phase(surface, pup, cam)
+    pupil_phase(surface, pup, cam)
     _gather(cam.phase_flat, sy.index, cam.buf)
     h = sy.rows.shape[2]
     nports = cam.amps.shape[0]
@@ -171,17 +171,6 @@ def _intensities_sym(surface, pup, cam, band, unit):
                 ar += qr[k, m] * c[m, 0] - qi[k, m] * c[m, 1]
                 ai += qr[k, m] * c[m, 1] + qi[k, m] * c[m, 0]
             unit[b, k] = np.float64(ar) ** 2 + np.float64(ai) ** 2
-
-
-@nb.njit(nogil=True, cache=True)
-def _phase(surface, pup, cam):
-    """The pupil phase of a DM state at lambda0 (rad, cam.phase), plus the extra pupil phase ``pup`` if given."""
-    np.dot(surface, cam.bt, cam.tmp)
-    np.dot(cam.b, cam.tmp, cam.phase)
-    if pup.size == cam.phase.size:
-        ph, extra = cam.phase_flat, pup.reshape(-1)
-        for i in range(ph.size):
-            ph[i] += extra[i]
 
 
 @nb.njit(nogil=True, cache=True)

@@ -133,6 +133,18 @@ def _frame(port_flux, cam, out):
 
 
 @nb.njit(nogil=True, cache=True)
+def pupil_phase(surface, pup, cam):
+    """The pupil phase of a DM state at lambda0 (rad, into cam.phase), plus the extra pupil phase ``pup``
+    (first-stage residuals, finer than the DM) if it has the pupil's size; an empty array adds nothing."""
+    np.dot(surface, cam.bt, cam.tmp)
+    np.dot(cam.b, cam.tmp, cam.phase)
+    if pup.size == cam.phase.size:
+        ph, extra = cam.phase_flat, pup.reshape(-1)
+        for i in range(ph.size):
+            ph[i] += extra[i]
+
+
+@nb.njit(nogil=True, cache=True)
 def render(surface, pup, cam, scale, port_flux, out):
     """One detector frame ``out`` of DM surface ``surface`` (um); ``scale`` photons per |a|^2 (0: source off).
 
@@ -140,12 +152,7 @@ def render(surface, pup, cam, scale, port_flux, out):
     than the DM), added to the DM's phase; an empty array adds nothing. ``port_flux`` gets the
     ports' photons of the frame.
     """
-    np.dot(surface, cam.bt, cam.tmp)
-    np.dot(cam.b, cam.tmp, cam.phase)
-    if pup.size == cam.phase.size:
-        ph, extra = cam.phase_flat, pup.reshape(-1)
-        for i in range(ph.size):
-            ph[i] += extra[i]
+    pupil_phase(surface, pup, cam)
     _gather(cam.phase_flat, cam.index, cam.buf)  # phase_flat: 1-D view of phase (ravel() would copy in numba)
     _sincos(cam.buf, cam.er, cam.ei)
     _ports(cam.mr, cam.mi, cam.er, cam.ei, cam.amps)

@@ -72,14 +72,20 @@ def haar_unitary(n: int, seed: int) -> np.ndarray:
     return unitary_group.rvs(n, random_state=rng).astype(np.complex128)
 
 
-def check_unitary(u: np.ndarray, n: int, what: str) -> np.ndarray:
-    """Validate a transfer matrix: shape (n, n), finite, unitary to UNITARY_TOLERANCE."""
+def _square_finite(u: np.ndarray, n: int, what: str) -> np.ndarray:
+    """A transfer matrix as complex128, checked to be (n, n) and finite."""
     u = np.asarray(u)
     if u.shape != (n, n):
         raise ValueError(f"{what}: transfer matrix has shape {u.shape}; expected ({n}, {n})")
     u = u.astype(np.complex128)
     if not np.all(np.isfinite(u)):
         raise ValueError(f"{what}: transfer matrix has non-finite entries")
+    return u
+
+
+def check_unitary(u: np.ndarray, n: int, what: str) -> np.ndarray:
+    """Validate a transfer matrix: shape (n, n), finite, unitary to UNITARY_TOLERANCE."""
+    u = _square_finite(u, n, what)
     err = float(np.abs(u.conj().T @ u - np.eye(n)).max())
     if err > UNITARY_TOLERANCE:
         raise ValueError(f"{what}: transfer matrix is not unitary (max |U^H U - I| = {err:.2e} > "
@@ -92,12 +98,7 @@ def check_transfer(u: np.ndarray, n: int, what: str, lossy: bool = False) -> np.
     True: shape (n, n), finite, largest singular value <= 1 + UNITARY_TOLERANCE: no port gains light)."""
     if not lossy:
         return check_unitary(u, n, what)
-    u = np.asarray(u)
-    if u.shape != (n, n):
-        raise ValueError(f"{what}: transfer matrix has shape {u.shape}; expected ({n}, {n})")
-    u = u.astype(np.complex128)
-    if not np.all(np.isfinite(u)):
-        raise ValueError(f"{what}: transfer matrix has non-finite entries")
+    u = _square_finite(u, n, what)
     top = float(np.linalg.norm(u, 2))
     if top > 1 + UNITARY_TOLERANCE:
         raise ValueError(f"{what}: transfer matrix amplifies light (largest singular value {top:.6f} > 1)")
