@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import out_dir, write_result
+from rtc.exp.common import close_figure, out_dir, write_result
 
 __all__ = ["run_band", "dispersed_conf"]
 
@@ -157,9 +157,7 @@ def plot(res: dict, path) -> None:
     ax.legend(fontsize=7)
     for a in axes:
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    close_figure(fig, path)
 
 
 def main(argv=None) -> int:

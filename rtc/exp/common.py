@@ -161,6 +161,15 @@ def calibration_fields(cal) -> dict:
             "calibration_generation": cal.meta.get("generation"), "calibration_label": cal.meta.get("label")}
 
 
+def close_figure(fig, path) -> None:
+    """Lay out, save (110 dpi) and close a model-scan experiment's figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def save_figure(fig, path, res: dict, **kw) -> None:
     """Save an experiment's figure with its calibration written on it (in red when synthetic)."""
     label = res.get("calibration_label") or f"calibration: {res.get('calibration', 'not used')}"

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import out_dir, write_result
+from rtc.exp.common import close_figure, out_dir, write_result
 
 __all__ = ["run_flux", "signal_noise_model", "magnitude_of", "H_ZERO_PHOTONS"]
 
@@ -126,9 +126,7 @@ def plot(res: dict, path) -> None:
     ax.set_ylabel("rad RMS (sum over modes)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    close_figure(fig, path)
 
 
 def main(argv=None) -> int:

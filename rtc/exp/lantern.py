@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import out_dir, write_result
+from rtc.exp.common import close_figure, out_dir, write_result
 
 __all__ = ["run_lantern", "plot", "main"]
 
@@ -165,9 +165,7 @@ def plot(res: dict, path) -> None:
     for ax in fig.axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    close_figure(fig, path)
 
 
 def main(argv=None) -> int:
