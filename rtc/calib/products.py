@@ -269,10 +269,10 @@ def check_header(conf: Section, folder: Path, key: str, fname: str, header: dict
     return kind
 
 
-def _read_fits(dfd: int, folder: Path, fname: str):
+def _read_fits(fd: int, folder: Path, fname: str):
+    """The data and header of the FITS file open as `fd` (closed here)."""
     from astropy.io import fits
 
-    fd = os.open(fname, os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW, dir_fd=dfd)
     try:
         with os.fdopen(fd, "rb") as f, fits.open(f, memmap=False) as hdul:
             return np.asarray(hdul[0].data, np.float32), dict(hdul[0].header)
@@ -283,11 +283,12 @@ def _read_fits(dfd: int, folder: Path, fname: str):
 def read_products(folder: str | Path, conf: Section, keys=("dark", "ref", "cmat", "dmmodes")) -> Calibration:
     """Read and check products for this conf; raise CalibrationError naming the folder, product and problem.
 
-    The files are read through one handle on the folder: a set swapped in meanwhile is not mixed
-    in (if the old set is removed under the reader, the read starts again on the new one).
+    The files are opened through one handle on the folder, all of them before any is read: a set
+    swapped in meanwhile is not mixed in, and the old set's files stay readable once open. Only a
+    swap within the few microseconds of the opens starts the read again, on the new set.
     """
     folder = Path(folder)
-    for _ in range(5):
+    for _ in range(20):
         if not folder.is_dir():
             raise CalibrationError(f"{folder}: no such calibration folder")
         dfd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
@@ -300,28 +301,45 @@ def read_products(folder: str | Path, conf: Section, keys=("dark", "ref", "cmat"
     raise CalibrationError(f"{folder}: the calibration set kept changing while it was read")
 
 
-def _read_set(dfd: int, folder: Path, conf: Section, keys) -> Calibration | None:
-    """The products of the folder open as `dfd`; None if a new set replaced it during the read."""
-    want = expected_shapes(conf)
-    cal = Calibration()
-    kinds, dates = {}, {}
+def _open_set(dfd: int, folder: Path, keys) -> dict | None:
+    """Product -> open fd of each of `keys` present in the folder open as `dfd`; None if a new set
+    replaced the folder while they were opened (a product missing from the set itself is left out)."""
+    fds = {}
     for key in keys:
-        fname = FILES[key]
         try:
-            data, header = _read_fits(dfd, folder, fname)
+            fds[key] = os.open(FILES[key], os.O_RDONLY | os.O_CLOEXEC | os.O_NOFOLLOW, dir_fd=dfd)
         except FileNotFoundError:
             try:
                 swapped = os.stat(folder).st_ino != os.fstat(dfd).st_ino
             except FileNotFoundError:
                 swapped = True
             if swapped:
+                for fd in fds.values():
+                    os.close(fd)
                 return None
-            continue
-        kinds[key] = check_header(conf, folder, key, fname, header)
-        dates[key] = str(header.get("DATE", ""))
-        _check_array(key, data, want, f"{folder / fname}")
-        setattr(cal, key, data)
-        cal.meta.setdefault("files", []).append(str(folder / fname))
+    return fds
+
+
+def _read_set(dfd: int, folder: Path, conf: Section, keys) -> Calibration | None:
+    """The products of the folder open as `dfd`; None if a new set replaced it during the read."""
+    want = expected_shapes(conf)
+    cal = Calibration()
+    kinds, dates = {}, {}
+    fds = _open_set(dfd, folder, keys)
+    if fds is None:
+        return None
+    try:
+        for key in list(fds):
+            fname = FILES[key]
+            data, header = _read_fits(fds.pop(key), folder, fname)
+            kinds[key] = check_header(conf, folder, key, fname, header)
+            dates[key] = str(header.get("DATE", ""))
+            _check_array(key, data, want, f"{folder / fname}")
+            setattr(cal, key, data)
+            cal.meta.setdefault("files", []).append(str(folder / fname))
+    finally:
+        for fd in fds.values():
+            os.close(fd)
     if not kinds:
         raise CalibrationError(f"{folder}: none of {', '.join(FILES[k] for k in keys)} found")
     main = "cmat" if "cmat" in kinds else next(iter(kinds))
