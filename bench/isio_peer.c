@@ -171,12 +171,12 @@ static int dm(int argc, char **argv) {
     }
     int sem = ImageStreamIO_getsemwaitindex(&im, want);
     ImageStreamIO_semflush(&im, sem);
-    printf("{\"event\": \"ready\", \"sem\": %d, \"cnt0\": %lu}\n", sem, (unsigned long)im.md->cnt0);
+    uint64_t last = im.md->cnt0, first = 0;  /* before "ready": the writer starts on that line */
+    printf("{\"event\": \"ready\", \"sem\": %d, \"cnt0\": %lu}\n", sem, (unsigned long)last);
     fflush(stdout);
     uint64_t n = im.md->nelement;
     float *buf = malloc(n * sizeof(float));
     long wakes = 0, frames = 0, missed = 0, torn_retries = 0, bad = 0, same = 0;
-    uint64_t last = im.md->cnt0, first = 0;
     double max_abs = 0, mean = 0;
     int64_t lat_sum = 0, lat_max = 0;
     while (wakes < nframes) {

@@ -17,9 +17,9 @@ The protocol (libImageStreamIO's ``ImageStreamIO_UpdateIm`` order, and what its 
   write flag or counts its frames.
 
 Stamps are the project's (`streams.Stamp` order: cnt, write time, source cnt, source time, all
-CLOCK_MONOTONIC ns): ISIO's CLOCK_TAI times are converted with the TAI - MONOTONIC offset read at
-the same instant. A frame's source is its atime and, when the writer filled the trace entry 0,
-that entry's cnt0 (else the frame's own cnt0).
+CLOCK_MONOTONIC ns): ISIO's CLOCK_TAI times are converted with the TAI - MONOTONIC offset
+(`tai_offset`, read so that a preemption cannot skew it). A frame's source is its atime and, when
+the writer filled the trace entry 0, that entry's cnt0 (else the frame's own cnt0).
 """
 
 from __future__ import annotations
@@ -88,6 +88,26 @@ def now_tai(ts):
 
 
 @numba.njit(nogil=True, cache=True)
+def tai_offset(ts):
+    """CLOCK_TAI - CLOCK_MONOTONIC in ns, read so that a preemption cannot skew it.
+
+    The TAI read is bracketed by two monotonic reads and the tightest of a few brackets is kept:
+    a process descheduled between two reads (hundreds of microseconds on a loaded machine) would
+    otherwise move every converted time by as much.
+    """
+    best, off = 1 << 62, 0
+    for _ in range(4):
+        m0 = now_ns(ts)
+        t = now_tai(ts)
+        m1 = now_ns(ts)
+        if m1 - m0 < best:
+            best, off = m1 - m0, t - (m0 + (m1 - m0) // 2)
+        if best < 2_000:
+            break
+    return off
+
+
+@numba.njit(nogil=True, cache=True)
 def cnt(v):
     """cnt0: frames written so far."""
     return v.w[_W_CNT0]
@@ -126,8 +146,7 @@ def read(v, dst, stamp, ts):
         if b[_B_WRITE] == 0 and w[_W_CNT0] == c:
             break
         spins += 1
-    off = now_tai(ts)
-    off -= now_ns(ts)
+    off = tai_offset(ts)
     stamp[0] = c
     stamp[1] = wt - off if wt > 0 else 0
     stamp[2] = tcnt if tpid > 0 else c
@@ -166,7 +185,7 @@ def write(v, src, source_cnt, source_time_ns, ts):
         data[i] = src[i]
     fence()
     tai = now_tai(ts)
-    off = tai - now_ns(ts)
+    off = tai_offset(ts)
     n = w[_W_CNT0] + 1
     sc = n if source_cnt < 0 else source_cnt
     at = tai if source_time_ns < 0 else source_time_ns + off
