@@ -83,6 +83,9 @@ class StampRecorder:
         self.n = {k: 0 for k in names}
         self.lost = {k: 0 for k in names}
         self.stop = threading.Event()
+        self.ready = threading.Event()  # set once every stream's reader is registered: later frames are kept or counted lost
+        self._holding = 0
+        self._lock = threading.Lock()
         self.reader = streams.Reader(list(self.handles.values())) if self.handles else None
         self._key = {id(s): k for k, s in self.handles.items()}
 
@@ -98,6 +101,8 @@ class StampRecorder:
         threads = [threading.Thread(target=self._run_isio, args=(k, prio), daemon=True) for k in self.isio]
         for t in threads:
             t.start()
+        if not threads:
+            self.ready.set()
         while self.reader is not None and not self.stop.is_set():
             res = self.reader.wait(0.2)
             if res.status != streams.OK:
@@ -122,6 +127,10 @@ class StampRecorder:
         s = self.isio[k]
         buf = np.empty(s.shape, s.dtype)
         with s.reader() as rd:
+            with self._lock:
+                self._holding += 1
+                if self._holding == len(self.isio):
+                    self.ready.set()
             while not self.stop.is_set():
                 if rd.wait(0.2) is not isio.OK:
                     continue

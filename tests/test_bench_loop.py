@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest  # noqa: E402
 from isio_tools import milk  # noqa: F401 - fixture
+from looptools import wait_for
 
 from bench.bench_loop import StampRecorder, hop_latencies, hop_streams, jitter_us, main, miss_causes, parse_pin, pct  # noqa: E402
 from rtc import config
@@ -92,15 +93,19 @@ def test_the_recorder_keeps_the_stamps_of_imagestreamio_streams_on_the_project_c
     rec = StampRecorder({"wfsim": "isio:cam", "dm": "isio:dm"}, 1000)
     th = threading.Thread(target=rec.run, daemon=True)
     th.start()
-    time.sleep(0.3)  # both readers hold their semaphores
+    assert rec.ready.wait(30)  # both readers hold their semaphores
+
+    def accounted(k, i):  # frame i of stream k kept or counted lost (paced on the recorder, not the clock)
+        wait_for(lambda: rec.n[k] + rec.lost[k] >= i, 30, f"the recorder to take frame {i} of {k}")
+
     t_cam = {}
-    for _ in range(50):
+    for i in range(1, 51):
         k = cam.write(np.zeros((4, 4), np.uint16))
         t_cam[k] = cam.read()[1].write_time_ns
+        accounted("wfsim", i)
         time.sleep(0.001)
         dm.write(np.zeros((5, 5), np.float32), source_cnt=k, source_time_ns=t_cam[k])
-        time.sleep(0.002)
-    time.sleep(0.3)
+        accounted("dm", i)
     rec.stop.set()
     th.join(5)
     arr = rec.arrays()
@@ -109,7 +114,7 @@ def test_the_recorder_keeps_the_stamps_of_imagestreamio_streams_on_the_project_c
     dm.close()
     for k in ("wfsim", "dm"):  # every frame kept or counted lost, never twice
         assert arr[k].shape[0] + rec.lost[k] == 50 and len(set(arr[k][:, 0])) == arr[k].shape[0]
-    assert arr["dm"].shape[0] >= 25  # a loaded machine may wake the recorder late, not that late
+    assert arr["dm"].shape[0] == 50 and arr["wfsim"].shape[0] == 50  # paced on the recorder: none lost
     for src, wt, st in arr["dm"]:
         # the camera frame's time, on the project clock (each side converts CLOCK_TAI: within a few us)
         # (and the DM frame after it: by 1 ms, or seconds when this test's thread is stalled by a loaded

@@ -191,8 +191,15 @@ def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
     env.reconf(stream_specs=[{"name": "modeval", "mode": "batch", "batch": 25}])
     env.start_gateway()
 
+    def status() -> dict:
+        return StatusBlock.open(env.loop, "gateway").snapshot()
+
     def sent() -> int:
-        return StatusBlock.open(env.loop, "gateway").snapshot()["extra"]["stream_frames"]
+        return status()["extra"]["stream_frames"]
+
+    def ticks(n: int) -> None:  # n more status updates of the gateway (each one sets its extras)
+        start = status()["loop_count"]
+        wait_for(lambda: status()["loop_count"] >= start + n, 10, f"{n} status updates of the gateway")
 
     with Client(env.loop, [env.endpoint]) as c:
         wait_for(lambda: "ctrl" in c.live(), 10, "the stand-in's token")
@@ -204,9 +211,11 @@ def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
             head = listener.decode_stream(sub.recv())[0]
             assert head["count"] == 25
             wait_for(lambda: sent() > 0, 5, "the gateway's count of frames sent (its status is sampled)")
-        time.sleep(0.5)  # the publisher sees the subscriber gone within 0.2 s
+        # the publisher sees the subscriber gone (within MATCH_EVERY_S of zenoh telling it) and stops
+        wait_for(lambda: status()["extra"]["streams_watched"] == 0, 10, "the gateway to see nobody subscribes")
+        ticks(2)  # a batch in flight when it stopped is counted by now
         before = sent()
-        time.sleep(0.5)
+        ticks(5)  # 0.5 s at the gateway's 10 Hz: 250 frames written meanwhile, none sent
         assert sent() == before
 
 

@@ -83,9 +83,10 @@ def test_cacao_hw_runs_on_a_library_camera_and_drives_a_library_dm(peer, tmp_pat
         with isio.open(dmname) as dm:
             wait_for(lambda: abs(float(dm.read()[0].mean()) - 0.05) < 1e-6, 10, "the offset in the ImageStreamIO DM")
 
-        # a driver restart re-creates the camera stream: wfsproc follows it
+        # a driver restart re-creates the camera stream: wfsproc follows it (the new camera writes
+        # once wfsproc holds a semaphore of the new file, as a CACAO camera's readers would find it)
         before = _status(conf, "wfsproc")["loop_count"]
-        peer.result(peer.peer("camera", "plcam", "f32", 40, 40, 300, 1000), timeout=120)
+        peer.result(peer.peer("camera", "plcam", "f32", 40, 40, 300, 1000, 1, "sync"), timeout=120)
         wait_for(lambda: _status(conf, "wfsproc")["loop_count"] > before + 100, 30, "frames of the new camera stream")
         with isio.open(dmname) as dm:
             last = dm.cnt

@@ -31,7 +31,7 @@ from rtc.params import StatusBlock
 __all__ = ["Gateway", "GATEWAY_PROC"]
 
 GATEWAY_PROC = "gateway"  # the gateway's own status block and liveliness token: rtc/{loop}/gateway
-_EXTRA = ("cpu_pct", "stream_messages", "stream_frames", "stream_gaps", "processes")
+_EXTRA = ("cpu_pct", "stream_messages", "stream_frames", "stream_gaps", "streams_watched", "processes")
 
 
 class _DmLatency:
@@ -146,6 +146,7 @@ class Gateway:
             status.set_extra("stream_messages", sum(p.messages for p in pubs))
             status.set_extra("stream_frames", sum(p.frames_sent for p in pubs))
             status.set_extra("stream_gaps", sum(p.gaps for p in pubs))
+            status.set_extra("streams_watched", sum(p.watching for p in pubs))
             status.set_extra("processes", len(snaps))
             errors = [f"{p.spec.name}: {p.error}" for p in pubs if p.error]
             if errors:

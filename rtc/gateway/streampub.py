@@ -79,6 +79,11 @@ class StreamPublisher(threading.Thread):
         self._checked = 0.0  # monotonic time of the last matching check
         self._watched = False
 
+    @property
+    def watching(self) -> bool:
+        """The last answer of `watched` (does not ask zenoh): the publisher reads the stream only while True."""
+        return self._watched
+
     def watched(self, now: float | None = None) -> bool:
         """True while a subscriber matches (asked of zenoh at most every `MATCH_EVERY_S`)."""
         now = time.monotonic() if now is None else now
