@@ -10,11 +10,12 @@
  *       reader descheduled on a loaded machine loses no frame. With "signal", the first frame
  *       waits for SIGUSR1 (the reader says it is ready). Prints {"event": "created"}
  *       then {"frames": N, ...}. The stream is left in place (the test removes it).
- *   isio_peer dm NAME NFRAMES TIMEOUT_S STROKE [SEMINDEX]
+ *   isio_peer dm NAME NFRAMES TIMEOUT_S STROKE [SEMINDEX [echo]]
  *       a DM driver: open NAME (waiting up to TIMEOUT_S for it), take a semaphore
  *       (ImageStreamIO_getsemwaitindex), print {"event": "ready", "sem": i}, then for each post
  *       (ImageStreamIO_semtimedwait) read the frame untorn (cnt0 and the write flag) and check
  *       it: finite and |v| <= STROKE. Stops after NFRAMES wakes, or TIMEOUT_S with no post.
+ *       With "echo", print {"event": "read", "cnt0": c} after each read (a writer's handshake).
  *   isio_peer info NAME [SEMWAIT_S]
  *       open NAME (ImageStreamIO_openIm) and print its metadata as JSON; with SEMWAIT_S also
  *       take a semaphore and wait once for a post (ImageStreamIO_semtimedwait).
@@ -158,6 +159,7 @@ static int dm(int argc, char **argv) {
     double timeout = atof(argv[4]);
     double stroke = atof(argv[5]);
     int want = argc > 6 ? atoi(argv[6]) : 1;
+    int echo = argc > 7 && !strcmp(argv[7], "echo");
     IMAGE im;
     memset(&im, 0, sizeof im);
     int rc = open_waiting(&im, name, timeout);
@@ -199,6 +201,10 @@ static int dm(int argc, char **argv) {
         int64_t lat = now_ns(CLOCK_ISIO) - ns_of(im.md->writetime);
         lat_sum += lat;
         if (lat > lat_max) lat_max = lat;
+        if (echo) {
+            printf("{\"event\": \"read\", \"cnt0\": %lu}\n", (unsigned long)c);
+            fflush(stdout);
+        }
         if (c == last) { same++; continue; }
         if (!first) first = c;
         if (c > last + 1 && frames > 0) missed += (long)(c - last - 1);

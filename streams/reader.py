@@ -132,12 +132,13 @@ class Reader:
         if s.closed:
             raise StreamClosedError(f"stream {s.name!r} is closed")
         m = s._m
-        slot, gen = register(m.fd, m.mm, m.words, s.name, self.sem_name, os.getpid(), s.cnt)
+        c0 = s.cnt  # read once: a frame written after it is news, whenever the slot becomes visible
+        slot, gen = register(m.fd, m.mm, m.words, s.name, self.sem_name, os.getpid(), c0)
         self._regs.append((s, slot, gen))
         s._slot_last = L.slot_word(slot, L.SLOT_LAST_CNT)
         # frames written before a reader registers are not news to it (but after a reattach,
         # the new segment's frames are)
-        s._accounted = s._announced = 0 if fresh else s.cnt
+        s._accounted = s._announced = 0 if fresh else c0
         s._pending = 0
         s._read_since_wait = True
 

@@ -16,6 +16,7 @@ import itertools
 import json
 import os
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -98,8 +99,26 @@ def json_event(p: subprocess.Popen, event: str, timeout: float, who: str) -> dic
 
 
 def json_result(p: subprocess.Popen, timeout: float, who: str) -> dict:
-    """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit)."""
-    out, err = p.communicate(timeout=timeout)
+    """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit).
+
+    Read through the pipe objects (each drained to its end in a thread, so neither fills), not
+    ``communicate``: after `json_event`, lines may already sit in the object's buffer, which
+    ``communicate`` (reading the file descriptors) would not see.
+    """
+    got = {}
+    drains = [threading.Thread(target=lambda k=k, f=f: got.__setitem__(k, f.read()), daemon=True)
+              for k, f in (("out", p.stdout), ("err", p.stderr))]
+    for t in drains:
+        t.start()
+    try:
+        p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        raise AssertionError(f"{who} still running after {timeout} s: killed") from None
+    for t in drains:
+        t.join(10)
+    out, err = got.get("out", ""), got.get("err", "")
     assert p.returncode == 0, f"{who} failed (rc {p.returncode}): {err}"
     return json.loads(out.strip().splitlines()[-1])
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import time
 
@@ -124,12 +125,14 @@ def test_the_frames_of_a_library_camera_are_read_here_exact_and_counted(peer, ki
 @pytest.mark.multiproc
 def test_a_fast_library_writer_is_never_read_torn(peer):
     """At 20 kHz of 128x128 frames, every frame read matches its own cnt0 exactly."""
-    cam = peer.peer("camera", "fast", "f32", 128, 128, 20000, 20000, 0)
+    cam = peer.peer("camera", "fast", "f32", 128, 128, 20000, 20000, 0, "signal")
     peer.line(cam, "created")
     s = _open_when_there("fast")
     out = np.zeros(128 * 128, np.float32)
+    s.read_into(out)  # compiled and mapped before the camera starts
+    cam.send_signal(signal.SIGUSR1)  # its 20000 frames (1 s) from now, all while this reader reads
     checked = torn = 0
-    deadline = time.monotonic() + 0.7
+    deadline = time.monotonic() + 60
     while time.monotonic() < deadline and cam.poll() is None:
         st = s.read_into(out)
         if st.cnt == 0:
@@ -145,31 +148,20 @@ def test_a_fast_library_writer_is_never_read_torn(peer):
 def test_a_library_dm_driver_is_woken_once_per_frame(peer):
     n = 300
     dm = isio.create("dmd", (50, 50), "float32")
-    drv = peer.peer("dm", "dmd", n, 10, 1.5)
+    drv = peer.peer("dm", "dmd", n, 10, 1.5, 1, "echo")
     ready = peer.line(drv, "ready")
     assert dm.read_pids[ready["sem"]] == drv.pid
     rng = np.random.default_rng(3)
-    sems = np.array([dm.view.sems[ready["sem"]]])
     last = None
     for i in range(n):
         last = rng.uniform(-1, 1, (50, 50)).astype(np.float32)
         dm.write(last, source_cnt=i + 1)
-        deadline = time.monotonic() + 5
-        while _semvalue(sems[0]) > 0 and time.monotonic() < deadline:  # the driver took the post
-            time.sleep(0.0002)
-        time.sleep(0.001)
+        peer.line(drv, "read", timeout=30)  # the driver woke and read (which frame: its counts say)
     out = peer.result(drv)
     assert out["wakes"] == n and out["frames"] == n and out["same"] == 0 and out["missed"] == 0
     assert out["bad"] == 0 and out["max_abs"] <= 1.0 and out["last_cnt0"] == n
     assert out["mean"] == pytest.approx(float(last.astype(np.float64).mean()), abs=1e-6)
     dm.close()
-
-
-def _semvalue(addr: int) -> int:
-    import ctypes
-    v = ctypes.c_int()
-    isio._libc.sem_getvalue(ctypes.c_void_p(int(addr)), ctypes.byref(v))
-    return v.value
 
 
 @pytest.mark.multiproc

@@ -470,6 +470,7 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
             raise RTCError(f"{sink_dir}: already holds a recording; record into a new folder")
     prio = conf.loop.rt_priority if priority is None else int(priority)
     tracks: list[_Track] = []
+    t0 = time.monotonic_ns()  # before the readers register: every frame they are woken for is after it
     try:
         for n in full:
             tracks.append(_Track(n, sink_dir, prio, queue_bytes))
@@ -479,7 +480,6 @@ def record(conf, names: Sequence[str], frames: int | None = None, seconds: float
             t.finish()
         raise
     first = tracks[0]
-    t0 = time.monotonic_ns()
     rec_thread.t_start = t0
     meta = None
     if sink_dir is not None:  # first, atomically: a recorder killed from now on leaves a readable, partial recording
