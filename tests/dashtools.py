@@ -8,22 +8,16 @@ the browser tests cannot run here, for ``pytest.skip``.
 from __future__ import annotations
 
 import contextlib
-import socket
 import time
 from pathlib import Path
+
+from looptools import free_port  # noqa: F401 (for the tests)
 
 from rtc import config
 from rtc.dashboard.browser import element, launch, open_page, unavailable  # noqa: F401 (for the tests)
 
 browser = launch  # a headless chromium: rtc.dashboard.browser
 skip_reason = unavailable
-
-
-def free_port() -> int:
-    """A TCP port free on loopback now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextlib.contextmanager

@@ -15,6 +15,7 @@ import contextlib
 import itertools
 import json
 import os
+import socket
 import subprocess
 import threading
 import time
@@ -36,14 +37,47 @@ _counter = itertools.count()
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")
 
 
+def _worker() -> tuple[int, int]:
+    """(this pytest-xdist worker's number, the number of workers); (0, 1) without xdist."""
+    w = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    return int(w[2:]) if w[2:].isdigit() else 0, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+
+
 def _free_dm_index(start: int) -> int:
-    """A DM index (10..99) no stream in /dev/shm uses, so concurrent test loops never share a DM."""
+    """A DM index (10..99) no stream in /dev/shm uses, so concurrent test loops never share a DM.
+
+    Each xdist worker draws from its own residue class: two workers never hand out the same index
+    (a conf names its DM before its loop creates the stream, so /dev/shm alone cannot tell them).
+    """
     used = {f[2:4] for f in os.listdir("/dev/shm") if f.startswith("dm") and f[2:4].isdigit()}
-    for k in range(90):
-        idx = 10 + (start + k) % 90
+    w, nw = _worker()
+    mine = [i for i in range(10, 100) if i % nw == w % nw]
+    for k in range(len(mine)):
+        idx = mine[(start + k) % len(mine)]
         if f"{idx:02d}" not in used:
             return idx
-    raise RuntimeError("every DM index 10..99 is in use in /dev/shm")
+    raise RuntimeError(f"every DM index of worker {w} (10..99, {w} mod {nw}) is in use in /dev/shm")
+
+
+_ports = itertools.count()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now, below Linux's ephemeral range (so no
+    outgoing connection takes it meanwhile), from this xdist worker's own range (so no other
+    worker hands it out before the first binds it)."""
+    w, nw = _worker()
+    span = 12000 // max(nw, 1)
+    lo = 20000 + (w % nw) * span
+    for _ in range(span):
+        port = lo + (next(_ports) * 7 + os.getpid()) % span
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in 127.0.0.1:{lo}..{lo + span - 1}")
 
 
 def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
@@ -60,7 +94,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
     data["loop"]["run_dir"] = str(tmp / name)
     data["loop"]["calib_dir"] = str(tmp / name / "calib")
     data["loop"]["cache_dir"] = str(config.PROJECT_ROOT / "cache")  # the model cache is shared
-    data["zenoh"]["listen"] = f"tcp/127.0.0.1:{20000 + (os.getpid() * 7 + n * 13) % 20000}"
+    data["zenoh"]["listen"] = f"tcp/127.0.0.1:{free_port()}"
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")

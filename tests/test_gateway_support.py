@@ -11,7 +11,6 @@ import itertools
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from looptools import wait_for  # noqa: F401  (the gateway tests import it from here)
+from looptools import free_port, wait_for  # noqa: F401  (the gateway tests import them from here)
 
 import streams
 from rtc.config import loads
@@ -28,13 +27,6 @@ from rtc.params import remove_blocks
 ROOT = Path(__file__).resolve().parent.parent
 STANDIN = ROOT / "tests" / "test_gateway_standin.py"
 _count = itertools.count()
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_conf(path: Path, loop: str, port: int, connect: list[str] | None = None,

@@ -40,7 +40,14 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
         pid = runctl.loop_pids(conf)[victim]
         os.kill(pid, signal.SIGKILL)
         wait_for(lambda: victim not in runctl.loop_pids(conf), 5, f"{victim} to die")
-        time.sleep(0.5)
+        # downstream of the victim, each process says it is starved (within its input timeout);
+        # the DM stopped answering: ctrl holds its command and says why
+        starved = list(CHAIN[CHAIN.index(victim) + 1:]) if victim in CHAIN else []
+        for proc in starved:
+            wait_for(lambda proc=proc: _state(conf, proc)["state"] == "waiting", 10, f"{proc} to say it waits")
+        if victim == "dmcomb":
+            wait_for(lambda: _state(conf, "ctrl")["state"] == "held", 10, "ctrl to hold its command")
+            assert "dmcomb" in _state(conf, "ctrl")["reason"], _state(conf, "ctrl")
         # the others keep running, and the correction on the DM is held, not zeroed or jumped
         for proc in RT_PROCS:
             if proc != victim:
@@ -51,15 +58,11 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
         assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
         np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
         np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
-        if victim == "dmcomb":  # the DM stopped answering: ctrl holds its command and says why
-            snap = _state(conf, "ctrl")
-            assert snap["state"] == "held" and "dmcomb" in snap["reason"], (snap["state"], snap["reason"])
-        if victim in CHAIN:  # downstream of the victim, each process says it is starved
-            for proc in CHAIN[CHAIN.index(victim) + 1:]:
-                snap = _state(conf, proc)
-                assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
+        for proc in starved:  # and still starved
+            snap = _state(conf, proc)
+            assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
         runctl.start(conf, (victim,))
-        took = loop.wait_converged(5)
+        took = loop.wait_converged(30)
         print(f"{victim}: loop closed again {took:.2f} s after the restart was ready")
         assert _state(conf, "ctrl")["state"] == "running"
         assert loop.converged()

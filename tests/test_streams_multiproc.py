@@ -102,7 +102,10 @@ def test_a_writer_that_finished_leaves_a_stream_rm_stale_removes(shm):
     shm.result(p)
     info = {i.name: i for i in streams.list_streams()}[name]
     assert info.frames_written == 3 and not info.writer_alive
-    assert streams.remove_stale(prefix=shm.prefix) == [name]
+    removed = streams.remove_stale(prefix=shm.prefix)
+    # the one stream of this prefix (semaphores of dead readers go whatever their stream: another
+    # test running beside this one may have left one)
+    assert [r for r in removed if not r.startswith(("sem:", "tmp:"))] == [name], removed
     assert not os.path.exists(f"/dev/shm/{name}.stream")
 
 
