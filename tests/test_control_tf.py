@@ -35,6 +35,26 @@ def test_the_modal_static_residual_is_the_fixed_point_of_the_integrator_on_the_l
         static_residual(gain, leak, cmat, rm, a[:3])
 
 
+def test_with_svd_control_modes_the_static_residual_is_the_fixed_point_of_the_truncated_loop():
+    from rtc.control.cmat import svd_control_modes
+
+    rng = np.random.default_rng(11)
+    rm = rng.normal(size=(19, 8)) * np.linspace(1.0, 0.1, 8)
+    cm = svd_control_modes(rm, np.zeros((8, 2, 2)), keep=5)  # 5 control modes of 8 basis modes
+    d = cm.coefficients
+    a = rng.normal(size=8) * 0.2  # in the basis: partly outside the kept modes
+    gain, leak = 0.2, 0.99
+    cmd, ones = np.zeros(5), np.ones(5)
+    for _ in range(5000):  # the loop: the DM adds the control modes D^T c to the aberration
+        integrate(cmd, cm.cmat @ (rm @ (a + d.T @ cmd)), gain, leak, ones, ones)
+    r = static_residual(gain, leak, cm.cmat, rm, a, coefficients=d)
+    np.testing.assert_allclose(a + d.T @ cmd, r, rtol=1e-9, atol=1e-12)
+    kept = d.T @ (d @ a)  # the part in the kept span is rejected as by a full-rank loop, the rest stays
+    np.testing.assert_allclose(r, a - (1 - static_rejection(gain, leak)) * kept, atol=1e-12)
+    with pytest.raises(ValueError, match="coefficients"):
+        static_residual(gain, leak, cm.cmat, rm, a[:5], coefficients=d)
+
+
 def simulate_rejection(f, gain, leak, delay_frames, nframes=20000):
     """Steady-state |residual / disturbance| of the discrete loop driven by a sinusoid of f Hz.
 

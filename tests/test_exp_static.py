@@ -2,10 +2,11 @@
 
 import numpy as np
 import pytest
-from looptools import running_loop
+from looptools import make_conf, running_loop
 
+from rtc import config, optics
 from rtc.exp import static
-from rtc.exp.common import expected_fraction
+from rtc.exp.common import expected_fraction, project
 
 
 def _point(noll, amp, corr, tripped=False, nmodes=5):
@@ -35,6 +36,38 @@ def test_analysis_measures_cross_talk_into_the_pair_mode():
         pts.append(p)
     out = static.analyse({"expected_fraction": 0.95, "modes": [5], "points": pts})["per_mode"]["5"]
     assert out["crosstalk_into"] == 6 and out["crosstalk"] == pytest.approx(0.1)
+
+
+def test_on_svd_control_modes_the_scan_reads_a_static_tilt_as_the_loop_corrects_it(tmp_path):
+    """conf/dynamic.yaml (12 SVD modes of 20 Zernikes): the loop's correction of a static tilt, found
+    in-process by running the leaky integrator on the model's optics, is read by the scan's basis as
+    the fixed point on the loop's matrices says, not folded into Z3 (a 5-Zernike fit read -0.22 into
+    Z2 and +0.82 into Z3)."""
+    from rtc.calib.synthetic import synthetic_calibration
+    from rtc.control import integrate
+    from rtc.control.inject import modal_surface
+
+    conf = make_conf(tmp_path, base=config.PROJECT_ROOT / "conf" / "dynamic.yaml")
+    assert conf.control.svd_modes == 12 and conf.control.nmodes == 20
+    model = optics.load_model(conf, build=True)
+    cal = synthetic_calibration(conf, model)
+    basis = static.reading_basis(conf, model, (2,))
+    gain, leak, amp = conf.control.gain, conf.control.leak, 0.3
+    inject = modal_surface(basis, {2: amp}, first_index=2)
+
+    def signal(surface):  # the sensor: normalised port fluxes minus the flat reference (wfsproc's)
+        p = model.ports(surface.astype(np.float32))
+        return p / p.sum() - cal.ref
+
+    cmd, ones = np.zeros(len(cal.dmmodes)), np.ones(len(cal.dmmodes))
+    dmmodes = cal.dmmodes.astype(np.float64)
+    for _ in range(80):  # the loop settles by l - g = 0.79 a frame
+        integrate(cmd, cal.cmat @ signal(inject + np.tensordot(cmd, dmmodes, 1)), gain, leak, ones, ones)
+    read = -project(np.tensordot(cmd, dmmodes, 1), basis) / amp  # the scan's reading, sign flipped
+    exp = static.expected_static(gain, leak, cal, basis, (2,))["2"]
+    assert 0.8 < exp["fraction"] < expected_fraction(gain, leak)  # tilt is ~90% in the kept modes' span
+    assert read[0] == pytest.approx(exp["fraction"], abs=0.01)
+    assert read[1] == pytest.approx(exp["crosstalk"], abs=0.01) and abs(read[1]) < 0.05
 
 
 @pytest.mark.multiproc

@@ -92,28 +92,48 @@ def static_rejection(gain: float, leak: float) -> float:
     return (1 - leak) / (1 - leak + gain)
 
 
-def static_residual(gain: float, leak: float, cmat: np.ndarray, rm: np.ndarray, a: np.ndarray) -> np.ndarray:
+def static_residual(gain: float, leak: float, cmat: np.ndarray, rm: np.ndarray, a: np.ndarray,
+                    coefficients: np.ndarray | None = None) -> np.ndarray:
     """The modal residual the leaky integrator leaves of a static aberration ``a``, with the loop's matrices.
 
     The loop measures ``s = rm (a + c)`` and commands ``c <- l c - g cmat s``; its fixed point leaves
     ``r = a + c = (1 - l) ((1 - l) I + g cmat rm)^-1 a``. With ``cmat rm = I`` it is
     `static_rejection` times ``a``; a regularised ``cmat`` (``cmat rm != I``) leaves more.
 
+    With ``coefficients`` ``D`` the control modes are combinations ``D`` of the basis modes ``rm``
+    responds to (SVD control modes: ``D = V_k^T``, `rtc.control.cmat.ControlModes.coefficients`),
+    and ``a`` and the residual are in that basis: the loop commands ``c`` in the control modes,
+    ``s = rm (a + D^T c)``, and the fixed point leaves
+    ``r = a - g D^T ((1 - l) I + g cmat rm D^T)^-1 cmat rm a``. The part of ``a`` outside the
+    control modes' span is not corrected, and what the loop puts there instead is not ``a``'s.
+
     Parameters
     ----------
     cmat : ndarray (nmodes, nsig)
-        The control matrix the loop runs with (modes per signal unit).
-    rm : ndarray (nsig, nmodes)
-        The interaction (response) matrix: signal per rad RMS of each control mode.
-    a : ndarray (nmodes,)
-        The aberration in the control modes, rad RMS each.
+        The control matrix the loop runs with (control-mode amplitude per signal unit).
+    rm : ndarray (nsig, nmodes), or (nsig, nbasis) with ``coefficients``
+        The interaction (response) matrix: signal per rad RMS of each control (or basis) mode.
+    a : ndarray (nmodes,), or (nbasis,) with ``coefficients``
+        The aberration in the control (or basis) modes, rad RMS each.
+    coefficients : ndarray (nmodes, nbasis), optional
+        The control modes as combinations of the basis modes (each row one control mode).
     """
     _check(gain, leak)
-    cr = np.asarray(cmat, np.float64) @ np.asarray(rm, np.float64)
-    if cr.shape[0] != cr.shape[1] or cr.shape[0] != np.size(a):
-        raise ValueError(f"cmat {np.shape(cmat)} @ rm {np.shape(rm)} must be square of the size of a ({np.size(a)})")
-    n = cr.shape[0]
-    return (1 - leak) * np.linalg.solve((1 - leak) * np.eye(n) + gain * cr, np.asarray(a, np.float64))
+    cmat, rm, a = (np.asarray(x, np.float64) for x in (cmat, rm, a))
+    if coefficients is None:
+        cr = cmat @ rm
+        if cr.shape[0] != cr.shape[1] or cr.shape[0] != np.size(a):
+            raise ValueError(f"cmat {np.shape(cmat)} @ rm {np.shape(rm)} must be square of the size of a ({np.size(a)})")
+        n = cr.shape[0]
+        return (1 - leak) * np.linalg.solve((1 - leak) * np.eye(n) + gain * cr, a)
+    d = np.asarray(coefficients, np.float64)
+    if d.ndim != 2 or cmat.shape[0] != d.shape[0] or rm.shape[1] != d.shape[1] or d.shape[1] != np.size(a) \
+            or cmat.shape[1] != rm.shape[0]:
+        raise ValueError(f"cmat {cmat.shape}, rm {rm.shape}, coefficients {d.shape} and a {np.shape(a)} must be "
+                         "(nmodes, nsig), (nsig, nbasis), (nmodes, nbasis) and (nbasis,)")
+    n = d.shape[0]
+    c = -gain * np.linalg.solve((1 - leak) * np.eye(n) + gain * (cmat @ rm @ d.T), cmat @ (rm @ a))
+    return a + d.T @ c
 
 
 def zero_db_frequency(gain: float, leak: float, Te: float, tau: float, samples: int | None = None) -> float:

@@ -2,13 +2,17 @@
 
 For each of Noll 2..6, each amplitude from -2 to +2 rad RMS is injected on DM channel 02; the
 integrator is zeroed and the loop closed, left to settle, and the correction it applies (channel
-01, projected by least squares on the 5 Zernike shapes, sign flipped) is sampled 20 times over
-2 s. Reported: the correction fraction in the linear range (|a| <= 0.5 rad) beside
-g / (1 - l + g), the amplitude range over which the loop stays stable, and the cross-talk into
-the pair mode (tilt pair 2/3, astigmatism pair 5/6).
+01, sign flipped) is sampled 20 times over 2 s. The correction is read in the loop's control basis
+(`reading_basis`: every Zernike the loop controls, at least Noll 2..6), where it is exact; a
+least-squares fit on fewer Zernike shapes over the actuators would fold the others into them (the
+actuator-sampled Zernikes are far from orthogonal outside the pupil). Reported: the correction
+fraction in the linear range (|a| <= 0.5 rad) beside g / (1 - l + g) and beside the leaky
+integrator's fixed point on the loop's own matrices (`expected_static`: with SVD control modes
+a Zernike is only partly in the kept modes' span), the amplitude range over which the loop stays
+stable, and the cross-talk into the pair mode (tilt pair 2/3, astigmatism pair 5/6).
 
 A point is unstable if the watchdog opened the loop, or the mean correction is off the line
-y = f x by more than 25% of |x| + 0.05 rad.
+y = f x (f: the mode's fixed-point fraction, else g / (1 - l + g)) by more than 25% of |x| + 0.05 rad.
 
 ``--reconstructor linear|nonlinear|both`` selects mvm's reconstructor for the scan (its live
 parameter ``reconstructor``, `processes.mvm`); ``both`` runs the scan with each in turn on the
@@ -37,7 +41,8 @@ from rtc.exp.common import (
     zero_channel,
 )
 
-__all__ = ["run_static", "analyse", "plot", "PAIRS", "FULL_AMPLITUDES", "RECONSTRUCTORS"]
+__all__ = ["run_static", "analyse", "plot", "reading_basis", "expected_static", "PAIRS", "FULL_AMPLITUDES",
+           "RECONSTRUCTORS"]
 
 FULL_AMPLITUDES = tuple(np.round(np.linspace(-2.0, 2.0, 21), 3))
 QUICK_AMPLITUDES = (-0.3, -0.15, 0.15, 0.3)
@@ -74,6 +79,48 @@ def scan_point(loop: Loop, conf: Section, surface: np.ndarray, basis: np.ndarray
     loop.open_loop(zero=True)
     corr = np.array(corr)
     return {"mean": corr.mean(0), "std": corr.std(0), "residual_rad": float(np.mean(resid)), "tripped": tripped}
+
+
+def reading_basis(conf: Section, model, modes) -> np.ndarray:
+    """The Zernike shapes the correction is read on: the loop's control basis, at least Noll 2..max(6, modes).
+
+    The loop's correction is a combination of its control modes, which span (all or some of) the
+    control basis, so a least-squares fit on that basis returns its coefficients exactly; on a
+    subset of it the others would leak in (Noll 8 coma and Noll 2 tilt correlate at 0.7 on the
+    actuators, where the polynomials continue outside the pupil).
+    """
+    from rtc import optics
+
+    return optics.modes.zernike(model, max(5, max(modes) - 1, int(conf.control.nmodes)))
+
+
+def expected_static(gain: float, leak: float, cal, basis: np.ndarray, modes) -> dict:
+    """Per scanned Noll mode: the leaky integrator's fixed point on the loop's own matrices (`static_residual`).
+
+    ``fraction``: the part of the mode the loop corrects; ``crosstalk``: what it puts into the pair
+    mode (both per unit of the mode, in the control basis). The control modes are read as
+    combinations of the basis modes ``cal.rm`` responds to (its columns: the first of ``basis``),
+    so SVD control modes that keep part of a Zernike give a fraction below g / (1 - l + g).
+    Modes beyond ``cal.rm``'s columns are left out.
+    """
+    from rtc.control import static_residual
+
+    rm, cmat = np.asarray(cal.rm, np.float64), np.asarray(cal.cmat, np.float64)
+    n = rm.shape[1]
+    coeffs = np.stack([project(m, basis[:n]) for m in cal.dmmodes])
+    out = {}
+    for noll in modes:
+        j = noll - 2
+        if j >= n:
+            continue
+        a = np.zeros(n)
+        a[j] = 1.0
+        corr = a - static_residual(gain, leak, cmat, rm, a, coefficients=coeffs)
+        e = {"fraction": float(corr[j])}
+        if noll in PAIRS and PAIRS[noll] - 2 < n:
+            e["crosstalk"] = float(corr[PAIRS[noll] - 2])
+        out[str(noll)] = e
+    return out
 
 
 class _Reconstructor:
@@ -123,10 +170,11 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
     if conf.control.basis != "zernike":
         raise ExperimentError(f"static scan: control.basis is {conf.control.basis!r}; it needs a zernike loop")
     model = optics.load_model(conf)
-    basis = optics.modes.zernike(model, max(5, max(modes) - 1))
+    basis = reading_basis(conf, model, modes)
     cal = load_calibration(conf, model, calib)
     loop = Loop(conf)
     gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
+    expected = expected_static(gain, leak, cal, basis, modes)
     points = []
     try:
         with _Reconstructor(conf, reconstructor):
@@ -147,11 +195,17 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
         loop.open_loop(zero=True)
         loop.close()
     res = {"reconstructor": reconstructor, "gain": gain, "leak": leak,
-           "expected_fraction": expected_fraction(gain, leak),
+           "expected_fraction": expected_fraction(gain, leak), "expected": expected,
+           "svd_modes": int(conf.control.svd_modes), "nbasis": int(conf.control.nmodes),
            **calibration_fields(cal), "modes": list(modes), "amplitudes": list(amplitudes),
            "settle_s": settle_s, "samples": samples, "sample_s": sample_s, "points": points}
     res.update(analyse(res))
     return res
+
+
+def _expected(res: dict, noll: int) -> dict:
+    """The fixed point of mode ``noll`` (`expected_static`), or g / (1 - l + g) and no cross-talk."""
+    return (res.get("expected") or {}).get(str(noll)) or {"fraction": res["expected_fraction"]}
 
 
 def _stable(p: dict, frac: float) -> bool:
@@ -162,14 +216,17 @@ def _stable(p: dict, frac: float) -> bool:
 
 
 def analyse(res: dict) -> dict:
-    """Correction fraction (linear range), stable range and pair cross-talk per mode."""
-    frac = res["expected_fraction"]
+    """Correction fraction (linear range), stable range and pair cross-talk per mode, beside their fixed point."""
     per_mode = {}
     for noll in res["modes"]:
+        exp = _expected(res, noll)
+        frac = exp["fraction"]
         pts = sorted((p for p in res["points"] if p["noll"] == noll), key=lambda p: p["amp"])
         lin = [p for p in pts if "skipped" not in p and abs(p["amp"]) <= LINEAR_RAD and not p["tripped"]]
         x = np.array([p["amp"] for p in lin])
-        out = {}
+        out = {"expected_fraction": frac}
+        if "crosstalk" in exp:
+            out["expected_crosstalk"] = exp["crosstalk"]
         if len(x):
             y = np.array([p["mean"][noll - 2] for p in lin])
             out["fraction"] = float(x @ y / (x @ x))
@@ -209,9 +266,9 @@ def plot_runs(runs: dict, path) -> None:
     modes = first["modes"]
     names = {2: "tilt (Z2)", 3: "tip (Z3)", 4: "defocus (Z4)", 5: "astig. (Z5)", 6: "astig. (Z6)"}
     fig, axes = plt.subplots(1, len(modes), figsize=(3.2 * len(modes), 3.4), sharey=True, squeeze=False)
-    frac = first["expected_fraction"]
     many = len(runs) > 1
     for ax, noll in zip(axes[0], modes):
+        frac = _expected(first, noll)["fraction"]
         lim = 2.0
         for i, (label, res) in enumerate(runs.items()):
             pts = [p for p in res["points"] if p["noll"] == noll and "skipped" not in p]
@@ -246,9 +303,15 @@ def plot_runs(runs: dict, path) -> None:
 def summary(res: dict) -> str:
     lines = [f"static scan ({res.get('reconstructor', 'linear')} reconstructor): gain {res['gain']}, leak "
              f"{res['leak']}: expected fraction {res['expected_fraction']:.4f}"]
+    if res.get("svd_modes"):
+        lines.append(f"  {res['svd_modes']} SVD control modes of {res['nbasis']} Zernikes: a Zernike is corrected only "
+                     "as far as it lies in their span (the fixed point per mode, on the loop's own matrices)")
     for noll, m in res["per_mode"].items():
         ct = f", cross-talk into Z{m['crosstalk_into']} {m['crosstalk']:+.3f}" if "crosstalk" in m else ""
-        lines.append(f"  Z{noll}: fraction {m.get('fraction', float('nan')):.4f}, stable {m.get('stable_range_rad')}{ct}")
+        if "expected_crosstalk" in m:
+            ct += f" (fixed point {m['expected_crosstalk']:+.3f})"
+        lines.append(f"  Z{noll}: fraction {m.get('fraction', float('nan')):.4f} (fixed point "
+                     f"{m.get('expected_fraction', float('nan')):.4f}), stable {m.get('stable_range_rad')}{ct}")
     return "\n".join(lines)
 
 
