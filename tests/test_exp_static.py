@@ -38,6 +38,16 @@ def test_analysis_measures_cross_talk_into_the_pair_mode():
     assert out["crosstalk_into"] == 6 and out["crosstalk"] == pytest.approx(0.1)
 
 
+def test_analysis_judges_each_mode_against_its_own_fixed_point():
+    pts = [_point(5, a, 0.61 * a) for a in (-1.0, -0.5, 0.5, 1.0)]  # SVD modes keep ~64% of this astigmatism
+    res = {"expected_fraction": expected_fraction(0.2, 0.99), "modes": [5], "points": pts}
+    assert static.analyse(res)["per_mode"]["5"]["unstable_amplitudes"] == [-1.0, 1.0]  # against 0.952: off the line
+    res["expected"] = {"5": {"fraction": 0.614, "crosstalk": -0.048}}
+    out = static.analyse(res)["per_mode"]["5"]
+    assert out["stable_range_rad"] == [-1.0, 1.0] and out["unstable_amplitudes"] == []
+    assert out["expected_fraction"] == 0.614 and out["expected_crosstalk"] == -0.048
+
+
 def test_on_svd_control_modes_the_scan_reads_a_static_tilt_as_the_loop_corrects_it(tmp_path):
     """conf/dynamic.yaml (12 SVD modes of 20 Zernikes): the loop's correction of a static tilt, found
     in-process by running the leaky integrator on the model's optics, is read by the scan's basis as

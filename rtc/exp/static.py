@@ -174,7 +174,8 @@ def run_static(conf: Section, modes=(2, 3, 4, 5, 6), amplitudes=FULL_AMPLITUDES,
     cal = load_calibration(conf, model, calib)
     loop = Loop(conf)
     gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
-    expected = expected_static(gain, leak, cal, basis, modes)
+    # the nonlinear reconstructor solves for the basis modes themselves: its fixed point is g / (1 - l + g)
+    expected = expected_static(gain, leak, cal, basis, modes) if reconstructor == "linear" else {}
     points = []
     try:
         with _Reconstructor(conf, reconstructor):
