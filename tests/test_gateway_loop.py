@@ -111,41 +111,45 @@ def test_a_bad_set_is_refused_and_the_closed_loop_goes_on_unchanged(bench, capsy
     st.close()
 
 
-def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_again(tmp_path, capsys):
+def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_again(bench, capsys):
+    """On the module's loop (after the tests that need it whole): restored to gain 0.2 at the end."""
+    import os
+
     from rtc.runtime import runctl
 
-    with running_loop(tmp_path, procs=(*RT_PROCS, "gateway")) as conf:
-        b = Bench(conf)
-        rtc(conf, "set", "ctrl.loop", "true", capsys=capsys)
-        wait_for(lambda: b.settled_at(0.2), 20, "the loop to settle")
-        statuses = {p: StatusBlock.open(conf.loop.name, p) for p in RT_PROCS}
-        gw = runctl.loop_pids(conf)["gateway"]
-        import os
-        os.kill(gw, signal.SIGKILL)
-        wait_for(lambda: "gateway" not in runctl.loop_pids(conf), 10, "the gateway to die")
-        counts = {p: s.loop_count for p, s in statuses.items()}
-        wait_for(lambda: all(s.loop_count > counts[p] + 500 for p, s in statuses.items()), 10,
-                 "500 more frames in every loop process without a gateway")
-        assert all(s.snapshot()["state"] == "running" for s in statuses.values())
-        assert b.residual_fraction() == pytest.approx(b.fraction(0.2), abs=0.01)
-        assert rtc(conf, "status", capsys=capsys)[0] == 3  # no gateway: unreachable, said in one line
-        runctl.start(conf, ("gateway",), timeout=60)
-        code, out, _ = rtc(conf, "set", "ctrl.gain", "0.05", "--json", capsys=capsys)
-        assert code == 0 and json.loads(out)["value"] == 0.05
-        wait_for(lambda: b.settled_at(0.05), 20, "the loop to settle at the gain set through the new gateway")
-        for s in statuses.values():
-            s.close()
-        b.dm.close()
+    conf, b = bench.conf, bench
+    rtc(conf, "set", "ctrl.loop", "true", capsys=capsys)
+    wait_for(lambda: b.settled_at(0.2), 20, "the loop to settle")
+    statuses = {p: StatusBlock.open(conf.loop.name, p) for p in RT_PROCS}
+    gw = runctl.loop_pids(conf)["gateway"]
+    os.kill(gw, signal.SIGKILL)
+    wait_for(lambda: "gateway" not in runctl.loop_pids(conf), 10, "the gateway to die")
+    counts = {p: s.loop_count for p, s in statuses.items()}
+    wait_for(lambda: all(s.loop_count > counts[p] + 500 for p, s in statuses.items()), 10,
+             "500 more frames in every loop process without a gateway")
+    assert all(s.snapshot()["state"] == "running" for s in statuses.values())
+    assert b.residual_fraction() == pytest.approx(b.fraction(0.2), abs=0.01)
+    assert rtc(conf, "status", capsys=capsys)[0] == 3  # no gateway: unreachable, said in one line
+    runctl.start(conf, ("gateway",), timeout=60)
+    code, out, _ = rtc(conf, "set", "ctrl.gain", "0.05", "--json", capsys=capsys)
+    assert code == 0 and json.loads(out)["value"] == 0.05
+    wait_for(lambda: b.settled_at(0.05), 20, "the loop to settle at the gain set through the new gateway")
+    assert rtc(conf, "set", "ctrl.gain", "0.2", capsys=capsys)[0] == 0
+    for s in statuses.values():
+        s.close()
 
 
-def test_a_killed_loop_process_loses_its_token_and_shows_dead_in_status(tmp_path, capsys):
+def test_a_killed_loop_process_loses_its_token_and_shows_dead_in_status(bench, capsys):
+    """On the module's loop, last: mvm is started again at the end."""
+    import os
+
     from rtc.runtime import runctl
 
-    with running_loop(tmp_path, procs=(*RT_PROCS, "gateway")) as conf:
+    conf = bench.conf
+    try:
         with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)]) as c:
-            assert c.live() == sorted((*RT_PROCS, "gateway"))
+            wait_for(lambda: c.live() == sorted((*RT_PROCS, "gateway")), 10, "every token, the gateway's too")
             sub = c.live_subscriber()
-            import os
             os.kill(runctl.loop_pids(conf)["mvm"], signal.SIGKILL)
 
             def mvm_gone():
@@ -159,3 +163,5 @@ def test_a_killed_loop_process_loses_its_token_and_shows_dead_in_status(tmp_path
         rows = json.loads(out)
         assert code == 0 and rows["mvm"]["alive"] is False and rows["mvm"]["token"] is False
         assert rows["ctrl"]["alive"] is True
+    finally:
+        runctl.start(conf, ("mvm",), timeout=60)  # the module's loop whole again for its stop
