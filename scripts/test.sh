@@ -12,6 +12,8 @@ fi
 # lint first (configured in pyproject.toml): a tree that does not pass ruff does not get tested
 ruff check --quiet . || { echo "test.sh: ruff found problems (above); fix them or run: ruff check --fix ." >&2; exit 1; }
 # Two workers (pytest-xdist) on this 2-core machine: most multi-process tests wait on their loops,
-# so two run side by side in about half the time. Tests that share one session fixture (the
-# paper's experiments on reproduce --quick) go to one worker (xdist_group). `-n 0` runs serially.
-python -m pytest -n "${PLWFS_TEST_WORKERS:-2}" --dist loadgroup "$@"
+# so two run side by side in about half the time. Each module's tests go to one worker (its
+# module-scoped loop starts once), as do the tests of one session fixture (the paper's experiments
+# on reproduce --quick); the longest groups first (tests/conftest.py, from tests/durations.json:
+# PLWFS_RECORD_DURATIONS=1 scripts/test.sh records it). `-n 0` runs serially.
+python -m pytest -n "${PLWFS_TEST_WORKERS:-2}" --dist loadgroup --no-loadscope-reorder "$@"

@@ -27,6 +27,45 @@ def pytest_sessionstart(session):
     kernelcache.ensure_fresh()
 
 
+DURATIONS = REPO / "tests" / "durations.json"  # s per test id, from a quiet run: PLWFS_RECORD_DURATIONS=1 scripts/test.sh
+_took: dict[str, float] = {}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest -n (--dist loadgroup), each module's tests run on one worker, in order, and the
+    longest groups start first.
+
+    A module-scoped fixture (a running loop, a dashboard and its browser) is set up once per
+    worker that runs a test of its module: spread over two workers, every shared loop would be
+    started twice. A test marked with its own ``xdist_group`` (the tests of the session's
+    reproduce run, across modules) keeps it. Groups go out longest first (by `DURATIONS`, a
+    second for a test it does not know), so that no long group starts last; scripts/test.sh
+    passes --no-loadscope-reorder to keep this order.
+    """
+    known = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+    groups: dict[str, list] = {}
+    for item in items:
+        mark = item.get_closest_marker("xdist_group")
+        if mark is None:
+            mark = pytest.mark.xdist_group(item.module.__name__)
+            item.add_marker(mark)
+        groups.setdefault(str(mark.args[0] if mark.args else mark.kwargs.get("name")), []).append(item)
+    weight = {g: sum(known.get(i.nodeid, 1.0) for i in members) for g, members in groups.items()}
+    items[:] = [i for g in sorted(groups, key=lambda g: -weight[g]) for i in groups[g]]
+
+
+def pytest_runtest_logreport(report):
+    _took[report.nodeid] = _took.get(report.nodeid, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session):
+    """With PLWFS_RECORD_DURATIONS=1, merge this run's times (setup + call + teardown) into `DURATIONS`."""
+    if os.environ.get("PLWFS_RECORD_DURATIONS") == "1" and os.environ.get("PYTEST_XDIST_WORKER") is None and _took:
+        known = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+        known.update({k: round(v, 2) for k, v in _took.items()})
+        DURATIONS.write_text(json.dumps(dict(sorted(known.items())), indent=0) + "\n")
+
+
 def _shm_entries(pids: set[int], prefixes: set[str]) -> set[str]:
     """Entries of /dev/shm that belong to ``pids`` (reader semaphores) or start with ``prefixes``."""
     out = set()
