@@ -167,7 +167,9 @@ def test_an_outside_process_holding_the_reader_lock_does_not_stall_the_writer(sh
             w.reclaim_dead_readers()  # never waits for the lock
             time.sleep(0.001)
         during = shm.result(holder)["during"]
-        assert during >= 50, f"only {during} frames written while the lock was held for 1 s"
+        # a writer stalled by the lock writes one frame in that second; one that is not, about a
+        # thousand (tens when a loaded machine stretches its 1 ms sleeps)
+        assert during >= 5, f"only {during} frames written while the lock was held for 1 s"
         w.reclaim_dead_readers()  # once the lock is free, the housekeeping frees the dead slot
         assert w.readers() == [] and not os.path.exists(sem_file)
 
