@@ -15,6 +15,7 @@ import contextlib
 import itertools
 import json
 import os
+import queue
 import socket
 import subprocess
 import threading
@@ -119,42 +120,68 @@ def running_loop(tmp: Path, name: str | None = None, procs=RT_PROCS, overrides: 
         runctl.stop(conf, quiet=True)
 
 
+class _Pipes:
+    """A spawned helper's stdout as a queue of lines and its stderr as text, each drained by a thread
+    (so a helper that goes quiet cannot block a reader past its deadline, and no pipe fills)."""
+
+    def __init__(self, p: subprocess.Popen):
+        self.lines: queue.Queue = queue.Queue()
+        self.err: list[str] = []
+        threading.Thread(target=self._pump, args=(p.stdout,), daemon=True).start()
+        self._err = threading.Thread(target=lambda: self.err.append(p.stderr.read()), daemon=True)
+        self._err.start()
+
+    def _pump(self, f) -> None:
+        for line in f:
+            self.lines.put(line)
+        self.lines.put(None)  # end of output
+
+    def stderr(self, timeout: float = 10.0) -> str:
+        self._err.join(timeout)
+        return "".join(self.err)
+
+    @staticmethod
+    def of(p: subprocess.Popen) -> _Pipes:
+        if getattr(p, "_pipes", None) is None:
+            p._pipes = _Pipes(p)
+        return p._pipes
+
+
 def json_event(p: subprocess.Popen, event: str, timeout: float, who: str) -> dict:
     """Read a spawned helper's stdout until its JSON line whose "event" is ``event``; return it."""
+    pipes = _Pipes.of(p)
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        text = p.stdout.readline()
-        if not text:
-            raise AssertionError(f"{who} exited (rc {p.wait()}) before {event!r}: {p.stderr.read()}")
+    while True:
+        try:
+            text = pipes.lines.get(timeout=max(deadline - time.monotonic(), 0.0))
+        except queue.Empty:
+            raise AssertionError(f"no {event!r} from {who} within {timeout} s") from None
+        if text is None:
+            pipes.lines.put(None)  # the end stays for json_result
+            raise AssertionError(f"{who} exited (rc {p.wait()}) before {event!r}: {pipes.stderr()}")
         msg = json.loads(text)
         if msg.get("event") == event:
             return msg
-    raise AssertionError(f"no {event!r} from {who} within {timeout} s")
 
 
 def json_result(p: subprocess.Popen, timeout: float, who: str) -> dict:
-    """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit).
-
-    Read through the pipe objects (each drained to its end in a thread, so neither fills), not
-    ``communicate``: after `json_event`, lines may already sit in the object's buffer, which
-    ``communicate`` (reading the file descriptors) would not see.
-    """
-    got = {}
-    drains = [threading.Thread(target=lambda k=k, f=f: got.__setitem__(k, f.read()), daemon=True)
-              for k, f in (("out", p.stdout), ("err", p.stderr))]
-    for t in drains:
-        t.start()
+    """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit)."""
+    pipes = _Pipes.of(p)
     try:
         p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         p.kill()
         p.wait()
         raise AssertionError(f"{who} still running after {timeout} s: killed") from None
-    for t in drains:
-        t.join(10)
-    out, err = got.get("out", ""), got.get("err", "")
+    out = []
+    while (line := pipes.lines.get(timeout=10)) is not None:
+        if line.strip():
+            out.append(line)
+    pipes.lines.put(None)
+    err = pipes.stderr()
     assert p.returncode == 0, f"{who} failed (rc {p.returncode}): {err}"
-    return json.loads(out.strip().splitlines()[-1])
+    assert out, f"{who} printed nothing: {err}"
+    return json.loads(out[-1])
 
 
 def process_gone(pid: int) -> bool:

@@ -79,10 +79,14 @@ def role_checker(name: str, last: int, delay_s: float = 0.0) -> None:
         idle_since = time.monotonic()
         while True:
             res = rd.wait(10.0)
-            if res.status is streams.TIMEOUT and time.monotonic() - idle_since < 200:
-                continue  # a loaded machine can take long to start the writer
+            # a loaded machine can take long to start the writer: until it writes, the stream has
+            # none alive (the test made it and closed it), which a wait reports each 0.15 s slice
+            waiting = res.status is streams.TIMEOUT or (res.status is streams.WRITER_DEAD and not reads)
+            if waiting and time.monotonic() - idle_since < 200:
+                continue
             if res.status is not streams.OK:
-                say(event="result", error=f"wait returned {res.status.name}")
+                say(event="result", error=f"wait returned {res.status.name}", reads=reads, missed=missed,
+                    last_read=cnts[-1] if cnts else None, written=s.cnt, start=start)
                 return
             idle_since = time.monotonic()
             missed += res.missed
