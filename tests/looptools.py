@@ -33,6 +33,9 @@ from rtc.params import ParamBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
+if __name__ != "looptools":  # one copy per process: two would hand out the same loop names and ports
+    raise ImportError(f"import looptools (tests/ is on sys.path), not {__name__}")
+
 _counter = itertools.count()
 
 RT_PROCS = ("dmcomb", "camsim", "wfsproc", "mvm", "ctrl")

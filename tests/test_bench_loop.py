@@ -132,7 +132,7 @@ def test_the_bench_runs_on_a_clean_checkout_with_no_model_cache(tmp_path):
     import shutil
     import subprocess
 
-    from tests.looptools import make_conf
+    from looptools import make_conf
 
     if shutil.which("cc") is None:
         pytest.skip("no C compiler (cc) for the C relay")

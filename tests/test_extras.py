@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 import pytest
+from looptools import RT_PROCS, running_loop
 
 import streams
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_channel
-from tests.looptools import RT_PROCS, running_loop
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 

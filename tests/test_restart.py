@@ -5,11 +5,11 @@ import signal
 import subprocess
 
 import pytest
+from looptools import RT_PROCS, running_loop, wait_for
 
 from rtc import config
 from rtc.params import StatusBlock
 from rtc.runtime import runctl
-from tests.looptools import RT_PROCS, running_loop, wait_for
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(600)]
 SCRIPTS = config.PROJECT_ROOT / "scripts"

@@ -63,7 +63,7 @@ def test_the_columns_that_are_never_dropped_fit_in_80():
 
 def test_status_sh_piped_prints_the_plain_table_and_json_when_asked(tmp_path):
     """scripts/status.sh | cat on a loop that is not running, and its --json (a real subprocess)."""
-    from tests.looptools import make_conf
+    from looptools import make_conf
 
     conf = make_conf(tmp_path)
     p = subprocess.run([sys.executable, "-m", "rtc.runtime.runctl", "status", "--conf", str(conf.path)],

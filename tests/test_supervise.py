@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from looptools import RT_PROCS, running_loop, wait_for
 
 import streams
 from rtc.params import StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
-from tests.looptools import RT_PROCS, running_loop, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
