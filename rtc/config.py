@@ -250,8 +250,9 @@ SCHEMA: dict[str, Any] = {
     "dashboard": {  # scripts/dashboard.sh (rtc/dashboard); optional: a conf without it gets these defaults
         "listen": Key("str", pattern=r"[^\s:/]+:\d+", default="127.0.0.1:8765",
                       doc="host:port of the dashboard's web server (loopback unless you mean otherwise)"),
-        "image_hz": Key("float", 1.0, 50.0, default=10.0,
-                        doc="Hz, camera and DM images the gateway publishes while a dashboard watches"),
+        "image_hz": Key("float", 1.0, 50.0, default=5.0,
+                        doc="Hz, camera and DM images the gateway publishes while a dashboard watches "
+                            "(5: the live page's floor; each Hz more costs the gateway and the dashboard)"),
         "views": Key("list[str]", default=("wfsim", "dmdisp"),
                      doc="streams the gateway publishes as images (latest frame at image_hz): a loop stream "
                          "without its prefix, dmdisp (the DM) or dmdispCC (a DM channel)"),

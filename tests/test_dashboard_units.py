@@ -147,10 +147,11 @@ def test_conf_without_a_dashboard_section_gets_the_defaults(tmp_path):
     head, _, tail = text.partition("\ndashboard:")
     rest = tail.split("\n\n", 1)[1] if "\n\n" in tail else ""
     conf = config.loads(head + "\n" + rest)
-    assert conf.dashboard.listen == "127.0.0.1:8765" and conf.dashboard.image_hz == 10.0
+    assert conf.dashboard.listen == "127.0.0.1:8765" and conf.dashboard.image_hz == 5.0
     assert tuple(conf.dashboard.views) == ("wfsim", "dmdisp")
-    with pytest.raises(ConfigError, match="dashboard.image_hz"):
-        config.loads(text.replace("image_hz: 10.0", "image_hz: 500.0"))
+    for bad in ("500.0", "0.5"):
+        with pytest.raises(ConfigError, match=r"dashboard.image_hz.*" + bad):
+            config.loads(text.replace("image_hz: 5.0", f"image_hz: {bad}"))
 
 
 def test_state_at_a_glance():
@@ -184,3 +185,9 @@ def test_hub_port_fluxes_of_a_camera_frame_minus_the_dark():
     hub._put_image("wfsim", {}, np.round(frame)[None].astype(np.uint16))  # a uint16 camera
     np.testing.assert_allclose(hub.fluxes, want, rtol=5e-3)
     assert hub.images["wfsim"][0] == 2 and hub.images["wfsim"][2].dtype == np.float32
+    head = {"stream": "x_dmdisp", "first_cnt": 7, "first_time_ns": 123}
+    for k in range(3):  # the same frame again (a keepalive, a polled static channel) is not a new image
+        hub._put_image("dmdisp", dict(head), np.full((1, 2, 2), k, np.float32))
+    assert hub.images["dmdisp"][0] == 1 and hub.images["dmdisp"][2].max() == 0
+    hub._put_image("dmdisp", dict(head, first_cnt=8, first_time_ns=456), np.ones((1, 2, 2), np.float32))
+    assert hub.images["dmdisp"][0] == 2 and hub.images["dmdisp"][2].max() == 1

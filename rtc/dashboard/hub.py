@@ -28,7 +28,7 @@ from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
 from rtc.frame.wfs import Photometry
 from rtc.gateway import telemetry
 
-__all__ = ["Hub", "Regime", "MODAL", "STALE_S"]
+__all__ = ["Hub", "Regime", "MODAL", "STALE_S", "CYCLE_S"]
 
 MODAL = ("modeval", "modecmd")  # batched modal streams shown as strip charts (modeval also gives the PSDs)
 HELPER_PARAMS = (("disturb", "on"), ("logger", "record"))
@@ -43,6 +43,7 @@ _LIVE_EVERY_S = 1.0
 _CHANNEL_EVERY_S = 0.5
 _DARK_EVERY_S = 5.0
 _RECONNECT_S = 2.0
+CYCLE_S = 0.1  # s, the hub's cycle: every subscriber drained, then what is due (the pages refresh at this rate)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +110,7 @@ class Hub:
         self._photometry = Photometry(self.masks)
         self._no_ref = np.zeros(self._photometry.nports, np.float32)
         self.port_fluxes(np.zeros(self.masks.shape[1:], np.float32))  # compiled (or off numba's cache) now, not live
+        from scipy.signal import welch  # noqa: F401  the PSDs': imported now (seconds under load), not at the first live one
         self.tau_s, self.tau_from = loop_latency(conf)  # the appendix-B model's latency
         self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
 
@@ -151,12 +153,13 @@ class Hub:
 
     def _run(self) -> None:
         due: dict[str, float] = {}
+        next_cycle = time.monotonic()
         while not self._stop.is_set():
             if self._client is None and not self._open():
                 self._stop.wait(_RECONNECT_S)
                 continue
             now = time.monotonic()
-            got = self._step("receive", self._drain) or 0
+            self._step("receive", self._drain)
             for what, every, fn in (("params", _PARAM_EVERY_S, self._poll_params),
                                     ("live", _LIVE_EVERY_S, self._poll_live),
                                     ("channels", _CHANNEL_EVERY_S, self._poll_channels),
@@ -170,8 +173,10 @@ class Hub:
                 with self.lock:
                     self.link = "unreachable: no telemetry from the gateway"
                 continue
-            if not got:
-                self._stop.wait(0.02)
+            # one cycle per page refresh, whatever the message rate: the subscribers' FIFOs hold what
+            # came meanwhile (a cycle a message cost more than the messages themselves)
+            next_cycle = max(next_cycle + CYCLE_S, time.monotonic())
+            self._stop.wait(next_cycle - time.monotonic())
 
     def _step(self, what: str, fn, *args: Any) -> Any:
         """Run one part of the cycle; a failure (a query timing out on a busy machine, a bad message)
@@ -195,7 +200,7 @@ class Hub:
         their FIFOs would fill and block the session."""
         n = self._step("receive telemetry", self._drain_telemetry) or 0
         for name in self.conf.dashboard.views:
-            n += self._step(f"receive {name}", self._drain_stream, name, self._put_image) or 0
+            n += self._step(f"receive {name}", self._drain_stream, name, self._put_image, True) or 0
         for name in MODAL:
             n += self._step(f"receive {name}", self._drain_stream, name, self._put_modal) or 0
         return n
@@ -212,12 +217,18 @@ class Hub:
                     self._track_regime()
         return n
 
-    def _drain_stream(self, name: str, put) -> int:
-        client, sub, n = self._client, self._subs[name], 0
+    def _drain_stream(self, name: str, put, newest_only: bool = False) -> int:
+        """Every waiting message of stream `name` to `put`; ``newest_only``: only the newest one is
+        decoded (an image superseded within a cycle is never shown)."""
+        client, sub, n, newest = self._client, self._subs[name], 0, None
         while (sample := sub.try_recv()) is not None:
             n += 1
-            head, frames = client.decode_stream(sample)
-            put(name, head, frames)
+            if newest_only:
+                newest = sample
+            else:
+                put(name, *client.decode_stream(sample))
+        if newest is not None:
+            put(name, *client.decode_stream(newest))
         return n
 
     def _put_modal(self, name: str, head: dict, frames: np.ndarray) -> None:
@@ -236,11 +247,15 @@ class Hub:
         return out * np.float32(total)
 
     def _put_image(self, name: str, head: dict, frames: np.ndarray) -> None:
+        with self.lock:  # (only this thread writes the images)
+            version, old, _ = self.images.get(name, (0, None, None))
+        if old is not None and head.get("first_time_ns") is not None and all(
+                old.get(k) == head.get(k) for k in ("stream", "first_cnt", "first_time_ns")):
+            return  # the frame shown already (a keepalive, a static DM channel polled again): nothing new
         frame = np.array(frames[-1], np.float32)  # a writable copy (a decoded message is read-only)
         flux = self.port_fluxes(frame) if name == "wfsim" else None
         with self.lock:
-            version = self.images.get(name, (0,))[0] + 1
-            self.images[name] = (version, head, frame)
+            self.images[name] = (version + 1, head, frame)
             if flux is not None:
                 self.fluxes = flux
 

@@ -35,11 +35,11 @@ from bokeh.plotting import figure
 from rtc.cli.params import parse_value
 from rtc.dashboard import access
 from rtc.dashboard.analysis import StripBinner, measured_rejection, model_rejection
-from rtc.dashboard.hub import MODAL, STALE_S, Hub
+from rtc.dashboard.hub import CYCLE_S, MODAL, STALE_S, Hub
 
 __all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
 
-PERIOD_MS = 100  # page refresh (telemetry comes at 10 Hz)
+PERIOD_MS = round(1000 * CYCLE_S)  # page refresh, the hub's cycle (telemetry comes at 10 Hz)
 STRIP_S = 5.0  # s shown by the strip charts
 STRIP_BIN_FRAMES = 20  # frames averaged per strip-chart point (50 points/s at 1 kHz)
 CHANNELS = {0: "flat", 1: "loop (ctrl)", 2: "injection", 3: "disturbance", 4: "calibration probe",
@@ -104,12 +104,27 @@ class Page:
         self._html: dict[str, str] = {}
         self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
+        # the three images in one table: one message when any of them changed
+        self.img_src = ColumnDataSource({name: [np.zeros(shape, np.float32)] for name, shape in self._image_shapes().items()})
         self.root = column(self._header(), self._procs(), row(self._wfs(), self._dm()),
                            row(self._strips(), self._spectra()), self._controls())
+        self._one_way(self.root)
         doc.add_root(self.root)
         doc.title = f"plwfs-rtc {hub.loop}"
         doc.add_periodic_callback(self.tick, self._period_ms(doc))
         doc.on_session_destroyed(lambda ctx: hub.want_channel(self._channel, -1))
+
+    def _image_shapes(self) -> dict[str, tuple[int, int]]:
+        n = int(self.conf.optics.dm.actuators)
+        return {"wfs": tuple(int(v) for v in self.conf.optics.detector.shape), "dm": (n, n), "ch": (n, n)}
+
+    @staticmethod
+    def _one_way(root: Any) -> None:
+        """Nothing the browser computes (auto ranges, plot sizes) is sent back: only the controls'
+        values are (a strip chart's following range was a message from the browser at every refresh)."""
+        for model in root.references():
+            if not isinstance(model, (Button, Select, TextInput)):
+                model.syncable = False
 
     @staticmethod
     def _period_ms(doc: Any) -> int:
@@ -130,20 +145,19 @@ class Page:
         self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300, stylesheets=[self.css])
         return self.proc_div
 
-    def _image_fig(self, title: str, h: int, w: int, mapper, css: str, units: str):
+    def _image_fig(self, title: str, col: str, mapper, css: str, units: str):
+        """A figure of image `col` of the page's image table."""
+        h, w = self._image_shapes()[col]
         fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
                      tools="hover,reset,save", toolbar_location="right", match_aspect=True,
-                     css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, "@image")])
-        src = ColumnDataSource({"image": [np.zeros((h, w), np.float32)]})
-        fig.image(image="image", x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=src)  # row 0 at the top
+                     css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, f"@{col}")])
+        fig.image(image=col, x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=self.img_src)  # row 0 at the top
         fig.add_layout(ColorBar(color_mapper=mapper, title=units, width=10), "right")
-        return fig, src
+        return fig
 
     def _wfs(self):
-        h, w = (int(v) for v in self.conf.optics.detector.shape)
         self.wfs_mapper = LinearColorMapper(palette=Greys256, low=0, high=1)
-        fig, self.wfs_src = self._image_fig("WFS camera (ADU) and the lantern's ports", h, w, self.wfs_mapper,
-                                            "dash-wfs", "ADU")
+        fig = self._image_fig("WFS camera (ADU) and the lantern's ports", "wfs", self.wfs_mapper, "dash-wfs", "ADU")
         sigma = float(self.conf.optics.detector.spot_sigma_px)
         ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5,
                                   "label": [str(k) for k in range(self.nports)]})
@@ -160,14 +174,13 @@ class Page:
         return row(fig, ff)
 
     def _dm(self):
-        n = int(self.conf.optics.dm.actuators)
         s = self.stroke
         # colour scales symmetric about 0 and fitted to each map (a 10 nm shape on a 1 um stroke shows);
         # the stroke limits are in the titles and the peak line
         self.dm_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
         self.ch_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
-        tot, self.dm_src = self._image_fig(f"DM total (um; stroke +-{s:g} um)", n, n, self.dm_mapper, "dash-dm", "um")
-        ch, self.ch_src = self._image_fig("DM channel", n, n, self.ch_mapper, "dash-dmch", "um")
+        tot = self._image_fig(f"DM total (um; stroke +-{s:g} um)", "dm", self.dm_mapper, "dash-dm", "um")
+        ch = self._image_fig("DM channel", "ch", self.ch_mapper, "dash-dmch", "um")
         self.tot_fig, self.ch_fig = tot, ch
         self.channel_select = Select(title="DM channel", value=f"{self._channel:02d}", width=200,
                                      options=[(f"{c:02d}", f"{c:02d} {what}") for c, what in CHANNELS.items()],
@@ -466,16 +479,17 @@ class Page:
         return got[2]
 
     def _draw_images(self, images, fluxes) -> None:
+        new = {}
         frame = self._new_image(images, "wfsim")
         if frame is not None:
-            self.wfs_src.data = {"image": [frame]}
+            new["wfs"] = [frame]
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
             self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
                 self.flux_src.data = {"port": self._ports, "flux": fluxes}
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
-            self.dm_src.data = {"image": [frame]}
+            new["dm"] = [frame]
             peak = float(np.abs(frame).max())
             if self._rescale(self.dm_mapper, -max(peak, 1e-4), max(peak, 1e-4)):
                 self.tot_fig.title.text = (f"DM total, um (colour +-{self.dm_mapper.high:.3g}; "
@@ -489,12 +503,14 @@ class Page:
                                f'of the stroke +-{self.stroke:g} um</span>')
         frame = self._new_image(images, f"dmdisp{self._channel:02d}")
         if frame is not None:
-            self.ch_src.data = {"image": [frame]}
+            new["ch"] = [frame]
             peak = float(np.abs(frame).max())
             self._rescale(self.ch_mapper, -max(peak, 1e-4), max(peak, 1e-4))
             title = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, colour +-{self.ch_mapper.high:.3g}"
             if self.ch_fig.title.text != title:
                 self.ch_fig.title.text = title
+        if new:
+            self.img_src.data = {**self.img_src.data, **new}
 
     def _draw_strips(self) -> None:
         """The new strip-chart points: one `stream` of the page's strip table (rows beyond `STRIP_S` roll off)."""
