@@ -164,7 +164,7 @@ class Page:
         fig.circle(x="x", y="y", radius=2.5 * sigma, fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
         fig.add_layout(LabelSet(x="x", y="y", text="label", source=ports, text_color="#ff8080", text_font_size="8pt",
                                 x_offset=4, y_offset=4))
-        self._ports = np.arange(self.nports)
+        self._ports = list(range(self.nports))
         self.flux_src = ColumnDataSource({"port": self._ports, "flux": np.zeros(self.nports, np.float32)})
         ff = figure(title="port fluxes (photo-electrons, dark subtracted)", width=360, height=340,
                     tools="hover,save", toolbar_location="right", css_classes=["dash-flux"],
@@ -486,7 +486,7 @@ class Page:
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
             self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
-                self.flux_src.data = {"port": self._ports, "flux": fluxes}
+                self.flux_src.data = {"port": self._ports, "flux": fluxes.tolist()}  # 19 numbers: inline
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
             new["dm"] = [frame]
@@ -523,13 +523,15 @@ class Page:
             self.strip_src.data = {k: [] for k in self.strip_src.data}
         self._strip_last = int(cnt[-1])
         nan = np.full(len(cnt), np.nan)
-        new = {"t": cnt / rate}
+        cols = {"t": cnt / rate}
         for name in MODAL:
             means, sq = got.get(name, (np.zeros((len(cnt), 0)), None))
             for k in range(hub.nmodes):
-                new[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
+                cols[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
             if name == "modeval":
-                new["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+                cols["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+        # a few points a column: lists go inline in the message, arrays would be a websocket frame each
+        new = {k: v.tolist() for k, v in cols.items()}
         self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:
