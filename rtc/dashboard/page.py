@@ -22,6 +22,7 @@ from bokeh.models import (
     ColumnDataSource,
     DataRange1d,
     Div,
+    GlyphRenderer,
     InlineStyleSheet,
     LabelSet,
     LinearColorMapper,
@@ -104,8 +105,8 @@ class Page:
         self._html: dict[str, str] = {}
         self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
-        # the three images in one table: one message when any of them changed
-        self.img_src = ColumnDataSource({name: [np.zeros(shape, np.float32)] for name, shape in self._image_shapes().items()})
+        self.img_src = {name: ColumnDataSource({"image": [np.zeros(shape, np.float32)]})
+                        for name, shape in self._image_shapes().items()}  # a table per image: only a new one is sent
         self.root = column(self._header(), self._procs(), row(self._wfs(), self._dm()),
                            row(self._strips(), self._spectra()), self._controls())
         self._one_way(self.root)
@@ -121,7 +122,12 @@ class Page:
     @staticmethod
     def _one_way(root: Any) -> None:
         """Nothing the browser computes (auto ranges, plot sizes) is sent back: only the controls'
-        values are (a strip chart's following range was a message from the browser at every refresh)."""
+        values are (a strip chart's following range was a message from the browser at every refresh).
+        And no glyph models for states the page never shows (muted, not selected): BokehJS makes
+        them when needed, and every model of the document is walked by every message."""
+        for model in root.references():
+            if isinstance(model, GlyphRenderer):
+                model.nonselection_glyph, model.muted_glyph = "auto", "auto"
         for model in root.references():
             if not isinstance(model, (Button, Select, TextInput)):
                 model.syncable = False
@@ -146,12 +152,12 @@ class Page:
         return self.proc_div
 
     def _image_fig(self, title: str, col: str, mapper, css: str, units: str):
-        """A figure of image `col` of the page's image table."""
+        """The figure of image `col` ("wfs", "dm", "ch")."""
         h, w = self._image_shapes()[col]
         fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
                      tools="hover,reset,save", toolbar_location="right", match_aspect=True,
-                     css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, f"@{col}")])
-        fig.image(image=col, x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=self.img_src)  # row 0 at the top
+                     css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, "@image")])
+        fig.image(image="image", x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=self.img_src[col])  # row 0 at the top
         fig.add_layout(ColorBar(color_mapper=mapper, title=units, width=10), "right")
         return fig
 
@@ -509,8 +515,8 @@ class Page:
             title = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, colour +-{self.ch_mapper.high:.3g}"
             if self.ch_fig.title.text != title:
                 self.ch_fig.title.text = title
-        if new:
-            self.img_src.data = {**self.img_src.data, **new}
+        for col, frame in new.items():
+            self.img_src[col].data = {"image": frame}
 
     def _draw_strips(self) -> None:
         """The new strip-chart points: one `stream` of the page's strip table (rows beyond `STRIP_S` roll off)."""

@@ -51,10 +51,12 @@ def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None
     from bokeh.server.server import Server
     from tornado.ioloop import IOLoop
 
+    from rtc.dashboard import batching
     from rtc.dashboard.hub import Hub
     from rtc.dashboard.page import build
 
     host, port = parse_listen(listen or conf.dashboard.listen)
+    batched = batching.install()  # one websocket message per page refresh
     hub = Hub(conf, connect, viewer=viewer).start()
     try:
         origins = ["*"] if host in ("0.0.0.0", "::", "") else [f"{host}:{port}"]
@@ -69,8 +71,8 @@ def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: io_loop.add_callback_from_signal(io_loop.stop))
         link = url(host, port)
-        print(f"dashboard: loop {conf.loop.name} at {link} (gateway {', '.join(connect or [conf.zenoh.listen])})",
-              flush=True)
+        print(f"dashboard: loop {conf.loop.name} at {link} (gateway {', '.join(connect or [conf.zenoh.listen])})"
+              + ("" if batched else "; this Bokeh sends one message per change (rtc.dashboard.batching)"), flush=True)
         if on_ready is not None:
             on_ready(link)
         io_loop.start()
