@@ -102,6 +102,7 @@ class Page:
         self._psd_version = -1
         self._channel = 1
         self._quiet = False  # set while the page itself rewrites an input box
+        self._enabled: bool | None = None  # what the controls show (enabled or not), None before the first refresh
         self._html: dict[str, str] = {}
         self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
@@ -287,9 +288,11 @@ class Page:
 
     # ------------------------------------------------------------------ controls
     def _controls_enabled(self, enabled: bool) -> None:
+        if enabled == self._enabled:
+            return  # reading 16 widgets' `disabled` at every refresh cost more than the rest of the table
+        self._enabled = enabled
         for w in [*self.buttons.values(), *self.inputs.values(), self.mode_select, self.noll_select]:
-            if w.disabled == enabled:
-                w.disabled = not enabled
+            w.disabled = not enabled
 
     def _show(self, text: str, ok: bool) -> None:
         colour = "#1a7f37" if ok else "#cf222e"
