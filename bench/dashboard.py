@@ -115,7 +115,7 @@ class _Refreshes:
 
 
 def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, browser_pids,
-           refreshes: _Refreshes | None = None, wait=time.sleep) -> dict:
+           refreshes: _Refreshes | None = None) -> dict:
     m0, t0 = missed(conf), time.monotonic()
     r0 = refreshes.n if refreshes else 0
     g0 = cpu_s(gateway)
@@ -123,7 +123,7 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
     bp = browser_pids() if browser_pids else set()
     b0 = _cpu(bp)
     lat.take()
-    wait(seconds)
+    time.sleep(seconds)
     m1, dt = missed(conf), time.monotonic() - t0
     out = {"seconds": round(dt, 2), "gateway_cpu_pct": round(100 * (cpu_s(gateway) - g0) / dt, 2),
            "missed": {p: m1[p] - m0[p] for p in m0}, "latency_ms": stats(lat.take())}
@@ -178,9 +178,7 @@ def run(seconds: float) -> dict:
             page = open_page(b, url, on_frame=refreshes)
             time.sleep(5.0)
             res["dashboard_browser"] = _phase(conf, seconds, lat, gw.pid, dash.pid,
-                                              lambda: _children(os.getpid()) - known, refreshes,
-                                              wait=lambda s: page.wait_for_timeout(1000 * s))  # playwright's events
-                                              # reach `refreshes` only while this thread waits in playwright
+                                              lambda: _children(os.getpid()) - known, refreshes)
             page.close()
         lat.halt.set()
         res["load_average_end"] = os.getloadavg()
