@@ -14,10 +14,7 @@ measures four phases of `--seconds` each:
 Per phase: the gateway's CPU, the dashboard server's, the browser's (its process tree), in % of
 one core (utime + stime from /proc); missed frames of each loop process; the end-to-end latency
 of the DM frames (camera frame written -> DM written, off the ``dm{NN}disp`` stamps, sampled at
-~100 Hz: median, p99, max); with the browser, the page's refreshes the browser received per
-second (websocket frames with new strip-chart points: one a refresh, 10/s when the page keeps
-up; under load a starved browser stalls the server's writes, and its CPU with them, so a server
-figure counts only beside this one). Printed, and written to ``run/bench/dashboard.json``.
+~100 Hz: median, p99, max). Printed, and written to ``run/bench/dashboard.json``.
 """
 
 from __future__ import annotations
@@ -103,21 +100,8 @@ class _Latency(threading.Thread):
         return out
 
 
-class _Refreshes:
-    """Counts the websocket frames a page receives with new strip-chart points (one a refresh)."""
-
-    def __init__(self):
-        self.n = 0
-
-    def __call__(self, payload) -> None:
-        if isinstance(payload, str) and '"ColumnsStreamed"' in payload:
-            self.n += 1
-
-
-def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, browser_pids,
-           refreshes: _Refreshes | None = None) -> dict:
+def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, browser_pids) -> dict:
     m0, t0 = missed(conf), time.monotonic()
-    r0 = refreshes.n if refreshes else 0
     g0 = cpu_s(gateway)
     d0 = cpu_s(dash) if dash else 0.0
     bp = browser_pids() if browser_pids else set()
@@ -132,8 +116,6 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
         out["dashboard_cpu_pct"] = round(100 * (cpu_s(dash) - d0) / dt, 2)
     if bp:
         out["browser_cpu_pct"] = round(100 * (_cpu(bp) - b0) / dt, 2)
-    if refreshes:
-        out["page_refreshes_per_s"] = round((refreshes.n - r0) / dt, 2)
     return out
 
 
@@ -174,11 +156,10 @@ def run(seconds: float) -> dict:
         res["dashboard"] = _phase(conf, seconds, lat, gw.pid, dash.pid, None)
         known = {gw.pid, dash.pid, *runctl.loop_pids(conf).values()}
         with browser() as b:
-            refreshes = _Refreshes()
-            page = open_page(b, url, on_frame=refreshes)
+            page = open_page(b, url)
             time.sleep(5.0)
             res["dashboard_browser"] = _phase(conf, seconds, lat, gw.pid, dash.pid,
-                                              lambda: _children(os.getpid()) - known, refreshes)
+                                              lambda: _children(os.getpid()) - known)
             page.close()
         lat.halt.set()
         res["load_average_end"] = os.getloadavg()
@@ -206,8 +187,6 @@ def _print(res: dict) -> None:
         total = extra + res[key]["dashboard_cpu_pct"]
         print(f"dashboard's extra cost {what}: gateway {extra:+.1f}% + server "
               f"{res[key]['dashboard_cpu_pct']:.1f}% = {total:.1f}% of a core (target < 10%; the browser apart)")
-    print(f"page refreshes received by the browser: {res['dashboard_browser']['page_refreshes_per_s']:.1f}/s "
-          f"(10/s: the page kept up)")
 
 
 def main(argv=None) -> int:

@@ -44,17 +44,13 @@ def launch() -> Iterator[Any]:
             b.close()
 
 
-def open_page(browser: Any, url: str, requests: list[str] | None = None, timeout_ms: int = LOAD_TIMEOUT_MS,
-              on_frame: Any = None) -> Any:
-    """A new page on `url`, loaded (the loop's name shown); every request URL appended to `requests`;
-    ``on_frame(payload)`` called with every websocket frame the page receives (str or bytes)."""
+def open_page(browser: Any, url: str, requests: list[str] | None = None, timeout_ms: int = LOAD_TIMEOUT_MS) -> Any:
+    """A new page on `url`, loaded (the loop's name shown); every request URL appended to `requests`."""
     page = browser.new_page(viewport={"width": 1400, "height": 1500})
     page.set_default_timeout(timeout_ms)
     if requests is not None:
         page.on("request", lambda r: requests.append(r.url))
         page.on("websocket", lambda ws: requests.append(ws.url))
-    if on_frame is not None:
-        page.on("websocket", lambda ws: ws.on("framereceived", on_frame))
     page.goto(url, timeout=timeout_ms)
     deadline = time.monotonic() + timeout_ms / 1000
     while element(page, "loopname") is None:
