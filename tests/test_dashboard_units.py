@@ -191,3 +191,14 @@ def test_hub_port_fluxes_of_a_camera_frame_minus_the_dark():
     assert hub.images["dmdisp"][0] == 1 and hub.images["dmdisp"][2].max() == 0
     hub._put_image("dmdisp", dict(head, first_cnt=8, first_time_ns=456), np.ones((1, 2, 2), np.float32))
     assert hub.images["dmdisp"][0] == 2 and hub.images["dmdisp"][2].max() == 1
+
+
+def test_the_installed_bokeh_batches_a_refresh_into_one_message():
+    """rtc.dashboard.batching relies on private parts of Bokeh's server session; an upgrade that
+    drops them must fail here, not fall back silently to one message per change."""
+    from bokeh.server.session import ServerSession
+
+    from rtc.dashboard import batching
+
+    assert batching.install() and ServerSession._rtc_batched
+    assert batching.install()  # once per process: a second call changes nothing

@@ -26,6 +26,17 @@ __all__ = ["install"]
 _NEEDED = ("_pending_writes", "_current_patch_connection", "_subscribed_connections")
 
 
+def _has_state(session_class: Any) -> bool:
+    """True if a session of this Bokeh has the private state the batching uses."""
+    from bokeh.document import Document
+
+    session = session_class("rtc-batching-probe", Document(), io_loop=None)
+    try:
+        return all(hasattr(session, name) for name in _NEEDED)
+    finally:
+        session.destroy()
+
+
 def install() -> bool:
     """Batch the Bokeh server's PATCH-DOC messages (once per process); True if they are batched."""
     from bokeh.server.connection import ServerConnection
@@ -34,7 +45,7 @@ def install() -> bool:
     if getattr(ServerSession, "_rtc_batched", False):
         return True
     original = getattr(ServerSession, "_document_patched", None)
-    if original is None or not hasattr(ServerConnection, "send_patch_document"):
+    if original is None or not hasattr(ServerConnection, "send_patch_document") or not _has_state(ServerSession):
         return False
 
     def _document_patched(self: Any, event: Any) -> None:
