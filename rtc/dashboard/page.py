@@ -22,6 +22,7 @@ from bokeh.models import (
     ColumnDataSource,
     DataRange1d,
     Div,
+    GlyphRenderer,
     InlineStyleSheet,
     LabelSet,
     LinearColorMapper,
@@ -35,11 +36,11 @@ from bokeh.plotting import figure
 from rtc.cli.params import parse_value
 from rtc.dashboard import access
 from rtc.dashboard.analysis import StripBinner, measured_rejection, model_rejection
-from rtc.dashboard.hub import MODAL, STALE_S, Hub
+from rtc.dashboard.hub import CYCLE_S, MODAL, STALE_S, Hub
 
 __all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
 
-PERIOD_MS = 100  # page refresh (telemetry comes at 10 Hz)
+PERIOD_MS = round(1000 * CYCLE_S)  # page refresh, the hub's cycle (telemetry comes at 10 Hz)
 STRIP_S = 5.0  # s shown by the strip charts
 STRIP_BIN_FRAMES = 20  # frames averaged per strip-chart point (50 points/s at 1 kHz)
 CHANNELS = {0: "flat", 1: "loop (ctrl)", 2: "injection", 3: "disturbance", 4: "calibration probe",
@@ -101,15 +102,36 @@ class Page:
         self._psd_version = -1
         self._channel = 1
         self._quiet = False  # set while the page itself rewrites an input box
+        self._enabled: bool | None = None  # what the controls show (enabled or not), None before the first refresh
         self._html: dict[str, str] = {}
         self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
+        self.img_src = {name: ColumnDataSource({"image": [np.zeros(shape, np.float32)]})
+                        for name, shape in self._image_shapes().items()}  # a table per image: only a new one is sent
         self.root = column(self._header(), self._procs(), row(self._wfs(), self._dm()),
                            row(self._strips(), self._spectra()), self._controls())
+        self._one_way(self.root)
         doc.add_root(self.root)
         doc.title = f"plwfs-rtc {hub.loop}"
         doc.add_periodic_callback(self.tick, self._period_ms(doc))
         doc.on_session_destroyed(lambda ctx: hub.want_channel(self._channel, -1))
+
+    def _image_shapes(self) -> dict[str, tuple[int, int]]:
+        n = int(self.conf.optics.dm.actuators)
+        return {"wfs": tuple(int(v) for v in self.conf.optics.detector.shape), "dm": (n, n), "ch": (n, n)}
+
+    @staticmethod
+    def _one_way(root: Any) -> None:
+        """Nothing the browser computes (auto ranges, plot sizes) is sent back: only the controls'
+        values are (a strip chart's following range was a message from the browser at every refresh).
+        And no glyph models for states the page never shows (muted, not selected): BokehJS makes
+        them when needed, and every model of the document is walked by every message."""
+        for model in root.references():
+            if isinstance(model, GlyphRenderer):
+                model.nonselection_glyph, model.muted_glyph = "auto", "auto"
+        for model in root.references():
+            if not isinstance(model, (Button, Select, TextInput)):
+                model.syncable = False
 
     @staticmethod
     def _period_ms(doc: Any) -> int:
@@ -130,27 +152,26 @@ class Page:
         self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300, stylesheets=[self.css])
         return self.proc_div
 
-    def _image_fig(self, title: str, h: int, w: int, mapper, css: str, units: str):
+    def _image_fig(self, title: str, col: str, mapper, css: str, units: str):
+        """The figure of image `col` ("wfs", "dm", "ch")."""
+        h, w = self._image_shapes()[col]
         fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
                      tools="hover,reset,save", toolbar_location="right", match_aspect=True,
                      css_classes=[css], tooltips=[("row, col", "$y{0}, $x{0}"), (units, "@image")])
-        src = ColumnDataSource({"image": [np.zeros((h, w), np.float32)]})
-        fig.image(image="image", x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=src)  # row 0 at the top
+        fig.image(image="image", x=0, y=0, dw=w, dh=h, color_mapper=mapper, source=self.img_src[col])  # row 0 at the top
         fig.add_layout(ColorBar(color_mapper=mapper, title=units, width=10), "right")
-        return fig, src
+        return fig
 
     def _wfs(self):
-        h, w = (int(v) for v in self.conf.optics.detector.shape)
         self.wfs_mapper = LinearColorMapper(palette=Greys256, low=0, high=1)
-        fig, self.wfs_src = self._image_fig("WFS camera (ADU) and the lantern's ports", h, w, self.wfs_mapper,
-                                            "dash-wfs", "ADU")
+        fig = self._image_fig("WFS camera (ADU) and the lantern's ports", "wfs", self.wfs_mapper, "dash-wfs", "ADU")
         sigma = float(self.conf.optics.detector.spot_sigma_px)
         ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5,
                                   "label": [str(k) for k in range(self.nports)]})
         fig.circle(x="x", y="y", radius=2.5 * sigma, fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
         fig.add_layout(LabelSet(x="x", y="y", text="label", source=ports, text_color="#ff8080", text_font_size="8pt",
                                 x_offset=4, y_offset=4))
-        self._ports = np.arange(self.nports)
+        self._ports = list(range(self.nports))
         self.flux_src = ColumnDataSource({"port": self._ports, "flux": np.zeros(self.nports, np.float32)})
         ff = figure(title="port fluxes (photo-electrons, dark subtracted)", width=360, height=340,
                     tools="hover,save", toolbar_location="right", css_classes=["dash-flux"],
@@ -160,14 +181,13 @@ class Page:
         return row(fig, ff)
 
     def _dm(self):
-        n = int(self.conf.optics.dm.actuators)
         s = self.stroke
         # colour scales symmetric about 0 and fitted to each map (a 10 nm shape on a 1 um stroke shows);
         # the stroke limits are in the titles and the peak line
         self.dm_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
         self.ch_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
-        tot, self.dm_src = self._image_fig(f"DM total (um; stroke +-{s:g} um)", n, n, self.dm_mapper, "dash-dm", "um")
-        ch, self.ch_src = self._image_fig("DM channel", n, n, self.ch_mapper, "dash-dmch", "um")
+        tot = self._image_fig(f"DM total (um; stroke +-{s:g} um)", "dm", self.dm_mapper, "dash-dm", "um")
+        ch = self._image_fig("DM channel", "ch", self.ch_mapper, "dash-dmch", "um")
         self.tot_fig, self.ch_fig = tot, ch
         self.channel_select = Select(title="DM channel", value=f"{self._channel:02d}", width=200,
                                      options=[(f"{c:02d}", f"{c:02d} {what}") for c, what in CHANNELS.items()],
@@ -268,9 +288,11 @@ class Page:
 
     # ------------------------------------------------------------------ controls
     def _controls_enabled(self, enabled: bool) -> None:
+        if enabled == self._enabled:
+            return  # reading 16 widgets' `disabled` at every refresh cost more than the rest of the table
+        self._enabled = enabled
         for w in [*self.buttons.values(), *self.inputs.values(), self.mode_select, self.noll_select]:
-            if w.disabled == enabled:
-                w.disabled = not enabled
+            w.disabled = not enabled
 
     def _show(self, text: str, ok: bool) -> None:
         colour = "#1a7f37" if ok else "#cf222e"
@@ -466,16 +488,17 @@ class Page:
         return got[2]
 
     def _draw_images(self, images, fluxes) -> None:
+        new = {}
         frame = self._new_image(images, "wfsim")
         if frame is not None:
-            self.wfs_src.data = {"image": [frame]}
+            new["wfs"] = [frame]
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
             self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
-                self.flux_src.data = {"port": self._ports, "flux": fluxes}
+                self.flux_src.data = {"port": self._ports, "flux": fluxes.tolist()}  # 19 numbers: inline
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
-            self.dm_src.data = {"image": [frame]}
+            new["dm"] = [frame]
             peak = float(np.abs(frame).max())
             if self._rescale(self.dm_mapper, -max(peak, 1e-4), max(peak, 1e-4)):
                 self.tot_fig.title.text = (f"DM total, um (colour +-{self.dm_mapper.high:.3g}; "
@@ -489,12 +512,14 @@ class Page:
                                f'of the stroke +-{self.stroke:g} um</span>')
         frame = self._new_image(images, f"dmdisp{self._channel:02d}")
         if frame is not None:
-            self.ch_src.data = {"image": [frame]}
+            new["ch"] = [frame]
             peak = float(np.abs(frame).max())
             self._rescale(self.ch_mapper, -max(peak, 1e-4), max(peak, 1e-4))
             title = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, colour +-{self.ch_mapper.high:.3g}"
             if self.ch_fig.title.text != title:
                 self.ch_fig.title.text = title
+        for col, frame in new.items():
+            self.img_src[col].data = {"image": frame}
 
     def _draw_strips(self) -> None:
         """The new strip-chart points: one `stream` of the page's strip table (rows beyond `STRIP_S` roll off)."""
@@ -507,13 +532,15 @@ class Page:
             self.strip_src.data = {k: [] for k in self.strip_src.data}
         self._strip_last = int(cnt[-1])
         nan = np.full(len(cnt), np.nan)
-        new = {"t": cnt / rate}
+        cols = {"t": cnt / rate}
         for name in MODAL:
             means, sq = got.get(name, (np.zeros((len(cnt), 0)), None))
             for k in range(hub.nmodes):
-                new[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
+                cols[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
             if name == "modeval":
-                new["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+                cols["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+        # a few points a column: lists go inline in the message, arrays would be a websocket frame each
+        new = {k: v.tolist() for k, v in cols.items()}
         self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:
