@@ -1,9 +1,6 @@
 """Faults in a running, closed loop: killed processes, bad values upstream, stale state.
 
-The fault tests share one private loop (tests/looptools.py): each starts on it whole (a process
-a test killed and did not restart is started again), calibrated anew, at the conf's gain and
-leak, closed on a static tilt. The tests of a whole loop's start and stop run their own. Nothing
-is left behind.
+Each test runs its own private loop (tests/looptools.py) and leaves nothing behind.
 """
 
 import os
@@ -33,133 +30,114 @@ def _state(conf, proc):
     return StatusBlock.open(conf.loop.name, proc).snapshot()
 
 
-WILD = 5  # the DM channel the fault tests write wild values on
-
-
-@pytest.fixture(scope="module")
-def shared(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("faults")
-    with running_loop(tmp) as conf:
-        yield conf
-
-
-@pytest.fixture
-def closed(shared):
-    """(conf, ClosedLoop) on the module's loop, made whole and closed again for this test."""
-    conf = shared
-    missing = [p for p in RT_PROCS if p not in runctl.loop_pids(conf)]
-    if missing:
-        runctl.start(conf, missing)
-    with streams.open(dm_channel(conf, WILD)) as ch:
-        ch.write(np.zeros(ch.shape, np.float32))
-    with ParamBlock.open(conf.loop.name, "ctrl") as ctrl:
-        ctrl.set("loop", False)
-        ctrl.set("gain", conf.control.gain)
-        ctrl.set("leak", conf.control.leak)
-        ctrl.set("zero", True)
-    loop = ClosedLoop(conf)  # a new calibration (dark, ref, cmat, dmmodes), the tilt, closed, converged
-    yield conf, loop
-    loop.close()
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["camsim", "wfsproc", "mvm", "ctrl", "dmcomb"])
-def test_a_killed_process_restarts_and_the_loop_closes_again(closed, victim):
-    conf, loop = closed
-    held = streams.open(dm_channel(conf, 1))
-    before = held.read().data
-    pid = runctl.loop_pids(conf)[victim]
-    os.kill(pid, signal.SIGKILL)
-    wait_for(lambda: victim not in runctl.loop_pids(conf), 5, f"{victim} to die")
-    # downstream of the victim, each process says it is starved (within its input timeout);
-    # the DM stopped answering: ctrl holds its command and says why
-    starved = list(CHAIN[CHAIN.index(victim) + 1:]) if victim in CHAIN else []
-    for proc in starved:
-        wait_for(lambda proc=proc: _state(conf, proc)["state"] == "waiting", 10, f"{proc} to say it waits")
-    if victim == "dmcomb":
-        wait_for(lambda: _state(conf, "ctrl")["state"] == "held", 10, "ctrl to hold its command")
-        assert "dmcomb" in _state(conf, "ctrl")["reason"], _state(conf, "ctrl")
-    # the others keep running, and the correction on the DM is held, not zeroed or jumped
-    for proc in RT_PROCS:
-        if proc != victim:
-            assert _state(conf, proc)["alive"], f"{proc} died with {victim}"
-    h1 = held.read().data
-    time.sleep(0.3)
-    h2 = held.read().data
-    assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
-    np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
-    np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
-    for proc in starved:  # and still starved
-        snap = _state(conf, proc)
-        assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
-    runctl.start(conf, (victim,))
-    took = loop.wait_converged(30)
-    print(f"{victim}: loop closed again {took:.2f} s after the restart was ready")
-    assert _state(conf, "ctrl")["state"] == "running"
-    assert loop.converged()
-    held.close()
+def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        held = streams.open(dm_channel(conf, 1))
+        before = held.read().data
+        pid = runctl.loop_pids(conf)[victim]
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: victim not in runctl.loop_pids(conf), 5, f"{victim} to die")
+        # downstream of the victim, each process says it is starved (within its input timeout);
+        # the DM stopped answering: ctrl holds its command and says why
+        starved = list(CHAIN[CHAIN.index(victim) + 1:]) if victim in CHAIN else []
+        for proc in starved:
+            wait_for(lambda proc=proc: _state(conf, proc)["state"] == "waiting", 10, f"{proc} to say it waits")
+        if victim == "dmcomb":
+            wait_for(lambda: _state(conf, "ctrl")["state"] == "held", 10, "ctrl to hold its command")
+            assert "dmcomb" in _state(conf, "ctrl")["reason"], _state(conf, "ctrl")
+        # the others keep running, and the correction on the DM is held, not zeroed or jumped
+        for proc in RT_PROCS:
+            if proc != victim:
+                assert _state(conf, proc)["alive"], f"{proc} died with {victim}"
+        h1 = held.read().data
+        time.sleep(0.3)
+        h2 = held.read().data
+        assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
+        np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
+        np.testing.assert_array_equal(h1, h2)  # nothing moves while a loop process is missing
+        for proc in starved:  # and still starved
+            snap = _state(conf, proc)
+            assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
+        runctl.start(conf, (victim,))
+        took = loop.wait_converged(30)
+        print(f"{victim}: loop closed again {took:.2f} s after the restart was ready")
+        assert _state(conf, "ctrl")["state"] == "running"
+        assert loop.converged()
+        held.close()
+        loop.close()
 
 
-def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(closed):
-    conf, loop = closed
-    good = synthetic_calibration(conf, loop.model)
-    bad = Calibration(cmat=np.full_like(good.cmat, np.nan), dmmodes=good.dmmodes, meta={"kind": "synthetic"})
-    updates = ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates")
-    with pytest.raises(CalibrationError, match="finite"):
-        load_into_loop(conf, bad)  # refused whole: nothing written
-    with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
-        cmat.write(np.full(cmat.shape, np.nan, np.float32))
-    time.sleep(0.5)
-    assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
-    assert loop.converged() and np.isfinite(loop.dm.read().data).all()
+def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        good = synthetic_calibration(conf, loop.model)
+        bad = Calibration(cmat=np.full_like(good.cmat, np.nan), dmmodes=good.dmmodes, meta={"kind": "synthetic"})
+        updates = ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates")
+        with pytest.raises(CalibrationError, match="finite"):
+            load_into_loop(conf, bad)  # refused whole: nothing written
+        with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
+            cmat.write(np.full(cmat.shape, np.nan, np.float32))
+        time.sleep(0.5)
+        assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
+        assert loop.converged() and np.isfinite(loop.dm.read().data).all()
+        loop.close()
 
 
-def test_a_diverging_gain_opens_the_loop_and_the_dm_stays_within_the_stroke(closed):
-    conf, loop = closed
-    stroke = conf.optics.dm.stroke_um
-    loop.ctrl.set("gain", 2.0)  # the largest allowed: far beyond stability with 2-3 frames of delay
-    worst = 0.0
-    deadline = time.monotonic() + 10
-    while loop.ctrl.get("loop") and time.monotonic() < deadline:
-        frame = loop.dm.read().data
-        assert np.isfinite(frame).all()
-        worst = max(worst, float(np.abs(frame).max()))
-        time.sleep(0.002)
-    assert not loop.ctrl.get("loop"), "the watchdog did not open the loop"
-    snap = _state(conf, "ctrl")
-    assert snap["state"] == "open" and "watchdog" in snap["reason"], snap
-    assert worst <= stroke
+def test_a_diverging_gain_opens_the_loop_and_the_dm_stays_within_the_stroke(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        stroke = conf.optics.dm.stroke_um
+        loop.ctrl.set("gain", 2.0)  # the largest allowed: far beyond stability with 2-3 frames of delay
+        worst = 0.0
+        deadline = time.monotonic() + 10
+        while loop.ctrl.get("loop") and time.monotonic() < deadline:
+            frame = loop.dm.read().data
+            assert np.isfinite(frame).all()
+            worst = max(worst, float(np.abs(frame).max()))
+            time.sleep(0.002)
+        assert not loop.ctrl.get("loop"), "the watchdog did not open the loop"
+        snap = _state(conf, "ctrl")
+        assert snap["state"] == "open" and "watchdog" in snap["reason"], snap
+        assert worst <= stroke
+        loop.close()
 
 
-def test_a_wild_or_nan_channel_never_reaches_the_dm(closed):
-    conf, loop = closed
-    stroke = conf.optics.dm.stroke_um
-    wild = streams.open(dm_channel(conf, WILD))
-    wild.write(np.full(wild.shape, 1e6, np.float32))
-    time.sleep(0.2)
-    assert np.abs(loop.dm.read().data).max() <= stroke
-    bad = np.zeros(wild.shape, np.float32)
-    bad[10, 10] = np.nan
-    wild.write(bad)
-    dmcomb = StatusBlock.open(conf.loop.name, "dmcomb")
-    wait_for(lambda: int(dmcomb.snapshot()["extra"].get("bad_channels", 0)) & (1 << WILD), 5,
-             f"dmcomb to report channel {WILD}")
-    assert np.isfinite(loop.dm.read().data).all()
-    wild.write(np.zeros(wild.shape, np.float32))
-    loop.wait_converged(30)
-    wild.close()
+def test_a_wild_or_nan_channel_never_reaches_the_dm(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        stroke = conf.optics.dm.stroke_um
+        wild = streams.open(dm_channel(conf, 5))
+        wild.write(np.full(wild.shape, 1e6, np.float32))
+        time.sleep(0.2)
+        assert np.abs(loop.dm.read().data).max() <= stroke
+        bad = np.zeros(wild.shape, np.float32)
+        bad[10, 10] = np.nan
+        wild.write(bad)
+        dmcomb = StatusBlock.open(conf.loop.name, "dmcomb")
+        wait_for(lambda: int(dmcomb.snapshot()["extra"].get("bad_channels", 0)) & (1 << 5), 5,
+                 "dmcomb to report channel 5")
+        assert np.isfinite(loop.dm.read().data).all()
+        wild.write(np.zeros(wild.shape, np.float32))
+        loop.wait_converged(5)
+        wild.close()
+        loop.close()
 
 
-def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(closed):
-    conf, loop = closed
-    dark = streams.open(stream_name(conf, "wfsdark"))
-    dark.write(np.full(dark.shape, np.nan, np.float32))
-    sig = streams.open(stream_name(conf, "wfssig"))
-    time.sleep(0.3)
-    assert np.isfinite(sig.read().data).all()
-    assert np.isfinite(loop.dm.read().data).all()
-    sig.close()
-    dark.close()
+def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(tmp_path):
+    with running_loop(tmp_path) as conf:
+        loop = ClosedLoop(conf)
+        dark = streams.open(stream_name(conf, "wfsdark"))
+        dark.write(np.full(dark.shape, np.nan, np.float32))
+        sig = streams.open(stream_name(conf, "wfssig"))
+        time.sleep(0.3)
+        assert np.isfinite(sig.read().data).all()
+        assert np.isfinite(loop.dm.read().data).all()
+        sig.close()
+        dark.close()
+        loop.close()
 
 
 def test_start_after_every_process_was_killed_cleans_up_and_runs(tmp_path):
