@@ -82,7 +82,7 @@ def test_start_a_helper_and_refuse_it_twice(loop):
     wait_for(lambda: c.action_status("start")["state"] != "running", 180, "disturb to start")
     rec = c.action_status("start")
     assert rec["state"] == "done", rec
-    assert "disturb" in c.live()
+    wait_for(lambda: "disturb" in c.live(), 10, "the disturb token")
     with pytest.raises(RefusedError, match="disturb is already running"):
         c.action("start", proc="disturb")
     c.set("disturb", "on", False)

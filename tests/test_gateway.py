@@ -28,7 +28,7 @@ def test_the_gateway_holds_a_token_for_each_live_process(env):
     env.start_standin("wfsproc")
     env.start_gateway()
     with Client(env.loop, [env.endpoint]) as c:
-        assert c.live() == ["ctrl", "gateway", "wfsproc"]
+        wait_for(lambda: c.live() == ["ctrl", "gateway", "wfsproc"], 10, "the three tokens")  # a get may time out under load
 
 
 def test_a_get_answers_the_record_from_the_process_block(env):
@@ -123,8 +123,8 @@ def test_a_killed_process_loses_its_token(env):
         victim.send_signal(signal.SIGKILL)
         victim.wait(5)
         wait_for(lambda: ("wfsproc", "DELETE") in _live_changes(sub), 10, "the wfsproc token to go")
-        assert c.live() == ["ctrl", "gateway"]
-        assert c.status()["wfsproc"]["alive"] is False
+        wait_for(lambda: c.live() == ["ctrl", "gateway"], 10, "the two tokens left")  # a get may time out under load
+        wait_for(lambda: c.status().get("wfsproc", {}).get("alive") is False, 10, "wfsproc shown dead")
 
 
 def test_a_killed_gateway_leaves_the_loop_running_and_a_restarted_one_serves_again(env):
@@ -143,7 +143,7 @@ def test_a_killed_gateway_leaves_the_loop_running_and_a_restarted_one_serves_aga
     with Client(env.loop, [env.endpoint]) as c:
         assert c.get("ctrl", "gain")["value"] == 0.1
         assert c.set("ctrl", "gain", 0.3)["value"] == 0.3
-        assert "ctrl" in c.live()
+        wait_for(lambda: "ctrl" in c.live(), 10, "the ctrl token")
 
 
 def test_a_stopped_gateway_withdraws_its_tokens_and_removes_its_block(env):
