@@ -84,8 +84,6 @@ class StampRecorder:
         self.lost = {k: 0 for k in names}
         self.stop = threading.Event()
         self.ready = threading.Event()  # set once every stream's reader is registered: later frames are kept or counted lost
-        self._holding = 0
-        self._lock = threading.Lock()
         self.reader = streams.Reader(list(self.handles.values())) if self.handles else None
         self._key = {id(s): k for k, s in self.handles.items()}
 
@@ -98,11 +96,11 @@ class StampRecorder:
     def run(self, prio: int = 0) -> None:
         if prio:  # below the loop's priority: it never delays the loop, and keeps up with it
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        threads = [threading.Thread(target=self._run_isio, args=(k, prio), daemon=True) for k in self.isio]
+        readers = {k: s.reader() for k, s in self.isio.items()}  # held from now: registered before `ready`
+        threads = [threading.Thread(target=self._run_isio, args=(k, rd, prio), daemon=True) for k, rd in readers.items()]
         for t in threads:
             t.start()
-        if not threads:
-            self.ready.set()
+        self.ready.set()
         while self.reader is not None and not self.stop.is_set():
             res = self.reader.wait(0.2)
             if res.status != streams.OK:
@@ -121,16 +119,12 @@ class StampRecorder:
         for t in threads:
             t.join()
 
-    def _run_isio(self, k: str, prio: int) -> None:
+    def _run_isio(self, k: str, rd, prio: int) -> None:
         if prio:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
         s = self.isio[k]
         buf = np.empty(s.shape, s.dtype)
-        with s.reader() as rd:
-            with self._lock:
-                self._holding += 1
-                if self._holding == len(self.isio):
-                    self.ready.set()
+        with rd:
             while not self.stop.is_set():
                 if rd.wait(0.2) is not isio.OK:
                     continue

@@ -185,10 +185,9 @@ def write(v, src, source_cnt, source_time_ns, ts):
         data[i] = src[i]
     fence()
     tai = now_tai(ts)
-    off = tai_offset(ts)
     n = w[_W_CNT0] + 1
     sc = n if source_cnt < 0 else source_cnt
-    at = tai if source_time_ns < 0 else source_time_ns + off
+    at = tai if source_time_ns < 0 else source_time_ns + tai_offset(ts)
     w[_W_WT] = tai // _G
     w[_W_WT + 1] = tai % _G
     w[_W_ATIME] = at // _G

@@ -31,6 +31,10 @@ DURATIONS = REPO / "tests" / "durations.json"  # s per test id, from a quiet run
 _took: dict[str, float] = {}
 
 
+def _durations() -> dict[str, float]:
+    return json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest -n (--dist loadgroup), each module's tests run on one worker, in order, and the
     longest groups start first.
@@ -42,7 +46,7 @@ def pytest_collection_modifyitems(config, items):
     second for a test it does not know), so that no long group starts last; scripts/test.sh
     passes --no-loadscope-reorder to keep this order.
     """
-    known = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+    known = _durations()
     groups: dict[str, list] = {}
     for item in items:
         mark = item.get_closest_marker("xdist_group")
@@ -61,7 +65,7 @@ def pytest_runtest_logreport(report):
 def pytest_sessionfinish(session):
     """With PLWFS_RECORD_DURATIONS=1, merge this run's times (setup + call + teardown) into `DURATIONS`."""
     if os.environ.get("PLWFS_RECORD_DURATIONS") == "1" and os.environ.get("PYTEST_XDIST_WORKER") is None and _took:
-        known = json.loads(DURATIONS.read_text()) if DURATIONS.exists() else {}
+        known = _durations()
         known.update({k: round(v, 2) for k, v in _took.items()})
         DURATIONS.write_text(json.dumps(dict(sorted(known.items())), indent=0) + "\n")
 

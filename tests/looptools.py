@@ -131,17 +131,18 @@ class _Pipes:
         self.lines: queue.Queue = queue.Queue()
         self.err: list[str] = []
         threading.Thread(target=self._pump, args=(p.stdout,), daemon=True).start()
-        self._err = threading.Thread(target=lambda: self.err.append(p.stderr.read()), daemon=True)
+        self._err = threading.Thread(target=self._drain, args=(p.stderr,), daemon=True)
         self._err.start()
 
     def _pump(self, f) -> None:
-        for line in f:
-            self.lines.put(line)
+        with contextlib.suppress(ValueError, OSError):  # the pipe closed under it by a test's clean-up
+            for line in f:
+                self.lines.put(line)
         self.lines.put(None)  # end of output
 
-    def stderr(self, timeout: float = 10.0) -> str:
-        self._err.join(timeout)
-        return "".join(self.err)
+    def _drain(self, f) -> None:
+        with contextlib.suppress(ValueError, OSError):
+            self.err.append(f.read())
 
     @staticmethod
     def of(p: subprocess.Popen) -> _Pipes:
@@ -150,18 +151,39 @@ class _Pipes:
         return p._pipes
 
 
+def next_line(p: subprocess.Popen, timeout: float) -> str | None:
+    """The next line a spawned helper prints within `timeout` s; None once its output ended.
+
+    Raises TimeoutError if no line came. Read this way (not with ``p.stdout`` itself) a helper's
+    output is drained as it comes, and lines already buffered are never waited for.
+    """
+    pipes = _Pipes.of(p)
+    try:
+        line = pipes.lines.get(timeout=max(timeout, 0.0))
+    except queue.Empty:
+        raise TimeoutError(f"no line from {p.args!r} within {timeout} s") from None
+    if line is None:
+        pipes.lines.put(None)  # the end stays for the next reader
+    return line
+
+
+def helper_stderr(p: subprocess.Popen, timeout: float = 10.0) -> str:
+    """What a spawned helper read with `next_line` wrote on stderr (all of it once it exited)."""
+    pipes = _Pipes.of(p)
+    pipes._err.join(timeout)
+    return "".join(pipes.err)
+
+
 def json_event(p: subprocess.Popen, event: str, timeout: float, who: str) -> dict:
     """Read a spawned helper's stdout until its JSON line whose "event" is ``event``; return it."""
-    pipes = _Pipes.of(p)
     deadline = time.monotonic() + timeout
     while True:
         try:
-            text = pipes.lines.get(timeout=max(deadline - time.monotonic(), 0.0))
-        except queue.Empty:
+            text = next_line(p, deadline - time.monotonic())
+        except TimeoutError:
             raise AssertionError(f"no {event!r} from {who} within {timeout} s") from None
         if text is None:
-            pipes.lines.put(None)  # the end stays for json_result
-            raise AssertionError(f"{who} exited (rc {p.wait()}) before {event!r}: {pipes.stderr()}")
+            raise AssertionError(f"{who} exited (rc {p.wait()}) before {event!r}: {helper_stderr(p)}")
         msg = json.loads(text)
         if msg.get("event") == event:
             return msg
@@ -169,7 +191,7 @@ def json_event(p: subprocess.Popen, event: str, timeout: float, who: str) -> dic
 
 def json_result(p: subprocess.Popen, timeout: float, who: str) -> dict:
     """Wait for a spawned helper to finish; its last JSON line (fails on a non-zero exit)."""
-    pipes = _Pipes.of(p)
+    _Pipes.of(p)
     try:
         p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -177,11 +199,10 @@ def json_result(p: subprocess.Popen, timeout: float, who: str) -> dict:
         p.wait()
         raise AssertionError(f"{who} still running after {timeout} s: killed") from None
     out = []
-    while (line := pipes.lines.get(timeout=10)) is not None:
+    while (line := next_line(p, 10)) is not None:
         if line.strip():
             out.append(line)
-    pipes.lines.put(None)
-    err = pipes.stderr()
+    err = helper_stderr(p)
     assert p.returncode == 0, f"{who} failed (rc {p.returncode}): {err}"
     assert out, f"{who} printed nothing: {err}"
     return json.loads(out[-1])

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from test_gateway_support import env, wait_for  # noqa: F401  (env is a fixture)
+from test_gateway_support import env, helper_stderr, wait_for  # noqa: F401  (env is a fixture)
 
 from rtc.gateway import Client, RefusedError
 from rtc.gateway.session import client_config, open_session
@@ -155,7 +155,7 @@ def test_a_stopped_gateway_withdraws_its_tokens_and_removes_its_block(env):
         assert "gateway" in list_processes(env.loop)
         sub = c.live_subscriber()
         wait_for(lambda: ("ctrl", "PUT") in _live_changes(sub), 10, "the ctrl token")
-        assert env.children.stop(gw) == 0, gw.stderr.read()
+        assert env.children.stop(gw) == 0, helper_stderr(gw)
         wait_for(lambda: ("ctrl", "DELETE") in _live_changes(sub), 10, "the ctrl token to go with the gateway")
     assert "gateway" not in list_processes(env.loop) and "ctrl" in list_processes(env.loop)
 

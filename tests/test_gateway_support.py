@@ -7,9 +7,9 @@ conf/plwfs.yaml with those, and real child processes (the stand-in loop process 
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from looptools import free_port, wait_for  # noqa: F401  (the gateway tests import them from here)
+from looptools import free_port, helper_stderr, next_line, wait_for  # noqa: F401  (the gateway tests import them from here)
 
 import streams
 from rtc.config import loads
@@ -93,15 +93,11 @@ class Children:
     def wait_line(p: subprocess.Popen, prefix: str, timeout: float = 60.0) -> str:
         """The first stdout line of `p` starting with `prefix`; fail (with its stderr) otherwise."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            ready, _, _ = select.select([p.stdout], [], [], 0.2)
-            if ready:
-                line = p.stdout.readline()
+        with contextlib.suppress(TimeoutError):
+            while (line := next_line(p, deadline - time.monotonic())) is not None:
                 if line.startswith(prefix):
                     return line
-                if line == "":  # exited
-                    break
-        err = p.stderr.read() if p.poll() is not None else "(still running)"
+        err = helper_stderr(p) if p.poll() is not None else "(still running)"
         pytest.fail(f"{p.args!r} printed no {prefix!r} line: {err[-2000:]}")
 
     def stop(self, p: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
