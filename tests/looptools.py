@@ -84,6 +84,12 @@ def free_port() -> int:
     raise RuntimeError(f"no free port in 127.0.0.1:{lo}..{lo + span - 1}")
 
 
+# The test loops sample the pupil on 64 px, not the default conf's 128: docs/model.md's convergence
+# study gives errors of 7e-4..1.1e-3 at 64 for the loop's small aberrations (4e-2 at 4 rad RMS), and
+# the camera's frame costs ~half the CPU. Tests of the default conf itself load it (config.load()).
+TEST_PUPIL_SAMPLES = 64
+
+
 def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
               base: Path | str | None = None) -> config.Section:
     """Write a copy of conf/plwfs.yaml (or `base`) with a private loop name, DM, run folder and port; load it.
@@ -99,6 +105,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
     data["loop"]["calib_dir"] = str(tmp / name / "calib")
     data["loop"]["cache_dir"] = str(config.PROJECT_ROOT / "cache")  # the model cache is shared
     data["zenoh"]["listen"] = f"tcp/127.0.0.1:{free_port()}"
+    data["optics"]["pupil_samples"] = TEST_PUPIL_SAMPLES
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")

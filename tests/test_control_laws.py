@@ -138,6 +138,18 @@ def test_fit_ar_recovers_the_paper_disturbance(telemetry):
     assert np.all(np.abs(np.sqrt(m.variance) / AMP - 1) < 0.3), np.sqrt(m.variance)
 
 
+@pytest.mark.parametrize("order", [1, 2])
+def test_a_random_walk_fits_a_stationary_model_whose_variances_are_finite(order):
+    """A slow mode over a short record looks like a random walk: the fit stays strictly inside the
+    unit circle, so the integrator's modelled residual and the bound are numbers, not a singular solve."""
+    x = np.cumsum(np.random.default_rng(3).normal(size=(1500, 1)), axis=0)  # a unit root exactly
+    m = ident.fit_ar(x, order=order)
+    assert np.all(np.abs(np.roots([1.0, -m.a1[0], -m.a2[0]])) < 1.0)
+    st = laws.make_law(1, D, gain=0.2, leak=0.99)
+    assert np.isfinite(lawmodel.residual_variance(lawmodel.law_tfs(st, 0), m, 0))
+    assert np.all(np.isfinite(ident.min_variance(m, D)))
+
+
 def _closed(st, true, frames, seed, skip=2000):
     x, v = loopsim.ar_series(true, frames, seed)
     run = loopsim.simulate(st, x, v)

@@ -36,9 +36,11 @@ if _WHY:
 
 
 # On this shared 2-core machine (load 10-20, other loops at SCHED_FIFO) a headless chromium redrawing
-# the page at 10 Hz fell minutes behind the server; the tests refresh at 2 Hz (bench.dashboard
-# measures the default 10 Hz).
-SLOW = "?period_ms=500"
+# the page at 10 Hz fell minutes behind the server, and a browser is the suite's largest CPU user
+# (0.4 of a core while a page is open): the tests refresh the page at 1 Hz and publish images at
+# 2 Hz (bench.dashboard measures the defaults, 10 Hz and `dashboard.image_hz`).
+SLOW = "?period_ms=1000"
+IMAGE_HZ = 2.0
 
 
 class Bench:
@@ -58,6 +60,7 @@ def bench(tmp_path_factory):
               "credentials": str(creds["operator"])}  # this conf's clients log in as the operator
     # time-shared RT processes: on a loaded 2-core machine the page and the browser get the CPU too
     conf = make_conf(tmp, overrides={"dashboard.listen": f"127.0.0.1:{free_port()}", "loop.rt_priority": 0,
+                                     "dashboard.image_hz": IMAGE_HZ,
                                      "zenoh.access": access})
     with pytest.MonkeyPatch.context() as mp, running_loop(tmp, conf=conf, procs=(*RT_PROCS, "gateway")):
         mp.delenv(ENV_CREDENTIALS, raising=False)  # an ambient login must not replace the conf's

@@ -1,6 +1,8 @@
 """Faults in a running, closed loop: killed processes, bad values upstream, stale state.
 
-Each test runs its own private loop (tests/looptools.py) and leaves nothing behind.
+A killed process gets its own private loop (tests/looptools.py); the bad values (a NaN control
+matrix, a diverging gain, a wild or NaN channel, a NaN dark) share one, each test starting from
+it reset and closed again (`faulted`). Nothing is left behind.
 """
 
 import os
@@ -70,74 +72,93 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
         loop.close()
 
 
-def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(tmp_path):
-    with running_loop(tmp_path) as conf:
-        loop = ClosedLoop(conf)
-        good = synthetic_calibration(conf, loop.model)
-        bad = Calibration(cmat=np.full_like(good.cmat, np.nan), dmmodes=good.dmmodes, meta={"kind": "synthetic"})
-        updates = ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates")
-        with pytest.raises(CalibrationError, match="finite"):
-            load_into_loop(conf, bad)  # refused whole: nothing written
-        with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
-            cmat.write(np.full(cmat.shape, np.nan, np.float32))
-        time.sleep(0.5)
-        assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
-        assert loop.converged() and np.isfinite(loop.dm.read().data).all()
-        loop.close()
+@pytest.fixture(scope="module")
+def value_loop(tmp_path_factory):
+    """One loop for the bad-value tests (each leaves it to `faulted` to reset)."""
+    with running_loop(tmp_path_factory.mktemp("values")) as conf:
+        yield conf
 
 
-def test_a_diverging_gain_opens_the_loop_and_the_dm_stays_within_the_stroke(tmp_path):
-    with running_loop(tmp_path) as conf:
-        loop = ClosedLoop(conf)
-        stroke = conf.optics.dm.stroke_um
-        loop.ctrl.set("gain", 2.0)  # the largest allowed: far beyond stability with 2-3 frames of delay
-        worst = 0.0
-        deadline = time.monotonic() + 10
-        while loop.ctrl.get("loop") and time.monotonic() < deadline:
-            frame = loop.dm.read().data
-            assert np.isfinite(frame).all()
-            worst = max(worst, float(np.abs(frame).max()))
-            time.sleep(0.002)
-        assert not loop.ctrl.get("loop"), "the watchdog did not open the loop"
-        snap = _state(conf, "ctrl")
-        assert snap["state"] == "open" and "watchdog" in snap["reason"], snap
-        assert worst <= stroke
-        loop.close()
+@pytest.fixture
+def faulted(value_loop):
+    """The shared loop as a fresh one would be: open, integrator zeroed, the conf's gain and leak,
+    channel 05 flat; then calibrated (dark, reference, matrices: a new generation), the tilt
+    injected on channel 02 and closed (`ClosedLoop`)."""
+    conf = value_loop
+    ctrl = ParamBlock.open(conf.loop.name, "ctrl")
+    ctrl.set("loop", False)
+    ctrl.set("gain", conf.control.gain)
+    ctrl.set("leak", conf.control.leak)
+    ctrl.set("zero", True)
+    wait_for(lambda: not ctrl.get("zero"), 10, "ctrl to zero its command")
+    ctrl.close()
+    with streams.open(dm_channel(conf, 5)) as c:  # the wild channel's test leaves it flat; a failed one may not
+        c.write(np.zeros(c.shape, np.float32))
+    loop = ClosedLoop(conf)
+    yield conf, loop
+    loop.close()
 
 
-def test_a_wild_or_nan_channel_never_reaches_the_dm(tmp_path):
-    with running_loop(tmp_path) as conf:
-        loop = ClosedLoop(conf)
-        stroke = conf.optics.dm.stroke_um
-        wild = streams.open(dm_channel(conf, 5))
-        wild.write(np.full(wild.shape, 1e6, np.float32))
-        time.sleep(0.2)
-        assert np.abs(loop.dm.read().data).max() <= stroke
-        bad = np.zeros(wild.shape, np.float32)
-        bad[10, 10] = np.nan
-        wild.write(bad)
-        dmcomb = StatusBlock.open(conf.loop.name, "dmcomb")
-        wait_for(lambda: int(dmcomb.snapshot()["extra"].get("bad_channels", 0)) & (1 << 5), 5,
-                 "dmcomb to report channel 5")
-        assert np.isfinite(loop.dm.read().data).all()
-        wild.write(np.zeros(wild.shape, np.float32))
-        loop.wait_converged(5)
-        wild.close()
-        loop.close()
+def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(faulted):
+    conf, loop = faulted
+    good = synthetic_calibration(conf, loop.model)
+    bad = Calibration(cmat=np.full_like(good.cmat, np.nan), dmmodes=good.dmmodes, meta={"kind": "synthetic"})
+    updates = ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates")
+    with pytest.raises(CalibrationError, match="finite"):
+        load_into_loop(conf, bad)  # refused whole: nothing written
+    with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
+        cmat.write(np.full(cmat.shape, np.nan, np.float32))
+    time.sleep(0.5)
+    assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
+    assert loop.converged() and np.isfinite(loop.dm.read().data).all()
 
 
-def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(tmp_path):
-    with running_loop(tmp_path) as conf:
-        loop = ClosedLoop(conf)
-        dark = streams.open(stream_name(conf, "wfsdark"))
-        dark.write(np.full(dark.shape, np.nan, np.float32))
-        sig = streams.open(stream_name(conf, "wfssig"))
-        time.sleep(0.3)
-        assert np.isfinite(sig.read().data).all()
-        assert np.isfinite(loop.dm.read().data).all()
-        sig.close()
-        dark.close()
-        loop.close()
+def test_a_diverging_gain_opens_the_loop_and_the_dm_stays_within_the_stroke(faulted):
+    conf, loop = faulted
+    stroke = conf.optics.dm.stroke_um
+    loop.ctrl.set("gain", 2.0)  # the largest allowed: far beyond stability with 2-3 frames of delay
+    worst = 0.0
+    deadline = time.monotonic() + 10
+    while loop.ctrl.get("loop") and time.monotonic() < deadline:
+        frame = loop.dm.read().data
+        assert np.isfinite(frame).all()
+        worst = max(worst, float(np.abs(frame).max()))
+        time.sleep(0.002)
+    assert not loop.ctrl.get("loop"), "the watchdog did not open the loop"
+    snap = _state(conf, "ctrl")
+    assert snap["state"] == "open" and "watchdog" in snap["reason"], snap
+    assert worst <= stroke
+
+
+def test_a_wild_or_nan_channel_never_reaches_the_dm(faulted):
+    conf, loop = faulted
+    stroke = conf.optics.dm.stroke_um
+    wild = streams.open(dm_channel(conf, 5))
+    wild.write(np.full(wild.shape, 1e6, np.float32))
+    time.sleep(0.2)
+    assert np.abs(loop.dm.read().data).max() <= stroke
+    bad = np.zeros(wild.shape, np.float32)
+    bad[10, 10] = np.nan
+    wild.write(bad)
+    dmcomb = StatusBlock.open(conf.loop.name, "dmcomb")
+    wait_for(lambda: int(dmcomb.snapshot()["extra"].get("bad_channels", 0)) & (1 << 5), 5,
+             "dmcomb to report channel 5")
+    assert np.isfinite(loop.dm.read().data).all()
+    wild.write(np.zeros(wild.shape, np.float32))
+    loop.wait_converged(5)
+    wild.close()
+
+
+def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(faulted):
+    conf, loop = faulted
+    dark = streams.open(stream_name(conf, "wfsdark"))
+    dark.write(np.full(dark.shape, np.nan, np.float32))
+    sig = streams.open(stream_name(conf, "wfssig"))
+    time.sleep(0.3)
+    assert np.isfinite(sig.read().data).all()
+    assert np.isfinite(loop.dm.read().data).all()
+    sig.close()
+    dark.close()
 
 
 def test_start_after_every_process_was_killed_cleans_up_and_runs(tmp_path):

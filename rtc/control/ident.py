@@ -80,9 +80,15 @@ def ar_matrices(model: ARModel) -> tuple[np.ndarray, np.ndarray]:
     return A, Q
 
 
+# |partial autocorrelation| <= this: tanh of a large parameter rounds to exactly 1 in float64, a
+# unit root whose variance (a discrete Lyapunov equation) is singular; a near-random-walk series
+# (a slow mode over a short record) drives the fit there
+K_MAX = 1.0 - 1e-9
+
+
 def _ar_from_params(theta: np.ndarray, order: int) -> tuple[float, float, float, float]:
-    k1 = np.tanh(theta[0])
-    k2 = np.tanh(theta[1]) if order == 2 else 0.0
+    k1 = float(np.clip(np.tanh(theta[0]), -K_MAX, K_MAX))
+    k2 = float(np.clip(np.tanh(theta[1]), -K_MAX, K_MAX)) if order == 2 else 0.0
     q, r = np.exp(theta[order]), np.exp(theta[order + 1])
     return k1 * (1 - k2), k2, q, r
 

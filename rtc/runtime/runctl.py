@@ -54,14 +54,19 @@ def loop_procs(conf) -> tuple[str, ...]:
 _held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
 
 
-@contextlib.contextmanager
 def loop_lock(conf, abort=None):
     """Hold the loop's start/stop lock (``{run_dir}/pids/.lock``): one start, stop or restart at a time.
 
     A restart by hand and one by the supervisor then never run together. Re-entrant in one
     process. ``abort``, if given, is polled while waiting; when it returns True, RTCError.
     """
-    path = str(_pid_dir(conf) / ".lock")
+    return _file_lock(_pid_dir(conf) / ".lock", f"loop {conf.loop.name}", abort)
+
+
+@contextlib.contextmanager
+def _file_lock(file: Path, what: str, abort=None):
+    """Hold an exclusive flock on ``file`` (made if missing), re-entrant in one process (`loop_lock`)."""
+    path = str(file)
     if path in _held:
         fd, depth = _held[path]
         _held[path] = (fd, depth + 1)
@@ -70,7 +75,7 @@ def loop_lock(conf, abort=None):
         finally:
             _held[path] = (fd, _held[path][1] - 1)
         return
-    _pid_dir(conf).mkdir(parents=True, exist_ok=True)
+    file.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
     try:
         while True:
@@ -79,7 +84,7 @@ def loop_lock(conf, abort=None):
                 break
             except BlockingIOError:
                 if abort():
-                    raise RTCError(f"gave up waiting for the lock of loop {conf.loop.name} ({path})") from None
+                    raise RTCError(f"gave up waiting for the lock of {what} ({path})") from None
                 time.sleep(_POLL)
         _held[path] = (fd, 1)
         try:
@@ -212,11 +217,14 @@ def prepare(conf, loop_running: bool = False) -> None:
 
     if not loop_running:
         ensure_model(conf)
-    changed = kernelcache.ensure_fresh()
-    stamp = _warm_stamp(conf)
-    if changed or not stamp.exists():
-        warm_kernels(conf)
-        stamp.write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+    # one warm-up at a time on this checkout: two loops started together on a fresh clone would
+    # each compile every kernel (a minute of CPU each); the second waits, then only loads them
+    with _file_lock(kernelcache.STAMP.with_name("numba-warm.lock"), "the kernels' warm-up"):
+        changed = kernelcache.ensure_fresh()
+        stamp = _warm_stamp(conf)
+        if changed or not stamp.exists():
+            warm_kernels(conf)
+            stamp.write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
 
 
 def warm_kernels(conf) -> None:
