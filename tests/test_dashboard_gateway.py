@@ -43,15 +43,22 @@ def test_views_are_published_while_subscribed(loop):
     # a client of its own: a full FIFO subscriber left behind would stall the shared client's session
     with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=15.0) as c:
         sub = c.subscribe_stream("wfsim", capacity=64)
-        heads = []
+        ch_sub = c.subscribe_stream("dmdisp01", capacity=64)  # a DM channel: published too, not in dashboard.views
+        heads, ch_heads = [], []
         deadline = time.monotonic() + 30
-        while len(heads) < 5 and time.monotonic() < deadline:
-            s = sub.try_recv()
-            if s is None:
+        while (len(heads) < 5 or len(ch_heads) < 2) and time.monotonic() < deadline:
+            s, t = sub.try_recv(), ch_sub.try_recv()
+            if s is None and t is None:
                 time.sleep(0.02)
                 continue
-            heads.append(c.decode_stream(s)[0])
+            if s is not None and len(heads) < 5:
+                heads.append(c.decode_stream(s)[0])
+            if t is not None:
+                ch_heads.append(c.decode_stream(t)[0])
     assert len(heads) == 5, f"{len(heads)} wfsim images in 30 s"
+    assert len(ch_heads) >= 2, f"{len(ch_heads)} images of DM channel 01 in 30 s"
+    assert {(h["stream"], h["name"], h["mode"]) for h in ch_heads} == {
+        (f"dm{conf.loop.dm_index:02d}disp01", "dmdisp01", "view")}
     seqs = [h["seq"] for h in heads]
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
     assert all(b["first_cnt"] > a["first_cnt"] for a, b in zip(heads, heads[1:]))

@@ -10,11 +10,22 @@ the order they were made, when the callback returns: Bokeh awaits a callback's p
 then, still under the document lock. What each browser receives is the same set of changes in
 the same order; a change that came from a browser is still not echoed back to it.
 
+The message is made here, not by Bokeh's ``patch_doc.create``, for two costs of that one:
+
+- its serializer is made over every model of the document (``Model.ref`` of ~340 models, at
+  every message); here the references of a document's models are made once and reused while
+  the document's set of models stays the same (its model dict is the same object and no model
+  is new). A document with new models gets Bokeh's own message (which announces them);
+- it sends every array as a binary buffer, two websocket frames each (a header and the bytes)
+  after the message's three; here arrays go inline (base64 in the JSON content, which BokehJS
+  decodes as it decodes buffers), so a message is always three frames.
+
 This replaces ``ServerSession._document_patched``, a private method (bokeh 3.4 .. 3.9 have the
 one used here, with ``_pending_writes``, ``_current_patch_connection``,
-``_subscribed_connections`` and ``ServerConnection._socket``). If the installed Bokeh lacks any
-of them, `install` changes nothing and returns False: the page then works as before, one
-message per change.
+``_subscribed_connections`` and ``ServerConnection._socket``), and uses the private
+``Serializer._references`` and ``DocumentModelManager._models`` / ``_new_models``. If the
+installed Bokeh lacks any of them, `install` changes nothing and returns False: the page then
+works as before, one message per change.
 """
 
 from __future__ import annotations
@@ -27,14 +38,42 @@ _NEEDED = ("_pending_writes", "_current_patch_connection", "_subscribed_connecti
 
 
 def _has_state(session_class: Any) -> bool:
-    """True if a session of this Bokeh has the private state the batching uses."""
+    """True if a session, a document and a serializer of this Bokeh have the private state used here."""
+    from bokeh.core.serialization import Serializer
     from bokeh.document import Document
 
-    session = session_class("rtc-batching-probe", Document(), io_loop=None)
+    doc = Document()
+    if not isinstance(getattr(Serializer(deferred=False), "_references", None), dict) or not all(
+            hasattr(doc.models, name) for name in ("_models", "_new_models")):
+        return False
+    session = session_class("rtc-batching-probe", doc, io_loop=None)
     try:
         return all(hasattr(session, name) for name in _NEEDED)
     finally:
         session.destroy()
+
+
+class _Refs:
+    """The references of one document's models, made again only when its set of models changed."""
+
+    def __init__(self) -> None:
+        self._models: Any = None  # the document's model dict they were made from (a new dict on any change)
+        self._refs: dict[int, Any] = {}
+
+    def patch(self, events: list, protocol: Any) -> Any:
+        """The PATCH-DOC message of `events` (all of one document)."""
+        from bokeh.core.serialization import Serializer
+        from bokeh.protocol.messages.patch_doc import patch_doc
+
+        models = events[0].document.models
+        if models._new_models:  # models the browsers do not have yet: Bokeh's own message announces them
+            self._models = None
+            return protocol.create("PATCH-DOC", events)
+        if models._models is not self._models:
+            self._models, self._refs = models._models, {id(m): m.ref for m in models._models.values()}
+        serializer = Serializer(deferred=False)  # arrays inline: three websocket frames a message
+        serializer._references = dict(self._refs)  # (a copy: encoding adds to it)
+        return patch_doc(patch_doc.create_header(), {}, {"events": serializer.encode(events)})
 
 
 def install() -> bool:
@@ -60,11 +99,15 @@ def install() -> bool:
 
     async def _flush(self: Any) -> None:
         batch, self._rtc_batch = self._rtc_batch, None
+        refs = self.__dict__.setdefault("_rtc_refs", _Refs())
+        made: dict[tuple, Any] = {}  # one message for the connections that get the same events
         for connection in list(self._subscribed_connections):
             events = [event for event, skip in batch if connection is not skip]
             if events:
-                msg = connection.protocol.create("PATCH-DOC", events)
-                await connection._socket.send_message(msg)
+                key = tuple(skip is connection for _, skip in batch)
+                if key not in made:
+                    made[key] = refs.patch(events, connection.protocol)
+                await connection._socket.send_message(made[key])
 
     ServerSession._document_patched = _document_patched
     ServerSession._rtc_batched = True

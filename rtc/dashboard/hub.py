@@ -1,10 +1,10 @@
 """The dashboard's one zenoh client: everything the pages show, gathered in one thread.
 
 One `Hub` per dashboard server, whatever the number of open pages: it subscribes to the loop's
-telemetry, to the images the gateway publishes for viewers (``conf.dashboard.views``, see
-rtc/gateway/views.py) and to the batched modal streams (``modeval``, ``modecmd`` of
-``conf.zenoh.streams``); it polls the parameters the controls show, the liveliness tokens, the
-chosen DM channels and the dark (for the port fluxes); and every few seconds it computes the
+telemetry, to the images the gateway publishes for viewers (``conf.dashboard.views``, and the
+view of each DM channel a page shows, see rtc/gateway/views.py) and to the batched modal streams
+(``modeval``, ``modecmd`` of ``conf.zenoh.streams``); it polls the parameters the controls show,
+the liveliness tokens and the dark (for the port fluxes); and every few seconds it computes the
 modal PSDs of the current regime. Pages read `snapshot`-style accessors under the hub's lock and
 act through `set` and `action` (the gateway's validated paths, as ``rtc set`` does).
 
@@ -40,7 +40,7 @@ PSD_EVERY_S = 2.0  # s between PSD updates
 SETTLE_S = 0.5  # s after a regime change before its frames count
 _PARAM_EVERY_S = 2.0  # s: a set made elsewhere (rtc set) shows within this; the page's own sets at once
 _LIVE_EVERY_S = 1.0
-_CHANNEL_EVERY_S = 0.5
+_CHANNEL_EVERY_S = 0.1  # s: a page's new DM channel is subscribed to within this
 _DARK_EVERY_S = 5.0
 _RECONNECT_S = 2.0
 CYCLE_S = 0.1  # s, the hub's cycle: every subscriber drained, then what is due (the pages refresh at this rate)
@@ -92,6 +92,7 @@ class Hub:
         self.params: dict[tuple[str, str], Any] = {}
         self.param_records: dict[tuple[str, str], dict] = {}
         self.wanted_channels: dict[int, int] = {}  # DM channel -> pages showing it
+        self._channel_views: set[str] = set()  # the DM channel views subscribed to (in `_subs`)
         self.dark: np.ndarray | None = None
         self.calib: dict | None = None
         self.regime: Regime | None = None
@@ -143,6 +144,7 @@ class Hub:
         # FIFO subscribers block the session when full: room for a minute of messages, drained every cycle
         for name in (*self.conf.dashboard.views, *MODAL):
             self._subs[name] = client.subscribe_stream(name, capacity=1024)
+        self._channel_views = set()  # (the old client's subscribers went with it)
         with self.lock:
             self._client = client
             self._opened = time.monotonic()
@@ -162,7 +164,7 @@ class Hub:
             self._step("receive", self._drain)
             for what, every, fn in (("params", _PARAM_EVERY_S, self._poll_params),
                                     ("live", _LIVE_EVERY_S, self._poll_live),
-                                    ("channels", _CHANNEL_EVERY_S, self._poll_channels),
+                                    ("channels", _CHANNEL_EVERY_S, self._follow_channels),
                                     ("dark", _DARK_EVERY_S, self._poll_dark),
                                     ("psd", PSD_EVERY_S, self._update_psd)):
                 if now >= due.get(what, 0.0):
@@ -199,7 +201,7 @@ class Hub:
         to draw is lost alone (kept in `last_error`): the other subscribers are still drained, or
         their FIFOs would fill and block the session."""
         n = self._step("receive telemetry", self._drain_telemetry) or 0
-        for name in self.conf.dashboard.views:
+        for name in (*self.conf.dashboard.views, *sorted(self._channel_views)):
             n += self._step(f"receive {name}", self._drain_stream, name, self._put_image, True) or 0
         for name in MODAL:
             n += self._step(f"receive {name}", self._drain_stream, name, self._put_modal) or 0
@@ -287,16 +289,19 @@ class Hub:
         with self.lock:
             self.live = live
 
-    def _poll_channels(self) -> None:
+    def _follow_channels(self) -> None:
+        """Subscribe to the view of each DM channel a page shows (the gateway publishes it at
+        ``dashboard.image_hz`` while subscribed), and drop the views no page shows any more."""
         with self.lock:
-            wanted = [c for c, n in self.wanted_channels.items() if n > 0]
-        for ch in wanted:
-            name = f"dmdisp{ch:02d}"
-            try:
-                head, frame = self._client.view(name)
-            except Exception:
-                continue
-            self._put_image(name, head, frame[None])
+            wanted = {f"dmdisp{c:02d}" for c, n in self.wanted_channels.items() if n > 0}
+        wanted -= set(self.conf.dashboard.views)  # (one the conf lists is subscribed to already)
+        client = self._client
+        for name in wanted - self._channel_views:
+            self._subs[name] = client.subscribe_stream(name, capacity=64)
+            self._channel_views.add(name)
+        for name in self._channel_views - wanted:
+            self._channel_views.discard(name)
+            client.unsubscribe(self._subs.pop(name))
 
     def _poll_dark(self) -> None:
         try:

@@ -15,6 +15,7 @@ from functools import partial
 from typing import Any
 
 import numpy as np
+from bokeh.core.property.validation import without_property_validation
 from bokeh.layouts import column, row
 from bokeh.models import (
     Button,
@@ -408,6 +409,7 @@ class Page:
             self._html[key] = text
             div.text = text
 
+    @without_property_validation  # the refresh sets values made here, of the right types: not checked again
     def tick(self) -> None:
         hub = self.hub
         now = time.monotonic()
@@ -564,8 +566,11 @@ class Page:
         ref = curve(open_)
         f = (main or open_).f[1:] if (main or open_) is not None else np.zeros(0)
         c = curve(main)
-        self.psd_src.data = {"f": f.tolist(), "closed": (c if c is not None else np.full(len(f), np.nan)).tolist(),
-                             "open": (ref if ref is not None and len(ref) == len(f) else np.full(len(f), np.nan)).tolist()}
+        # arrays (inline in the message, rtc.dashboard.batching): 500 floats a column as lists were
+        # 1500 Python-encoded items a curve, most of a message's encoding
+        nan = np.full(len(f), np.nan)
+        self.psd_src.data = {"f": f, "closed": c if c is not None else nan,
+                             "open": ref if ref is not None and len(ref) == len(f) else nan}
         info = []
         if regime is not None:
             g = np.asarray(regime.mode_gain, float) * regime.gain
@@ -579,8 +584,7 @@ class Page:
             r = ratio[:, sel]
             r = r.mean(axis=1) if r.ndim == 2 else r
             model = model_rejection(fr, gk, lk_, hub.rate_hz, self.tau_s)
-            self.rej_src.data = {"f": fr.tolist(), "measured": r.tolist(),
-                                 "model": (model if model is not None else np.full(len(fr), np.nan)).tolist()}
+            self.rej_src.data = {"f": fr, "measured": r, "model": model if model is not None else np.full(len(fr), np.nan)}
             info.append(f"closed PSD from {closed.frames} frames; open-loop reference from {open_.frames} frames "
                         f"(gain {open_regime.gain:g}, disturbance {'on' if open_regime.disturb else 'off'})")
         else:

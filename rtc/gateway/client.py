@@ -242,6 +242,12 @@ class Client:
         self._subs.append(sub)
         return sub
 
+    def unsubscribe(self, sub: Any) -> None:
+        """Undeclare one subscriber of this client (the others stay)."""
+        if sub in self._subs:
+            self._subs.remove(sub)
+            sub.undeclare()
+
     @staticmethod
     def decode_stream(sample: Any) -> tuple[dict, np.ndarray]:
         """A stream sample -> (header, frames (count, *shape))."""

@@ -4,10 +4,11 @@ A live page wants the camera frame and the DM map a few times a second, whatever
 rate, and a static channel (an injection written once) as well as a busy one. So, beside the
 frame-counted republishing of ``zenoh.streams`` (rtc/gateway/streampub.py):
 
-- every stream of ``conf.dashboard.views`` is published on ``rtc/{loop}/stream/{name}`` at
+- every stream of ``conf.dashboard.views``, and every channel of the loop's DM as ``dmdispCC``
+  (the channel a page shows), is published on ``rtc/{loop}/stream/{name}`` at
   ``conf.dashboard.image_hz``, the latest frame, when it is new or at least once a second (so a
   viewer that joins late gets a static frame within a second); only while a subscriber matches
-  (zenoh matching status): with no dashboard open this costs one check per tick;
+  (zenoh matching status): with no dashboard open this costs one check per view and tick;
 - a get on ``rtc/{loop}/view/{name}`` answers the latest frame of any stream of the loop, e.g.
   a DM channel chosen on the page, or the dark.
 
@@ -32,7 +33,7 @@ from rtc.gateway import streamcodec
 from rtc.gateway.errors import GatewayError
 from rtc.gateway.keys import check_chunk, stream_key, view_key
 
-__all__ = ["resolve_view", "read_view", "ViewPublisher", "register", "aimed_at"]
+__all__ = ["resolve_view", "read_view", "published_views", "ViewPublisher", "register", "aimed_at"]
 
 _DM_CHANNEL = re.compile(r"dmdisp(\d\d)")
 _KEEPALIVE_S = 1.0  # s, longest time between two messages of a view that a subscriber watches
@@ -42,6 +43,14 @@ def aimed_at(key: str, kind: str) -> bool:
     """True if query key `key` is ``rtc/{loop}/{kind}/...`` with `kind` spelled out (not a wildcard)."""
     parts = key.split("/")
     return len(parts) == 4 and parts[2] == kind
+
+
+def published_views(conf: Any) -> list[str]:
+    """The views `ViewPublisher` publishes: ``conf.dashboard.views``, then the DM channels not among them."""
+    from rtc.runtime.proc import NCHANNELS
+
+    names = list(conf.dashboard.views)
+    return names + [c for c in (f"dmdisp{k:02d}" for k in range(NCHANNELS)) if c not in names]
 
 
 def resolve_view(conf: Any, name: str) -> str:
@@ -128,14 +137,14 @@ def read_view(conf: Any, name: str, sources: dict[str, _Source]) -> bytes:
 
 
 class ViewPublisher(threading.Thread):
-    """Publishes the views of ``conf.dashboard.views`` at ``conf.dashboard.image_hz`` until `stop`."""
+    """Publishes the views of `published_views` at ``conf.dashboard.image_hz`` until `stop`."""
 
     def __init__(self, session: zenoh.Session, conf: Any, stop: threading.Event):
         super().__init__(name="views", daemon=True)
         self.conf = conf
         self._halt = stop
         self.period = 1.0 / float(conf.dashboard.image_hz)
-        self.views = [(n, _Source(resolve_view(conf, n))) for n in conf.dashboard.views]
+        self.views = [(n, _Source(resolve_view(conf, n))) for n in published_views(conf)]
         self._pubs = [session.declare_publisher(stream_key(conf.loop.name, n)) for n, _ in self.views]
         self.messages = 0
         self.error: str | None = None
