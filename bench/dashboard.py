@@ -14,7 +14,10 @@ measures four phases of `--seconds` each:
 Per phase: the gateway's CPU, the dashboard server's, the browser's (its process tree), in % of
 one core (utime + stime from /proc); missed frames of each loop process; the end-to-end latency
 of the DM frames (camera frame written -> DM written, off the ``dm{NN}disp`` stamps, sampled at
-~100 Hz: median, p99, max). Printed, and written to ``run/bench/dashboard.json``.
+~100 Hz: median, p99, max); with a browser, the refreshes the server sent it per second (its
+``/stats``: 10 when the browser keeps up; a browser that falls behind stalls the server's
+writes, and the server's CPU then drops with the refreshes it sends). Printed, and written to
+``run/bench/dashboard.json``.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import os
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import yaml
@@ -100,7 +104,20 @@ class _Latency(threading.Thread):
         return out
 
 
-def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, browser_pids) -> dict:
+def _sent(url: str | None) -> dict | None:
+    """The dashboard server's ``/stats`` (messages and bytes sent to its pages), None if it has none."""
+    if url is None:
+        return None
+    try:
+        with urllib.request.urlopen(url.rstrip("/") + "/stats", timeout=10) as r:
+            return json.loads(r.read())
+    except (OSError, ValueError):
+        return None
+
+
+def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, browser_pids,
+           url: str | None = None) -> dict:
+    s0 = _sent(url)
     m0, t0 = missed(conf), time.monotonic()
     g0 = cpu_s(gateway)
     d0 = cpu_s(dash) if dash else 0.0
@@ -116,6 +133,10 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
         out["dashboard_cpu_pct"] = round(100 * (cpu_s(dash) - d0) / dt, 2)
     if bp:
         out["browser_cpu_pct"] = round(100 * (_cpu(bp) - b0) / dt, 2)
+    s1 = _sent(url)
+    if s0 is not None and s1 is not None:
+        out["refreshes_per_s"] = round((s1["messages"] - s0["messages"]) / dt, 2)
+        out["sent_kB_per_s"] = round((s1["bytes"] - s0["bytes"]) / dt / 1e3, 1)
     return out
 
 
@@ -159,7 +180,7 @@ def run(seconds: float) -> dict:
             page = open_page(b, url)
             time.sleep(5.0)
             res["dashboard_browser"] = _phase(conf, seconds, lat, gw.pid, dash.pid,
-                                              lambda: _children(os.getpid()) - known)
+                                              lambda: _children(os.getpid()) - known, url)
             page.close()
         lat.halt.set()
         res["load_average_end"] = os.getloadavg()
@@ -187,6 +208,10 @@ def _print(res: dict) -> None:
         total = extra + res[key]["dashboard_cpu_pct"]
         print(f"dashboard's extra cost {what}: gateway {extra:+.1f}% + server "
               f"{res[key]['dashboard_cpu_pct']:.1f}% = {total:.1f}% of a core (target < 10%; the browser apart)")
+    r = res["dashboard_browser"]
+    if "refreshes_per_s" in r:
+        print(f"the server sent the browser {r['refreshes_per_s']:.1f} refreshes/s ({r['sent_kB_per_s']:.0f} kB/s; "
+              "10/s when the browser keeps up)")
 
 
 def main(argv=None) -> int:

@@ -18,7 +18,9 @@ The message is made here, not by Bokeh's ``patch_doc.create``, for two costs of 
   is new). A document with new models gets Bokeh's own message (which announces them);
 - it sends every array as a binary buffer, two websocket frames each (a header and the bytes)
   after the message's three; here arrays go inline (base64 in the JSON content, which BokehJS
-  decodes as it decodes buffers), so a message is always three frames.
+  decodes as it decodes buffers), so a message is always three frames. Bokeh gzips an inline
+  array first (``settings.compression_level``, 2 by default): `install` sets level 0 for this
+  server (gzip saved 7% of a float32 DM map and took 8 times as long as the base64).
 
 This replaces ``ServerSession._document_patched``, a private method (bokeh 3.4 .. 3.9 have the
 one used here, with ``_pending_writes``, ``_current_patch_connection``,
@@ -30,9 +32,28 @@ works as before, one message per change.
 
 from __future__ import annotations
 
+from math import isfinite
 from typing import Any
 
-__all__ = ["install"]
+from bokeh.core.serialization import Serializer
+
+__all__ = ["install", "Floats", "SENT"]
+
+SENT = {"messages": 0, "bytes": 0}  # PATCH-DOC messages sent by this server (all pages), and their bytes
+
+
+class Floats(list):
+    """A list of floats that a message encodes in one pass (Bokeh's serializer sends each item of
+    a plain list through a chain of type checks: the strip charts' few dozen numbers a refresh
+    were most of a message's encoding). NaN and infinities are encoded as Bokeh encodes them."""
+
+
+def _encode_floats(obj: Floats, serializer: Any) -> list:
+    return [x if isfinite(x) else {"type": "number", "value": "nan" if x != x else ("-inf" if x < 0 else "+inf")}
+            for x in obj]
+
+
+Serializer.register(Floats, _encode_floats)
 
 _NEEDED = ("_pending_writes", "_current_patch_connection", "_subscribed_connections")
 
@@ -107,8 +128,15 @@ def install() -> bool:
                 key = tuple(skip is connection for _, skip in batch)
                 if key not in made:
                     made[key] = refs.patch(events, connection.protocol)
-                await connection._socket.send_message(made[key])
+                msg = made[key]
+                await connection._socket.send_message(msg)
+                SENT["messages"] += 1
+                SENT["bytes"] += len(msg.header_json) + len(msg.metadata_json) + len(msg.content_json) + sum(
+                    len(b.data) for b in msg.buffers)
 
     ServerSession._document_patched = _document_patched
     ServerSession._rtc_batched = True
+    from bokeh.settings import settings
+
+    settings.compression_level.set_value(0)  # inline arrays stored, not compressed (see the module doc)
     return True

@@ -37,6 +37,7 @@ from bokeh.plotting import figure
 from rtc.cli.params import parse_value
 from rtc.dashboard import access
 from rtc.dashboard.analysis import StripBinner, measured_rejection, model_rejection
+from rtc.dashboard.batching import Floats
 from rtc.dashboard.hub import CYCLE_S, MODAL, STALE_S, Hub
 
 __all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
@@ -497,7 +498,7 @@ class Page:
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
             self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
-                self.flux_src.data = {"port": self._ports, "flux": fluxes.tolist()}  # 19 numbers: inline
+                self.flux_src.data.update(flux=Floats(fluxes.tolist()))  # 19 numbers inline; the ports stay
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
             new["dm"] = [frame]
@@ -541,8 +542,8 @@ class Page:
                 cols[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
             if name == "modeval":
                 cols["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
-        # a few points a column: lists go inline in the message, arrays would be a websocket frame each
-        new = {k: v.tolist() for k, v in cols.items()}
+        # a few points a column: lists encoded in one pass (an array would be base64 of a few bytes)
+        new = {k: Floats(v.tolist()) for k, v in cols.items()}
         self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:

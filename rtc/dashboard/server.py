@@ -3,6 +3,8 @@
 BokehJS is served by this server from the bokeh package (``/static/``), never from a CDN: the
 page works on a network with no internet. The server listens where ``conf.dashboard.listen``
 says (loopback by default) and accepts websocket connections only for that address.
+``/stats`` answers what it sent its pages (JSON: PATCH-DOC messages and bytes since it
+started; `bench.dashboard` reads it).
 """
 
 from __future__ import annotations
@@ -40,6 +42,22 @@ def url(host: str, port: int) -> str:
     return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}/"
 
 
+def _stats_handler() -> Any:
+    """A tornado handler class answering ``/stats`` (see the module doc)."""
+    import json
+
+    from tornado.web import RequestHandler
+
+    from rtc.dashboard import batching
+
+    class Stats(RequestHandler):
+        def get(self) -> None:
+            self.set_header("Content-Type", "application/json")
+            self.write(json.dumps(batching.SENT))
+
+    return Stats
+
+
 def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None,
           on_ready: Callable[[str], None] | None = None, viewer: bool = False) -> int:
     """Serve the dashboard of `conf`'s loop until SIGTERM/SIGINT; return the exit code.
@@ -66,7 +84,8 @@ def serve(conf: Any, listen: str | None = None, connect: list[str] | None = None
         server = Server({"/": Application(FunctionHandler(partial(build, hub)))}, io_loop=io_loop,
                         address=host, port=port, allow_websocket_origin=sorted(set(origins)),
                         num_procs=1, check_unused_sessions_milliseconds=2000,
-                        unused_session_lifetime_milliseconds=5000)
+                        unused_session_lifetime_milliseconds=5000,
+                        extra_patterns=[("/stats", _stats_handler())])
         server.start()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: io_loop.add_callback_from_signal(io_loop.stop))
