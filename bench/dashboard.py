@@ -12,7 +12,8 @@ measures four phases of `--seconds` each:
 4. ``dashboard_browser``: the same with a headless chromium on the page.
 
 Per phase: the gateway's CPU, the dashboard server's, the browser's (its process tree), in % of
-one core (utime + stime from /proc); missed frames of each loop process; the end-to-end latency
+one core (utime + stime from /proc), and apart the CPU of the gateway's threads only a dashboard
+wakes (`GATEWAY_DASH_THREADS`, by their OS names); missed frames of each loop process; the end-to-end latency
 of the DM frames (camera frame written -> DM written, off the ``dm{NN}disp`` stamps, sampled at
 ~100 Hz: median, p99, max); with a browser, the refreshes the server sent it per second (its
 ``/stats``: 10 when the browser keeps up; a browser that falls behind stalls the server's
@@ -72,6 +73,25 @@ def _children(root: int) -> set[int]:
     return out
 
 
+GATEWAY_DASH_THREADS = ("stream-modeval", "stream-modecmd", "views")  # the gateway's threads that only a dashboard wakes
+
+
+def _thread_cpu_s(pid: int, names: tuple[str, ...]) -> float:
+    """CPU seconds so far of `pid`'s threads named `names` (their OS names, `name_os_thread`)."""
+    total = 0.0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                if f.read().strip() not in names:
+                    continue
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except OSError:
+            continue
+    return total
+
+
 def _cpu(pids: set[int]) -> float:
     total = 0.0
     for p in pids:
@@ -119,7 +139,7 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
            url: str | None = None) -> dict:
     s0 = _sent(url)
     m0, t0 = missed(conf), time.monotonic()
-    g0 = cpu_s(gateway)
+    g0, gt0 = cpu_s(gateway), _thread_cpu_s(gateway, GATEWAY_DASH_THREADS)
     d0 = cpu_s(dash) if dash else 0.0
     bp = browser_pids() if browser_pids else set()
     b0 = _cpu(bp)
@@ -127,6 +147,7 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None, 
     time.sleep(seconds)
     m1, dt = missed(conf), time.monotonic() - t0
     out = {"seconds": round(dt, 2), "gateway_cpu_pct": round(100 * (cpu_s(gateway) - g0) / dt, 2),
+           "gateway_dash_threads_cpu_pct": round(100 * (_thread_cpu_s(gateway, GATEWAY_DASH_THREADS) - gt0) / dt, 2),
            "missed": {p: m1[p] - m0[p] for p in m0}, "latency_ms": stats(lat.take())}
     out["missed_total"] = sum(out["missed"].values())
     if dash:
@@ -195,12 +216,13 @@ def run(seconds: float) -> dict:
 def _print(res: dict) -> None:
     print(f"loop at {res['rate_hz']:.0f} Hz, {res['seconds_per_phase']:g} s per phase, "
           f"load average {res['load_average'][0]:.1f} -> {res['load_average_end'][0]:.1f}")
-    print(f"{'phase':20s} {'gateway %':>9s} {'dash %':>7s} {'browser %':>9s} {'missed':>7s} "
+    print(f"{'phase':20s} {'gateway %':>9s} {'(threads)':>9s} {'dash %':>7s} {'browser %':>9s} {'missed':>7s} "
           f"{'lat med':>8s} {'p99':>7s} {'max':>7s}  ms")
     for key in ("gateway_alone", "dashboard_streams", "dashboard", "dashboard_browser"):
         r = res[key]
         lat = r["latency_ms"]
-        print(f"{key:20s} {r['gateway_cpu_pct']:9.1f} {r.get('dashboard_cpu_pct', 0):7.1f} "
+        print(f"{key:20s} {r['gateway_cpu_pct']:9.1f} {r['gateway_dash_threads_cpu_pct']:9.1f} "
+              f"{r.get('dashboard_cpu_pct', 0):7.1f} "
               f"{r.get('browser_cpu_pct', 0):9.1f} {r['missed_total']:7d} {lat.get('median', float('nan')):8.3f} "
               f"{lat.get('p99', float('nan')):7.3f} {lat.get('max', float('nan')):7.3f}")
     for key, what in (("dashboard", "without a browser"), ("dashboard_browser", "with a browser on the page")):
@@ -209,6 +231,9 @@ def _print(res: dict) -> None:
         print(f"dashboard's extra cost {what}: gateway {extra:+.1f}% + server "
               f"{res[key]['dashboard_cpu_pct']:.1f}% = {total:.1f}% of a core (target < 10%; the browser apart)")
     r = res["dashboard_browser"]
+    print(f"(threads): the gateway's {', '.join(GATEWAY_DASH_THREADS)} threads, which only a subscriber wakes: "
+          f"{r['gateway_dash_threads_cpu_pct']:.1f}% with the browser (a floor of its extra, free of the drift "
+          "between phases; zenoh's own threads and the queries apart)")
     if "refreshes_per_s" in r:
         print(f"the server sent the browser {r['refreshes_per_s']:.1f} refreshes/s ({r['sent_kB_per_s']:.0f} kB/s; "
               "10/s when the browser keeps up)")

@@ -162,7 +162,7 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     time.sleep(2)
     # two screenshots a second apart differ; a loaded machine may not have repainted in that
     # second, so up to 20 pairs are taken (each change is the page's, none is faked)
-    changed = {"dash-wfs": False, "dash-dm": False}
+    changed = {"dash-wfs": False, "dash-dm": False, "dash-dmch": False}  # dmch: channel 01, the loop's (a view too)
     for _ in range(20):
         before = {css: _canvas(t, css) for css in changed}
         time.sleep(1.0)
@@ -172,6 +172,7 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
             break
     assert changed["dash-wfs"], "the camera image did not change between screenshots a second apart"
     assert changed["dash-dm"], "the DM map did not change between screenshots a second apart (disturbance on)"
+    assert changed["dash-dmch"], "the DM channel 01 (the loop's) did not change between screenshots a second apart"
     # the rejection as the paper measures it: the disturbed loop open (the reference PSD), then closed
     t.page.locator(".dash-open button").click()
     wait_for(lambda: t.client.status()["ctrl"]["state"] == "open", 60, "ctrl open")

@@ -32,6 +32,7 @@ import streams
 from rtc.gateway import streamcodec
 from rtc.gateway.errors import GatewayError
 from rtc.gateway.keys import check_chunk, stream_key, view_key
+from rtc.gateway.streampub import name_os_thread
 
 __all__ = ["resolve_view", "read_view", "published_views", "ViewPublisher", "register", "aimed_at"]
 
@@ -150,6 +151,7 @@ class ViewPublisher(threading.Thread):
         self.error: str | None = None
 
     def run(self) -> None:
+        name_os_thread(self.name)
         seq = [0] * len(self.views)
         last = [(-1, 0.0)] * len(self.views)  # (frame counter, time) of each view's last message
         next_tick = time.monotonic()
