@@ -255,7 +255,8 @@ SCHEMA: dict[str, Any] = {
                             "(5: the live page's floor; each Hz more costs the gateway and the dashboard)"),
         "views": Key("list[str]", default=("wfsim", "dmdisp"),
                      doc="streams the gateway publishes as images (latest frame at image_hz): a loop stream "
-                         "without its prefix, dmdisp (the DM) or dmdispCC (a DM channel)"),
+                         "without its prefix, dmdisp (the DM) or dmdispCC (a DM channel); every DM channel is "
+                         "published as dmdispCC besides, while subscribed (the channel a page shows)"),
     },
 }
 
