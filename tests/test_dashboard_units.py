@@ -15,7 +15,7 @@ from rtc.dashboard.server import parse_listen, url
 from rtc.errors import ConfigError
 from rtc.gateway.actions import ACTIONS, validate_args
 from rtc.gateway.errors import GatewayError
-from rtc.gateway.views import aimed_at, resolve_view
+from rtc.gateway.views import aimed_at, published_views, resolve_view
 
 
 def _ramp(first: int, n: int, modes: int = 2) -> np.ndarray:
@@ -132,6 +132,8 @@ def test_view_names_and_query_aim():
         resolve_view(conf, "a b")
     assert aimed_at("rtc/pl0/view/wfsim", "view") and aimed_at("rtc/pl0/action/*", "action")
     assert not aimed_at("rtc/pl0/*/telemetry", "view") and not aimed_at("rtc/pl0/**", "action")
+    published = published_views(conf)  # the conf's views, then every DM channel
+    assert published[:2] == ["wfsim", "dmdisp"] and published[2:] == [f"dmdisp{k:02d}" for k in range(8)]
 
 
 def test_listen_address():
@@ -202,3 +204,42 @@ def test_the_installed_bokeh_batches_a_refresh_into_one_message():
 
     assert batching.install() and ServerSession._rtc_batched
     assert batching.install()  # once per process: a second call changes nothing
+
+
+def test_a_message_made_here_carries_what_bokehs_own_carries():
+    """batching makes the PATCH-DOC itself (references made once, arrays inline, `Floats` in one
+    pass): the same events as Bokeh's own message, arrays decoded to the same values."""
+    import base64
+    import gzip
+
+    from bokeh.document import Document
+    from bokeh.models import ColumnDataSource, Div
+    from bokeh.protocol import Protocol
+
+    from rtc.dashboard import batching
+
+    batching.install()
+    doc, events = Document(), []
+    div, src = Div(text="a"), ColumnDataSource({"t": [0.0], "y": [1.0]})
+    img = ColumnDataSource({"image": [np.zeros((2, 3), np.float32)]})
+    for m in (div, src, img):
+        doc.add_root(m)
+    doc.models.flush_synced()  # as after the page went to the browser
+    doc.on_change(events.append)
+    refs, proto = batching._Refs(), Protocol()
+    for k in range(2):  # the second message reuses the references made for the first
+        div.text = f"b{k}"
+        src.stream({"t": batching.Floats([1.0, 2.0]), "y": batching.Floats([float("nan"), 3.5])}, rollover=5)
+        frame = np.arange(6, dtype=np.float32).reshape(2, 3) + k
+        img.data = {"image": [frame]}
+        ours = json.loads(refs.patch(list(events), proto).content_json)["events"]
+        theirs = proto.create("PATCH-DOC", list(events))
+        mine_img, their_img = ours.pop(2), json.loads(theirs.content_json)["events"].pop(2)
+        assert ours == json.loads(theirs.content_json)["events"][:2]
+        assert dict(ours[1]["data"]["entries"])["y"] == [{"type": "number", "value": "nan"}, 3.5]
+        arr = dict(mine_img["data"]["entries"])["image"][0]  # the image column's one array, inline
+        assert arr["shape"] == [2, 3] and dict(their_img["data"]["entries"])["image"][0]["shape"] == [2, 3]
+        data = gzip.decompress(base64.b64decode(arr["array"]["data"]))
+        assert np.array_equal(np.frombuffer(data, np.float32).reshape(2, 3), frame)
+        assert not theirs.buffers or len(theirs.buffers) == 1  # Bokeh's: the array as a buffer
+        events.clear()

@@ -60,7 +60,6 @@ _NEEDED = ("_pending_writes", "_current_patch_connection", "_subscribed_connecti
 
 def _has_state(session_class: Any) -> bool:
     """True if a session, a document and a serializer of this Bokeh have the private state used here."""
-    from bokeh.core.serialization import Serializer
     from bokeh.document import Document
 
     doc = Document()
@@ -78,20 +77,21 @@ class _Refs:
     """The references of one document's models, made again only when its set of models changed."""
 
     def __init__(self) -> None:
-        self._models: Any = None  # the document's model dict they were made from (a new dict on any change)
+        self._models: Any = None  # the document's model dict they were made from (a new dict on a recompute)
+        self._count = 0  # and its size then (a model set into the same dict)
         self._refs: dict[int, Any] = {}
 
     def patch(self, events: list, protocol: Any) -> Any:
         """The PATCH-DOC message of `events` (all of one document)."""
-        from bokeh.core.serialization import Serializer
         from bokeh.protocol.messages.patch_doc import patch_doc
 
         models = events[0].document.models
         if models._new_models:  # models the browsers do not have yet: Bokeh's own message announces them
             self._models = None
             return protocol.create("PATCH-DOC", events)
-        if models._models is not self._models:
-            self._models, self._refs = models._models, {id(m): m.ref for m in models._models.values()}
+        if models._models is not self._models or len(models._models) != self._count:
+            self._models, self._count = models._models, len(models._models)
+            self._refs = {id(m): m.ref for m in models._models.values()}
         serializer = Serializer(deferred=False)  # arrays inline: three websocket frames a message
         serializer._references = dict(self._refs)  # (a copy: encoding adds to it)
         return patch_doc(patch_doc.create_header(), {}, {"events": serializer.encode(events)})
