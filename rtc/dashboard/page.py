@@ -15,6 +15,7 @@ from functools import partial
 from typing import Any
 
 import numpy as np
+from bokeh.core.property.validation import without_property_validation
 from bokeh.layouts import column, row
 from bokeh.models import (
     Button,
@@ -36,6 +37,7 @@ from bokeh.plotting import figure
 from rtc.cli.params import parse_value
 from rtc.dashboard import access
 from rtc.dashboard.analysis import StripBinner, measured_rejection, model_rejection
+from rtc.dashboard.batching import Floats
 from rtc.dashboard.hub import CYCLE_S, MODAL, STALE_S, Hub
 
 __all__ = ["build", "PERIOD_MS", "STRIP_S", "STRIP_BIN_FRAMES", "state_view"]
@@ -408,6 +410,7 @@ class Page:
             self._html[key] = text
             div.text = text
 
+    @without_property_validation  # the refresh sets values made here, of the right types: not checked again
     def tick(self) -> None:
         hub = self.hub
         now = time.monotonic()
@@ -495,7 +498,7 @@ class Page:
             lo, hi = float(np.percentile(frame, 1)), float(frame.max())
             self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
             if fluxes is not None:
-                self.flux_src.data = {"port": self._ports, "flux": fluxes.tolist()}  # 19 numbers: inline
+                self.flux_src.data.update(flux=Floats(fluxes.tolist()))  # 19 numbers inline; the ports stay
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
             new["dm"] = [frame]
@@ -539,8 +542,8 @@ class Page:
                 cols[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
             if name == "modeval":
                 cols["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
-        # a few points a column: lists go inline in the message, arrays would be a websocket frame each
-        new = {k: v.tolist() for k, v in cols.items()}
+        # a few points a column: lists encoded in one pass (an array would be base64 of a few bytes)
+        new = {k: Floats(v.tolist()) for k, v in cols.items()}
         self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:
@@ -564,8 +567,11 @@ class Page:
         ref = curve(open_)
         f = (main or open_).f[1:] if (main or open_) is not None else np.zeros(0)
         c = curve(main)
-        self.psd_src.data = {"f": f.tolist(), "closed": (c if c is not None else np.full(len(f), np.nan)).tolist(),
-                             "open": (ref if ref is not None and len(ref) == len(f) else np.full(len(f), np.nan)).tolist()}
+        # arrays (inline in the message, rtc.dashboard.batching): 500 floats a column as lists were
+        # 1500 Python-encoded items a curve, most of a message's encoding
+        nan = np.full(len(f), np.nan)
+        self.psd_src.data = {"f": f, "closed": c if c is not None else nan,
+                             "open": ref if ref is not None and len(ref) == len(f) else nan}
         info = []
         if regime is not None:
             g = np.asarray(regime.mode_gain, float) * regime.gain
@@ -579,8 +585,7 @@ class Page:
             r = ratio[:, sel]
             r = r.mean(axis=1) if r.ndim == 2 else r
             model = model_rejection(fr, gk, lk_, hub.rate_hz, self.tau_s)
-            self.rej_src.data = {"f": fr.tolist(), "measured": r.tolist(),
-                                 "model": (model if model is not None else np.full(len(fr), np.nan)).tolist()}
+            self.rej_src.data = {"f": fr, "measured": r, "model": model if model is not None else np.full(len(fr), np.nan)}
             info.append(f"closed PSD from {closed.frames} frames; open-loop reference from {open_.frames} frames "
                         f"(gain {open_regime.gain:g}, disturbance {'on' if open_regime.disturb else 'off'})")
         else:
