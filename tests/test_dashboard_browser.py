@@ -35,11 +35,11 @@ if _WHY:
     pytest.skip(f"browser tests skipped: {_WHY}", allow_module_level=True)
 
 
-# On this shared 2-core machine (load 10-20, other loops at SCHED_FIFO) a headless chromium redrawing
-# the page at 10 Hz fell minutes behind the server, and a browser is the suite's largest CPU user
-# (0.4 of a core while a page is open): the tests refresh the page at 1 Hz and publish images at
-# 2 Hz (bench.dashboard measures the defaults, 10 Hz and `dashboard.image_hz`).
-SLOW = "?period_ms=1000"
+# A headless chromium spends ~0.15 s of CPU per refresh of this page (BokehJS redraws every plot):
+# at the default 10 Hz it took a whole core and, on this shared 2-core machine (other tests' loops
+# at SCHED_FIFO), fell minutes behind the server. The tests refresh the page every 2 s and publish
+# images at 2 Hz (bench.dashboard measures the defaults: 10 Hz, `dashboard.image_hz`).
+SLOW = "?period_ms=2000"
 IMAGE_HZ = 2.0
 
 
@@ -141,11 +141,13 @@ def test_gain_of_5_is_refused_and_the_gain_stays(bench):
     wait_for(lambda: box.input_value() == f"{before:.6g}", 30, "the gain box back to the gain in use")
 
 
-def _canvas_of(page, css: str) -> bytes:
-    return page.locator(f".{css} canvas").first.screenshot()
+def _canvas_of(page, css: str) -> str:
+    """What the plot's canvas shows, as the browser drew it: its pixels, PNG-encoded by the page
+    (a screenshot needs a compositor frame, which took seconds each on a loaded machine)."""
+    return page.locator(f".{css} canvas").first.evaluate("c => c.toDataURL()")
 
 
-def _canvas(t: Bench, css: str) -> bytes:
+def _canvas(t: Bench, css: str) -> str:
     return _canvas_of(t.page, css)
 
 
