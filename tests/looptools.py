@@ -224,6 +224,19 @@ def process_gone(pid: int) -> bool:
         return True
 
 
+def next_frames(stream: streams.Stream, n: int, timeout: float = 30.0) -> list:
+    """The next ``n`` frames written to ``stream``, each a new one (woken by its semaphore; reading in
+    a tight loop instead gives the same frame several times, an average of one or two frames)."""
+    out = []
+    deadline = time.monotonic() + timeout
+    with streams.Reader(stream) as rd:
+        while len(out) < n:
+            assert time.monotonic() < deadline, f"{len(out)} of {n} new frames of {stream.name} in {timeout} s"
+            if rd.wait(1.0):
+                out.append(stream.read().data.copy())
+    return out
+
+
 def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
     """Poll `predicate` until it returns a truthy value (returned) or fail naming `what`."""
     deadline = time.monotonic() + timeout

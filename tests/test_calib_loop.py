@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from looptools import make_conf, running_loop, wait_for
+from looptools import make_conf, next_frames, running_loop, wait_for
 
 import streams
 from rtc import cli, optics
@@ -86,7 +86,7 @@ def _residual_fraction(conf, model, dm, ctrl) -> float:
     before = model.phase_rms(dm.read().data)
     ctrl.set("loop", True)
     wait_for(lambda: model.phase_rms(dm.read().data) < 0.15 * before, 30, "the loop to converge")
-    resid = np.mean([model.phase_rms(dm.read().data) for _ in range(50)])
+    resid = np.mean([model.phase_rms(f) for f in next_frames(dm, 50)])
     ctrl.set("loop", False)
     ctrl.set("zero", True)
     write_channel(conf, 2, np.zeros(model.dm_shape, np.float32))

@@ -11,7 +11,7 @@ import signal
 import numpy as np
 import pytest
 import zenoh
-from looptools import RT_PROCS, running_loop, wait_for
+from looptools import RT_PROCS, next_frames, running_loop, wait_for
 
 import streams
 from rtc import optics
@@ -44,7 +44,7 @@ class Bench:
         self.tilt = self.model.phase_rms(self.dm.read().data)
 
     def residual_fraction(self, frames: int = 20) -> float:
-        return float(np.mean([self.model.phase_rms(self.dm.read().data) for _ in range(frames)])) / self.tilt
+        return float(np.mean([self.model.phase_rms(f) for f in next_frames(self.dm, frames)])) / self.tilt
 
     def fraction(self, gain: float) -> float:
         leak = self.conf.control.leak
@@ -123,14 +123,17 @@ def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_agai
     statuses = {p: StatusBlock.open(conf.loop.name, p) for p in RT_PROCS}
     gw = runctl.loop_pids(conf)["gateway"]
     os.kill(gw, signal.SIGKILL)
-    wait_for(lambda: "gateway" not in runctl.loop_pids(conf), 10, "the gateway to die")
-    counts = {p: s.loop_count for p, s in statuses.items()}
-    wait_for(lambda: all(s.loop_count > counts[p] + 500 for p, s in statuses.items()), 10,
-             "500 more frames in every loop process without a gateway")
-    assert all(s.snapshot()["state"] == "running" for s in statuses.values())
-    assert b.residual_fraction() == pytest.approx(b.fraction(0.2), abs=0.01)
-    assert rtc(conf, "status", capsys=capsys)[0] == 3  # no gateway: unreachable, said in one line
-    runctl.start(conf, ("gateway",), timeout=60)
+    try:
+        wait_for(lambda: "gateway" not in runctl.loop_pids(conf), 10, "the gateway to die")
+        counts = {p: s.loop_count for p, s in statuses.items()}
+        wait_for(lambda: all(s.loop_count > counts[p] + 500 for p, s in statuses.items()), 10,
+                 "500 more frames in every loop process without a gateway")
+        assert all(s.snapshot()["state"] == "running" for s in statuses.values())
+        assert b.residual_fraction() == pytest.approx(b.fraction(0.2), abs=0.01)
+        assert rtc(conf, "status", capsys=capsys)[0] == 3  # no gateway: unreachable, said in one line
+    finally:  # the module's later tests need a gateway, whatever failed here
+        if "gateway" not in runctl.loop_pids(conf):
+            runctl.start(conf, ("gateway",), timeout=60)
     code, out, _ = rtc(conf, "set", "ctrl.gain", "0.05", "--json", capsys=capsys)
     assert code == 0 and json.loads(out)["value"] == 0.05
     wait_for(lambda: b.settled_at(0.05), 20, "the loop to settle at the gain set through the new gateway")

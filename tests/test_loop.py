@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from looptools import RT_PROCS, make_conf, running_loop, wait_for
+from looptools import RT_PROCS, make_conf, next_frames, running_loop, wait_for
 
 import streams
 from rtc import optics
@@ -59,7 +59,7 @@ def test_the_loop_corrects_a_static_tilt_to_the_leaky_integrator_fraction(tmp_pa
         ctrl.set("loop", True)
         # 1 - l + g = 0.21 per frame: 1 s is ~200 e-foldings of the integrator
         wait_for(lambda: model.phase_rms(dm.read().data) < 0.1 * before, 10, "the loop to converge")
-        residual = np.mean([model.phase_rms(dm.read().data) for _ in range(20)])
+        residual = np.mean([model.phase_rms(f) for f in next_frames(dm, 20)])
         expected = (1 - conf.control.leak) / (1 - conf.control.leak + conf.control.gain)
         assert residual / before == pytest.approx(expected, abs=0.02)
         ctrl.set("loop", False)

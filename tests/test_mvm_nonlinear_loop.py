@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from looptools import running_loop, wait_for
+from looptools import next_frames, running_loop, wait_for
 
 import streams
 from rtc import optics
@@ -35,7 +35,7 @@ def test_the_nonlinear_reconstructor_corrects_a_tilt_past_the_linear_range_and_s
             expected = (1 - conf.control.leak) / (1 - conf.control.leak + conf.control.gain)
             wait_for(lambda: model.phase_rms(dm.read().data) < 2 * expected * before, 20,
                      "the nonlinear loop to correct 1.6 rad of tilt")
-            residual = np.mean([model.phase_rms(dm.read().data) for _ in range(20)])
+            residual = np.mean([model.phase_rms(f) for f in next_frames(dm, 20)])
             assert residual / before == pytest.approx(expected, abs=0.02)
             assert ctrl.get("loop")  # the watchdog never opened it
             # live switch to the linear reconstructor at the corrected point: no jump, the loop holds
