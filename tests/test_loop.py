@@ -9,7 +9,7 @@ import pytest
 from looptools import RT_PROCS, make_conf, next_frames, running_loop, wait_for
 
 import streams
-from rtc import optics
+from rtc import config, optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.control.inject import modal_surface, write_channel
@@ -76,7 +76,8 @@ def test_smoke_script_closes_the_loop_and_prints_its_figures(tmp_path):
     machine they are measurements (house rule: no timed assertions in tests), and
     scripts/bench.sh is where speed is judged.
     """
-    conf = make_conf(tmp_path)
+    # CI's smoke loop is the default conf's, its 128-px pupil included (the other test loops run 64 px)
+    conf = make_conf(tmp_path, overrides={"optics.pupil_samples": config.load().optics.pupil_samples})
     out = subprocess.run(["bash", "scripts/smoke.sh", "--conf", str(conf.path), "--seconds", "20"],
                          capture_output=True, text=True, timeout=240)
     print(out.stdout, out.stderr)
