@@ -84,9 +84,7 @@ def _thread_cpu_s(pid: int, names: tuple[str, ...]) -> float:
             with open(f"/proc/{pid}/task/{tid}/comm") as f:
                 if f.read().strip() not in names:
                     continue
-            with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            total += cpu_s(pid, int(tid))
         except OSError:
             continue
     return total

@@ -69,9 +69,9 @@ def private_conf(tmp: Path, streams_conf: list | None = None, tag: str = "") -> 
     return config.load(path)
 
 
-def cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) used so far by `pid`."""
-    with open(f"/proc/{pid}/stat") as f:
+def cpu_s(pid: int, tid: int | None = None) -> float:
+    """CPU seconds (user + system) used so far by `pid`, or by its thread `tid` alone."""
+    with open(f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 

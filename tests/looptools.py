@@ -86,7 +86,7 @@ def free_port() -> int:
 
 # The test loops sample the pupil on 64 px, not the default conf's 128: docs/model.md's convergence
 # study gives errors of 7e-4..1.1e-3 at 64 for the loop's small aberrations (4e-2 at 4 rad RMS), and
-# the camera's frame costs ~half the CPU. Tests of the default conf itself load it (config.load()).
+# the camera's frame costs ~half the CPU. The smoke loop and the tests of the default conf itself run 128.
 TEST_PUPIL_SAMPLES = 64
 
 
