@@ -49,10 +49,15 @@ class ModalRing:
         over = len(frames) - self.capacity
         if over > 0:  # a batch longer than the ring: its newest frames
             frames, first_cnt = frames[over:], first_cnt + over
-        idx = (self.n + np.arange(len(frames))) % self.capacity
-        self.values[idx] = frames
-        self.cnt[idx] = first_cnt + np.arange(len(frames))
-        self.n += len(frames)
+        start, k = self.n % self.capacity, len(frames)
+        if start + k <= self.capacity:  # (slices: a tenth of the time of an index array, at 10 batches a second)
+            self.values[start:start + k] = frames
+            self.cnt[start:start + k] = np.arange(first_cnt, first_cnt + k)
+        else:
+            idx = (start + np.arange(k)) % self.capacity
+            self.values[idx] = frames
+            self.cnt[idx] = np.arange(first_cnt, first_cnt + k)
+        self.n += k
 
     def run(self, min_cnt: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The newest contiguous run of frames with counter >= `min_cnt`: (counters, values (k, nmodes))."""
@@ -61,10 +66,11 @@ class ModalRing:
         k = min(self.n - self.run_start, self.capacity)
         if min_cnt > 0:  # counters of a run are consecutive: only its newest frames can be >= min_cnt
             k = min(k, max(0, self.last_cnt - int(min_cnt) + 1))
-        idx = (self.n - k + np.arange(k)) % self.capacity
-        cnt, vals = self.cnt[idx], self.values[idx]
-        keep = cnt >= min_cnt
-        return cnt[keep], vals[keep]
+        start = (self.n - k) % self.capacity
+        if start + k <= self.capacity:  # copies: the caller may use them outside the lock
+            return self.cnt[start:start + k].copy(), self.values[start:start + k].copy()
+        idx = (start + np.arange(k)) % self.capacity
+        return self.cnt[idx], self.values[idx]
 
     def binned_since(self, after_cnt: int, bin_frames: int, squares: bool = False,
                      until_cnt: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ from rtc.dashboard import access
 from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
 from rtc.frame.wfs import Photometry
 from rtc.gateway import telemetry
+from rtc.runtime.osthread import name_os_thread
 
 __all__ = ["Hub", "Regime", "MODAL", "STALE_S", "CYCLE_S"]
 
@@ -154,6 +155,7 @@ class Hub:
         return True
 
     def _run(self) -> None:
+        name_os_thread(self._thread.name)  # its CPU apart from the page's (bench.dashboard)
         due: dict[str, float] = {}
         next_cycle = time.monotonic()
         while not self._stop.is_set():

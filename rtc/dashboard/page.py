@@ -100,12 +100,18 @@ class Page:
         self._binner = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10)
         self._strip_last = 0  # bin counter of the last point shown (its clock)
         self._boxes: tuple | None = None  # what the input boxes show
+        # each input box's text and the mode chosen, kept by their on_change: reading a Bokeh property
+        # at every refresh cost more than the rest of the boxes' refresh
+        self._typed: dict[str, str] = {}
+        self._mode = 0
         self._dm_warn, self._dm_info_due = None, 0.0  # the DM peak readout: its warning, its next refresh
         self._psd_version = -1
         self._channel = 1
         self._quiet = False  # set while the page itself rewrites an input box
         self._enabled: bool | None = None  # what the controls show (enabled or not), None before the first refresh
-        self._html: dict[str, str] = {}
+        self._text: dict[str, str] = {}  # what `_set_text` set, by key
+        self.mappers: dict[str, LinearColorMapper] = {}  # image -> its colour mapper
+        self._scales: dict[str, tuple[float, float]] = {}  # image -> the (low, high) its mapper shows
         self.css = InlineStyleSheet(css=_CSS)
         hub.want_channel(self._channel, +1)
         self.img_src = {name: ColumnDataSource({"image": [np.zeros(shape, np.float32)]})
@@ -155,7 +161,8 @@ class Page:
         return self.proc_div
 
     def _image_fig(self, title: str, col: str, mapper, css: str, units: str):
-        """The figure of image `col` ("wfs", "dm", "ch")."""
+        """The figure of image `col` ("wfs", "dm", "ch"), its colours by `mapper`."""
+        self.mappers[col], self._scales[col] = mapper, (mapper.low, mapper.high)
         h, w = self._image_shapes()[col]
         fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
                      tools="hover,reset,save", toolbar_location="right", match_aspect=True,
@@ -272,9 +279,10 @@ class Page:
             box.on_change("value", partial(self._on_box, key))
             self.inputs[key] = box
         self.inputs["amplitude"].value = "0.1"
-        self.mode_select = Select(title="mode", value="0", width=90, css_classes=["dash-mode"],
+        self._typed = {key: box.value for key, box in self.inputs.items()}
+        self.mode_select = Select(title="mode", value=str(self._mode), width=90, css_classes=["dash-mode"],
                                   options=[str(k) for k in range(self.hub.nmodes)])
-        self.mode_select.on_change("value", lambda attr, old, new: self._refresh_boxes(force=True))
+        self.mode_select.on_change("value", self._on_mode)
         self.noll_select = Select(title="Zernike (Noll)", value="2", width=120, css_classes=["dash-noll"],
                                   options=[str(k) for k in range(2, 22)])
         self.msg = Div(text='<span id="msg">ready</span>', width=900, css_classes=["dash-msg"])
@@ -330,7 +338,12 @@ class Page:
             return f"{out['state']} {out.get('message') or ''}".strip()
         return str(out)
 
+    def _on_mode(self, attr, old, new) -> None:
+        self._mode = int(new)
+        self._refresh_boxes(force=True)
+
     def _on_box(self, key: str, attr, old, new) -> None:
+        self._typed[key] = new
         if self._quiet or key == "amplitude" or new.strip() == "":
             return
         try:
@@ -342,7 +355,7 @@ class Page:
         if key in ("gain", "leak"):
             self._do(f"set ctrl.{key}", self.hub.set, "ctrl", key, value, after=lambda ok: self._refresh_boxes(force=True))
         else:
-            k = int(self.mode_select.value)
+            k = self._mode
             vec = list(self.hub.params.get(("ctrl", key)) or [])
             if k >= len(vec):
                 self._show(f"{key}: refused: ctrl.{key} is not known yet", False)
@@ -384,12 +397,12 @@ class Page:
     def _refresh_boxes(self, force: bool = False) -> None:
         """Show the current values in the boxes the user is not typing in (all of them when forced)."""
         p = self.hub.params
-        k = int(self.mode_select.value)
+        k = self._mode
         want = {"gain": p.get(("ctrl", "gain")), "leak": p.get(("ctrl", "leak"))}
         for key in ("mode_gain", "mode_leak"):
             vec = p.get(("ctrl", key))
             want[key] = vec[k] if vec is not None and k < len(vec) else None
-        shown = (k, tuple(want.items()), tuple(box.value == "" for box in self.inputs.values()))
+        shown = (k, tuple(want.items()), tuple(self._typed[key] == "" for key in want))
         if not force and shown == self._boxes:
             return  # nothing new to show: no property set, no message
         self._boxes = shown
@@ -399,16 +412,17 @@ class Page:
                 box = self.inputs[key]
                 text = "" if v is None else f"{v:.6g}"
                 box.title = f"{key.replace('_', ' ')} (now {text or '?'})"
-                if force or box.value == "":
-                    box.value = text
+                if force or self._typed[key] == "":
+                    box.value = text  # (its on_change keeps `_typed`)
         finally:
             self._quiet = False
 
     # ------------------------------------------------------------------ refresh
-    def _set_html(self, div: Div, key: str, text: str) -> None:
-        if self._html.get(key) != text:
-            self._html[key] = text
-            div.text = text
+    def _set_text(self, model: Any, key: str, text: str) -> None:
+        """Set `model`'s ``text`` (a Div, a title) only when it changed (kept under `key`)."""
+        if self._text.get(key) != text:
+            self._text[key] = text
+            model.text = text
 
     @without_property_validation  # the refresh sets values made here, of the right types: not checked again
     def tick(self) -> None:
@@ -451,7 +465,7 @@ class Page:
         text = (f'<span style="font-size:20px">plwfs-rtc &mdash; loop <b id="loopname">{html.escape(self.hub.loop)}'
                 f'</b></span> &nbsp; <span id="banner" data-state="{key}">{_badge(banner, key)}</span>'
                 f' &nbsp; <span id="role">{role_text}</span>')
-        self._set_html(self.header, "header", text)
+        self._set_text(self.header, "header", text)
 
     def _draw_procs(self, tele, live) -> None:
         head = ("process", "state", "Hz", "iter us med/p99/max", "missed", "latency ms", "frames", "age s", "reason")
@@ -470,16 +484,18 @@ class Page:
         text = (f'<div id="residual">residual (ctrl) {_num(res, ".4f")} rad RMS</div>'
                 f'<table class="dash" id="procs"><tr>{"".join(f"<th>{h}</th>" for h in head)}</tr>'
                 + "".join(rows) + "</table>")
-        self._set_html(self.proc_div, "procs", text)
+        self._set_text(self.proc_div, "procs", text)
 
-    @staticmethod
-    def _rescale(mapper, low: float, high: float) -> bool:
-        """Fit `mapper` to [low, high] when either end moved by more than `_RESCALE` of the span (one
-        message then, none at the other frames of a steady image); True if it moved."""
-        span = max(mapper.high - mapper.low, 1e-12)
-        if abs(low - mapper.low) <= _RESCALE * span and abs(high - mapper.high) <= _RESCALE * span:
+    def _rescale(self, col: str, low: float, high: float) -> bool:
+        """Fit the colour scale of image `col` to [low, high] when either end moved by more than
+        `_RESCALE` of the span (one message then, none at the other frames of a steady image); True
+        if it moved. The ends shown are kept here (a Bokeh property read costs more than this test)."""
+        lo0, hi0 = self._scales[col]
+        span = max(hi0 - lo0, 1e-12)
+        if abs(low - lo0) <= _RESCALE * span and abs(high - hi0) <= _RESCALE * span:
             return False
-        mapper.update(low=low, high=high)
+        self.mappers[col].update(low=low, high=high)
+        self._scales[col] = (low, high)
         return True
 
     def _new_image(self, images: dict, name: str) -> np.ndarray | None:
@@ -495,32 +511,33 @@ class Page:
         frame = self._new_image(images, "wfsim")
         if frame is not None:
             new["wfs"] = [frame]
-            lo, hi = float(np.percentile(frame, 1)), float(frame.max())
-            self._rescale(self.wfs_mapper, lo, max(hi, lo + 1e-6))
+            flat = frame.ravel()
+            lo = float(np.partition(flat, len(flat) // 100)[len(flat) // 100])  # the 1st percentile (a tenth of
+            hi = float(flat.max())  # np.percentile's time)
+            self._rescale("wfs", lo, max(hi, lo + 1e-6))
             if fluxes is not None:
                 self.flux_src.data.update(flux=Floats(fluxes.tolist()))  # 19 numbers inline; the ports stay
         frame = self._new_image(images, "dmdisp")
         if frame is not None:
             new["dm"] = [frame]
             peak = float(np.abs(frame).max())
-            if self._rescale(self.dm_mapper, -max(peak, 1e-4), max(peak, 1e-4)):
-                self.tot_fig.title.text = (f"DM total, um (colour +-{self.dm_mapper.high:.3g}; "
+            if self._rescale("dm", -max(peak, 1e-4), max(peak, 1e-4)):
+                self.tot_fig.title.text = (f"DM total, um (colour +-{self._scales['dm'][1]:.3g}; "
                                            f"stroke +-{self.stroke:g})")
             warn = peak > 0.8 * self.stroke
             now = time.monotonic()
             if warn != self._dm_warn or now >= self._dm_info_due:  # a readout: 2 Hz is enough, a warning at once
                 self._dm_warn, self._dm_info_due = warn, now + _READOUT_S
-                self._set_html(self.dm_info, "dminfo",
+                self._set_text(self.dm_info, "dminfo",
                                f'<span id="dmpeak" style="color:{"#cf222e" if warn else "black"}">DM peak {peak:.3f} um '
                                f'of the stroke +-{self.stroke:g} um</span>')
         frame = self._new_image(images, f"dmdisp{self._channel:02d}")
         if frame is not None:
             new["ch"] = [frame]
             peak = float(np.abs(frame).max())
-            self._rescale(self.ch_mapper, -max(peak, 1e-4), max(peak, 1e-4))
-            title = f"channel {self._channel:02d} ({CHANNELS[self._channel]}), um, colour +-{self.ch_mapper.high:.3g}"
-            if self.ch_fig.title.text != title:
-                self.ch_fig.title.text = title
+            self._rescale("ch", -max(peak, 1e-4), max(peak, 1e-4))
+            self._set_text(self.ch_fig.title, "chtitle", f"channel {self._channel:02d} ({CHANNELS[self._channel]}), "
+                           f"um, colour +-{self._scales['ch'][1]:.3g}")
         for col, frame in new.items():
             self.img_src[col].data = {"image": frame}
 
@@ -591,7 +608,7 @@ class Page:
         else:
             self.rej_src.data = {"f": [], "measured": [], "model": []}
             info.append("rejection: needs an open-loop PSD (open the loop for a few seconds) and then a closed one")
-        self._set_html(self.psd_info, "psdinfo", f'<span id="psdinfo">{"<br>".join(info)}</span>')
+        self._set_text(self.psd_info, "psdinfo", f'<span id="psdinfo">{"<br>".join(info)}</span>')
 
     def _draw_calib(self, calib: dict | None) -> None:
         if not calib or calib.get("state") == "idle":
@@ -602,7 +619,7 @@ class Page:
                     f'{pct:.0f}% ({_num(calib.get("elapsed_s"))} s)</span>'
                     f'<div style="width:300px;height:8px;background:#ddd"><div style="width:{pct:.0f}%;height:8px;'
                     f'background:#0969da"></div></div><small>{html.escape(calib.get("message") or "")}</small>')
-        self._set_html(self.calib_div, "calib", text)
+        self._set_text(self.calib_div, "calib", text)
 
 
 def build(hub: Hub, doc: Any) -> None:

@@ -30,25 +30,15 @@ import streams
 from rtc.gateway.batcher import Batcher
 from rtc.gateway.keys import stream_key
 from rtc.gateway.settings import StreamSpec
+from rtc.runtime.osthread import name_os_thread
 
-__all__ = ["StreamPublisher", "resolve_stream", "name_os_thread"]
+__all__ = ["StreamPublisher", "resolve_stream"]
 
 _WAIT_S = 0.2  # s, longest block on the semaphore, so stop requests are seen quickly
 _RETRY_S = 0.5  # s, between attempts to open a stream that does not exist yet
 PACE_MAX_S = 0.1  # s, longest sleep between two history reads of a batch stream (a 100-frame batch at 1 kHz)
 _PACE_MIN_S = 0.002  # s, shorter sleeps are not worth it: wait for the next frame instead
 MATCH_EVERY_S = 0.2  # s, between two checks that a subscriber still matches
-
-
-def name_os_thread(name: str) -> None:
-    """Give the calling thread its name in the OS too (``/proc/PID/task/TID/comm``, 15 characters),
-    so a thread's CPU can be told from the others' from outside (`bench.dashboard`); Linux only."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
-    except (OSError, AttributeError):
-        pass
 
 
 def resolve_stream(loop: str, name: str) -> streams.Stream | None:

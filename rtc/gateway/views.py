@@ -32,7 +32,7 @@ import streams
 from rtc.gateway import streamcodec
 from rtc.gateway.errors import GatewayError
 from rtc.gateway.keys import check_chunk, stream_key, view_key
-from rtc.gateway.streampub import name_os_thread
+from rtc.runtime.osthread import name_os_thread
 
 __all__ = ["resolve_view", "read_view", "published_views", "ViewPublisher", "register", "aimed_at"]
 

@@ -1,1 +1,2 @@
-"""The process runtime: one RT process (proc), starting and stopping a loop (runctl), numba cache hygiene (kernelcache)."""
+"""The process runtime: one RT process (proc), starting and stopping a loop (runctl), numba cache
+hygiene (kernelcache), threads named in the OS (osthread)."""
