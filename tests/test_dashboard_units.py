@@ -70,6 +70,8 @@ def test_strip_rows_hold_one_bin_of_every_ring_and_a_stalled_ring_is_not_waited_
     assert cnt.tolist() == [49, 59, 69] and np.isnan(got["b"][0][:, 0]).all()
     cnt, got = StripBinner(("a", "b"), 10, max_bins=100).take({"a": a, "b": ModalRing(10)})
     assert list(got) == ["a"] and cnt.tolist() == [19, 29, 39, 49, 59, 69]  # an empty ring is left out
+    _, got = StripBinner(("a", "b"), 10, max_bins=100, stall_calls=2, squares=("a",)).take(rings)
+    assert got["a"][1] is not None and got["b"][1] is None  # the squares only of the rings asked for
 
 
 def test_rejection_is_the_ratio_of_the_psds():

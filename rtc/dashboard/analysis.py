@@ -109,16 +109,20 @@ class StripBinner:
     call. A ring whose frames stopped coming for `stall_calls` calls is not waited for (its points
     are NaN) and its backlog is dropped when it comes back; at most `max_bins` pending bins of a
     ring are kept (the newest); a ring whose counters went back (its stream re-created) starts over.
+    The means of the squared values (an RMS over a bin) are made for the rings named in `squares`.
     """
 
-    def __init__(self, names: tuple[str, ...], bin_frames: int, max_bins: int, stall_calls: int = 5):
+    def __init__(self, names: tuple[str, ...], bin_frames: int, max_bins: int, stall_calls: int = 5,
+                 squares: tuple[str, ...] | None = None):
         self.bin_frames, self.max_bins, self.stall_calls = int(bin_frames), int(max_bins), int(stall_calls)
+        self.squares = set(names if squares is None else squares)
         self.after = {n: 0 for n in names}  # counter of the last bin taken, per ring
         self._idle = {n: (-1, 0) for n in names}  # (frames appended at the last call, calls since that moved)
 
     def take(self, rings: dict[str, ModalRing]) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray]]]:
         """New rows: (bin end counters of the first ring that has them all, {name: (means, means of the
-        squares), each (rows, nmodes)}); an empty ring is left out. Call under the rings' lock."""
+        squares or None if `name` is not in `squares`), each (rows, nmodes)}); an empty ring is left
+        out. Call under the rings' lock."""
         got, waited = {}, []
         for name in self.after:
             r = rings[name]
@@ -141,9 +145,11 @@ class StripBinner:
         cnt, out = None, {}
         for name, (c, x) in got.items():
             k = min(n, len(c))
-            means = np.full((n, x.shape[2]), np.nan)
-            sq = means.copy()
-            means[:k], sq[:k] = x[:k].mean(axis=1), (x[:k] ** 2).mean(axis=1)
+            means, sq = np.full((n, x.shape[2]), np.nan), None
+            means[:k] = x[:k].mean(axis=1)
+            if name in self.squares:
+                sq = np.full((n, x.shape[2]), np.nan)
+                sq[:k] = (x[:k] ** 2).mean(axis=1)
             if k:
                 self.after[name] = int(c[k - 1])
             if cnt is None and k == n:

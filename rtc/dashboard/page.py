@@ -82,6 +82,11 @@ def _num(v: Any, fmt: str = ".1f") -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _single(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Curves in float32: half the bytes of a message, and more digits than a log-log plot shows."""
+    return {k: np.asarray(v, np.float32) for k, v in columns.items()}
+
+
 def _badge(text: str, key: str) -> str:
     return f'<span class="badge" style="background:{_COLOURS.get(key, "#6e7781")}">{html.escape(text)}</span>'
 
@@ -97,7 +102,8 @@ class Page:
         self.spots = hub.spots
         self.nports = len(self.spots)
         self._seen: dict[str, int] = {}
-        self._binner = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10)
+        self._binner = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10,
+                                   squares=("modeval",))  # (the residual RMS)
         self._strip_last = 0  # bin counter of the last point shown (its clock)
         self._boxes: tuple | None = None  # what the input boxes show
         # each input box's text and the mode chosen, kept by their on_change: reading a Bokeh property
@@ -222,7 +228,9 @@ class Page:
 
     def _strips(self):
         # one table for the three charts (a column per stream and mode, and the RMS): one message a refresh
-        self.strip_cols = [f"{name}_m{k}" for name in MODAL for k in range(self.hub.nmodes)] + ["rms"]
+        self.strip_cols = []  # in the order `_draw_strips` fills them: each stream's modes, the RMS after modeval's
+        for name in MODAL:
+            self.strip_cols += [f"{name}_m{k}" for k in range(self.hub.nmodes)] + (["rms"] if name == "modeval" else [])
         self.strip_src = ColumnDataSource({"t": [], **{c: [] for c in self.strip_cols}})
         self.strip_figs = {}
         for name, what in (("modeval", "modal residual (modeval)"), ("modecmd", "modal command (modecmd)")):
@@ -551,16 +559,21 @@ class Page:
         if self._strip_last and abs(int(cnt[0]) - self._strip_last) > STRIP_S * rate:  # a long gap: start afresh
             self.strip_src.data = {k: [] for k in self.strip_src.data}
         self._strip_last = int(cnt[-1])
-        nan = np.full(len(cnt), np.nan)
-        cols = {"t": cnt / rate}
+        table = np.full((len(self.strip_cols) + 1, len(cnt)), np.nan)  # "t", then `strip_cols` (NaN: no data)
+        table[0] = cnt / rate
+        row, nm = 1, hub.nmodes
         for name in MODAL:
-            means, sq = got.get(name, (np.zeros((len(cnt), 0)), None))
-            for k in range(hub.nmodes):
-                cols[f"{name}_m{k}"] = means[:, k] if k < means.shape[1] else nan
+            means, sq = got.get(name, (None, None))
+            if means is not None:
+                k = min(nm, means.shape[1])
+                table[row:row + k] = means[:, :k].T
+            row += nm
             if name == "modeval":
-                cols["rms"] = np.sqrt(sq.sum(axis=1)) if sq is not None else nan
+                if sq is not None:
+                    table[row] = np.sqrt(sq.sum(axis=1))
+                row += 1
         # a few points a column: lists encoded in one pass (an array would be base64 of a few bytes)
-        new = {k: Floats(v.tolist()) for k, v in cols.items()}
+        new = {k: Floats(v) for k, v in zip(("t", *self.strip_cols), table.tolist())}
         self.strip_src.stream(new, rollover=int(STRIP_S * rate / STRIP_BIN_FRAMES) + 10)
 
     def _draw_psd(self, force: bool = False) -> None:
@@ -587,8 +600,8 @@ class Page:
         # arrays (inline in the message, rtc.dashboard.batching): 500 floats a column as lists were
         # 1500 Python-encoded items a curve, most of a message's encoding
         nan = np.full(len(f), np.nan)
-        self.psd_src.data = {"f": f, "closed": c if c is not None else nan,
-                             "open": ref if ref is not None and len(ref) == len(f) else nan}
+        self.psd_src.data = _single({"f": f, "closed": c if c is not None else nan,
+                                     "open": ref if ref is not None and len(ref) == len(f) else nan})
         info = []
         if regime is not None:
             g = np.asarray(regime.mode_gain, float) * regime.gain
@@ -602,7 +615,8 @@ class Page:
             r = ratio[:, sel]
             r = r.mean(axis=1) if r.ndim == 2 else r
             model = model_rejection(fr, gk, lk_, hub.rate_hz, self.tau_s)
-            self.rej_src.data = {"f": fr, "measured": r, "model": model if model is not None else np.full(len(fr), np.nan)}
+            self.rej_src.data = _single({"f": fr, "measured": r,
+                                         "model": model if model is not None else np.full(len(fr), np.nan)})
             info.append(f"closed PSD from {closed.frames} frames; open-loop reference from {open_.frames} frames "
                         f"(gain {open_regime.gain:g}, disturbance {'on' if open_regime.disturb else 'off'})")
         else:
