@@ -245,3 +245,29 @@ def test_a_message_made_here_carries_what_bokehs_own_carries():
         assert np.array_equal(np.frombuffer(data, np.float32).reshape(2, 3), frame)
         assert not theirs.buffers or len(theirs.buffers) == 1  # Bokeh's: the array as a buffer
         events.clear()
+
+
+def test_the_benchmark_takes_the_gateways_extra_against_the_idle_phases_on_either_side(capsys):
+    from bench import dashboard as bd
+
+    def phase(gw, threads=0.0, server=None, split=None):
+        r = {"gateway_cpu_pct": gw, "gateway_dash_threads_cpu_pct": threads, "missed_total": 0,
+             "latency_ms": {"n": 1, "median": 0.1, "p99": 0.2, "max": 0.3}}
+        if server is not None:
+            r.update(dashboard_cpu_pct=server, dashboard_threads_cpu_pct=split)
+        return r
+
+    split = {"page": 3.0, "hub": 1.0, "other": 1.0}
+    res = {"rate_hz": 1000.0, "seconds_per_phase": 10, "rounds": 2, "load_average": (1.0,), "load_average_end": (1.0,),
+           "gateway_alone": phase(4.0), "idle": [phase(4.0), phase(6.0), phase(8.0)],  # the gateway drifting up
+           "dashboard": [phase(6.0, 1.0, 2.0, split), phase(8.0, 1.0, 2.0, split)],
+           "browser": [phase(8.0, 2.0, 5.0, split), phase(9.0, 2.0, 6.0, split)]}
+    res["extra"] = bd._extra(res)
+    first, second = res["extra"]["browser"]
+    assert first == {"gateway_extra_pct": 3.0, "server_pct": 5.0, "extra_pct": 8.0, "floor_pct": 7.0}  # 8 - (4 + 6) / 2
+    assert second["gateway_extra_pct"] == 2.0 and second["extra_pct"] == 8.0  # 9 - (6 + 8) / 2, not 9 - 4
+    assert [r["extra_pct"] for r in res["extra"]["dashboard"]] == [3.0, 3.0]
+    bd._print(res)
+    out = capsys.readouterr().out
+    assert "with a browser on the page, median (range) over 2 rounds: gateway 2.5 (2.0-3.0)%" in out
+    assert "= 8.0 (8.0-8.0)% of a core" in out
