@@ -520,8 +520,8 @@ class Page:
         if frame is not None:
             new["wfs"] = [frame]
             flat = frame.ravel()
-            lo = float(np.partition(flat, len(flat) // 100)[len(flat) // 100])  # the 1st percentile (a tenth of
-            hi = float(flat.max())  # np.percentile's time)
+            k = len(flat) // 100  # the 1st percentile, by np.partition (a tenth of np.percentile's time)
+            lo, hi = float(np.partition(flat, k)[k]), float(flat.max())
             self._rescale("wfs", lo, max(hi, lo + 1e-6))
             if fluxes is not None:
                 self.flux_src.data.update(flux=Floats(fluxes.tolist()))  # 19 numbers inline; the ports stay
