@@ -88,26 +88,31 @@ def _children(root: int) -> set[int]:
 GATEWAY_DASH_THREADS = ("stream-modeval", "stream-modecmd", "views")  # the gateway's threads that only a dashboard wakes
 SERVER_THREADS = {"page": "the main thread (tornado: page refreshes, websocket)", "hub": "dashboard-hub",
                   "other": "zenoh's threads and the rest"}
+_SERVER_NAMES = ("main", "dashboard-hub")
 
 
-def _threads_cpu_s(pid: int) -> dict[str, float]:
-    """CPU seconds so far of each thread of `pid`, by its OS name (`name_os_thread`); the main
-    thread as ``main`` (threads of one name summed)."""
-    out: dict[str, float] = {}
+def _threads_cpu_s(pid: int, names: tuple[str, ...]) -> dict[str, float]:
+    """CPU seconds so far of `pid` (``total``: the process's own count, which keeps the CPU of
+    threads that have exited) and of its threads named `names` (OS names, `name_os_thread`;
+    ``main``: the main thread), threads of one name summed. Only threads that live as long as
+    their process are named here: a thread that exits takes its count with it."""
+    out = {"total": cpu_s(pid), **{n: 0.0 for n in names}}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
             with open(f"/proc/{pid}/task/{tid}/comm") as f:
                 name = "main" if int(tid) == pid else f.read().strip()
-            out[name] = out.get(name, 0.0) + cpu_s(pid, int(tid))
+            if name in names:
+                out[name] += cpu_s(pid, int(tid))
         except OSError:
             continue
     return out
 
 
 def _server_split(d: dict[str, float]) -> dict[str, float]:
-    """CPU deltas of the server's threads (`_threads_cpu_s` differences) into `SERVER_THREADS`."""
-    page, hub = d.get("main", 0.0), d.get("dashboard-hub", 0.0)
-    return {"page": page, "hub": hub, "other": sum(d.values()) - page - hub}
+    """The server's CPU (`_threads_cpu_s` differences) into `SERVER_THREADS`: the rest is the
+    process's total minus its page and hub threads."""
+    page, hub = d["main"], d["dashboard-hub"]
+    return {"page": page, "hub": hub, "other": d["total"] - page - hub}
 
 
 def _browser_pids(known: set[int]) -> set[int]:
@@ -159,28 +164,28 @@ def _sent(url: str | None) -> dict | None:
 
 
 def _delta(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
-    return {k: after[k] - before.get(k, 0.0) for k in after}
+    return {k: after[k] - before[k] for k in after}
 
 
 def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None = None, browser_pids=None,
            url: str | None = None) -> dict:
     s0 = _sent(url)
     m0, t0 = missed(conf), time.monotonic()
-    g0 = _threads_cpu_s(gateway)
-    d0 = _threads_cpu_s(dash) if dash else {}
+    g0 = _threads_cpu_s(gateway, GATEWAY_DASH_THREADS)
+    d0 = _threads_cpu_s(dash, _SERVER_NAMES) if dash else {}
     bp = browser_pids() if browser_pids else set()
     b0 = _cpu(bp)
     lat.take()
     time.sleep(seconds)
     m1, dt = missed(conf), time.monotonic() - t0
-    g = _delta(g0, _threads_cpu_s(gateway))
+    g = _delta(g0, _threads_cpu_s(gateway, GATEWAY_DASH_THREADS))
     pct = lambda cpu: round(100 * cpu / dt, 2)  # noqa: E731
-    out = {"seconds": round(dt, 2), "gateway_cpu_pct": pct(sum(g.values())),
+    out = {"seconds": round(dt, 2), "gateway_cpu_pct": pct(g["total"]),
            "gateway_dash_threads_cpu_pct": pct(sum(g.get(n, 0.0) for n in GATEWAY_DASH_THREADS)),
            "missed": {p: m1[p] - m0[p] for p in m0}, "latency_ms": stats(lat.take())}
     out["missed_total"] = sum(out["missed"].values())
     if dash:
-        split = _server_split(_delta(d0, _threads_cpu_s(dash)))
+        split = _server_split(_delta(d0, _threads_cpu_s(dash, _SERVER_NAMES)))
         out["dashboard_cpu_pct"] = pct(sum(split.values()))
         out["dashboard_threads_cpu_pct"] = {k: pct(v) for k, v in split.items()}
     if bp:
@@ -288,10 +293,10 @@ def _print(res: dict) -> None:
               f"{lat.get('p99', float('nan')):7.3f} {lat.get('max', float('nan')):7.3f}")
     for key, what in (("dashboard", "without a browser"), ("browser", "with a browser on the page")):
         rows = res["extra"][key]
-        print(f"dashboard's extra cost {what}, median (range) over {len(rows)} rounds: gateway "
-              f"{_spread([r['gateway_extra_pct'] for r in rows])}% + server {_spread([r['server_pct'] for r in rows])}% "
-              f"= {_spread([r['extra_pct'] for r in rows])}% of a core (target < 10%; the browser apart); "
-              f"floor {_spread([r['floor_pct'] for r in rows])}%")
+        print(f"dashboard's extra cost {what}, median (range) over {len(rows)} rounds: "
+              f"{_spread([r['extra_pct'] for r in rows])}% of a core (target < 10%; the browser apart), "
+              f"of which the gateway {_spread([r['gateway_extra_pct'] for r in rows])}% and the server "
+              f"{_spread([r['server_pct'] for r in rows])}%; floor {_spread([r['floor_pct'] for r in rows])}%")
     print(f"gateway extra: its CPU minus the mean of the idle phases on either side; (threads): its "
           f"{', '.join(GATEWAY_DASH_THREADS)} threads, which only a subscriber wakes; floor: those threads + the "
           "server (free of the gateway's drift between phases; zenoh's own threads and the queries apart); "

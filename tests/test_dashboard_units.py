@@ -269,5 +269,5 @@ def test_the_benchmark_takes_the_gateways_extra_against_the_idle_phases_on_eithe
     assert [r["extra_pct"] for r in res["extra"]["dashboard"]] == [3.0, 3.0]
     bd._print(res)
     out = capsys.readouterr().out
-    assert "with a browser on the page, median (range) over 2 rounds: gateway 2.5 (2.0-3.0)%" in out
-    assert "= 8.0 (8.0-8.0)% of a core" in out
+    assert "with a browser on the page, median (range) over 2 rounds: 8.0 (8.0-8.0)% of a core" in out
+    assert "of which the gateway 2.5 (2.0-3.0)% and the server 5.5 (5.0-6.0)%" in out
