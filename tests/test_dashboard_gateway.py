@@ -112,3 +112,25 @@ def test_calibration_runs_with_its_progress(loop):
     assert progress == sorted(progress)
     _, ref = c.view("wfsref")
     assert ref.shape == (conf.optics.lantern.ports,) and ref.sum() == pytest.approx(1.0, rel=1e-3)
+
+
+def test_the_hub_takes_the_images_and_modecmd_only_while_a_page_is_open(loop):
+    from rtc.dashboard.hub import Hub
+
+    conf, _ = loop
+    hub = Hub(conf).start()  # in process: a dashboard server's hub with no page
+    try:
+        wait_for(lambda: hub.link == "connected", 60, "the hub connected")
+        wait_for(lambda: hub.rings["modeval"].n > 0, 60, "modeval with no page open (the PSDs go on)")
+        time.sleep(1.0)
+        assert not hub.images and hub.rings["modecmd"].n == 0, "images or modecmd taken with no page open"
+        hub.want_page(+1)
+        wait_for(lambda: {"wfsim", "dmdisp"} <= set(hub.images) and hub.rings["modecmd"].n > 0, 60,
+                 "the images and modecmd of an open page")
+        hub.want_page(-1)
+        wait_for(lambda: not hub.images and hub.rings["modecmd"].n == 0, 30, "what only a page shows dropped")
+        time.sleep(1.0)
+        assert not hub.images and hub.rings["modecmd"].n == 0, "images or modecmd still coming with the page closed"
+        assert hub.rings["modeval"].n > 0
+    finally:
+        hub.close()

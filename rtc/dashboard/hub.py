@@ -32,6 +32,7 @@ from rtc.runtime.osthread import name_os_thread
 __all__ = ["Hub", "Regime", "MODAL", "STALE_S", "CYCLE_S"]
 
 MODAL = ("modeval", "modecmd")  # batched modal streams shown as strip charts (modeval also gives the PSDs)
+ALWAYS = ("modeval",)  # subscribed to with no page open too: the PSDs (and the open-loop reference) go on
 HELPER_PARAMS = (("disturb", "on"), ("logger", "record"))
 STALE_S = 1.0  # s: telemetry older than this means the process (or the gateway) stopped talking
 RING_S = 20.0  # s of modal frames kept
@@ -41,7 +42,7 @@ PSD_EVERY_S = 2.0  # s between PSD updates
 SETTLE_S = 0.5  # s after a regime change before its frames count
 _PARAM_EVERY_S = 2.0  # s: a set made elsewhere (rtc set) shows within this; the page's own sets at once
 _LIVE_EVERY_S = 1.0
-_CHANNEL_EVERY_S = 0.1  # s: a page's new DM channel is subscribed to within this
+_PAGES_EVERY_S = 0.1  # s: what a new page (or its new DM channel) shows is subscribed to within this
 _DARK_EVERY_S = 5.0
 _RECONNECT_S = 2.0
 CYCLE_S = 0.1  # s, the hub's cycle: every subscriber drained, then what is due (the pages refresh at this rate)
@@ -92,8 +93,9 @@ class Hub:
         self.rings = {n: ModalRing(int(RING_S * self.rate_hz)) for n in MODAL}
         self.params: dict[tuple[str, str], Any] = {}
         self.param_records: dict[tuple[str, str], dict] = {}
+        self.pages = 0  # pages open
         self.wanted_channels: dict[int, int] = {}  # DM channel -> pages showing it
-        self._channel_views: set[str] = set()  # the DM channel views subscribed to (in `_subs`)
+        self._page_subs: set[str] = set()  # streams subscribed to only while a page is open (in `_subs`)
         self.dark: np.ndarray | None = None
         self.calib: dict | None = None
         self.regime: Regime | None = None
@@ -143,9 +145,9 @@ class Hub:
             return False
         self._subs = {"telemetry": client.subscribe_telemetry("*", capacity=256)}
         # FIFO subscribers block the session when full: room for a minute of messages, drained every cycle
-        for name in (*self.conf.dashboard.views, *MODAL):
+        for name in ALWAYS:
             self._subs[name] = client.subscribe_stream(name, capacity=1024)
-        self._channel_views = set()  # (the old client's subscribers went with it)
+        self._page_subs = set()  # (the old client's subscribers went with it; `_follow_pages` makes them again)
         with self.lock:
             self._client = client
             self._opened = time.monotonic()
@@ -166,7 +168,7 @@ class Hub:
             self._step("receive", self._drain)
             for what, every, fn in (("params", _PARAM_EVERY_S, self._poll_params),
                                     ("live", _LIVE_EVERY_S, self._poll_live),
-                                    ("channels", _CHANNEL_EVERY_S, self._follow_channels),
+                                    ("pages", _PAGES_EVERY_S, self._follow_pages),
                                     ("dark", _DARK_EVERY_S, self._poll_dark),
                                     ("psd", PSD_EVERY_S, self._update_psd)):
                 if now >= due.get(what, 0.0):
@@ -203,10 +205,11 @@ class Hub:
         to draw is lost alone (kept in `last_error`): the other subscribers are still drained, or
         their FIFOs would fill and block the session."""
         n = self._step("receive telemetry", self._drain_telemetry) or 0
-        for name in (*self.conf.dashboard.views, *sorted(self._channel_views)):
-            n += self._step(f"receive {name}", self._drain_stream, name, self._put_image, True) or 0
-        for name in MODAL:
-            n += self._step(f"receive {name}", self._drain_stream, name, self._put_modal) or 0
+        for name in (*ALWAYS, *sorted(self._page_subs)):
+            if name in MODAL:
+                n += self._step(f"receive {name}", self._drain_stream, name, self._put_modal) or 0
+            else:
+                n += self._step(f"receive {name}", self._drain_stream, name, self._put_image, True) or 0
         return n
 
     def _drain_telemetry(self) -> int:
@@ -291,19 +294,29 @@ class Hub:
         with self.lock:
             self.live = live
 
-    def _follow_channels(self) -> None:
-        """Subscribe to the view of each DM channel a page shows (the gateway publishes it at
-        ``dashboard.image_hz`` while subscribed), and drop the views no page shows any more."""
+    def _follow_pages(self) -> None:
+        """While a page is open, subscribe to what only pages show: the images of
+        ``dashboard.views``, the modal streams but `ALWAYS` (the strip charts), and the view of
+        each DM channel a page shows; drop them when no page shows them any more (the gateway reads
+        and publishes a stream only while someone subscribes: with no page open, it and the hub
+        spend nothing on them). What was kept of a dropped stream is forgotten, so a page opened
+        later starts from its new frames."""
         with self.lock:
             wanted = {f"dmdisp{c:02d}" for c, n in self.wanted_channels.items() if n > 0}
-        wanted -= set(self.conf.dashboard.views)  # (one the conf lists is subscribed to already)
+            if self.pages > 0:
+                wanted |= {*self.conf.dashboard.views, *MODAL}
+        wanted -= set(ALWAYS)
         client = self._client
-        for name in wanted - self._channel_views:
-            self._subs[name] = client.subscribe_stream(name, capacity=64)
-            self._channel_views.add(name)
-        for name in self._channel_views - wanted:
-            self._channel_views.discard(name)
+        for name in sorted(wanted - self._page_subs):
+            self._subs[name] = client.subscribe_stream(name, capacity=1024 if name in MODAL else 64)
+            self._page_subs.add(name)
+        for name in sorted(self._page_subs - wanted):
+            self._page_subs.discard(name)
             client.unsubscribe(self._subs.pop(name))
+            with self.lock:
+                if name in MODAL:
+                    self.rings[name] = ModalRing(self.rings[name].capacity)
+                self.images.pop(name, None)
 
     def _poll_dark(self) -> None:
         try:
@@ -351,6 +364,11 @@ class Hub:
             self.psd_version += 1
 
     # ------------------------------------------------------------------ for the pages
+    def want_page(self, delta: int) -> None:
+        """A page opens (+1) or closes (-1)."""
+        with self.lock:
+            self.pages = max(0, self.pages + delta)
+
     def want_channel(self, channel: int, delta: int) -> None:
         """A page starts (+1) or stops (-1) showing DM channel `channel`."""
         with self.lock:

@@ -119,6 +119,7 @@ class Page:
         self.mappers: dict[str, LinearColorMapper] = {}  # image -> its colour mapper
         self._scales: dict[str, tuple[float, float]] = {}  # image -> the (low, high) its mapper shows
         self.css = InlineStyleSheet(css=_CSS)
+        hub.want_page(+1)
         hub.want_channel(self._channel, +1)
         self.img_src = {name: ColumnDataSource({"image": [np.zeros(shape, np.float32)]})
                         for name, shape in self._image_shapes().items()}  # a table per image: only a new one is sent
@@ -128,7 +129,12 @@ class Page:
         doc.add_root(self.root)
         doc.title = f"plwfs-rtc {hub.loop}"
         doc.add_periodic_callback(self.tick, self._period_ms(doc))
-        doc.on_session_destroyed(lambda ctx: hub.want_channel(self._channel, -1))
+        doc.on_session_destroyed(self._closed)
+
+    def _closed(self, ctx: Any) -> None:
+        """The page's session ended (the browser went): the hub stops what only this page showed."""
+        self.hub.want_channel(self._channel, -1)
+        self.hub.want_page(-1)
 
     def _image_shapes(self) -> dict[str, tuple[int, int]]:
         n = int(self.conf.optics.dm.actuators)
