@@ -181,12 +181,13 @@ def _phase(conf, seconds: float, lat: _Latency, gateway: int, dash: int | None =
     g = _delta(g0, _threads_cpu_s(gateway, GATEWAY_DASH_THREADS))
     pct = lambda cpu: round(100 * cpu / dt, 2)  # noqa: E731
     out = {"seconds": round(dt, 2), "gateway_cpu_pct": pct(g["total"]),
-           "gateway_dash_threads_cpu_pct": pct(sum(g.get(n, 0.0) for n in GATEWAY_DASH_THREADS)),
+           "gateway_dash_threads_cpu_pct": pct(sum(g[n] for n in GATEWAY_DASH_THREADS)),
            "missed": {p: m1[p] - m0[p] for p in m0}, "latency_ms": stats(lat.take())}
     out["missed_total"] = sum(out["missed"].values())
     if dash:
-        split = _server_split(_delta(d0, _threads_cpu_s(dash, _SERVER_NAMES)))
-        out["dashboard_cpu_pct"] = pct(sum(split.values()))
+        d = _delta(d0, _threads_cpu_s(dash, _SERVER_NAMES))
+        split = _server_split(d)
+        out["dashboard_cpu_pct"] = pct(d["total"])
         out["dashboard_threads_cpu_pct"] = {k: pct(v) for k, v in split.items()}
     if bp:
         out["browser_cpu_pct"] = round(100 * (_cpu(bp) - b0) / dt, 2)

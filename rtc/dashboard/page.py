@@ -172,9 +172,11 @@ class Page:
         self.proc_div = Div(text="", css_classes=["dash-procs"], width=1300, stylesheets=[self.css])
         return self.proc_div
 
-    def _image_fig(self, title: str, col: str, mapper, css: str, units: str):
-        """The figure of image `col` ("wfs", "dm", "ch"), its colours by `mapper`."""
-        self.mappers[col], self._scales[col] = mapper, (mapper.low, mapper.high)
+    def _image_fig(self, title: str, col: str, palette, low: float, high: float, css: str, units: str):
+        """The figure of image `col` ("wfs", "dm", "ch"), its colours from `low` to `high` (its mapper
+        in `mappers`, rescaled by `_rescale`)."""
+        mapper = self.mappers[col] = LinearColorMapper(palette=palette, low=low, high=high)
+        self._scales[col] = (low, high)
         h, w = self._image_shapes()[col]
         fig = figure(title=title, width=360, height=340, x_range=Range1d(0, w), y_range=Range1d(h, 0),
                      tools="hover,reset,save", toolbar_location="right", match_aspect=True,
@@ -184,8 +186,7 @@ class Page:
         return fig
 
     def _wfs(self):
-        self.wfs_mapper = LinearColorMapper(palette=Greys256, low=0, high=1)
-        fig = self._image_fig("WFS camera (ADU) and the lantern's ports", "wfs", self.wfs_mapper, "dash-wfs", "ADU")
+        fig = self._image_fig("WFS camera (ADU) and the lantern's ports", "wfs", Greys256, 0.0, 1.0, "dash-wfs", "ADU")
         sigma = float(self.conf.optics.detector.spot_sigma_px)
         ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5,
                                   "label": [str(k) for k in range(self.nports)]})
@@ -205,10 +206,8 @@ class Page:
         s = self.stroke
         # colour scales symmetric about 0 and fitted to each map (a 10 nm shape on a 1 um stroke shows);
         # the stroke limits are in the titles and the peak line
-        self.dm_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
-        self.ch_mapper = LinearColorMapper(palette=_DIVERGING, low=-s, high=s)
-        tot = self._image_fig(f"DM total (um; stroke +-{s:g} um)", "dm", self.dm_mapper, "dash-dm", "um")
-        ch = self._image_fig("DM channel", "ch", self.ch_mapper, "dash-dmch", "um")
+        tot = self._image_fig(f"DM total (um; stroke +-{s:g} um)", "dm", _DIVERGING, -s, s, "dash-dm", "um")
+        ch = self._image_fig("DM channel", "ch", _DIVERGING, -s, s, "dash-dmch", "um")
         self.tot_fig, self.ch_fig = tot, ch
         self.channel_select = Select(title="DM channel", value=f"{self._channel:02d}", width=200,
                                      options=[(f"{c:02d}", f"{c:02d} {what}") for c, what in CHANNELS.items()],
