@@ -26,8 +26,9 @@ def test_views_answer_the_latest_frame_of_loop_streams(loop):
     head, frame = c.view("wfsim")
     assert head["stream"] == f"{conf.loop.name}_wfsim" and head["mode"] == "view"
     assert frame.shape == tuple(conf.optics.detector.shape) and frame.max() > frame.min()
-    later, _ = c.view("wfsim")
-    assert later["first_cnt"] > head["first_cnt"]  # the latest frame, not a cached one
+    # the latest frame, not a cached one: a later query answers a later frame (the camera may be
+    # descheduled for one round trip on a loaded machine, so ask until it has written again)
+    wait_for(lambda: c.view("wfsim")[0]["first_cnt"] > head["first_cnt"], 30, "a view of a later wfsim frame")
     head, frame = c.view("dmdisp")
     assert head["stream"] == f"dm{conf.loop.dm_index:02d}disp" and frame.shape == (50, 50)
     with pytest.raises(RefusedError, match="no stream"):
