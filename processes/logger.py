@@ -125,12 +125,12 @@ def main(argv=None) -> int:
         frames_total += res["frames"]
         gaps_total += res["gaps"]
         dropped_total += res["dropped"]
-        rt.params.set_internal("recordings", count)
-        rt.params.set_internal("record", False)
-        rt.status.set_extra("frames", frames_total)
+        rt.status.set_extra("frames", frames_total)  # the figures first: who sees the recording done sees them
         rt.status.set_extra("gaps", gaps_total)
         rt.status.set_extra("last_gaps", res["gaps"])
         rt.status.set_extra("dropped", dropped_total)
+        rt.params.set_internal("recordings", count)
+        rt.params.set_internal("record", False)
         per = ", ".join(f"{n} {k} frames, {g} gaps" for n, (k, g) in res["per_stream"].items())
         rt.log.info("recorded %s: %s", res["folder"], per)
         rt.status.set_state("running", f"wrote {res['folder']} ({res['frames']} frames, {res['gaps']} gaps, "

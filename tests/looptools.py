@@ -249,6 +249,18 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
         time.sleep(period)
 
 
+def inject_seen(conf, model, channel: int, surface, timeout: float = 30.0) -> float:
+    """Write `surface` (um) into DM channel `channel`, wait until dmcomb has summed it into the DM
+    (the loop open, the other channels flat) and return the DM's phase RMS (rad) then.
+
+    A read straight after the write can still find the old sum: dmcomb may not have run yet."""
+    want = 0.9 * model.phase_rms(surface)
+    write_channel(conf, channel, surface)
+    with streams.open(dm_output(conf)) as dm:
+        return wait_for(lambda: (r := model.phase_rms(dm.read().data)) > want and r, timeout,
+                        f"the surface of channel {channel:02d} on the DM")
+
+
 TILT = 0.2  # rad RMS injected on channel 02 by `ClosedLoop`
 
 
@@ -261,7 +273,7 @@ class ClosedLoop:
         self.cal = synthetic_calibration(conf, self.model)  # what the loop runs with (cmat, rm, dmmodes)
         load_into_loop(conf, self.cal)
         zern = optics.modes.zernike(self.model, 1)
-        write_channel(conf, 2, modal_surface(zern, {2: TILT}, first_index=2))
+        inject_seen(conf, self.model, 2, modal_surface(zern, {2: TILT}, first_index=2))
         self.dm = streams.open(dm_output(conf))
         self.ctrl = ParamBlock.open(conf.loop.name, "ctrl")
         self.ctrl.set("loop", True)

@@ -36,6 +36,8 @@ def test_each_camera_frame_gets_the_next_seeded_step(loop):
                      conf.loop.rate_hz, conf.loop.seed)
     seq = gen.run(3000)
     pb.set("restart", True)
+    # taken once the process clears the flag: no frame of the old sequence is written after that
+    wait_for(lambda: not pb.get("restart"), 30, "the restart to be taken")
     rec = record(conf, ["pupphase"], frames=300)[f"{conf.loop.name}_pupphase"]
     assert rec.data.shape[1:] == (conf.optics.pupil_samples,) * 2 and rec.data.dtype == np.float32
     got = rec.data.reshape(len(rec), -1)[:, gen.index]

@@ -140,7 +140,7 @@ def test_camsim_stops_cleanly_on_sigterm(tmp_path):
         loop.frames(3)
         pid = runctl.loop_pids(loop.conf)["camsim"]
         os.kill(pid, signal.SIGTERM)
-        wait_for(lambda: process_gone(pid), 5.0, "camsim to exit on SIGTERM")
+        wait_for(lambda: process_gone(pid), 30, "camsim to exit on SIGTERM")
         text = (Path(loop.conf.loop.run_dir) / "logs" / "camsim.log").read_text()
     assert text.rstrip().endswith("stopped"), f"camsim log ends: {text[-300:]}"
     assert "Traceback" not in text

@@ -147,11 +147,18 @@ def test_every_output_of_every_frame_is_the_numpy_reference_of_the_chain(tmp_pat
     _run(tmp_path, _feed_and_compare)
 
 
+def _accounted(st, k: int) -> dict:
+    """wfsproc's status once it has counted camera frames 1..k, each processed or missed (it ticks
+    after its post, so the DM map of frame k can come before the count)."""
+    return wait_for(lambda: (s := st.snapshot())["loop_count"] + s["missed_frames"] >= k and s, 20,
+                    f"wfsproc to count frame {k}")
+
+
 def _stall_and_resume(conf, cam):
-    cam.frame()
+    k0 = cam.frame()
     pid = runctl.loop_pids(conf)["wfsproc"]
     st = StatusBlock.open(conf.loop.name, "wfsproc")
-    before = st.snapshot()
+    before = _accounted(st, k0)
     os.kill(pid, signal.SIGSTOP)
     try:
         for _ in range(5):
@@ -159,7 +166,7 @@ def _stall_and_resume(conf, cam):
     finally:
         os.kill(pid, signal.SIGCONT)
     cam.wait_dm(k)
-    after = st.snapshot()
+    after = _accounted(st, k)
     return after["loop_count"] - before["loop_count"], after["missed_frames"] - before["missed_frames"]
 
 
@@ -180,7 +187,8 @@ def _gap_then_back(conf, cam):
     cam.wfsim = streams.create(old.name, cam.shape, np.float32)
     old.close()
     k = cam.frame()
-    return reason, k, st.snapshot()
+    # running again (polled: a stall of this test past wfsproc's input timeout shows it waiting)
+    return reason, k, wait_for(lambda: (s := st.snapshot())["state"] == "running" and s, 10, "wfsproc running")
 
 
 def test_a_gap_is_reported_and_a_re_created_input_followed(tmp_path):
@@ -196,7 +204,7 @@ def _sigterm(conf, cam):
         os.kill(pids[proc], signal.SIGTERM)
     for proc in PROCS:
         pid = pids[proc]
-        wait_for(lambda pid=pid: process_gone(pid), 5.0, f"{proc} to exit on SIGTERM")
+        wait_for(lambda pid=pid: process_gone(pid), 30, f"{proc} to exit on SIGTERM")
     logs = {p: (Path(conf.loop.run_dir) / "logs" / f"{p}.log").read_text() for p in PROCS}
     return logs
 

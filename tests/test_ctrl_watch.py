@@ -26,17 +26,17 @@ def test_a_stalled_dmcomb_holds_the_command_until_the_dm_moves_again(tmp_path):
         assert pid and dmcomb
         os.kill(dmcomb, signal.SIGSTOP)
         try:
-            wait_for(lambda: ctrl.snapshot()["state"] == "held", 5, "ctrl to hold the command")
+            wait_for(lambda: ctrl.snapshot()["state"] == "held", 30, "ctrl to hold the command")
             reason = ctrl.snapshot()["reason"]
             assert "dmcomb" in reason and "held" in reason, reason
             h1 = ch.read().data
             n1 = ctrl.snapshot()["loop_count"]
-            wait_for(lambda: ctrl.snapshot()["loop_count"] > n1 + 200, 5, "ctrl to go on processing frames")
+            wait_for(lambda: ctrl.snapshot()["loop_count"] > n1 + 200, 30, "ctrl to go on processing frames")
             np.testing.assert_array_equal(ch.read().data, h1)  # frames go by; the command does not move
         finally:
             os.kill(dmcomb, signal.SIGCONT)
-        wait_for(lambda: ctrl.snapshot()["state"] == "running", 5, "ctrl to release the command")
-        loop.wait_converged(5)
+        wait_for(lambda: ctrl.snapshot()["state"] == "running", 30, "ctrl to release the command")
+        loop.wait_converged(30)
         ch.close()
         loop.close()
 

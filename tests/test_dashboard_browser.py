@@ -68,7 +68,7 @@ def bench(tmp_path_factory):
         viewer = {ENV_CREDENTIALS: str(creds["viewer"])}  # the same conf, the viewer's login
         with dashboards(conf, ((), None), (("--listen", f"127.0.0.1:{free_port()}"), viewer)) as (url, viewer_url), \
                 browser() as b, \
-                Client.from_conf(conf, timeout=5.0) as client:
+                Client.from_conf(conf, timeout=15.0) as client:
             t = Bench()
             t.conf, t.url, t.browser, t.client, t.requests, t.viewer_url = conf, url, b, client, [], viewer_url
             t.page = open_page(b, url + SLOW, t.requests)

@@ -62,7 +62,9 @@ def test_views_are_published_while_subscribed(loop):
         (f"dm{conf.loop.dm_index:02d}disp01", "dmdisp01", "view")}
     seqs = [h["seq"] for h in heads]
     assert seqs == sorted(seqs) and len(set(seqs)) == 5
-    assert all(b["first_cnt"] > a["first_cnt"] for a, b in zip(heads, heads[1:]))
+    # newer frames in order (a frame can come twice: the 1 s keepalive of a camera that wrote nothing new)
+    assert all(b["first_cnt"] >= a["first_cnt"] for a, b in zip(heads, heads[1:]))
+    assert heads[-1]["first_cnt"] > heads[0]["first_cnt"]
 
 
 def test_inject_and_clear_channel_02_and_refusals_change_nothing(loop):

@@ -55,6 +55,8 @@ def test_the_disturbance_channel_is_the_modal_sum_of_the_coefficients_it_reports
 def test_each_camera_frame_advances_the_seeded_process_by_exactly_one_step(loop, basis):
     conf, pb = loop
     pb.set("restart", True)
+    # taken once the process clears the flag: no frame of the old sequence is written after that
+    wait_for(lambda: not pb.get("restart"), 30, "the restart to be taken")
     rec = record(conf, ["distmodes"], frames=400)[f"{conf.loop.name}_distmodes"]
     amp = np.zeros(NMODES)
     amp[:3] = AMP

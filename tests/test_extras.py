@@ -38,9 +38,12 @@ def seen(tmp_path_factory):
         blocks = {p: StatusBlock.open(conf.loop.name, p) for p in RT_PROCS}
         got.update({p: {x: False for x in b.extra} for p, b in blocks.items()})
 
-        def look(seconds=0.5):
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
+        def look(seconds=0.5, until=None):
+            """Sample every extra for `seconds`, and on (up to 10 s) until extra `until` = (proc, name) is seen:
+            a value the process resets at its next write shows only while the machine lets it run."""
+            now = time.monotonic()
+            end, give_up = now + seconds, now + 10.0
+            while time.monotonic() < end or (until and not got[until[0]][until[1]] and time.monotonic() < give_up):
                 for p, b in blocks.items():
                     for k, v in b.snapshot()["extra"].items():
                         got[p][k] |= bool(v != 0.0 and np.isfinite(v))
@@ -58,9 +61,9 @@ def seen(tmp_path_factory):
         a = conf.optics.dm.actuators
         with streams.open(dm_channel(conf, 5)) as ch5:  # a free channel dmcomb sums
             ch5.write(np.full((a, a), np.nan, np.float32))
-            look(0.3)
+            look(0.3, until=("dmcomb", "bad_channels"))
             ch5.write(np.full((a, a), 10 * conf.optics.dm.stroke_um, np.float32))
-            look(0.3)
+            look(0.3, until=("dmcomb", "clipped"))
             ch5.write(np.zeros((a, a), np.float32))
         dmcomb = blocks["dmcomb"].snapshot()["pid"]
         os.kill(dmcomb, signal.SIGSTOP)

@@ -210,7 +210,7 @@ def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
             wait_for(lambda: sub.try_recv(), 10, "a message once subscribed")
             head = listener.decode_stream(sub.recv())[0]
             assert head["count"] == 25
-            wait_for(lambda: sent() > 0, 5, "the gateway's count of frames sent (its status is sampled)")
+            wait_for(lambda: sent() > 0, 30, "the gateway's count of frames sent (its status is sampled)")
         # the publisher sees the subscriber gone (within MATCH_EVERY_S of zenoh telling it) and stops
         wait_for(lambda: status()["extra"]["streams_watched"] == 0, 10, "the gateway to see nobody subscribes")
         ticks(2)  # a batch in flight when it stopped is counted by now

@@ -17,9 +17,11 @@ import numpy as np
 import pytest
 from looptools import RT_PROCS, running_loop, wait_for
 
+import streams
 from rtc.gateway import Client, client_endpoint
 from rtc.params import StatusBlock
 from rtc.runtime import runctl
+from rtc.runtime.proc import stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
@@ -63,7 +65,12 @@ def stalled(tmp_path_factory):
                 time.sleep(STALL_S)
             finally:
                 os.kill(gw, signal.SIGCONT)
-            collect(c, subs, 1.5, msgs)
+            # the frames written up to the resume, then received: the whole stall is in the messages
+            with streams.open(stream_name(conf, "modecmd")) as mc, streams.open(stream_name(conf, "modeval")) as mv:
+                resumed = {"modecmd": mc.cnt, "modeval": mv.cnt}
+            wait_for(lambda: (collect(c, subs, 0.1, msgs),
+                              all(msgs[n] and counters(msgs[n])[-1] > k for n, k in resumed.items()))[1],
+                     60, "the frames written during the stall")
             wait_for(lambda: StatusBlock.open(conf.loop.name, "gateway").snapshot()["extra"]["stream_gaps"] > before,
                      10, "the gateway's telemetry to count the gap")
             after = StatusBlock.open(conf.loop.name, "gateway").snapshot()["extra"]["stream_gaps"]

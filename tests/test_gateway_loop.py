@@ -11,14 +11,14 @@ import signal
 import numpy as np
 import pytest
 import zenoh
-from looptools import RT_PROCS, next_frames, running_loop, wait_for
+from looptools import RT_PROCS, inject_seen, next_frames, running_loop, wait_for
 
 import streams
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.cli import main
-from rtc.control.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface
 from rtc.gateway import Client, client_endpoint
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_output
@@ -26,8 +26,9 @@ from rtc.runtime.proc import dm_output
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
 
 
-def rtc(conf, *argv, capsys) -> tuple[int, str, str]:
-    code = main([*argv, "--conf", str(conf.path)])
+def rtc(conf, *argv, capsys, timeout: float = 15.0) -> tuple[int, str, str]:
+    """The `rtc` CLI on the loop; answers awaited `timeout` s (not the CLI's 2 s: a loaded machine)."""
+    code = main([*argv, "--conf", str(conf.path), "--timeout", str(timeout)])
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -39,9 +40,8 @@ class Bench:
         self.conf = conf
         self.model = optics.load_model(conf)
         load_into_loop(conf, synthetic_calibration(conf, self.model))
-        write_channel(conf, 2, modal_surface(optics.modes.zernike(self.model, 3), {2: 0.2}, first_index=2))
+        self.tilt = inject_seen(conf, self.model, 2, modal_surface(optics.modes.zernike(self.model, 3), {2: 0.2}, first_index=2))
         self.dm = streams.open(dm_output(conf))
-        self.tilt = self.model.phase_rms(self.dm.read().data)
 
     def residual_fraction(self, frames: int = 20) -> float:
         return float(np.mean([self.model.phase_rms(f) for f in next_frames(self.dm, frames)])) / self.tilt
@@ -130,7 +130,7 @@ def test_a_killed_gateway_leaves_the_loop_closed_and_a_restarted_one_serves_agai
                  "500 more frames in every loop process without a gateway")
         assert all(s.snapshot()["state"] == "running" for s in statuses.values())
         assert b.residual_fraction() == pytest.approx(b.fraction(0.2), abs=0.01)
-        assert rtc(conf, "status", capsys=capsys)[0] == 3  # no gateway: unreachable, said in one line
+        assert rtc(conf, "status", capsys=capsys, timeout=2.0)[0] == 3  # no gateway: unreachable, said in one line
     finally:  # the module's later tests need a gateway, whatever failed here
         if "gateway" not in runctl.loop_pids(conf):
             runctl.start(conf, ("gateway",), timeout=60)
@@ -150,7 +150,7 @@ def test_a_killed_loop_process_loses_its_token_and_shows_dead_in_status(bench, c
 
     conf = bench.conf
     try:
-        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)]) as c:
+        with Client(conf.loop.name, [client_endpoint(conf.zenoh.listen)], timeout=15.0) as c:
             wait_for(lambda: c.live() == sorted((*RT_PROCS, "gateway")), 10, "every token, the gateway's too")
             sub = c.live_subscriber()
             os.kill(runctl.loop_pids(conf)["mvm"], signal.SIGKILL)

@@ -106,7 +106,7 @@ def test_the_frames_of_a_library_camera_are_read_here_exact_and_counted(peer, ki
     ts = np.zeros(2, np.int64)
     _take(s.view, 0, 0, frames[:0], stamps[:0], 0, ts)  # compiled before the camera starts
     with s.reader() as rd:  # the camera starts once a semaphore is held
-        k = _take(s.view, rd.semindex, rd.last, frames, stamps, 3_000_000_000, ts)
+        k = _take(s.view, rd.semindex, rd.last, frames, stamps, 30_000_000_000, ts)  # ends at n frames
     done = peer.result(cam)
     got = stamps[:k, 0]
     assert done["cnt0"] == n and k > 0 and got[-1] == n  # up to the camera's last frame

@@ -32,7 +32,7 @@ def _paced_writer(s, n, first_source=1000, timeout=30.0):
             s.write(np.full(s.shape, i, s.dtype), source_cnt=first_source + i, source_time_ns=10 * i)
             while s.readers() and s.readers()[0].last_cnt < s.cnt and time.monotonic() < deadline:
                 time.sleep(0.0002)
-            time.sleep(0.002)  # the recorder reads right after its wait returns
+            time.sleep(0.01)  # the recorder reads right after its wait returns (10 ms: a loaded machine)
     return _writer(s, write_all, timeout)
 
 

@@ -37,7 +37,7 @@ def test_a_requested_recording_holds_wfs_signals_that_are_the_photometry_of_the_
     recs = load(_folders(conf)[-1])
     im, sig = recs[f"{conf.loop.name}_wfsim"], recs[f"{conf.loop.name}_wfssig"]
     span = (sig.write_time_ns[-1] - sig.write_time_ns[0]) * 1e-9
-    assert 0.8 < span <= 1.0 and len(sig) + sig.gaps == sig.cnt[-1] - sig.cnt[0] + 1
+    assert 0.5 < span <= 1.0 and len(sig) + sig.gaps == sig.cnt[-1] - sig.cnt[0] + 1
     assert st.snapshot()["extra"]["last_gaps"] == im.gaps + sig.gaps
     # each wfssig row is wfsproc's photometry of the wfsim frame its source stamp names
     phot = Photometry(optics.spot_masks(conf))

@@ -6,13 +6,13 @@ import sys
 
 import numpy as np
 import pytest
-from looptools import RT_PROCS, make_conf, next_frames, running_loop, wait_for
+from looptools import RT_PROCS, inject_seen, make_conf, next_frames, running_loop, wait_for
 
 import streams
 from rtc import config, optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
-from rtc.control.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface
 from rtc.errors import RTCError
 from rtc.ops.smoke import leftovers
 from rtc.params import ParamBlock, StatusBlock
@@ -52,10 +52,9 @@ def test_the_loop_corrects_a_static_tilt_to_the_leaky_integrator_fraction(tmp_pa
         model = optics.load_model(conf)
         load_into_loop(conf, synthetic_calibration(conf, model))
         zern = optics.modes.zernike(model, 3)
-        write_channel(conf, 2, modal_surface(zern, {2: 0.2}, first_index=2))
+        before = inject_seen(conf, model, 2, modal_surface(zern, {2: 0.2}, first_index=2))
         dm = streams.open(dm_output(conf))
         ctrl = ParamBlock.open(conf.loop.name, "ctrl")
-        before = model.phase_rms(dm.read().data)
         ctrl.set("loop", True)
         # 1 - l + g = 0.21 per frame: 1 s is ~200 e-foldings of the integrator
         wait_for(lambda: model.phase_rms(dm.read().data) < 0.1 * before, 10, "the loop to converge")

@@ -6,13 +6,13 @@ import time
 
 import numpy as np
 import pytest
-from looptools import next_frames, running_loop, wait_for
+from looptools import inject_seen, next_frames, running_loop, wait_for
 
 import streams
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
-from rtc.control.inject import modal_surface, write_channel
+from rtc.control.inject import modal_surface
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime.proc import dm_output
 
@@ -25,11 +25,10 @@ def test_the_nonlinear_reconstructor_corrects_a_tilt_past_the_linear_range_and_s
         load_into_loop(conf, synthetic_calibration(conf, model))
         zern = optics.modes.zernike(model, 5)
         inject = modal_surface(zern, {2: 1.6}, first_index=2)  # the linear loop loses tilt beyond +0.8
-        write_channel(conf, 2, inject)
+        before = inject_seen(conf, model, 2, inject)
         dm = streams.open(dm_output(conf))
         ctrl, mvm = ParamBlock.open(conf.loop.name, "ctrl"), ParamBlock.open(conf.loop.name, "mvm")
         try:
-            before = model.phase_rms(dm.read().data)
             assert mvm.set("reconstructor", 1) == 1
             ctrl.set("loop", True)
             expected = (1 - conf.control.leak) / (1 - conf.control.leak + conf.control.gain)
@@ -52,7 +51,7 @@ def test_the_nonlinear_reconstructor_corrects_a_tilt_past_the_linear_range_and_s
             ctrl.set("loop", True)
             time.sleep(2.0)
             status = StatusBlock.open(conf.loop.name, "ctrl")
-            tripped = (status.snapshot().get("watchdog_trips") or 0) > 0
+            tripped = status.snapshot()["extra"].get("watchdog_trips", 0) > 0
             status.close()
             assert tripped or model.phase_rms(dm.read().data) > 4 * expected * before
         finally:

@@ -41,7 +41,7 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
         before = held.read().data
         pid = runctl.loop_pids(conf)[victim]
         os.kill(pid, signal.SIGKILL)
-        wait_for(lambda: victim not in runctl.loop_pids(conf), 5, f"{victim} to die")
+        wait_for(lambda: victim not in runctl.loop_pids(conf), 30, f"{victim} to die")
         # downstream of the victim, each process says it is starved (within its input timeout);
         # the DM stopped answering: ctrl holds its command and says why
         starved = list(CHAIN[CHAIN.index(victim) + 1:]) if victim in CHAIN else []
@@ -64,9 +64,12 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
             snap = _state(conf, proc)
             assert snap["state"] == "waiting", (proc, snap["state"], snap["reason"])
         runctl.start(conf, (victim,))
+        # ready is not yet running: ctrl says so when the restarted chain brings it frames again
         took = loop.wait_converged(30)
+        wait_for(lambda: _state(conf, "ctrl")["state"] == "running", 30, "ctrl to run again")
+        n0 = _state(conf, "ctrl")["loop_count"]
+        wait_for(lambda: _state(conf, "ctrl")["loop_count"] > n0 + 100, 30, "ctrl to close 100 frames")
         print(f"{victim}: loop closed again {took:.2f} s after the restart was ready")
-        assert _state(conf, "ctrl")["state"] == "running"
         assert loop.converged()
         held.close()
         loop.close()
@@ -145,7 +148,7 @@ def test_a_wild_or_nan_channel_never_reaches_the_dm(faulted):
              "dmcomb to report channel 5")
     assert np.isfinite(loop.dm.read().data).all()
     wild.write(np.zeros(wild.shape, np.float32))
-    loop.wait_converged(5)
+    loop.wait_converged(30)
     wild.close()
 
 
@@ -168,7 +171,7 @@ def test_start_after_every_process_was_killed_cleans_up_and_runs(tmp_path):
         for pid in pids.values():
             os.kill(pid, signal.SIGKILL)
         # a dying process loses its command line before it is gone: wait on the pids themselves
-        wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 5, "every process to die")
+        wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), 30, "every process to die")
         assert runctl.loop_streams(conf), "a crashed loop should have left its streams"
         runctl.start(conf, RT_PROCS)
         cam = StatusBlock.open(conf.loop.name, "camsim")

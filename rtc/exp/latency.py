@@ -305,13 +305,17 @@ def _analyse(conf, sig, dm, poke, writes, nbase, settle, rate, L, e2e_s, mode, a
         after = np.nonzero((src > k_p) & (sig.write_time_ns < nxt))[0]
         moved = after[(x[after] > 0.5) == bool(state)]
         if len(moved) == 0:
-            # no response is a lost poke only if frames late enough to show it were recorded (the answer
-            # is frame k + floor(L) + 1 or + 2); a camera late for the whole window, or a recording gap
-            # over it, gave none: that poke is skipped, not lost
-            if len(after) and src[after].max() >= k_p + math.floor(L) + 3:
-                lost += 1
-            else:
-                skipped += 1
+            # no response is a lost poke only if the DM showed it and frames late enough to show it were
+            # recorded (the answer is frame k + floor(L) + 1 or + 2 of the camera at the DM's hop); a DM
+            # or a camera late for the whole window, or a recording gap over it: skipped, not lost
+            shown = np.nonzero((dm.write_time_ns > t_p) & (dm.write_time_ns < nxt) & ((dmx > 0.5) == bool(state)))[0]
+            if len(shown) and len(after):
+                released = src[sig.source_time_ns <= dm.write_time_ns[shown[0]]]
+                k_hop = max(k_p, int(released.max()) if len(released) else k_p)
+                if src[after].max() >= k_hop + math.floor(L) + 3:
+                    lost += 1
+                    continue
+            skipped += 1
             continue
         j = moved[0]
         if j == 0 or src[j - 1] != src[j] - 1:    # the frame before the response was not recorded
