@@ -34,7 +34,7 @@ import numpy as np
 from numba import types
 
 from bench.isio_build import build
-from rtc.fast.prims import fence, now_ns
+from rtc.fast.prims import clock_gettime, fence, now_ns
 from streams import isio
 from streams import isio_fast as F
 from streams import isio_layout as IL
@@ -44,7 +44,6 @@ _IMG_MD, _IMG_ARRAY = 120, 128  # offsetof(IMAGE, md), offsetof(IMAGE, array)
 _UpdateIm = types.ExternalFunction("ImageStreamIO_UpdateIm", types.int64(types.intp))
 _semtimedwait = types.ExternalFunction("ImageStreamIO_semtimedwait",
                                       types.int32(types.intp, types.int32, types.intp))
-_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
 _memcpy = types.ExternalFunction("memcpy", types.intp(types.intp, types.intp, types.intp))
 _sem_trywait = types.ExternalFunction("sem_trywait", types.int32(types.intp))
 
@@ -106,7 +105,7 @@ def _lib_reads(image, semindex, last, total, w, md, raw, dst, nbytes, lat, ts):
     dl = np.zeros(2, np.int64)
     for k in range(lat.shape[0]):
         while True:
-            _clock_gettime(0, dl.ctypes.data)  # CLOCK_REALTIME, sem_timedwait's clock
+            clock_gettime(0, dl.ctypes.data)  # CLOCK_REALTIME, sem_timedwait's clock
             dl[0] += 2
             if _semtimedwait(image, semindex, dl.ctypes.data) != 0:
                 return k, missed

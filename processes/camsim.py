@@ -60,7 +60,7 @@ from rtc.fast.core import (
     R_TORN,
 )
 from rtc.fast.driver import Runner
-from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, stop_pending
+from rtc.fast.prims import STAMP_WORDS, now_ns, read_frame, sched_yield, stop_pending
 from rtc.optics.bandkernel import Band, band_render, make_camera, merge_states, stand_in_band
 from rtc.optics.drift import drifted_transfer
 from rtc.optics.kernel import NO_PHASE, Camera, render
@@ -100,7 +100,6 @@ _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep",
                                           types.int32(types.int32, types.int32, types.intp, types.intp))
-_sched_yield = types.ExternalFunction("sched_yield", types.int32())
 
 
 class Ring(NamedTuple):
@@ -222,7 +221,7 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             ctl[C_COUNT] = count - 1
             ctl[C_NREND] -= 1
             core.write_out(drv, out, rg.bufs_flat[head], -1, -1, 0)
-            _sched_yield()  # a reader woken on this CPU with our priority would wait for our next sleep
+            sched_yield()  # a reader woken on this CPU with our priority would wait for our next sleep
             drv.ex[X.late_us] = (now - rg.rel_t[head]) * 1e-3
             continue
         t_next = ctl[C_TNEXT]

@@ -30,20 +30,14 @@ import numba
 import numpy as np
 from numba import types
 
-from rtc.fast.prims import INTERRUPTED, POSTED, TIMED_OUT, fence, now_ns, wait_sem
+from rtc.fast.prims import INTERRUPTED, POSTED, TIMED_OUT, clock_gettime, fence, now_ns, sem_post, wait_sem, writer_backoff
 from streams import isio_layout as IL
 
 __all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "now_tai",
            "cnt", "read", "write", "post_all", "wait", "wait_new", "POSTED", "TIMED_OUT", "INTERRUPTED"]
 
-_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
-_sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))
 _sem_getvalue = types.ExternalFunction("sem_getvalue", types.int32(types.intp, types.intp))
-_sched_yield = types.ExternalFunction("sched_yield", types.int32())
-_usleep = types.ExternalFunction("usleep", types.int32(types.uint32))
 
-_SPIN_YIELD = 100
-_SPIN_GIVE_UP = 20000  # then sleeps of 100 us: ~2 s before a read gives up (writer died mid-write)
 _G = 1_000_000_000
 
 # meta words of an IsioView
@@ -83,7 +77,7 @@ class IsioView(NamedTuple):
 @numba.njit(nogil=True, cache=True)
 def now_tai(ts):
     """CLOCK_TAI (libImageStreamIO's CLOCK_ISIO) in ns; ``ts`` is an int64[2] scratch timespec."""
-    _clock_gettime(IL.CLOCK_TAI, ts.ctypes.data)
+    clock_gettime(IL.CLOCK_TAI, ts.ctypes.data)
     return ts[0] * _G + ts[1]
 
 
@@ -127,13 +121,9 @@ def read(v, dst, stamp, ts):
     while True:
         c = w[_W_CNT0]
         if b[_B_WRITE] != 0:
-            spins += 1
-            if spins > _SPIN_GIVE_UP:
+            spins = writer_backoff(spins)
+            if spins < 0:
                 return False
-            if spins > _SPIN_YIELD:
-                _usleep(100)
-            else:
-                _sched_yield()
             continue
         fence()
         for i in range(n):
@@ -163,12 +153,12 @@ def post_all(v):
     for i in range(sems.shape[0]):
         _sem_getvalue(sems[i], tmp.ctypes.data)
         if tmp[0] < _MAXVAL:
-            _sem_post(sems[i])
+            sem_post(sems[i])
             v.i32[wp + i] = pid
     log = v.meta[M_SEMLOG]
     _sem_getvalue(log, tmp.ctypes.data)
     if tmp[0] < _MAXVAL:
-        _sem_post(log)
+        sem_post(log)
 
 
 @numba.njit(nogil=True, cache=True)

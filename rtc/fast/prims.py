@@ -55,11 +55,12 @@ _SPIN_GIVE_UP = 20000    # then sleeps of 100 us: ~2 s before a read gives up (w
 _LOOP, _MISSED, _BEAT = WORD_LOOP, WORD_MISSED, WORD_BEAT
 _RING_MASK = RING - 1
 
-_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
-_sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))
+# libc, called from compiled code (declared here once for every compiled module)
+clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
+sem_post = types.ExternalFunction("sem_post", types.int32(types.intp))
+sched_yield = types.ExternalFunction("sched_yield", types.int32())
 _sem_clockwait = types.ExternalFunction("sem_clockwait", types.int32(types.intp, types.int32, types.intp))
 _sigpending = types.ExternalFunction("sigpending", types.int32(types.intp))
-_sched_yield = types.ExternalFunction("sched_yield", types.int32())
 _usleep = types.ExternalFunction("usleep", types.int32(types.uint32))
 _memcpy = types.ExternalFunction("memcpy", types.intp(types.intp, types.intp, types.intp))
 
@@ -90,7 +91,7 @@ def _as_pointer(typingctx, addr):
 @numba.njit(nogil=True, cache=True)
 def now_ns(ts):
     """CLOCK_MONOTONIC in ns; ``ts`` is an int64[2] scratch timespec."""
-    _clock_gettime(_CLOCK_MONOTONIC, ts.ctypes.data)
+    clock_gettime(_CLOCK_MONOTONIC, ts.ctypes.data)
     return ts[0] * 1_000_000_000 + ts[1]
 
 
@@ -115,6 +116,21 @@ def stop_pending(sigset, mask):
 
 
 @numba.njit(nogil=True, cache=True)
+def writer_backoff(spins):
+    """One wait for a writer found mid-write, after `spins` such waits: the CPU yielded, and after
+    _SPIN_YIELD of them sleeps of 100 us. Returns spins + 1, or -1 once ~2 s have gone (the writer
+    died mid-write: the reader gives up)."""
+    spins += 1
+    if spins > _SPIN_GIVE_UP:
+        return -1
+    if spins > _SPIN_YIELD:
+        _usleep(100)
+    else:
+        sched_yield()
+    return spins
+
+
+@numba.njit(nogil=True, cache=True)
 def read_frame(hdr, src, dst, stamp):
     """Seqlock read: copy payload ``src`` into ``dst`` (flat, same size) untorn.
 
@@ -127,13 +143,9 @@ def read_frame(hdr, src, dst, stamp):
     while True:
         s1 = hdr[SEQ]
         if s1 & 1:
-            spins += 1
-            if spins > _SPIN_GIVE_UP:
+            spins = writer_backoff(spins)
+            if spins < 0:
                 return False
-            if spins > _SPIN_YIELD:
-                _usleep(100)
-            else:
-                _sched_yield()
             continue
         fence()
         for i in range(n):
@@ -184,7 +196,7 @@ def write_frame(hdr, dst, src, source_cnt, source_time_ns, sems, nsems, ts, tag=
     fence()
     hdr[SEQ] = seq + 2
     for i in range(nsems):
-        _sem_post(sems[i])
+        sem_post(sems[i])
     return n
 
 
