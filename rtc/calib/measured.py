@@ -50,30 +50,25 @@ def basis_modes(conf: Section, model) -> np.ndarray:
 
 def run_dark(conf: Section, folder=None, nframes: int | None = None, load: bool = True) -> Calibration:
     """Measure the dark, write dark.fits, load it into ``{loop}_wfsdark``."""
-    n = _nframes(nframes, conf.calibration.dark_frames, "dark")
-    t0 = time.monotonic()
-    with LoopSession(conf) as s:
-        f0 = s.camera_frame()
-        dark = acquire.measure_dark(s, n, conf.calibration.settle_frames)
-        frames = s.camera_frame() - f0
-    cal = Calibration(dark=dark, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3),
-                                       "frames": frames})
-    write_products(conf, cal, _folder(conf, folder))
-    if load:
-        load_into_loop(conf, cal)
-    return cal
+    return _averaged(conf, "dark", "dark", conf.calibration.dark_frames, acquire.measure_dark, folder, nframes, load)
 
 
 def run_ref(conf: Section, folder=None, nframes: int | None = None, load: bool = True) -> Calibration:
     """Measure the reference (flat DM, loop open), write ref.fits, load it into ``{loop}_wfsref``."""
-    n = _nframes(nframes, conf.calibration.ref_frames, "reference")
+    return _averaged(conf, "ref", "reference", conf.calibration.ref_frames, acquire.measure_ref, folder, nframes, load)
+
+
+def _averaged(conf: Section, field: str, what: str, default_frames: int, measure, folder, nframes, load) -> Calibration:
+    """One product averaged over frames (`measure(session, n, settle)`), as `field` of a Calibration:
+    written, and loaded into the loop if `load`."""
+    n = _nframes(nframes, default_frames, what)
     t0 = time.monotonic()
     with LoopSession(conf) as s:
         f0 = s.camera_frame()
-        ref = acquire.measure_ref(s, n, conf.calibration.settle_frames)
+        value = measure(s, n, conf.calibration.settle_frames)
         frames = s.camera_frame() - f0
-    cal = Calibration(ref=ref, meta={"kind": "measured", "nframes": n, "seconds": round(time.monotonic() - t0, 3),
-                                     "frames": frames})
+    cal = Calibration(**{field: value}, meta={"kind": "measured", "nframes": n,
+                                              "seconds": round(time.monotonic() - t0, 3), "frames": frames})
     write_products(conf, cal, _folder(conf, folder))
     if load:
         load_into_loop(conf, cal)
