@@ -6,6 +6,7 @@ import numpy as np
 from looptools import make_conf
 
 from rtc.exp import control
+from rtc.exp.common import publish
 
 
 def test_sim_laws_match_their_models_and_the_bound(tmp_path):
@@ -22,8 +23,7 @@ def test_sim_laws_match_their_models_and_the_bound(tmp_path):
     assert an["best_integrator"] == f"integrator {nearest:g}"  # the scan's best is the model's best
     res.pop("series")
     res.pop("_cache")
-    path = control.write_result(conf, control.NAME, res)
-    control.plot(res, path.parent / "control.png")
+    path = publish(conf, control.NAME, res, control.plot)
     data = json.loads(path.read_text())
     assert data["analysis"]["laws"]["lqg"]["how"] == "simulated" and data["delay_frames"] == 3
     assert (path.parent / "control.png").stat().st_size > 10_000

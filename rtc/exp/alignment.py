@@ -21,7 +21,7 @@ import copy
 
 import numpy as np
 
-from rtc.exp.common import close_figure, out_dir, write_result
+from rtc.exp.common import cli_parser, close_figure, publish
 
 __all__ = ["run_alignment", "defocused", "best_position"]
 
@@ -142,21 +142,12 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp alignment --conf FILE [--quick]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp alignment", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="2 offsets, 2 defocus values, few amplitudes (tests)")
-    args = ap.parse_args(argv)
-    conf = config.load(args.conf)
+    args = cli_parser("alignment", __doc__, quick="2 offsets, 2 defocus values, few amplitudes (tests)").parse_args(argv)
     kw = {"offsets": (0.0, 0.5), "defocus": (0.0, 1.0), "frames": 100, "amps": (-1.2, 1.2)} if args.quick else {}
     res = run_alignment(args.conf, **kw)
-    path = write_result(conf, "alignment", res)
-    plot(res, out_dir(conf, "alignment") / "alignment.png")
-    print(f"best position: {res['best']}")
-    print(f"numbers in {path}, figure in {path.parent / 'alignment.png'}")
+    publish(config.load(args.conf), "alignment", res, plot, [f"best position: {res['best']}"])
     return 0
 
 

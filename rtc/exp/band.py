@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import close_figure, out_dir, write_result
+from rtc.exp.common import cli_parser, close_figure, publish
 
 __all__ = ["run_band", "dispersed_conf"]
 
@@ -162,22 +162,15 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp band --conf FILE [--quick] [--modes N]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp band", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="few points (tests)")
+    ap = cli_parser("band", __doc__, quick="few points (tests)")
     ap.add_argument("--modes", type=int, default=24, help="Zernikes the loop controls in part 3")
     args = ap.parse_args(argv)
-    conf = config.load(args.conf)
     kw = {"lengths": (10.0,), "channels": (1, 5), "frames": 100, "settle": 200, "amps": (-0.4, 0.4, 1.2)} \
         if args.quick else {}
     res = run_band(args.conf, modes=args.modes, **kw)
-    path = write_result(conf, "band", res)
-    plot(res, out_dir(conf, "band") / "band.png")
-    print(f"numbers in {path}, figure in {path.parent / 'band.png'}")
+    publish(config.load(args.conf), "band", res, plot)
     return 0
 
 

@@ -22,7 +22,7 @@ from rtc.runtime.proc import dm_channel, dm_output
 
 __all__ = ["ExperimentError", "exposure_samples", "out_dir", "write_result", "Loop", "regular_series", "project",
            "load_calibration", "calibration_fields", "save_figure", "add_calib_option", "zero_channel",
-           "expected_fraction", "CALIB_DEFAULT"]
+           "expected_fraction", "CALIB_DEFAULT", "cli_parser", "publish"]
 
 
 class ExperimentError(RTCError):
@@ -63,6 +63,32 @@ def write_result(conf: Section, name: str, result: dict) -> Path:
     path.write_text(json.dumps(_plain(result), indent=1))
     if result.get("calibration_label"):
         print(f"{name}: {result['calibration_label']}", flush=True)
+    return path
+
+
+def cli_parser(name: str, doc: str, quick: str | None = None, conf: str | None = None):
+    """The parser of ``rtc exp {name}`` (description: the first line of `doc`): ``--conf`` (default
+    `conf`, else the default conf) and, when `quick` is its help, ``--quick``."""
+    import argparse
+
+    from rtc import config
+
+    ap = argparse.ArgumentParser(prog=f"rtc exp {name}", description=doc.splitlines()[0])
+    ap.add_argument("--conf", default=conf or str(config.DEFAULT_CONF))
+    if quick:
+        ap.add_argument("--quick", action="store_true", help=quick)
+    return ap
+
+
+def publish(conf: Section, name: str, result: dict, plot, lines=(), figure: str | None = None) -> Path:
+    """Write `result` (``exp/{name}/result.json``) and its figure (`plot(result, path)`, ``{figure}``,
+    default ``{name}.png``), print `lines` and where both went; return the result's path."""
+    path = write_result(conf, name, result)
+    fig = path.parent / (figure or f"{name}.png")
+    plot(result, fig)
+    for line in lines:
+        print(line)
+    print(f"numbers in {path}, figure in {fig}")
     return path
 
 

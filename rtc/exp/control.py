@@ -38,7 +38,7 @@ from rtc.config import Section
 from rtc.control import ident, lawmodel, laws, lawstreams, loopsim
 from rtc.control.lawstreams import loop_delay
 from rtc.control.psd import psd
-from rtc.exp.common import ExperimentError, out_dir, write_result
+from rtc.exp.common import ExperimentError, cli_parser, publish
 
 __all__ = ["loop_delay", "aores_series", "ar_fits", "run_sim", "run_loop", "telemetry", "analyse", "plot", "summary", "main"]
 
@@ -400,12 +400,9 @@ def summary(res: dict) -> str:
 
 def main(argv=None) -> int:
     """``rtc exp control --conf CONF [--sim] [--disturbance ar1|aores] [--seconds S] [--ar-order 1|2] ...``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp control", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default="conf/dynamic.yaml")
+    ap = cli_parser(NAME, __doc__, conf="conf/dynamic.yaml")
     ap.add_argument("--sim", action="store_true", help="in process, no loop: the paper's AR(1) through loopsim")
     ap.add_argument("--seconds", type=float, default=None, help="s per law (default 60 sim, 30 loop)")
     ap.add_argument("--noise-rad", type=float, default=0.01, help="--sim: white measurement noise, rad RMS")
@@ -428,10 +425,7 @@ def main(argv=None) -> int:
     series = res.pop("series")
     res.pop("_cache", None)
     res["frames"] = {k: int(len(v[0])) for k, v in series.items()}
-    path = write_result(conf, NAME, res)
-    plot(res, out_dir(conf, NAME) / f"{NAME}.png")
-    print(summary(res))
-    print(f"numbers in {path}, figure in {path.parent / (NAME + '.png')}")
+    publish(conf, NAME, res, plot, [summary(res)])
     return 0
 
 

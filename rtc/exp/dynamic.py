@@ -35,12 +35,13 @@ from rtc.exp.common import (
     Loop,
     add_calib_option,
     calibration_fields,
+    cli_parser,
     exposure_samples,
     load_calibration,
     out_dir,
+    publish,
     regular_series,
     save_figure,
-    write_result,
 )
 
 __all__ = ["run_dynamic", "analyse", "plot", "loop_latency", "log_bins", "zero_db_crossing"]
@@ -272,13 +273,9 @@ def summary(res: dict) -> str:
 
 def main(argv=None) -> int:
     """``rtc exp dynamic --conf conf/dynamic.yaml [--quick] [--seconds S] [--calib ...]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp dynamic", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default="conf/dynamic.yaml")
-    ap.add_argument("--quick", action="store_true", help="gain 0.2 only, 20 s, 2048-frame segments (tests)")
+    ap = cli_parser("dynamic", __doc__, quick="gain 0.2 only, 20 s, 2048-frame segments (tests)", conf="conf/dynamic.yaml")
     ap.add_argument("--seconds", type=float, default=60.0, help="s of recording per loop state")
     add_calib_option(ap)
     ap.add_argument("--reanalyse", action="store_true",
@@ -293,10 +290,7 @@ def main(argv=None) -> int:
         res = run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib=args.calib)
     else:
         res = run_dynamic(conf, seconds=args.seconds, calib=args.calib)
-    path = write_result(conf, "dynamic", res)
-    plot(res, out_dir(conf, "dynamic") / "dynamic.png")
-    print(summary(res))
-    print(f"numbers in {path}, figure in {path.parent / 'dynamic.png'}")
+    publish(conf, "dynamic", res, plot, [summary(res)])
     return 0
 
 

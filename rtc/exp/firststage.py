@@ -40,7 +40,7 @@ import dataclasses
 
 import numpy as np
 
-from rtc.exp.common import out_dir, write_result
+from rtc.exp.common import cli_parser, publish
 
 __all__ = ["run_firststage", "Bench", "level", "summarise", "crossing", "plot", "main", "RUNS", "STREHLS", "MODES", "QUICK"]
 
@@ -345,13 +345,9 @@ def _table(points: list[dict], key: str) -> str:
 
 def main(argv=None) -> int:
     """``rtc exp firststage --conf FILE [--quick] [--frames N] [--scan scale|modes|both]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp firststage", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="2 levels per scan, short runs, small screens (tests)")
+    ap = cli_parser(NAME, __doc__, quick="2 levels per scan, short runs, small screens (tests)")
     ap.add_argument("--frames", type=int, default=3000, help="frames per run (the first 300 are not measured)")
     ap.add_argument("--scan", choices=("scale", "modes", "both"), default="both")
     ap.add_argument("--ncpa", choices=NCPA, default="controlled",
@@ -369,13 +365,9 @@ def main(argv=None) -> int:
     elif args.scan == "modes":
         kw["strehls"] = ()
     res = run_firststage(args.conf, **kw)
-    path = write_result(conf, NAME, res)
-    plot(res, out_dir(conf, NAME) / f"{NAME}.png")
-    for scan, key in (("scan_scale", "scale"), ("scan_modes", "fs_modes")):
-        if res[scan]:
-            print(_table(res[scan], key))
-            print(f"{scan}: {res['summary_' + scan.split('_')[1]]}")
-    print(f"numbers in {path}, figure in {path.parent / (NAME + '.png')}")
+    lines = [line for scan, key in (("scan_scale", "scale"), ("scan_modes", "fs_modes")) if res[scan]
+             for line in (_table(res[scan], key), f"{scan}: {res['summary_' + scan.split('_')[1]]}")]
+    publish(conf, NAME, res, plot, lines)
     return 0
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import close_figure, out_dir, write_result
+from rtc.exp.common import cli_parser, close_figure, publish
 
 __all__ = ["run_flux", "signal_noise_model", "magnitude_of", "H_ZERO_PHOTONS"]
 
@@ -131,28 +131,21 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp flux --conf FILE [--quick] [--throughput T] [--area M2]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp flux", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="3 fluxes, short runs (tests)")
+    ap = cli_parser("flux", __doc__, quick="3 fluxes, short runs (tests)")
     ap.add_argument("--inject", type=float, default=0.3, help="rad of each controlled Zernike (static)")
     ap.add_argument("--throughput", type=float, default=0.1,
                     help="sky to lantern, before coupling (assumption: telescope + AO188 + SCExAO + the 90%% split; "
                          "the paper gives none)")
     ap.add_argument("--area", type=float, default=45.0, help="m^2, Subaru's collecting area less the obstruction")
     args = ap.parse_args(argv)
-    conf = config.load(args.conf)
     kw = {"fluxes": [1e2, 1e4, 1e6], "frames": 200, "record": 100, "noise_frames": 200} if args.quick else {}
     res = run_flux(args.conf, inject=args.inject, throughput=args.throughput, area_m2=args.area, **kw)
-    path = write_result(conf, "flux", res)
-    plot(res, out_dir(conf, "flux") / "flux.png")
     lim = res["limiting_flux"]
-    print(f"limiting flux: {lim} photons/frame" + (f" = H {res['limiting_magnitude_H']:.1f} at throughput "
-                                                   f"{args.throughput}" if lim else ""))
-    print(f"numbers in {path}, figure in {path.parent / 'flux.png'}")
+    publish(config.load(args.conf), "flux", res, plot,
+            [f"limiting flux: {lim} photons/frame" + (f" = H {res['limiting_magnitude_H']:.1f} at throughput "
+                                                      f"{args.throughput}" if lim else "")])
     return 0
 
 

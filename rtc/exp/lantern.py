@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtc.exp.common import close_figure, out_dir, write_result
+from rtc.exp.common import cli_parser, close_figure, publish
 
 __all__ = ["run_lantern", "plot", "main"]
 
@@ -170,21 +170,14 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp lantern --conf FILE [--lengths MM ...] [--quick]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp lantern", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap = cli_parser("lantern", __doc__, quick="few frames and points (tests)")
     ap.add_argument("--lengths", type=float, nargs="+", default=[5.0, 20.0, 80.0], help="taper lengths, mm")
-    ap.add_argument("--quick", action="store_true", help="few frames and points (tests)")
     args = ap.parse_args(argv)
-    conf = config.load(args.conf)
     kw = {"frames": 40, "amps": (0.3,), "piston_amps": (0.5,)} if args.quick else {}
     res = run_lantern(args.conf, lengths=tuple(args.lengths), **kw)
-    path = write_result(conf, "lantern", res)
-    plot(res, out_dir(conf, "lantern") / "lantern.png")
-    print(f"numbers in {path}, figure in {path.parent / 'lantern.png'}")
+    publish(config.load(args.conf), "lantern", res, plot)
     return 0
 
 

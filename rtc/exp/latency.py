@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 import streams
-from rtc.exp.common import ExperimentError, exposure_samples, out_dir, save_figure
+from rtc.exp.common import ExperimentError, cli_parser, exposure_samples, out_dir, save_figure
 from rtc.exp.latency_figure import figure, report
 from rtc.ops.record import record
 from rtc.runtime.proc import dm_channel, dm_output, stream_name
@@ -420,12 +420,9 @@ def load(conf) -> dict | None:
 
 def main(argv=None) -> int:
     """``rtc exp latency --conf FILE [--pokes N] [--amplitude RAD] [--noll K] [--seed S] [--json]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp latency", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=None, help="loop conf (default conf/plwfs.yaml)")
+    ap = cli_parser("latency", __doc__)
     ap.add_argument("--pokes", type=int, default=100, help="trials (default 100)")
     ap.add_argument("--amplitude", type=float, default=0.3, help="poke amplitude, rad RMS (default 0.3)")
     ap.add_argument("--noll", type=int, default=None, help="Zernike of the poke (default: the best sensed of 2..6)")

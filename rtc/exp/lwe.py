@@ -28,11 +28,11 @@ from rtc.exp.common import (
     Loop,
     add_calib_option,
     calibration_fields,
+    cli_parser,
     expected_fraction,
     load_calibration,
-    out_dir,
+    publish,
     save_figure,
-    write_result,
     zero_channel,
 )
 from rtc.exp.static import OFF_LINE, scan_point
@@ -167,13 +167,9 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp lwe --conf conf/lwe.yaml [--quick] [--threshold 0.1] [--calib ...]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp lwe", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default="conf/lwe.yaml")
-    ap.add_argument("--quick", action="store_true", help="segment 1 only, 4 small amplitudes (tests)")
+    ap = cli_parser("lwe", __doc__, quick="segment 1 only, 4 small amplitudes (tests)", conf="conf/lwe.yaml")
     ap.add_argument("--threshold", type=float, default=0.1, help="s/s_max above which a DOF counts as sensed")
     add_calib_option(ap)
     args = ap.parse_args(argv)
@@ -183,13 +179,10 @@ def main(argv=None) -> int:
                       samples=10, sample_s=0.5, calib=args.calib)
     else:
         res = run_lwe(conf, threshold=args.threshold, calib=args.calib)
-    path = write_result(conf, "lwe", res)
-    plot(res, out_dir(conf, "lwe") / "lwe.png")
-    print(f"lwe: {res['dof_sensed']} of 11 DOF sensed (s/s_max >= {res['threshold']}; model {res['dof_sensed_model']})")
-    for seg, m in res["per_segment"].items():
-        print(f"  segment {seg} piston: fraction {m['fraction']:.3f} (under-correction {100 * m['under_correction']:.1f}%), "
-              f"stable over the scan: {m['all_stable']}")
-    print(f"numbers in {path}, figure in {path.parent / 'lwe.png'}")
+    publish(conf, "lwe", res, plot, [
+        f"lwe: {res['dof_sensed']} of 11 DOF sensed (s/s_max >= {res['threshold']}; model {res['dof_sensed_model']})",
+        *(f"  segment {seg} piston: fraction {m['fraction']:.3f} (under-correction {100 * m['under_correction']:.1f}%), "
+          f"stable over the scan: {m['all_stable']}" for seg, m in res["per_segment"].items())])
     return 0
 
 

@@ -34,10 +34,10 @@ from rtc.exp.common import (
     Loop,
     add_calib_option,
     calibration_fields,
+    cli_parser,
     load_calibration,
-    out_dir,
+    publish,
     save_figure,
-    write_result,
     zero_channel,
 )
 
@@ -290,13 +290,9 @@ def plot(res: dict, path) -> None:
 
 def main(argv=None) -> int:
     """``rtc exp stability --conf conf/stability.yaml [--quick] [--days 0,1,3,7] [--calib ...]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp stability", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default="conf/stability.yaml")
-    ap.add_argument("--quick", action="store_true", help="7 days only, 2 probe cycles (tests)")
+    ap = cli_parser("stability", __doc__, quick="7 days only, 2 probe cycles (tests)", conf="conf/stability.yaml")
     ap.add_argument("--days", default="0,1,3,7", help="simulated drift times, days, comma separated")
     add_calib_option(ap)
     args = ap.parse_args(argv)
@@ -305,11 +301,8 @@ def main(argv=None) -> int:
         res = run_stability(conf, days=(7.0,), cycles=2, calib=args.calib)
     else:
         res = run_stability(conf, days=tuple(float(x) for x in args.days.split(",")), calib=args.calib)
-    path = write_result(conf, "stability", res)
-    plot(res, out_dir(conf, "stability") / "stability.png")
-    for r in res["rows"]:
-        print(f"  {r['days']:g} days: err selfRM {r['err_measured']:.3f}, model {r['err_model']:.3f}")
-    print(f"numbers in {path}, figure in {path.parent / 'stability.png'}")
+    publish(conf, "stability", res, plot,
+            [f"  {r['days']:g} days: err selfRM {r['err_measured']:.3f}, model {r['err_model']:.3f}" for r in res["rows"]])
     return 0
 
 

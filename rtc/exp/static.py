@@ -32,12 +32,12 @@ from rtc.exp.common import (
     Loop,
     add_calib_option,
     calibration_fields,
+    cli_parser,
     expected_fraction,
     load_calibration,
-    out_dir,
     project,
+    publish,
     save_figure,
-    write_result,
     zero_channel,
 )
 
@@ -318,14 +318,10 @@ def summary(res: dict) -> str:
 
 def main(argv=None) -> int:
     """``rtc exp static --conf FILE [--quick] [--calib ...] [--reconstructor linear|nonlinear|both]``."""
-    import argparse
-
     from rtc import config
 
-    ap = argparse.ArgumentParser(prog="rtc exp static", description=__doc__.splitlines()[0])
-    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
-    ap.add_argument("--quick", action="store_true", help="tilt only, 4 small amplitudes (and +1.6 rad when the "
-                    "nonlinear reconstructor is scanned), short samples (tests)")
+    ap = cli_parser("static", __doc__, quick="tilt only, 4 small amplitudes (and +1.6 rad when the nonlinear "
+                    "reconstructor is scanned), short samples (tests)")
     ap.add_argument("--reconstructor", choices=(*RECONSTRUCTORS, "both"), default="linear",
                     help="mvm's reconstructor for the scan; both: one scan with each, on the same loop")
     ap.add_argument("--modes", type=int, nargs="+", default=None, help="Noll indices (default 2 3 4 5 6)")
@@ -344,12 +340,8 @@ def main(argv=None) -> int:
         runs[name] = run_static(conf, calib=calib, reconstructor=name, **kw)
         calib = CALIB_DEFAULT if calib == "measured" else calib  # measured once, then the stored one
     tag = "static" if names == ["linear"] else "static_" + "_".join(names)
-    folder = out_dir(conf, tag)
-    path = write_result(conf, tag, runs[names[0]] if len(names) == 1 else {"runs": runs})
-    plot_runs(runs, folder / "static.png")
-    for res in runs.values():
-        print(summary(res))
-    print(f"numbers in {path}, figure in {folder / 'static.png'}")
+    publish(conf, tag, runs[names[0]] if len(names) == 1 else {"runs": runs}, lambda _, path: plot_runs(runs, path),
+            [summary(res) for res in runs.values()], figure="static.png")
     return 0
 
 
