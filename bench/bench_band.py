@@ -32,7 +32,7 @@ from rtc.optics.bandkernel import BandCamera  # noqa: E402
 
 
 def _dispersed(conf_path, nbands: int):
-    raw = yaml.safe_load(Path(conf_path or config.DEFAULT_CONF).read_text())
+    raw = config.raw(conf_path)
     det = raw["optics"]["detector"]
     det.update(spectral_channels=nbands, spot_pitch_px=3.0 * nbands + 3, shape=[80, 100])
     return config.loads(yaml.safe_dump(raw))

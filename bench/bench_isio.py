@@ -259,7 +259,7 @@ def _private_conf(src: Path, tmp: Path, name: str, port: int):
     import yaml
 
     from rtc import config
-    data = yaml.safe_load(src.read_text())
+    data = config.raw(src)
     used = {f[2:4] for f in os.listdir("/dev/shm") if f.startswith("dm") and f[2:4].isdigit()}
     data["loop"].update(name=name, dm_index=next(i for i in range(60, 100) if f"{i:02d}" not in used),
                         run_dir=str(tmp / name), calib_dir=str(tmp / name / "calib"),

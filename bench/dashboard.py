@@ -57,7 +57,7 @@ __all__ = ["run", "main"]
 
 def _variant(conf: config.Section, tag: str, streams_conf: list, views: list, port: int) -> config.Section:
     """The loop's conf with other gateway streams and views (same loop, DM, ports, folders)."""
-    data = yaml.safe_load(Path(conf.path).read_text())
+    data = config.raw(conf.path)
     data["zenoh"]["streams"] = streams_conf
     data.setdefault("dashboard", {}).update(views=views, listen=f"127.0.0.1:{port}")
     path = Path(conf.path).with_name(f"{conf.loop.name}{tag}.yaml")

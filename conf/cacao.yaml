@@ -8,92 +8,23 @@
 # camsim, a DM driver, shmimview), dm00disp00..07 (any CACAO writer -> dmcomb). The project's (/dev/shm):
 # cacao_wfsdark, cacao_wfsref, cacao_wfssig, cacao_cmat, cacao_modeval, cacao_modecmd, cacao_dmmodes,
 # cacao_psfim, dm00disp (dmcomb -> psfcam, logger), dm00disp00..07 (ctrl 01, scans 02, disturb 03, probes 04).
+# Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):
+# a missing, unknown, mistyped or out-of-range value stops the load with one line naming it.
+# `base:` the conf this one is: its keys are the base's, with the ones below on top (a mapping key by key,
+# anything else, a list too, replaced whole).
+base: plwfs.yaml
+
 loop:
   name: cacao                 # loop name: prefix of every stream ({name}_wfsim, ...) and zenoh key (rtc/{name}/...)
-  dm_index: 0                   # DM number NN in the dm{NN}disp streams
-  rate_hz: 1000.0               # camera frame rate, Hz (camsim is the clock)
-  readout_latency_frames: 2.2   # frames between the DM sample and the frame's release; with the mean
-                                # half-frame wait of a poke for the next sample, the loop latency is ~2.7 ms
-  seed: 20240601                # master seed (lantern unitary, photon/read noise, disturbances)
-  rt_priority: 20               # SCHED_FIFO priority (1-99) of the real-time processes; 0 = ordinary
-                                # time-sharing. Needs root or CAP_SYS_NICE; without it the process warns and runs
-                                # time-shared
-  camsim_cpus: []               # CPUs camsim (the clock) is pinned to; [] = any (e.g. [0] on a 2-CPU machine)
-  chain_cpus: []                # CPUs of the other RT processes; [] = any (e.g. [1]; docs/performance.md measures it)
   run_dir: run/cacao            # pid files, logs, recordings; relative paths are from the repo root
   calib_dir: run/cacao/calib    # calibration products (FITS)
-  cache_dir: cache              # optical-model cache, keyed by the hash of the optics section
 
 optics:
-  wavelength_um: 1.55           # um, centre of the 1550 +- 50 nm filter
-  pupil_samples: 128            # pupil samples across the diameter (see docs/model.md for why)
-  pupil_diameter_m: 7.95        # m, Subaru/SCExAO pupil diameter
-  dm:
-    actuators: 50               # actuators across (50x50 grid)
-    actuators_across_pupil: 45  # actuators across the pupil diameter
-    coupling: 0.15              # influence-function value at the neighbouring actuator (Gaussian)
-    stroke_um: 1.0              # um, largest |surface| any actuator may be sent (the DM's safe stroke)
-  lantern:
-    ports: 19                   # single-mode outputs; the entrance admits exactly this many LP modes
-    core_na: 0.14               # numerical aperture of the few-mode entrance (step index)
-    f_number: 5.0               # focal ratio of the injection into the lantern
-    offset_lambda_over_d: [0.0, 0.0]  # lantern position in the focal plane, lambda/D (x, y)
-    transfer: haar              # "haar": Haar-random 19x19 unitary from the seed, or a path to a .npy file
-    drift_per_day: 0.05         # rad/day: Frobenius norm of the Hermitian generator of the lantern's
-                                # slow drift, U(t) = U0 expm(i r t H) (rtc/optics/drift.py; camsim param drift_days)
   detector:
-    shape: [40, 40]             # pixels (rows, cols) of the WFS camera window
-    spot_pitch_px: 7.0          # px between neighbouring output spots (hexagonal grid)
-    spot_sigma_px: 0.8          # px, Gaussian sigma of each output spot
-    flux_photons: 2.0e+5        # photons per frame, all ports together, flat wavefront, source on
-    read_noise_e: 0.6           # e- RMS per pixel per frame
-    dark_e: 20.0                # e- per pixel per frame (dark current + bias)
-    noise: true                 # false: noiseless frames (tests, model checks)
     dtype: uint16               # float32 or uint16 (ADU = e-, clipped at 65535): CACAO cameras are uint16
-
-control:
-  basis: zernike                # zernike | lwe | hadamard: the modal basis the loop controls
-  nmodes: 5                     # modes of the basis (Noll 2.. for zernike)
-  svd_modes: 0                  # 0: Tikhonov pseudo-inverse of all modes; N > 0: keep N SVD control modes
-  regularisation: 0.1           # Tikhonov regularisation, relative to the largest singular value
-  gain: 0.2                     # leaky-integrator gain
-  leak: 0.99                    # leaky-integrator leak (1 = pure integrator)
-  divergence_rad: 3.0           # rad RMS of modal command above which the watchdog opens the loop
-
-calibration:
-  amplitude_rad: 0.05           # rad RMS of each push-pull probe
-  cycles: 3                     # push-pull cycles per mode
-  settle_frames: 5              # frames dropped after each probe change (> loop latency)
-  average_frames: 10            # frames averaged per push or pull
-  dark_frames: 500              # frames averaged for the dark
-  ref_frames: 500               # frames averaged for the reference
-
-disturb:                        # processes.disturb: writes dm{NN}disp03, one step per camera frame
-  basis: zernike                # zernike (Noll 2..) | lwe | hadamard
-  nmodes: 20                    # modes of the basis it can drive (length of its amplitude/static params)
-  modes: 7                      # the first N of them get amplitude_rad at start (the paper: 7 Zernikes)
-  tc_frames: 1000.0             # frames, AR(1) decorrelation time t_c (the paper: 1000 frames = 1 s)
-  amplitude_rad: 0.05           # rad RMS per driven mode (the paper: 0.05)
-  enabled: true                 # start writing at once (false: the channel stays flat until the param `on` is set)
-
-logger:                         # processes.logger: full-rate recordings under {run_dir}/rec/
-  streams: [wfssig, modeval, modecmd]  # short names ({loop}_NAME) or full names (dm00disp)
-  seconds: 10.0                 # s per recording (0: use frames)
-  frames: 0                     # frames of the first stream per recording (0: use seconds)
-  history: 500                  # frames kept in each logged stream's history ring (lossless recording; 0: none)
-
-psfcam:
-  rate_hz: 50.0                 # Hz, focal-plane monitoring camera rate
-  shape: [64, 64]               # pixels
-  pixels_per_lambda_over_d: 4.0 # sampling of the PSF image
 
 zenoh:
   listen: tcp/127.0.0.1:7461    # where the gateway's peer session listens
-  connect: []                   # endpoints to connect to (a router, for remote clients)
-  telemetry_hz: 10.0            # Hz, status publication rate
-  streams:                      # streams the gateway republishes on rtc/{loop}/stream/{name}
-    - {name: modeval, mode: batch, batch: 100, history: 2000}  # every frame, 100 a message; history: frames kept in the stream for the gateway (2 s at 1 kHz)
-    - {name: wfssig, mode: decimate, every: 50}  # one frame in 50
 
 camera:                         # the loop's camera input (rtc/edges.py)
   source: isio                  # wfsproc reads the ImageStreamIO stream camera.stream

@@ -29,7 +29,7 @@ import yaml
 from rtc.errors import ConfigError, short_repr
 
 __all__ = ["load", "loads", "section_hash", "controlled_modes", "wfs_signals", "Section", "DEFAULT_CONF",
-           "PROJECT_ROOT", "parse_endpoint", "is_loopback"]
+           "PROJECT_ROOT", "parse_endpoint", "is_loopback", "raw"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONF = PROJECT_ROOT / "conf" / "plwfs.yaml"
@@ -307,15 +307,22 @@ def _plain(v: Any) -> Any:
 
 
 class _Where:
-    """Line numbers of keys, read from the YAML node tree, for error messages."""
+    """Where each key was written (file and line, read from the YAML node trees), for error messages.
 
-    def __init__(self, source: str, node: yaml.Node | None):
-        self.source = source
-        self.lines: dict[str, int] = {}
+    With a base (`load`), the layers are given base first: a key set again on top is where the top
+    file sets it."""
+
+    def __init__(self, source: str, node: yaml.Node | None = None):
+        self.source = source  # the conf asked for: named when a key has no line (a missing key)
+        self.at: dict[str, tuple[str, int]] = {}
         if node is not None:
-            self._walk(node, "")
+            self.add(source, node)
 
-    def _walk(self, node: yaml.Node, prefix: str) -> None:
+    def add(self, source: str, node: yaml.Node) -> None:
+        """Record the keys of one file's node tree (refusing a key written twice in it)."""
+        self._walk(source, node, "")
+
+    def _walk(self, source: str, node: yaml.Node, prefix: str) -> None:
         if isinstance(node, yaml.MappingNode):
             here: dict[str, int] = {}
             for knode, vnode in node.value:
@@ -324,20 +331,18 @@ class _Where:
                 dotted = f"{prefix}{knode.value}"
                 line = knode.start_mark.line + 1
                 if dotted in here:  # YAML would silently keep the last one
-                    raise ConfigError(f"{self.source}, line {line}: duplicate key '{dotted}' (first at line "
+                    raise ConfigError(f"{source}, line {line}: duplicate key '{dotted}' (first at line "
                                       f"{here[dotted]}); each key may appear once")
                 here[dotted] = line
-                self.lines[dotted] = line
-                self._walk(vnode, dotted + ".")
+                self.at[dotted] = (source, line)
+                self._walk(source, vnode, dotted + ".")
         elif isinstance(node, yaml.SequenceNode):
             for i, item in enumerate(node.value):
-                self._walk(item, f"{prefix.rstrip('.')}[{i}].")
+                self._walk(source, item, f"{prefix.rstrip('.')}[{i}].")
 
     def error(self, dotted: str, message: str) -> ConfigError:
-        line = self.lines.get(dotted) or self.lines.get(dotted.rsplit(".", 1)[0])
-        at = f"{self.source}, line {line}" if line else self.source
-        return ConfigError(f"{at}: {message}")
-
+        got = self.at.get(dotted) or self.at.get(dotted.rsplit(".", 1)[0])
+        return ConfigError(f"{got[0]}, line {got[1]}: {message}" if got else f"{self.source}: {message}")
 
 
 def _check_number(key: Key, dotted: str, value: Any, where: _Where, kind: str) -> float | int:
@@ -630,17 +635,11 @@ def _long_number_line(node: Any) -> int | None:
     return None
 
 
-def loads(text: str, source: str = "<string>") -> Section:
-    """Validate YAML text against the schema and return the conf tree.
-
-    Raises
-    ------
-    ConfigError
-        One line naming the source, line, key, value and what is allowed.
-    """
+def _parse(text: str, source: str) -> tuple[yaml.Node | None, Any]:
+    """The YAML node tree (for line numbers) and data of one file."""
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        return node, yaml.safe_load(text)
     except ValueError as exc:  # an integer of more than 4300 digits: Python's int() refuses to parse it
         line = _long_number_line(node)
         raise ConfigError(f"{source}{f', line {line}' if line else ''}: a number is too long ({exc})") from None
@@ -649,16 +648,87 @@ def loads(text: str, source: str = "<string>") -> Section:
         at = f", line {mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"{source}{at}: not valid YAML ({problem})") from None
+
+
+def _read(p: Path) -> str:
+    try:
+        return p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such conf file") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read conf file ({exc.strerror})") from None
+
+
+def _shown(p: Path) -> str:
+    """A conf file's path as messages give it: from the project root when it is inside."""
+    try:
+        return str(p.relative_to(PROJECT_ROOT))
+    except ValueError:
+        return str(p)
+
+
+def _layers(text: str, source: str, folder: Path, chain: tuple[Path, ...] = ()) -> list[tuple[str, Any, Any]]:
+    """(source, node, data) of a conf and of its bases, the deepest base first.
+
+    A conf naming ``base: FILE`` (relative to its own folder) is that file with this one's keys on
+    top (`_merged`)."""
+    node, data = _parse(text, source)
+    if not isinstance(data, dict) or "base" not in data:
+        return [(source, node, data)]
     where = _Where(source, node)
-    if data is None:
+    base = data.pop("base")
+    if not isinstance(base, str) or not base.strip():
+        raise where.error("base", f"base must name another conf file (relative to {folder}), got {base!r}")
+    path = (folder / base).resolve()
+    if path in chain:
+        cycle = " -> ".join(_shown(p) for p in (*chain, path))
+        raise where.error("base", f"base {base}: the bases go round in a circle ({cycle})")
+    if not path.is_file():
+        raise where.error("base", f"base {base}: no such conf file ({path})")
+    return [*_layers(_read(path), _shown(path), path.parent, (*chain, path)), (source, node, data)]
+
+
+def _merged(under: Any, over: Any) -> Any:
+    """``over`` on top of ``under``: mappings key by key (recursively); anything else (a number, a
+    string, a list) replaces what was under."""
+    if not (isinstance(under, dict) and isinstance(over, dict)):
+        return over
+    out = dict(under)
+    for k, v in over.items():
+        out[k] = _merged(under[k], v) if k in under else v
+    return out
+
+
+def _from_layers(layers: list[tuple[str, Any, Any]]) -> Section:
+    source = layers[-1][0]
+    if layers[-1][2] is None:
         raise ConfigError(f"{source}: empty conf; expected the sections {', '.join(SCHEMA)}")
+    where = _Where(source)
+    data: Any = {}
+    for src, node, d in layers:
+        if node is not None:
+            where.add(src, node)
+        data = _merged(data, d)
     conf = _build(SCHEMA, data, "", where, PROJECT_ROOT)
     _cross_checks(conf, where)
     return conf
 
 
+def loads(text: str, source: str = "<string>", folder: Path | None = None) -> Section:
+    """Validate YAML text against the schema and return the conf tree (a ``base:`` is read
+    relative to `folder`, default the project's conf folder).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the source, line, key, value and what is allowed.
+    """
+    return _from_layers(_layers(text, source, folder or DEFAULT_CONF.parent))
+
+
 def load(path: str | Path | None = None) -> Section:
-    """Load and validate a loop conf file (default `conf/plwfs.yaml`).
+    """Load and validate a loop conf file (default `conf/plwfs.yaml`), on top of its base if it
+    names one (``base: plwfs.yaml``, relative to its own folder).
 
     Parameters
     ----------
@@ -666,15 +736,19 @@ def load(path: str | Path | None = None) -> Section:
         The YAML file. Relative paths inside it are resolved against the project root.
     """
     p = Path(path) if path is not None else DEFAULT_CONF
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such conf file") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read conf file ({exc.strerror})") from None
-    conf = loads(text, str(p))
+    conf = _from_layers(_layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)))
     object.__getattribute__(conf, "_d")["path"] = p.resolve()
     return conf
+
+
+def raw(path: str | Path | None = None) -> dict:
+    """A conf file's plain data with its bases merged in (no ``base`` key), not validated: what a
+    tool edits to write a conf of its own (`yaml.safe_dump`) that `load` then checks."""
+    p = Path(path) if path is not None else DEFAULT_CONF
+    data: Any = {}
+    for _, _, d in _layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)):
+        data = _merged(data, d)
+    return data
 
 
 def section_hash(conf: Section, *sections: str) -> str:

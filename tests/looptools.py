@@ -98,7 +98,7 @@ def make_conf(tmp: Path, name: str | None = None, overrides: dict | None = None,
     """
     n = next(_counter)
     name = name or f"t{os.getpid() % 10000}x{n}"
-    data = yaml.safe_load(Path(base or config.DEFAULT_CONF).read_text())
+    data = config.raw(base)  # a shipped conf with its base merged in
     data["loop"]["name"] = name
     data["loop"]["dm_index"] = _free_dm_index(os.getpid() + n)
     data["loop"]["run_dir"] = str(tmp / name)

@@ -10,11 +10,10 @@ import time
 
 import numpy as np
 import pytest
-import yaml
 from looptools import make_conf
 
 import streams
-from rtc import cli
+from rtc import cli, config
 from rtc.calib import products
 from rtc.calib.products import Calibration, load_into_loop, read_products, write_products
 from rtc.config import PROJECT_ROOT, controlled_modes
@@ -24,7 +23,7 @@ from rtc.runtime.proc import stream_name
 
 def _shipped_control(name: str) -> dict:
     """The control section of a shipped conf (conf/NAME.yaml) as make_conf overrides."""
-    data = yaml.safe_load((PROJECT_ROOT / "conf" / f"{name}.yaml").read_text())
+    data = config.raw(PROJECT_ROOT / "conf" / f"{name}.yaml")  # its base merged in
     return {f"control.{k}": v for k, v in data["control"].items()}
 
 

@@ -188,3 +188,72 @@ def test_a_number_too_long_for_python_to_parse_is_a_conf_error_with_its_line():
     line = next(i for i, l in enumerate(text.splitlines(), 1) if l.startswith("  gain: 1000"))
     with pytest.raises(ConfigError, match=rf"x\.yaml, line {line}: a number is too long"):
         config.loads(text, "x.yaml")
+
+
+# ---- base: a conf that is another with some keys changed ----
+
+SHIPPED = sorted(p.name for p in (config.PROJECT_ROOT / "conf").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_conf_loads_and_raw_is_what_it_loads(name):
+    path = config.PROJECT_ROOT / "conf" / name
+    c = config.load(path)
+    data = config.raw(path)
+    assert "base" not in data
+    assert config.loads(yaml.safe_dump(data), name).to_dict() == {k: v for k, v in c.to_dict().items() if k != "path"}
+
+
+def test_a_conf_on_a_base_is_the_base_with_its_keys_on_top():
+    lwe, base = config.load(config.PROJECT_ROOT / "conf" / "lwe.yaml"), config.load()
+    assert (lwe.control.basis, lwe.control.nmodes) == ("lwe", 12)
+    assert lwe.loop.calib_dir == config.PROJECT_ROOT / "run" / "pl0" / "calib-lwe"
+    # a mapping merges key by key: the rest of each section is the base's
+    assert lwe.control.gain == base.control.gain and lwe.loop.name == base.loop.name
+    strip = lambda c: {k: v for k, v in c.to_dict().items() if k not in ("path", "control", "loop")}  # noqa: E731
+    assert strip(lwe) == strip(base)
+    # a chain: cacao-hw is cacao (ImageStreamIO edges) without camsim
+    hw = config.load(config.PROJECT_ROOT / "conf" / "cacao-hw.yaml")
+    assert (hw.loop.name, hw.camera.simulate, hw.camera.source, hw.optics.detector.dtype) == ("cacaohw", False, "isio", "uint16")
+
+
+def test_a_list_on_top_replaces_the_bases_list_whole(tmp_path):
+    (tmp_path / "base.yaml").write_text(DEFAULT)
+    top = tmp_path / "top.yaml"
+    top.write_text("base: base.yaml\nzenoh:\n  streams:\n    - {name: wfssig, mode: decimate, every: 10}\n")
+    c = config.load(top)
+    assert [(s.name, s.every) for s in c.zenoh.streams] == [("wfssig", 10)]
+    assert c.zenoh.listen == config.load().zenoh.listen  # the rest of the section is the base's
+
+
+def test_a_bad_value_is_named_in_the_file_and_line_that_set_it(tmp_path):
+    (tmp_path / "base.yaml").write_text(DEFAULT.replace("  leak: 0.99", "  leak: 1.5"))
+    top = tmp_path / "top.yaml"
+    top.write_text("# a comment\nbase: base.yaml\ncontrol:\n  gain: 0.3\n")
+    leak_line = next(i for i, ln in enumerate(DEFAULT.splitlines(), 1) if ln.startswith("  leak:"))
+    with pytest.raises(ConfigError, match=rf"base\.yaml, line {leak_line}: .*control\.leak"):
+        config.load(top)
+    (tmp_path / "base.yaml").write_text(DEFAULT)
+    top.write_text("# a comment\nbase: base.yaml\ncontrol:\n  gain: -3\n  lek: 0.9\n")
+    with pytest.raises(ConfigError, match=r"top\.yaml, line 5: unknown key 'control\.lek'"):
+        config.load(top)
+    top.write_text("base: base.yaml\ncontrol:\n  gain: -3\n")
+    with pytest.raises(ConfigError, match=r"top\.yaml, line 3: .*control\.gain"):
+        config.load(top)
+
+
+@pytest.mark.parametrize("base,message", [
+    ("nothere.yaml", r"line 1: base nothere\.yaml: no such conf file"),
+    ("", r"line 1: base must name another conf file"),
+    ("[a.yaml]", r"line 1: base must name another conf file"),
+    ("a.yaml", r"b\.yaml, line 1: base a\.yaml: the bases go round in a circle "
+               r"\(.*top\.yaml -> .*a\.yaml -> .*b\.yaml -> .*a\.yaml\)"),
+    ("top.yaml", r"top\.yaml, line 1: base top\.yaml: the bases go round in a circle \(.*top\.yaml -> .*top\.yaml\)"),
+])
+def test_a_bad_base_is_refused_naming_it(tmp_path, base, message):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    top = tmp_path / "top.yaml"
+    top.write_text(f"base: {base}\n")
+    with pytest.raises(ConfigError, match=message):
+        config.load(top)

@@ -15,7 +15,7 @@ CPUS = sorted(os.sched_getaffinity(0))
 
 def _conf_file(tmp_path, **loop):
     conf = make_conf(tmp_path)
-    data = yaml.safe_load(open(conf.path))
+    data = config.raw(conf.path)
     data["loop"].update(loop)
     path = tmp_path / "cpus.yaml"
     path.write_text(yaml.safe_dump(data))

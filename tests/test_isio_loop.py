@@ -28,7 +28,7 @@ pytestmark = [pytest.mark.multiproc, pytest.mark.slow]
 def isio_conf(tmp: Path, camera: dict, dm: bool = True) -> config.Section:
     """A private loop conf (tests/looptools.make_conf) with ImageStreamIO edges."""
     c = make_conf(Path(tmp))
-    data = yaml.safe_load(Path(c.path).read_text())
+    data = config.raw(c.path)
     data["camera"] = camera
     data["dm"] = {"isio": dm}
     Path(c.path).write_text(yaml.safe_dump(data, sort_keys=False))

@@ -123,7 +123,7 @@ def test_a_loop_runs_on_a_replayed_cube(tmp_path):
     np.save(tmp_path / "cube.npy", f)
     np.save(tmp_path / "cube_stamps.npy", _stamps(50, cnt0=7000))
     c = make_conf(tmp_path)
-    data = yaml.safe_load(Path(c.path).read_text())
+    data = config.raw(c.path)
     data["camera"] = {"source": "replay", "replay": str(tmp_path / "cube.npy"), "replay_loop": True}
     Path(c.path).write_text(yaml.safe_dump(data, sort_keys=False))
     conf = config.load(c.path)

@@ -159,7 +159,7 @@ def derived_conf(conf_path: Any, **optics: Any):
     from rtc import config
 
     path = Path(conf_path) if conf_path is not None else config.DEFAULT_CONF
-    raw = yaml.safe_load(path.read_text())
+    raw = config.raw(path)
     for key, value in optics.items():
         node = raw["optics"]
         *parents, last = key.split(".")
