@@ -1,6 +1,7 @@
 # plwfs-rtc: the Lin et al. (Subaru/SCExAO) photonic-lantern WFS bench.
 # Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):
 # a missing, unknown, mistyped or out-of-range value stops the load with one line naming it.
+# The other confs here build on this one (`base: plwfs.yaml`): a value changed here changes theirs too.
 
 loop:
   name: pl0                     # loop name: prefix of every stream ({name}_wfsim, ...) and zenoh key (rtc/{name}/...)

@@ -4,7 +4,11 @@ The schema below is the one declaration of every conf key: type, limits, unit an
 `load` checks a file against it completely before anything starts, and a bad file stops with a
 single line naming the file, the line, the key, the value and what is allowed::
 
-    conf/plwfs.yaml, line 14: control.gain = 7.0 is out of range; allowed 0 <= gain <= 2
+    conf/plwfs.yaml, line 54: control.gain = 7.0 is out of range; allowed 0 <= gain <= 2
+
+A conf may be another with some keys changed: ``base: plwfs.yaml`` (relative to its own folder)
+takes that file's keys and puts this one's on top, a mapping key by key and anything else (a
+number, a string, a list) whole. An error names the file and line that set the key.
 
 The result is a tree of frozen `Section` objects with attribute access that mirrors the YAML
 (``conf.optics.dm.actuators``), plus ``conf.path`` (the file) and ``conf.root`` (the folder that
@@ -173,7 +177,7 @@ SCHEMA: dict[str, Any] = {
                        doc="frames kept in each logged stream's history ring: recordings lose no frame "
                            "unless the recorder falls this far behind (0: no ring)"),
     },
-    "aores": {  # first-stage AO residuals (rtc.atmo, processes.aores); every key has a default (conf/aores.yaml)
+    "aores": {  # first-stage AO residuals (rtc.atmo, processes.aores); every key has a default
         "r0_m": Key("float", 0.01, 10.0, default=0.2, doc="Fried parameter at 500 nm, m"),
         "L0_m": Key("float", 0.1, 1e4, default=10.0, doc="outer scale, m"),
         "heights_m": Key("list[float]", 0.0, 1e5, default=(500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0),
@@ -314,12 +318,15 @@ class _Where:
 
     def __init__(self, source: str, node: yaml.Node | None = None):
         self.source = source  # the conf asked for: named when a key has no line (a missing key)
-        self.at: dict[str, tuple[str, int]] = {}
+        self.at: dict[str, tuple[str, int, int]] = {}  # dotted key -> (file, line, layer: 0 the deepest base)
+        self.layer = -1
         if node is not None:
             self.add(source, node)
 
     def add(self, source: str, node: yaml.Node) -> None:
-        """Record the keys of one file's node tree (refusing a key written twice in it)."""
+        """Record the keys of one file's node tree, a layer above the last (refusing a key written
+        twice in it)."""
+        self.layer += 1
         self._walk(source, node, "")
 
     def _walk(self, source: str, node: yaml.Node, prefix: str) -> None:
@@ -334,14 +341,21 @@ class _Where:
                     raise ConfigError(f"{source}, line {line}: duplicate key '{dotted}' (first at line "
                                       f"{here[dotted]}); each key may appear once")
                 here[dotted] = line
-                self.at[dotted] = (source, line)
+                self.at[dotted] = (source, line, self.layer)
                 self._walk(source, vnode, dotted + ".")
         elif isinstance(node, yaml.SequenceNode):
             for i, item in enumerate(node.value):
                 self._walk(source, item, f"{prefix.rstrip('.')}[{i}].")
 
-    def error(self, dotted: str, message: str) -> ConfigError:
-        got = self.at.get(dotted) or self.at.get(dotted.rsplit(".", 1)[0])
+    def _find(self, dotted: str) -> tuple[str, int, int] | None:
+        item = re.sub(r"(\[\d+\])+$", "", dotted)  # an item of a list: where the list was written
+        return self.at.get(dotted) or self.at.get(item) or self.at.get(item.rsplit(".", 1)[0])
+
+    def error(self, dotted: str, message: str, *also: str) -> ConfigError:
+        """The error at `dotted`, or, of `dotted` and the keys `also` that the message is about
+        too, at the one the topmost file set (the one the user changed last)."""
+        found = [w for w in map(self._find, (dotted, *also)) if w]
+        got = max(found, key=lambda w: w[2]) if found else None  # max keeps the first of equals
         return ConfigError(f"{got[0]}, line {got[1]}: {message}" if got else f"{self.source}: {message}")
 
 
@@ -565,26 +579,29 @@ def _cross_checks(conf: Section, where: _Where) -> None:
                                              f"on this machine; its CPUs are {_ranges(here)}")
     c = conf.control
     if c.svd_modes > c.nmodes:
-        raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}")
+        raise where.error("control.svd_modes", f"control.svd_modes = {c.svd_modes} exceeds control.nmodes = {c.nmodes}",
+                          "control.nmodes")
     if c.basis == "lwe" and c.nmodes > 12:
-        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} but the lwe basis has 12 modes")
+        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} but the lwe basis has 12 modes", "control.basis")
     d = conf.disturb
     if d.modes > d.nmodes:
-        raise where.error("disturb.modes", f"disturb.modes = {d.modes} exceeds disturb.nmodes = {d.nmodes}")
+        raise where.error("disturb.modes", f"disturb.modes = {d.modes} exceeds disturb.nmodes = {d.nmodes}", "disturb.nmodes")
     if d.basis == "lwe" and d.nmodes > 12:
-        raise where.error("disturb.nmodes", f"disturb.nmodes = {d.nmodes} but the lwe basis has 12 modes")
+        raise where.error("disturb.nmodes", f"disturb.nmodes = {d.nmodes} but the lwe basis has 12 modes", "disturb.basis")
     lg = conf.logger
     if not lg.streams:
         raise where.error("logger.streams", "logger.streams is empty; name at least one stream (e.g. [wfssig])")
     if lg.seconds == 0 and lg.frames == 0:
-        raise where.error("logger.seconds", "logger.seconds and logger.frames are both 0; set one of them")
+        raise where.error("logger.seconds", "logger.seconds and logger.frames are both 0; set one of them", "logger.frames")
     dm = conf.optics.dm
     if c.basis == "hadamard" and c.nmodes > dm.actuators**2:
-        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} exceeds the {dm.actuators**2} actuators")
+        raise where.error("control.nmodes", f"control.nmodes = {c.nmodes} exceeds the {dm.actuators**2} actuators",
+                          "control.basis", "optics.dm.actuators")
     if dm.actuators_across_pupil > dm.actuators:
         raise where.error(
             "optics.dm.actuators_across_pupil",
             f"optics.dm.actuators_across_pupil = {dm.actuators_across_pupil} exceeds optics.dm.actuators = {dm.actuators}",
+            "optics.dm.actuators",
         )
     _access_checks(conf.zenoh.access, where)
     if conf.optics.lantern.model == "realistic":
@@ -615,10 +632,11 @@ def _access_checks(a: Section, where: _Where) -> None:
     both = sorted(set(a.viewers) & set(a.operators))
     if both:
         raise where.error("zenoh.access.operators", f"zenoh.access: user {both[0]!r} is both a viewer and an "
-                                                    "operator; list each user under one role")
+                                                    "operator; list each user under one role", "zenoh.access.viewers")
     if a.enabled and not (a.viewers or a.operators):
         raise where.error("zenoh.access.enabled", "zenoh.access.enabled is true but no user has a role; "
-                                                  "list users under zenoh.access.viewers and operators")
+                                                  "list users under zenoh.access.viewers and operators",
+                          "zenoh.access.viewers", "zenoh.access.operators")
 
 
 def _long_number_line(node: Any) -> int | None:
@@ -679,13 +697,18 @@ def _layers(text: str, source: str, folder: Path, chain: tuple[Path, ...] = ()) 
     base = data.pop("base")
     if not isinstance(base, str) or not base.strip():
         raise where.error("base", f"base must name another conf file (relative to {folder}), got {base!r}")
+    base = base.strip()
     path = (folder / base).resolve()
     if path in chain:
         cycle = " -> ".join(_shown(p) for p in (*chain, path))
         raise where.error("base", f"base {base}: the bases go round in a circle ({cycle})")
     if not path.is_file():
-        raise where.error("base", f"base {base}: no such conf file ({path})")
-    return [*_layers(_read(path), _shown(path), path.parent, (*chain, path)), (source, node, data)]
+        raise where.error("base", f"base {base}: no such conf file ({path}); a copy of a conf that names a base "
+                                  "needs the base beside it, or an absolute base:")
+    under = _layers(_read(path), _shown(path), path.parent, (*chain, path))
+    if not isinstance(under[-1][2], dict):
+        raise where.error("base", f"base {base}: {_shown(path)} is not a conf (empty, or not a mapping of sections)")
+    return [*under, (source, node, data)]
 
 
 def _merged(under: Any, over: Any) -> Any:
@@ -741,7 +764,7 @@ def load(path: str | Path | None = None) -> Section:
     return conf
 
 
-def raw(path: str | Path | None = None) -> dict:
+def raw(path: str | Path | None = None) -> Any:
     """A conf file's plain data with its bases merged in (no ``base`` key), not validated: what a
     tool edits to write a conf of its own (`yaml.safe_dump`) that `load` then checks."""
     p = Path(path) if path is not None else DEFAULT_CONF

@@ -257,3 +257,33 @@ def test_a_bad_base_is_refused_naming_it(tmp_path, base, message):
     top.write_text(f"base: {base}\n")
     with pytest.raises(ConfigError, match=message):
         config.load(top)
+
+
+def test_a_check_across_keys_names_the_one_the_top_file_set(tmp_path):
+    (tmp_path / "base.yaml").write_text(DEFAULT)
+    top = tmp_path / "top.yaml"
+    top.write_text("base: base.yaml\ndisturb:\n  nmodes: 3\n")  # plwfs.yaml's disturb.modes = 7 is now too many
+    with pytest.raises(ConfigError, match=r"top\.yaml, line 3: disturb\.modes = 7 exceeds disturb\.nmodes = 3"):
+        config.load(top)
+    top.write_text("base: base.yaml\noptics:\n  dm:\n    actuators: 20\n")
+    with pytest.raises(ConfigError, match=r"top\.yaml, line 4: optics\.dm\.actuators_across_pupil = 45"):
+        config.load(top)
+
+
+def test_a_bad_list_item_is_named_where_its_list_was_written(tmp_path):
+    (tmp_path / "base.yaml").write_text(_with("zenoh.connect", ["tcp/127.0.0.1:x"]))
+    top = tmp_path / "top.yaml"
+    top.write_text("base: base.yaml\nzenoh:\n  telemetry_hz: 5.0\n")
+    line = next(i for i, ln in enumerate((tmp_path / "base.yaml").read_text().splitlines(), 1)
+                if ln.strip().startswith("connect:"))
+    with pytest.raises(ConfigError, match=rf"base\.yaml, line {line}: zenoh\.connect\[0\]"):
+        config.load(top)
+
+
+@pytest.mark.parametrize("text", ["", "[1, 2]\n"])
+def test_a_base_that_is_not_a_conf_is_refused_naming_it(tmp_path, text):
+    (tmp_path / "empty.yaml").write_text(text)
+    top = tmp_path / "top.yaml"
+    top.write_text("base: empty.yaml\ncontrol:\n  gain: 0.3\n")
+    with pytest.raises(ConfigError, match=r"top\.yaml, line 1: base empty\.yaml: .*empty\.yaml is not a conf"):
+        config.load(top)

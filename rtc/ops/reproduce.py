@@ -202,7 +202,7 @@ def environment(confs: dict[str, str]) -> dict:
     hashes = {}
     for key, default, _ in PLAN:
         path = confs.get(key, default)
-        hashes[path] = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+        hashes[path] = hashlib.sha256(json.dumps(config.raw(path), sort_keys=True, default=str).encode()).hexdigest()[:16]
     return {
         "commit": (_git("rev-parse", "HEAD") or "?") + (" (with uncommitted changes)" if dirty else ""),
         "branch": _git("rev-parse", "--abbrev-ref", "HEAD"),
