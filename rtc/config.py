@@ -4,7 +4,7 @@ The schema below is the one declaration of every conf key: type, limits, unit an
 `load` checks a file against it completely before anything starts, and a bad file stops with a
 single line naming the file, the line, the key, the value and what is allowed::
 
-    conf/plwfs.yaml, line 54: control.gain = 7.0 is out of range; allowed 0 <= gain <= 2
+    conf/plwfs.yaml, line 55: control.gain = 7.0 is out of range; allowed 0 <= gain <= 2
 
 A conf may be another with some keys changed: ``base: plwfs.yaml`` (relative to its own folder)
 takes that file's keys and puts this one's on top, a mapping key by key and anything else (a
@@ -32,7 +32,7 @@ import yaml
 
 from rtc.errors import ConfigError, short_repr
 
-__all__ = ["load", "loads", "section_hash", "controlled_modes", "wfs_signals", "Section", "DEFAULT_CONF",
+__all__ = ["load", "loads", "load_with_origins", "section_hash", "controlled_modes", "wfs_signals", "Section", "DEFAULT_CONF",
            "PROJECT_ROOT", "parse_endpoint", "is_loopback", "raw"]
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -722,7 +722,7 @@ def _merged(under: Any, over: Any) -> Any:
     return out
 
 
-def _from_layers(layers: list[tuple[str, Any, Any]]) -> Section:
+def _from_layers(layers: list[tuple[str, Any, Any]]) -> tuple[Section, _Where]:
     source = layers[-1][0]
     if layers[-1][2] is None:
         raise ConfigError(f"{source}: empty conf; expected the sections {', '.join(SCHEMA)}")
@@ -734,7 +734,7 @@ def _from_layers(layers: list[tuple[str, Any, Any]]) -> Section:
         data = _merged(data, d)
     conf = _build(SCHEMA, data, "", where, PROJECT_ROOT)
     _cross_checks(conf, where)
-    return conf
+    return conf, where
 
 
 def loads(text: str, source: str = "<string>", folder: Path | None = None) -> Section:
@@ -746,7 +746,7 @@ def loads(text: str, source: str = "<string>", folder: Path | None = None) -> Se
     ConfigError
         One line naming the source, line, key, value and what is allowed.
     """
-    return _from_layers(_layers(text, source, folder or DEFAULT_CONF.parent))
+    return _from_layers(_layers(text, source, folder or DEFAULT_CONF.parent))[0]
 
 
 def load(path: str | Path | None = None) -> Section:
@@ -758,10 +758,16 @@ def load(path: str | Path | None = None) -> Section:
     path : str or Path, optional
         The YAML file. Relative paths inside it are resolved against the project root.
     """
+    return load_with_origins(path)[0]
+
+
+def load_with_origins(path: str | Path | None = None) -> tuple[Section, dict[str, str]]:
+    """`load`, and where each key of the file (or of its bases) was set: dotted key -> "FILE, line N".
+    A key in none of them has its schema default (``rtc conf`` shows both)."""
     p = Path(path) if path is not None else DEFAULT_CONF
-    conf = _from_layers(_layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)))
+    conf, where = _from_layers(_layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)))
     object.__getattribute__(conf, "_d")["path"] = p.resolve()
-    return conf
+    return conf, {k: f"{src}, line {line}" for k, (src, line, _) in where.at.items()}
 
 
 def raw(path: str | Path | None = None) -> Any:

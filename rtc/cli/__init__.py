@@ -33,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "calib": "rtc.cli.calib:register",
     "exp": "rtc.cli.exp:register",
     "access": "rtc.cli.access:register",
+    "conf": "rtc.cli.conf:register",
 }
 
 
