@@ -22,6 +22,7 @@ import numpy as np
 import streams
 from rtc import config
 from rtc.errors import CalibrationError, RTCError
+from rtc.ops.smoke import leftovers
 from rtc.params import ParamBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
@@ -103,6 +104,10 @@ def run(conf, seconds: float | None, inject: str, dashboard: bool = False) -> in
 
             launch.stop(dash)
         runctl.stop(conf, quiet=True)
+    left = leftovers(conf)
+    if left:
+        console.print(f"loop {conf.loop.name} stopped, but left behind: {', '.join(left)}")
+        return 1
     console.print(f"loop {conf.loop.name} stopped; nothing left behind")
     return 0
 
