@@ -722,17 +722,28 @@ def _merged(under: Any, over: Any) -> Any:
     return out
 
 
+def _file_layers(path: str | Path | None) -> tuple[Path, list[tuple[str, Any, Any]]]:
+    """The conf file (default `conf/plwfs.yaml`) and its layers (`_layers`)."""
+    p = Path(path) if path is not None else DEFAULT_CONF
+    return p, _layers(_read(p), str(p), p.resolve().parent, (p.resolve(),))
+
+
+def _all_merged(layers: list[tuple[str, Any, Any]]) -> Any:
+    data: Any = {}
+    for _, _, d in layers:
+        data = _merged(data, d)
+    return data
+
+
 def _from_layers(layers: list[tuple[str, Any, Any]]) -> tuple[Section, _Where]:
     source = layers[-1][0]
     if layers[-1][2] is None:
         raise ConfigError(f"{source}: empty conf; expected the sections {', '.join(SCHEMA)}")
     where = _Where(source)
-    data: Any = {}
-    for src, node, d in layers:
+    for src, node, _ in layers:
         if node is not None:
             where.add(src, node)
-        data = _merged(data, d)
-    conf = _build(SCHEMA, data, "", where, PROJECT_ROOT)
+    conf = _build(SCHEMA, _all_merged(layers), "", where, PROJECT_ROOT)
     _cross_checks(conf, where)
     return conf, where
 
@@ -764,8 +775,8 @@ def load(path: str | Path | None = None) -> Section:
 def load_with_origins(path: str | Path | None = None) -> tuple[Section, dict[str, str]]:
     """`load`, and where each key of the file (or of its bases) was set: dotted key -> "FILE, line N".
     A key in none of them has its schema default (``rtc conf`` shows both)."""
-    p = Path(path) if path is not None else DEFAULT_CONF
-    conf, where = _from_layers(_layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)))
+    p, layers = _file_layers(path)
+    conf, where = _from_layers(layers)
     object.__getattribute__(conf, "_d")["path"] = p.resolve()
     return conf, {k: f"{src}, line {line}" for k, (src, line, _) in where.at.items()}
 
@@ -773,11 +784,7 @@ def load_with_origins(path: str | Path | None = None) -> tuple[Section, dict[str
 def raw(path: str | Path | None = None) -> Any:
     """A conf file's plain data with its bases merged in (no ``base`` key), not validated: what a
     tool edits to write a conf of its own (`yaml.safe_dump`) that `load` then checks."""
-    p = Path(path) if path is not None else DEFAULT_CONF
-    data: Any = {}
-    for _, _, d in _layers(_read(p), str(p), p.resolve().parent, (p.resolve(),)):
-        data = _merged(data, d)
-    return data
+    return _all_merged(_file_layers(path)[1])
 
 
 def section_hash(conf: Section, *sections: str) -> str:

@@ -66,8 +66,10 @@ def stalled(tmp_path_factory):
             finally:
                 os.kill(gw, signal.SIGCONT)
             # the frames written up to the resume, then received: the whole stall is in the messages
-            with streams.open(stream_name(conf, "modecmd")) as mc, streams.open(stream_name(conf, "modeval")) as mv:
-                resumed = {"modecmd": mc.cnt, "modeval": mv.cnt}
+            resumed = {}
+            for name in msgs:
+                with streams.open(stream_name(conf, name)) as s:
+                    resumed[name] = s.cnt
             wait_for(lambda: (collect(c, subs, 0.1, msgs),
                               all(msgs[n] and counters(msgs[n])[-1] > k for n, k in resumed.items()))[1],
                      60, "the frames written during the stall")

@@ -23,17 +23,15 @@ def _leaves(node, prefix: str = ""):
 
 
 def _shown(value) -> str:
-    from rtc.config import _plain
-
-    return json.dumps(_plain(value), default=str)
+    return json.dumps(value, default=str)
 
 
 def _conf(args: argparse.Namespace) -> int:
-    from rtc.config import load_with_origins
+    from rtc.config import _plain, load_with_origins
     from rtc.errors import ConfigError
 
     conf, origins = load_with_origins(args.conf)
-    rows = [(k, v, origins.get(k, "default")) for k, v in _leaves(conf)]
+    rows = [(k, _plain(v), origins.get(k, "default")) for k, v in _leaves(conf)]  # values as JSON has them
     names = {k.rsplit(".", i)[0] for k, _, _ in rows for i in range(k.count(".") + 1)}  # keys and sections
     for want in args.keys:
         if want not in names:
@@ -42,7 +40,7 @@ def _conf(args: argparse.Namespace) -> int:
     if args.keys:
         rows = [r for r in rows if any(r[0] == w or r[0].startswith(w + ".") for w in args.keys)]
     if args.json:
-        print(json.dumps({k: {"value": json.loads(_shown(v)), "from": o} for k, v, o in rows}, indent=1))
+        print(json.dumps({k: {"value": v, "from": o} for k, v, o in rows}, indent=1, default=str))
         return 0
     width = min(max(len(k) + len(_shown(v)) for k, v, _ in rows) + 3, 72)  # a long list runs past the column
     for k, v, o in rows:

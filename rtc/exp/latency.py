@@ -304,14 +304,13 @@ def _analyse(conf, sig, dm, poke, writes, nbase, settle, rate, L, e2e_s, mode, a
         nxt = writes[i + 1][0] if i + 1 < len(writes) else np.iinfo(np.int64).max
         after = np.nonzero((src > k_p) & (sig.write_time_ns < nxt))[0]
         moved = after[(x[after] > 0.5) == bool(state)]
+        hop = np.nonzero((dm.write_time_ns > t_p) & ((dmx > 0.5) == bool(state)))[0]  # the DM maps that show it
         if len(moved) == 0:
             # no response is a lost poke only if the DM showed it and frames late enough to show it were
             # recorded (the answer is frame k + floor(L) + 1 or + 2 of the camera at the DM's hop); a DM
             # or a camera late for the whole window, or a recording gap over it: skipped, not lost
-            shown = np.nonzero((dm.write_time_ns > t_p) & (dm.write_time_ns < nxt) & ((dmx > 0.5) == bool(state)))[0]
-            if len(shown) and len(after):
-                released = src[sig.source_time_ns <= dm.write_time_ns[shown[0]]]
-                k_hop = max(k_p, int(released.max()) if len(released) else k_p)
+            if len(hop) and dm.write_time_ns[hop[0]] < nxt and len(after):
+                k_hop = int(src[sig.source_time_ns <= dm.write_time_ns[hop[0]]].max(initial=k_p))  # the camera at the hop
                 if src[after].max() >= k_hop + math.floor(L) + 3:
                     lost += 1
                     continue
@@ -321,7 +320,6 @@ def _analyse(conf, sig, dm, poke, writes, nbase, settle, rate, L, e2e_s, mode, a
         if j == 0 or src[j - 1] != src[j] - 1:    # the frame before the response was not recorded
             skipped += 1
             continue
-        hop = np.nonzero((dm.write_time_ns > t_p) & ((dmx > 0.5) == bool(state)))[0]
         trials.append((sig.write_time_ns[j] - t_p, sig.source_time_ns[j] - t_p, src[j] - k_p,
                        _phase(t_p, writes, sig, L + _half_way(conf), T),
                        dm.write_time_ns[hop[0]] - t_p if len(hop) else -1))
