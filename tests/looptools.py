@@ -29,7 +29,7 @@ from rtc import config, optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.control.inject import modal_surface, write_channel
-from rtc.params import ParamBlock
+from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
@@ -247,6 +247,39 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
         time.sleep(period)
+
+
+def status(conf, proc: str) -> dict:
+    """``proc``'s status block now (`rtc.params.StatusBlock.snapshot`), opened and closed."""
+    with StatusBlock.open(conf.loop.name, proc) as st:
+        return st.snapshot()
+
+
+def wait_processed(conf, proc: str, n: int, timeout: float = 30.0) -> int:
+    """Wait until ``proc`` has processed ``n`` more frames than now (its status block's frame
+    counter); return the counter then. What a test waits for after a change a process takes
+    at its next frames (a parameter, a stream written by hand), instead of sleeping."""
+    n0 = status(conf, proc)["loop_count"]
+    return wait_for(lambda: (c := status(conf, proc)["loop_count"]) >= n0 + n and c, timeout,
+                    f"{proc} of loop {conf.loop.name} to process {n} more frames (from frame {n0})")
+
+
+def wait_heard(conf, procs, timeout: float = 10.0) -> None:
+    """Wait until each of ``procs`` has ticked or woken from a wait since now (its heartbeat is
+    newer): every one of them has looked at its inputs again (a starved process beats too)."""
+    t0 = time.monotonic_ns()
+
+    def beat_after(proc: str) -> bool:
+        before = time.monotonic_ns()  # the snapshot's age is taken later: beat >= before - age
+        return before - status(conf, proc)["heartbeat_age_s"] * 1e9 > t0
+    wait_for(lambda: all(beat_after(p) for p in procs), timeout,
+             f"{', '.join(procs)} of loop {conf.loop.name} to beat again")
+
+
+def wait_logged(conf, proc: str, text: str, timeout: float = 30.0) -> None:
+    """Wait until ``proc``'s log (``{run_dir}/logs/{proc}.log``) holds ``text``."""
+    path = Path(conf.loop.run_dir) / "logs" / f"{proc}.log"
+    wait_for(lambda: path.exists() and text in path.read_text(), timeout, f"{text!r} in {path}")
 
 
 def inject_seen(conf, model, channel: int, surface, timeout: float = 30.0) -> float:

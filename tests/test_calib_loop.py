@@ -17,7 +17,7 @@ import streams
 from rtc import cli, optics
 from rtc.calib import measured
 from rtc.calib.acquire import Settings
-from rtc.calib.products import Calibration, load_into_loop, write_products
+from rtc.calib.products import FILES, Calibration, load_into_loop, product_hdu, write_products, write_set
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.config import PROJECT_ROOT
 from rtc.control.inject import modal_surface, write_channel
@@ -155,17 +155,23 @@ def test_an_interrupted_acquisition_leaves_the_probe_flat_and_the_old_calibratio
 
 
 def _bad_folders(conf, tmp_path) -> dict:
-    """Folders that must be refused: a wrong shape, another conf's hash, nothing in it."""
+    """Folders that must be refused: a wrong shape, another conf's hash, nothing in it.
+
+    The wrong shape carries this conf's own header (written past `write_products`, which would
+    refuse it), so the header check passes and the shape check is what refuses it."""
+    from astropy.io import fits
+
     n = conf.control.nmodes
     shape = tmp_path / "shape"
-    other = make_conf(tmp_path, conf.loop.name, overrides={"control.nmodes": n + 1})
-    write_products(other, Calibration(cmat=np.ones((n + 1, 19), np.float32), meta={"kind": "measured"}), shape)
+    wrong = fits.HDUList([product_hdu(conf, "cmat", np.ones((n + 1, 19), np.float32), {"kind": "measured"})])
+    write_set(shape, {FILES["cmat"]: wrong})
     other = make_conf(tmp_path, conf.loop.name, overrides={"optics.lantern.f_number": 6.0})
     foreign = tmp_path / "foreign"
     write_products(other, Calibration(cmat=np.ones((n, 19), np.float32), meta={"kind": "measured"}), foreign)
     empty = tmp_path / "empty"
     empty.mkdir()
-    return {"shape": (shape, "NBASIS is 6"), "foreign": (foreign, "another conf"), "empty": (empty, "none of")}
+    return {"shape": (shape, f"shape ({n + 1}, 19) does not fit this loop; expected ({n}, 19)"),
+            "foreign": (foreign, "another conf"), "empty": (empty, "none of")}
 
 
 @pytest.mark.parametrize("case", ["shape", "foreign", "empty"])

@@ -278,7 +278,6 @@ def test_a_product_stream_of_another_shape_refuses_the_load_and_writes_nothing(l
     assert g.gen == g1.gen and cal.cmat.flat[0] == 1.0
 
 
-@pytest.mark.skipif(not hasattr(streams.Stream, "release"), reason="this streams package has no exclusive writer claim yet")
 def test_a_calibration_stream_held_by_another_writer_refuses_the_load_whole(loop_streams):
     conf = loop_streams
     load_into_loop(conf, _products(conf, 1.0))

@@ -1,18 +1,18 @@
 """ctrl's control laws on the real processes: identify from the integrator's telemetry, switch to LQG and
 the predictor live, bumplessly, under the AR(1) disturbance; every law corrects and no guard trips."""
 
-import time
-
 import numpy as np
 import pytest
-from looptools import RT_PROCS, make_conf, running_loop
+from looptools import RT_PROCS, make_conf, running_loop, wait_for, wait_logged, wait_processed
 
+import streams
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.control import ident, laws, lawstreams
 from rtc.exp.control import telemetry
 from rtc.params import ParamBlock, StatusBlock
+from rtc.runtime.proc import stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(900)]
 
@@ -46,6 +46,14 @@ def _missed(conf) -> int:
     return total
 
 
+def _closed_from_zero(conf, ctrl) -> None:
+    """Zero ctrl's command, close the loop and let it settle for a second of frames."""
+    ctrl.set("zero", True)
+    ctrl.set("loop", True)
+    wait_for(lambda: not ctrl.get("zero"), 10, "ctrl to zero its command")
+    wait_processed(conf, "ctrl", int(conf.loop.rate_hz))
+
+
 def _rms(x):
     return float(np.sqrt(np.mean(x ** 2)))
 
@@ -56,16 +64,16 @@ def test_each_law_corrects_and_switches_without_a_jump(loop):
     y_open, _, _ = telemetry(conf, 2.0)
     ctrl.set("law", laws.law_id("integrator"))
     ctrl.set("gain", 0.3)
-    ctrl.set("zero", True)
-    ctrl.set("loop", True)
-    time.sleep(1.0)
+    _closed_from_zero(conf, ctrl)
     y, u, filled = telemetry(conf, 6.0)
     assert len(y) > 5000 and filled < 0.1 * len(y)
     rms = {"open": _rms(y_open), "integrator": _rms(y)}
     pol = ident.pseudo_open_loop(y, u, D)
     model = ident.fit_ar(pol, order=1)
     lawstreams.publish(conf, ident.lqg_gains(model, D)[:3], ident.fit_predictor(pol, D, 6))
-    time.sleep(0.3)  # ctrl takes the matrices between frames
+    for what, short in (("LQG matrices", lawstreams.LQG_STREAM), ("predictor weights", lawstreams.PRED_STREAM)):
+        with streams.open(stream_name(conf, short)) as s:  # ctrl takes them between frames and says so
+            wait_logged(conf, "ctrl", f"new {what} (frame {s.cnt} of {s.name})")
     jumps, late_trips = {}, 0
     for law in ("lqg", "predictive", "integrator"):
         for attempt in range(3):
@@ -73,7 +81,7 @@ def test_each_law_corrects_and_switches_without_a_jump(loop):
             before = telemetry(conf, 0.5)[1]
             steps = np.abs(np.diff(before, axis=0)).max()
             ctrl.set("law", laws.law_id(law))
-            time.sleep(0.05)
+            wait_processed(conf, "ctrl", 2)  # the law switched at ctrl's next frame
             y, u, _ = telemetry(conf, 3.0)
             if bool(ctrl.get("loop")):
                 break
@@ -86,9 +94,7 @@ def test_each_law_corrects_and_switches_without_a_jump(loop):
             assert late > 0 and attempt < 2, f"the loop opened under {law} ({late} frames missed meanwhile)"
             late_trips += 1
             ctrl.set("law", laws.law_id("integrator"))
-            ctrl.set("zero", True)
-            ctrl.set("loop", True)
-            time.sleep(1.0)
+            _closed_from_zero(conf, ctrl)
         jumps[law] = (float(np.abs(np.diff(u[:200], axis=0)).max()), float(steps))
         rms[law] = _rms(y[200:])
     print("modeval RMS", rms, "switch jumps (max step, typical)", jumps)

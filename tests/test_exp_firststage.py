@@ -11,8 +11,6 @@ import pytest
 from rtc import config
 from rtc.exp import firststage
 
-pytest.importorskip("hcipy")
-
 
 @pytest.fixture(scope="module")
 def conf_file(tmp_path_factory, optics_cache):

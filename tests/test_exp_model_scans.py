@@ -13,8 +13,6 @@ from rtc import config
 from rtc.exp import alignment, flux
 from rtc.optics import simloop
 
-pytest.importorskip("hcipy")
-
 
 @pytest.fixture(scope="module")
 def conf_file(tmp_path_factory, optics_cache):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from isio_tools import isio_lib, milk, peer  # noqa: F401 - fixtures
-from looptools import TILT, ClosedLoop, make_conf, running_loop, wait_for
+from looptools import TILT, ClosedLoop, make_conf, running_loop, wait_for, wait_processed
 
 import streams
 from rtc import config, edges
@@ -126,7 +126,7 @@ def test_cacao_closes_on_a_static_tilt_to_the_integrators_residual(milk, tmp_pat
             gain, leak = float(loop.ctrl.get("gain")), float(loop.ctrl.get("leak"))
             # the integrator's fixed point on the loop's own control matrix and interaction matrix
             predicted = model.phase_rms(np.tensordot(static_residual(gain, leak, cal.cmat, cal.rm, a), cal.dmmodes, 1))
-            time.sleep(0.5)  # settled: the residual decays by (1 - l + g) a frame
+            wait_processed(conf, "ctrl", 500)  # settled: the residual decays by (1 - l + g) a frame
             with isio.open("plcam") as cam:
                 k0 = cam.cnt
                 dm = mean_isio_map(dm_output(conf), 500, 30)  # the map the DM driver sees, noise averaged out

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from looptools import make_conf
+from looptools import make_conf, wait_for
 
 import streams
 from rtc.errors import RTCError
@@ -17,8 +17,7 @@ def _writer(s, write_all, timeout=30.0):
     """A thread that waits for the recorder to register on `s`, then runs ``write_all(deadline)``."""
     def body():
         deadline = time.monotonic() + timeout
-        while not s.readers() and time.monotonic() < deadline:
-            time.sleep(0.001)
+        wait_for(s.readers, timeout, f"the recorder to register on {s.name}", 0.001)
         write_all(deadline)
     th = threading.Thread(target=body, daemon=True)
     th.start()
@@ -56,35 +55,37 @@ def test_a_recording_holds_every_frame_in_order_with_its_counter_and_stamps(tmp_
 def test_a_recording_folder_opens_with_numpy_alone_and_loads_back_the_same(tmp_path, shm):
     conf = make_conf(tmp_path)
     a, b = shm.name("a"), shm.name("b")
-    sa = streams.create(a, (3, 2), np.float32)
-    sb = streams.create(b, (5,), np.uint16)
+    sa = streams.create(a, (3, 2), np.float32, history=100)  # rings: the recording holds all 50 frames
+    sb = streams.create(b, (5,), np.uint16, history=100)
     folder = tmp_path / "rec"
     stop = threading.Event()
 
     def writes():
-        while not (sa.readers() and sb.readers()):
-            time.sleep(0.001)
+        wait_for(lambda: sa.readers() and sb.readers(), 30, "the recorder to register on both streams", 0.001)
         for i in range(50):
             sa.write(np.full((3, 2), i, np.float32))
             sb.write(np.full(5, 2 * i, np.uint16))
-            time.sleep(0.003)
-        stop.set()
+        wait_for(lambda: all(x.readers()[0].last_cnt == x.cnt for x in (sa, sb)), 30,
+                 "the recorder to wake for the 50th frame of both streams", 0.001)
+        stop.set()  # it takes the ring up to there before it looks at `stop` again
     th = threading.Thread(target=writes, daemon=True)
     th.start()
-    recs = rec.record(conf, [a, b], seconds=30.0, folder=folder, stop=stop)
+    rec.record(conf, [a, b], seconds=30.0, folder=folder, stop=stop)
     th.join()
     meta = json.loads((folder / "meta.json").read_text())
     assert set(meta["streams"]) == {a, b}
     data = np.load(folder / f"{b}.npy")
     stamps = np.load(folder / f"{b}_stamps.npy")
     assert data.dtype == np.uint16 and data.shape == (len(stamps), 5) and stamps.shape[1] == len(rec.STAMP_COLUMNS)
-    # each frame's payload is the one written with its counter (cnt i+1 carries 2 i)
-    np.testing.assert_array_equal(data[:, 0], 2 * (stamps[:, 0] - 1))
-    assert meta["streams"][b]["frames"] + meta["streams"][b]["gaps"] == stamps[-1, 0] - stamps[0, 0] + 1
+    # the files hold the 50 frames the writer wrote, in order, each with its counter
+    np.testing.assert_array_equal(data, np.repeat(2 * np.arange(50, dtype=np.uint16)[:, None], 5, axis=1))
+    np.testing.assert_array_equal(stamps[:, 0], np.arange(1, 51))
+    assert meta["streams"][b]["frames"] == 50 and meta["streams"][b]["gaps"] == 0
     back = rec.load(folder)
+    np.testing.assert_array_equal(back[a].data, np.broadcast_to(np.arange(50, dtype=np.float32)[:, None, None], (50, 3, 2)))
+    np.testing.assert_array_equal(back[b].data, data)
     for n in (a, b):
-        np.testing.assert_array_equal(back[n].data, recs[n].data)
-        np.testing.assert_array_equal(back[n].stamps, recs[n].stamps)
+        np.testing.assert_array_equal(back[n].cnt, np.arange(1, 51))
     sa.close()
     sb.close()
 
@@ -119,9 +120,9 @@ def test_an_unknown_stream_is_refused_naming_it(tmp_path):
 
 
 def _burst_writer(s, n):
-    """Write n frames back to back (payload = frame index) once the recorder has registered."""
+    """Write n frames back to back (payload = frame index) once the recorder has registered (its
+    window opened before it registered: every frame written after is in it)."""
     def write_all(deadline):
-        time.sleep(0.05)  # the recording window opens just after the reader registers
         for i in range(n):
             s.write(np.full(s.shape, i, s.dtype), source_cnt=i + 1)
     return _writer(s, write_all)
@@ -149,8 +150,10 @@ def test_a_burst_without_a_history_shows_as_counted_gaps(tmp_path, shm):
     th.join()
     assert len(r) > 0
     np.testing.assert_array_equal(r.data[:, 0, 0], r.cnt - 1)  # each frame is the one its counter says
-    # what it did not take is counted, exactly (how much that is depends on the machine, not asserted)
-    assert len(r) + r.gaps == r.cnt[-1] - r.cnt[0] + 1, (len(r), r.gaps, r.cnt[0], r.cnt[-1])
+    # what it did not take is counted, exactly: the frames the writer wrote between the first and
+    # the last one taken, less those taken (how many that is depends on the machine, not asserted)
+    written = set(range(int(r.data[0, 0, 0]), int(r.data[-1, 0, 0]) + 1))
+    assert r.gaps == len(written - set(r.data[:, 0, 0].astype(int).tolist())), (len(r), r.gaps)
     print(f"burst of 3000 without a history: {len(r)} frames recorded, {r.gaps} counted as gaps")
     s.close()
 
@@ -163,19 +166,18 @@ def test_logged_streams_are_created_with_the_confs_history(tmp_path):
     assert stream_history(conf, stream_name(conf, "wfsim")) == 0  # not logged, not batched
 
 
-@pytest.mark.skipif(rec._STREAM_STAMP < 5, reason="this streams package stamps no per-frame tag yet (issue #14 part 1)")
 def test_the_writers_per_frame_tag_is_recorded_beside_the_stamps(tmp_path, shm):
     conf = make_conf(tmp_path)
     name = shm.name("tag")
     s = streams.create(name, (3,), np.float32, history=200)
 
     def write_all(deadline):
-        time.sleep(0.05)
         for i in range(100):
             s.write(np.full(3, i, np.float32), source_cnt=i + 1, tag=1000 + i)
     th = _writer(s, write_all)
-    r = rec.record(conf, [name], frames=100, timeout=60, folder=tmp_path / "r")[name]
+    rec.record(conf, [name], frames=100, timeout=60, folder=tmp_path / "r")
     th.join()
-    np.testing.assert_array_equal(r.tag, 1000 + r.data[:, 0])
-    np.testing.assert_array_equal(rec.load(tmp_path / "r")[name].tag, r.tag)
+    back = rec.load(tmp_path / "r")[name]  # the ring holds all 100: each with the tag written beside it
+    np.testing.assert_array_equal(back.data[:, 0], np.arange(100))
+    np.testing.assert_array_equal(back.tag, 1000 + np.arange(100))
     s.close()

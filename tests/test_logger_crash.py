@@ -16,6 +16,7 @@ import pytest
 from looptools import make_conf, wait_for
 
 import streams
+from rtc.errors import RTCError
 from rtc.ops import record as rec
 from rtc.params import ParamBlock
 from rtc.runtime import runctl
@@ -95,10 +96,11 @@ def test_a_logger_killed_mid_recording_leaves_every_flushed_frame_with_its_stamp
     os.kill(pid, signal.SIGKILL)
     wait_for(lambda: not runctl.loop_pids(conf).get("logger"), 30, "the logger to die")
     r = rec.load(folder)[name]
-    assert not r.complete and r.meta["frames"] == len(r)
+    assert not r.complete
     assert len(r) >= seen  # everything flushed before the kill is there
     _check_rows(r)
-    assert len(r) + r.gaps == r.cnt[-1] - r.cnt[0] + 1
+    # the writer wrote every counter from the first row to the last: the ring lets the logger take them all
+    np.testing.assert_array_equal(r.data[:, 0], np.arange(r.data[0, 0], r.data[0, 0] + len(r)))
 
 
 def test_a_logger_stopped_cleanly_marks_its_recording_complete_with_the_totals(bench):
@@ -134,6 +136,6 @@ def test_a_recording_folder_is_never_written_over(tmp_path, shm):
     s = streams.create(name, (2,), np.float32)
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "meta.json").write_text("{}")
-    with pytest.raises(Exception, match="already holds a recording"):
+    with pytest.raises(RTCError, match="already holds a recording"):
         rec.record(conf, [name], frames=1, folder=tmp_path / "r")
     s.close()

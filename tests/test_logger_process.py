@@ -37,8 +37,11 @@ def test_a_requested_recording_holds_wfs_signals_that_are_the_photometry_of_the_
     recs = load(_folders(conf)[-1])
     im, sig = recs[f"{conf.loop.name}_wfsim"], recs[f"{conf.loop.name}_wfssig"]
     span = (sig.write_time_ns[-1] - sig.write_time_ns[0]) * 1e-9
-    assert 0.5 < span <= 1.0 and len(sig) + sig.gaps == sig.cnt[-1] - sig.cnt[0] + 1
-    assert st.snapshot()["extra"]["last_gaps"] == im.gaps + sig.gaps
+    assert 0.5 < span <= 1.0
+    # the logged streams have history rings (logger.history): every frame wfsproc wrote is there
+    np.testing.assert_array_equal(np.diff(sig.cnt), 1)
+    np.testing.assert_array_equal(np.diff(im.cnt), 1)
+    assert st.snapshot()["extra"]["last_gaps"] == 0
     # each wfssig row is wfsproc's photometry of the wfsim frame its source stamp names
     phot = Photometry(optics.spot_masks(conf))
     frame_of = {int(c): i for i, c in enumerate(im.cnt)}

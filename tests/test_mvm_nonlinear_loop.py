@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
-from looptools import inject_seen, next_frames, running_loop, wait_for
+from looptools import inject_seen, next_frames, running_loop, status, wait_for, wait_processed
 
 import streams
 from rtc import optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.control.inject import modal_surface
-from rtc.params import ParamBlock, StatusBlock
+from rtc.params import ParamBlock
 from rtc.runtime.proc import dm_output
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(300)]
@@ -39,20 +37,15 @@ def test_the_nonlinear_reconstructor_corrects_a_tilt_past_the_linear_range_and_s
             assert ctrl.get("loop")  # the watchdog never opened it
             # live switch to the linear reconstructor at the corrected point: no jump, the loop holds
             mvm.set("reconstructor", 0)
-            samples = []
-            for _ in range(40):
-                samples.append(model.phase_rms(dm.read().data))
-                time.sleep(0.02)
+            samples = [model.phase_rms(f) for f in next_frames(dm, 400)]  # the switch and 0.4 s after it
             assert max(samples) < 2 * expected * before and ctrl.get("loop")
             # the same injection, closed from zero with the linear reconstructor: it is not corrected
             ctrl.set("loop", False)
             ctrl.set("zero", True)
             wait_for(lambda: model.phase_rms(dm.read().data) > 0.9 * before, 10, "the command to be zeroed")
             ctrl.set("loop", True)
-            time.sleep(2.0)
-            status = StatusBlock.open(conf.loop.name, "ctrl")
-            tripped = status.snapshot()["extra"].get("watchdog_trips", 0) > 0
-            status.close()
+            wait_processed(conf, "ctrl", 2000)  # 2 s of frames: the linear loop has had its chance
+            tripped = status(conf, "ctrl")["extra"].get("watchdog_trips", 0) > 0
             assert tripped or model.phase_rms(dm.read().data) > 4 * expected * before
         finally:
             ctrl.set("loop", False)

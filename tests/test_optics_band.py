@@ -10,8 +10,6 @@ from rtc.frame.wfs import Photometry
 from rtc.optics import broadband, detector, simloop
 from rtc.optics.bandkernel import BandCamera, exposure_weights
 
-pytest.importorskip("hcipy")
-
 
 def conf_with(**kw):
     return simloop.derived_conf(None, **kw)

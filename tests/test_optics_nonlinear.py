@@ -8,8 +8,6 @@ import pytest
 from rtc import config, optics
 from rtc.optics import nonlinear, simloop
 
-pytest.importorskip("hcipy")
-
 
 @pytest.fixture(scope="module")
 def setup(optics_model):

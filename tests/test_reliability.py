@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 import pytest
-from looptools import RT_PROCS, ClosedLoop, make_conf, running_loop, wait_for
+from looptools import RT_PROCS, ClosedLoop, make_conf, running_loop, wait_for, wait_heard, wait_processed
 
 import streams
 from rtc.calib.products import Calibration, load_into_loop
@@ -55,7 +55,7 @@ def test_a_killed_process_restarts_and_the_loop_closes_again(tmp_path, victim):
             if proc != victim:
                 assert _state(conf, proc)["alive"], f"{proc} died with {victim}"
         h1 = held.read().data
-        time.sleep(0.3)
+        wait_heard(conf, [p for p in RT_PROCS if p != victim])  # each has looked at its inputs again
         h2 = held.read().data
         assert np.abs(h1).max() > 0.5 * np.abs(before).max(), "the correction was zeroed"
         np.testing.assert_allclose(h1, before, atol=0.2 * np.abs(before).max())  # not jumped
@@ -111,7 +111,7 @@ def test_a_control_matrix_full_of_nan_is_refused_and_the_loop_keeps_correcting(f
         load_into_loop(conf, bad)  # refused whole: nothing written
     with streams.open(stream_name(conf, "cmat")) as cmat:  # written by hand: no generation, not taken
         cmat.write(np.full(cmat.shape, np.nan, np.float32))
-    time.sleep(0.5)
+    wait_processed(conf, "mvm", 100)  # mvm looks at its matrix stream every frame
     assert ParamBlock.open(conf.loop.name, "mvm").get("cmat_updates") == updates
     assert loop.converged() and np.isfinite(loop.dm.read().data).all()
 
@@ -138,7 +138,7 @@ def test_a_wild_or_nan_channel_never_reaches_the_dm(faulted):
     stroke = conf.optics.dm.stroke_um
     wild = streams.open(dm_channel(conf, 5))
     wild.write(np.full(wild.shape, 1e6, np.float32))
-    time.sleep(0.2)
+    wait_processed(conf, "dmcomb", 20)  # dmcomb has summed the wild channel into the DM
     assert np.abs(loop.dm.read().data).max() <= stroke
     bad = np.zeros(wild.shape, np.float32)
     bad[10, 10] = np.nan
@@ -157,7 +157,8 @@ def test_a_nan_dark_gives_a_zero_signal_not_a_nan_dm(faulted):
     dark = streams.open(stream_name(conf, "wfsdark"))
     dark.write(np.full(dark.shape, np.nan, np.float32))
     sig = streams.open(stream_name(conf, "wfssig"))
-    time.sleep(0.3)
+    wait_processed(conf, "wfsproc", 20)  # frames with the NaN dark taken off ...
+    wait_processed(conf, "dmcomb", 20)   # ... and what the loop made of them on the DM
     assert np.isfinite(sig.read().data).all()
     assert np.isfinite(loop.dm.read().data).all()
     sig.close()

@@ -2,15 +2,14 @@
 
 import os
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from looptools import RT_PROCS, running_loop, wait_for
+from looptools import RT_PROCS, process_gone, running_loop, status, wait_for, wait_heard
 
 import streams
-from rtc.params import StatusBlock
+from rtc.params import ParamError
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
@@ -18,9 +17,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 
 def _snap(conf, proc):
+    """``proc``'s status, or None while it has none (killed and cleaned, its successor not yet up)."""
     try:
-        return StatusBlock.open(conf.loop.name, proc).snapshot()
-    except Exception:
+        return status(conf, proc)
+    except ParamError:
         return None
 
 
@@ -49,10 +49,12 @@ def test_a_killed_process_is_restarted_by_the_supervisor_counted_logged_and_the_
         assert "mvm (pid" in log and "restarted mvm" in log and "restarted dmcomb" in log
         # a restart by hand is a clean stop: not a crash, not counted
         runctl.restart(conf, ("wfsproc",))
-        time.sleep(1.0)
+        wait_heard(conf, ("supervise",))  # two beats: a whole look at the processes after the restart
+        wait_heard(conf, ("supervise",))
         assert _snap(conf, "supervise")["extra"]["restarts"] == 2
+        supervisor = _snap(conf, "supervise")["pid"]
         dm.close()
     # stop took the supervisor down with the loop: nothing restarted behind it
-    time.sleep(0.5)
+    assert process_gone(supervisor)
     assert runctl.loop_pids(conf) == {}
     assert not [f for f in os.listdir("/dev/shm") if f.startswith(conf.loop.name + ".")]
