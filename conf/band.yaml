@@ -1,4 +1,4 @@
-# plwfs-rtc: the bench over its band (issue 18): camsim renders the 1550 +- 50 nm filter in five sub-bands
+# plwfs-rtc: the bench over its band: camsim renders the 1550 +- 50 nm filter in five sub-bands
 # and integrates 4 DM samples per exposure (rtc.optics.bandkernel, docs/model.md). conf/plwfs.yaml otherwise;
 # its own calibration folder. `rtc model build --conf conf/band.yaml` builds the band model's cache too.
 # Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):

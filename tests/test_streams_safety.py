@@ -1,4 +1,4 @@
-"""Issue #14 part 1, reproduced from outside: a writer dying mid-write, two writers, an outside process
+"""Stream safety, tested from outside: a writer dying mid-write, two writers, an outside process
 holding the reader-table lock, clean close, per-frame tags and stamps, permissions, a full /dev/shm."""
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def test_a_new_writer_repairs_the_sequence_a_dead_writer_left_odd_and_readers_ge
     shm.expect_line(p, "ready")
     p.wait(30)
     r = streams.open(name, (SIZE,), np.uint64)
-    assert r.writer_state == "dead" and r._h[L.WORD_SEQ] & 1  # the poisoned state the issue describes
+    assert r.writer_state == "dead" and r._h[L.WORD_SEQ] & 1  # the poisoned state: a write begun, never ended
     with streams.Reader(r) as rd:
         w = streams.open(name, (SIZE,), np.uint64)  # a restarted writer (this process)
         x = np.empty(SIZE, np.uint64)
@@ -151,7 +151,7 @@ def _dead_reader_slot(shm, name) -> str:
 
 @pytest.mark.multiproc
 def test_an_outside_process_holding_the_reader_lock_does_not_stall_the_writer(shm):
-    """The issue: a process holding the flock for 1 s, with a dead reader slot, stopped the writer.
+    """A process holding the flock for 1 s, with a dead reader slot, does not stop the writer.
 
     The writer here does what an RT writer does: a frame about every millisecond and, between
     frames, the housekeeping that rtc.fast's Runner calls (``reclaim_dead_readers``).

@@ -1,4 +1,4 @@
-"""Control laws compared (issue 17): integrator at its best gain, LQG, predictor, and the min-variance bound.
+"""Control laws compared: integrator at its best gain, LQG, predictor, and the min-variance bound.
 
 Under the paper's AR(1) disturbance (appendix A: t_c = 1000 frames, 0.05 rad RMS on Noll 2..8,
 written by ``processes.disturb`` as in the dynamic experiment), the loop runs the leaky

@@ -1,6 +1,6 @@
 """The linear response of the lantern at a flat DM: its linear range and its rank.
 
-The quantities the issue asks to report, as functions both the tests and docs/model.md use.
+The quantities the model reports, as functions both the tests and docs/model.md use.
 """
 
 from __future__ import annotations
