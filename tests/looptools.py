@@ -249,31 +249,44 @@ def wait_for(predicate, timeout: float, what: str, period: float = 0.02):
         time.sleep(period)
 
 
-def status(conf, proc: str) -> dict:
-    """``proc``'s status block now (`rtc.params.StatusBlock.snapshot`), opened and closed."""
-    with StatusBlock.open(conf.loop.name, proc) as st:
+def _loop_name(loop) -> str:
+    return loop if isinstance(loop, str) else loop.loop.name
+
+
+def status(loop, proc: str) -> dict:
+    """``proc``'s status block now (`rtc.params.StatusBlock.snapshot`), opened and closed; `loop`
+    is a conf or a loop name."""
+    with StatusBlock.open(_loop_name(loop), proc) as st:
         return st.snapshot()
 
 
-def wait_processed(conf, proc: str, n: int, timeout: float = 30.0) -> int:
+def wait_processed(loop, proc: str, n: int, timeout: float = 30.0) -> int:
     """Wait until ``proc`` has processed ``n`` more frames than now (its status block's frame
     counter); return the counter then. What a test waits for after a change a process takes
     at its next frames (a parameter, a stream written by hand), instead of sleeping."""
-    n0 = status(conf, proc)["loop_count"]
-    return wait_for(lambda: (c := status(conf, proc)["loop_count"]) >= n0 + n and c, timeout,
-                    f"{proc} of loop {conf.loop.name} to process {n} more frames (from frame {n0})")
+    n0 = status(loop, proc)["loop_count"]
+    return wait_for(lambda: (c := status(loop, proc)["loop_count"]) >= n0 + n and c, timeout,
+                    f"{proc} of loop {_loop_name(loop)} to process {n} more frames (from frame {n0})")
 
 
-def wait_heard(conf, procs, timeout: float = 10.0) -> None:
+def wait_heard(loop, procs, timeout: float = 10.0) -> None:
     """Wait until each of ``procs`` has ticked or woken from a wait since now (its heartbeat is
     newer): every one of them has looked at its inputs again (a starved process beats too)."""
     t0 = time.monotonic_ns()
 
     def beat_after(proc: str) -> bool:
         before = time.monotonic_ns()  # the snapshot's age is taken later: beat >= before - age
-        return before - status(conf, proc)["heartbeat_age_s"] * 1e9 > t0
+        return before - status(loop, proc)["heartbeat_age_s"] * 1e9 > t0
     wait_for(lambda: all(beat_after(p) for p in procs), timeout,
-             f"{', '.join(procs)} of loop {conf.loop.name} to beat again")
+             f"{', '.join(procs)} of loop {_loop_name(loop)} to beat again")
+
+
+def wait_written(stream: streams.Stream, n: int, timeout: float = 30.0) -> int:
+    """Wait until ``stream`` has ``n`` more frames written than now (its frame counter); return it.
+    What a test waits for to let the processes that read the stream have their chance."""
+    c0 = stream.cnt
+    return wait_for(lambda: stream.cnt >= c0 + n and stream.cnt, timeout,
+                    f"{n} more frames of {stream.name} (from frame {c0})")
 
 
 def wait_logged(conf, proc: str, text: str, timeout: float = 30.0) -> None:

@@ -1,10 +1,8 @@
 """processes.aores beside a private camera: one seeded residual step per camera frame on {loop}_pupphase."""
 
-import time
-
 import numpy as np
 import pytest
-from looptools import make_conf, running_loop, wait_for
+from looptools import make_conf, running_loop, wait_for, wait_written
 
 import streams
 from rtc import optics
@@ -69,7 +67,8 @@ def test_status_reports_the_strehl_and_off_writes_zeros(loop):
         pb.set("on", False)
         wait_for(lambda: not np.any(out.read().data), 10.0, "a zero pupil phase after on = false")
         cnt = out.cnt
-        time.sleep(0.2)
+        with streams.open(f"{conf.loop.name}_wfsim") as cam:
+            wait_written(cam, 100)  # 100 camera frames: aores, paced by them, had its chances
         assert out.cnt == cnt  # held: nothing more written
     finally:
         pb.set("on", True)

@@ -117,6 +117,13 @@ def test_calibration_runs_with_its_progress(loop):
     assert ref.shape == (conf.optics.lantern.ports,) and ref.sum() == pytest.approx(1.0, rel=1e-3)
 
 
+def _modeval_for_a_second(conf, hub) -> None:
+    """Wait until the hub has taken a second of modeval frames more: the images (5 Hz) and modecmd
+    would have come meanwhile, were it subscribed to them."""
+    n0 = hub.rings["modeval"].n
+    wait_for(lambda: hub.rings["modeval"].n >= n0 + conf.loop.rate_hz, 30, "a second of modeval frames in the hub")
+
+
 def test_the_hub_takes_the_images_and_modecmd_only_while_a_page_is_open(loop):
     from rtc.dashboard.hub import Hub
 
@@ -125,14 +132,14 @@ def test_the_hub_takes_the_images_and_modecmd_only_while_a_page_is_open(loop):
     try:
         wait_for(lambda: hub.link == "connected", 60, "the hub connected")
         wait_for(lambda: hub.rings["modeval"].n > 0, 60, "modeval with no page open (the PSDs go on)")
-        time.sleep(1.0)
+        _modeval_for_a_second(conf, hub)
         assert not hub.images and hub.rings["modecmd"].n == 0, "images or modecmd taken with no page open"
         hub.want_page(+1)
         wait_for(lambda: {"wfsim", "dmdisp"} <= set(hub.images) and hub.rings["modecmd"].n > 0, 60,
                  "the images and modecmd of an open page")
         hub.want_page(-1)
         wait_for(lambda: not hub.images and hub.rings["modecmd"].n == 0, 30, "what only a page shows dropped")
-        time.sleep(1.0)
+        _modeval_for_a_second(conf, hub)
         assert not hub.images and hub.rings["modecmd"].n == 0, "images or modecmd still coming with the page closed"
         assert hub.rings["modeval"].n > 0
     finally:

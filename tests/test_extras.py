@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from looptools import RT_PROCS, running_loop
+from looptools import RT_PROCS, running_loop, wait_for
 
 import streams
 from rtc.params import ParamBlock, StatusBlock
@@ -67,8 +67,9 @@ def seen(tmp_path_factory):
             ch5.write(np.zeros((a, a), np.float32))
         dmcomb = blocks["dmcomb"].snapshot()["pid"]
         os.kill(dmcomb, signal.SIGSTOP)
-        try:
-            time.sleep(0.3)
+        try:  # the DM stops updating: ctrl holds its command (and counts it) within a few frames
+            wait_for(lambda: blocks["ctrl"].snapshot()["extra"]["dm_holds"] > 0, 30,
+                     "ctrl to hold its command while dmcomb is stopped")
         finally:
             os.kill(dmcomb, signal.SIGCONT)
         look(0.5)

@@ -2,13 +2,14 @@
 
 import json
 import signal
-import time
 
 import numpy as np
 import pytest
 import zenoh
+from looptools import wait_written
 from test_gateway_support import env, helper_stderr, wait_for  # noqa: F401  (env is a fixture)
 
+import streams
 from rtc.gateway import Client, RefusedError
 from rtc.gateway.session import client_config, open_session
 from rtc.params import StatusBlock, list_processes
@@ -203,7 +204,9 @@ def test_a_stream_is_read_and_published_only_while_someone_subscribes(env):
 
     with Client(env.loop, [env.endpoint]) as c:
         wait_for(lambda: "ctrl" in c.live(), 10, "the stand-in's token")
-        time.sleep(1.0)  # 500 frames written, nobody listening
+        with streams.open(f"{env.loop}_modeval") as modeval:
+            wait_written(modeval, 500)  # 500 frames written, nobody listening
+        ticks(2)
         assert sent() == 0
         with Client(env.loop, [env.endpoint]) as listener:
             sub = listener.subscribe_stream("modeval")

@@ -11,6 +11,7 @@ import time
 
 import pytest
 import zenoh
+from looptools import wait_processed
 from test_gateway_support import env, free_port, wait_for, zenoh_segments  # noqa: F401  (env is a fixture)
 
 from rtc.cli import main as rtc_main
@@ -76,7 +77,7 @@ def test_without_credentials_no_session_opens_so_nothing_is_read_or_set(secure):
         assert list(s.get(f"rtc/{env.loop}/ctrl/param/gain", timeout=1.0)) == []
         assert list(s.get(f"rtc/{env.loop}/ctrl/set/gain", payload=b'{"value": 0.05}', timeout=1.0)) == []
         assert list(s.liveliness().get(f"rtc/{env.loop}/*", timeout=1.0)) == []
-        time.sleep(0.5)  # telemetry goes out at 10 Hz
+        wait_processed(env.loop, "gateway", 5)  # five rounds of telemetry (10 Hz) went out meanwhile
         assert sub.try_recv() is None
     assert _state(env) == before
 
