@@ -14,8 +14,8 @@ A span in backticks (outside fenced blocks) is checked by what it looks like:
   whose first word is a conf section: the schema (`rtc.config.SCHEMA`) has it; ``proc.param``
   whose first word is a process: the process has that parameter.
 
-Anything else is prose and is not read. Placeholders (all-capitals words such as NAME, CONF,
-``{loop}``) stand for any value.
+The same holds for the command lines of fenced blocks. Anything else is prose and is not read.
+Placeholders (all-capitals words such as NAME, CONF, ``{loop}``) stand for any value.
 """
 
 from __future__ import annotations
@@ -42,8 +42,13 @@ PLACEHOLDER = re.compile(r"^[A-Z][A-Z_]+$")  # NAME, CONF, PROC, KEY ...
 ZENOH_KEY = re.compile(r"^rtc/(\{loop\}|pl\d*|\*)")  # rtc/pl0/ctrl/param/gain: a zenoh key, not a path
 
 
+COMMAND = re.compile(r"^(scripts/|python -m |rtc )")
+
+
 def spans(path: Path) -> list[tuple[int, str]]:
-    """(line number, text) of every inline span in backticks, fenced blocks left out."""
+    """(line number, text) of every inline span in backticks, and of every command line in a fenced
+    block (``scripts/...``, ``python -m ...``, ``rtc ...``; its comment, a ``$ `` prompt and
+    ``VAR=value`` prefixes left out; ``.venv/bin/python`` read as ``python``)."""
     out, fenced = [], False
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if line.lstrip().startswith("```"):
@@ -51,6 +56,10 @@ def spans(path: Path) -> list[tuple[int, str]]:
             continue
         if not fenced:
             out += [(n, m) for m in re.findall(r"`([^`\n]+)`", line)]
+            continue
+        cmd = re.sub(r"^(\$ |[A-Z_]+=\S+ )+", "", line.split(" #")[0].strip()).replace(".venv/bin/python", "python")
+        if COMMAND.match(cmd) and not re.match(r"^rtc \S+:", cmd):  # "rtc calib: ..." is an error it printed
+            out.append((n, cmd.rstrip(" \\")))
     return out
 
 
@@ -150,8 +159,10 @@ def rtc_command_problem(words: list[str]) -> str | None:
                 return f"option {opt} (this parser has {sorted(_options(parser))})"
             continue
         choices = _subparsers(parser)
-        if choices is None or PLACEHOLDER.match(word):
+        if choices is None:
             continue  # an argument
+        if PLACEHOLDER.match(word):
+            return None  # rtc exp NAME ...: any of them, whose options are not known here
         alts = [w for w in re.split(r"\\?\||/", word) if w]
         missing = [w for w in alts if w not in choices]
         if missing:
@@ -250,6 +261,15 @@ def test_every_name_a_page_puts_in_backticks_exists(doc):
 def test_a_stale_name_is_caught_for_what_it_names(text, why):
     got = problem(text)
     assert got is not None and why in got, got
+
+
+def test_the_command_lines_of_a_fenced_block_are_read_too(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("prose `loop.rate_hz`\n```bash\n$ .venv/bin/python -m rtc.nosuchmodule --conf X   # a comment\n"
+                    "rtc calib: an error it printed\nscripts/bench.sh CONF --seconds 20 \\\n    --no-search\n```\n")
+    assert spans(page) == [(1, "loop.rate_hz"), (3, "python -m rtc.nosuchmodule --conf X"),
+                           (5, "scripts/bench.sh CONF --seconds 20")]
+    assert [problem(t) for _, t in spans(page)] == [None, "no module rtc.nosuchmodule", None]
 
 
 @pytest.mark.parametrize("text", [
