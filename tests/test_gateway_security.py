@@ -7,7 +7,6 @@ block; the gateway is ``processes.gateway`` on a conf with ``zenoh.access`` on.
 
 import json
 import os
-import time
 
 import pytest
 import zenoh
@@ -151,17 +150,20 @@ def test_an_operator_session_serves_an_action_that_only_operators_reach(secure):
     with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as server:
         qbl = server.session.declare_queryable(f"rtc/{env.loop}/action/calibrate", serve)
         try:
-            time.sleep(0.3)
+            with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as o:
+                # the gateway answers every action key too ("no action 'calibrate'"): the served
+                # action's reply is one of the answers an operator gets, once its declaration is known
+                def served() -> list:
+                    with pytest.raises(RefusedError, match="no action 'calibrate'"):
+                        o.action("calibrate", modes=5)
+                    return calls
+                wait_for(served, 30, "an operator's action to reach the served queryable")
+            assert calls[-1] == b'{"modes": 5}'
+            reached = len(calls)
             with Client(env.loop, [env.endpoint], credentials=_login(creds, "viewer")) as v:
                 with pytest.raises(RefusedError, match="action 'calibrate' refused by the gateway's access control"):
                     v.action("calibrate", modes=5)
-            assert calls == []
-            with Client(env.loop, [env.endpoint], credentials=_login(creds, "operator")) as o:
-                # the gateway answers every action key too ("no action 'calibrate'"): the served
-                # action's reply is one of the answers an operator gets
-                with pytest.raises(RefusedError, match="no action 'calibrate'"):
-                    o.action("calibrate", modes=5)
-            assert calls == [b'{"modes": 5}']
+            assert len(calls) == reached  # reachable, by an operator a moment ago; never by the viewer
         finally:
             qbl.undeclare()
 
