@@ -20,6 +20,7 @@ Placeholders (all-capitals words such as NAME, CONF, ``{loop}``) stand for any v
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import importlib.util
 import re
@@ -40,9 +41,7 @@ FILE_EXT = re.compile(r"\.(py|sh|yaml|c|toml)$")
 OUTPUT_EXT = re.compile(r"\.(md|json|html|npy|npz|fits|png|txt|log|h)$")  # a page, an output, a peer's header
 PLACEHOLDER = re.compile(r"^[A-Z][A-Z_]+$")  # NAME, CONF, PROC, KEY ...
 ZENOH_KEY = re.compile(r"^rtc/(\{loop\}|pl\d*|\*)")  # rtc/pl0/ctrl/param/gain: a zenoh key, not a path
-
-
-COMMAND = re.compile(r"^(scripts/|python -m |rtc )")
+COMMAND = re.compile(r"^(scripts/|python -m |rtc )")  # a command line of a fenced block
 
 
 def spans(path: Path) -> list[tuple[int, str]]:
@@ -131,9 +130,10 @@ def conf_key_exists(dotted: str) -> bool:
     return True
 
 
-def _subparsers(parser):
+def _subparsers(parser: argparse.ArgumentParser) -> dict | None:
+    """Subcommand name -> its parser, or None for a parser without subcommands."""
     for action in parser._actions:
-        if action.__class__.__name__ == "_SubParsersAction":
+        if isinstance(action, argparse._SubParsersAction):
             return action.choices
     return None
 
