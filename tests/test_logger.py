@@ -24,23 +24,27 @@ def _writer(s, write_all, timeout=30.0):
     return th
 
 
-def _paced_writer(s, n, first_source=1000, timeout=30.0):
-    """Write n frames (payload = frame index), each once the recorder has taken the previous one."""
+def _paced_writer(s, n, folder, first_source=1000, timeout=30.0):
+    """Write n frames (payload = frame index), each once the recorder has taken the previous one and
+    written it to its stamps file in `folder` (the recording flushes every frame: `rec.FLUSH_S` 0)."""
+    stamps = folder / f"{s.name}_stamps.npy"
+
     def write_all(deadline):
         for i in range(n):
             s.write(np.full(s.shape, i, s.dtype), source_cnt=first_source + i, source_time_ns=10 * i)
-            while s.readers() and s.readers()[0].last_cnt < s.cnt and time.monotonic() < deadline:
-                time.sleep(0.0002)
-            time.sleep(0.01)  # the recorder reads right after its wait returns (10 ms: a loaded machine)
+            size = rec.HEADER_BYTES + (i + 1) * rec.NSTAMP * 8
+            wait_for(lambda size=size: stamps.stat().st_size >= size, max(deadline - time.monotonic(), 0.0),
+                     f"frame {i} of {s.name} in {stamps}", 0.0005)
     return _writer(s, write_all, timeout)
 
 
-def test_a_recording_holds_every_frame_in_order_with_its_counter_and_stamps(tmp_path, shm):
+def test_a_recording_holds_every_frame_in_order_with_its_counter_and_stamps(tmp_path, shm, monkeypatch):
     conf = make_conf(tmp_path)
     name = shm.name("sig")
     s = streams.create(name, (4,), np.float32)
-    th = _paced_writer(s, 300)
-    recs = rec.record(conf, [name], frames=300, timeout=60)
+    monkeypatch.setattr(rec, "FLUSH_S", 0.0)  # every frame taken reaches the disk at once: the writer's pace
+    th = _paced_writer(s, 300, tmp_path / "r")
+    recs = rec.record(conf, [name], frames=300, timeout=60, folder=tmp_path / "r")
     th.join()
     r = recs[name]
     assert len(r) == 300 and r.gaps == 0
