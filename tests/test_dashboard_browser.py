@@ -20,6 +20,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -108,7 +109,7 @@ def test_page_loads_with_the_loop_name_and_only_local_requests(bench):
     _live(t, "loop open")
     wait_text(t.page, "role", lambda s: "operator" in s and "this login may set" in s, 30, "the operator role")
     wait_text(t.page, "procs", lambda s: all(p in s for p in RT_PROCS), 30, "every process in the table")
-    time.sleep(3)  # strip charts and PSD fill in
+    wait_text(t.page, "psdinfo", lambda s: "waiting for" not in s, 60, "the PSDs on the page")
     _shot(t, "dashboard_open.png")
     host = t.url.split("//")[1].split("/")[0]
     assert t.requests, "the page made no request at all"
@@ -141,6 +142,15 @@ def test_gain_of_5_is_refused_and_the_gain_stays(bench):
     wait_for(lambda: box.input_value() == f"{before:.6g}", 30, "the gain box back to the gain in use")
 
 
+def _rad(text: str) -> float:
+    """The number of a page text such as "residual (modeval) 0.0123 rad RMS" (inf while there is none)."""
+    m = re.search(r"([0-9.eE+-]+) rad", text)
+    try:
+        return float(m.group(1)) if m else float("inf")
+    except ValueError:
+        return float("inf")
+
+
 def _canvas_of(page, css: str) -> str:
     """What the plot's canvas shows, as the browser drew it: its pixels, PNG-encoded by the page
     (a screenshot needs a compositor frame, which took seconds each on a loaded machine)."""
@@ -159,12 +169,12 @@ def test_injection_and_disturbance_from_the_page_move_the_images(bench):
     wait_text(t.page, "msg", lambda s: "inject: done" in s, 120, "the injection's answer")
     _, ch02 = t.client.view("dmdisp02")
     assert abs(ch02).max() > 0.01, "channel 02 is still flat after the page's injection"
-    time.sleep(4)  # the loop corrects the static aberration
+    if t.client.get("ctrl", "loop")["value"]:  # closed (by the close test): the loop corrects the injection
+        wait_text(t.page, "residual", lambda s: _rad(s) < 0.05, 60, "the page's residual once the loop corrected")
     _shot(t, "dashboard_closed.png")
     t.page.locator(".dash-dist_on button").click()
     wait_for(lambda: "disturb" in t.client.live(), 180, "the disturb process started from the page")
     wait_for(lambda: t.client.get("disturb", "on")["value"], 30, "the disturbance on")
-    time.sleep(2)
     # two screenshots a second apart differ; a loaded machine may not have repainted in that
     # second, so up to 20 pairs are taken (each change is the page's, none is faked)
     changed = {"dash-wfs": False, "dash-dm": False, "dash-dmch": False}  # dmch: channel 01, the loop's (a view too)

@@ -493,8 +493,8 @@ class Page:
                      str(rec.get("loop_count", "-")), _num(age, ".1f"), html.escape(rec.get("reason") or ""))
             rows.append(f'<tr data-proc="{proc}" data-state="{key}"><td>{proc}</td><td>{_badge(label, key)}</td>'
                         + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-        res = tele.get("ctrl", ({}, 0))[0].get("extra", {}).get("residual_rms")
-        text = (f'<div id="residual">residual (ctrl) {_num(res, ".4f")} rad RMS</div>'
+        res = tele.get("mvm", ({}, 0))[0].get("extra", {}).get("residual_rms")  # mvm's: the RMS of modeval
+        text = (f'<div id="residual">residual (modeval) {_num(res, ".4f")} rad RMS</div>'
                 f'<table class="dash" id="procs"><tr>{"".join(f"<th>{h}</th>" for h in head)}</tr>'
                 + "".join(rows) + "</table>")
         self._set_text(self.proc_div, "procs", text)

@@ -8,8 +8,8 @@ Schema (one JSON object, UTF-8; docs/telemetry.md is the reference):
 - ``pid``, ``alive``, ``state``, ``reason``, ``loop_count``, ``missed_frames``,
   ``heartbeat_age_s``, ``rate_hz``, ``iter_us_median``, ``iter_us_p99``, ``iter_us_max``,
   ``started_ns`` : the StatusBlock snapshot (rtc.params)
-- ``extra`` : {name: float}, what the process publishes about itself (ctrl ``residual_rms``,
-  wfsproc ``flux``, dmcomb ``latency_ms``, ...)
+- ``extra`` : {name: float}, what the process publishes about itself (mvm ``residual_rms``,
+  wfsproc ``flux``, dmcomb ``latency_us``, ...)
 - ``latency_ms`` : float or null, for dmcomb only: end-to-end latency of the last DM frame,
   camera frame written -> DM written, read off the ``dm{NN}disp`` source stamp by the gateway
 
