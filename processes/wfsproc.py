@@ -31,7 +31,7 @@ PARAMS = (
     Param("min_flux", 1.0, min=0.0, max=1e12, doc="photons; below this total the frame is flagged dark"),
 )
 P = slots(p.name for p in PARAMS)
-EXTRAS = ("flux", "dark_frames")
+EXTRAS = ("flux", "dark_frames", "untimed_frames")  # untimed: camera frames with no writetime (stamped at the take)
 X = slots(EXTRAS)
 
 
@@ -114,6 +114,10 @@ def main(argv=None) -> int:
     cal = Follower(conf, ("dark", "ref"))
     spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32)}
     run.watch(cal.calgen)
+    if cam is not None:
+        def untimed():  # the latency of such frames starts at wfsproc's take, not at the camera's write
+            run.drv.ex[X.untimed_frames] = wfsim.untimed_reads
+        run.periodic.append(untimed)
 
     def load_params():
         run.ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version

@@ -30,8 +30,8 @@ import numpy as np
 
 from . import isio_layout as IL
 from .errors import StreamClosedError, StreamError, StreamExistsError, StreamFormatError, StreamMismatchError, StreamNotFoundError
-from .liveness import pid_alive
-from .segment import Stamp
+from .liveness import pid_alive, pid_stopped
+from .segment import WRITER_STUCK_S, Stamp
 
 __all__ = ["IsioStream", "IsioReader", "IsioInfo", "create", "open", "remove", "exists", "list_isio",
            "Status", "OK", "TIMEOUT", "RECREATED", "GONE", "StreamError", "StreamNotFoundError",
@@ -219,9 +219,18 @@ class IsioStream:
             raise StreamMismatchError(f"ImageStreamIO stream {self.name!r}: read_into needs a C-contiguous "
                                       f"array of {self._md.nelement} elements, got {out.shape}")
         if not _fast().read(self._live(), out.reshape(-1), self._stamp, self._ts):
-            raise StreamError(f"ImageStreamIO stream {self.name!r}: its write flag stayed up for 2 s "
-                              f"(writer pid {self.writer_pid} died mid-write?)")
+            pid = self.writer_pid
+            how = "is stopped (SIGSTOP or a debugger)" if pid_stopped(pid) else \
+                "is alive" if pid_alive(pid) else "died"
+            raise StreamError(f"ImageStreamIO stream {self.name!r}: its write flag stayed up for {WRITER_STUCK_S:g} s "
+                              f"(writer pid {pid} {how}); no frame until it is cleared")
         return Stamp(*(int(x) for x in self._stamp))
+
+    @property
+    def untimed_reads(self) -> int:
+        """Frames this handle read whose writetime was unknown (0, or before the stream's creation, as
+        ImageStreamIOWrap's ``Image.write`` leaves it): stamped with the reader's clock at the take."""
+        return int(self._live().meta[_fast().M_NOTIME])
 
     def read(self) -> tuple[np.ndarray, Stamp]:
         """A copy of the latest frame and its Stamp."""

@@ -33,8 +33,9 @@ from numba import types
 from rtc.fast.prims import INTERRUPTED, POSTED, TIMED_OUT, clock_gettime, fence, now_ns, sem_post, wait_sem, writer_backoff
 from streams import isio_layout as IL
 
-__all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "now_tai",
-           "cnt", "read", "write", "post_all", "wait", "wait_new", "POSTED", "TIMED_OUT", "INTERRUPTED"]
+__all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "M_NOTIME", "now_tai",
+           "cnt", "read", "settle", "SETTLE_NS", "SETTLE_WAIT_NS",
+           "write", "post_all", "wait", "wait_new", "POSTED", "TIMED_OUT", "INTERRUPTED"]
 
 _sem_getvalue = types.ExternalFunction("sem_getvalue", types.int32(types.intp, types.intp))
 
@@ -46,9 +47,13 @@ M_SEMLOG = 1    # address of the semlog sem_t
 M_TRACE = 2     # byte offset of proc trace entry 0
 M_WRITEPID = 3  # byte offset of semWritePID[0]
 M_READPID = 4   # byte offset of semReadPID[0]
+M_NOTIME = 5    # frames read whose writetime was unknown (0, or before the creation): stamped at the take
 META_SIZE = 8
 
 _W_ATIME, _W_WT, _W_CNT0, _W_CNT1 = IL.W_ATIME, IL.W_WRITETIME, IL.W_CNT0, IL.W_CNT1
+_W_CREATED = IL.MD_CREATIONTIME // 8
+SETTLE_NS = 20_000  # ns, a reader woken before its frame is counted spins this long for it (`settle`)
+SETTLE_WAIT_NS = 200_000  # ns, then waits this long at most, again and again, while the write flag stays up
 _B_WRITE = IL.MD_WRITE
 _MAXVAL = IL.SEM_MAXVAL
 
@@ -111,18 +116,22 @@ def cnt(v):
 def read(v, dst, stamp, ts):
     """Copy the latest frame into ``dst`` (flat, same size; cast to its dtype), never torn.
 
-    ``stamp`` (int64[4]) gets cnt0, write time, source cnt, source time (CLOCK_MONOTONIC ns).
-    Returns False if the write flag stayed up for ~2 s (the writer probably died mid-write).
+    ``stamp`` (int64[4]) gets cnt0, write time, source cnt, source time (CLOCK_MONOTONIC ns). A
+    writetime of 0, or one before the stream's creation (a writer that sets none, as
+    ImageStreamIOWrap's ``Image.write``), is unknown: the write time is then this reader's clock at
+    the take, the source time likewise if atime is unknown too, and ``meta[M_NOTIME]`` counts the
+    frame. Returns False if the write flag stayed up for WRITER_STUCK_S (the writer died or was
+    stopped mid-write).
     """
     w, b, data = v.w, v.b, v.data
     trace = v.meta[M_TRACE]
     n = dst.shape[0]
-    spins = 0
+    since = 0
     while True:
         c = w[_W_CNT0]
         if b[_B_WRITE] != 0:
-            spins = writer_backoff(spins)
-            if spins < 0:
+            since = writer_backoff(since, ts)
+            if since < 0:
                 return False
             continue
         fence()
@@ -135,13 +144,34 @@ def read(v, dst, stamp, ts):
         fence()
         if b[_B_WRITE] == 0 and w[_W_CNT0] == c:
             break
-        spins += 1
+    created = w[_W_CREATED] * _G + w[_W_CREATED + 1]
     off = tai_offset(ts)
     stamp[0] = c
-    stamp[1] = wt - off if wt > 0 else 0
+    if wt > created:
+        stamp[1] = wt - off
+    else:  # unknown: the take
+        stamp[1] = now_ns(ts)
+        v.meta[M_NOTIME] += 1
     stamp[2] = tcnt if tpid > 0 else c
-    stamp[3] = at - off if at > 0 else stamp[1]
+    stamp[3] = at - off if at > created else stamp[1]
     return True
+
+
+@numba.njit(nogil=True, cache=True)
+def settle(v, last, spin_ns, ts):
+    """After a post that brought no frame past ``last``: wait ``spin_ns`` at most (a bounded spin) for the
+    frame that writer is publishing. ImageStreamIOWrap's ``Image.write`` (pyMilk's ``set_data``) posts
+    before it clears the write flag and counts the frame, so its readers wake a moment early.
+
+    Returns True if a frame came, or the write flag is still up (the writer is between its posts and
+    its count: the caller's next wait is a short one, so that the frame is not left for the next post).
+    """
+    t0 = now_ns(ts)
+    while now_ns(ts) - t0 < spin_ns:
+        if v.w[_W_CNT0] > last:
+            return True
+        fence()
+    return v.w[_W_CNT0] > last or v.b[_B_WRITE] != 0
 
 
 @numba.njit(nogil=True, cache=True)
@@ -210,15 +240,19 @@ def wait_new(v, semindex, last, timeout_ns, ts):
     """Until cnt0 passes ``last`` (the last frame consumed): POSTED, or TIMED_OUT / INTERRUPTED.
 
     A frame already there returns at once (the semaphore's count it left is absorbed by a later
-    call); a post with no new frame (a semaphore flushed late, a writer re-posting) waits again.
+    call); a post with no new frame is `settle`d: the frame a writer is still publishing is waited
+    for (a bounded spin, then short waits while its write flag is up), a post with no frame at all
+    (a semaphore flushed late, a writer re-posting) waits again.
     """
     deadline = now_ns(ts) + timeout_ns
+    short = False
     while True:
         if v.w[_W_CNT0] > last:
             return POSTED
         left = deadline - now_ns(ts)
         if left <= 0:
             return TIMED_OUT
-        r = wait_sem(v.sems[semindex], left, ts)
+        r = wait_sem(v.sems[semindex], min(left, SETTLE_WAIT_NS) if short else left, ts)
         if r == INTERRUPTED:
             return r
+        short = settle(v, last, SETTLE_NS if r == POSTED else 0, ts) if r == POSTED or short else False

@@ -6,7 +6,7 @@ import os
 
 from . import layout as L
 
-__all__ = ["process_start", "pid_alive", "writer_state"]
+__all__ = ["process_start", "pid_alive", "pid_stopped", "writer_state"]
 
 
 def _stat_fields(pid: int) -> list[str] | None:
@@ -53,6 +53,12 @@ def pid_alive(pid: int, start: int = 0) -> bool:
     if fields[0] in ("Z", "X", "x"):
         return False
     return start <= 0 or len(fields) <= 19 or int(fields[19]) == start
+
+
+def pid_stopped(pid: int) -> bool:
+    """True if process ``pid`` is stopped (SIGSTOP, SIGTSTP, or a debugger's trace stop: state T or t)."""
+    fields = _stat_fields(pid) if pid > 0 else None
+    return bool(fields) and fields[0] in ("T", "t")
 
 
 def writer_state(state: int, pid: int, start: int) -> str:

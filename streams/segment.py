@@ -13,7 +13,7 @@ import numpy as np
 from . import claim
 from . import layout as L
 from .errors import StreamClosedError, StreamError, StreamMismatchError, StreamWriterError
-from .liveness import pid_alive, process_start, writer_state
+from .liveness import pid_alive, pid_stopped, process_start, writer_state
 from .mapping import Mapping, create_segment, map_segment, writer_busy
 from .slots import Poster, active_slots, reclaim_dead
 
@@ -29,6 +29,7 @@ _BACK = L.WORD_STAMP_BACKSTEPS
 _STATE = L.WORD_WRITER_STATE
 _FLAGS = L.WORD_FLAGS
 _CLAIM_POLL_S = 0.01  # Stream.claim(wait=...) retries this often
+WRITER_STUCK_S = 2.0  # a reader waits this long (by the clock) for a writer found mid-write, then gives up
 
 
 class Stamp(NamedTuple):
@@ -455,14 +456,25 @@ class Stream:
         self._commit(seq, source_cnt, source_time_ns, tag)
 
     # ---- reading -------------------------------------------------------------------------
-    def _wait_even(self, seq: int, spins: int) -> None:
-        if spins < 100:
+    def _wait_even(self, since: float) -> float:
+        """One wait for the writer found mid-write since ``since`` (time.monotonic(), 0 at the first):
+        the CPU yielded for 100 us, then sleeps of 100 us; after WRITER_STUCK_S by the clock, an error
+        that says what the writer is doing. Returns ``since``."""
+        now = time.monotonic()
+        if since == 0:
+            return now
+        if now - since < 1e-4:
             os.sched_yield()
-            return
-        time.sleep(1e-4)
-        if spins > 20000 and not self.writer_alive():
-            raise StreamError(f"stream {self.name!r}: its writer (pid {self.writer_pid}) died "
-                              "in the middle of a write; the last frame is lost")
+        elif now - since < WRITER_STUCK_S:
+            time.sleep(1e-4)
+        else:
+            pid = int(self._h[L.WORD_WRITER_PID])
+            how = ("was stopped (SIGSTOP or a debugger)" if pid_stopped(pid) else
+                   "is alive but has not finished it" if self.writer_alive() else "died")
+            raise StreamError(f"stream {self.name!r}: its writer (pid {pid}) {how} in the middle of a "
+                                         f"write, {WRITER_STUCK_S:g} s ago; no frame until it finishes or a new "
+                                         "writer claims the stream")
+        return since
 
     def read_into(self, out: np.ndarray) -> Stamp:
         """Copy the latest frame into ``out`` (no allocation), never torn; return its Stamp."""
@@ -470,12 +482,11 @@ class Stream:
             self._out_obj, self._out_mv = out, self._bind(out, True)
         dst = self._out_mv
         h = self._h
-        spins = 0
+        since = 0.0
         while True:
             seq = h[_SEQ]
             if seq & 1:
-                spins += 1
-                self._wait_even(seq, spins)
+                since = self._wait_even(since)
                 continue
             if dst is not None:
                 dst[:] = self._payload
@@ -485,7 +496,6 @@ class Stream:
             stamp.append(h[_TAG])
             if h[_SEQ] == seq:
                 break
-            spins += 1
         c = stamp[0]
         if c > self._accounted:
             self._pending += c - self._accounted - 1

@@ -1,7 +1,8 @@
 """Fixtures of the ImageStreamIO tests: the real libImageStreamIO built from ../shared/peers, the
 project's C peer (bench/isio_peer.c) linked against it, and a private $MILK_SHM_DIR per test.
 
-Import the fixtures into a test module: ``from isio_tools import isio_lib, milk, peer``.
+Import the fixtures into a test module: ``from isio_tools import isio_lib, milk, peer`` (and
+``isio_python``: the library's own Python module, ImageStreamIOWrap).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 from looptools import json_event, json_result
 
-from bench.isio_build import REPO, IsioLib, IsioUnavailable, build  # noqa: F401 (REPO: the tests take it from here)
+from bench.isio_build import REPO, IsioLib, IsioUnavailable, build, build_python  # noqa: F401 (REPO: the tests take it from here)
 
 _dirs = itertools.count()
 
@@ -30,6 +31,16 @@ def isio_lib(tmp_path_factory) -> IsioLib:
         return build(tmp_path_factory.mktemp("isio_lib"))
     except IsioUnavailable as exc:
         pytest.skip(f"the tests against the real libImageStreamIO need it built: {exc}")
+
+
+@pytest.fixture(scope="session")
+def isio_python() -> Path:
+    """The folder holding the library's own Python module, ImageStreamIOWrap (built once per machine,
+    `bench.isio_build.build_python`); skips, saying why, where it cannot be built."""
+    try:
+        return build_python()
+    except IsioUnavailable as exc:
+        pytest.skip(f"the tests that write with ImageStreamIOWrap (pyMilk's path) need it built: {exc}")
 
 
 @dataclass

@@ -17,10 +17,11 @@ def _frames(n=6, shape=(4, 5), dtype=np.uint16, seed=5):
     return np.random.default_rng(seed).integers(0, 4000, (n, *shape)).astype(dtype)
 
 
-def _stamps(n, t0=1_000_000_000, dt=2_000_000, cnt0=100):
+def _stamps(n, t0=1_000_000_000, dt=2_000_000, cnt0=100, tag0=1000):
+    """(n, 5) stamps as the recorder writes them (rtc.ops.record.STAMP_COLUMNS: the tag last)."""
     cnt = np.arange(cnt0, cnt0 + n, dtype=np.int64)
     t = t0 + dt * np.arange(n, dtype=np.int64)
-    return np.stack([cnt, t, cnt, t], axis=1)
+    return np.stack([cnt, t, cnt, t, tag0 + np.arange(n, dtype=np.int64)], axis=1)
 
 
 class Sleeps:
@@ -75,6 +76,55 @@ def test_the_recorded_intervals_pace_a_replay_without_a_rate(tmp_path):
     assert 0.04 < sl.asked[0] <= 0.05 and 0.14 < sl.asked[2] <= 0.15
 
 
+def test_a_version_1_cube_without_tags_plays_with_tag_0(tmp_path):
+    np.save(tmp_path / "v1.npy", _frames(4))
+    np.save(tmp_path / "v1_stamps.npy", _stamps(4)[:, :4])  # version-1 recordings: (N, 4)
+    cube = load_cube(tmp_path / "v1.npy")
+    assert cube.stamps.shape == (4, 5) and not cube.stamps[:, 4].any()
+    assert [cube.counter(i) for i in range(4)] == [100, 101, 102, 103]
+
+
+MILK_TIMING = """# Telemetry stream timing data
+# File written by function save_telemetry_fits_function in file logshmim.c
+#
+# col1 : datacube frame index
+# col2 : Main index
+# col3 : Time since cube origin (logging)
+# col4 : Absolute time (logging)
+# col5 : Absolute time (acquisition)
+# col6 : stream cnt0 index
+# col7 : stream cnt1 index
+#
+"""
+
+
+def _milk_line(k, cnt, t_log_ns, t_acq_us):
+    """One line as milk writes it (logshmim.c: "%10ld  %10lu  %15.9lf   %20.9lf  %17.6lf   %10ld   %10ld")."""
+    t_log = f"{t_log_ns // 10 ** 9}.{t_log_ns % 10 ** 9:09d}"
+    t_acq = f"{t_acq_us // 10 ** 6}.{t_acq_us % 10 ** 6:06d}"
+    return f"{k:10d}  {cnt:10d}  {k * 4e-4:15.9f}   {t_log:>20s}  {t_acq:>17s}   {cnt:10d}   {0:10d}\n"
+
+
+def test_a_cube_of_milks_logger_plays_with_its_timing_file(tmp_path):
+    from astropy.io import fits
+    f = _frames(5, shape=(6, 8))
+    # milk-streamFITSlog: NAXIS1 = x, NAXIS2 = y, NAXIS3 = frame, which astropy reads as (N, ny, nx)
+    fits.PrimaryHDU(f).writeto(tmp_path / "plcam_10:20:00.509403978.fits")
+    lines = [_milk_line(k, 7196847 + k, 1762424400_509419918 + 400_000 * k, 1762424400_509073 + 400 * k)
+             for k in range(5)]
+    (tmp_path / "plcam_10:20:00.509403978.txt").write_text(MILK_TIMING + "".join(lines))
+    cube = load_cube(tmp_path / "plcam_10:20:00.509403978.fits")
+    assert cube.shape == (6, 8) and np.array_equal(cube.frames, f)
+    assert [cube.counter(i) for i in range(5)] == list(range(7196847, 7196852))
+    assert cube.stamps[0, 1] == 1762424400_509419918 and cube.stamps[0, 3] == 1762424400_509073000
+    assert np.all(cube.intervals_ns() == 400_000)  # paced as logged, to the ns
+    played = list(Replay(cube, None, loop=False).frames(sleep=Sleeps()))
+    assert [p.source_cnt for p in played] == list(range(7196847, 7196852))
+    (tmp_path / "plcam_10:20:00.509403978.txt").write_text(MILK_TIMING + lines[0] + "  1  2  3\n")
+    with pytest.raises(RTCError, match=r"509403978.txt, line 13: not a milk timing line.*3 columns"):
+        load_cube(tmp_path / "plcam_10:20:00.509403978.fits")
+
+
 def test_a_fits_cube_of_lantern_frames(tmp_path):
     from astropy.io import fits
     f = _frames(3, shape=(40, 40))
@@ -90,8 +140,8 @@ def test_bad_cubes_are_refused_naming_the_file_and_the_fault(tmp_path):
     with pytest.raises(RTCError, match=r"flat.npy: a camera cube is \(N, ny, nx\)"):
         load_cube(tmp_path / "flat.npy")
     np.save(tmp_path / "s.npy", _frames(3))
-    np.save(tmp_path / "s_stamps.npy", np.zeros((2, 4), np.int64))
-    with pytest.raises(RTCError, match=r"stamps of shape \(2, 4\); expected \(3, 4\)"):
+    np.save(tmp_path / "s_stamps.npy", np.zeros((2, 5), np.int64))
+    with pytest.raises(RTCError, match=r"stamps of shape \(2, 5\); expected \(3, 5\)"):
         load_cube(tmp_path / "s.npy")
     (tmp_path / "x.txt").write_text("hello")
     with pytest.raises(RTCError, match="neither a recording folder"):

@@ -36,6 +36,7 @@ from rtc.fast.bind import IsioIn, IsioOut
 from rtc.fast.prims import (
     FLAGS,
     FW,
+    POSTED,
     SLOTS_VERSION,
     STAMP_WORDS,
     TIMED_OUT,
@@ -50,7 +51,7 @@ from rtc.params.block import WORD_VERSION
 from streams import isio_fast as _IF
 from streams import isio_layout as _IL
 
-__all__ = ["new_ctl", "next_input", "in_cnt", "read_in", "write_out", "next_any", "frame_end", "missed_before",
+__all__ = ["new_ctl", "next_input", "in_cnt", "in_settle", "read_in", "write_out", "next_any", "frame_end", "missed_before",
            "arrive", "take", "begin", "checks", "post", "finish",
            "rms", "R_FRAME", "R_STOP", "R_TIMEOUT", "R_RECREATED", "R_PARAMS", "R_SLOTS", "R_CALIB",
            "R_HOUSEKEEP", "R_WATCHDOG", "R_TORN", "R_DONE", "R_DRY", "R_EVENT", "REASONS"]
@@ -117,6 +118,12 @@ def in_obsolete(inp):
     """Non-zero once input ``inp`` was re-created or removed (an ImageStreamIO file says so only to a stat)."""
 
 
+def in_settle(drv, inp, last, spin_ns):
+    """After a post that brought no frame past ``last``: True if input ``inp``'s writer is still publishing
+    one (`streams.isio_fast.settle`: an ImageStreamIO writer that posts before it counts); a project
+    stream counts before it posts (False)."""
+
+
 def read_in(drv, inp, dst, stamp):
     """Untorn copy of input ``inp``'s latest frame into ``dst``, its stamp into ``stamp``; False if torn."""
 
@@ -141,6 +148,13 @@ def _in_obsolete(inp):
     if _isio(inp, IsioIn):
         return lambda inp: 0
     return lambda inp: inp.hdr[FLAGS]
+
+
+@overload(in_settle, jit_options={"nogil": True, "cache": True})
+def _in_settle(drv, inp, last, spin_ns):
+    if _isio(inp, IsioIn):
+        return lambda drv, inp, last, spin_ns: _IF.settle(inp.v, last, spin_ns, drv.ts)
+    return lambda drv, inp, last, spin_ns: False
 
 
 @overload(read_in, jit_options={"nogil": True, "cache": True})
@@ -170,19 +184,29 @@ def _out_slots(out, known):
 def next_input(drv, inp):
     """Until input ``inp`` (woken through ``drv.sem``) holds a frame newer than ctl[C_ACC].
 
-    Returns R_FRAME, or R_STOP / R_TIMEOUT / R_RECREATED for Python.
+    A post that brings no frame is `in_settle`d: a writer that posts before it counts (ImageStreamIOWrap)
+    is waited for, with short waits while its write flag stays up, so its frame is taken now and not
+    at the next post. Returns R_FRAME, or R_STOP / R_TIMEOUT / R_RECREATED for Python.
     """
     ctl = drv.ctl
+    short = False
+    deadline = 0
     while True:
         if in_obsolete(inp) != 0:
             return R_RECREATED
         if in_cnt(inp) > ctl[C_ACC]:
             return R_FRAME
-        r = wait_sem(drv.sem[0], ctl[C_TIMEOUT], drv.ts)
+        r = wait_sem(drv.sem[0], min(ctl[C_TIMEOUT], _IF.SETTLE_WAIT_NS) if short else ctl[C_TIMEOUT], drv.ts)
         if stop_pending(drv.sigset, ctl[C_SIGMASK]):
             return R_STOP
-        if r == TIMED_OUT and in_cnt(inp) <= ctl[C_ACC] and in_obsolete(inp) == 0:
-            return R_TIMEOUT
+        if r == POSTED:
+            short = in_settle(drv, inp, ctl[C_ACC], _IF.SETTLE_NS)
+            if short and deadline == 0:
+                deadline = now_ns(drv.ts) + ctl[C_TIMEOUT]
+        elif r == TIMED_OUT and in_cnt(inp) <= ctl[C_ACC] and in_obsolete(inp) == 0:
+            if not short or now_ns(drv.ts) > deadline:
+                return R_TIMEOUT
+            short = in_settle(drv, inp, ctl[C_ACC], 0)  # the write flag still up?
 
 
 @numba.njit(nogil=True, cache=True)

@@ -21,11 +21,13 @@ for numba, so the compiler must also assume any store may change the header.
 from __future__ import annotations
 
 import numba
+import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
 from rtc.params.status import RING, WORD_BEAT, WORD_LOOP, WORD_MISSED
 from streams import layout as L
+from streams.segment import WRITER_STUCK_S
 
 __all__ = ["fence", "now_ns", "wait_sem", "stop_pending", "read_frame", "write_frame", "keep_frame", "tick",
            "POSTED", "TIMED_OUT", "INTERRUPTED", "SEQ", "FW", "WT", "SC", "ST", "TAG", "FLAGS", "SLOTS_VERSION",
@@ -48,8 +50,8 @@ _HIST_STAMP = L.HIST_STAMP_BYTES
 
 POSTED, TIMED_OUT, INTERRUPTED = 0, 1, 2
 _CLOCK_MONOTONIC = 1
-_SPIN_YIELD = 100        # seqlock spins before yielding the CPU
-_SPIN_GIVE_UP = 20000    # then sleeps of 100 us: ~2 s before a read gives up (writer died mid-write)
+_YIELD_NS = 100_000      # a writer found mid-write: the CPU yielded for the first 100 us, then sleeps of 100 us
+_GIVE_UP_NS = int(WRITER_STUCK_S * 1e9)  # then the read gives up (the writer died or was stopped mid-write)
 
 # status block words, from their owner
 _LOOP, _MISSED, _BEAT = WORD_LOOP, WORD_MISSED, WORD_BEAT
@@ -116,18 +118,21 @@ def stop_pending(sigset, mask):
 
 
 @numba.njit(nogil=True, cache=True)
-def writer_backoff(spins):
-    """One wait for a writer found mid-write, after `spins` such waits: the CPU yielded, and after
-    _SPIN_YIELD of them sleeps of 100 us. Returns spins + 1, or -1 once ~2 s have gone (the writer
-    died mid-write: the reader gives up)."""
-    spins += 1
-    if spins > _SPIN_GIVE_UP:
+def writer_backoff(since, ts):
+    """One wait for a writer found mid-write; ``since`` is 0 at the first such wait, else what the last
+    call returned (CLOCK_MONOTONIC ns of the first). The CPU is yielded for the first 100 us, then
+    slept in steps of 100 us. Returns ``since``, or -1 once WRITER_STUCK_S have gone by the clock (the
+    writer died, or was stopped, mid-write: the reader gives up, whatever the sleeps really took)."""
+    now = now_ns(ts)
+    if since == 0:
+        since = now
+    elif now - since > _GIVE_UP_NS:
         return -1
-    if spins > _SPIN_YIELD:
+    if now - since > _YIELD_NS:
         _usleep(100)
     else:
         sched_yield()
-    return spins
+    return since
 
 
 @numba.njit(nogil=True, cache=True)
@@ -136,15 +141,19 @@ def read_frame(hdr, src, dst, stamp):
 
     ``stamp`` (int64[STAMP_WORDS] = int64[5]) gets frames_written, write_time_ns, source_cnt,
     source_time_ns and the tag of the copied frame (an int64[4] gets the first four). Returns
-    False if the writer stayed mid-write for ~2 s (it died, and no new writer has written since).
+    False if the writer stayed mid-write for WRITER_STUCK_S (it died or was stopped, and no new writer
+    has written since).
     """
-    spins = 0
+    since = 0
+    ts = np.zeros(0, np.int64)  # the clock's scratch, made only if a writer is found mid-write
     n = dst.shape[0]
     while True:
         s1 = hdr[SEQ]
         if s1 & 1:
-            spins = writer_backoff(spins)
-            if spins < 0:
+            if since == 0:
+                ts = np.zeros(2, np.int64)
+            since = writer_backoff(since, ts)
+            if since < 0:
                 return False
             continue
         fence()
@@ -159,7 +168,6 @@ def read_frame(hdr, src, dst, stamp):
         fence()
         if hdr[SEQ] == s1:
             return True
-        spins += 1
 
 
 @numba.njit(nogil=True, cache=True)

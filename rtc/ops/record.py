@@ -298,7 +298,7 @@ class _Track:
     def take(self, t_start: int) -> None:
         """Take what the stream wrote since the last call (the latest frame, without a ring)."""
         if not self.stream.history:
-            self._keep(tuple(self.stream.read_into(self.buf[self.i]))[:4], t_start)  # STAMP_COLUMNS: no tag
+            self._keep(tuple(self.stream.read_into(self.buf[self.i])), t_start)  # the tag too, as from a ring
             return
         while not self.done:
             h = self.stream.read_history(self.last, self.hbuf, self.hstamps)
