@@ -38,27 +38,34 @@ def test_every_frame_of_a_1khz_imagestreamiowrap_camera_is_processed(isio_python
     try:
         json_event(w, "created", 120, "isio_pywriter")
         with running_loop(tmp_path, procs=_procs(conf), conf=conf):
-            wait_for(lambda: _status(conf, "wfsproc")["state"] == "running", 120, "wfsproc on the camera")
+            pid = wait_for(lambda: _status(conf, "wfsproc")["pid"], 60, "wfsproc's pid")
+            with isio.open("plcam") as cam:  # wfsproc holds a semaphore of the camera: it waits for frames
+                wait_for(lambda: pid in cam.read_pids and _status(conf, "wfsproc")["state"] in ("running", "waiting"),
+                         120, "wfsproc on the camera")
             w.send_signal(signal.SIGUSR1)
             done = json_result(w, 120, "isio_pywriter")
             cnt0 = done["cnt0"]
-            assert cnt0 == N + 1  # Image.create writes the first frame
-            wait_for(lambda: (s := _status(conf, "wfsproc"))["loop_count"] + s["missed_frames"] >= cnt0, 30,
-                     "wfsproc to account for every camera frame")
+            assert cnt0 == N + 1  # Image.create wrote the first frame, before wfsproc was there
+            try:
+                wait_for(lambda: (s := _status(conf, "wfsproc"))["loop_count"] + s["missed_frames"] >= N, 30,
+                         "wfsproc to account for every camera frame")
+            except AssertionError:
+                raise AssertionError(f"camera cnt0 {cnt0}; wfsproc {_status(conf, 'wfsproc')}") from None
             snap, comb = _status(conf, "wfsproc"), _status(conf, "dmcomb")
             untimed = snap["extra"]["untimed_frames"]
             lat = comb["extra"]["latency_us_median"]
-            print(f"ImageStreamIOWrap {order}: {cnt0} frames written, {snap['loop_count']} processed, "
+            print(f"ImageStreamIOWrap {order}: {N} frames written, {snap['loop_count']} processed, "
                   f"{snap['missed_frames']} missed; wfsproc iteration median {snap['iter_us_median']:.1f} us, "
                   f"p99 {snap['iter_us_p99']:.1f} us; e2e latency median {lat:.0f} us "
                   f"({'from wfsproc take' if untimed else 'from the camera writetime'}); load {os.getloadavg()[0]:.2f}")
             # counted on both sides: every frame written was processed, none missed
-            assert snap["loop_count"] == cnt0 and snap["missed_frames"] == 0, snap
+            assert snap["loop_count"] == N and snap["missed_frames"] == 0, snap
             # Image.write sets no writetime: such frames are flagged, and their latency is never huge
             assert (untimed > 0) == (order == "write"), snap["extra"]
             assert 0 < lat < 100_000, comb["extra"]
     finally:
         if w.poll() is None:
+            os.kill(w.pid, signal.SIGCONT)
             w.kill()
         w.communicate(timeout=10)
 
@@ -105,18 +112,22 @@ def test_an_isio_reader_gives_up_on_a_stopped_writer_and_recovers(isio_python, m
     try:
         json_event(w, "created", 120, "isio_pywriter")
         with isio.open("cam") as s:
-            s.view.b[isio.IL.MD_WRITE] = 1  # the writer stopped mid-write: its flag up
+            s.read()  # compiled before the clock starts
+            os.kill(w.pid, signal.SIGSTOP)  # the writer stopped in the middle of a write: its flag up
+            s.view.b[isio.IL.MD_WRITE] = 1
             t0 = time.monotonic()
-            with pytest.raises(streams.StreamError, match="write flag stayed up") as exc:
+            with pytest.raises(streams.StreamError, match="write flag stayed up.*is stopped") as exc:
                 s.read()
             took = time.monotonic() - t0
             print(f"gave up after {took:.2f} s: {exc.value}")
             assert WRITER_STUCK_S <= took < WRITER_STUCK_S + 1.0
-            w.send_signal(signal.SIGUSR1)  # a frame written through the library clears it
+            os.kill(w.pid, signal.SIGCONT)
+            w.send_signal(signal.SIGUSR1)  # it goes on: a frame written through the library clears the flag
             json_result(w, 60, "isio_pywriter")
             data, stamp = s.read()
             assert stamp.cnt == 2 and data[0, 0] == 2.0
     finally:
         if w.poll() is None:
+            os.kill(w.pid, signal.SIGCONT)
             w.kill()
         w.communicate(timeout=10)
