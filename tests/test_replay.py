@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from looptools import make_conf, running_loop
 
+import streams
 from rtc import config
 from rtc.errors import RTCError
 from rtc.ops import record
 from rtc.replay import Replay, load_cube
+from rtc.runtime import runctl
 
 
 def _frames(n=6, shape=(4, 5), dtype=np.uint16, seed=5):
@@ -187,3 +193,60 @@ def test_a_loop_runs_on_a_replayed_cube(tmp_path):
             assert 7000 <= fr.source_cnt < 7050  # the frame's own counter in the recording
             assert np.array_equal(fr.data, f[fr.source_cnt - 7000])
             assert 7000 <= sig.read().source_cnt < 7050  # carried on by wfsproc
+
+
+@pytest.mark.parametrize("history", [0, 64])
+def test_streams_with_and_without_a_ring_record_the_same_stamps_the_tag_included(tmp_path, shm, history):
+    conf = make_conf(tmp_path)
+    name = shm.name("tagged")
+    s = streams.create(name, (3,), np.float32, history=history)
+    n = 50
+
+    def write_all():  # each frame once the recorder took the previous one (a ring-less stream keeps only the latest)
+        deadline = time.monotonic() + 30
+        while not s.readers() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        for i in range(n):
+            s.write(np.full(3, i, np.float32), source_cnt=500 + i, source_time_ns=7 * i, tag=1000 + i)
+            while s.readers() and s.readers()[0].last_cnt < s.cnt and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            time.sleep(0.01)
+
+    th = threading.Thread(target=write_all, daemon=True)
+    th.start()
+    r = record.record(conf, [name], frames=n, timeout=60)[name]
+    th.join()
+    s.close()
+    assert len(r) == n and r.stamps.shape == (n, 5)
+    np.testing.assert_array_equal(r.tag, 1000 + np.arange(n))
+    np.testing.assert_array_equal(r.source_cnt, 500 + np.arange(n))
+    np.testing.assert_array_equal(r.data[:, 0], np.arange(n))
+
+
+@pytest.mark.multiproc
+@pytest.mark.slow
+def test_a_recording_of_a_loop_replays_into_a_second_loop_to_the_same_signals(tmp_path):
+    """wfsim recorded from a running loop with the project's recorder, played as a second loop's camera
+    (camera.source replay, same calibration): the second loop's wfssig equals the first's, frame by frame."""
+    c1 = make_conf(tmp_path / "a")
+    conf1 = config.load(c1.path)
+    n = 400
+    rt = lambda conf: tuple(p for p in runctl.loop_procs(conf) if p != "gateway")  # noqa: E731
+    with running_loop(tmp_path / "a", procs=rt(conf1), conf=conf1):
+        folder = tmp_path / "rec"
+        recs = record.record(conf1, ["wfsim", "wfssig"], frames=n, folder=folder, timeout=120)
+    cam1, sig1 = recs[f"{conf1.loop.name}_wfsim"], recs[f"{conf1.loop.name}_wfssig"]
+    assert len(cam1) == n and cam1.stamps.shape == (n, 5)
+    by_frame = {int(c): sig1.data[i] for i, c in enumerate(sig1.source_cnt)}  # wfssig of each camera frame
+
+    c2 = make_conf(tmp_path / "b")
+    data = config.raw(c2.path)
+    data.setdefault("camera", {}).update({"source": "replay", "replay": str(folder), "replay_loop": True})
+    Path(c2.path).write_text(yaml.safe_dump(data, sort_keys=False))
+    conf2 = config.load(c2.path)  # the same bench and calibration (none: both loops' dark and reference alike)
+    with running_loop(tmp_path / "b", procs=rt(conf2), conf=conf2):
+        got = record.record(conf2, ["wfssig"], frames=n // 2, timeout=120)[f"{conf2.loop.name}_wfssig"]
+    compared = [(int(c), got.data[i]) for i, c in enumerate(got.source_cnt) if int(c) in by_frame]
+    equal = sum(np.array_equal(v, by_frame[c]) for c, v in compared)
+    print(f"replay round trip: {len(compared)} frames compared, {equal} equal")
+    assert len(compared) >= n // 4 and equal == len(compared)
