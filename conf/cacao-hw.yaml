@@ -1,14 +1,14 @@
 # plwfs-rtc on a real CACAO bench: no camsim. wfsproc takes its frames from the ImageStreamIO stream plcam
 # that a camera driver writes ($MILK_SHM_DIR/plcam.im.shm, 40x40 uint16 or float32), and dmcomb writes the
 # ImageStreamIO dm00disp (50x50 float32, um of surface) for the DM driver, summing the ImageStreamIO channels
-# dm00disp00..07 (CACAO tools offset the DM through them) with the loop's own (docs/cacao.md).
+# dm00disp00..11 (CACAO tools offset the DM through them) with the loop's own (docs/cacao.md).
 # scripts/start.sh starts the loop and wfsproc waits (state "waiting", naming plcam) until the camera
 # exists, and follows a camera stream that is re-created (a driver restart).
 #
 # Streams: ImageStreamIO ($MILK_SHM_DIR, default /milk/shm): plcam (camera driver -> wfsproc), dm00disp
-# (dmcomb -> DM driver), dm00disp00..07 (any CACAO writer -> dmcomb). The project's (/dev/shm): cacaohw_wfsdark,
+# (dmcomb -> DM driver), dm00disp00..11 (any CACAO writer -> dmcomb). The project's (/dev/shm): cacaohw_wfsdark,
 # cacaohw_wfsref, cacaohw_wfssig, cacaohw_cmat, cacaohw_modeval, cacaohw_modecmd, cacaohw_dmmodes, dm00disp
-# (dmcomb -> logger), dm00disp00..07 (ctrl 01, scans 02, disturb 03, probes 04). The optics section describes
+# (dmcomb -> logger), dm00disp00..11 (ctrl 01, scans 02, disturb 03, probes 04). The optics section describes
 # the bench for the calibration's modal basis and the DM geometry; the detector's shape and dtype must be the
 # camera's.
 # conf/cacao.yaml otherwise: the same edges, with no camsim.

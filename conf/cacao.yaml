@@ -1,13 +1,13 @@
 # plwfs-rtc on CACAO's streams, simulated: the paper's bench (conf/plwfs.yaml) with both edges of the
 # loop in ImageStreamIO form (docs/cacao.md). camsim writes the camera to the ImageStreamIO stream plcam
 # ($MILK_SHM_DIR/plcam.im.shm, 40x40) and reads the DM from the ImageStreamIO dm00disp (50x50 float32),
-# which dmcomb writes, summing the ImageStreamIO channels dm00disp00..07 (CACAO tools offset the DM
+# which dmcomb writes, summing the ImageStreamIO channels dm00disp00..11 (CACAO tools offset the DM
 # through them) with the loop's own. Everything in between is as on the default conf.
 #
 # Streams: ImageStreamIO ($MILK_SHM_DIR, default /milk/shm): plcam (camsim -> wfsproc), dm00disp (dmcomb ->
-# camsim, a DM driver, shmimview), dm00disp00..07 (any CACAO writer -> dmcomb). The project's (/dev/shm):
+# camsim, a DM driver, shmimview), dm00disp00..11 (any CACAO writer -> dmcomb). The project's (/dev/shm):
 # cacao_wfsdark, cacao_wfsref, cacao_wfssig, cacao_cmat, cacao_modeval, cacao_modecmd, cacao_dmmodes,
-# cacao_psfim, dm00disp (dmcomb -> psfcam, logger), dm00disp00..07 (ctrl 01, scans 02, disturb 03, probes 04).
+# cacao_psfim, dm00disp (dmcomb -> psfcam, logger), dm00disp00..11 (ctrl 01, scans 02, disturb 03, probes 04).
 # Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):
 # a missing, unknown, mistyped or out-of-range value stops the load with one line naming it.
 # `base:` the conf this one is: its keys are the base's, with the ones below on top (a mapping key by key,
@@ -34,4 +34,4 @@ camera:                         # the loop's camera input (rtc/edges.py)
                                 # (source replay: replay, replay_stream, replay_loop, replay_recorded_rate)
 
 dm:                             # the loop's DM output
-  isio: true                    # dmcomb writes ImageStreamIO dm00disp and sums ImageStreamIO dm00disp00..07
+  isio: true                    # dmcomb writes ImageStreamIO dm00disp and sums ImageStreamIO dm00disp00..11

@@ -95,4 +95,4 @@ zenoh:
 dashboard:                      # scripts/dashboard.sh: the live web page (docs/dashboard.md), a zenoh client of the gateway
   listen: 127.0.0.1:8765        # host:port of its web server; loopback only unless you mean otherwise
   image_hz: 5.0                 # Hz, camera and DM images the gateway publishes while a dashboard is subscribed
-  views: [wfsim, dmdisp]        # streams published as images: loop streams without the prefix; dmdisp = the DM (dm{NN}disp); the DM channels dmdisp00..07 are published too, while a page shows one
+  views: [wfsim, dmdisp]        # streams published as images: loop streams without the prefix; dmdisp = the DM (dm{NN}disp); the DM channels dmdisp00..11 are published too, while a page shows one

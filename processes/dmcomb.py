@@ -1,9 +1,9 @@
-"""dmcomb: sums the DM channels ``dm{NN}disp00..07`` into ``dm{NN}disp``.
+"""dmcomb: sums the DM channels ``dm{NN}disp00..`` (conf ``dm.channels``, 12 as milk's DMcomb) into ``dm{NN}disp``.
 
-Per frame (compiled, `dmcomb_loop`): one semaphore is registered on all eight channels, so a
+Per frame (compiled, `dmcomb_loop`): one semaphore is registered on all the channels, so a
 write to any of them wakes dmcomb at once (never a poll). A channel is copied (seqlock) only when
 its counter moved since the copy held, so a frame costs one 10 kB copy (the loop channel) instead
-of eight, and is classified once per copy (`rtc.frame.dm.kind_of`), so the sum skips idle
+of one per channel, and is classified once per copy (`rtc.frame.dm.kind_of`), so the sum skips idle
 channels. The sum is clipped to the stroke; a channel holding a non-finite value is left out of
 the sum and reported, so nothing non-finite or beyond the stroke ever reaches the DM.
 
@@ -11,6 +11,9 @@ Source stamp: ``dm{NN}disp`` always carries the source stamp of the newest loop-
 frame in its sum, whichever channel triggered the write, so the stamp never goes backwards and
 the end-to-end latency (camera frame -> DM) is read off it. Loop frames the sum never saw are the
 missed frames; latency statistics over the last 1000 loop frames are taken at housekeeping.
+
+A flat (conf ``dm.flat``, a FITS map; `rtc.frame.flat`) is checked and written into channel 00 at
+the start, before the first sum; a bad one stops dmcomb with an error naming the file and the fault.
 """
 
 from __future__ import annotations
@@ -28,14 +31,16 @@ from rtc.fast.core import C_MISSED, C_STAMP, C_STAMP_END, C_T0, C_USER, R_DRY, R
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, now_ns, read_frame
 from rtc.frame.dm import kind_of, sum_channels
+from rtc.frame.flat import load_flat
 from rtc.params import Param
-from rtc.runtime.proc import NCHANNELS, RTProcess, dm_channel, dm_output, run_main
+from rtc.runtime.proc import RTProcess, dm_channel, dm_output, nchannels, run_main
 
 LOOP_CHANNEL = 1
 NLAT = 1000  # loop frames in the latency window
 
 PARAMS = (
-    Param("enabled", 255, min=0, max=255, doc="bit mask of the channels summed (bit c = channel c)"),
+    Param("enabled", 65535, min=0, max=65535,
+          doc="bit mask of the channels summed (bit c = channel c; bits past dm.channels are ignored)"),
 )
 P = slots(p.name for p in PARAMS)
 EXTRAS = ("latency_us", "latency_us_median", "latency_us_p99", "bad_channels", "clipped")
@@ -48,12 +53,12 @@ ISIO_SLICE_S = 0.02     # s, dmcomb's wait slice with ImageStreamIO channels (th
 
 
 class Chans(NamedTuple):
-    """The eight channel streams (rebuilt when one is re-created), and with conf dm.isio the eight
+    """The channel streams (rebuilt when one is re-created), and with conf dm.isio as many
     ImageStreamIO channels and the ImageStreamIO dm{NN}disp (stand-ins otherwise)."""
 
     hdrs: tuple   # int64 header views
     pays: tuple   # float32 flat payloads
-    ich: tuple    # IsioIn of ImageStreamIO dm{NN}disp00..07, summed as channels NCHANNELS + c
+    ich: tuple    # IsioIn of ImageStreamIO dm{NN}disp00.., summed as rows len(hdrs) + c
     iout: IsioOut  # ImageStreamIO dm{NN}disp
 
 
@@ -72,7 +77,7 @@ class Work(NamedTuple):
 
 @numba.njit(nogil=True, cache=True)
 def take_isio_channels(drv, ch, w, stamp):
-    """`take_channels` for the ImageStreamIO channels (rows NCHANNELS.. of the copies)."""
+    """`take_channels` for the ImageStreamIO channels (rows len(ch.hdrs).. of the copies)."""
     n0 = len(ch.hdrs)
     for c in range(len(ch.ich)):
         k = n0 + c
@@ -125,8 +130,9 @@ def dmcomb_loop(drv, ch, outs, cals, w):
             r = take_isio_channels(drv, ch, w, stamp)
         if r != R_FRAME:
             return r
-        enabled = np.int64(w.pv[P.enabled])
-        bad, clipped = sum_channels(w.buf, w.kinds, enabled | (enabled << NCHANNELS), stroke, w.out)
+        nch = len(ch.hdrs)
+        enabled = np.int64(w.pv[P.enabled]) & ((np.int64(1) << nch) - 1)
+        bad, clipped = sum_channels(w.buf, w.kinds, enabled | (enabled << nch), stroke, w.out)
         have = w.have[LOOP_CHANNEL]
         loop_frame = have > ctl[C_LOOPCNT]  # the loop channel brought this update
         ctl[C_MISSED] = max(have - ctl[C_LOOPCNT] - 1, 0) if loop_frame else 0
@@ -177,11 +183,24 @@ def warm(conf) -> None:
     npix = conf.optics.dm.actuators ** 2
     ctl = core.new_ctl(0.2, 0)
     ctl[core.C_DRY] = 1
-    ins = [stand_in_in((npix,), np.float32) for _ in range(NCHANNELS)]
-    ich = tuple(IsioIn(stand_in_isio((npix,), np.float32), np.zeros(npix, np.float32)) for _ in range(NCHANNELS))
+    nch = nchannels(conf)
+    ins = [stand_in_in((npix,), np.float32) for _ in range(nch)]
+    ich = tuple(IsioIn(stand_in_isio((npix,), np.float32), np.zeros(npix, np.float32)) for _ in range(nch))
     ch = Chans(tuple(i.hdr for i in ins), tuple(i.pay for i in ins), ich, IsioOut(stand_in_isio((npix,), np.float32)))
     assert dmcomb_loop(stand_in_drv(ctl, len(EXTRAS)), ch, (stand_in_out((npix,), np.float32),),
-                       (ins[0].hdr,), work(2 * NCHANNELS, npix, 1.0)) == R_DRY
+                       (ins[0].hdr,), work(2 * nch, npix, 1.0)) == R_DRY
+
+
+def put_flat(rt, ch0, flat: np.ndarray) -> None:
+    """Write the flat into channel 00 as a tool does: claim it (waiting up to 5 s for a tool that holds
+    it), write, hand it over."""
+    ch0.claim(wait=5.0)
+    try:
+        ch0.write(flat)
+    finally:
+        ch0.release()
+    rt.log.info("DM flat %s written into %s (max |flat| %.3g um)", rt.conf.dm.flat, ch0.name,
+                float(np.abs(flat).max()))
 
 
 def main(argv=None) -> int:
@@ -189,18 +208,22 @@ def main(argv=None) -> int:
     conf = rt.conf
     shape = (conf.optics.dm.actuators,) * 2
     npix = shape[0] * shape[1]
-    channels = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
+    nch = nchannels(conf)
+    flat = load_flat(conf)  # checked before anything is opened or written
+    channels = [rt.open_or_create(dm_channel(conf, c), shape, np.float32) for c in range(nch)]
+    if flat is not None:
+        put_flat(rt, channels[0], flat)
     out = rt.open_or_create(dm_output(conf), shape, np.float32)  # readers keep their handles across a restart
     isio_on = edges.dm_isio(conf)
     if isio_on:  # CACAO's side: channels any ImageStreamIO writer offsets the DM with, and the DM driver's map
-        ich = [edges.open_or_create_isio(conf, dm_channel(conf, c), shape, np.float32) for c in range(NCHANNELS)]
+        ich = [edges.open_or_create_isio(conf, dm_channel(conf, c), shape, np.float32) for c in range(nch)]
         iout = edges.open_or_create_isio(conf, dm_output(conf), shape, np.float32)
     else:
         ich, iout = None, None
     run = Runner(rt, channels, [out], timeout=ISIO_SLICE_S if isio_on else 0.2)
     ctl = run.ctl
     ctl[C_ISIO] = int(isio_on)
-    w = work(2 * NCHANNELS, npix, conf.optics.dm.stroke_um)
+    w = work(2 * nch, npix, conf.optics.dm.stroke_um)
     ch = chans(channels, ich, iout)
 
     def load_params():
@@ -235,7 +258,7 @@ def main(argv=None) -> int:
 
     def idle():  # no project channel written within the slice: an ImageStreamIO channel may have been
         rt.status.heartbeat()
-        if isio_on and any(s.cnt != w.have[NCHANNELS + c] for c, s in enumerate(ich)):
+        if isio_on and any(s.cnt != w.have[nch + c] for c, s in enumerate(ich)):
             w.acc[0] = -1  # sum at once on re-entry
 
     def latency_stats():

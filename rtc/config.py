@@ -222,7 +222,13 @@ SCHEMA: dict[str, Any] = {
     "dm": {  # the loop's DM output (rtc/edges.py; docs/cacao.md)
         "isio": Key("bool", default=False,
                     doc="dmcomb also writes the ImageStreamIO dm{NN}disp and sums ImageStreamIO channels "
-                        "dm{NN}disp00..07; camsim reads the ImageStreamIO dm{NN}disp"),
+                        "dm{NN}disp00..; camsim reads the ImageStreamIO dm{NN}disp"),
+        "channels": Key("int", 5, 16, default=12,
+                        doc="DM channels dm{NN}disp00.. that dmcomb sums, native and ImageStreamIO "
+                            "(12, as milk's DMcomb; 00 flat, 01 loop, 02 scans, 03 disturbance, 04 probes)"),
+        "flat": Key("str", default="",
+                    doc="FITS file of the DM flat (um of surface, the DM's shape) loaded into channel 00 by dmcomb "
+                        "at its start ('': channel 00 as it is); relative to the project's folder"),
     },
     "zenoh": {
         "listen": Key("endpoint", doc="zenoh endpoint the gateway listens on, PROTO/HOST:PORT"),

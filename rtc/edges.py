@@ -5,7 +5,7 @@
                            camsim (camera.simulate) or by a camera driver
     camera.source replay   a replay of camera.replay writes {loop}_wfsim (`rtc.replay`)
     dm.isio                dmcomb also writes the ImageStreamIO dm{NN}disp (for a DM driver) and sums the
-                           ImageStreamIO channels dm{NN}disp00..07 with the project's; camsim reads the
+                           ImageStreamIO channels dm{NN}disp00..11 with the project's; camsim reads the
                            ImageStreamIO dm{NN}disp
 
 ImageStreamIO streams a loop process creates are listed in ``{run_dir}/isio-created`` (one path and

@@ -33,7 +33,7 @@ def test_views_answer_the_latest_frame_of_loop_streams(loop):
     assert head["stream"] == f"dm{conf.loop.dm_index:02d}disp" and frame.shape == (50, 50)
     with pytest.raises(RefusedError, match="no stream"):
         c.view("nosuchstream")
-    with pytest.raises(RefusedError, match="channels are 0..7"):
+    with pytest.raises(RefusedError, match="channels are 0..11"):
         c.view("dmdisp12")
     status = c.status()  # a wildcard telemetry query is not answered by the views or actions
     assert {"ctrl", "gateway"} <= set(status)

@@ -128,14 +128,14 @@ def test_view_names_and_query_aim():
     assert resolve_view(conf, "wfsim") == f"{conf.loop.name}_wfsim"
     assert resolve_view(conf, "dmdisp") == f"dm{conf.loop.dm_index:02d}disp"
     assert resolve_view(conf, "dmdisp03") == f"dm{conf.loop.dm_index:02d}disp03"
-    with pytest.raises(GatewayError, match="channels are 0..7"):
-        resolve_view(conf, "dmdisp09")
+    with pytest.raises(GatewayError, match="channels are 0..11"):  # conf dm.channels, 12 by default
+        resolve_view(conf, "dmdisp12")
     with pytest.raises(GatewayError, match="not a valid key chunk"):
         resolve_view(conf, "a b")
     assert aimed_at("rtc/pl0/view/wfsim", "view") and aimed_at("rtc/pl0/action/*", "action")
     assert not aimed_at("rtc/pl0/*/telemetry", "view") and not aimed_at("rtc/pl0/**", "action")
     published = published_views(conf)  # the conf's views, then every DM channel
-    assert published[:2] == ["wfsim", "dmdisp"] and published[2:] == [f"dmdisp{k:02d}" for k in range(8)]
+    assert published[:2] == ["wfsim", "dmdisp"] and published[2:] == [f"dmdisp{k:02d}" for k in range(12)]
 
 
 def test_listen_address():

@@ -48,10 +48,10 @@ def aimed_at(key: str, kind: str) -> bool:
 
 def published_views(conf: Any) -> list[str]:
     """The views `ViewPublisher` publishes: ``conf.dashboard.views``, then the DM channels not among them."""
-    from rtc.runtime.proc import NCHANNELS
+    from rtc.runtime.proc import nchannels
 
     names = list(conf.dashboard.views)
-    return names + [c for c in (f"dmdisp{k:02d}" for k in range(NCHANNELS)) if c not in names]
+    return names + [c for c in (f"dmdisp{k:02d}" for k in range(nchannels(conf))) if c not in names]
 
 
 def resolve_view(conf: Any, name: str) -> str:

@@ -36,9 +36,9 @@ from rtc import config
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
 
-__all__ = ["RTProcess", "stream_name", "stream_history", "dm_channel", "dm_output", "NCHANNELS"]
+__all__ = ["RTProcess", "stream_name", "stream_history", "dm_channel", "dm_output", "nchannels", "NCHANNELS"]
 
-NCHANNELS = 8  # dm{NN}disp00 .. 07
+NCHANNELS = 12  # dm{NN}disp00 .. 11: conf dm.channels' default (milk's DMcomb); `nchannels` is a conf's
 
 _PR_SET_TIMERSLACK = 29
 
@@ -70,10 +70,16 @@ def dm_output(conf: config.Section) -> str:
     return f"dm{conf.loop.dm_index:02d}disp"
 
 
+def nchannels(conf: config.Section) -> int:
+    """The DM channels of ``conf`` (dm.channels; NCHANNELS for a conf without the section)."""
+    return int(conf.dm.channels)
+
+
 def dm_channel(conf: config.Section, channel: int) -> str:
     """A DM channel stream, ``dm{NN}disp{CC}``."""
-    if not 0 <= channel < NCHANNELS:
-        raise ValueError(f"DM channel {channel} does not exist; channels are 0..{NCHANNELS - 1}")
+    n = nchannels(conf)
+    if not 0 <= channel < n:
+        raise ValueError(f"DM channel {channel} does not exist; channels are 0..{n - 1} (conf dm.channels)")
     return f"dm{conf.loop.dm_index:02d}disp{channel:02d}"
 
 
