@@ -191,6 +191,21 @@ def warm(conf) -> None:
                        (ins[0].hdr,), work(2 * nch, npix, 1.0)) == R_DRY
 
 
+def mark_dm(rt, iout) -> None:
+    """Say in the ImageStreamIO dm{NN}disp's keywords which loop writes it: the loop's name and its conf's
+    hash (`rtc.config.section_hash` of optics, dm and loop); a stream another tool made without free
+    keyword slots is left as it is, and said so."""
+    from rtc.config import section_hash
+    from streams.isio_keywords import write_keywords
+    conf = rt.conf
+    try:
+        write_keywords(iout, {"LOOP": (conf.loop.name, "plwfs-rtc loop writing this DM map"),
+                              "CONFHASH": (section_hash(conf, "optics", "dm", "loop")[:15],
+                                           "hash of the loop's conf (optics, dm, loop)")})
+    except streams.StreamError as exc:
+        rt.log.warning("%s: the loop's keywords not written", exc)
+
+
 def put_flat(rt, ch0, flat: np.ndarray) -> None:
     """Write the flat into channel 00 as a tool does: claim it (waiting up to 5 s for a tool that holds
     it), write, hand it over."""
@@ -218,6 +233,7 @@ def main(argv=None) -> int:
     if isio_on:  # CACAO's side: channels any ImageStreamIO writer offsets the DM with, and the DM driver's map
         ich = [edges.open_or_create_isio(conf, dm_channel(conf, c), shape, np.float32) for c in range(nch)]
         iout = edges.open_or_create_isio(conf, dm_output(conf), shape, np.float32)
+        mark_dm(rt, iout)
     else:
         ich, iout = None, None
     run = Runner(rt, channels, [out], timeout=ISIO_SLICE_S if isio_on else 0.2)

@@ -24,6 +24,7 @@ from rtc.fast.driver import Runner
 from rtc.frame.wfs import Photometry, Spots, extract
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
+from streams.isio_keywords import camera_rate_hz, read_keywords
 
 PARAMS = (
     Param("use_dark", True, doc="subtract the dark frame"),
@@ -31,7 +32,8 @@ PARAMS = (
     Param("min_flux", 1.0, min=0.0, max=1e12, doc="photons; below this total the frame is flagged dark"),
 )
 P = slots(p.name for p in PARAMS)
-EXTRAS = ("flux", "dark_frames", "untimed_frames")  # untimed: camera frames with no writetime (stamped at the take)
+# untimed: camera frames with no writetime (stamped at the take); camera_rate_hz: what the camera's keywords say
+EXTRAS = ("flux", "dark_frames", "untimed_frames", "camera_rate_hz")
 X = slots(EXTRAS)
 
 
@@ -115,6 +117,12 @@ def main(argv=None) -> int:
     spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32)}
     run.watch(cal.calgen)
     if cam is not None:
+        rate, key = camera_rate_hz(read_keywords(wfsim))
+        if rate is not None:  # a camera driver's FRATE / EXPTIME keyword
+            rt.status.set_extra("camera_rate_hz", rate)
+            rt.log.info("camera %s publishes its rate: %.6g Hz (keyword %s; conf loop.rate_hz %g)", cam, rate, key,
+                        conf.loop.rate_hz)
+
         def untimed():  # the latency of such frames starts at wfsproc's take, not at the camera's write
             run.drv.ex[X.untimed_frames] = wfsim.untimed_reads
         run.periodic.append(untimed)

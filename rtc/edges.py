@@ -52,9 +52,12 @@ def _note(conf, s: isio.IsioStream) -> None:
         f.write(f"{s.path} {s.inode}\n")
 
 
+KEYWORDS = 16  # keyword slots of the ImageStreamIO streams the loop creates (dmcomb marks dm{NN}disp in them)
+
+
 def create_isio(conf, name: str, shape, dtype, replace: bool = True) -> isio.IsioStream:
     """Create (or re-create) ImageStreamIO stream ``name`` this loop writes; noted for the loop's stop."""
-    s = isio.create(name, shape, dtype, replace=replace)
+    s = isio.create(name, shape, dtype, replace=replace, nkw=KEYWORDS)
     _note(conf, s)
     return s
 

@@ -16,6 +16,7 @@ from . import isio_layout as IL
 from . import layout as L
 from .admin import summary
 from .errors import StreamFormatError, StreamNotFoundError
+from .isio_keywords import read_keywords
 
 __all__ = ["PREFIX", "resolve", "counters", "print_list", "show", "watch"]
 
@@ -86,6 +87,10 @@ def show(name: str) -> int:
         for idx, pid, alive in info.readers:
             print(f"  sem {idx:2d}  read by pid {pid} ({'alive' if alive else 'dead'})")
         a, _ = s.read()
+        kws = read_keywords(s)
+    print(f"keywords        {len(kws)}" + ("" if kws else " (none in use)"))
+    for k in kws:
+        print(f"  {k.name:15s} {k.type}  {k.value!r:24s} {k.comment}")
     sm = summary(a)
     print(f"data            min {sm['min']:.6g}  max {sm['max']:.6g}  mean {sm['mean']:.6g}  "
           f"rms {sm['rms']:.6g}  non-finite {sm['nonfinite']}")

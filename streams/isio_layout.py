@@ -80,6 +80,11 @@ MD_BYTES = 384             # sizeof(IMAGE_METADATA), cudaMemHandle[64] at 320 in
 
 KW_BYTES = 128             # sizeof(IMAGE_KEYWORD); its type char at 16 ('N': unused)
 KW_TYPE = 16
+KW_VALUE = 24             # union: int64 numl ('L'), double numf ('D'), char valstr[16] ('S')
+KW_CNT = 40               # u64, incremented at each write of the keyword
+KW_COMMENT = 48           # char[80]
+KW_NAME_BYTES = 16        # KEYWORD_MAX_STRING: name and string values, NUL included
+KW_COMMENT_BYTES = 80     # KEYWORD_MAX_COMMENT
 SEM_BYTES = 32             # sizeof(sem_t)
 TRACE_BYTES = 64           # sizeof(STREAM_PROC_TRACE)
 TRACE_PID = 4              # i32 procwrite_PID: process writing the stream, 0 if no entry

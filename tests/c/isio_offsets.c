@@ -22,7 +22,9 @@ int main(void) {
            offsetof(IMAGE_METADATA, NBproctrace), offsetof(IMAGE_METADATA, NBkw));
     TR("PID", procwrite_PID); TR("INODE", trigger_inode); TR("PROCSTART", ts_procstart);
     TR("UPDATE", ts_streamupdate); TR("TRIGSEM", trigsemindex); TR("CNT0", cnt0);
-    printf("\"KW_TYPE\": %zu, ", offsetof(IMAGE_KEYWORD, type));
+    printf("\"KW_TYPE\": %zu, \"KW_VALUE\": %zu, \"KW_CNT\": %zu, \"KW_COMMENT\": %zu, ", offsetof(IMAGE_KEYWORD, type),
+           offsetof(IMAGE_KEYWORD, value), offsetof(IMAGE_KEYWORD, cnt), offsetof(IMAGE_KEYWORD, comment));
+    printf("\"KW_NAME_BYTES\": %d, \"KW_COMMENT_BYTES\": %d, ", KEYWORD_MAX_STRING, KEYWORD_MAX_COMMENT);
     printf("\"MD_BYTES\": %zu, \"KW_BYTES\": %zu, \"SEM_BYTES\": %zu, \"TRACE_BYTES\": %zu, \"CBMD_BYTES\": %zu, ",
            sizeof(IMAGE_METADATA), sizeof(IMAGE_KEYWORD), sizeof(sem_t), sizeof(STREAM_PROC_TRACE),
            sizeof(CBFRAMEMD));

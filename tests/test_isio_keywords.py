@@ -1,0 +1,71 @@
+"""ImageStreamIO keywords (streams.isio_keywords), checked both ways against the real library's own module
+(ImageStreamIOWrap): a camera's keywords read here, the loop's keywords read by the library."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from isio_tools import isio_python, milk  # noqa: F401 - fixtures
+
+from streams import isio
+from streams.isio_keywords import camera_rate_hz, read_keywords, write_keywords
+
+pytestmark = [pytest.mark.multiproc]
+
+_PRELUDE = ("import ctypes, json, sys\n"
+            "site = sys.argv[1]\n"
+            "ctypes.CDLL(site + '/libImageStreamIO.so', mode=ctypes.RTLD_GLOBAL)\n"
+            "sys.path.insert(0, site)\n"
+            "import numpy as np, ImageStreamIOWrap as W\n")
+
+
+def _run(site, code: str) -> str:
+    p = subprocess.run([sys.executable, "-c", _PRELUDE + code, str(site)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    return p.stdout
+
+
+def test_a_cameras_keywords_are_read_as_the_library_wrote_them(isio_python, milk):
+    _run(isio_python, "img = W.Image()\n"
+                      "img.create('kcam', np.zeros((8, 6), np.float32, order='F'), -1, 1, 10, 8, 2, 0)\n"
+                      "img.set_kws({'FRATE': W.Image_kw('FRATE', 1500.0, 'frame rate, Hz'),\n"
+                      "             'EXPTIME': W.Image_kw('EXPTIME', 0.0005, 'exposure, s'),\n"
+                      "             'MODE': W.Image_kw('MODE', 'CDS', 'readout mode'),\n"
+                      "             'NDR': W.Image_kw('NDR', 4, 'reads per frame')})\n")
+    with isio.open("kcam") as s:
+        kws = {k.name: k for k in read_keywords(s)}
+    assert set(kws) == {"FRATE", "EXPTIME", "MODE", "NDR"}
+    assert kws["FRATE"].type == "D" and kws["FRATE"].value == 1500.0 and kws["FRATE"].comment == "frame rate, Hz"
+    assert kws["MODE"] == ("MODE", "S", "CDS", "readout mode") and kws["NDR"].value == 4
+    assert camera_rate_hz(list(kws.values())) == (1500.0, "FRATE")
+    assert camera_rate_hz([kws["EXPTIME"]]) == (2000.0, "EXPTIME")  # no rate: 1 / exposure
+    out = subprocess.run([sys.executable, "-m", "streams", "show", "isio:kcam"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "keywords        4" in out.stdout and "FRATE" in out.stdout and "'CDS'" in out.stdout
+
+
+def test_the_loops_keywords_are_read_by_the_library(isio_python, milk):
+    s = isio.create("kdm", (5, 5), np.float32, nkw=4)
+    try:
+        write_keywords(s, {"LOOP": ("pl7", "plwfs-rtc loop"), "CONFHASH": ("0123456789abcde", "conf hash"),
+                           "CALGEN": (12, "calibration generation"), "GAIN": (0.25, "loop gain")})
+        write_keywords(s, {"CALGEN": (13, "calibration generation")})  # the same slot, rewritten
+        got = json.loads(_run(isio_python, "img = W.Image(); img.open('kdm')\n"
+                                           "print(json.dumps({k: [v.value, str(v)] for k, v in img.get_kws().items()}))\n"))
+        assert {k: v[0] for k, v in got.items()} == {"LOOP": "pl7", "CONFHASH": "0123456789abcde", "CALGEN": 13,
+                                                    "GAIN": 0.25}
+        assert got["CALGEN"][1].endswith("calibration generation")
+        with pytest.raises(isio.StreamError, match="no free keyword slot for 'MORE' \\(it has 4\\)"):
+            write_keywords(s, {"MORE": (1, "")})
+        with pytest.raises(isio.StreamError, match="name 'SIXTEENCHARSLONG' is 16 characters; at most 15"):
+            write_keywords(s, {"SIXTEENCHARSLONG": (1, "")})
+        assert [k.name for k in read_keywords(s)] == ["LOOP", "CONFHASH", "CALGEN", "GAIN"]  # nothing changed
+    finally:
+        s.close()
+        isio.remove("kdm")
