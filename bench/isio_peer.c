@@ -1,7 +1,7 @@
 /* A camera, a DM driver and a probe that use the real libImageStreamIO (milk/CACAO), not the
  * project's code: the other side of the project's ImageStreamIO streams in tests and benchmarks.
  *
- *   isio_peer camera NAME DTYPE NX NY NFRAMES RATE_HZ [READERS [sync|signal]]
+ *   isio_peer camera NAME DTYPE NX NY NFRAMES RATE_HZ [READERS [sync|signal [SLICES]]]
  *       create NAME (ImageStreamIO_createIm, DTYPE u16 or f32), wait until READERS (default 0)
  *       semaphores are held (semReadPID), then write NFRAMES frames at RATE_HZ: pixel k of frame
  *       c (cnt0 after the write) = (c * 7 + k) mod 4096; write flag, ImageStreamIO_UpdateIm
@@ -98,14 +98,20 @@ static int camera(int argc, char **argv) {
     int readers = argc > 8 ? atoi(argv[8]) : 0;
     int sync = argc > 9 && !strcmp(argv[9], "sync");
     int go_signal = argc > 9 && !strcmp(argv[9], "signal");
+    /* SLICES > 0: a camera's circular buffer, NX x NY x SLICES with imagetype CIRCULAR_BUFFER; frame c
+     * goes into slice (c - 1) % SLICES, which cnt1 then names */
+    uint32_t slices = argc > 10 ? (uint32_t)atoi(argv[10]) : 0;
+    uint32_t size3[3] = {size[0], size[1], slices};
     sigset_t usr1;
     sigemptyset(&usr1);
     sigaddset(&usr1, SIGUSR1);
     if (go_signal) sigprocmask(SIG_BLOCK, &usr1, NULL);  /* before "created": no signal is lost */
     IMAGE im;
     memset(&im, 0, sizeof im);
-    if (ImageStreamIO_createIm(&im, name, 2, size, f32 ? _DATATYPE_FLOAT : _DATATYPE_UINT16, 1, 0, 0)
-            != IMAGESTREAMIO_SUCCESS) {
+    uint8_t atype = f32 ? _DATATYPE_FLOAT : _DATATYPE_UINT16;
+    if ((slices ? ImageStreamIO_createIm_gpu(&im, name, 3, size3, atype, -1, 1, IMAGE_NB_SEMAPHORE, 0,
+                                             MATH_DATA | CIRCULAR_BUFFER, 0)
+                : ImageStreamIO_createIm(&im, name, 2, size, atype, 1, 0, 0)) != IMAGESTREAMIO_SUCCESS) {
         fprintf(stderr, "isio_peer: cannot create %s\n", name);
         return 1;
     }
@@ -123,7 +129,7 @@ static int camera(int argc, char **argv) {
         int sig;
         sigwait(&usr1, &sig);
     }
-    uint64_t n = im.md->nelement;
+    uint64_t n = slices ? im.md->nelement / slices : im.md->nelement;
     int64_t period = (int64_t)(1e9 / rate);
     struct timespec next;
     clock_gettime(CLOCK_MONOTONIC, &next);
@@ -138,12 +144,14 @@ static int camera(int argc, char **argv) {
                  && now_ns(CLOCK_MONOTONIC) < end;)
             usleep(20);
         uint64_t c = im.md->cnt0 + 1;
+        uint64_t s = slices ? (c - 1) % slices : 0, o = s * n;
         im.md->write = 1;
         BARRIER();
         for (uint64_t k = 0; k < n; k++) {
             uint32_t v = (uint32_t)((c * 7 + k) % 4096);
-            if (f32) im.array.F[k] = (float)v; else im.array.UI16[k] = (uint16_t)v;
+            if (f32) im.array.F[o + k] = (float)v; else im.array.UI16[o + k] = (uint16_t)v;
         }
+        im.md->cnt1 = s;
         BARRIER();
         ImageStreamIO_UpdateIm(&im);  /* writetime, atime, cnt0++, write = 0, post all */
     }

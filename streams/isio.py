@@ -81,6 +81,7 @@ class _Md:
     layout: dict
     creator_pid: int
     inode: int
+    imagetype: int = 0
 
 
 def _parse(buf, path: str, size: int) -> _Md:
@@ -117,7 +118,7 @@ def _parse(buf, path: str, size: int) -> _Md:
         raise StreamFormatError(f"{path}: {size} bytes, but its metadata ({nsem} semaphores, {nkw} keywords, "
                                 f"{nproc} trace entries, CBsize {cbsize}) make {layout['size']}")
     return _Md(name, tuple(int(s) for s in reversed(sizes[:naxis])), dtype, nelement, nsem, layout,
-               creator, inode)
+               creator, inode, int(imagetype))
 
 
 class IsioStream:
@@ -132,13 +133,18 @@ class IsioStream:
         What compiled code takes (`isio_fast.read`, `write`, `wait_new`).
     """
 
-    def __init__(self, name: str, path: str, fd: int, mm: mmap.mmap, md: _Md, expect, owner: bool):
+    def __init__(self, name: str, path: str, fd: int, mm: mmap.mmap, md: _Md, expect, owner: bool,
+                 slices: int = 0):
         F = _fast()
         self.name, self.path = name, path
         self._fd, self._mm, self._md = fd, mm, md
         self._expect = expect
         self.owner = owner  # created by this handle
         self.shape, self.dtype, self.nsem, self.inode = md.shape, md.dtype, md.nsem, md.inode
+        self.slices = slices  # > 0: a circular buffer of this many frames, cnt1 the latest (see `open`)
+        if slices:
+            self.shape = md.shape[1:]
+        self._frame_elements = md.nelement // max(slices, 1)
         lay = md.layout
         size = lay["size"]
         self.data = np.frombuffer(mm, md.dtype, md.nelement, lay["data"]).reshape(md.shape)
@@ -149,6 +155,7 @@ class IsioStream:
         meta[F.M_TRACE] = lay["trace"]
         meta[F.M_WRITEPID] = lay["writepid"]
         meta[F.M_READPID] = lay["readpid"]
+        meta[F.M_SLICES] = slices
         sems = base + lay["sem"] + IL.SEM_BYTES * np.arange(md.nsem, dtype=np.int64)
         self.view = F.IsioView(np.frombuffer(mm, np.int64, size // 8), np.frombuffer(mm, np.uint8, size),
                                np.frombuffer(mm, np.int32, size // 4), self.data.reshape(-1), sems, meta,
@@ -215,9 +222,9 @@ class IsioStream:
 
     def read_into(self, out: np.ndarray) -> Stamp:
         """Copy the latest frame into ``out`` (shape of the stream, any numeric dtype), never torn."""
-        if out.size != self._md.nelement or not out.flags.c_contiguous:
+        if out.size != self._frame_elements or not out.flags.c_contiguous:
             raise StreamMismatchError(f"ImageStreamIO stream {self.name!r}: read_into needs a C-contiguous "
-                                      f"array of {self._md.nelement} elements, got {out.shape}")
+                                      f"array of {self._frame_elements} elements, got {out.shape}")
         if not _fast().read(self._live(), out.reshape(-1), self._stamp, self._ts):
             pid = self.writer_pid
             how = "is stopped (SIGSTOP or a debugger)" if pid_stopped(pid) else \
@@ -395,12 +402,18 @@ def _map(path: str, name: str):
 def open(name: str, shape=None, dtype=None) -> IsioStream:  # noqa: A001 - isio.open mirrors streams.open
     """Open existing ImageStreamIO stream ``name``; check ``shape`` and ``dtype`` if given.
 
+    A 3-D stream whose imagetype has CIRCULAR_BUFFER, opened with the shape of one of its slices
+    (``shape == its shape[1:]``), is a camera's circular buffer: a read takes the slice ``cnt1`` names
+    (the latest frame), and the handle's ``shape`` is a slice's (``slices`` says how many).
+
     Raises StreamNotFoundError, StreamFormatError (not a stream, or another format version) or
     StreamMismatchError (naming the expected and the actual shape and dtype).
     """
     path = IL.path(name)
     fd, mm, md = _map(path, name)
-    bad_shape = shape is not None and tuple(shape) != md.shape
+    slices = md.shape[0] if (shape is not None and len(md.shape) == 3 and md.imagetype & IL.CIRCULAR_BUFFER
+                             and tuple(shape) == md.shape[1:]) else 0
+    bad_shape = shape is not None and tuple(shape) != md.shape and not slices
     bad_dtype = dtype is not None and np.dtype(dtype) != md.dtype
     if bad_shape or bad_dtype:
         mm.close()
@@ -408,7 +421,7 @@ def open(name: str, shape=None, dtype=None) -> IsioStream:  # noqa: A001 - isio.
         raise StreamMismatchError(f"ImageStreamIO stream {name!r} ({path}) has shape {md.shape} dtype "
                                   f"{md.dtype}, expected shape {tuple(shape) if shape is not None else md.shape}"
                                   f" dtype {np.dtype(dtype) if dtype is not None else md.dtype}")
-    return IsioStream(name, path, fd, mm, md, (shape, dtype), owner=False)
+    return IsioStream(name, path, fd, mm, md, (shape, dtype), owner=False, slices=slices)
 
 
 def exists(name: str) -> bool:

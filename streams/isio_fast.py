@@ -33,7 +33,7 @@ from numba import types
 from rtc.fast.prims import INTERRUPTED, POSTED, TIMED_OUT, clock_gettime, fence, now_ns, sem_post, wait_sem, writer_backoff
 from streams import isio_layout as IL
 
-__all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "M_NOTIME", "now_tai",
+__all__ = ["IsioView", "M_PID", "M_SEMLOG", "M_TRACE", "M_WRITEPID", "M_READPID", "M_NOTIME", "M_SLICES", "now_tai",
            "cnt", "read", "settle", "SETTLE_NS", "SETTLE_WAIT_NS",
            "write", "post_all", "wait", "wait_new", "POSTED", "TIMED_OUT", "INTERRUPTED"]
 
@@ -48,6 +48,7 @@ M_TRACE = 2     # byte offset of proc trace entry 0
 M_WRITEPID = 3  # byte offset of semWritePID[0]
 M_READPID = 4   # byte offset of semReadPID[0]
 M_NOTIME = 5    # frames read whose writetime was unknown (0, or before the creation): stamped at the take
+M_SLICES = 6    # > 0: the stream is a circular buffer of this many frames; a read takes slice cnt1
 META_SIZE = 8
 
 _W_ATIME, _W_WT, _W_CNT0, _W_CNT1 = IL.W_ATIME, IL.W_WRITETIME, IL.W_CNT0, IL.W_CNT1
@@ -120,29 +121,33 @@ def read(v, dst, stamp, ts):
     writetime of 0, or one before the stream's creation (a writer that sets none, as
     ImageStreamIOWrap's ``Image.write``), is unknown: the write time is then this reader's clock at
     the take, the source time likewise if atime is unknown too, and ``meta[M_NOTIME]`` counts the
-    frame. Returns False if the write flag stayed up for WRITER_STUCK_S (the writer died or was
-    stopped mid-write).
+    frame. A circular buffer of frames (``meta[M_SLICES]`` > 0) gives the slice ``cnt1`` names.
+    Returns False if the write flag stayed up for WRITER_STUCK_S (the writer died or was stopped
+    mid-write).
     """
     w, b, data = v.w, v.b, v.data
     trace = v.meta[M_TRACE]
+    slices = v.meta[M_SLICES]
     n = dst.shape[0]
     since = 0
     while True:
         c = w[_W_CNT0]
+        k = w[_W_CNT1]
         if b[_B_WRITE] != 0:
             since = writer_backoff(since, ts)
             if since < 0:
                 return False
             continue
         fence()
+        base = (k % slices) * n if slices > 0 else 0
         for i in range(n):
-            dst[i] = data[i]
+            dst[i] = data[base + i]
         wt = w[_W_WT] * _G + w[_W_WT + 1]
         at = w[_W_ATIME] * _G + w[_W_ATIME + 1]
         tpid = v.i32[(trace + IL.TRACE_PID) // 4]
         tcnt = w[(trace + IL.TRACE_CNT0) // 8]
         fence()
-        if b[_B_WRITE] == 0 and w[_W_CNT0] == c:
+        if b[_B_WRITE] == 0 and w[_W_CNT0] == c and w[_W_CNT1] == k:
             break
     created = w[_W_CREATED] * _G + w[_W_CREATED + 1]
     off = tai_offset(ts)

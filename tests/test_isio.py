@@ -273,3 +273,40 @@ def test_the_directory_is_chosen_as_the_library_chooses_it(monkeypatch, tmp_path
     assert IL.shm_dir() == str(tmp_path) and IL.path("x") == str(tmp_path / "x.im.shm")
     monkeypatch.setenv("MILK_SHM_DIR", str(tmp_path / "missing"))
     assert IL.shm_dir() == (IL.DEFAULT_DIR if os.path.isdir(IL.DEFAULT_DIR) else IL.FALLBACK_DIR)
+
+
+def _open_when_there_as(name: str, shape, dtype, timeout: float = 30.0) -> isio.IsioStream:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return isio.open(name, shape, dtype)
+        except (StreamNotFoundError, StreamFormatError):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.005)
+
+
+@pytest.mark.multiproc
+def test_a_circular_buffer_camera_is_read_slice_by_slice(peer):
+    n, slices = 300, 4
+    cam = peer.peer("camera", "cbcam", "f32", 40, 30, n, 1000, 1, "sync", slices)  # 40 x 30 x 4, CIRCULAR_BUFFER
+    peer.line(cam, "created")
+    s = _open_when_there_as("cbcam", (30, 40), np.float32)  # opened with a slice's shape: the frame
+    assert s.slices == slices and s.shape == (30, 40)
+    frames = np.zeros((n, 1200), np.float32)
+    stamps = np.zeros((n, 4), np.int64)
+    ts = np.zeros(2, np.int64)
+    _take(s.view, 0, 0, frames[:0], stamps[:0], 0, ts)  # compiled before the camera starts
+    with s.reader() as rd:
+        k = _take(s.view, rd.semindex, rd.last, frames, stamps, 30_000_000_000, ts)
+    done = peer.result(cam)
+    got = stamps[:k, 0]
+    assert done["cnt0"] == n and k >= 0.9 * n and got[-1] == n
+    for c, f in zip(got, frames):  # frame c from slice (c - 1) % 4, which cnt1 named
+        assert np.array_equal(f, _pattern(c, 1200)), c
+    whole = isio.open("cbcam")  # opened without a shape: the whole cube, as written
+    assert whole.shape == (slices, 30, 40) and whole.slices == 0
+    cube = whole.read()[0]
+    assert np.array_equal(cube[(n - 1) % slices].reshape(-1), _pattern(n, 1200))
+    whole.close()
+    s.close()
