@@ -70,6 +70,16 @@ def test_every_frame_of_a_1khz_imagestreamiowrap_camera_is_processed(isio_python
         w.communicate(timeout=10)
 
 
+def _gives_up(read, match: str) -> None:
+    """``read()`` raises StreamError matching ``match`` after WRITER_STUCK_S (by the clock), not much later."""
+    t0 = time.monotonic()
+    with pytest.raises(streams.StreamError, match=match) as exc:
+        read()
+    took = time.monotonic() - t0
+    print(f"gave up after {took:.2f} s: {exc.value}")
+    assert WRITER_STUCK_S <= took < WRITER_STUCK_S + 1.0
+
+
 def _stuck_writer(name: str) -> subprocess.Popen:
     """A child that claims ``name`` and stops itself (SIGSTOP) in the middle of a write."""
     code = ("import os, signal, streams\n"
@@ -90,12 +100,7 @@ def test_a_reader_gives_up_on_a_stopped_writer_after_the_documented_time_and_rec
         assert p.stdout.readline().strip() == "mid"
         wait_for(lambda: open(f"/proc/{p.pid}/stat").read().split(")")[-1].split()[0] == "T", 10, "the stop")
         with streams.open(name) as r:
-            t0 = time.monotonic()
-            with pytest.raises(streams.StreamError, match="stopped") as exc:
-                r.read()
-            took = time.monotonic() - t0
-            print(f"gave up after {took:.2f} s: {exc.value}")
-            assert WRITER_STUCK_S <= took < WRITER_STUCK_S + 1.0
+            _gives_up(r.read, "was stopped")
             os.kill(p.pid, signal.SIGCONT)  # it goes on: the frame it was writing is read
             assert p.stdout.readline().strip() == "done"
             assert r.read().data.tolist() == [2.0] * 4
@@ -115,12 +120,7 @@ def test_an_isio_reader_gives_up_on_a_stopped_writer_and_recovers(isio_python, m
             s.read()  # compiled before the clock starts
             os.kill(w.pid, signal.SIGSTOP)  # the writer stopped in the middle of a write: its flag up
             s.view.b[isio.IL.MD_WRITE] = 1
-            t0 = time.monotonic()
-            with pytest.raises(streams.StreamError, match="write flag stayed up.*is stopped") as exc:
-                s.read()
-            took = time.monotonic() - t0
-            print(f"gave up after {took:.2f} s: {exc.value}")
-            assert WRITER_STUCK_S <= took < WRITER_STUCK_S + 1.0
+            _gives_up(s.read, "write flag stayed up.*is stopped")
             os.kill(w.pid, signal.SIGCONT)
             w.send_signal(signal.SIGUSR1)  # it goes on: a frame written through the library clears the flag
             json_result(w, 60, "isio_pywriter")
