@@ -7,7 +7,9 @@ SITE is the folder holding ImageStreamIOWrap (`bench.isio_build.build_python`). 
 (float32, NY x NX; with CBSIZE > 0 a 3-D circular buffer of CBSIZE slices, imagetype CIRCULAR_BUFFER)
 is created with ``Image.create``; {"event": "created"} is printed; the first frame waits for SIGUSR1
 (the reader is ready). Then NFRAMES frames at RATE_HZ (never two closer than half a period, so a
-late writer does not burst), frame c (cnt0 after the write) = c + k / 1e4 at pixel k (C order), in ORDER:
+late writer does not burst), each once the readers' semaphores are back to 0 (they took the last
+frame's post: a reader descheduled on a loaded machine loses no frame; at most 1 s), frame c
+(cnt0 after the write) = c + k / 1e4 at pixel k (C order), in ORDER:
 
 * ``write``: ``Image.write(frame)``, pyMilk's path: write flag, copy, posts, then write flag cleared
   and cnt0 (and cnt1) incremented; no writetime.
@@ -48,8 +50,12 @@ def main(argv: list[str]) -> int:
     print(json.dumps({"event": "created", "cnt0": int(img.md.cnt0)}), flush=True)
     signal.sigwait({signal.SIGUSR1})
     ramp = (np.arange(nx * ny, dtype=np.float32) / 1e4).reshape(ny, nx)
+    readers = [i for i, pid in enumerate(img.semReadPID) if pid > 0]
     nxt = time.monotonic()
     for c in range(int(img.md.cnt0) + 1, int(img.md.cnt0) + n + 1):
+        end = time.monotonic() + 1.0  # sync: the readers took the last frame's post (at most 1 s)
+        while c > 1 and any(img.semvalue(i) > 0 for i in readers) and time.monotonic() < end:
+            time.sleep(2e-5)
         frame = (ramp + np.float32(c)).T  # Fortran-ordered
         if order == "write":
             img.write(frame if cb == 0 else np.asfortranarray(np.repeat(frame[:, :, None], cb, 2)))
