@@ -5,7 +5,7 @@
                            camsim (camera.simulate) or by a camera driver
     camera.source replay   a replay of camera.replay writes {loop}_wfsim (`rtc.replay`)
     dm.isio                dmcomb also writes the ImageStreamIO dm{NN}disp (for a DM driver) and sums the
-                           ImageStreamIO channels dm{NN}disp00..07 with the project's; camsim reads the
+                           ImageStreamIO channels dm{NN}disp00..11 with the project's; camsim reads the
                            ImageStreamIO dm{NN}disp
 
 ImageStreamIO streams a loop process creates are listed in ``{run_dir}/isio-created`` (one path and
@@ -52,9 +52,12 @@ def _note(conf, s: isio.IsioStream) -> None:
         f.write(f"{s.path} {s.inode}\n")
 
 
+KEYWORDS = 16  # keyword slots of the ImageStreamIO streams the loop creates (dmcomb marks dm{NN}disp in them)
+
+
 def create_isio(conf, name: str, shape, dtype, replace: bool = True) -> isio.IsioStream:
     """Create (or re-create) ImageStreamIO stream ``name`` this loop writes; noted for the loop's stop."""
-    s = isio.create(name, shape, dtype, replace=replace)
+    s = isio.create(name, shape, dtype, replace=replace, nkw=KEYWORDS)
     _note(conf, s)
     return s
 
