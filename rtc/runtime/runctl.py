@@ -22,6 +22,7 @@ import streams
 from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
+from rtc.runtime import owner
 from streams.liveness import pid_alive
 
 __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
@@ -134,9 +135,10 @@ def loop_streams(conf) -> list[str]:
 
 
 def dm_users(conf) -> dict[str, int]:
-    """Streams of this loop's DM whose writer is alive but not a process of this loop.
+    """Streams of this loop's DM whose writer is alive but not a process of this loop: outside tools'
+    channels (a CACAO offset writer, a script's ``dm00disp05``), which `clean` leaves to their writer.
 
-    Two loops must not share a DM index: this is what start refuses on.
+    They never block a start: which loop owns the DM is the loops' registration's (`rtc.runtime.owner`).
     """
     ours = set(loop_pids(conf).values())
     dm = f"dm{conf.loop.dm_index:02d}disp"
@@ -149,7 +151,7 @@ def clean(conf, quiet: bool = False) -> list[str]:
     removed = []
     busy = dm_users(conf)
     for name in loop_streams(conf):
-        if name in busy:  # another loop's live DM stream: not ours to remove
+        if name in busy:  # an outside writer's live DM channel: not ours to remove
             continue
         try:
             streams.remove(name)
@@ -165,6 +167,8 @@ def clean(conf, quiet: bool = False) -> list[str]:
             f.unlink(missing_ok=True)
     from rtc import edges
     removed += [f"ImageStreamIO {p}" for p in edges.remove_created(conf)]  # never a stream it only opened
+    removed += [f"semaphore {s}" for s in owner.reclaim_semaphores(owner.registered_pids(conf))]
+    owner.unregister(conf)
     if removed and not quiet:
         print(f"removed what was left of loop {conf.loop.name}: " + ", ".join(removed))
     return removed
@@ -294,13 +298,7 @@ def _start(conf, procs, timeout: float) -> dict[str, int]:
             f"loop {conf.loop.name} is already running ({', '.join(f'{p} pid {pid}' for p, pid in clash.items())}); "
             f"stop it first with scripts/stop.sh {conf.path}"
         )
-    busy = dm_users(conf)
-    if busy:
-        name, pid = next(iter(busy.items()))
-        raise RTCError(
-            f"DM {conf.loop.dm_index:02d} is in use by another loop ({name} written by pid {pid}); "
-            f"give loop {conf.loop.name} its own loop.dm_index in {conf.path}"
-        )
+    owner.refuse_other_owner(conf)  # another live loop's DM; an outside writer of a channel never refuses
     if not running:
         clean(conf)
     prepare(conf, loop_running=bool(running))
@@ -308,6 +306,7 @@ def _start(conf, procs, timeout: float) -> dict[str, int]:
     try:
         for proc in procs:
             started[proc] = spawn(conf, proc)
+        owner.register(conf, started.values())
         wait_ready(conf, started, timeout)
     except BaseException:
         if running:  # processes added to a running loop: stop those, not the loop
@@ -367,6 +366,21 @@ def _stop(conf, procs, grace: float) -> list[str]:
     return list(running)
 
 
+def left_behind(conf, pids=()) -> list[str]:
+    """What of the loop is still there after a stop: streams (not an outside writer's live DM channel),
+    blocks, processes, its DM registration, and reader semaphores of the dead processes among ``pids``
+    (`owner.registered_pids`, taken before the stop)."""
+    kept = dm_users(conf)
+    left = [f"stream {n}" for n in loop_streams(conf) if n not in kept]
+    left += [f"blocks {conf.loop.name}.{p}" for p in list_processes(conf.loop.name)]
+    left += [f"process {p} pid {pid}" for p, pid in loop_pids(conf).items()]
+    left += [f"semaphore {s}" for s in owner.dead_pid_semaphores(pids)]
+    reg = owner.read(conf.loop.dm_index)
+    if reg is not None and owner.is_ours(conf, reg):
+        left.append(f"registration {owner.registration_path(conf.loop.dm_index)}")
+    return left
+
+
 def status_rows(conf) -> list[dict]:
     """One row per known process of the loop, from its status block."""
     rows = []
@@ -401,15 +415,22 @@ def _cmd_start(conf, args) -> int:
 
 
 def _cmd_stop(conf, args) -> int:
+    pids = owner.registered_pids(conf)
     stopped = stop(conf, tuple(args.procs) if args.procs else None)
     if args.procs:
         rest = [p for p in args.procs if p not in stopped]
         print(f"loop {conf.loop.name}: " + "; ".join(
             ([f"stopped {', '.join(stopped)}"] if stopped else []) + ([f"{', '.join(rest)} not running"] if rest else [])))
-    elif stopped:
-        print(f"loop {conf.loop.name}: stopped {', '.join(stopped)}; no segment or semaphore left")
-    else:
-        print(f"loop {conf.loop.name} is not running (nothing to stop)")
+        return 0
+    left = left_behind(conf, pids)
+    kept = dm_users(conf)
+    if left:
+        print(f"loop {conf.loop.name}: {'stopped ' + ', '.join(stopped) if stopped else 'not running'}; "
+              f"left behind: {', '.join(left)}", file=sys.stderr)
+        return 1
+    print(f"loop {conf.loop.name}" + (f": stopped {', '.join(stopped)}; no segment or semaphore left (checked)"
+                                       if stopped else " is not running (nothing to stop)")
+          + "".join(f"; {n} kept: its writer pid {pid} is not of the loop" for n, pid in kept.items()))
     return 0
 
 
