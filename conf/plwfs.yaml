@@ -16,6 +16,8 @@ loop:
   camsim_cpus: []               # CPUs camsim (the clock) is pinned to; [] = any (e.g. [0] on a 2-CPU machine)
   chain_cpus: []                # CPUs of the other RT processes; [] = any (e.g. [1]; docs/performance.md measures it)
   supervise: false              # true: a supervisor restarts a dead RT process by itself, logs and counts it
+  standby: false                # true: a hot standby beside each RT process (kernels loaded, blocked on its
+                                # death) takes over in milliseconds; starts the supervisor too (docs/reliability.md)
   run_dir: run/pl0              # pid files, logs, recordings; relative paths are from the repo root
   calib_dir: run/pl0/calib      # calibration products (FITS)
   cache_dir: cache              # optical-model cache, keyed by the hash of the optics section

@@ -105,6 +105,14 @@ def nonlinear_for(conf, log=None) -> tuple | None:
     return None
 
 
+_preloaded: dict[str, tuple | None] = {}  # a hot standby's nonlinear reconstructor, built before it waits
+
+
+def preload(conf, log) -> None:
+    """Build the nonlinear reconstructor before a hot standby waits (`rtc.runtime.standby`): ~0.2 s."""
+    _preloaded[str(conf.path)] = nonlinear_for(conf, log)
+
+
 def warm(conf) -> None:
     """Compile `mvm_loop` for ``conf`` on stand-in bundles (`rtc.fast.warm`)."""
     n, m = controlled_modes(conf), wfs_signals(conf)
@@ -122,7 +130,7 @@ def main(argv=None) -> int:
     wfssig = rt.open_input(stream_name(conf, "wfssig"), (m,), np.float32)
     out = rt.create_output(stream_name(conf, "modeval"), (n,), np.float32)
     run = Runner(rt, wfssig, [out])
-    gn = nonlinear_for(conf, rt.log)
+    gn = _preloaded.pop(str(conf.path)) if str(conf.path) in _preloaded else nonlinear_for(conf, rt.log)
     w = work(n, m, gn)
     incoming = np.zeros_like(w.cmat)
     counts = {"updates": 0}

@@ -100,6 +100,20 @@ def _set_timer_slack(ns: int = 1) -> None:
         pass
 
 
+def settle_memory(conf, log) -> None:
+    """Lock the pages in RAM (with a real-time priority) and move what exists out of the cyclic GC's way.
+
+    `RTProcess.running_now` does it; a hot standby does it once before it waits (~0.2 s for a
+    process of this size), so that its take-over does not pay it (`rtc.runtime.standby`).
+    """
+    if conf.loop.rt_priority:
+        err = _lock_memory()
+        if err:
+            log.warning("cannot lock memory (%s): page faults may stall the loop", err)
+    gc.collect()
+    gc.freeze()
+
+
 class RTProcess:
     """Common plumbing of one loop process.
 
@@ -128,6 +142,8 @@ class RTProcess:
     ):
         ap = argparse.ArgumentParser(prog=f"python -m processes.{name}", description=description)
         ap.add_argument("--conf", default=str(config.DEFAULT_CONF), help="loop conf (YAML)")
+        ap.add_argument("--standby", action="store_true",
+                        help="a hot standby: load everything, block until the running process dies, take over")
         self.args = ap.parse_args(argv)
         self.name = name
         self.conf = config.load(self.args.conf)  # ConfigError: caught by run_main
@@ -137,6 +153,11 @@ class RTProcess:
         self._in_gap = False
         self.log_pending = ""
         self._log_setup()
+        self.took_over_from = 0  # a standby that took over: the dead primary's pid
+        if self.args.standby:
+            from rtc.runtime.standby import wait_for_turn
+
+            wait_for_turn(self)  # returns when the primary died (exits if stopped meanwhile)
         init = initial(self.conf) if callable(initial) else (initial or {})
         table = params(self.conf) if callable(params) else params
         init.update(self._inherited(table))
@@ -313,11 +334,7 @@ class RTProcess:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
             except (PermissionError, OSError) as exc:
                 self.log.warning("cannot take SCHED_FIFO priority %d (%s): running time-shared", prio, exc)
-            err = _lock_memory()
-            if err:
-                self.log.warning("cannot lock memory (%s): page faults may stall the loop", err)
-        gc.collect()
-        gc.freeze()
+        settle_memory(self.conf, self.log)
         gc.disable()
         self.status.set_state("running")
         self.log.info("running")

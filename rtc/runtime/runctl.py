@@ -22,7 +22,7 @@ import streams
 from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
-from rtc.runtime import owner
+from rtc.runtime import owner, standby
 from streams.liveness import pid_alive
 
 __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
@@ -49,7 +49,7 @@ def loop_procs(conf) -> tuple[str, ...]:
     procs = tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
     if conf.camera.source == "replay":
         procs += ("replay",)
-    return (*procs, "supervise") if conf.loop.supervise else procs
+    return (*procs, "supervise") if conf.loop.supervise or conf.loop.standby else procs
 
 
 _held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
@@ -96,7 +96,7 @@ def _file_lock(file: Path, what: str, abort=None):
         os.close(fd)  # releases the lock
 
 
-def _cmdline(pid: int) -> list[str]:
+def cmdline(pid: int) -> list[str]:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
             return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
@@ -105,18 +105,25 @@ def _cmdline(pid: int) -> list[str]:
 
 
 def loop_pids(conf) -> dict[str, int]:
-    """Live processes of this loop: from the pid files, and from /proc for any pid file lost."""
+    """Live processes of this loop, found in /proc by their command line (``-m processes.NAME --conf CONF``).
+
+    A hot standby (``--standby``) is ``NAME.standby`` while it waits, and ``NAME`` once it took over
+    (it owns NAME's status block).
+    """
     found: dict[str, int] = {}
     conf_path = str(conf.path)
     for pid_s in os.listdir("/proc"):
         if not pid_s.isdigit():
             continue
-        args = _cmdline(int(pid_s))
+        args = cmdline(int(pid_s))
         if "-m" in args and "--conf" in args:
             mod = args[args.index("-m") + 1] if args.index("-m") + 1 < len(args) else ""
             cpath = args[args.index("--conf") + 1] if args.index("--conf") + 1 < len(args) else ""
             if mod.startswith("processes.") and _same_file(cpath, conf_path) and pid_alive(int(pid_s)):
-                found[mod.split(".", 1)[1]] = int(pid_s)
+                proc, pid = mod.split(".", 1)[1], int(pid_s)
+                if standby.STANDBY_FLAG in args and (standby.primary_of(conf.loop.name, proc) or (0,))[0] != pid:
+                    proc += ".standby"
+                found[proc] = pid
     return found
 
 
@@ -245,20 +252,22 @@ def warm_kernels(conf) -> None:
     warm(conf)
 
 
-def spawn(conf, proc: str) -> int:
-    """Start one process in the background; return its pid."""
+def spawn(conf, proc: str, as_standby: bool = False) -> int:
+    """Start one process in the background (or its hot standby, `rtc.runtime.standby`); return its pid."""
     if importlib.util.find_spec(f"processes.{proc}") is None:
         raise RTCError(f"no process module processes.{proc}")
     logdir = Path(conf.loop.run_dir) / "logs"
     logdir.mkdir(parents=True, exist_ok=True)
     _pid_dir(conf).mkdir(parents=True, exist_ok=True)
-    out = open(logdir / f"{proc}.out", "ab")
+    out = open(logdir / (f"{proc}.standby.out" if as_standby else f"{proc}.out"), "ab")
     p = subprocess.Popen(
-        [sys.executable, "-m", f"processes.{proc}", "--conf", str(conf.path)],
+        [sys.executable, "-m", f"processes.{proc}", "--conf", str(conf.path),
+         *((standby.STANDBY_FLAG,) if as_standby else ())],
         stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         start_new_session=True, cwd=str(config.PROJECT_ROOT),
     )
-    (_pid_dir(conf) / f"{proc}.pid").write_text(f"{p.pid}\n")
+    out.close()
+    standby.pid_file(conf, proc, as_standby).write_text(f"{p.pid}\n")
     return p.pid
 
 
@@ -342,7 +351,25 @@ def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]
 def _stop(conf, procs, grace: float) -> list[str]:
     running = loop_pids(conf)
     if procs is not None:
-        running = {p: pid for p, pid in running.items() if p in procs}
+        running = {p: pid for p, pid in running.items() if p in procs or p.removesuffix(".standby") in procs}
+    standbys = {p: pid for p, pid in running.items() if p.endswith(".standby")}
+    if standbys:  # first: a standby must not take over from a process stopped on purpose
+        _terminate(standbys, grace)
+    running = {p: pid for p, pid in running.items() if p not in standbys}
+    _terminate(running, grace)
+    if procs is None:
+        clean(conf, quiet=True)
+    else:
+        for proc in running:
+            remove_blocks(conf.loop.name, proc)
+            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    for proc in standbys:
+        (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    return list(running)
+
+
+def _terminate(running: dict[str, int], grace: float) -> None:
+    """SIGTERM these processes, SIGKILL those still alive after ``grace`` s; return once all are gone."""
     for pid in running.values():
         try:
             os.kill(pid, signal.SIGTERM)
@@ -357,13 +384,6 @@ def _stop(conf, procs, grace: float) -> list[str]:
             os.kill(pid, signal.SIGKILL)
     while any(pid_alive(pid) for pid in running.values()):
         time.sleep(_POLL)
-    if procs is None:
-        clean(conf, quiet=True)
-    else:
-        for proc in running:
-            remove_blocks(conf.loop.name, proc)
-            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
-    return list(running)
 
 
 def left_behind(conf, pids=()) -> list[str]:
