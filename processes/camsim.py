@@ -273,6 +273,24 @@ def cam_loop(drv, dm, pup, outs, cals, rg, rd):
             return R_STOP
 
 
+_preloaded: dict = {}  # a hot standby's model and camera kernel, made before it waits
+
+
+def preload(conf, log) -> None:
+    """Load the model and make the camera kernel before a hot standby waits (`rtc.runtime.standby`)."""
+    _preloaded[str(conf.path)] = _model_and_camera(conf)
+
+
+def _model_and_camera(conf):
+    """The model and the camera kernel (warmed up): a standby's, or made now."""
+    if str(conf.path) in _preloaded:
+        return _preloaded.pop(str(conf.path))
+    model = optics.load_model(conf)
+    kern = make_camera(conf, model)
+    kern.warmup()
+    return model, kern
+
+
 def warm(conf) -> None:
     """Compile `cam_loop` for ``conf``'s model and frame dtype on stand-in bundles (`rtc.fast.warm`)."""
     kern = make_camera(conf, optics.load_model(conf))
@@ -300,9 +318,7 @@ def main(argv=None) -> int:
                    initial=lambda c: {"rate_hz": c.loop.rate_hz, "latency_frames": c.loop.readout_latency_frames},
                    description=__doc__.splitlines()[0])
     conf, log = rt.conf, rt.log
-    model = optics.load_model(conf)
-    kern = make_camera(conf, model)
-    kern.warmup()
+    model, kern = _model_and_camera(conf)
     if edges.dm_isio(conf):  # the DM map as a DM driver sees it (conf/cacao.yaml)
         dm_s = edges.open_or_create_isio(conf, dm_output(conf), model.dm_shape, np.float32)
     else:

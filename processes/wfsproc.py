@@ -81,6 +81,14 @@ def work(spots: Spots, npix: int, nsig: int) -> Work:
                 z(nsig, np.float32), z(len(P), np.float64))
 
 
+_preloaded: dict = {}  # a hot standby's spot masks, read before it waits
+
+
+def preload(conf, log) -> None:
+    """Read the spot masks before a hot standby waits (`rtc.runtime.standby`)."""
+    _preloaded[str(conf.path)] = optics.spot_masks(conf)
+
+
 def warm(conf) -> None:
     """Compile `wfs_loop` for ``conf``'s frame shape and dtype on stand-in bundles (`rtc.fast.warm`)."""
     shape, dtype, m = tuple(conf.optics.detector.shape), np.dtype(conf.optics.detector.dtype), wfs_signals(conf)
@@ -100,7 +108,7 @@ def main(argv=None) -> int:
     shape = tuple(conf.optics.detector.shape)
     dtype = np.dtype(conf.optics.detector.dtype)
     m = wfs_signals(conf)
-    phot = Photometry(optics.spot_masks(conf))
+    phot = Photometry(_preloaded.pop(str(conf.path)) if str(conf.path) in _preloaded else optics.spot_masks(conf))
     out = rt.create_output(stream_name(conf, "wfssig"), (m,), np.float32)  # before the camera: mvm opens it
     cam = edges.camera_isio(conf)  # an ImageStreamIO camera (a driver's, or camsim's in conf/cacao.yaml)
     wfsim = rt.open_input(stream_name(conf, "wfsim"), shape, dtype) if cam is None else \

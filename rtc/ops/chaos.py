@@ -15,12 +15,14 @@ and, with standbys, their memory and CPU while they wait.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -34,7 +36,7 @@ from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import owner, runctl
 from rtc.runtime.proc import dm_output, stream_name
 
-__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost"]
+__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost", "chaos_conf", "main"]
 
 TILT = 0.2  # rad RMS of tip on channel 02
 SWITCH_EVERY = 4  # every 4th kill comes right after a new calibration generation
@@ -229,3 +231,63 @@ def silence_table(rows: list[dict]) -> dict:
             table[proc] = {"kills": int(len(s)), "median_ms": float(np.median(s)),
                            "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max())}
     return table
+
+
+def chaos_conf(conf, standby: bool | None):
+    """``conf`` as given (``standby`` None), or a copy beside its run folder with ``loop.standby`` set
+    (and ``loop.supervise`` on): the soak with and without standbys from one conf."""
+    if standby is None:
+        return conf
+    import yaml
+
+    data = config.raw(conf.path)
+    data["loop"].update(standby=standby, supervise=True)
+    path = Path(conf.loop.run_dir) / f"chaos-{'standby' if standby else 'restart'}.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for key in ("run_dir", "calib_dir", "cache_dir"):  # the copy lives elsewhere: its folders stay the conf's
+        data["loop"][key] = str(getattr(conf.loop, key))
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return config.load(path)
+
+
+def print_report(res: dict) -> None:
+    print(f"\n{len(res['rows'])} kills ({'hot standbys' if res['standby'] else 'restarts'}), seed {res['seed']}; "
+          f"DM frames {res['dm_frames']}, non-finite {res['nonfinite']}, beyond the stroke {res['beyond_stroke']}")
+    print(f"{'killed':8s} {'kills':>5s} {'median ms':>10s} {'p99 ms':>8s} {'max ms':>8s}   (DM silence)")
+    for proc, t in res["table"].items():
+        print(f"{proc:8s} {t['kills']:5d} {t['median_ms']:10.1f} {t['p99_ms']:8.1f} {t['max_ms']:8.1f}")
+    rows = res["rows"]
+    print(f"loop closed after every kill: {all(r['closed'] for r in rows)} "
+          f"({sum(r['closed'] for r in rows)}/{len(rows)}); residual before median "
+          f"{np.median([r['residual_before'] for r in rows]):.4f} rad, after {np.median([r['residual_after'] for r in rows]):.4f}"
+          f" (max {max(r['residual_after'] for r in rows):.4f}); calibration generation kept: "
+          f"{all(r['generation'] == r['generation_loaded'] for r in rows)}")
+    for proc, c in res.get("standby_cost", {}).items():
+        print(f"standby {proc:8s} RSS {c['rss_mib']:6.1f} MiB, CPU {c['cpu_s']:.2f} s in {c['over_s']:.0f} s waiting")
+    print("left after the stop: " + (", ".join(res["left_after_stop"]) or "nothing"))
+    print("PASS" if res["passed"] else "FAIL")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/soak.sh --chaos", description=__doc__.splitlines()[0])
+    ap.add_argument("--conf", default=str(config.DEFAULT_CONF))
+    ap.add_argument("--kills", type=int, default=100)
+    ap.add_argument("--minutes", type=float, default=15.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--standby", choices=("conf", "on", "off"), default="conf",
+                    help="hot standbys as the conf says, or on/off in a copy of it")
+    ap.add_argument("--json", default=None, help="default {run_dir}/chaos.json")
+    a = ap.parse_args(argv)
+    try:
+        conf = chaos_conf(config.load(a.conf), {"conf": None, "on": True, "off": False}[a.standby])
+        res = run_chaos(conf, a.kills, a.minutes, a.seed)
+    except RTCError as exc:
+        print(f"chaos: error: {exc}", file=sys.stderr)
+        return 2
+    print_report(res)
+    from rtc.ops.smoke import save_figures
+    return save_figures(res, a.json, Path(conf.loop.run_dir) / "chaos.json")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
