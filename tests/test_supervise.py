@@ -10,7 +10,8 @@ import pytest
 from looptools import RT_PROCS, running_loop, wait_for
 
 import streams
-from rtc.params import StatusBlock
+from processes import supervise
+from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
@@ -56,3 +57,24 @@ def test_a_killed_process_is_restarted_by_the_supervisor_counted_logged_and_the_
     time.sleep(0.5)
     assert runctl.loop_pids(conf) == {}
     assert not [f for f in os.listdir("/dev/shm") if f.startswith(conf.loop.name + ".")]
+
+
+def test_processes_found_dead_together_are_restarted_together(tmp_path):
+    with running_loop(tmp_path, procs=(*RT_PROCS, "supervise"), overrides={"loop.supervise": True}) as conf:
+        sup = ParamBlock.open(conf.loop.name, "supervise")
+        sup.set("on", False)  # watch only, until all three are dead
+        victims = ("wfsproc", "mvm", "ctrl")
+        old = {p: _snap(conf, p)["pid"] for p in victims}
+        for pid in old.values():
+            os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: all(supervise.crashed(conf.loop.name, p) for p in victims), 30, "all three dead")
+        sup.set("on", True)
+        for p in victims:
+            wait_for(lambda p=p: _replaced(conf, p, old[p]), 120, f"a new {p}")
+        s = wait_for(lambda: (s := _snap(conf, "supervise")) and s["extra"]["restarts"] >= 3 and s, 10, "the count")
+        assert s["extra"]["restarts"] == 3 and s["extra"]["failed_restarts"] == 0
+        log = (Path(conf.loop.run_dir) / "logs" / "supervise.log").read_text()
+        assert "restarting them together" in log
+        assert [ln for ln in log.splitlines() if "restarted" in ln and all(f"{p} (pid" in ln for p in victims)]
+        sup.close()
+    assert not [e for e in os.listdir("/dev/shm") if any(e.startswith(f"sem.plwfs.r.{pid}.") for pid in old.values())]

@@ -36,7 +36,7 @@ from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import owner, runctl
 from rtc.runtime.proc import dm_output, stream_name
 
-__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost", "chaos_conf", "main"]
+__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost", "chaos_conf", "run_plan", "main"]
 
 TILT = 0.2  # rad RMS of tip on channel 02
 SWITCH_EVERY = 4  # every 4th kill comes right after a new calibration generation
@@ -155,12 +155,19 @@ def _close_loop(conf, model, cal) -> tuple[ParamBlock, int]:
     return ctrl, gen
 
 
+def run_plan(seed: int, kills: int) -> list[tuple[float, str]]:
+    """The seeded kills: (wait before it, as a fraction 0.5..1 of the mean interval; the process killed)."""
+    rng = np.random.default_rng(seed)
+    return [(float(rng.uniform(0.5, 1.0)), str(rng.choice(runctl.RT_PROCS))) for _ in range(kills)]
+
+
 def run_chaos(conf, kills: int, minutes: float, seed: int, say=print) -> dict:
     """Run the chaos soak on ``conf`` (supervised); return per-kill rows and totals."""
     if not (conf.loop.supervise or conf.loop.standby):
         raise RTCError(f"chaos: {conf.path} has loop.supervise and loop.standby false: nothing would restart "
                        "a killed process; set one of them")
-    rng = np.random.default_rng(seed)
+    plan = run_plan(seed, kills)
+    runctl.ensure_model(conf)
     model = optics.load_model(conf)
     writer = _outside_writer(conf)
     rows: list[dict] = []
@@ -180,9 +187,8 @@ def run_chaos(conf, kills: int, minutes: float, seed: int, say=print) -> dict:
                       and all(runctl.standby.is_ready(conf, p) for p in runctl.RT_PROCS), 600, "every standby")
                 out["standby_cost"] = standby_cost(conf)
             gap = minutes * 60 / kills
-            for k in range(kills):
-                time.sleep(gap * rng.uniform(0.5, 1.0))  # a seeded random moment
-                victim = str(rng.choice(runctl.RT_PROCS))
+            for k, (wait, victim) in enumerate(plan):
+                time.sleep(gap * wait)  # a seeded random moment
                 if k % SWITCH_EVERY == SWITCH_EVERY - 1:
                     gen = _load(conf, cal)  # the kill comes while the processes switch to it
                 rows.append(_kill_one(conf, victim, meter, residual, ctrl, modeval, gen))
