@@ -6,8 +6,10 @@ supervisor looks, every ``period_ms``, at the owner of each RT process's status 
 
 With ``loop.standby: true`` a hot standby waits beside each RT process (`rtc.runtime.standby`) and
 takes over by itself when it dies; the supervisor only starts the standbys, one at a time (each
-loads its compiled loop: seconds of CPU), and a new one once a standby took over. A dead process
-whose standby does not take over within ``standby_grace_s`` is restarted.
+loads its compiled loop: seconds of CPU), and a new one once a standby took over. A standby still
+loading when its process dies is waited for (it is ahead of a restart, which would start from
+nothing); a dead process whose ready standby does not take over within ``standby_grace_s`` is
+restarted.
 
 Without standbys (or past the grace), every process found dead in one look is restarted together
 (`rtc.runtime.runctl.restart` spawns them all, then waits for all): five dead processes cost about
@@ -80,7 +82,8 @@ class Supervisor:
         todo = []
         for proc, pid in dead.items():
             since = self.dead_since.setdefault((proc, pid), now)
-            waiting = self.conf.loop.standby and f"{proc}.standby" in self.pids and now - since < p.standby_grace_s
+            waiting = self.conf.loop.standby and f"{proc}.standby" in self.pids and (
+                now - since < p.standby_grace_s or not standby.is_ready(self.conf, proc))  # loading: it is ahead
             if not waiting and now >= self.retry_at[proc]:
                 todo.append(proc)
         if todo and self.rt.alive:

@@ -12,7 +12,7 @@ def test_a_short_chaos_run_keeps_the_dm_finite_the_loop_closed_and_leaves_nothin
     conf = make_conf(tmp_path, overrides={"loop.supervise": True})
     res = chaos.run_chaos(conf, kills=3, minutes=0.25, seed=7)
     chaos.print_report(res)
-    assert [r["proc"] for r in res["rows"]] == [r["proc"] for r in chaos.run_plan(7, 3)]  # seeded
+    assert [r["proc"] for r in res["rows"]] == [proc for _, proc in chaos.run_plan(7, 3)]  # seeded
     assert res["dm_frames"] > 1000
     assert res["nonfinite"] == 0 and res["beyond_stroke"] == 0
     assert all(r["closed"] for r in res["rows"]), res["rows"]

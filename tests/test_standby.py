@@ -7,11 +7,9 @@ from pathlib import Path
 import pytest
 from looptools import TILT, ClosedLoop, running_loop, wait_for
 
-import streams
 from rtc.ops import chaos
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import runctl, standby
-from rtc.runtime.proc import stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -32,8 +30,7 @@ def test_a_standby_takes_over_with_the_parameters_calibration_and_command_and_a_
         print("standbys waiting:", {p: f"{c['rss_mib']:.0f} MiB, {c['cpu_s']:.2f} s CPU" for p, c in cost.items()})
         assert all(c["cpu_s"] <= 0.01 for c in cost.values()), cost  # blocked in poll: not one tick of CPU
         meter = chaos.SilenceMeter(conf)
-        modeval = streams.open(stream_name(conf, "modeval"))
-        gen = modeval.tag
+        gen = chaos.generation_in_use(conf)
         for proc in ("ctrl", "mvm", "dmcomb"):
             spare = runctl.loop_pids(conf)[f"{proc}.standby"]
             old = runctl.loop_pids(conf)[proc]
@@ -46,13 +43,12 @@ def test_a_standby_takes_over_with_the_parameters_calibration_and_command_and_a_
             print(f"{proc}: DM silence {1e3 * meter.silence(t0, chaos.time.monotonic_ns()):.1f} ms")
             wait_for(lambda: _all_standing(conf), 600, f"a new standby of {proc}")
         assert ctrl.values().gain == 0.25 and ctrl.values().loop  # the parameters in force
-        assert modeval.tag == gen  # the same calibration generation
+        assert chaos.generation_in_use(conf) == gen  # the same calibration generation
         assert loop.residual() < 0.1 * TILT
         sup = StatusBlock.open(conf.loop.name, "supervise").snapshot()["extra"]
         assert sup["takeovers"] == 3 and sup["restarts"] == 0 and sup["standbys_started"] == 8
         meter.close()
         assert meter.nonfinite == 0 and meter.beyond == 0
-        modeval.close()
         ctrl.close()
         loop.close()
     assert runctl.loop_pids(conf) == {}  # the standbys stopped with the loop

@@ -36,7 +36,7 @@ from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import owner, runctl
 from rtc.runtime.proc import dm_output, stream_name
 
-__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost", "chaos_conf", "run_plan", "main"]
+__all__ = ["SilenceMeter", "run_chaos", "silence_table", "standby_cost", "chaos_conf", "run_plan", "generation_in_use", "main"]
 
 TILT = 0.2  # rad RMS of tip on channel 02
 SWITCH_EVERY = 4  # every 4th kill comes right after a new calibration generation
@@ -177,7 +177,7 @@ def run_chaos(conf, kills: int, minutes: float, seed: int, say=print) -> dict:
         cal = synthetic_calibration(conf, model)
         ctrl, gen = _close_loop(conf, model, cal)
         meter = SilenceMeter(conf)
-        with streams.open(dm_output(conf)) as dm, streams.open(stream_name(conf, "modeval")) as modeval:
+        with streams.open(dm_output(conf)) as dm:
             def residual():
                 return float(model.phase_rms(dm.read().data))
 
@@ -191,7 +191,7 @@ def run_chaos(conf, kills: int, minutes: float, seed: int, say=print) -> dict:
                 time.sleep(gap * wait)  # a seeded random moment
                 if k % SWITCH_EVERY == SWITCH_EVERY - 1:
                     gen = _load(conf, cal)  # the kill comes while the processes switch to it
-                rows.append(_kill_one(conf, victim, meter, residual, ctrl, modeval, gen))
+                rows.append(_kill_one(conf, victim, meter, residual, ctrl, gen))
                 r = rows[-1]
                 say(f"kill {k + 1:3d}/{kills} {victim:8s} silence {1e3 * r['silence_s']:7.1f} ms  residual "
                     f"{r['residual_before']:.4f} -> {r['residual_after']:.4f} rad  closed {r['closed']}  "
@@ -212,7 +212,14 @@ def run_chaos(conf, kills: int, minutes: float, seed: int, say=print) -> dict:
     return out
 
 
-def _kill_one(conf, victim, meter, residual, ctrl, modeval, gen) -> dict:
+def generation_in_use(conf) -> int:
+    """The calibration generation mvm's latest frame was made with (its tag; the stream opened anew, as a
+    take-over or restart of mvm re-creates it)."""
+    with streams.open(stream_name(conf, "modeval")) as s:
+        return int(s.tag)
+
+
+def _kill_one(conf, victim, meter, residual, ctrl, gen) -> dict:
     old = _status(conf, victim)["pid"]
     before = residual()
     t_kill = time.monotonic_ns()
@@ -225,7 +232,7 @@ def _kill_one(conf, victim, meter, residual, ctrl, modeval, gen) -> dict:
             "recovered_s": (t_back - t_kill) / 1e9, "silence_s": meter.silence(t_kill, t_back + 500_000_000),
             "residual_before": before, "residual_after": after,
             "closed": bool(ctrl.values().loop) and after < 0.1 * TILT,
-            "generation": int(modeval.tag), "generation_loaded": gen}
+            "generation": generation_in_use(conf), "generation_loaded": gen}
 
 
 def silence_table(rows: list[dict]) -> dict:
