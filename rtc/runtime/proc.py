@@ -318,6 +318,15 @@ class RTProcess:
         process is pinned to ``loop.camsim_cpus`` (camsim) or ``loop.chain_cpus`` (the others)
         when the conf names any.
         """
+        self.take_cpu(priority_offset)
+        settle_memory(self.conf, self.log)
+        gc.disable()
+        self.status.set_state("running")
+        self.log.info("running")
+
+    def take_cpu(self, priority_offset: int = 0) -> None:
+        """Pin this process to its CPUs and take its SCHED_FIFO priority (`running_now`; a hot standby
+        takes them before it waits, so that its wake-up and take-over are not queued behind others)."""
         cpus = self.conf.loop.camsim_cpus if self.name == "camsim" else self.conf.loop.chain_cpus
         if cpus:  # checked against this machine's online CPUs when the conf was loaded
             try:
@@ -334,10 +343,6 @@ class RTProcess:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
             except (PermissionError, OSError) as exc:
                 self.log.warning("cannot take SCHED_FIFO priority %d (%s): running time-shared", prio, exc)
-        settle_memory(self.conf, self.log)
-        gc.disable()
-        self.status.set_state("running")
-        self.log.info("running")
 
     # ---------------------------------------------------------------- tear-down
     def close(self) -> None:

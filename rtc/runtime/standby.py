@@ -5,7 +5,8 @@ A standby is the process's own module run with ``--standby`` (``python -m proces
 slow part of a start: the interpreter and the process's imports (numpy, numba, the optics
 package), and its compiled loop loaded from numba's cache into memory (the module's ``warm(conf)``,
 the same dry call the start's warm-up makes), what the module's ``preload(conf, log)`` builds from
-files (mvm's nonlinear reconstructor), and its memory locked (`rtc.runtime.proc.settle_memory`).
+files (mvm's nonlinear reconstructor), its memory locked (`rtc.runtime.proc.settle_memory`), and its
+real-time priority and CPUs taken (`RTProcess.take_cpu`).
 Then it blocks in ``poll`` on a pidfd of the
 primary (the owner of the process's status block): no CPU, no timer, woken by the kernel when the
 primary dies. On that wake-up it goes on with the process's ordinary start, which is then only
@@ -95,6 +96,7 @@ def wait_for_turn(rt) -> None:
         module.preload(conf, log)
     settle_memory(conf, log)
     log.info("standby: compiled loop and start-up data loaded in %.2f s", time.monotonic() - t0)
+    rt.take_cpu()  # blocked, a real-time priority costs nothing; woken, it runs before the time-shared work
     pid_file(conf, name, True).write_text(f"{os.getpid()}\n{READY}\n")  # the supervisor may start the next one
     rfd, wfd = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
     stopped = []
