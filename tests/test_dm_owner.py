@@ -58,8 +58,8 @@ def test_an_outside_writer_of_a_dm_channel_never_blocks_a_restart_or_a_start(tmp
                      "the new dmcomb's status")
             runctl.stop(conf, quiet=True)
             runctl.start(conf, PROCS, timeout=120)  # a whole start too
-            with streams.open(dm_channel(conf, 5)) as ch:  # the outside offset is kept, not cleaned away
-                assert np.allclose(ch.read().data, 0.02 if writer != "dead" else ch.read().data)
+            with streams.open(dm_channel(conf, 5)) as ch:  # a live writer's offset is kept; a dead one's is cleaned
+                assert np.allclose(ch.read().data, 0.0 if writer == "dead" else 0.02)
         finally:
             _end(p)
 
