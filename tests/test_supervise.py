@@ -9,7 +9,8 @@ import pytest
 from looptools import RT_PROCS, process_gone, running_loop, status, wait_for, wait_heard
 
 import streams
-from rtc.params import ParamError
+from processes import supervise
+from rtc.params import ParamBlock, ParamError
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output
 
@@ -58,3 +59,24 @@ def test_a_killed_process_is_restarted_by_the_supervisor_counted_logged_and_the_
     assert process_gone(supervisor)
     assert runctl.loop_pids(conf) == {}
     assert not [f for f in os.listdir("/dev/shm") if f.startswith(conf.loop.name + ".")]
+
+
+def test_processes_found_dead_together_are_restarted_together(tmp_path):
+    with running_loop(tmp_path, procs=(*RT_PROCS, "supervise"), overrides={"loop.supervise": True}) as conf:
+        sup = ParamBlock.open(conf.loop.name, "supervise")
+        sup.set("on", False)  # watch only, until all three are dead
+        victims = ("wfsproc", "mvm", "ctrl")
+        old = {p: _snap(conf, p)["pid"] for p in victims}
+        for pid in old.values():
+            os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: all(supervise.crashed(conf.loop.name, p) for p in victims), 30, "all three dead")
+        sup.set("on", True)
+        for p in victims:
+            wait_for(lambda p=p: _replaced(conf, p, old[p]), 120, f"a new {p}")
+        s = wait_for(lambda: (s := _snap(conf, "supervise")) and s["extra"]["restarts"] >= 3 and s, 10, "the count")
+        assert s["extra"]["restarts"] == 3 and s["extra"]["failed_restarts"] == 0
+        log = (Path(conf.loop.run_dir) / "logs" / "supervise.log").read_text()
+        assert "restarting them together" in log
+        assert [ln for ln in log.splitlines() if "restarted" in ln and all(f"{p} (pid" in ln for p in victims)]
+        sup.close()
+    assert not [e for e in os.listdir("/dev/shm") if any(e.startswith(f"sem.plwfs.r.{pid}.") for pid in old.values())]

@@ -22,6 +22,7 @@ import streams
 from rtc import config
 from rtc.errors import RTCError
 from rtc.params import StatusBlock, list_processes, remove_blocks
+from rtc.runtime import owner, standby
 from streams.liveness import pid_alive
 
 __all__ = ["LOOP_PROCS", "RT_PROCS", "start", "stop", "restart", "prepare", "status_rows", "main", "loop_streams",
@@ -48,7 +49,7 @@ def loop_procs(conf) -> tuple[str, ...]:
     procs = tuple(p for p in LOOP_PROCS if p != "camsim" or edges.runs_camsim(conf))
     if conf.camera.source == "replay":
         procs += ("replay",)
-    return (*procs, "supervise") if conf.loop.supervise else procs
+    return (*procs, "supervise") if conf.loop.supervise or conf.loop.standby else procs
 
 
 _held: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth): re-entrant within a process
@@ -95,7 +96,7 @@ def _file_lock(file: Path, what: str, abort=None):
         os.close(fd)  # releases the lock
 
 
-def _cmdline(pid: int) -> list[str]:
+def cmdline(pid: int) -> list[str]:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
             return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
@@ -104,18 +105,25 @@ def _cmdline(pid: int) -> list[str]:
 
 
 def loop_pids(conf) -> dict[str, int]:
-    """Live processes of this loop: from the pid files, and from /proc for any pid file lost."""
+    """Live processes of this loop, found in /proc by their command line (``-m processes.NAME --conf CONF``).
+
+    A hot standby (``--standby``) is ``NAME.standby`` while it waits, and ``NAME`` once it took over
+    (it owns NAME's status block).
+    """
     found: dict[str, int] = {}
     conf_path = str(conf.path)
     for pid_s in os.listdir("/proc"):
         if not pid_s.isdigit():
             continue
-        args = _cmdline(int(pid_s))
+        args = cmdline(int(pid_s))
         if "-m" in args and "--conf" in args:
             mod = args[args.index("-m") + 1] if args.index("-m") + 1 < len(args) else ""
             cpath = args[args.index("--conf") + 1] if args.index("--conf") + 1 < len(args) else ""
             if mod.startswith("processes.") and _same_file(cpath, conf_path) and pid_alive(int(pid_s)):
-                found[mod.split(".", 1)[1]] = int(pid_s)
+                proc, pid = mod.split(".", 1)[1], int(pid_s)
+                if standby.STANDBY_FLAG in args and (standby.primary_of(conf.loop.name, proc) or (0,))[0] != pid:
+                    proc += ".standby"
+                found[proc] = pid
     return found
 
 
@@ -134,9 +142,10 @@ def loop_streams(conf) -> list[str]:
 
 
 def dm_users(conf) -> dict[str, int]:
-    """Streams of this loop's DM whose writer is alive but not a process of this loop.
+    """Streams of this loop's DM whose writer is alive but not a process of this loop: outside tools'
+    channels (a CACAO offset writer, a script's ``dm00disp05``), which `clean` leaves to their writer.
 
-    Two loops must not share a DM index: this is what start refuses on.
+    They never block a start: which loop owns the DM is the loops' registration's (`rtc.runtime.owner`).
     """
     ours = set(loop_pids(conf).values())
     dm = f"dm{conf.loop.dm_index:02d}disp"
@@ -149,7 +158,7 @@ def clean(conf, quiet: bool = False) -> list[str]:
     removed = []
     busy = dm_users(conf)
     for name in loop_streams(conf):
-        if name in busy:  # another loop's live DM stream: not ours to remove
+        if name in busy:  # an outside writer's live DM channel: not ours to remove
             continue
         try:
             streams.remove(name)
@@ -165,6 +174,8 @@ def clean(conf, quiet: bool = False) -> list[str]:
             f.unlink(missing_ok=True)
     from rtc import edges
     removed += [f"ImageStreamIO {p}" for p in edges.remove_created(conf)]  # never a stream it only opened
+    removed += [f"semaphore {s}" for s in owner.reclaim_semaphores(owner.registered_pids(conf))]
+    owner.unregister(conf)
     if removed and not quiet:
         print(f"removed what was left of loop {conf.loop.name}: " + ", ".join(removed))
     return removed
@@ -241,20 +252,22 @@ def warm_kernels(conf) -> None:
     warm(conf)
 
 
-def spawn(conf, proc: str) -> int:
-    """Start one process in the background; return its pid."""
+def spawn(conf, proc: str, as_standby: bool = False) -> int:
+    """Start one process in the background (or its hot standby, `rtc.runtime.standby`); return its pid."""
     if importlib.util.find_spec(f"processes.{proc}") is None:
         raise RTCError(f"no process module processes.{proc}")
     logdir = Path(conf.loop.run_dir) / "logs"
     logdir.mkdir(parents=True, exist_ok=True)
     _pid_dir(conf).mkdir(parents=True, exist_ok=True)
-    out = open(logdir / f"{proc}.out", "ab")
+    out = open(logdir / (f"{proc}.standby.out" if as_standby else f"{proc}.out"), "ab")
     p = subprocess.Popen(
-        [sys.executable, "-m", f"processes.{proc}", "--conf", str(conf.path)],
+        [sys.executable, "-m", f"processes.{proc}", "--conf", str(conf.path),
+         *((standby.STANDBY_FLAG,) if as_standby else ())],
         stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         start_new_session=True, cwd=str(config.PROJECT_ROOT),
     )
-    (_pid_dir(conf) / f"{proc}.pid").write_text(f"{p.pid}\n")
+    out.close()
+    standby.pid_file(conf, proc, as_standby).write_text(f"{p.pid}\n")
     return p.pid
 
 
@@ -294,13 +307,7 @@ def _start(conf, procs, timeout: float) -> dict[str, int]:
             f"loop {conf.loop.name} is already running ({', '.join(f'{p} pid {pid}' for p, pid in clash.items())}); "
             f"stop it first with scripts/stop.sh {conf.path}"
         )
-    busy = dm_users(conf)
-    if busy:
-        name, pid = next(iter(busy.items()))
-        raise RTCError(
-            f"DM {conf.loop.dm_index:02d} is in use by another loop ({name} written by pid {pid}); "
-            f"give loop {conf.loop.name} its own loop.dm_index in {conf.path}"
-        )
+    owner.refuse_other_owner(conf)  # another live loop's DM; an outside writer of a channel never refuses
     if not running:
         clean(conf)
     prepare(conf, loop_running=bool(running))
@@ -308,6 +315,7 @@ def _start(conf, procs, timeout: float) -> dict[str, int]:
     try:
         for proc in procs:
             started[proc] = spawn(conf, proc)
+        owner.register(conf, started.values())
         wait_ready(conf, started, timeout)
     except BaseException:
         if running:  # processes added to a running loop: stop those, not the loop
@@ -343,7 +351,25 @@ def stop(conf, procs=None, quiet: bool = False, grace: float = 5.0) -> list[str]
 def _stop(conf, procs, grace: float) -> list[str]:
     running = loop_pids(conf)
     if procs is not None:
-        running = {p: pid for p, pid in running.items() if p in procs}
+        running = {p: pid for p, pid in running.items() if p in procs or p.removesuffix(".standby") in procs}
+    standbys = {p: pid for p, pid in running.items() if p.endswith(".standby")}
+    if standbys:  # first: a standby must not take over from a process stopped on purpose
+        _terminate(standbys, grace)
+    running = {p: pid for p, pid in running.items() if p not in standbys}
+    _terminate(running, grace)
+    if procs is None:
+        clean(conf, quiet=True)
+    else:
+        for proc in running:
+            remove_blocks(conf.loop.name, proc)
+            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    for proc in standbys:
+        (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
+    return list(running)
+
+
+def _terminate(running: dict[str, int], grace: float) -> None:
+    """SIGTERM these processes, SIGKILL those still alive after ``grace`` s; return once all are gone."""
     for pid in running.values():
         try:
             os.kill(pid, signal.SIGTERM)
@@ -358,13 +384,21 @@ def _stop(conf, procs, grace: float) -> list[str]:
             os.kill(pid, signal.SIGKILL)
     while any(pid_alive(pid) for pid in running.values()):
         time.sleep(_POLL)
-    if procs is None:
-        clean(conf, quiet=True)
-    else:
-        for proc in running:
-            remove_blocks(conf.loop.name, proc)
-            (_pid_dir(conf) / f"{proc}.pid").unlink(missing_ok=True)
-    return list(running)
+
+
+def left_behind(conf, pids=()) -> list[str]:
+    """What of the loop is still there after a stop: streams (not an outside writer's live DM channel),
+    blocks, processes, its DM registration, and reader semaphores of the dead processes among ``pids``
+    (`owner.registered_pids`, taken before the stop)."""
+    kept = dm_users(conf)
+    left = [f"stream {n}" for n in loop_streams(conf) if n not in kept]
+    left += [f"blocks {conf.loop.name}.{p}" for p in list_processes(conf.loop.name)]
+    left += [f"process {p} pid {pid}" for p, pid in loop_pids(conf).items()]
+    left += [f"semaphore {s}" for s in owner.dead_pid_semaphores(pids)]
+    reg = owner.read(conf.loop.dm_index)
+    if reg is not None and owner.is_ours(conf, reg):
+        left.append(f"registration {owner.registration_path(conf.loop.dm_index)}")
+    return left
 
 
 def status_rows(conf) -> list[dict]:
@@ -401,15 +435,22 @@ def _cmd_start(conf, args) -> int:
 
 
 def _cmd_stop(conf, args) -> int:
+    pids = owner.registered_pids(conf)
     stopped = stop(conf, tuple(args.procs) if args.procs else None)
     if args.procs:
         rest = [p for p in args.procs if p not in stopped]
         print(f"loop {conf.loop.name}: " + "; ".join(
             ([f"stopped {', '.join(stopped)}"] if stopped else []) + ([f"{', '.join(rest)} not running"] if rest else [])))
-    elif stopped:
-        print(f"loop {conf.loop.name}: stopped {', '.join(stopped)}; no segment or semaphore left")
-    else:
-        print(f"loop {conf.loop.name} is not running (nothing to stop)")
+        return 0
+    left = left_behind(conf, pids)
+    kept = dm_users(conf)
+    if left:
+        print(f"loop {conf.loop.name}: {'stopped ' + ', '.join(stopped) if stopped else 'not running'}; "
+              f"left behind: {', '.join(left)}", file=sys.stderr)
+        return 1
+    print(f"loop {conf.loop.name}" + (f": stopped {', '.join(stopped)}; no segment or semaphore left (checked)"
+                                       if stopped else " is not running (nothing to stop)")
+          + "".join(f"; {n} kept: its writer pid {pid} is not of the loop" for n, pid in kept.items()))
     return 0
 
 
