@@ -36,6 +36,7 @@ import numpy as np
 
 import streams
 from bench.bench_streams import run_c
+from bench.memory import smaps
 from rtc import config, edges
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
@@ -227,6 +228,7 @@ def measure(conf, seconds: float, rate_hz: float | None = None) -> dict:
         "missed": {p: int(s1[p]["missed_frames"] - s0[p]["missed_frames"]) for p in RT},
         "iter_us": {p: {k: s1[p][f"iter_us_{k}"] for k in ("median", "p99", "max")} for p in RT},
         "cpu_percent": {p: 100.0 * (c1[p] - c0[p]) / hz / dt for p in RT},
+        "memory_mb": {p: smaps(pids[p]) for p in RT},
         "e2e": pct(e2e),
         "hops": {k: pct(v) for k, v in hop_latencies(arr).items()},
         "jitter": pct(np.abs(jitter_us(arr["wfsim"], rate))),
@@ -385,11 +387,13 @@ def main(argv=None) -> int:
         print(f"  wfsim frames wfssig never carried: {w['lost']} ({w['back_to_back']} released within a quarter "
               f"period of the next, {w['reader_late']} not)")
     for path, r in runs.items():
-        print(f"\n{path}: process   missed    CPU %   iteration us: median    p99    max")
+        print(f"\n{path}: process   missed    CPU %   iteration us: median    p99    max   "
+              "private MB  locked MB  PSS MB")
         for proc in RT:
-            it = r["iter_us"][proc]
+            it, m = r["iter_us"][proc], r["memory_mb"][proc]
             print(f"  {proc:16s} {r['missed'][proc]:8d} {r['cpu_percent'][proc]:8.1f} {it['median'] or 0:22.1f} "
-                  f"{it['p99'] or 0:6.1f} {it['max'] or 0:6.1f}")
+                  f"{it['p99'] or 0:6.1f} {it['max'] or 0:6.1f} {m['private_dirty_mb']:12.1f} "
+                  f"{m['locked_mb']:10.1f} {m['pss_mb']:7.1f}")
         print(f"  {'total':16s} {sum(r['missed'].values()):8d} {sum(r['cpu_percent'].values()):8.1f}")
     for path, r in runs.items():
         if r.get("max_rate"):
