@@ -7,8 +7,9 @@ $MILK_SHM_DIR), reads its camera from the ImageStreamIO stream that bench/isio_p
 with the real library (``camera``: ImageStreamIO_UpdateIm at RATE_HZ on a clock_nanosleep
 grid, SCHED_FIFO at the loop's priority), the loop closed on a synthetic calibration. At each
 rate, in the same run, the C relay of the same hops (bench/c_relay.c: a source and four
-processes, 4 hops) is timed at that rate. Per rate: frames written by the camera, frames the
-chain carried to the DM (distinct camera frames in dm{NN}disp), missed frames per process
+processes, 4 hops) is timed at that rate. Per rate: frames written by the camera from the first one
+wfsproc took (it joins each new camera stream within its first frames), DM maps dmcomb wrote of
+those (``processed_fraction``), frames processed and missed per process
 (status blocks), the camera's late wakes, end to end (dm{NN}disp write time minus the camera
 frame's write time) median / p99 / p99.9, the relay's, CPU and memory per process. Prints a
 table; writes {run_dir}/bench/chain.json (a list, one object per rate).
@@ -128,17 +129,17 @@ def one_rate(conf, peer: str, rate: float, seconds: float, pids: dict[str, int])
     s0, c0 = _snap(conf), {p: cpu_ticks(pids[p]) for p in CHAIN}
     cam = Camera(peer, conf, frames, rate, 2, conf.loop.rt_priority)  # waits for wfsproc's and the recorder's semaphore
     try:
-        # wfsproc follows the re-created stream; then the recorder takes its semaphore and the camera starts
-        _wait(lambda: _snap(conf)["wfsproc"]["state"] == "running", 60, "wfsproc on the camera stream")
+        # the camera starts once wfsproc (which follows a re-created stream) and the recorder hold a semaphore
         rec = StampRecorder(names, int(frames * 1.1) + 1000)
         th = threading.Thread(target=rec.run, args=(max(conf.loop.rt_priority - 5, 0),), daemon=True)
         th.start()
         done = cam.result(timeout=120 + 3 * seconds)
-        # every camera frame processed or counted missed by wfsproc; dmcomb done with the last one
-        _wait(lambda: (s := _snap(conf)["wfsproc"])["loop_count"] + s["missed_frames"]
-              - s0["wfsproc"]["loop_count"] - s0["wfsproc"]["missed_frames"] >= frames, 20,
-              "account of every camera frame by wfsproc")
-        time.sleep(0.2)  # the last frame's way down the three later hops (~0.1 ms)
+        # the last frame through the chain (or, if the chain lost it, 5 s)
+        last = int(done["cnt0"])
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (rec.n["dm"] and rec.rec["dm"][rec.n["dm"] - 1, 0] >= last):
+            time.sleep(0.02)
+        time.sleep(0.05)
         rec.stop.set()
         th.join()
     finally:
@@ -147,13 +148,17 @@ def one_rate(conf, peer: str, rate: float, seconds: float, pids: dict[str, int])
     mem = {p: smaps(pids[p]) for p in CHAIN}
     arr = rec.arrays()
     rec.close()
-    dm = arr["dm"]
-    carried = int(np.unique(dm[:, 0]).size)
+    dm, sig = arr["dm"], arr["wfssig"]
+    # counted from the first frame wfsproc took (it joins a new camera stream within its first frames)
+    first = int(sig[:, 0].min()) if sig.shape[0] else int(done["cnt0"]) + 1
+    counted = max(int(done["cnt0"]) - first + 1, 0)
+    carried = int(np.unique(dm[:, 0]).size)  # the latency sample (the recorder, below the loop, may miss some)
+    processed = {p: int(s1[p]["loop_count"] - s0[p]["loop_count"]) for p in CHAIN}
     hz, dt = os.sysconf("SC_CLK_TCK"), frames / rate
     e2e = pct((dm[:, 1] - dm[:, 2]) / 1e3)
-    processed = {p: int(s1[p]["loop_count"] - s0[p]["loop_count"]) for p in CHAIN}
-    return {"rate_hz": rate, "frames_written": int(done["cnt0"]), "camera_late": int(done["late"]),
-            "frames_carried": carried, "processed_fraction": min(carried / max(frames, 1), 1.0),
+    return {"rate_hz": rate, "frames_written": int(done["cnt0"]), "frames_counted": counted,
+            "camera_late": int(done["late"]), "frames_recorded_at_dm": carried,
+            "processed_fraction": min(processed["dmcomb"], counted) / max(counted, 1),
             "processed": processed, "missed": {p: int(s1[p]["missed_frames"] - s0[p]["missed_frames"]) for p in CHAIN},
             "e2e_median_us": e2e["median_us"], "e2e_p99_us": e2e["p99_us"], "e2e_p999_us": e2e["p999_us"],
             "e2e_max_us": e2e["max_us"], "cpu_percent": {p: 100.0 * (c1[p] - c0[p]) / hz / dt for p in CHAIN},
@@ -212,10 +217,10 @@ def run(base: str, rates, seconds: float, relay_exe: str, folder: Path) -> list[
 
 
 def table(rows: list[dict]) -> str:
-    lines = [f"{'rate Hz':>8s} {'carried/written':>16s} {'fraction':>9s} {'e2e med':>8s} {'p99':>7s} {'p99.9':>7s}"
+    lines = [f"{'rate Hz':>8s} {'DM maps/frames':>16s} {'fraction':>9s} {'e2e med':>8s} {'p99':>7s} {'p99.9':>7s}"
              f" {'relay med':>9s} {'p99':>7s} {'ratio med':>9s} {'p99':>5s}   (us)"]
     for r in rows:
-        lines.append(f"{r['rate_hz']:8.0f} {r['frames_carried']:7d}/{r['frames_written']:<8d} "
+        lines.append(f"{r['rate_hz']:8.0f} {r['processed']['dmcomb']:7d}/{r['frames_counted']:<8d} "
                      f"{r['processed_fraction']:9.4f} {r['e2e_median_us']:8.1f} {r['e2e_p99_us']:7.1f} "
                      f"{r['e2e_p999_us']:7.1f} {r['relay_median_us']:9.1f} {r['relay_p99_us']:7.1f} "
                      f"{r['ratio_median']:9.2f} {r['ratio_p99']:5.2f}")

@@ -1,13 +1,12 @@
 """Where a real-time process's memory goes: ``python -m bench.memory [--conf FILE] [--proc wfsproc] [--json FILE]``.
 
-A fresh child interpreter takes the steps a process takes before its loop runs, one at a time,
-and reads its own ``/proc/self/smaps_rollup`` after each: the bare interpreter, numpy, numba
-(with llvmlite), scipy, hcipy, the process module itself (everything else it imports), its
-compiled loop loaded from numba's cache (``processes.NAME.warm``: the JIT's own memory), and
-``mlockall`` (what locking adds: the pages touched in). Prints, per step, the private dirty,
-PSS and locked MB and what the step added. Nothing of the processes is changed; a module a
-step imports that the process never imports still shows, so read the row of the process
-module beside those before it.
+A fresh child interpreter takes the steps a process takes before its loop runs, one at a
+time, and reads its own ``/proc/self/smaps_rollup`` after each: the bare interpreter; each of
+numpy, numba (with llvmlite), scipy and hcipy that the process imports (probed first); the
+process module itself (everything else it imports); its compiled loop loaded from numba's cache
+(``processes.NAME.warm``: the JIT's own memory); ``mlockall`` (what locking adds: the pages it
+touches in). Prints, per step, the private dirty, PSS and locked MB and what the step added.
+Nothing of the processes is changed. A library's row includes what it imports itself.
 
 `smaps` is also what scripts/bench.sh reports beside each process's CPU.
 """
@@ -36,14 +35,25 @@ def smaps(pid: int | str = "self") -> dict[str, float]:
     return out
 
 
-def steps(proc: str, conf_path: str) -> list[tuple[str, str]]:
-    """(label, Python statement) of each step, in the order a process takes them."""
+LIBRARIES = (("numpy", "numpy"), ("numba + llvmlite", "numba"), ("scipy", "scipy"), ("hcipy", "hcipy"))
+
+
+def imported_libraries(proc: str, timeout: float = 300.0) -> list[str]:
+    """The modules of LIBRARIES that ``import processes.PROC`` loads (probed in a fresh interpreter)."""
+    code = (f"import sys, json; import processes.{proc}; "
+            f"print(json.dumps([m for m in {[m for _, m in LIBRARIES]!r} if m in sys.modules]))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+                       cwd=config.PROJECT_ROOT, check=True)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def steps(proc: str, conf_path: str, libraries=None) -> list[tuple[str, str]]:
+    """(label, Python statement) of each step, in the order a process takes them; `libraries`: the
+    modules of LIBRARIES the process imports (default: all), each imported as a step of its own."""
+    libs = [(label, m) for label, m in LIBRARIES if libraries is None or m in libraries]
     return [
         ("interpreter", "pass"),
-        ("numpy", "import numpy"),
-        ("numba + llvmlite", "import numba"),
-        ("scipy (linalg, sparse)", "import scipy.linalg, scipy.sparse"),
-        ("hcipy", "import hcipy"),
+        *[(label, f"import {m}") for label, m in libs],
         (f"processes.{proc} (the rest of its imports)", f"import processes.{proc}"),
         ("its compiled loop (numba cache, JIT)",
          f"from rtc import config; processes.{proc}.warm(config.load({conf_path!r}))"),
@@ -63,7 +73,8 @@ for label, stmt in json.loads(sys.argv[1]):
 
 def breakdown(proc: str, conf_path: str, timeout: float = 600.0) -> list[dict]:
     """Each step's memory in a fresh interpreter (`steps`), with what the step added."""
-    p = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(steps(proc, conf_path))], capture_output=True,
+    todo = steps(proc, conf_path, imported_libraries(proc))
+    p = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(todo)], capture_output=True,
                        text=True, timeout=timeout, cwd=config.PROJECT_ROOT)
     rows = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
     if p.returncode != 0:
