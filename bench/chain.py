@@ -71,6 +71,7 @@ def private_conf(base: str | Path, folder: Path, overrides: dict | None = None) 
         for k in parents:
             node = node.setdefault(k, {})
         node[leaf] = value
+    folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return config.load(path)
@@ -120,6 +121,16 @@ class Camera:
         if self.p.poll() is None:
             self.p.kill()
             self.p.communicate()
+
+
+def warm_up(conf, peer: str) -> None:
+    """A second of camera frames, not measured: wfsproc joins the camera stream and the chain runs hot."""
+    cam = Camera(peer, conf, 1000, 1000.0, 1, conf.loop.rt_priority)
+    try:
+        cam.result(timeout=120)
+    finally:
+        cam.kill()
+    _wait(lambda: _snap(conf)["dmcomb"]["loop_count"] > 0, 30, "DM map from the warm-up frames")
 
 
 def one_rate(conf, peer: str, rate: float, seconds: float, pids: dict[str, int]) -> dict:
@@ -204,6 +215,7 @@ def run(base: str, rates, seconds: float, relay_exe: str, folder: Path) -> list[
     with milk_dir():
         lib = build(folder / "isio")
         with chain_loop(base, folder) as (conf, pids):
+            warm_up(conf, lib.peer)
             for rate in rates:
                 print(f"{rate:7.0f} Hz, {seconds:.0f} s: chain ...", flush=True)
                 r = one_rate(conf, lib.peer, rate, seconds, pids)

@@ -7,7 +7,8 @@ libImageStreamIO, wfsproc -> mvm -> ctrl -> dmcomb of a private loop, no camsim)
 
 - WFS signals 19 / 38 / 57 / 133: the conf's schema fixes ``optics.lantern.ports`` at 19, so the
   signal vector (ports x ``optics.detector.spectral_channels``: 1, 2, 3, 7) stands in for lanterns
-  of 19 / 37 / 61 / 127 ports, on the conf's camera window;
+  of 19 / 37 / 61 / 127 ports, the spot pitch raised to keep the spectra apart and the camera
+  window grown to fit them;
 - controlled modes 5 / 20 / 100 / 500 (``control.nmodes``);
 - DM 50x50 / 64x64 / 96x96 / 128x128 (``optics.dm.actuators``, the pupil's share of it kept).
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import tempfile
@@ -31,10 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.chain import CHAIN, chain_loop, milk_dir, one_rate
+from bench.chain import CHAIN, chain_loop, milk_dir, one_rate, warm_up
 from bench.isio_build import build
 from rtc import config
 from rtc.config import controlled_modes, wfs_signals
+from rtc.optics.detector import FOOTPRINT_SIGMAS
 
 F32 = 4
 AXES = {
@@ -97,6 +100,12 @@ def points(quick: bool) -> list[tuple[str, int]]:
 def overrides(base_conf, axis: str, value: int) -> dict:
     key = AXES[axis][0]
     out = {key: value}
+    if axis == "signals" and value > 1:  # channels apart from the next port's, the window to fit the spots
+        det = base_conf.optics.detector
+        pitch = max(float(det.spot_pitch_px), value * float(det.channel_pitch_px) + 3 * float(det.spot_sigma_px))
+        half = math.ceil(FOOTPRINT_SIGMAS * float(det.spot_sigma_px) + 0.5)
+        side = math.ceil(4 * pitch + (value - 1) * float(det.channel_pitch_px) + 2 * half + 3)
+        out.update({"optics.detector.spot_pitch_px": pitch, "optics.detector.shape": [side, side]})
     if axis == "dm":  # the pupil keeps its share of the grid
         d = base_conf.optics.dm
         out["optics.dm.actuators_across_pupil"] = round(d.actuators_across_pupil * value / d.actuators, 1)
@@ -108,6 +117,7 @@ def run_point(base: str, peer: str, axis: str, value: int, rate: float, seconds:
     rec = {"axis": axis, "value": value}
     try:
         with chain_loop(base, folder / f"{axis}{value}", overrides(config.load(base), axis, value)) as (conf, pids):
+            warm_up(conf, peer)
             r = one_rate(conf, peer, rate, seconds, pids)
             b = bounds_us(conf, gbs, gflops)
             rec.update(signals=wfs_signals(conf), modes=controlled_modes(conf), dm=conf.optics.dm.actuators,
@@ -135,7 +145,7 @@ def figure(rows: list[dict], path: Path) -> None:
             c = f"C{k}"
             ax.loglog(x, [r["stages"][p]["iter_median_us"] or np.nan for r in got], "o-", color=c, label=p)
             ax.loglog(x, [r["stages"][p]["bound_us"] for r in got], ":", color=c)
-        ax.loglog(x, [r["e2e_median_us"] for r in got], "k s-", label="end to end")
+        ax.loglog(x, [r["e2e_median_us"] for r in got], "ks-", label="end to end")
         ax.set_xlabel({"signals": "WFS signals", "modes": "controlled modes", "dm": "DM actuators across"}[axis])
         ax.grid(True, which="both", alpha=0.3)
     axs[0].set_ylabel("us per frame (median; dotted: bound)")

@@ -36,6 +36,7 @@ def _no_leftovers(tmp: Path) -> None:
     assert not [f for f in os.listdir("/dev/shm") if f.startswith(f"bch{os.getpid() % 100000}")]
 
 
+@pytest.mark.timeout(900)  # a fresh clone builds the model and compiles the loops first
 def test_chain_bench_writes_a_row_per_rate_whose_counts_add_up(isio_lib, tmp_path):
     conf = _small_conf(tmp_path)
     out = tmp_path / "chain.json"
@@ -69,6 +70,7 @@ def test_chain_rates_out_of_range_are_refused_naming_the_option():
     assert chain.parse_rates("1000,2000") == [1000.0, 2000.0]
 
 
+@pytest.mark.timeout(900)
 def test_scale_quick_on_one_axis_writes_points_with_bounds(isio_lib, tmp_path):
     conf = _small_conf(tmp_path)
     out = tmp_path / "scale.json"
