@@ -162,9 +162,10 @@ def one_rate(conf, peer: str, rate: float, seconds: float, pids: dict[str, int])
     dm, sig = arr["dm"], arr["wfssig"]
     # counted from the first frame wfsproc took (it joins a new camera stream within its first frames)
     first = int(sig[:, 0].min()) if sig.shape[0] else int(done["cnt0"]) + 1
-    counted = max(int(done["cnt0"]) - first + 1, 0)
     carried = int(np.unique(dm[:, 0]).size)  # the latency sample (the recorder, below the loop, may miss some)
     processed = {p: int(s1[p]["loop_count"] - s0[p]["loop_count"]) for p in CHAIN}
+    # (the recorder, a reader like the others, may itself miss wfsproc's first frames: not fewer than wfsproc took)
+    counted = min(max(int(done["cnt0"]) - first + 1, processed["wfsproc"]), int(done["cnt0"]))
     hz, dt = os.sysconf("SC_CLK_TCK"), frames / rate
     e2e = pct((dm[:, 1] - dm[:, 2]) / 1e3)
     return {"rate_hz": rate, "frames_written": int(done["cnt0"]), "frames_counted": counted,

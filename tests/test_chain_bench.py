@@ -49,9 +49,9 @@ def test_chain_bench_writes_a_row_per_rate_whose_counts_add_up(isio_lib, tmp_pat
             assert isinstance(r[key], float) and math.isfinite(r[key]), (key, r[key])
         assert 0.0 <= r["processed_fraction"] <= 1.0 and r["processed_fraction"] > 0.5, r
         assert r["frames_written"] == int(r["rate_hz"] * 1.5) and 0 < r["frames_counted"] <= r["frames_written"]
-        # no stage makes more frames than the one before it gave it (wfsproc may count the frame it joined on)
+        # no stage makes more frames than the one before it gave it
         p = r["processed"]
-        assert p["dmcomb"] <= p["ctrl"] <= p["mvm"] <= p["wfsproc"] <= r["frames_counted"] + 1, r
+        assert p["dmcomb"] <= p["ctrl"] <= p["mvm"] <= p["wfsproc"] <= r["frames_counted"], r
         assert r["processed_fraction"] == min(p["dmcomb"], r["frames_counted"]) / r["frames_counted"]
         assert 0 < r["frames_recorded_at_dm"] <= p["dmcomb"]
         assert 0 < r["e2e_median_us"] <= r["e2e_p99_us"] <= r["e2e_p999_us"] <= r["e2e_max_us"]
@@ -82,7 +82,7 @@ def test_scale_quick_on_one_axis_writes_points_with_bounds(isio_lib, tmp_path):
     for p in rec["points"]:
         assert "error" not in p, p
         assert p["modes"] == p["value"] and 0.0 <= p["processed_fraction"] <= 1.0
-        assert p["processed"]["dmcomb"] <= p["processed"]["wfsproc"] <= p["frames_counted"] + 1
+        assert p["processed"]["dmcomb"] <= p["processed"]["wfsproc"] <= p["frames_counted"]
         for s in p["stages"].values():
             assert s["bound_us"] == max(s["memory_us"], s["flops_us"]) > 0
     # the modes' cost is in mvm's and ctrl's bytes: 100x the modes, more than 10x their bound
