@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -194,6 +195,19 @@ def milk_dir():
         shutil.rmtree(milk, ignore_errors=True)
 
 
+def calibration(conf):
+    """The synthetic calibration; with K spectral channels (the optical model gives one signal per port)
+    its reference and control matrix repeated over the channels, the matrix divided by K: each mode is
+    the mean of the channels' estimates (a stand-in of the right shapes for the cost, not a model of
+    the dispersed WFS)."""
+    cal = synthetic_calibration(conf)
+    k = int(conf.optics.detector.spectral_channels)
+    if k == 1:
+        return cal
+    return dataclasses.replace(cal, ref=np.tile(cal.ref, k) / k, cmat=np.tile(cal.cmat, (1, k)) / k,
+                               rm=np.tile(cal.rm, (k, 1)))
+
+
 @contextlib.contextmanager
 def chain_loop(base: str | Path, folder: Path, overrides: dict | None = None):
     """The private chain of `base` (with `overrides`) started, calibrated and closed: yields (conf, pids)."""
@@ -201,13 +215,17 @@ def chain_loop(base: str | Path, folder: Path, overrides: dict | None = None):
     runctl.prepare(conf)
     try:
         runctl.start(conf, CHAIN, timeout=300.0)
-        load_into_loop(conf, synthetic_calibration(conf))
+        load_into_loop(conf, calibration(conf))
         ctrl = ParamBlock.open(conf.loop.name, "ctrl")
         ctrl.set("loop", True)
         ctrl.close()
         yield conf, runctl.loop_pids(conf)
     finally:
         runctl.stop(conf, quiet=True)
+        # the camera's stream is the benchmark's (a camera driver's on a bench): the next point's may differ in shape
+        milk = os.environ.get("MILK_SHM_DIR")
+        if milk:
+            (Path(milk) / f"{conf.camera.stream}.im.shm").unlink(missing_ok=True)
 
 
 def run(base: str, rates, seconds: float, relay_exe: str, folder: Path) -> list[dict]:
