@@ -47,9 +47,11 @@ RATES = (1000.0, 2000.0, 5000.0, 10000.0, 20000.0)
 
 
 def free_dm_index() -> int:
-    """A DM index (10..99) that no stream in /dev/shm uses."""
+    """A DM index (10..99) that no stream in /dev/shm uses, searched from one this process's id picks
+    (two benchmarks started together do not both take the first free one)."""
     used = {f[2:4] for f in os.listdir("/dev/shm") if f.startswith("dm") and f[2:4].isdigit()}
-    for i in range(99, 9, -1):
+    for k in range(90):
+        i = 10 + (os.getpid() * 7 + k) % 90
         if f"{i:02d}" not in used:
             return i
     raise RuntimeError("every DM index 10..99 is in use in /dev/shm")
