@@ -14,7 +14,8 @@ libImageStreamIO, wfsproc -> mvm -> ctrl -> dmcomb of a private loop, no camsim)
 
 Per point: each stage's iteration time (its status block: median, p99), CPU, the end-to-end latency,
 frames carried of written, and each stage's bound: the bytes it must move over the bandwidth of a
-STREAM-like copy, and its flops over the rate of a GEMV, both measured in this run (`bounds`). A
+STREAM-like copy, and its flops over the rate of a GEMV, both measured in this run, before and
+after the sweep (the better of the two is the machine's: another program's load only lowers it). A
 point whose conf does not load or whose loop does not start is recorded with its error.
 ``--quick``: the smallest and largest of each axis, 2 s each. Writes {run_dir}/bench/scale.json and
 {run_dir}/bench/scale.png.
@@ -91,6 +92,15 @@ def bounds_us(conf, gbs: float, gflops: float) -> dict[str, dict]:
         mem, fl = nbytes / gbs / 1e3, flops / gflops / 1e3
         out[p] = {"bytes": nbytes, "flops": flops, "memory_us": mem, "flops_us": fl, "bound_us": max(mem, fl)}
     return out
+
+
+def rebound(rows: list[dict], gbs: float, gflops: float) -> None:
+    """Each point's stage bounds and ratios again, on `gbs` and `gflops`."""
+    for r in rows:
+        for st in r.get("stages", {}).values():
+            st["memory_us"], st["flops_us"] = st["bytes"] / gbs / 1e3, st["flops"] / gflops / 1e3
+            st["bound_us"] = max(st["memory_us"], st["flops_us"])
+            st["over_bound"] = (st["iter_median_us"] or 0) / st["bound_us"]
 
 
 def points(quick: bool) -> list[tuple[str, int]]:
@@ -186,6 +196,7 @@ def main(argv=None) -> int:
             if "error" in rows[-1]:
                 print(f"  {rows[-1]['error']}", flush=True)
     gbs_after, gflops_after = stream_copy_gbs(), gemv_gflops()
+    rebound(rows, max(gbs, gbs_after), max(gflops, gflops_after))  # the machine's best of the two measurements
     print(f"\n{'point':14s} {'carried':>8s} {'e2e med':>8s}" + "".join(f" {p + ' it/bound us':>22s}" for p in CHAIN))
     for r in rows:
         if "error" in r:
