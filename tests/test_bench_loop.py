@@ -144,4 +144,5 @@ def test_the_bench_runs_on_a_clean_checkout_with_no_model_cache(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     assert "building the optical model" in p.stdout and f"loop {conf.loop.name}: end to end" in p.stdout
+    assert "private MB  locked MB  PSS MB" in p.stdout  # memory beside CPU, per process
     assert list((tmp_path / "empty_cache").glob("optics_*.npz"))
