@@ -17,6 +17,13 @@ Extra options, for a run by hand::
 
 ``--streams`` overrides ``logger.streams``, ``--now`` starts a recording at once, ``--once``
 exits after the first recording, ``--out`` replaces ``{run_dir}/rec``.
+
+**The flight recorder.** With ``logger.flight`` (the default) the logger also records
+``logger.flight_streams`` continuously into ``{run_dir}/flight`` (`rtc.flight`), keeps the frames
+around each trigger of the event journal (`rtc.flight.keep`), and publishes in its status
+``flight_frames``, ``flight_mb``, ``flight_ratio``, ``flight_lost`` (must stay 0),
+``flight_paused`` (1: the disk is nearly full, recording stopped) and ``flight_kept``. A stream that
+stops (the loop restarts) ends the recorder; it starts again, on new segments, when the streams are back.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import time
 from pathlib import Path
 
 from rtc.errors import RTCError
+from rtc.flight.life import Flight
 from rtc.ops import record as rec
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main
@@ -56,7 +64,7 @@ def _folder(root: Path) -> Path:
     return folder
 
 
-def _one_recording(rt: RTProcess, names: list[str], root: Path) -> dict:
+def _one_recording(rt: RTProcess, names: list[str], root: Path, tick=lambda: None) -> dict:
     """Record once, watching `record` and the process's life to end early; return a summary."""
     p = rt.params.values()
     frames = p.frames or None
@@ -82,6 +90,7 @@ def _one_recording(rt: RTProcess, names: list[str], root: Path) -> dict:
     while th.is_alive():
         th.join(0.1)
         rt.status.heartbeat()
+        tick()
         if not rt.alive or not rt.params.get("record"):
             stop.set()
     rt.status.set_extra("recording", 0)
@@ -97,23 +106,27 @@ def _one_recording(rt: RTProcess, names: list[str], root: Path) -> dict:
 
 def main(argv=None) -> int:
     opts, rest = _options(argv)
-    rt = RTProcess("logger", PARAMS, rest, extra=("recording", "frames", "gaps", "last_gaps", "dropped"),
+    rt = RTProcess("logger", PARAMS, rest, extra=("recording", "frames", "gaps", "last_gaps", "dropped",
+                                                  *Flight.EXTRA),
                    initial=lambda c: {"seconds": c.logger.seconds, "frames": c.logger.frames, "record": opts.now},
                    description=__doc__.splitlines()[0])
     conf = rt.conf
     names = [n for n in (opts.streams.split(",") if opts.streams else conf.logger.streams) if n]
     root = Path(opts.out) if opts.out else Path(conf.loop.run_dir) / "rec"
     count = frames_total = gaps_total = dropped_total = 0
+    flight = Flight(conf, rt.log, rt.status) if conf.logger.flight else None
+    tick = flight.tick if flight else (lambda: None)
     rt.running_now()
     idle = f"idle: set logger.record true to record {', '.join(names)}"
     rt.status.set_state("running", idle)
     while rt.alive:
         if not rt.params.get("record"):
             rt.status.heartbeat()
+            tick()
             time.sleep(0.1)
             continue
         try:
-            res = _one_recording(rt, names, root)
+            res = _one_recording(rt, names, root, tick)
         except RTCError as exc:
             rt.log.error("recording failed: %s", exc)
             rt.status.set_state("running", f"last recording failed: {exc}")
@@ -137,6 +150,8 @@ def main(argv=None) -> int:
                                        f"{res['dropped']} dropped); " + idle)
         if opts.once:
             break
+    if flight:
+        flight.close()
     rt.close()
     return 0
 

@@ -176,6 +176,29 @@ SCHEMA: dict[str, Any] = {
         "history": Key("int", 0, 1_000_000, default=500,
                        doc="frames kept in each logged stream's history ring: recordings lose no frame "
                            "unless the recorder falls this far behind (0: no ring)"),
+        # the flight recorder (rtc/flight, docs/telemetry.md): every frame, continuously, while the logger runs
+        "flight": Key("bool", default=True, doc="record flight_streams continuously into {run_dir}/flight"),
+        "flight_streams": Key("list[str]", default=("wfsim", "wfssig", "modeval", "modecmd", "dmdisp"),
+                              doc="streams the flight recorder keeps (short or full names; dmdisp: dm{NN}disp)"),
+        "codec": Key("str", choices=("zstd", "lz4", "blosc2", "none"), default="blosc2",
+                     doc="chunk compression (rtc.flight.codec; docs/telemetry.md compares them)"),
+        "level": Key("int", 0, 22, default=3, doc="compression level (blosc2 0-9, lz4 0-16, zstd 1-22)"),
+        "chunk_frames": Key("int", 16, 100_000, default=512, doc="frames per compressed chunk (or 1 s of them)"),
+        "rotate_mb": Key("float", 0.1, 100_000.0, default=10.0, doc="MB: a segment file is closed at this size"),
+        "rotate_s": Key("float", 1.0, 86400.0, default=600.0, doc="s: a segment file is closed at this age"),
+        "keep_gb": Key("float", 0.001, 1e6, default=20.0, doc="GB the flight folder may hold; the oldest go first"),
+        "keep_days": Key("float", 0.001, 3650.0, default=7.0, doc="days a segment is kept at most"),
+        "min_free_gb": Key("float", 0.0, 1e6, default=2.0,
+                           doc="GB free on the disk below which recording stops (an alarm; the loop goes on)"),
+        "trigger_s": Key("float", 0.0, 3600.0, default=5.0,
+                         doc="s kept before and after a trigger (mark, alarm, watchdog, process death), "
+                             "beyond retention, under {run_dir}/flight/kept"),
+    },
+    "telemetry": {  # the telemetry database (rtc/telemetry, docs/telemetry.md); every key has a default
+        "database": Key("str", default="",
+                        doc="'' : SQLite file {run_dir}/telemetry.sqlite; sqlite:///PATH; or postgresql://..."),
+        "keep_days": Key("float", 0.01, 36500.0, default=90.0, doc="days of rows the database keeps"),
+        "batch_s": Key("float", 0.05, 60.0, default=1.0, doc="s between the gateway's batched writes"),
     },
     "aores": {  # first-stage AO residuals (rtc.atmo, processes.aores); every key has a default
         "r0_m": Key("float", 0.01, 10.0, default=0.2, doc="Fried parameter at 500 nm, m"),

@@ -603,6 +603,9 @@ def load(folder: str | Path, mmap: bool = True) -> dict[str, Recording]:
     flushed before the kill, with its stamps, and ``Recording.complete`` False.
     """
     folder = Path(folder)
+    if (folder / "flight.json").is_file():  # a flight recorder's folder: its own reader (rtc.flight)
+        from rtc.flight.reader import load as load_flight
+        return load_flight(folder)
     meta = read_meta(folder)
     out = {}
     for name, m in meta["streams"].items():

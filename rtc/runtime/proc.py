@@ -50,7 +50,8 @@ def stream_name(conf: config.Section, short: str) -> str:
 
 def stream_history(conf: config.Section, name: str) -> int:
     """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches,
-    or the logger records it (``rtc.ops.record`` reads the ring: recordings without gaps).
+    or the logger records it (``rtc.ops.record`` reads the ring: recordings without gaps; the flight
+    recorder's ``logger.flight_streams`` too).
 
     ``zenoh.streams`` entries in batch mode and ``logger.streams`` name ``{loop}_NAME`` by its
     short name, or a full name (``dm00disp``); the largest ``history`` (frames) asked for is
@@ -60,7 +61,8 @@ def stream_history(conf: config.Section, name: str) -> int:
     for s in conf.zenoh.streams:
         if s.mode == "batch" and name in (stream_name(conf, s.name), s.name):
             depth = max(depth, s.history)
-    if any(name in (stream_name(conf, n), n) for n in conf.logger.streams):
+    logged = (*conf.logger.streams, *(conf.logger.flight_streams if conf.logger.flight else ()))
+    if any(name in (stream_name(conf, n), n) or (n == "dmdisp" and name == dm_output(conf)) for n in logged):
         depth = max(depth, conf.logger.history)
     return depth
 
