@@ -182,7 +182,7 @@ SCHEMA: dict[str, Any] = {
                               doc="streams the flight recorder keeps (short or full names; dmdisp: dm{NN}disp)"),
         "codec": Key("str", choices=("zstd", "lz4", "blosc2", "none"), default="blosc2",
                      doc="chunk compression (rtc.flight.codec; docs/telemetry.md compares them)"),
-        "level": Key("int", 0, 22, default=3, doc="compression level (blosc2 0-9, lz4 0-16, zstd 1-22)"),
+        "level": Key("int", 0, 22, default=1, doc="compression level (blosc2 0-9, lz4 0-16, zstd 1-22)"),
         "chunk_frames": Key("int", 16, 100_000, default=512, doc="frames per compressed chunk (or 1 s of them)"),
         "rotate_mb": Key("float", 0.1, 100_000.0, default=10.0, doc="MB: a segment file is closed at this size"),
         "rotate_s": Key("float", 1.0, 86400.0, default=600.0, doc="s: a segment file is closed at this age"),

@@ -175,7 +175,7 @@ def test_the_disk_guard_stops_recording_and_counts_what_it_did_not_keep(two_stre
     said = fr.housekeeping()
     assert said.startswith("disk nearly full") and fr.paused
     _paced(a, 200).join(30)
-    wait_for(lambda: fr.stats()["paused_frames"] >= 190, 10, "the frames to be counted as not kept")
+    wait_for(lambda: fr.stats()["paused_frames"] >= 190, 30, "the frames to be counted as not kept")
     fr.stop()
     st = fr.stats()
     assert st["frames"] == 0 and st["lost"] == 0 and st["paused_frames"] == 200

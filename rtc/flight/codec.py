@@ -50,8 +50,8 @@ def _blosc2(level: int, typesize: int) -> tuple[Callable, Callable]:
     import blosc2
 
     cp = {"codec": blosc2.Codec.ZSTD, "clevel": min(max(level, 0), 9), "typesize": typesize,
-          "filters": [blosc2.Filter.SHUFFLE]}
-    return lambda b: blosc2.compress2(b, **cp), lambda b, n: blosc2.decompress2(b)
+          "filters": [blosc2.Filter.SHUFFLE], "nthreads": 1}  # one thread: the loop has the other cores
+    return lambda b: blosc2.compress2(b, **cp), lambda b, n: blosc2.decompress2(b, nthreads=1)
 
 
 _cache: dict[tuple, tuple[Callable, Callable]] = {}

@@ -91,17 +91,17 @@ class _StreamSink:
     def hand_over(self) -> None:
         if not self.parts:
             return
-        data = np.concatenate([p[0] for p in self.parts])
-        stamps = np.concatenate([p[1] for p in self.parts])
-        self.parts, self.held, self.t_part = [], 0, time.monotonic()
-        self.owner.submit(self, data, stamps)
+        parts, self.parts, self.held, self.t_part = self.parts, [], 0, time.monotonic()
+        self.owner.submit(self, parts)  # joined by the writer thread: the recording thread only takes frames
 
     def close(self) -> tuple[np.ndarray, np.ndarray]:  # `rtc.ops.record._Track.finish` asks for the frames kept
         self.hand_over()
         return np.empty((0, *self.shape), self.dtype), np.empty((0, 5), np.int64)
 
     # writer thread -----------------------------------------------------------------------------
-    def write(self, data: np.ndarray, stamps: np.ndarray) -> int:
+    def write(self, parts: list[tuple[np.ndarray, np.ndarray]]) -> int:
+        data = np.concatenate([p[0] for p in parts])
+        stamps = np.concatenate([p[1] for p in parts])
         o = self.owner
         if self.seg is not None and (self.seg.bytes >= o.rotate_bytes or time.time() - self.seg_t0 >= o.rotate_s):
             self.rotate()
@@ -161,7 +161,7 @@ class FlightRecorder:
     def start(self) -> None:
         """Open the streams and start the recording and writer threads."""
         self.root.mkdir(parents=True, exist_ok=True)
-        prio = self.conf.loop.rt_priority
+        prio = max(self.conf.loop.rt_priority - 1, 0)  # below the loop's processes: it never delays them
         try:
             for n in self.names:
                 t = rec._Track(n, None, prio)
@@ -209,41 +209,41 @@ class FlightRecorder:
             t.sink.rotate()
 
     # ------------------------------------------------------------------------- writing
-    def submit(self, sink: _StreamSink, data: np.ndarray, stamps: np.ndarray) -> None:
-        """Queue a chunk for the writer, or count it lost (queue full) or paused (disk nearly full)."""
+    def submit(self, sink: _StreamSink, parts: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Queue a chunk (its parts: frames, stamps) for the writer, or count it lost (queue full)
+        or paused (disk nearly full)."""
+        nbytes, frames = sum(p[0].nbytes for p in parts), sum(len(p[1]) for p in parts)
         with self._lock:
             if self.paused:
-                self.counters.paused += len(stamps)
+                self.counters.paused += frames
                 return
-            if self._queued and self._queued + data.nbytes > QUEUE_BYTES:
-                self.counters.lost += len(stamps)
+            if self._queued and self._queued + nbytes > QUEUE_BYTES:
+                self.counters.lost += frames
                 return
-            self._queued += data.nbytes
-        self._q.put((sink, data, stamps))
+            self._queued += nbytes
+        self._q.put((sink, parts, nbytes, frames))
 
     def _write_loop(self) -> None:
         while True:
             item = self._q.get()
             if item is None:
                 return
-            sink, data, stamps = item
+            sink, parts, nbytes, frames = item
+            raw = nbytes + frames * 8 * len(rec.STAMP_COLUMNS)
             try:
                 if self.error is None:
-                    n = sink.write(data, stamps)
-                    c, s = self.counters, self.counters.per_stream[sink.name]
-                    c.frames += len(stamps)
-                    c.bytes += n
-                    c.raw_bytes += data.nbytes + stamps.nbytes
-                    s["frames"] += len(stamps)
-                    s["bytes"] += n
-                    s["raw_bytes"] += data.nbytes + stamps.nbytes
+                    n = sink.write(parts)
+                    for c in (self.counters.__dict__, self.counters.per_stream[sink.name]):
+                        c["frames"] += frames
+                        c["bytes"] += n
+                        c["raw_bytes"] += raw
                 else:
-                    self.counters.lost += len(stamps)
+                    self.counters.lost += frames
             except OSError as exc:  # disk full, removed folder: said by `housekeeping`, the loop goes on
                 self.error = exc
-                self.counters.lost += len(stamps)
+                self.counters.lost += frames
             with self._lock:
-                self._queued -= data.nbytes
+                self._queued -= nbytes
 
     # ------------------------------------------------------------------------- between frames
     def housekeeping(self) -> str | None:
