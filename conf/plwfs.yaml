@@ -78,6 +78,36 @@ logger:                         # processes.logger: full-rate recordings under {
   frames: 0                     # frames of the first stream per recording (0: use seconds)
   history: 500                  # frames kept in each logged stream's history ring (lossless recording; 0: none)
 
+  # the flight recorder (rtc/flight; docs/telemetry.md): while the logger runs, every frame of these streams
+  flight: true                  # record continuously into {run_dir}/flight
+  flight_streams: [wfsim, wfssig, modeval, modecmd, dmdisp]  # dmdisp: the DM (dm{NN}disp)
+  codec: blosc2                 # blosc2 (shuffle + zstd), zstd, lz4 or none: docs/telemetry.md measures them
+  level: 1                      # compression level
+  chunk_frames: 512             # frames per compressed chunk (or 1 s of frames, whichever first)
+  rotate_mb: 10.0               # MB: a segment file is closed at this size ...
+  rotate_s: 600.0               # s: ... or this age
+  keep_gb: 20.0                 # GB the flight folder may hold: the oldest segments go first
+  keep_days: 7.0                # days a segment is kept at most
+  min_free_gb: 2.0              # GB: below this free on the disk the recorder stops (and says so); the loop goes on
+  trigger_s: 5.0                # s kept before and after a mark, alarm, watchdog or process death, beyond retention
+
+telemetry:                      # the telemetry database (rtc/telemetry/db.py), written by the gateway
+  database: ""                  # "": SQLite {run_dir}/telemetry.sqlite; or postgresql://user@host/dbname
+  keep_days: 90.0               # days of rows kept
+  batch_s: 1.0                  # s between batched writes
+  sample_s: 1.0                 # s between two telemetry records kept per process (0: all, at telemetry_hz)
+
+alarms:                         # rules on telemetry (rtc/telemetry/alarms.py); priority 1 is the most urgent
+  - {name: dm_peak, when: "ctrl.dm_peak_frac >= 0.98", for_s: 0.05, priority: 1, action: open_loop,
+     doc: "the loop channel at 98 % of the stroke for 50 ms: ctrl opens the loop on the frame"}
+  - {name: residual, when: "mvm.residual_rms > 0.5", for_s: 2.0, priority: 3, action: warn}
+  - {name: silent, when: "*.heartbeat_age_s > 1.0", for_s: 0.0, priority: 2, action: warn,
+     doc: "a process has not beaten for 1 s"}
+  - {name: camera_rate, when: "camsim.rate_hz off 5% of loop.rate_hz", for_s: 2.0, priority: 2, action: warn}
+  - {name: disk_full, when: "logger.flight_paused > 0", for_s: 0.0, priority: 2, action: warn,
+     doc: "the flight recorder stopped: disk nearly full"}
+  - {name: frames_lost, when: "logger.flight_lost > 0", for_s: 0.0, priority: 3, action: warn}
+
 psfcam:
   rate_hz: 50.0                 # Hz, focal-plane monitoring camera rate
   shape: [64, 64]               # pixels

@@ -20,6 +20,10 @@ taken yet makes it take that generation first.
 
 Guards: non-finite measurements and a diverging command open the loop on that very frame (the
 watchdog says why in the status block); nothing non-finite or beyond the stroke is ever written.
+The interlock (the conf's ``open_loop`` alarm rule, `rtc.telemetry.alarms`; parameters
+``interlock_frac``, ``interlock_frames``) opens the loop, on the frame, once the loop channel's
+peak has stayed at or above that fraction of the stroke for that many frames (extras
+``dm_peak_frac``, ``interlock_trips``).
 On start ctrl takes up the command the last run left in ``modecmd``, so a restarted ctrl holds
 the DM where it was. When the DM itself stops moving (``dm{NN}disp`` not rewritten for
 ``dm_stall_frames`` frames: dmcomb dead or stalled), the command is held, state ``held``, rather
@@ -61,12 +65,15 @@ from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, TAG
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, dm_channel, dm_output, run_main, stream_name
+from rtc.telemetry.alarms import interlock as alarm_interlock
 
 
 def make_params(conf):
     """The parameter table; vector lengths and the stroke ceiling come from the conf."""
     n = controlled_modes(conf)
     stroke = conf.optics.dm.stroke_um
+    frac, frames = alarm_interlock(conf.alarms, conf.loop.rate_hz)
+    frames = max(frames, 1)
     return (
         Param("loop", False, doc="loop closed (true) or open: the command is held"),
         Param("gain", conf.control.gain, min=0.0, max=2.0, remote_max=0.5, doc="integrator gain"),
@@ -81,13 +88,19 @@ def make_params(conf):
               doc="frames without a new DM map (dmcomb down) after which the command is held"),
         Param("law", laws.law_id(conf.control.law), min=0, max=len(laws.LAWS) - 1,
               doc="control law: " + ", ".join(f"{i} {name}" for i, name in enumerate(laws.LAWS))),
+        Param("interlock_frac", frac, min=0.0, max=1.0,
+              doc="open the loop when the loop channel's peak |surface| / stroke_um stays at or above this for "
+                  "interlock_frames frames (0: off; the conf's open_loop alarm rule)"),
+        Param("interlock_frames", frames, min=1, max=1_000_000, unit="frame", doc="frames the interlock waits"),
     )
 
 
 # the scalar parameters the compiled loop reads, rows of `make_params` (`fill_slots` refuses a name it lacks)
-P = slots(("loop", "gain", "leak", "stroke_um", "divergence_rad", "dm_stall_frames"))
+P = slots(("loop", "gain", "leak", "stroke_um", "divergence_rad", "dm_stall_frames", "interlock_frac",
+           "interlock_frames"))
 assert P.leak == P.gain + 1  # `work` hands the law pv[P.gain:P.gain + 2] as [gain, leak]
-EXTRAS = ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds")
+EXTRAS = ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds", "dm_peak_frac", "interlock_trips")
+INTERLOCK = len(ig.STATUS)  # ctrl's own guard code beside the laws' (rtc.control.integrator.STATUS)
 X = slots(EXTRAS)
 
 # ctl words of ctrl's own
@@ -100,6 +113,7 @@ C_ACTIVE = C_USER + 5   # which of the two control-mode buffers is in use
 C_GEN_USED = C_USER + 6   # the calibration generation of the modes in use
 C_GEN_NEXT = C_USER + 7   # the generation taken into the other buffer, waiting for its first frame (-1: none)
 C_GEN_ASKED = C_USER + 8  # the newest generation a frame asked ctrl to take
+C_PEAK_RUN = C_USER + 9   # frames in a row with the DM peak at or above interlock_frac
 
 
 class Work(NamedTuple):
@@ -163,6 +177,28 @@ def ctrl_step(w, modes, modeval, held):
 
 
 @numba.njit(nogil=True, cache=True)
+def interlock(ctl, ex, w, code):
+    """The open_loop alarm rule, on the frame: the loop channel's peak over the stroke (into the
+    extras), and the loop opened (``INTERLOCK``) once it has stayed at or above ``interlock_frac``
+    for ``interlock_frames`` frames in a row. Otherwise `code` as it was."""
+    pv = w.pv
+    peak = 0.0
+    for v in w.dmflat:
+        peak = max(peak, abs(v))
+    peak = peak / pv[P.stroke_um] if pv[P.stroke_um] > 0.0 else 0.0
+    ex[X.dm_peak_frac] = peak
+    if pv[P.interlock_frac] <= 0.0 or pv[P.loop] == 0.0 or peak < pv[P.interlock_frac]:
+        ctl[C_PEAK_RUN] = 0
+        return code
+    ctl[C_PEAK_RUN] += 1
+    if ctl[C_PEAK_RUN] < pv[P.interlock_frames]:
+        return code
+    ctl[C_PEAK_RUN] = 0
+    pv[P.loop] = 0.0  # open from the next frame: the command is held where it is
+    return INTERLOCK
+
+
+@numba.njit(nogil=True, cache=True)
 def dm_still(ctl, w):
     """Is the DM stalled? Counts frames without a new ``dm{NN}disp``; 1 once ``dm_stall_frames`` in a row."""
     fw = w.dmo[FW]  # has dmcomb turned our last map (or anyone's) into a DM frame since?
@@ -200,11 +236,11 @@ def ctrl_loop(drv, inp, outs, cals, w):
             drv.ex[X.param_frame] = ctl[C_STAMP + 2]
             drv.ex[X.param_ns] = ctl[C_T0]
         held = dm_still(ctl, w)
-        code = ctrl_step(w, w.dmmodes[ctl[C_ACTIVE]], inp.buf, held)
+        code = interlock(ctl, drv.ex, w, ctrl_step(w, w.dmmodes[ctl[C_ACTIVE]], inp.buf, held))
         core.post(drv, outs[0], w.cmd)
         core.post(drv, outs[1], w.dmflat)
         r = core.finish(drv)
-        if code == ig.NONFINITE or code == ig.DIVERGED:
+        if code == ig.NONFINITE or code == ig.DIVERGED or code == INTERLOCK:
             ctl[C_VERDICT] = code
             return R_WATCHDOG
         if held != ctl[C_HELD]:
@@ -296,7 +332,7 @@ def main(argv=None) -> int:
     taken = cmd_s.read().data  # take up where the last run left the DM
     laws.take_up(w.law, taken if np.isfinite(taken).all() else np.zeros(n))
     ctl[C_DMO_FW] = dmo.stream.cnt
-    state = {"loop": False, "held_why": "", "trips": 0, "holds": 0, "quiet_until": 0.0, "unlogged": 0}
+    state = {"loop": False, "held_why": "", "watchdog_trips": 0, "interlock_trips": 0, "holds": 0, "quiet_until": 0.0, "unlogged": 0}
 
     def loop_state():
         return "held" if state["held_why"] else "running" if state["loop"] else "open"
@@ -352,16 +388,20 @@ def main(argv=None) -> int:
             except ValueError as exc:  # not finite, wrong shape: keep the previous ones
                 rt.log.error("%s refused: %s", s.name, exc)
 
-    def watchdog():  # the loop opened on a refused step: say why, keep it open in the block
-        verdict = ig.STATUS[int(ctl[C_VERDICT])]
-        state["trips"] += 1
-        why = ("non-finite measurement or DM map" if verdict == "nonfinite"
-               else f"command RMS beyond {w.pv[P.divergence_rad]} rad")
+    def watchdog():  # the loop opened on a refused step or by the interlock: say why, keep it open in the block
+        code = int(ctl[C_VERDICT])
+        verdict = ig.STATUS[code] if code < INTERLOCK else "interlock"
+        key = "interlock_trips" if code == INTERLOCK else "watchdog_trips"
+        state[key] += 1
+        why = {"nonfinite": "non-finite measurement or DM map",
+               "interlock": f"DM peak at or above {w.pv[P.interlock_frac]:.0%} of the stroke for "
+                            f"{int(w.pv[P.interlock_frames])} frames (open_loop alarm rule)"}.get(
+            verdict, f"command RMS beyond {w.pv[P.divergence_rad]} rad")
         rt.params.set_internal("loop", False)
         load_params(announce=False)  # our own set: no R_PARAMS for it, and the watchdog's reason stays
-        rt.status.set_state("open", f"watchdog: {verdict}: {why}")
-        rt.status.set_extra("watchdog_trips", state["trips"])
-        rt.log.error("watchdog opened the loop: %s", why)
+        rt.status.set_state("open", f"{'interlock' if code == INTERLOCK else 'watchdog'}: {verdict}: {why}")
+        rt.status.set_extra(key, state[key])
+        rt.log.error("%s opened the loop: %s", "interlock" if code == INTERLOCK else "watchdog", why)
 
     def on_held():  # the DM stopped (or resumed) updating
         now_held, frames = bool(ctl[C_HELD]), int(ctl[C_DMO_STILL])

@@ -44,7 +44,7 @@ class Key:
     """One conf value: its type and what it may be."""
 
     type: str  # "int", "float", "bool", "str", "path", "endpoint", "list[float]", "list[int]", "list[str]",
-    #           "list[endpoint]", "streams"
+    #           "list[endpoint]", "streams", "alarms"
     min: float | None = None
     max: float | None = None
     choices: tuple[str, ...] | None = None
@@ -194,11 +194,14 @@ SCHEMA: dict[str, Any] = {
                          doc="s kept before and after a trigger (mark, alarm, watchdog, process death), "
                              "beyond retention, under {run_dir}/flight/kept"),
     },
+    "alarms": Key("alarms", default=(), doc="alarm rules {name, when, for_s, priority, action} (rtc.telemetry.alarms)"),
     "telemetry": {  # the telemetry database (rtc/telemetry, docs/telemetry.md); every key has a default
         "database": Key("str", default="",
                         doc="'' : SQLite file {run_dir}/telemetry.sqlite; sqlite:///PATH; or postgresql://..."),
         "keep_days": Key("float", 0.01, 36500.0, default=90.0, doc="days of rows the database keeps"),
         "batch_s": Key("float", 0.05, 60.0, default=1.0, doc="s between the gateway's batched writes"),
+        "sample_s": Key("float", 0.0, 3600.0, default=1.0,
+                        doc="s between two telemetry records of a process kept (0: every one, at zenoh.telemetry_hz)"),
     },
     "aores": {  # first-stage AO residuals (rtc.atmo, processes.aores); every key has a default
         "r0_m": Key("float", 0.01, 10.0, default=0.2, doc="Fried parameter at 500 nm, m"),
@@ -324,7 +327,7 @@ class Section:
 
 
 def _plain(v: Any) -> Any:
-    if isinstance(v, Section):
+    if isinstance(v, Section) or hasattr(v, "to_dict"):  # a section, an alarm rule
         return v.to_dict()
     if isinstance(v, tuple):
         return [_plain(x) for x in v]
@@ -500,6 +503,12 @@ def _check_value(key: Key, dotted: str, value: Any, where: _Where, root: Path) -
         return tuple(_check_number(item_key, f"{dotted}[{i}]", v, where, inner) for i, v in enumerate(value))
     if t == "streams":
         return _check_streams(dotted, value, where)
+    if t == "alarms":
+        from rtc.telemetry.alarms import RuleError, parse_rules
+        try:
+            return parse_rules(value)
+        except RuleError as exc:
+            raise where.error(exc.key, str(exc)) from None
     raise AssertionError(f"schema type {t!r} unknown")  # a bug in SCHEMA, not in the file
 
 

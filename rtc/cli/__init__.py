@@ -34,6 +34,12 @@ COMMANDS: dict[str, str] = {
     "exp": "rtc.cli.exp:register",
     "access": "rtc.cli.access:register",
     "conf": "rtc.cli.conf:register",
+    "history": "rtc.cli.history:register_history",
+    "audit": "rtc.cli.history:register_audit",
+    "events": "rtc.cli.history:register_events",
+    "alarms": "rtc.cli.history:register_alarms",
+    "mark": "rtc.cli.history:register_mark",
+    "ack": "rtc.cli.history:register_ack",
 }
 
 

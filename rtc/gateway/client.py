@@ -79,6 +79,7 @@ class Client:
         self.connect = list(connect)
         self.timeout = float(timeout)
         self.credentials = credentials if credentials is not None else client_credentials()
+        self.login = self.credentials.user if self.credentials is not None else "local"  # what the audit says
         try:
             self.session = zenoh.open(client_config(self.connect, self.credentials, tls))
         except zenoh.ZError as exc:
@@ -128,7 +129,8 @@ class Client:
             Nothing answered within the timeout.
         """
         replies = self.session.get(selector, payload=payload, timeout=self.timeout,
-                                   consolidation=zenoh.ConsolidationMode.NONE)
+                                   consolidation=zenoh.ConsolidationMode.NONE,
+                                   attachment=self.login if payload else None)  # who set it: the audit's
         out, errors = [], []
         for r in replies:
             if r.ok is not None:

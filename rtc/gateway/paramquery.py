@@ -161,11 +161,15 @@ def answer_set(registry: Registry, key: str, payload: bytes | None) -> list[tupl
         return [(set_key(registry.loop, p, name), _record(pb, name))]  # zenoh replies on the query's key
 
 
-def handle_query(registry: Registry, query: zenoh.Query) -> None:
+def handle_query(registry: Registry, query: zenoh.Query, on_set=None) -> None:
     """Zenoh queryable callback (read and set keys): answer `query` with records or one error reply.
 
     A wildcard query with no payload that reaches the set queryable (e.g. ``rtc/pl0/**``) gets
     no reply from it: it is a read, answered by the read queryable.
+
+    ``on_set(proc, name, value, login)`` is told of each parameter set, with the login the client
+    attached (`rtc.gateway.client.Client.login`; zenoh's access control decided it may set), or
+    ``"local"``.
     """
     key = str(query.key_expr)
     payload = query.payload.to_bytes() if query.payload is not None else None
@@ -183,3 +187,7 @@ def handle_query(registry: Registry, query: zenoh.Query) -> None:
         return
     for reply_key, record in replies:
         query.reply(reply_key, json.dumps(record, allow_nan=False))
+        if on_set is not None and reply_key.split("/")[3] == "set":
+            login = query.attachment.to_string() if query.attachment is not None else "local"
+            _, proc, name = split_param_key(reply_key, "set")
+            on_set(proc, name, record.get("value"), login[:64] or "local")

@@ -27,11 +27,12 @@ from rtc.gateway.session import open_session, peer_config
 from rtc.gateway.settings import GatewaySettings
 from rtc.gateway.streampub import StreamPublisher
 from rtc.params import StatusBlock
+from rtc.telemetry import keeper
 
 __all__ = ["Gateway", "GATEWAY_PROC"]
 
 GATEWAY_PROC = "gateway"  # the gateway's own status block and liveliness token: rtc/{loop}/gateway
-_EXTRA = ("cpu_pct", "stream_messages", "stream_frames", "stream_gaps", "streams_watched", "processes")
+_EXTRA = ("cpu_pct", "stream_messages", "stream_frames", "stream_gaps", "streams_watched", "processes", *keeper.EXTRA)
 
 
 class _DmLatency:
@@ -94,6 +95,7 @@ class Gateway:
     def __init__(self, settings: GatewaySettings):
         self.settings = settings
         self.ticks = 0
+        self.kept: keeper.Keeper | None = None
 
     def serve(self, stop: threading.Event, on_ready: Callable[[zenoh.Session], None] | None = None) -> None:
         """Run until `stop` is set; the session is closed and every token withdrawn on return.
@@ -110,10 +112,13 @@ class Gateway:
             declared = []
             pubs: list[StreamPublisher] = []
             dm = _DmLatency(f"dm{s.dm_index:02d}disp")
+            kept = None
             try:
                 status.set_state("starting")
+                kept = keeper.Keeper(s.conf) if s.conf is not None else None  # the database, the alarms
+                on_set = kept.param_set if kept is not None else None
                 for key in (param_key(s.loop, "*", "**"), set_key(s.loop, "*", "**")):
-                    declared.append(session.declare_queryable(key, lambda q: handle_query(registry, q)))
+                    declared.append(session.declare_queryable(key, lambda q: handle_query(registry, q, on_set)))
                 declared.append(session.declare_queryable(
                     telemetry_key(s.loop, "*"), lambda q: self._answer_telemetry(registry, dm, q)))
                 pubs = [StreamPublisher(session, s.loop, spec, stop) for spec in s.streams]
@@ -121,11 +126,13 @@ class Gateway:
                     p.start()
                 declared += views.register(session, s, stop) + actions.register(session, s)  # dashboard
                 status.set_state("running")
+                self.kept = kept
                 self._run(session, registry, status, pubs, dm, stop, lambda: on_ready and on_ready(session))
             finally:  # every step, even if one fails: the session must close (zenoh hangs otherwise)
                 stop.set()
                 steps = [*(lambda p=p: p.join(timeout=0.5) for p in pubs), *(d.undeclare for d in declared),
-                         registry.close, dm.close, lambda: status.set_state("stopped"), status.unlink, status.close]
+                         registry.close, dm.close, *([kept.close] if kept is not None else []),
+                         lambda: status.set_state("stopped"), status.unlink, status.close]
                 for step in steps:
                     try:
                         step()
@@ -139,9 +146,16 @@ class Gateway:
         while not stop.is_set():
             t0 = time.monotonic_ns()
             snaps = registry.scan()
+            msgs = []
             for proc, snap in snaps:
                 msg = self._message(registry, dm, proc, snap)
                 session.put(telemetry_key(self.settings.loop, proc), telemetry.encode(msg))
+                msgs.append(msg)
+            if self.kept is not None:  # after the publications: it only queues for the database
+                self.kept.tick(snaps, msgs, lambda ev: session.put(
+                    f"rtc/{self.settings.loop}/alarm/{ev.get('alarm', '')}", telemetry.encode(ev)))
+                for k, v in self.kept.figures().items():
+                    status.set_extra(k, v)
             status.set_extra("cpu_pct", cpu.update())
             status.set_extra("stream_messages", sum(p.messages for p in pubs))
             status.set_extra("stream_frames", sum(p.frames_sent for p in pubs))

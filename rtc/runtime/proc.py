@@ -149,10 +149,26 @@ class RTProcess:
         signal.signal(signal.SIGINT, self._on_signal)
         _set_timer_slack()
         self.log.info("pid %d, conf %s, loop %s", os.getpid(), self.conf.path, self.loop)
+        self._say_provenance()
         if self.log_pending:
             self.log.warning(self.log_pending)
 
     # ----------------------------------------------------------------- set-up
+    def _say_provenance(self) -> None:
+        """Log and journal what this process runs: commit, conf hash, calibration generation
+        (`rtc.telemetry.provenance`; the gateway copies the journal into the database)."""
+        from rtc.telemetry import journal
+        from rtc.telemetry.provenance import provenance
+
+        prov = provenance(self.conf)
+        self.provenance = prov
+        self.log.info("runs commit %s, conf hash %s, calibration generation %d", prov["commit"], prov["conf_hash"],
+                      prov["calibration_generation"])
+        try:
+            journal.append(self.conf, "start", self.name, proc=self.name, pid=os.getpid(), **prov)
+        except OSError as exc:  # a read-only run dir must not stop a process
+            self.log.warning("could not journal the start: %s", exc)
+
     def _log_setup(self) -> None:
         logdir = Path(self.conf.loop.run_dir) / "logs"
         logdir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,79 @@
+"""The gateway's hook into what is kept: telemetry and events into the database, lifecycle events
+and parameter changes into the journal, alarms evaluated on each telemetry tick.
+
+Everything here runs between the gateway's publications and only queues: the database is
+written by `rtc.telemetry.db.Store`'s own thread.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from rtc.telemetry import journal
+from rtc.telemetry.alarms import AlarmEngine
+from rtc.telemetry.db import Database, Store
+from rtc.telemetry.lifecycle import Lifecycle
+from rtc.telemetry.provenance import provenance
+
+__all__ = ["Keeper", "EXTRA"]
+
+EXTRA = ("db_rows", "db_dropped", "alarms_active", "alarms_raised", "alarms_unacked")
+
+
+class Keeper:
+    """One per gateway (`rtc.gateway.server.Gateway`)."""
+
+    def __init__(self, conf):
+        self.conf = conf
+        self.store = Store(conf)
+        self.lifecycle = Lifecycle()
+        self.alarms = AlarmEngine(conf)
+        last = self._last_event_time()
+        self.tail = journal.Tail(journal.journal_path(conf), from_start=True)
+        self._after = last  # events already in the database (a gateway restarted) are not copied twice
+        journal.append(conf, "start", "gateway", proc="gateway", **provenance(conf))
+
+    def _last_event_time(self) -> float:
+        db = Database(self.store.url)
+        try:
+            return db.last_event_time()
+        finally:
+            db.close()
+
+    def tick(self, snaps: list[tuple[str, dict]], messages: list[dict], publish) -> None:
+        """After a scan: `messages` are the telemetry records just published; `publish(key_suffix, obj)`
+        puts an alarm message on zenoh."""
+        for msg in messages:
+            self.store.telemetry(msg)
+        for ev in self.lifecycle.update(snaps):
+            journal.append(self.conf, ev.pop("kind"), ev.pop("text"), proc=ev.pop("proc"), **ev)
+        for a in self.alarms.update(messages, time.time()):
+            publish(journal.append(self.conf, "alarm", a["text"], proc=a["proc"],
+                                   **{k: v for k, v in a.items() if k not in ("text", "proc")}))
+        for ev in self.tail.read():
+            if ev.get("kind") == "ack" and self.alarms.ack(ev.get("alarm", ""), ev.get("login", "local")):
+                publish(ev)
+            if ev.get("time_unix", 0.0) > self._after:
+                self.store.event(ev)
+
+    def param_set(self, proc: str, name: str, value, login: str) -> None:
+        """A parameter was set through the gateway by `login`."""
+        journal.append(self.conf, "param", f"{proc}.{name} = {value!r}", proc=proc, login=login, name=name, value=value)
+        if isinstance(value, (int, float)):
+            self.store.sample(f"{proc}.{name}", time.time(), float(value))
+
+    def figures(self) -> dict[str, float]:
+        a = self.alarms
+        return {"db_rows": self.store.rows, "db_dropped": self.store.dropped, "alarms_active": len(a.active),
+                "alarms_raised": a.raised, "alarms_unacked": sum(1 for x in a.active.values() if not x.get("acked"))}
+
+    def close(self) -> None:
+        try:
+            journal.append(self.conf, "stop", "gateway", proc="gateway")
+            for ev in self.tail.read():
+                self.store.event(ev)
+        finally:
+            self.store.close()
+        if self.store.error:
+            print(f"gateway: telemetry database: {self.store.error}", file=sys.stderr)
