@@ -7,9 +7,13 @@ Layout under ``{run_dir}/flight/`` (`reader.load` opens it like any recording)::
                              logger.rotate_mb or logger.rotate_s
     kept/UTC-REASON/         the frames around a trigger, as an ordinary recording (`rtc.ops.record`)
 
-Frames are taken by the recording thread of `rtc.ops.record` (one semaphore on every stream, each
-stream read from its history ring, so nothing is lost unless it falls the ring's depth behind)
-and handed, in chunks of ``logger.chunk_frames`` (or every `CHUNK_S`), to one writer thread that
+Frames are taken by one recording thread holding one semaphore on every stream (a
+`streams.Reader`): it blocks until a frame is written, drains the semaphore, takes every frame
+each stream's history ring holds since its last visit (`rtc.ops.record`'s per-stream reader),
+then lets frames gather for `BATCH_S` before it waits again, so it wakes ~1/`BATCH_S` times a
+second rather than once a frame, and loses nothing unless a ring (``logger.history`` frames)
+fills meanwhile; a frame it could not take shows as a gap in ``cnt`` and is counted as lost.
+They are handed, in chunks of ``logger.chunk_frames`` (or every `CHUNK_S`), to one writer thread that
 compresses them (`rtc.flight.codec`) and appends them to the stream's open segment. The writer's
 queue is bounded (`QUEUE_BYTES`): a chunk beyond it is dropped and its frames counted as lost.
 
@@ -31,7 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+import streams
 from rtc.durable import write_atomic
+from rtc.errors import RTCError
 from rtc.flight.segment import SUFFIX, SegmentWriter
 from rtc.ops import record as rec
 
@@ -39,6 +45,7 @@ __all__ = ["FlightRecorder", "Retention", "flight_dir", "flight_streams", "FORMA
 
 FORMAT = "plwfs-rtc flight recorder"
 CHUNK_S = 1.0            # s: a chunk is written at least this often, however few frames it holds
+BATCH_S = 0.02           # s the recording thread lets frames gather in the rings between two visits
 QUEUE_BYTES = 64 << 20   # raw bytes waiting for the writer; beyond, chunks are dropped (counted as lost)
 RESUME_FACTOR = 1.5      # recording starts again with this many times logger.min_free_gb free
 
@@ -79,10 +86,17 @@ class _StreamSink:
         self.held, self.t_part = 0, time.monotonic()
         self.seg: SegmentWriter | None = None
         self.seg_t0 = 0.0
-        self.dropped = 0
+        self.dropped = 0   # frames `rtc.ops.record._Track.finish` asks about (none: losses are `gaps`)
+        self.gaps = 0      # frames the stream wrote that the recorder could not take
+        self.last_cnt = -1
 
     # recording thread -------------------------------------------------------------------------
     def put(self, data: np.ndarray, stamps: np.ndarray) -> None:
+        cnt = stamps[:, 0]
+        if len(cnt):
+            first = self.last_cnt if self.last_cnt >= 0 else cnt[0] - 1
+            self.gaps += int(cnt[-1] - first) - len(cnt)
+            self.last_cnt = int(cnt[-1])
         self.parts.append((data, stamps))  # `_Track.flush` hands over a buffer it no longer uses
         self.held += len(stamps)
         if self.held >= self.owner.chunk_frames or time.monotonic() - self.t_part >= CHUNK_S:
@@ -153,7 +167,9 @@ class FlightRecorder:
         self._queued = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._recorder = None
+        self._reader = None
+        self._recorder: threading.Thread | None = None
+        self.recorder_error: BaseException | None = None
         self._tracks: list = []
         self._writer = threading.Thread(target=self._write_loop, name="flight writer", daemon=True)
 
@@ -168,16 +184,37 @@ class FlightRecorder:
                 t.sink = _StreamSink(self, n, t.stream.shape, t.stream.dtype)
                 self.counters.per_stream[n] = {"frames": 0, "raw_bytes": 0, "bytes": 0}
                 self._tracks.append(t)
-            self._recorder = rec._Recorder(self._tracks, prio)
+            self._reader = streams.Reader([t.stream for t in self._tracks])  # registered now: nothing after is lost
         except BaseException:
             for t in self._tracks:
                 t.finish()
             raise
-        self._recorder.t_start = time.monotonic_ns()
-        self._recorder.stop = self._stop
+        self._recorder = threading.Thread(target=self._record, args=(prio, time.monotonic_ns()),
+                                          name="flight recorder", daemon=True)
         self._write_index()
         self._writer.start()
         self._recorder.start()
+
+    def _record(self, prio: int, t_start: int) -> None:
+        rd = self._reader
+        try:
+            rec._set_priority(prio)
+            while not self._stop.is_set():
+                res = rd.wait(0.25)
+                now = time.monotonic_ns()
+                if res.status not in (streams.OK, streams.TIMEOUT):
+                    names = ", ".join(s.name for s in (res.stream or []))
+                    raise RTCError(f"stream {names} stopped ({res.status.name})")
+                rd.drain()  # one visit takes every frame the posts announced
+                for t in self._tracks:
+                    if res.status == streams.OK:
+                        t.take(t_start)
+                    t.flush_due(now)
+                self._stop.wait(BATCH_S)
+        except BaseException as exc:
+            self.recorder_error = exc
+        finally:
+            rd.close()
 
     def _write_index(self) -> None:
         index = {"format": FORMAT, "version": 1, "loop": self.conf.loop.name, "rate_hz": self.conf.loop.rate_hz,
@@ -190,10 +227,6 @@ class FlightRecorder:
     def alive(self) -> bool:
         """False once the recording thread ended (a stream stopped, or `stop`)."""
         return self._recorder is not None and self._recorder.is_alive()
-
-    @property
-    def recorder_error(self) -> BaseException | None:
-        return self._recorder.error if self._recorder is not None else None
 
     def stop(self) -> None:
         """End the recording: every frame taken reaches its segment, every segment is closed."""
@@ -266,7 +299,7 @@ class FlightRecorder:
 
     def stats(self) -> dict:
         c = self.counters
-        gaps = sum(t.sink.dropped for t in self._tracks)
+        gaps = sum(t.sink.gaps for t in self._tracks)
         return {"frames": c.frames, "bytes": c.bytes, "raw_bytes": c.raw_bytes, "lost": c.lost + gaps,
                 "paused_frames": c.paused, "paused": int(self.paused),
                 "ratio": c.raw_bytes / c.bytes if c.bytes else 0.0, "per_stream": c.per_stream}

@@ -52,6 +52,6 @@ def calibration_generation(conf) -> int:
 
 
 def provenance(conf) -> dict:
-    """``{"commit", "conf", "conf_hash", "calibration_generation"}`` of this process, now."""
-    return {"commit": git_commit(), "conf": str(conf.path) if "path" in conf else "",
+    """``{"commit", "conf_path", "conf_hash", "calibration_generation"}`` of this process, now."""
+    return {"commit": git_commit(), "conf_path": str(conf.path) if "path" in conf else "",
             "conf_hash": conf_hash(conf), "calibration_generation": calibration_generation(conf)}
