@@ -8,6 +8,7 @@ write the loop's journal (`rtc.telemetry.journal`) on this machine; no gateway i
 from __future__ import annotations
 
 import argparse
+import difflib
 import getpass
 import re
 import sys
@@ -19,12 +20,13 @@ from rtc.cli.common import UsageError, print_json
 __all__ = ["register_history", "register_audit", "register_events", "register_mark", "register_ack",
            "register_alarms", "parse_time"]
 
-_REL = re.compile(r"-(\d+(?:\.\d+)?)([smhd])")
+_REL = re.compile(r"-?(\d+(?:\.\d+)?)([smhd])")  # 15m, -15m: 15 minutes ago
 _UNIT = {"s": 1, "m": 60, "h": 3600, "d": 86400}
 
 
 def parse_time(text: str, now: float | None = None) -> float:
-    """``now``, ``-90s``/``-15m``/``-2h``/``-7d``, a Unix time, or an ISO date (local time unless it says)."""
+    """``now``, ``90s``/``15m``/``2h``/``7d`` ago (``-2h`` too, as ``--since=-2h``), a Unix time, or an
+    ISO date (local time unless it says)."""
     now = time.time() if now is None else now
     if text == "now":
         return now
@@ -38,13 +40,13 @@ def parse_time(text: str, now: float | None = None) -> float:
     try:
         return datetime.fromisoformat(text).timestamp()
     except ValueError:
-        raise UsageError(f"time {text!r}: expected now, -15m / -2h / -7d, a Unix time or an ISO date "
+        raise UsageError(f"time {text!r}: expected now, 15m / 2h / 7d (ago), a Unix time or an ISO date "
                          "(2026-12-25T03:12)") from None
 
 
-def _common(p: argparse.ArgumentParser, since: str = "-1h") -> None:
+def _common(p: argparse.ArgumentParser, since: str = "1h") -> None:
     p.add_argument("--conf", default=None, help="loop conf (default conf/plwfs.yaml)")
-    p.add_argument("--since", default=since, help=f"from (default {since}): now, -15m, -2h, -7d, Unix s, ISO date")
+    p.add_argument("--since", default=since, help=f"from (default {since} ago): 15m, 2h, 7d ago, Unix s, or an ISO date")
     p.add_argument("--until", default="now", help="to (default now)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
@@ -76,7 +78,7 @@ def _history(args) -> int:
         since, until = _window(args)
         rows = db.history(args.key, since, until)
         if not rows and args.key not in db.keys():
-            close = [k for k in db.keys() if args.key.split(".")[-1] in k][:8]
+            close = difflib.get_close_matches(args.key, db.keys(), n=3)
             raise RTCError(f"no key {args.key!r} in {db.url}" + (f"; did you mean {', '.join(close)}?" if close else
                                                                  " (keys are PROC.FIELD, e.g. mvm.residual_rms)"))
         events = db.events(("mark", "alarm", "restart", "death", "start", "param"), since, until) if args.plot else []
@@ -161,20 +163,20 @@ def register_history(sub) -> None:
 
 def register_audit(sub) -> None:
     p = sub.add_parser("audit", help="who changed which parameter, and when (and calibration loads)")
-    _common(p, "-1d")
+    _common(p, "1d")
     p.set_defaults(func=lambda a: _events_table(a, ("param", "calib")))
 
 
 def register_events(sub) -> None:
     p = sub.add_parser("events", help="starts, stops, restarts, deaths, alarms, acknowledgements and marks")
-    _common(p, "-1d")
+    _common(p, "1d")
     p.set_defaults(func=lambda a: _events_table(a, ("start", "stop", "restart", "death", "watchdog", "alarm", "ack",
                                                     "mark", "disk", "calib")))
 
 
 def register_alarms(sub) -> None:
     p = sub.add_parser("alarms", help="alarms raised and acknowledged (from the database)")
-    _common(p, "-1d")
+    _common(p, "1d")
     p.set_defaults(func=lambda a: _events_table(a, ("alarm", "ack")))
 
 

@@ -80,7 +80,7 @@ class Database:
         if url.startswith("sqlite:///"):
             self.kind, path = "sqlite", Path(url[len("sqlite:///"):])
             path.parent.mkdir(parents=True, exist_ok=True)
-            self.conn = sqlite3.connect(path, timeout=30.0)
+            self.conn = sqlite3.connect(path, timeout=30.0, check_same_thread=False)  # made here, used by one thread
             self.conn.execute("PRAGMA journal_mode=WAL")  # readers (rtc history) never block the writer
             self.conn.execute("PRAGMA synchronous=NORMAL")
             self.ph = "?"
