@@ -10,10 +10,12 @@ back from the segments and written as an ordinary recording (`rtc.ops.record.sav
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from pathlib import Path
 
+from rtc.durable import fsync_dir, write_atomic
 from rtc.errors import RTCError
 from rtc.flight import reader
 from rtc.flight.recorder import CHUNK_S
@@ -53,7 +55,10 @@ class Keeper:
         slug = re.sub(r"[^a-z0-9]+", "-", f"{ev['kind']} {ev.get('text', '')}".lower()).strip("-")[:40]
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(t)) + f".{int((t % 1) * 1000):03d}Z"
         folder = self.root / "kept" / f"{stamp}-{slug}"
-        rec.save(self.conf, recs, folder)
-        (folder / "event.json").write_text(json.dumps({**ev, "window_s": [t - self.span, t + self.span]}, indent=1))
+        part = folder.with_name("." + folder.name)  # whole or not there: written aside, then renamed
+        rec.save(self.conf, recs, part)
+        write_atomic(part / "event.json", json.dumps({**ev, "window_s": [t - self.span, t + self.span]}, indent=1))
+        os.rename(part, folder)
+        fsync_dir(folder.parent)
         self.kept.append(folder)
         return folder
