@@ -157,8 +157,12 @@ class Database:
     def history(self, key: str, since: float, until: float) -> list[tuple[float, float]]:
         """(t, value) of one key between two Unix times, oldest first."""
         with self._tx() as cur:
-            cur.execute(self._sql("SELECT s.t, s.value FROM samples s JOIN keys k ON k.id = s.key_id "
-                                  "WHERE k.name = ? AND s.t >= ? AND s.t <= ? ORDER BY s.t"), (key, since, until))
+            cur.execute(self._sql("SELECT id FROM keys WHERE name = ?"), (key,))
+            row = cur.fetchone()
+            if row is None:
+                return []
+            cur.execute(self._sql("SELECT t, value FROM samples WHERE key_id = ? AND t >= ? AND t <= ? ORDER BY t"),
+                        (row[0], since, until))  # the primary key's range: (key_id, t)
             return [(float(t), float(v)) for t, v in cur.fetchall()]
 
     def events(self, kinds: tuple[str, ...], since: float, until: float, limit: int = 10_000) -> list[dict]:
