@@ -86,6 +86,8 @@ def test_the_database_keeps_telemetry_parameter_changes_with_their_login_and_pro
     assert json.loads(capsys.readouterr().out)["value"][-1] == 0.15
     assert main(["history", "mvm.residual_rms", "--conf", str(conf.path), "--json"]) == 0
     assert len(json.loads(capsys.readouterr().out)["value"]) > 5
+    cal = wait_for(lambda: next(iter(_events(conf, "calib")), None), 30, "the calibration load in the database")
+    assert cal["generation"] >= 1 and cal["calibration"] == "synthetic"
     starts = {e["proc"]: e for e in _events(conf, "start")}
     assert set(RT_PROCS) <= set(starts) and {"commit", "conf_hash", "calibration_generation"} <= set(starts["ctrl"])
 

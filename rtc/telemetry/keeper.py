@@ -21,6 +21,38 @@ __all__ = ["Keeper", "EXTRA"]
 EXTRA = ("db_rows", "db_dropped", "alarms_active", "alarms_raised", "alarms_unacked")
 
 
+class _Calibrations:
+    """The loop's calibration generation (``{loop}_calgen``): a new one is a ``calib`` event."""
+
+    def __init__(self, conf):
+        self.conf, self.stream, self.seen = conf, None, -1
+
+    def check(self) -> dict | None:
+        import streams
+        from rtc.calib.products import calgen_name, read_generation
+
+        try:
+            if self.stream is not None and self.stream.obsolete:  # the loop re-created it
+                self.stream.close()
+                self.stream = None
+            if self.stream is None:
+                self.stream = streams.open(calgen_name(self.conf))
+            if self.stream.cnt == self.seen:
+                return None
+            self.seen = self.stream.cnt
+            g = read_generation(self.stream.read().data)
+        except streams.StreamError:
+            self.stream = None
+            return None
+        if g.gen == 0:
+            return None
+        return {"generation": g.gen, "calibration": g.kind, "nmodes": g.nmodes, "streams": g.ids}
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+
+
 class Keeper:
     """One per gateway (`rtc.gateway.server.Gateway`)."""
 
@@ -29,6 +61,7 @@ class Keeper:
         self.store = Store(conf)
         self.lifecycle = Lifecycle()
         self.alarms = AlarmEngine(conf)
+        self.calibrations = _Calibrations(conf)
         last = self._last_event_time()
         self.tail = journal.Tail(journal.journal_path(conf), from_start=True)
         self._after = last  # events already in the database (a gateway restarted) are not copied twice
@@ -46,6 +79,10 @@ class Keeper:
         puts an alarm message on zenoh."""
         for msg in messages:
             self.store.telemetry(msg)
+        cal = self.calibrations.check()
+        if cal is not None:
+            journal.append(self.conf, "calib", f"calibration generation {cal['generation']} ({cal['calibration']}, "
+                                               f"{cal['nmodes']} modes) loaded", proc="calib", **cal)
         for ev in self.lifecycle.update(snaps):
             journal.append(self.conf, ev.pop("kind"), ev.pop("text"), proc=ev.pop("proc"), **ev)
         for a in self.alarms.update(messages, time.time()):
@@ -74,6 +111,7 @@ class Keeper:
             for ev in self.tail.read():
                 self.store.event(ev)
         finally:
+            self.calibrations.close()
             self.store.close()
         if self.store.error:
             print(f"gateway: telemetry database: {self.store.error}", file=sys.stderr)
