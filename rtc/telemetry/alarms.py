@@ -81,16 +81,22 @@ def _number(text: str, key: str, what: str) -> float:
     return v
 
 
-def _parse_when(text, at: str, fields: dict[str, tuple[str, ...]]) -> tuple:
+def _parse_when(text, at: str, fields) -> tuple:
+    from rtc.telemetry.fields import STATUS_FIELDS, process_names
+
     key = f"{at}.when"
     m = _WHEN.fullmatch(text) if isinstance(text, str) else None
     if m is None:
         raise RuleError(key, f"{key} = {text!r}: expected 'PROC.FIELD OP NUMBER' (OP one of > >= < <=) or "
                              "'PROC.FIELD off P% of NUMBER', e.g. 'mvm.residual_rms > 0.5'")
     proc, field = m["proc"], m["field"]
-    if proc != "*" and proc not in fields:
-        raise RuleError(key, f"{key} = {text!r}: no process {proc!r}; processes: {', '.join(sorted(fields))}, or *")
-    have = fields[proc] if proc != "*" else sorted({f for fs in fields.values() for f in fs})
+    names = process_names()
+    if proc != "*" and proc not in names:
+        raise RuleError(key, f"{key} = {text!r}: no process {proc!r}; processes: {', '.join(names)}, or *")
+    if field in STATUS_FIELDS:  # every process has them: no module need be read
+        have: tuple | list = STATUS_FIELDS
+    else:
+        have = fields(proc) if proc != "*" else sorted({f for p in names for f in fields(p)})
     if field not in have:
         raise RuleError(key, f"{key} = {text!r}: {proc} publishes no field {field!r}; its fields: {', '.join(have)}")
     if m["op"]:
@@ -99,11 +105,11 @@ def _parse_when(text, at: str, fields: dict[str, tuple[str, ...]]) -> tuple:
     return proc, field, "off", ref, _number(m["pct"], key, "percent")
 
 
-def parse_rules(items, fields: dict[str, tuple[str, ...]] | None = None) -> tuple[Rule, ...]:
-    """Check the conf's ``alarms`` list; the rules, or a `RuleError` naming the first bad key."""
+def parse_rules(items, fields=None) -> tuple[Rule, ...]:
+    """Check the conf's ``alarms`` list; the rules, or a `RuleError` naming the first bad key.
+    `fields(proc)` gives a process's telemetry fields (default `rtc.telemetry.fields.fields_of`)."""
     if fields is None:
-        from rtc.telemetry.fields import process_fields
-        fields = process_fields()
+        from rtc.telemetry.fields import fields_of as fields
     if not isinstance(items, list):
         raise RuleError("alarms", f"alarms = {items!r}: expected a list of rules {{name, when, for_s, priority, action}}")
     out, names = [], set()
