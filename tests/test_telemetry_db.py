@@ -63,16 +63,29 @@ def test_a_bad_database_url_is_refused_with_what_is_allowed(tmp_path):
 def test_the_store_writes_in_batches_at_most_one_record_per_process_every_sample_s(tmp_path):
     conf = make_conf(tmp_path, overrides={"telemetry.batch_s": 0.05, "telemetry.sample_s": 1.0})
     store = Store(conf)
+    t0 = time.time() - 10  # within telemetry.keep_days: retention (run at the first batch) keeps it
     for i in range(30):  # 3 s of 10 Hz telemetry from one process
-        store.telemetry({"proc": "mvm", "time_unix": 1e9 + 0.1 * i, "loop_count": i, "alive": True,
+        store.telemetry({"proc": "mvm", "time_unix": t0 + 0.1 * i, "loop_count": i, "alive": True,
                          "extra": {"residual_rms": 0.01 * i, "bad": float("nan")}})
-    store.event({"time_unix": 1e9, "kind": "mark", "text": "m"})
+    store.event({"time_unix": t0, "kind": "mark", "text": "m"})
     wait_for(lambda: store.batches >= 1 and store.q.empty(), 10, "the store to write")
     store.close()
     db = Database(database_url(conf))
     assert [v for _, v in db.history("mvm.loop_count", 0, 2e9)] == [0.0, 10.0, 20.0]
     assert db.history("mvm.bad", 0, 2e9) == [] and "mvm.alive" not in db.keys()
     assert db.events(("mark",), 0, 2e9)[0]["text"] == "m"
+
+
+def test_a_store_whose_server_is_down_says_why_and_never_blocks_its_caller(tmp_path):
+    conf = make_conf(tmp_path, overrides={"telemetry.batch_s": 0.05,
+                                          "telemetry.database": "postgresql://nobody@127.0.0.1:1/none"})
+    t0 = time.monotonic()
+    store = Store(conf)
+    for i in range(100):
+        store.telemetry({"proc": f"p{i}", "time_unix": 1e9, "loop_count": i})
+    assert time.monotonic() - t0 < 1.0  # queued, whatever the server does
+    wait_for(lambda: "cannot connect" in store.error, 30, "the store to say why")
+    store.close()
 
 
 def test_numeric_fields_are_the_status_numbers_and_extras_of_a_record():

@@ -11,8 +11,9 @@ deaths, alarms and marks, kept for ``telemetry.keep_days``; SQLite by default, P
                                         indexes (t) and (kind, t)
 
 `Store` is the gateway's writer: `Store.telemetry` and `Store.event` only queue (never block the
-publishing thread); a thread writes the queue every ``telemetry.batch_s`` in one transaction, and
-removes rows older than ``telemetry.keep_days`` once an hour. `Database` is the reader of
+publishing thread); a thread connects (again and again while the server is down, saying why in
+`Store.error`), writes the queue every ``telemetry.batch_s`` in one transaction, and removes rows
+older than ``telemetry.keep_days`` once an hour. `Database` is the reader of
 ``rtc history``, ``rtc audit`` and ``rtc events``.
 """
 
@@ -90,7 +91,7 @@ class Database:
             except ImportError:
                 raise RTCError("telemetry.database is PostgreSQL: install psycopg (pip install 'psycopg[binary]')") from None
             try:
-                self.conn = psycopg.connect(url, autocommit=False)
+                self.conn = psycopg.connect(url, autocommit=False, connect_timeout=5)
             except psycopg.Error as exc:
                 raise RTCError(f"telemetry.database {url}: cannot connect ({str(exc).strip()})") from None
             self.kind, self.ph = "postgresql", "%s"
@@ -207,7 +208,8 @@ class Store:
         self.error = ""
         self._last: dict[str, float] = {}
         self._stop = threading.Event()
-        self._db = Database(self.url)  # here: a bad URL or an unreachable server is said at the gateway's start
+        self._db: Database | None = None  # connected by the writer thread: a server down never holds the gateway
+        self._after = 0.0  # events up to this time are in the database already (a gateway restarted)
         self._thread = threading.Thread(target=self._run, name="telemetry db", daemon=True)
         self._thread.start()
 
@@ -227,16 +229,31 @@ class Store:
         self.q.put_nowait(("s", [(key, t, float(value))]))
 
     def event(self, ev: dict) -> None:
-        self.q.put_nowait(("e", ev))
+        self.q.put_nowait(("e", ev))  # events are never dropped
+
+    def _connect(self) -> bool:
+        if self._db is None:
+            try:
+                self._db = Database(self.url)
+                self._after = self._db.last_event_time()
+            except Exception as exc:  # said in the gateway's status and log; tried again at the next batch
+                self.error = f"{type(exc).__name__}: {exc}"[:200]
+                self._db = None
+        return self._db is not None
 
     def _drain(self) -> None:
+        if not self._connect():
+            return  # the queue waits (bounded: telemetry beyond QUEUE_MAX is dropped, counted)
         samples, events = [], []
         while True:
             try:
                 kind, item = self.q.get_nowait()
             except queue.Empty:
                 break
-            (samples.extend if kind == "s" else events.append)(item)
+            if kind == "s":
+                samples.extend(item)
+            elif item.get("time_unix", 0.0) > self._after:
+                events.append(item)
         if samples or events:
             try:
                 self._db.write(samples, events)
@@ -251,7 +268,7 @@ class Store:
         t_retain = 0.0
         while not self._stop.wait(self.batch_s):
             self._drain()
-            if time.monotonic() - t_retain >= RETENTION_EVERY_S:
+            if self._db is not None and time.monotonic() - t_retain >= RETENTION_EVERY_S:
                 t_retain = time.monotonic()
                 try:
                     self._db.retain(time.time() - self.keep_s)
@@ -263,4 +280,5 @@ class Store:
         """Write what is queued and close."""
         self._stop.set()
         self._thread.join()
-        self._db.close()
+        if self._db is not None:
+            self._db.close()

@@ -12,7 +12,7 @@ import time
 
 from rtc.telemetry import journal
 from rtc.telemetry.alarms import AlarmEngine
-from rtc.telemetry.db import Database, Store
+from rtc.telemetry.db import Store
 from rtc.telemetry.lifecycle import Lifecycle
 from rtc.telemetry.provenance import provenance
 
@@ -62,17 +62,9 @@ class Keeper:
         self.lifecycle = Lifecycle()
         self.alarms = AlarmEngine(conf)
         self.calibrations = _Calibrations(conf)
-        last = self._last_event_time()
-        self.tail = journal.Tail(journal.journal_path(conf), from_start=True)
-        self._after = last  # events already in the database (a gateway restarted) are not copied twice
+        self._said = ""
+        self.tail = journal.Tail(journal.journal_path(conf), from_start=True)  # the store skips what it has
         journal.append(conf, "start", "gateway", proc="gateway", **provenance(conf))
-
-    def _last_event_time(self) -> float:
-        db = Database(self.store.url)
-        try:
-            return db.last_event_time()
-        finally:
-            db.close()
 
     def tick(self, snaps: list[tuple[str, dict]], messages: list[dict], publish) -> None:
         """After a scan: `messages` are the telemetry records just published; `publish(key_suffix, obj)`
@@ -88,11 +80,14 @@ class Keeper:
         for a in self.alarms.update(messages, time.time()):
             publish(journal.append(self.conf, "alarm", a["text"], proc=a["proc"],
                                    **{k: v for k, v in a.items() if k not in ("text", "proc")}))
+        if self.store.error != self._said:  # the database's trouble, once each time it changes
+            self._said = self.store.error
+            if self._said:
+                print(f"gateway: telemetry database {self.store.url}: {self._said}", file=sys.stderr)
         for ev in self.tail.read():
             if ev.get("kind") == "ack" and self.alarms.ack(ev.get("alarm", ""), ev.get("login", "local")):
                 publish(ev)
-            if ev.get("time_unix", 0.0) > self._after:
-                self.store.event(ev)
+            self.store.event(ev)
 
     def param_set(self, proc: str, name: str, value, login: str) -> None:
         """A parameter was set through the gateway by `login`."""
