@@ -29,7 +29,9 @@ pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(400)]
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("observatory")
-    conf = make_conf(tmp, overrides={"logger.trigger_s": 0.5, "telemetry.sample_s": 0.0, "telemetry.batch_s": 0.2})
+    conf = make_conf(tmp, overrides={"logger.trigger_s": 0.5, "telemetry.sample_s": 0.0, "telemetry.batch_s": 0.2,
+                                     "logger.flight_streams": ["wfssig", "modeval", "modecmd"],  # not GB in /tmp
+                                     "logger.keep_gb": 0.5})
     with running_loop(tmp, conf=conf, procs=(*RT_PROCS, "gateway", "logger")):
         loop = ClosedLoop(conf)
         yield conf, loop
