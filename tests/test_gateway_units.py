@@ -75,14 +75,16 @@ def _streams_conf(entries):
 def test_a_batched_stream_gets_the_history_the_conf_asks_for_and_only_it():
     conf = load()
     assert stream_history(conf, "pl0_modeval") == 2000  # conf/plwfs.yaml: 2 s at 1 kHz
-    assert stream_history(conf, "pl0_wfsim") == 0  # neither batched nor logged
+    assert stream_history(conf, "pl0_wfsim") == conf.logger.history  # not batched; the flight recorder's ring
+    assert stream_history(conf, "pl0_psfim") == 0  # neither batched nor logged
     assert stream_history(conf, "pl0_modecmd") == 2000  # batched for the dashboard's strip charts
     # decimated (wfssig): only the logger's ring (logger.streams)
     assert stream_history(conf, "pl0_wfssig") == conf.logger.history
     conf = _streams_conf([{"name": "modecmd", "mode": "batch", "batch": 50},
                           {"name": "dm00disp", "mode": "batch", "batch": 10, "history": 0}])
     assert stream_history(conf, "pl0_modecmd") == 50 * STREAM_HISTORY_BATCHES  # the default
-    assert stream_history(conf, "dm00disp") == 0 and stream_history(conf, "pl0_dm00disp") == 0
+    assert stream_history(conf, "dm00disp") == conf.logger.history  # history 0 for the gateway; the flight recorder's
+    assert stream_history(conf, "pl0_dm00disp") == 0
 
 
 @pytest.mark.parametrize("entry,match", [

@@ -160,7 +160,10 @@ def test_logged_streams_are_created_with_the_confs_history(tmp_path):
 
     conf = make_conf(tmp_path, overrides={"logger.history": 321})
     assert stream_history(conf, stream_name(conf, "wfssig")) == 321
-    assert stream_history(conf, stream_name(conf, "wfsim")) == 0  # not logged, not batched
+    assert stream_history(conf, stream_name(conf, "wfsim")) == 321  # the flight recorder's (logger.flight_streams)
+    assert stream_history(conf, stream_name(conf, "psfim")) == 0  # not logged, not batched
+    conf = make_conf(tmp_path, overrides={"logger.history": 321, "logger.flight": False})
+    assert stream_history(conf, stream_name(conf, "wfsim")) == 0
 
 
 @pytest.mark.skipif(rec._STREAM_STAMP < 5, reason="this streams package stamps no per-frame tag yet (issue #14 part 1)")

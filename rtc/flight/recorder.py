@@ -211,6 +211,8 @@ class FlightRecorder:
                         t.take(t_start)
                     t.flush_due(now)
                 self._stop.wait(BATCH_S)
+            for t in self._tracks:  # what the rings took since the last visit
+                t.take(t_start)
         except BaseException as exc:
             self.recorder_error = exc
         finally:
