@@ -102,6 +102,11 @@ class _StreamSink:
         if self.held >= self.owner.chunk_frames or time.monotonic() - self.t_part >= CHUNK_S:
             self.hand_over()
 
+    def hand_over_due(self) -> None:
+        """Hand over what is held if it has waited `CHUNK_S` (a stream that went quiet)."""
+        if self.parts and time.monotonic() - self.t_part >= CHUNK_S:
+            self.hand_over()
+
     def hand_over(self) -> None:
         if not self.parts:
             return
@@ -210,6 +215,7 @@ class FlightRecorder:
                     if res.status == streams.OK:
                         t.take(t_start)
                     t.flush_due(now)
+                    t.sink.hand_over_due()
                 self._stop.wait(BATCH_S)
             for t in self._tracks:  # what the rings took since the last visit
                 t.take(t_start)
