@@ -167,7 +167,10 @@ def test_logged_streams_are_created_with_the_confs_history(tmp_path):
 
     conf = make_conf(tmp_path, overrides={"logger.history": 321})
     assert stream_history(conf, stream_name(conf, "wfssig")) == 321
-    assert stream_history(conf, stream_name(conf, "wfsim")) == 0  # not logged, not batched
+    assert stream_history(conf, stream_name(conf, "wfsim")) == 321  # the flight recorder's (logger.flight_streams)
+    assert stream_history(conf, stream_name(conf, "psfim")) == 0  # not logged, not batched
+    conf = make_conf(tmp_path, overrides={"logger.history": 321, "logger.flight": False})
+    assert stream_history(conf, stream_name(conf, "wfsim")) == 0
 
 
 def test_the_writers_per_frame_tag_is_recorded_beside_the_stamps(tmp_path, shm):

@@ -50,7 +50,8 @@ def stream_name(conf: config.Section, short: str) -> str:
 
 def stream_history(conf: config.Section, name: str) -> int:
     """Frames of history stream ``name`` (full name) needs: the gateway republishes it in batches,
-    or the logger records it (``rtc.ops.record`` reads the ring: recordings without gaps).
+    or the logger records it (``rtc.ops.record`` reads the ring: recordings without gaps; the flight
+    recorder's ``logger.flight_streams`` too).
 
     ``zenoh.streams`` entries in batch mode and ``logger.streams`` name ``{loop}_NAME`` by its
     short name, or a full name (``dm00disp``); the largest ``history`` (frames) asked for is
@@ -60,7 +61,8 @@ def stream_history(conf: config.Section, name: str) -> int:
     for s in conf.zenoh.streams:
         if s.mode == "batch" and name in (stream_name(conf, s.name), s.name):
             depth = max(depth, s.history)
-    if any(name in (stream_name(conf, n), n) for n in conf.logger.streams):
+    logged = (*conf.logger.streams, *(conf.logger.flight_streams if conf.logger.flight else ()))
+    if any(name in (stream_name(conf, n), n) or (n == "dmdisp" and name == dm_output(conf)) for n in logged):
         depth = max(depth, conf.logger.history)
     return depth
 
@@ -174,10 +176,26 @@ class RTProcess:
         signal.signal(signal.SIGINT, self._on_signal)
         _set_timer_slack()
         self.log.info("pid %d, conf %s, loop %s", os.getpid(), self.conf.path, self.loop)
+        self._say_provenance()
         if self.log_pending:
             self.log.warning(self.log_pending)
 
     # ----------------------------------------------------------------- set-up
+    def _say_provenance(self) -> None:
+        """Log and journal what this process runs: commit, conf hash, calibration generation
+        (`rtc.telemetry.provenance`; the gateway copies the journal into the database)."""
+        from rtc.telemetry import journal
+        from rtc.telemetry.provenance import provenance
+
+        prov = provenance(self.conf)
+        self.provenance = prov
+        self.log.info("runs commit %s, conf hash %s, calibration generation %d", prov["commit"], prov["conf_hash"],
+                      prov["calibration_generation"])
+        try:
+            journal.append(self.conf, "start", self.name, proc=self.name, pid=os.getpid(), **prov)
+        except OSError as exc:  # a read-only run dir must not stop a process
+            self.log.warning("could not journal the start: %s", exc)
+
     def _log_setup(self) -> None:
         logdir = Path(self.conf.loop.run_dir) / "logs"
         logdir.mkdir(parents=True, exist_ok=True)
