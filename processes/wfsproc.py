@@ -3,8 +3,10 @@
 Per frame (compiled, `wfs_loop`): wait for ``{loop}_wfsim``, subtract the dark, take the
 photometry of the output spots (weighted masks, `rtc.frame.wfs.extract`), normalise by the total
 flux, subtract the reference, and write ``{loop}_wfssig`` with the camera frame's source stamp.
-New darks and references are taken between frames, when the loop's calibration generation
-moves (``{loop}_calgen``, `rtc.calib.products.Follower`): a dark and a reference of one load.
+New darks, references and port maps are taken between frames, when the loop's calibration
+generation moves (``{loop}_calgen``, `rtc.calib.products.Follower`): a dark, a reference and the
+photometry masks of one load. The masks are the detector geometry's (`rtc.optics.spot_masks`) until
+a measured port map (``{loop}_wfsmask``, `rtc calib ports`) is loaded; from then on they are its.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numba
 import numpy as np
 
 from rtc import edges, optics
+from rtc.calib.ports import sparse_from_dense
 from rtc.calib.products import Follower
 from rtc.config import wfs_signals
 from rtc.fast import core
@@ -111,20 +114,24 @@ def main(argv=None) -> int:
         return 0
     run = Runner(rt, wfsim, [out], semindex=None if conf.camera.semindex < 0 else conf.camera.semindex)
     w = work(phot.spots, int(np.prod(shape)), m)
-    cal = Follower(conf, ("dark", "ref"))
-    spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32)}
+    cal = Follower(conf, ("dark", "ref", "ports"))
+    spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32),
+             "ports": np.zeros((2, *shape), np.float32)}
     run.watch(cal.calgen)
 
     def load_params():
         run.ctl[core.C_PVER] = rt.params.version  # version first: a set racing this read shows as a new version
         fill_slots(w.pv, P, rt.params.values())
 
-    def load_calib():  # a new generation: its dark and reference, between frames
+    def load_calib():  # a new generation: its dark, reference and masks, between frames
+        nonlocal w
         g = run.take_generation(cal, spare)
         if g is not None and cal.changed:
             for key, dst in (("dark", w.dark), ("ref", w.ref)):
                 if key in cal.changed:
                     dst[:] = spare[key].reshape(-1)
+            if "ports" in cal.changed:
+                w = w._replace(spots=Spots(*sparse_from_dense(spare["ports"], m)))
             rt.log.info("calibration generation %d: took %s", g.gen, ", ".join(cal.changed))
 
     def args():

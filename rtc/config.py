@@ -103,6 +103,10 @@ SCHEMA: dict[str, Any] = {
             "drift_per_day": Key("float", 0.0, 10.0, doc="rad/day, norm of the drift generator"),
             "dispersion_length_mm": Key("float", 0.0, 1000.0, default=10.0,
                                         doc="mm over which the LP modes dephase with their own propagation constants"),
+            "port_layout": Key("str", pattern=r"|hex|.+\.npy", default="",
+                               doc="nominal port positions `rtc calib ports` matches its spots to (Hungarian, after a "
+                                   "similarity fit): '' none (ports ordered by ring, then angle), hex, or a .npy (ports, 2) "
+                                   "(row, col) in any unit"),
             "model": Key("str", choices=("ideal", "realistic"), default="ideal",
                          doc="ideal: the transfer is optics.lantern.transfer (a unitary); realistic: computed from the "
                              "19-core taper's local modes (rtc.optics.taper, optics.lantern.taper)"),
@@ -160,6 +164,7 @@ SCHEMA: dict[str, Any] = {
         "average_frames": Key("int", 1, 100000, doc="frames averaged per push or pull"),
         "dark_frames": Key("int", 1, 1000000, doc="frames for the dark"),
         "ref_frames": Key("int", 1, 1000000, doc="frames for the reference"),
+        "port_frames": Key("int", 1, 1000000, default=200, doc="frames averaged to find the ports (rtc calib ports)"),
     },
     "disturb": {
         "basis": Key("str", choices=("zernike", "lwe", "hadamard"), doc="modal basis of the disturbance"),
@@ -213,6 +218,9 @@ SCHEMA: dict[str, Any] = {
                       doc="ImageStreamIO camera stream ($MILK_SHM_DIR/NAME.im.shm)"),
         "semindex": Key("int", -1, 999, default=-1,
                         doc="ImageStreamIO semaphore wfsproc asks for (-1: the first free one)"),
+        "roi": Key("list[int]", 0, 100000, length=4, default=(),
+                   doc="[row0, col0, rows, cols]: the window of the camera frame the ports are found in (rtc calib ports); "
+                       "[] the whole frame"),
         "replay": Key("str", default="", doc="cube replayed with source replay: a recording folder, .npy or FITS"),
         "replay_stream": Key("str", default="", doc="stream of a recording folder to replay ('': its *_wfsim)"),
         "replay_loop": Key("bool", default=True, doc="replay again from the first frame after the last"),
@@ -799,8 +807,29 @@ def section_hash(conf: Section, *sections: str) -> str:
         for piece in name.split("."):
             node = node[piece]
         parts[name] = _plain(node)
+        for dotted in HASH_UNLESS_SET:  # keys added since products were made: hashed only when set
+            head, _, rest = dotted.partition(".")
+            if name == head:
+                _drop_default(parts[name], rest.split("."), _schema_key(dotted).default)
     blob = json.dumps(parts, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+HASH_UNLESS_SET = ("optics.lantern.port_layout",)  # not the model's optics: an unset one leaves the hash as it was
+
+
+def _schema_key(dotted: str) -> Key:
+    node: Any = SCHEMA
+    for piece in dotted.split("."):
+        node = node[piece]
+    return node
+
+
+def _drop_default(tree: dict, path: list[str], default: Any) -> None:
+    for piece in path[:-1]:
+        tree = tree.get(piece, {})
+    if tree.get(path[-1], None) == default:
+        tree.pop(path[-1], None)
 
 
 def wfs_signals(conf: Section) -> int:

@@ -78,7 +78,8 @@ def check_finite(what: str, mean: np.ndarray, nonfinite: int, nframes: int) -> n
 
 def measure_dark(s: LoopSession, nframes: int, settle: int) -> np.ndarray:
     """Mean detector frame with the source off, (H, W) float32 ADU; refused if a frame is not finite."""
-    s.set("camsim", "source", False)
+    if s.conf.camera.simulate:  # else the caller confirmed the source is off (rtc calib dark --source-off-confirmed)
+        s.set("camsim", "source", False)
     c = s.camera_frame()
     dark = s.average("wfsim", nframes, after=c + settle).astype(np.float32)
     return check_finite("dark", dark, s.nonfinite["wfsim"], nframes)

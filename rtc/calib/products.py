@@ -9,6 +9,7 @@ made for::
     cmat.fits      (nmodes, 19)        control matrix -> cmat stream
     dmmodes.fits   (nmodes, 50, 50)    control modes as DM shapes, um -> dmmodes stream
     sv.fits        (nbasis,)           singular values of rm
+    ports.fits     (2, H, W) float32   the measured port map (rtc.calib.ports) -> wfsmask
 
 **Headers, and what a load checks** (`identity`): every product carries CONFHASH (hash of the
 conf's optics section), LOOP (loop name) and KIND (``measured`` | ``synthetic``); the products of
@@ -62,8 +63,8 @@ __all__ = ["Calibration", "write_products", "read_products", "load_into_loop", "
            "CALGEN_WORDS", "KINDS"]
 
 FILES = {"dark": "dark.fits", "ref": "ref.fits", "rm": "rm.fits", "cmat": "cmat.fits",
-         "dmmodes": "dmmodes.fits", "sv": "sv.fits"}
-STREAMS = {"dark": "wfsdark", "ref": "wfsref", "cmat": "cmat", "dmmodes": "dmmodes"}
+         "dmmodes": "dmmodes.fits", "sv": "sv.fits", "ports": "ports.fits"}
+STREAMS = {"dark": "wfsdark", "ref": "wfsref", "cmat": "cmat", "dmmodes": "dmmodes", "ports": "wfsmask"}
 KINDS = ("measured", "synthetic")
 BASIS_PRODUCTS = ("rm", "sv", "rmzonal")
 CONTROL_PRODUCTS = ("cmat", "dmmodes")
@@ -72,14 +73,14 @@ _RECALIBRATE = "measure it again for this conf (rtc calib all) or load a folder 
 
 # ----------------------------------------------------------------------------- the calgen stream
 CALGEN = "calgen"            # {loop}_calgen: one frame per load
-CALGEN_WORDS = 12            # int64 words of a calgen frame:
+CALGEN_WORDS = 14            # int64 words of a calgen frame:
 G_GEN = 0                    # generation number (0: nothing loaded yet; increases across restarts)
 G_NMODES = 1                 # modes controlled (rows of cmat)
 G_KIND = 2                   # the control matrix's kind: 1 measured, 2 synthetic (0 none)
 G_TIME = 3                   # CLOCK_MONOTONIC ns of the load
-G_CNT = 4                    # 4 words: frames_written of wfsdark, wfsref, cmat, dmmodes as this generation left them
-G_ID = 8                     # 4 words: creation_id of those segments (a re-created stream has a new one)
-PRODUCT_ORDER = tuple(STREAMS)  # dark, ref, cmat, dmmodes: the order of the G_CNT and G_ID words
+PRODUCT_ORDER = tuple(STREAMS)  # dark, ref, cmat, dmmodes, ports: the order of the G_CNT and G_ID words
+G_CNT = 4                    # 5 words: frames_written of wfsdark, wfsref, cmat, dmmodes, wfsmask as this generation left them
+G_ID = G_CNT + len(PRODUCT_ORDER)  # 5 words: creation_id of those segments (a re-created stream has a new one)
 
 
 @dataclass
@@ -97,6 +98,7 @@ class Calibration:
     cmat: np.ndarray | None = None
     dmmodes: np.ndarray | None = None
     sv: np.ndarray | None = None
+    ports: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
 
 
@@ -109,6 +111,7 @@ def expected_shapes(conf: Section) -> dict[str, tuple]:
         "ref": (wfs_signals(conf),),
         "cmat": (n, wfs_signals(conf)),
         "dmmodes": (n, a, a),
+        "ports": (2, *conf.optics.detector.shape),
     }
 
 
@@ -241,7 +244,7 @@ def write_products(conf: Section, cal: Calibration, folder: str | Path | None = 
     files = {}
     for key, fname in FILES.items():
         arr = getattr(cal, key)
-        if arr is None:
+        if arr is None or key == "ports":  # ports.fits has extensions: rtc.calib.ports writes it
             continue
         arr = np.ascontiguousarray(arr, np.float32)
         _check_array(key, arr, want, f"{out / fname}: {key}")
@@ -280,7 +283,7 @@ def _read_fits(fd: int, folder: Path, fname: str):
         raise CalibrationError(f"{folder / fname}: not a readable FITS file ({exc})") from None
 
 
-def read_products(folder: str | Path, conf: Section, keys=("dark", "ref", "cmat", "dmmodes")) -> Calibration:
+def read_products(folder: str | Path, conf: Section, keys=PRODUCT_ORDER) -> Calibration:
     """Read and check products for this conf; raise CalibrationError naming the folder, product and problem.
 
     The files are opened through one handle on the folder, all of them before any is read: a set
@@ -370,7 +373,7 @@ def calgen_name(conf: Section) -> str:
 def read_generation(words: np.ndarray) -> Generation:
     """Decode a calgen frame (`CALGEN_WORDS` int64)."""
     w = np.asarray(words, np.int64)
-    ids = w[G_ID:G_ID + 4].view(np.uint64)
+    ids = w[G_ID:G_ID + len(PRODUCT_ORDER)].view(np.uint64)
     kind = {1: "measured", 2: "synthetic"}.get(int(w[G_KIND]), "none")
     return Generation(int(w[G_GEN]), int(w[G_NMODES]), kind, int(w[G_TIME]),
                       {k: int(w[G_CNT + i]) for i, k in enumerate(PRODUCT_ORDER)},
@@ -456,7 +459,7 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
             _check_array(key, arr, want, f"{key} for loop {conf.loop.name}")
             todo[key] = arr
     if not todo:
-        raise CalibrationError("no stream-bound product (dark, ref, cmat, dmmodes) to load")
+        raise CalibrationError(f"no stream-bound product ({', '.join(PRODUCT_ORDER)}) to load")
     handles = {}
     with _load_lock(conf) as lockfd:
         try:
@@ -483,12 +486,12 @@ def load_into_loop(conf: Section, cal: Calibration) -> list[str]:
             words[G_NMODES] = want["cmat"][0]
             words[G_KIND] = 1 + KINDS.index(kind) if "cmat" in todo else last[G_KIND]  # the control matrix's kind
             words[G_TIME] = time.monotonic_ns()
-            ids = np.zeros(4, np.uint64)
+            ids = np.zeros(len(PRODUCT_ORDER), np.uint64)
             for i, key in enumerate(PRODUCT_ORDER):
                 if key in handles:
                     words[G_CNT + i] = handles[key].cnt
                     ids[i] = handles[key].creation_id
-            words[G_ID:G_ID + 4] = ids.view(np.int64)
+            words[G_ID:G_ID + len(PRODUCT_ORDER)] = ids.view(np.int64)
             calgen.write(words)
             os.ftruncate(lockfd, 0)
             os.pwrite(lockfd, f"{gen}\n".encode(), 0)
@@ -504,7 +507,7 @@ class Follower:
 
     For the loop's processes (between frames, in Python) and for tests::
 
-        f = Follower(conf, ("cmat",))          # mvm; ("dmmodes",) for ctrl; ("dark", "ref") for wfsproc
+        f = Follower(conf, ("cmat",))          # mvm; ("dmmodes",) for ctrl; ("dark", "ref", "ports") for wfsproc
         if f.moved():                          # calgen's frame counter moved (or calgen was re-created)
             g = f.take({"cmat": incoming})     # copies this generation's products; g.gen is its number
             if "cmat" in f.changed: ...        # the products this generation changed (a dark-only load: none)

@@ -191,19 +191,13 @@ class LoopSession:
         """Zero the probe channel; return the camera frame at the write."""
         return self.probe(self._flat)
 
-    def average(self, short: str, nframes: int, after: int) -> np.ndarray:
-        """Mean of the next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after`.
+    def frames(self, short: str, nframes: int, after: int):
+        """The next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after`, one buffer, refilled.
 
-        Frames are taken as the stream's semaphore delivers them (never polled); each is used once.
-        ``nonfinite[short]`` is then the number of them that held a NaN or an inf.
-
-        Returns
-        -------
-        ndarray, float64, the stream's shape
+        Frames are taken as the stream's semaphore delivers them (never polled); each is yielded once.
         """
         reader, s, buf = self._readers[short], self._streams[short], self._buf[short]
-        acc = np.zeros(buf.shape, np.float64)
-        got = bad = 0
+        got = 0
         last = self._last_cnt.get(short, -1)
         while got < nframes:
             res = reader.wait(WAIT_S)
@@ -213,11 +207,24 @@ class LoopSession:
             stamp = s.read_into(buf)
             if stamp.source_cnt <= after or stamp.cnt == last:
                 continue
-            last = stamp.cnt
+            last = self._last_cnt[short] = stamp.cnt
+            got += 1
+            yield buf
+
+    def average(self, short: str, nframes: int, after: int) -> np.ndarray:
+        """Mean of the next `nframes` frames of ``{loop}_{short}`` whose source_cnt > `after` (`frames`).
+
+        ``nonfinite[short]`` is then the number of them that held a NaN or an inf.
+
+        Returns
+        -------
+        ndarray, float64, the stream's shape
+        """
+        acc = np.zeros(self._buf[short].shape, np.float64)
+        bad = 0
+        for buf in self.frames(short, nframes, after):
             if not np.isfinite(buf).all():
                 bad += 1
             acc += buf
-            got += 1
-        self._last_cnt[short] = last
         self.nonfinite[short] = bad
         return acc / nframes

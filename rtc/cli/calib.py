@@ -3,8 +3,10 @@
 ``synthetic`` computes them from the optical model; ``load DIR`` puts a folder of FITS products
 into the running loop after checking every file against the conf (nothing is loaded if one is bad);
 ``current`` says which generation of the calibration the loop has (``{loop}_calgen``).
-``dark``, ``ref``, ``rm``, ``cm`` measure them on the running loop (rtc.calib.measured), ``all``
-runs the four in order (scripts/calibrate.sh). An interrupted step (Ctrl-C, SIGTERM) leaves the
+``ports`` measures the port map on the camera (rtc.calib.portmap: positions, widths, masks, bad
+pixels), ``dark``, ``ref``, ``rm``, ``cm`` measure the rest on the running loop (rtc.calib.measured);
+``all`` runs them in order (scripts/calibrate.sh): dark, ref, rm, cm, with ports after the dark where
+the conf has no optical model (``camera.simulate: false``) or with ``--ports``. An interrupted step (Ctrl-C, SIGTERM) leaves the
 probe channel flat, the parameters it changed restored and the loop's calibration as it was
 (exit code 130).
 """
@@ -106,7 +108,12 @@ def _step(name: str, body):
 
 def _dark(conf, args) -> int:
     from rtc.calib.measured import run_dark
+    from rtc.errors import CalibrationError
 
+    if not conf.camera.simulate and not getattr(args, "source_off_confirmed", False):
+        raise CalibrationError(f"dark: loop {conf.loop.name} has no camera simulator, so the RTC cannot turn the "
+                               "source off; turn it off (or cover the lantern), then run rtc calib dark "
+                               "--source-off-confirmed")
     cal = run_dark(conf, args.dir, args.frames)
     d = cal.dark
     print(f"dark: {cal.meta['nframes']} frames in {cal.meta['seconds']:.2f} s, mean {d.mean():.3f} ADU, "
@@ -150,11 +157,36 @@ def _cm(conf, args) -> int:
     return 0
 
 
+def _ports(conf, args) -> int:
+    from pathlib import Path
+
+    from rtc.calib.portfig import draw_ports
+    from rtc.calib.portmap import run_ports
+    from rtc.calib.ports import MIN_SNR
+
+    pm, mean, meta = run_ports(conf, args.dir, args.port_frames,
+                               min_snr=args.min_snr if args.min_snr is not None else MIN_SNR)
+    fig = draw_ports(pm, mean, Path(conf.loop.run_dir) / "ports.png")
+    res = f", layout fit {pm.layout_residual_px:.2f} px RMS" if pm.layout_residual_px is not None else ""
+    print(f"ports: {pm.nports} found in {meta['seconds']:.2f} s ({meta['nframes']} frames), sigma "
+          f"{pm.sigmas.min():.2f}..{pm.sigmas.max():.2f} px, SNR {pm.snr.min():.0f}..{pm.snr.max():.0f} per frame, "
+          f"{int(pm.bad.sum())} bad pixels{res}; ports.fits in {meta['folder']}, loaded into {conf.loop.name}_wfsmask; "
+          f"figure {fig}")
+    return 0
+
+
 def _all(conf, args) -> int:
     import time
 
     t0 = time.monotonic()
-    for step in (_dark_all, _ref_all, _rm, _cm):
+    steps = [_dark_all, _ref_all, _rm, _cm]
+    if args.ports or not conf.camera.simulate:
+        steps.insert(1, _ports_all)
+    if not conf.camera.simulate:
+        steps.pop(0)  # a real bench: the RTC cannot turn the source off (rtc calib dark --source-off-confirmed)
+        print("dark: not measured (on a camera with no simulator the source is yours to turn off: "
+              "rtc calib dark --source-off-confirmed before rtc calib all); the one loaded is kept")
+    for step in steps:
         step(conf, args)
     print(f"calibration of loop {conf.loop.name} done in {time.monotonic() - t0:.1f} s "
           f"(at {conf.loop.rate_hz:.0f} Hz); FITS in {args.dir or conf.loop.calib_dir}")
@@ -163,6 +195,10 @@ def _all(conf, args) -> int:
 
 def _dark_all(conf, args) -> int:
     return _dark(conf, argparse.Namespace(**{**vars(args), "frames": args.dark_frames}))
+
+
+def _ports_all(conf, args) -> int:
+    return _ports(conf, argparse.Namespace(**{**vars(args), "port_frames": args.port_frames}))
 
 
 def _ref_all(conf, args) -> int:
@@ -182,11 +218,23 @@ def _pushpull_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, help="frames averaged per push or pull (calibration.average_frames)")
 
 
+def _ports_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--port-frames", type=int, default=None, help="frames averaged (calibration.port_frames)")
+    p.add_argument("--min-snr", type=float, default=None, help="smallest per-frame SNR of a port (default 5)")
+
+
 def _register_measured(csub) -> None:
     d = csub.add_parser("dark", help="source off, average frames -> wfsdark, dark.fits")
     _common(d)
     d.add_argument("--frames", type=int, default=None, help="frames averaged (calibration.dark_frames)")
+    d.add_argument("--source-off-confirmed", action="store_true",
+                   help="on a camera with no simulator: the source is off (the RTC cannot turn it off)")
     d.set_defaults(func=_step("dark", _dark))
+    pt = csub.add_parser("ports", help="find the ports on the camera: positions, widths, masks, bad pixels -> wfsmask, "
+                                       "ports.fits")
+    _common(pt)
+    _ports_flags(pt)
+    pt.set_defaults(func=_step("ports", _ports))
     r = csub.add_parser("ref", help="flat DM, loop open, average signals -> wfsref, ref.fits")
     _common(r)
     r.add_argument("--frames", type=int, default=None, help="frames averaged (calibration.ref_frames)")
@@ -203,6 +251,8 @@ def _register_measured(csub) -> None:
     _pushpull_flags(a)
     a.add_argument("--dark-frames", type=int, default=None, help="frames for the dark (calibration.dark_frames)")
     a.add_argument("--ref-frames", type=int, default=None, help="frames for the reference (calibration.ref_frames)")
+    a.add_argument("--ports", action="store_true", help="measure the ports too on a simulated bench")
+    _ports_flags(a)
     a.set_defaults(func=_step("all", _all))
 
 
