@@ -67,7 +67,7 @@ def port_hdul(conf: Section, pm: P.PortMap, mean: np.ndarray, meta: dict):
     h["FOOTSIG"] = (P.FOOTPRINT_SIGMAS, "mask radius, fitted sigma")
     h["DETSIG"] = (P.DETECT_SIGMAS, "detection threshold, noise sigma")
     h["BKG"] = (pm.background, "ADU, background after the dark")
-    h["NOISE"] = (pm.noise, "ADU, clipped noise of the averaged background")
+    h["NOISE"] = (pm.noise, "ADU, noise per pixel of the averaged frame")
     h["LAYOUT"] = conf.optics.lantern.port_layout or "ring-angle"
     if pm.layout_residual_px is not None:
         h["LAYRES"] = (pm.layout_residual_px, "px RMS, layout fit residual")

@@ -11,7 +11,8 @@ the source on and the DM flat, `find_ports`:
    (`astropy.stats.sigma_clipped_stats`) of what is left;
 3. detects the spots: local maxima (`scipy.ndimage.maximum_filter`) of the frame filtered by a 3x3
    median (no single hot pixel survives it) and smoothed by a Gaussian of 1 px
-   (`scipy.ndimage.gaussian_filter`), above `DETECT_SIGMAS` of its clipped noise;
+   (`scipy.ndimage.gaussian_filter`), above `DETECT_SIGMAS` of the averaged frame's noise (the
+   frames' temporal std over sqrt(N)) and `FLOOR` of the brightest;
    exactly ``ports * spectral_channels`` must be found;
 4. fits each spot with a pixel-integrated circular Gaussian (`scipy.optimize.least_squares`), in two
    passes, the second with the other spots' fitted light subtracted: centroid (row, col), sigma, flux;
@@ -41,7 +42,8 @@ __all__ = ["FrameStats", "PortMap", "find_ports", "bad_pixels", "order_ports", "
            "FOOTPRINT_SIGMAS", "DETECT_SIGMAS", "MIN_SNR", "saturation_level"]
 
 FOOTPRINT_SIGMAS = 3.0  # a mask reaches this many fitted sigma from its centroid (99 % of a Gaussian's flux)
-DETECT_SIGMAS = 10.0    # a spot's smoothed peak stands this many clipped noise sigma above the background
+DETECT_SIGMAS = 10.0    # a spot's smoothed peak stands this many sigma of the averaged frame's noise above the background
+FLOOR = 1e-3            # ... and at least this share of the brightest spot's smoothed peak
 MIN_SNR = 5.0           # per frame: a port whose flux is known worse than this is refused
 MIN_SIGMA_PX = 0.45     # px: the narrowest spot fitted (narrower light is a hot pixel, and undersampled)
 BAD_SIGMAS = 8.0        # a dark pixel this many robust sigma from the dark's median is hot or dead
@@ -106,7 +108,7 @@ class PortMap:
     weight: np.ndarray           # float64
     bad: np.ndarray              # (H, W) bool
     background: float            # ADU, after the dark
-    noise: float                 # ADU, clipped spatial std of the averaged background
+    noise: float                 # ADU, the averaged frame's typical noise per pixel
     shape: tuple
     roi: tuple                   # (row0, col0, rows, cols)
     layout_residual_px: float | None = None
@@ -167,21 +169,24 @@ def bad_pixels(stats: FrameStats, dark: np.ndarray | None = None) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- spots
-def _background(img: np.ndarray, bad: np.ndarray) -> tuple[float, float]:
+def _background(img: np.ndarray, bad: np.ndarray) -> float:
+    """The sigma-clipped median level of the good pixels (ADU)."""
     from astropy.stats import sigma_clipped_stats
 
-    _, med, std = sigma_clipped_stats(img, mask=bad, sigma=3.0, maxiters=10)
-    return float(med), float(std)
+    _, med, _ = sigma_clipped_stats(img, mask=bad, sigma=3.0, maxiters=10)
+    return float(med)
 
 
-def _detect(img: np.ndarray, bad: np.ndarray, bkg: float) -> np.ndarray:
-    """Spot peaks (k, 2) int (row, col) of the window `img`, brightest first."""
+def _detect(img: np.ndarray, bad: np.ndarray, noise: float) -> np.ndarray:
+    """Spot peaks (k, 2) int (row, col) of the background-subtracted window `img`, brightest first.
+
+    `noise` is the averaged frame's typical noise per pixel (ADU); the threshold is `DETECT_SIGMAS` of
+    it, and never below `FLOOR` of the brightest spot (a noiseless frame)."""
     from scipy import ndimage
 
-    filled = ndimage.median_filter(np.where(bad, bkg, img), size=3, mode="nearest")  # no single hot pixel survives
-    smooth = ndimage.gaussian_filter(filled - bkg, 1.0, mode="constant")
-    _, noise = _background(smooth, bad)
-    level = DETECT_SIGMAS * max(noise, 1e-9 * float(np.abs(smooth).max(initial=0.0)), 1e-12)
+    filled = ndimage.median_filter(np.where(bad, 0.0, img), size=3, mode="nearest")  # no single hot pixel survives
+    smooth = ndimage.gaussian_filter(filled, 1.0, mode="constant")
+    level = max(DETECT_SIGMAS * noise, FLOOR * float(smooth.max(initial=0.0)), 1e-12)
     peaks = (smooth == ndimage.maximum_filter(smooth, size=3, mode="constant", cval=-np.inf)) & (smooth > level)
     rc = np.argwhere(peaks)
     return rc[np.argsort(-smooth[peaks], kind="stable")]
@@ -358,11 +363,12 @@ def find_ports(stats: FrameStats, nports: int, *, dark: np.ndarray | None = None
     bad = bad_pixels(stats, dark)
     img = stats.mean - (np.asarray(dark, np.float64) if dark is not None else 0.0)
     sub, wbad = img[win], bad[win]
-    bkg, noise = _background(sub, wbad)
+    bkg = _background(sub, wbad)
     sub = sub - bkg
     sem = stats.std[win] / math.sqrt(stats.nframes)  # ADU: the averaged frame's noise per pixel
+    noise = float(np.median(sem[~wbad])) if (~wbad).any() else 0.0
     for _ in range(3):  # a hot pixel in a spot is found by the fit's residual: marked, then found and fitted again
-        peaks = _detect(sub, wbad, 0.0)
+        peaks = _detect(sub, wbad, noise)
         if len(peaks) != nports:
             hint = ("no light: is the source on and the camera's window on the lantern?" if len(peaks) == 0 else
                     "a port covered, two spots merged or a stray light source?")
