@@ -5,14 +5,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from isio_tools import milk  # noqa: F401 - fixture
 from looptools import make_conf, next_frames, running_loop, wait_for
 
 import streams
-from rtc import cli, optics
+from rtc import cli, config, edges, optics
 from rtc.calib.portmap import read_ports
 from rtc.calib.products import current
 from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock
+from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output, stream_name
 
 pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(600)]
@@ -68,3 +70,15 @@ def test_the_model_s_spots_are_found_and_the_loop_closes_on_the_measured_masks(t
         assert frac == pytest.approx(expected, abs=0.02)
         with streams.open(stream_name(conf, "wfsmask")) as s:
             assert s.read().data.shape == (2, *conf.optics.detector.shape)
+
+
+def test_the_measured_calibration_runs_on_an_imagestreamio_camera(milk, tmp_path, capsys):
+    conf = make_conf(tmp_path, base=config.PROJECT_ROOT / "conf" / "cacao.yaml", overrides=SHORT)
+    assert edges.camera_isio(conf) and edges.runs_camsim(conf)
+    with running_loop(tmp_path, procs=tuple(p for p in runctl.loop_procs(conf) if p != "gateway"), conf=conf):
+        assert cli.main(["calib", "all", "--ports", "--conf", str(conf.path), "--quiet"]) == 0
+        out = capsys.readouterr().out
+        assert "ports: 19 found" in out and f"calibration of loop {conf.loop.name} done" in out, out
+        pm, _, hdr = read_ports(f"{conf.loop.calib_dir}/ports.fits")
+        assert hdr["CAMERA"] == conf.camera.stream and hdr["DTYPE"] == "uint16"
+        assert np.hypot(*(pm.positions - optics.spot_positions(conf)).T).max() < 0.05

@@ -27,6 +27,7 @@ import numpy as np
 
 import streams
 from rtc.config import Section, wfs_signals
+from rtc.edges import camera_isio
 from rtc.errors import CalibrationError
 from rtc.params import ParamBlock
 from rtc.runtime.proc import dm_channel, stream_name
@@ -43,6 +44,24 @@ class Interrupted(KeyboardInterrupt):
 
 def _raise_interrupted(signum, frame):
     raise Interrupted(f"interrupted by {signal.Signals(signum).name}")
+
+
+class _IsioCameraReader:
+    """An ImageStreamIO camera's semaphore, waited on as a `streams.Reader` is (``wait(t).status``)."""
+
+    def __init__(self, reader):
+        self.reader = reader
+
+    def wait(self, timeout: float):
+        from types import SimpleNamespace
+
+        from streams import isio
+
+        st = self.reader.wait(timeout)
+        return SimpleNamespace(status=streams.OK if st is isio.OK else st)
+
+    def close(self) -> None:
+        self.reader.close()
 
 
 class LoopSession:
@@ -89,8 +108,11 @@ class LoopSession:
                                            "is another calibration or experiment running?") from None
             self._flat = np.zeros(shape, np.float32)
             self._open_input("wfssig", (wfs_signals(self.conf),), np.float32)
-            self._open_input("wfsim", tuple(self.conf.optics.detector.shape),
-                             np.dtype(self.conf.optics.detector.dtype))
+            shape, dtype = tuple(self.conf.optics.detector.shape), np.dtype(self.conf.optics.detector.dtype)
+            if camera_isio(self.conf) is None:
+                self._open_input("wfsim", shape, dtype)
+            else:
+                self._open_isio_camera(camera_isio(self.conf), shape, dtype)
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -145,6 +167,21 @@ class LoopSession:
         self._streams[short] = s
         self._readers[short] = streams.Reader(s)
         self._buf[short] = np.zeros(shape, dtype)
+
+    def _open_isio_camera(self, name: str, shape, dtype) -> None:
+        """The camera as an ImageStreamIO stream (``camera.source: isio``), under the short name ``wfsim``."""
+        from streams import isio
+
+        try:
+            cam = isio.open(name, shape, dtype)
+        except (isio.StreamNotFoundError, isio.StreamFormatError):
+            raise CalibrationError(f"loop {self.loop}: the camera is not running: ImageStreamIO stream {name} does not "
+                                   f"exist in {isio.IL.shm_dir()} (start the camera driver)") from None
+        except isio.StreamMismatchError as exc:
+            raise CalibrationError(f"loop {self.loop}: {exc} (conf optics.detector)") from None
+        self._streams["wfsim"] = cam
+        self._readers["wfsim"] = _IsioCameraReader(cam.reader())
+        self._buf["wfsim"] = np.zeros(shape, dtype)
 
     # ------------------------------------------------------------------ parameters
     def block(self, proc: str) -> ParamBlock:
@@ -205,7 +242,8 @@ class LoopSession:
                 raise CalibrationError(f"no frame on {s.name} for {WAIT_S:.0f} s ({res.status.name}): "
                                        f"is loop {self.loop} running?")
             stamp = s.read_into(buf)
-            if stamp.source_cnt <= after or stamp.cnt == last:
+            origin = stamp.cnt if isinstance(reader, _IsioCameraReader) else stamp.source_cnt  # a camera is its own
+            if origin <= after or stamp.cnt == last:
                 continue
             last = self._last_cnt[short] = stamp.cnt
             got += 1
