@@ -189,3 +189,23 @@ def test_the_ports_figure_is_drawn(tmp_path):
     st = _stats(lantern, dtype)
     path = draw_ports(P.find_ports(st, lantern.nports), st.mean, tmp_path / "ports.png")
     assert path.stat().st_size > 10_000
+
+
+def test_the_dashboard_draws_and_measures_the_measured_ports(tmp_path):
+    from rtc.dashboard.hub import Hub
+
+    conf = make_conf(tmp_path, overrides={"optics.detector.shape": [64, 80]})
+    assert Hub(conf).ports_from.startswith("the detector geometry")  # no ports.fits yet
+    lantern, dtype = _lantern("uint16-64x80")
+    st = _stats(lantern, dtype)
+    pm = P.find_ports(st, lantern.nports)
+    write_set(conf.loop.calib_dir, {"ports.fits": port_hdul(conf, pm, st.mean, {"kind": "measured"})})
+    hub = Hub(conf)  # not started: no zenoh session
+    assert hub.ports_from.startswith("measured")
+    np.testing.assert_allclose(hub.spots, pm.positions)
+    np.testing.assert_allclose(hub.radii, P.FOOTPRINT_SIGMAS * pm.sigmas)
+    hub.dark = np.full(lantern.shape, lantern.bias, np.float32)
+    p = _powers(lantern)
+    hub._put_image("wfsim", {}, lantern.render(p, "float32", noise=False)[None])
+    j, _ = _nearest(pm.positions, lantern.positions)
+    np.testing.assert_allclose(hub.fluxes, p[j], rtol=0.06)  # the measured masks, in ADU

@@ -28,7 +28,7 @@ from rtc.calib.session import LoopSession
 from rtc.config import Section, wfs_signals
 from rtc.errors import CalibrationError
 
-__all__ = ["run_ports", "port_hdul", "read_ports", "layout_of"]
+__all__ = ["run_ports", "port_hdul", "read_ports", "layout_of", "port_geometry"]
 
 
 def layout_of(conf: Section) -> np.ndarray | None:
@@ -141,3 +141,26 @@ def run_ports(conf: Section, folder=None, nframes: int | None = None, load: bool
         load_into_loop(conf, Calibration(ports=pm.dense(), meta={"kind": "measured"}))
     meta["folder"] = str(out)
     return pm, stats.mean, meta
+
+
+def port_geometry(conf: Section):
+    """What a viewer draws and measures the ports with: (positions (n, 2), footprint radii (n,) px,
+    `rtc.frame.wfs.Photometry`, where from): the measured map of ``{calib_dir}/ports.fits`` if there
+    is one for this conf, else the detector geometry's spots (`rtc.optics.detector`; numpy only)."""
+    from rtc.calib.products import read_products
+    from rtc.frame.wfs import Photometry, Spots
+
+    path = Path(conf.loop.calib_dir) / "ports.fits"
+    if path.is_file():
+        try:
+            read_products(path.parent, conf, keys=("ports",))  # made for this conf, or refused
+            pm, _, _ = read_ports(path)
+            return (pm.positions, P.FOOTPRINT_SIGMAS * pm.sigmas,
+                    Photometry.from_spots(Spots(pm.start, pm.index, pm.weight), pm.shape), f"measured ({path})")
+        except (CalibrationError, OSError, KeyError, ValueError):
+            pass
+    from rtc.optics.detector import spot_masks, spot_positions
+
+    pos = spot_positions(conf)
+    return (pos, np.full(len(pos), 2.5 * float(conf.optics.detector.spot_sigma_px)), Photometry(spot_masks(conf)),
+            "the detector geometry (no ports.fits)")

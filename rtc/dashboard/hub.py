@@ -25,7 +25,6 @@ import numpy as np
 from rtc.config import controlled_modes
 from rtc.dashboard import access
 from rtc.dashboard.analysis import ModalRing, Spectrum, spectrum
-from rtc.frame.wfs import Photometry
 from rtc.gateway import telemetry
 from rtc.runtime.osthread import name_os_thread
 
@@ -106,14 +105,14 @@ class Hub:
         self.psd_version = 0
         self.stream_messages = 0
         self.fluxes: np.ndarray | None = None  # port fluxes of the latest camera frame (dark subtracted)
+        from rtc.calib.portmap import port_geometry
         from rtc.exp.dynamic import loop_latency
-        from rtc.optics.detector import spot_masks, spot_positions
 
-        self.spots = spot_positions(conf)  # (ports, 2) row, col: the lantern's outputs on the camera
-        self.masks = spot_masks(conf)
-        self._photometry = Photometry(self.masks)
+        # (ports, 2) row, col of the lantern's outputs on the camera, their footprints' radii (px) and masks:
+        # the measured port map if the calibration folder has one, else the detector geometry's
+        self.spots, self.radii, self._photometry, self.ports_from = port_geometry(conf)
         self._no_ref = np.zeros(self._photometry.nports, np.float32)
-        self.port_fluxes(np.zeros(self.masks.shape[1:], np.float32))  # compiled (or off numba's cache) now, not live
+        self.port_fluxes(np.zeros(self._photometry.frame_shape, np.float32))  # compiled (or off numba's cache) now, not live
         from scipy.signal import welch  # noqa: F401  the PSDs': imported now (seconds under load), not at the first live one
         self.tau_s, self.tau_from = loop_latency(conf)  # the appendix-B model's latency
         self._thread = threading.Thread(target=self._run, name="dashboard-hub", daemon=True)
@@ -245,7 +244,8 @@ class Hub:
 
     def port_fluxes(self, frame: np.ndarray) -> np.ndarray:
         """Port fluxes of camera frame `frame` minus the loop's dark (zero until read): wfsproc's
-        photometry (`rtc.frame.wfs.Photometry`, the matched filters of `spot_masks`), not normalised."""
+        photometry (`rtc.frame.wfs.Photometry`, the measured port map's matched filters or `spot_masks`), not
+        normalised."""
         dark = self.dark
         if dark is None or dark.shape != frame.shape:
             dark = np.zeros(frame.shape, np.float32)

@@ -99,7 +99,7 @@ class Page:
         conf = self.conf
         self.stroke = float(conf.optics.dm.stroke_um)
         self.tau_s, self.tau_from = hub.tau_s, hub.tau_from
-        self.spots = hub.spots
+        self.spots, self.radii = hub.spots, hub.radii
         self.nports = len(self.spots)
         self._seen: dict[str, int] = {}
         self._binner = StripBinner(MODAL, STRIP_BIN_FRAMES, int(STRIP_S * hub.rate_hz / STRIP_BIN_FRAMES) + 10,
@@ -187,10 +187,9 @@ class Page:
 
     def _wfs(self):
         fig = self._image_fig("WFS camera (ADU) and the lantern's ports", "wfs", Greys256, 0.0, 1.0, "dash-wfs", "ADU")
-        sigma = float(self.conf.optics.detector.spot_sigma_px)
-        ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5,
+        ports = ColumnDataSource({"x": self.spots[:, 1] + 0.5, "y": self.spots[:, 0] + 0.5, "r": self.radii,
                                   "label": [str(k) for k in range(self.nports)]})
-        fig.circle(x="x", y="y", radius=2.5 * sigma, fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
+        fig.circle(x="x", y="y", radius="r", fill_alpha=0, line_color="#ff4040", line_width=1, source=ports)
         fig.add_layout(LabelSet(x="x", y="y", text="label", source=ports, text_color="#ff8080", text_font_size="8pt",
                                 x_offset=4, y_offset=4))
         self._ports = list(range(self.nports))

@@ -73,6 +73,16 @@ class Photometry:
         self.spots = Spots(np.asarray(start, np.int64), np.concatenate(index).astype(np.int64),
                            np.concatenate(weight).astype(np.float64))
 
+    @classmethod
+    def from_spots(cls, spots: Spots, frame_shape) -> Photometry:
+        """The photometry of masks already sparse (a measured port map, `rtc.calib.ports`)."""
+        self = cls.__new__(cls)
+        self.nports = len(spots.start) - 1
+        self.frame_shape = tuple(frame_shape)
+        self.spots = Spots(np.asarray(spots.start, np.int64), np.asarray(spots.index, np.int64),
+                           np.asarray(spots.weight, np.float64))
+        return self
+
     def compute_into(self, frame: np.ndarray, dark: np.ndarray, ref: np.ndarray, out: np.ndarray) -> float:
         """Write the normalised, reference-subtracted signal into `out`; return the total flux.
 
