@@ -89,3 +89,43 @@ class ForeignLantern:
             info = np.iinfo(dt)
             frame = np.clip(np.rint(frame), info.min, info.max)
         return frame.astype(dt)
+
+
+@dataclass
+class ForeignOptics:
+    """DM surface -> port powers by physics of its own: a pupil disc on the DM grid, its own 19-mode set
+    (orthonormalised random mixtures of low-order polynomials) and its own Haar unitary (from `seed`).
+
+    ``powers(surface) = flux * |U M^H (A exp(i 4 pi surface / wavelength))|^2 / |M^H A|^2``
+    """
+
+    actuators: int = 50
+    nports: int = 19
+    wavelength_um: float = 1.55
+    flux: float = 6.0e4
+    seed: int = 3
+
+    def __post_init__(self):
+        rng = np.random.default_rng(self.seed)
+        n = self.actuators
+        y, x = (np.mgrid[0:n, 0:n] - (n - 1) / 2) / (n / 2)
+        self.pupil = (x * x + y * y) <= 1.0
+        xs, ys = x[self.pupil], y[self.pupil]
+        polys = np.array([xs ** a * ys ** b for a in range(6) for b in range(6 - a)])  # 21 polynomials, degree <= 5
+        mix = polys.T @ rng.normal(size=(len(polys), self.nports))
+        q, _ = np.linalg.qr(mix)  # orthonormal over the pupil's samples
+        self.modes = q.T.astype(np.complex128) * np.exp(1j * rng.uniform(0, 2 * np.pi, (self.nports, 1)))
+        z = (rng.normal(size=(self.nports,) * 2) + 1j * rng.normal(size=(self.nports,) * 2)) / np.sqrt(2)
+        qq, r = np.linalg.qr(z)
+        self.unitary = qq * (np.diag(r) / np.abs(np.diag(r)))  # Haar
+        self._norm = float(np.sum(np.abs(self.modes.conj() @ np.ones(self.pupil.sum())) ** 2))
+
+    def powers(self, surface_um: np.ndarray) -> np.ndarray:
+        phase = 4 * np.pi / self.wavelength_um * np.asarray(surface_um, np.float64)[self.pupil]
+        c = self.unitary @ (self.modes.conj() @ np.exp(1j * phase))
+        return self.flux * np.abs(c) ** 2 / self._norm
+
+    def phase_rms(self, surface_um: np.ndarray) -> float:
+        """RMS phase (rad) over this pupil, piston removed: the truth a residual is judged by."""
+        ph = 4 * np.pi / self.wavelength_um * np.asarray(surface_um, np.float64)[self.pupil]
+        return float(np.std(ph))
