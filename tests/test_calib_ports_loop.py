@@ -6,13 +6,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from isio_tools import milk  # noqa: F401 - fixture
-from looptools import make_conf, next_frames, running_loop, wait_for
+from looptools import make_conf, running_loop, wait_for
+from test_calib_loop import _residual_fraction as residual_fraction
 
 import streams
 from rtc import cli, config, edges, optics
 from rtc.calib.portmap import read_ports
 from rtc.calib.products import current
-from rtc.control.inject import modal_surface, write_channel
 from rtc.params import ParamBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_output, stream_name
@@ -21,28 +21,6 @@ pytestmark = [pytest.mark.multiproc, pytest.mark.timeout(600)]
 
 SHORT = {"calibration.dark_frames": 200, "calibration.ref_frames": 200, "calibration.cycles": 2,
          "calibration.average_frames": 10, "calibration.settle_frames": 5, "calibration.port_frames": 200}
-
-
-def _closed_fraction(conf, model) -> float:
-    """Close the loop on a static 0.2 rad tilt (channel 02); the converged true residual / injected."""
-    dm = streams.open(dm_output(conf))
-    ctrl = ParamBlock.open(conf.loop.name, "ctrl")
-    try:
-        zern = optics.modes.zernike(model, 3)
-        write_channel(conf, 2, modal_surface(zern, {2: 0.2}, first_index=2))
-        ctrl.set("loop", False)
-        ctrl.set("zero", True)
-        wait_for(lambda: model.phase_rms(dm.read().data) > 0.19, 30, "the injection to reach the DM")
-        before = model.phase_rms(dm.read().data)
-        ctrl.set("loop", True)
-        wait_for(lambda: model.phase_rms(dm.read().data) < 0.15 * before, 30, "the loop to converge")
-        resid = np.mean([model.phase_rms(f) for f in next_frames(dm, 50)])
-        ctrl.set("loop", False)
-        write_channel(conf, 2, np.zeros(model.dm_shape, np.float32))
-    finally:
-        dm.close()
-        ctrl.close()
-    return resid / before
 
 
 def test_the_model_s_spots_are_found_and_the_loop_closes_on_the_measured_masks(tmp_path, capsys):
@@ -64,7 +42,12 @@ def test_the_model_s_spots_are_found_and_the_loop_closes_on_the_measured_masks(t
         wait_for(lambda: "took" in (p := (Path(conf.loop.run_dir) / "logs" / "wfsproc.out")).read_text()
                  and "ports" in p.read_text(), 10, "wfsproc to take the measured masks")
         model = optics.load_model(conf)
-        frac = _closed_fraction(conf, model)
+        dm, ctrl = streams.open(dm_output(conf)), ParamBlock.open(conf.loop.name, "ctrl")
+        try:
+            frac = residual_fraction(conf, model, dm, ctrl)
+        finally:
+            dm.close()
+            ctrl.close()
         expected = (1 - conf.control.leak) / (1 - conf.control.leak + conf.control.gain)
         print(f"closed on the measured masks: residual fraction {frac:.4f}, the integrator's {expected:.4f}")
         assert frac == pytest.approx(expected, abs=0.02)

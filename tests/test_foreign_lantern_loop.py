@@ -17,6 +17,7 @@ import pytest
 from foreign import ForeignOptics
 from isio_tools import milk  # noqa: F401 - fixture
 from looptools import json_event, make_conf, running_loop, wait_for
+from test_isio_loop import mean_isio_map
 
 from rtc import cli, config
 from rtc.calib.portmap import read_ports
@@ -72,19 +73,6 @@ def _hw_conf(tmp: Path, geometry: dict):
         "calibration.average_frames": 10, "calibration.settle_frames": 5, "camera.stream": "fcam"})
 
 
-def _mean_map(name: str, frames: int, timeout: float) -> np.ndarray:
-    with isio.open(name) as s, s.reader() as rd:
-        buf, acc, n = np.empty(s.shape, np.float64), np.zeros(s.shape, np.float64), 0
-        deadline = time.monotonic() + timeout
-        while n < frames:
-            assert time.monotonic() < deadline, f"{n} of {frames} frames of {name} in {timeout} s"
-            if rd.wait(1.0) is isio.OK:
-                s.read_into(buf)
-                acc += buf
-                n += 1
-    return acc / n
-
-
 def _refused(conf, capsys, what: str) -> str:
     assert cli.main(["calib", "ports", "--conf", str(conf.path), "--quiet"]) == 1
     err = capsys.readouterr().err
@@ -121,11 +109,11 @@ def test_cacao_hw_calibrates_and_closes_on_a_foreign_lantern(milk, isio_wrap, tm
         try:
             with isio.open(dm_channel(conf, 2)) as ch2:
                 ch2.write(ab)  # a CACAO tool's static offset, on an ImageStreamIO channel
-            wait_for(lambda: truth.phase_rms(_mean_map(dm_output(conf), 5, 10)) > 0.14, 30, "the aberration on the DM")
+            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 5, 10)) > 0.14, 30, "the aberration on the DM")
             ctrl.set("zero", True)
             ctrl.set("loop", True)
-            wait_for(lambda: truth.phase_rms(_mean_map(dm_output(conf), 20, 10)) < 0.2 * 0.15, 60, "the loop to converge")
-            resid = truth.phase_rms(_mean_map(dm_output(conf), 300, 60))
+            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 20, 10)) < 0.2 * 0.15, 60, "the loop to converge")
+            resid = truth.phase_rms(mean_isio_map(dm_output(conf), 300, 60))
             ctrl.set("loop", False)
         finally:
             ctrl.close()

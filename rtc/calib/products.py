@@ -244,7 +244,7 @@ def write_products(conf: Section, cal: Calibration, folder: str | Path | None = 
     files = {}
     for key, fname in FILES.items():
         arr = getattr(cal, key)
-        if arr is None or key == "ports":  # ports.fits has extensions: rtc.calib.ports writes it
+        if arr is None or FILES[key] in (extra or {}):  # the file given whole (ports.fits with its extensions)
             continue
         arr = np.ascontiguousarray(arr, np.float32)
         _check_array(key, arr, want, f"{out / fname}: {key}")
