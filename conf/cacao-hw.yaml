@@ -11,6 +11,8 @@
 # (dmcomb -> logger), dm00disp00..07 (ctrl 01, scans 02, disturb 03, probes 04). The optics section describes
 # the bench for the calibration's modal basis and the DM geometry; the detector's shape and dtype must be the
 # camera's.
+# Where the ports fall on the camera is measured, not assumed: rtc calib ports (docs/bench.md) finds them in
+# camera.roi (the whole frame by default) and loads their masks; rtc calib all runs it first on this conf.
 # conf/cacao.yaml otherwise: the same edges, with no camsim.
 # Every value carries its unit. Loading validates every key (rtc/config.py holds the schema):
 # a missing, unknown, mistyped or out-of-range value stops the load with one line naming it.
