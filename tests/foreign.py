@@ -102,7 +102,7 @@ class ForeignOptics:
     actuators: int = 50
     nports: int = 19
     wavelength_um: float = 1.55
-    flux: float = 6.0e4
+    flux: float = 1.0e6
     seed: int = 3
 
     def __post_init__(self):

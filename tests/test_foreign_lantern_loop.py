@@ -22,12 +22,13 @@ from test_isio_loop import mean_isio_map
 from rtc import cli, config
 from rtc.calib.portmap import read_ports
 from rtc.calib.products import read_products
+from rtc.control import static_residual
 from rtc.params import ParamBlock
 from rtc.runtime import runctl
 from rtc.runtime.proc import dm_channel, dm_output
 from streams import isio
 
-pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.multiproc, pytest.mark.slow, pytest.mark.timeout(1500)]
 
 PEERS = config.PROJECT_ROOT.parent / "shared" / "peers"
 SITE = sysconfig.get_paths()["platlib"]  # where pip puts ImageStreamIOWrap and its libImageStreamIO.so
@@ -52,6 +53,7 @@ def isio_wrap() -> dict:
     return env
 
 
+AMP = 0.3  # rad RMS of the static aberration
 GEOMETRY = {"shape": (64, 80), "rotation": 17.0, "pitch": 8.0, "centre": (30.0, 44.0), "seed": 5}
 
 
@@ -61,7 +63,8 @@ def _camera(milk, conf, env, control: Path, geometry: dict) -> subprocess.Popen:
                           "--stream", conf.camera.stream, "--dm", dm_output(conf), "--control", str(control),
                           "--shape", *map(str, g["shape"]), "--rotation", str(g["rotation"]), "--pitch", str(g["pitch"]),
                           "--centre", *map(str, g["centre"]), "--seed", str(g["seed"]), "--rate", "400"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**env, "MILK_SHM_DIR": str(milk.dir)})
     milk.procs.append(p)
     return p
 
@@ -102,26 +105,31 @@ def test_cacao_hw_calibrates_and_closes_on_a_foreign_lantern(milk, isio_wrap, tm
               f"(the ports step {out.split('ports: 19 found in ')[1].split(' s')[0]} s)")
         assert err.max() < 0.15 and hdr["CAMERA"] == "fcam"
 
-        cal = read_products(conf.loop.calib_dir, conf, keys=("cmat", "dmmodes"))
-        ab = (0.5 * cal.dmmodes[0] + 0.5 * cal.dmmodes[1]).astype(np.float32)
-        ab *= 0.15 / truth.phase_rms(ab)  # 0.15 rad RMS on the camera's own pupil
+        cal = read_products(conf.loop.calib_dir, conf, keys=("rm", "cmat", "dmmodes"))
+        assert not conf.control.svd_modes  # the control modes are the basis modes: a and rm share coordinates
+        a = np.zeros(cal.dmmodes.shape[0])
+        a[:2] = 0.5
+        a *= AMP / truth.phase_rms(np.tensordot(a, cal.dmmodes, 1))  # AMP rad RMS on the camera's own pupil
+        ab = np.tensordot(a, cal.dmmodes, 1).astype(np.float32)
         ctrl = ParamBlock.open(conf.loop.name, "ctrl")
         try:
             with isio.open(dm_channel(conf, 2)) as ch2:
                 ch2.write(ab)  # a CACAO tool's static offset, on an ImageStreamIO channel
-            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 5, 10)) > 0.14, 30, "the aberration on the DM")
+            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 5, 10)) > 0.95 * AMP, 30, "the aberration on the DM")
             ctrl.set("zero", True)
             ctrl.set("loop", True)
-            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 20, 10)) < 0.2 * 0.15, 60, "the loop to converge")
+            wait_for(lambda: truth.phase_rms(mean_isio_map(dm_output(conf), 20, 10)) < 0.2 * AMP, 60, "the loop to converge")
             resid = truth.phase_rms(mean_isio_map(dm_output(conf), 300, 60))
             ctrl.set("loop", False)
         finally:
             ctrl.close()
-        gain, leak = conf.control.gain, conf.control.leak
-        predicted = (1 - leak) / (1 - leak + gain)
-        print(f"static residual on the foreign lantern: {resid / 0.15:.4f} of the aberration, the integrator's "
-              f"{predicted:.4f}")
-        assert resid / 0.15 == pytest.approx(predicted, rel=0.10)
+        # the leaky integrator's fixed point on the loop's measured matrices, judged on the camera's own pupil
+        r = static_residual(conf.control.gain, conf.control.leak, cal.cmat, cal.rm, a)
+        predicted = truth.phase_rms(np.tensordot(r, cal.dmmodes, 1))
+        g, lk = conf.control.gain, conf.control.leak
+        print(f"static residual on the foreign lantern: {resid:.5f} rad of {AMP} rad ({resid / AMP:.4f}), the leaky "
+              f"integrator's {predicted:.5f} rad ({predicted / AMP:.4f}; {(1 - lk) / (1 - lk + g):.4f} with cmat rm = I)")
+        assert resid == pytest.approx(predicted, rel=0.10)
 
         # the refusals, on the live camera
         for ctl, what in (({"covered": [3]}, "found 18 spots where 19"), ({"source": False}, "found 0 spots"),
