@@ -38,6 +38,11 @@ def _view(img) -> np.ndarray:
     return v
 
 
+def _view_any(img) -> np.ndarray:
+    """A view (rows, cols) of an image another process made (C order or not: read, never written)."""
+    return np.array(img, copy=False).T
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--stream", required=True)
@@ -63,7 +68,7 @@ def main(argv=None) -> int:
     buf = _view(cam)
     print(json.dumps({"event": "created", "positions": lantern.positions.tolist(), "perm": lantern.perm.tolist()}),
           flush=True)
-    dm = ISIO.Image()
+    dm, dm_map = ISIO.Image(), None
     flat = np.zeros((optics.actuators,) * 2)
     ctl, ctl_mtime, frames = {}, None, 0
     period = 1.0 / a.rate
@@ -77,10 +82,11 @@ def main(argv=None) -> int:
                     print(json.dumps({"event": "control", "control": ctl, "frame": frames + 1}), flush=True)
             except (FileNotFoundError, json.JSONDecodeError):
                 pass
-        if not dm.used and frames % 50 == 0 and (Path(os.environ.get("MILK_SHM_DIR", "/milk/shm")) /
-                                                 f"{a.dm}.im.shm").exists():
-            dm.open(a.dm)  # the DM's stream, once its writer made it
-        surface = _view(dm).astype(np.float64) if dm.used else flat
+        if dm_map is None and frames % 50 == 0 and (Path(os.environ.get("MILK_SHM_DIR", "/milk/shm")) /
+                                                    f"{a.dm}.im.shm").exists():
+            if dm.open(a.dm) == 0:  # the DM's stream, once its writer made it (Image.used stays 0 on an open)
+                dm_map = _view_any(dm)
+        surface = dm_map.astype(np.float64) if dm_map is not None else flat
         powers = optics.powers(surface) * float(ctl.get("flux_scale", 1.0))
         frame = lantern.render(powers, a.dtype, covered=ctl.get("covered", ()), source=ctl.get("source", True))
         buf[:] = frame

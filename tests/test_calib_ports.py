@@ -146,7 +146,8 @@ def test_a_saturated_port_is_refused_naming_its_peak_and_the_limit():
     p = _powers(lantern)
     p[lantern.perm[3]] = 3e5
     st = P.FrameStats.of((lantern.render(p, dtype) for _ in range(20)), dtype)
-    with pytest.raises(CalibrationError, match=r"is saturated: its peak 32767 ADU reaches the int16 camera's limit 32767"):
+    with pytest.raises(CalibrationError, match=r"the camera is saturated: \d+ pixels about \(.*\) reach the int16 "
+                                               r"camera's limit 32767 ADU \(peak 32767\)"):
         P.find_ports(st, lantern.nports)
 
 

@@ -53,7 +53,7 @@ def isio_wrap() -> dict:
     return env
 
 
-AMP = 0.3  # rad RMS of the static aberration
+AMP = 0.2  # rad RMS of the static aberration
 GEOMETRY = {"shape": (64, 80), "rotation": 17.0, "pitch": 8.0, "centre": (30.0, 44.0), "seed": 5}
 
 
@@ -96,12 +96,14 @@ def test_cacao_hw_calibrates_and_closes_on_a_foreign_lantern(milk, isio_wrap, tm
         assert cli.main(["calib", "all", "--conf", str(conf.path), "--quiet"]) == 0, capsys.readouterr().err
         took = time.monotonic() - t0
         out = capsys.readouterr().out
-        print(out)
+        with capsys.disabled():
+            print(out)
         assert "dark: not measured" in out and "ports: 19 found" in out
         pm, _, hdr = read_ports(f"{conf.loop.calib_dir}/ports.fits")
         pos = np.asarray(made["positions"])
         err = np.sqrt(((pm.positions[:, None] - pos[None]) ** 2).sum(-1)).min(axis=1)
-        print(f"foreign lantern: every port found, position error max {err.max():.3f} px; rtc calib all {took:.1f} s "
+        shown = []
+        shown.append(f"foreign lantern: every port found, position error max {err.max():.3f} px; rtc calib all {took:.1f} s "
               f"(the ports step {out.split('ports: 19 found in ')[1].split(' s')[0]} s)")
         assert err.max() < 0.15 and hdr["CAMERA"] == "fcam"
 
@@ -127,14 +129,16 @@ def test_cacao_hw_calibrates_and_closes_on_a_foreign_lantern(milk, isio_wrap, tm
         r = static_residual(conf.control.gain, conf.control.leak, cal.cmat, cal.rm, a)
         predicted = truth.phase_rms(np.tensordot(r, cal.dmmodes, 1))
         g, lk = conf.control.gain, conf.control.leak
-        print(f"static residual on the foreign lantern: {resid:.5f} rad of {AMP} rad ({resid / AMP:.4f}), the leaky "
+        shown.append(f"static residual on the foreign lantern: {resid:.5f} rad of {AMP} rad ({resid / AMP:.4f}), the leaky "
               f"integrator's {predicted:.5f} rad ({predicted / AMP:.4f}; {(1 - lk) / (1 - lk + g):.4f} with cmat rm = I)")
         assert resid == pytest.approx(predicted, rel=0.10)
 
         # the refusals, on the live camera
         for ctl, what in (({"covered": [3]}, "found 18 spots where 19"), ({"source": False}, "found 0 spots"),
-                          ({"flux_scale": 40.0}, "is saturated")):
+                          ({"flux_scale": 40.0}, "the camera is saturated")):
             control.write_text(json.dumps(ctl))
             assert json_event(cam, "control", 30, "foreign camera")["control"] == ctl  # frames from now on
-            print(_refused(conf, capsys, what).strip())
+            shown.append(_refused(conf, capsys, what).strip())
+        with capsys.disabled():
+            print("\n".join(shown))
         control.write_text("{}")

@@ -188,8 +188,11 @@ def _detect(img: np.ndarray, bad: np.ndarray, noise: float) -> np.ndarray:
     smooth = ndimage.gaussian_filter(filled, 1.0, mode="constant")
     level = max(DETECT_SIGMAS * noise, FLOOR * float(smooth.max(initial=0.0)), 1e-12)
     peaks = (smooth == ndimage.maximum_filter(smooth, size=3, mode="constant", cval=-np.inf)) & (smooth > level)
-    rc = np.argwhere(peaks)
-    return rc[np.argsort(-smooth[peaks], kind="stable")]
+    lab, n = ndimage.label(peaks, structure=np.ones((3, 3)))  # a flat top (equal neighbours) is one peak
+    if n == 0:
+        return np.zeros((0, 2), np.int64)
+    rc = np.array([np.argwhere(lab == k + 1)[0] for k in range(n)])
+    return rc[np.argsort(-smooth[rc[:, 0], rc[:, 1]], kind="stable")]
 
 
 def _gauss(p, rr, cc):
@@ -365,6 +368,7 @@ def find_ports(stats: FrameStats, nports: int, *, dark: np.ndarray | None = None
     sub, wbad = img[win], bad[win]
     bkg = _background(sub, wbad)
     sub = sub - bkg
+    _check_saturation(stats, win, wbad, (r0, c0))
     sem = stats.std[win] / math.sqrt(stats.nframes)  # ADU: the averaged frame's noise per pixel
     noise = float(np.median(sem[~wbad])) if (~wbad).any() else 0.0
     for _ in range(3):  # a hot pixel in a spot is found by the fit's residual: marked, then found and fitted again
@@ -388,6 +392,21 @@ def find_ports(stats: FrameStats, nports: int, *, dark: np.ndarray | None = None
     pm = _masks(stats, sub, wbad, pos, sig, (r0, c0, nr, nc), bad, bkg, noise, min_snr)
     pm.layout_residual_px = resid
     return pm
+
+
+def _check_saturation(stats: FrameStats, win, wbad: np.ndarray, origin) -> None:
+    """Refuse a window in which the camera reached its dtype's limit (before the spots are counted: a clipped
+    spot's flat top is no spot to fit)."""
+    limit = saturation_level(stats.dtype)
+    if limit is None:
+        return
+    hit = (stats.peak[win] >= limit) & ~(wbad & (stats.std[win] == 0) & (stats.mean[win] < limit))
+    if hit.any():
+        rc = np.argwhere(hit) + np.asarray(origin)
+        r, c = rc.mean(axis=0)
+        raise CalibrationError(f"ports: the camera is saturated: {len(rc)} pixels about ({r:.1f}, {c:.1f}) reach "
+                               f"the {stats.dtype} camera's limit {limit:.0f} ADU (peak {stats.peak[win].max():.0f}); "
+                               "lower the exposure, gain or source; nothing was written or loaded")
 
 
 def _check_overlap(pos: np.ndarray, sig: np.ndarray) -> None:
