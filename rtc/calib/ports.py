@@ -19,8 +19,8 @@ the source on and the DM flat, `find_ports`:
 5. orders the ports (`order_ports`): by ring about the pattern's centroid, then by angle
    counter-clockwise from +x (columns); or, with ``optics.lantern.port_layout``, by the Hungarian
    assignment (`scipy.optimize.linear_sum_assignment`) to the nominal layout after a similarity fit;
-6. refuses, naming what it saw: the wrong number of spots, two footprints that overlap, a saturated
-   port, a port too faint to trust;
+6. refuses, naming what it saw: a saturated camera (before the spots are counted), the wrong number
+   of spots, two footprints that overlap, a saturated port, a port too faint to trust;
 7. builds each port's mask: matched-filter weights ``w = p / sum(p^2)`` of its measured,
    background-subtracted profile ``p`` (normalised to sum 1) on the good pixels within
    `FOOTPRINT_SIGMAS` fitted sigma of its centroid, so ``sum(w * frame)`` is the port's flux in ADU.
