@@ -10,6 +10,7 @@ import pytest
 from looptools import make_conf, wait_for
 
 import streams
+from rtc import replay
 from rtc.errors import ConfigError, RTCError
 from rtc.flight import reader
 from rtc.flight.keep import Keeper
@@ -143,6 +144,11 @@ def test_the_recorder_keeps_every_frame_of_every_stream_and_reads_back_like_a_re
     np.testing.assert_array_equal(part.cnt, r.cnt[100:200])
     with pytest.raises(RTCError, match="stream 'nope' is not recorded"):
         reader.load(root, names=["nope"])
+    # the camera replay plays a flight folder like any recording: the writer's payloads and counters
+    cube = replay.load_cube(root, stream=a.name)
+    assert len(cube) == n and cube.shape == a.shape
+    np.testing.assert_array_equal(cube.frames[:, 0, 0], np.arange(n))
+    assert [cube.counter(i) for i in (0, n - 1)] == [10_000, 10_000 + n - 1]
 
 
 def test_a_mark_keeps_the_frames_around_it_as_an_ordinary_recording(two_streams, tmp_path):
