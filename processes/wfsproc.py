@@ -24,7 +24,6 @@ from rtc.fast.driver import Runner
 from rtc.frame.wfs import Photometry, Spots, extract
 from rtc.params import Param
 from rtc.runtime.proc import RTProcess, run_main, stream_name
-from streams.isio_keywords import camera_rate_hz, read_keywords
 
 PARAMS = (
     Param("use_dark", True, doc="subtract the dark frame"),
@@ -117,11 +116,10 @@ def main(argv=None) -> int:
     spare = {"dark": np.zeros(shape, np.float32), "ref": np.zeros(m, np.float32)}
     run.watch(cal.calgen)
     if cam is not None:
-        rate, key = camera_rate_hz(read_keywords(wfsim))
-        if rate is not None:  # a camera driver's FRATE / EXPTIME keyword
+        rate, src = edges.loop_rate(conf, wfsim, (None, None))
+        if rate is not None:  # a camera driver's FRATE / EXPTIME keyword: the loop's rate in the models
             rt.status.set_extra("camera_rate_hz", rate)
-            rt.log.info("camera %s publishes its rate: %.6g Hz (keyword %s; conf loop.rate_hz %g)", cam, rate, key,
-                        conf.loop.rate_hz)
+            rt.log.info("loop rate %.6g Hz from %s (conf loop.rate_hz %g)", rate, src, conf.loop.rate_hz)
 
         def untimed():  # the latency of such frames starts at wfsproc's take, not at the camera's write
             run.drv.ex[X.untimed_frames] = wfsim.untimed_reads

@@ -23,9 +23,9 @@ import numpy as np
 
 from rtc.errors import RTCError
 from streams import isio
-from streams.errors import StreamExistsError, StreamFormatError, StreamNotFoundError
+from streams.errors import StreamError, StreamExistsError, StreamFormatError, StreamNotFoundError
 
-__all__ = ["camera_isio", "dm_isio", "runs_camsim", "open_isio_input", "create_isio", "open_or_create_isio",
+__all__ = ["camera_isio", "dm_isio", "runs_camsim", "loop_rate", "open_isio_input", "create_isio", "open_or_create_isio",
            "remove_created", "CREATED_FILE"]
 
 CREATED_FILE = "isio-created"
@@ -43,6 +43,34 @@ def dm_isio(conf) -> bool:
 def runs_camsim(conf) -> bool:
     """Does the loop run camsim? Not with a camera driver (isio, simulate false) nor a replay."""
     return conf.camera.source == "camsim" or (conf.camera.source == "isio" and conf.camera.simulate)
+
+
+def loop_rate(conf, camera: isio.IsioStream | None = None, fallback: tuple[float, str] | None = None
+              ) -> tuple[float, str]:
+    """The loop's frame rate, Hz, and where it came from, for its latency and rejection models.
+
+    The rate an ImageStreamIO camera publishes in its keywords (a rate such as ``FRATE``, else
+    1 / an exposure such as ``EXPTIME``: `streams.isio_keywords.camera_rate_hz`) comes first: that of
+    ``camera`` (the open stream), else of conf ``camera.stream`` if it exists. Else ``fallback``
+    ((rate, source), e.g. camsim's ``rate_hz`` parameter on a running loop), else conf ``loop.rate_hz``.
+    """
+    from streams.isio_keywords import camera_rate_hz, read_keywords
+
+    name = camera_isio(conf)
+    if name is not None:
+        try:
+            s = camera if camera is not None else isio.open(name)
+        except StreamError:
+            s = None  # no camera stream (yet): the other sources
+        if s is not None:
+            try:
+                rate, key = camera_rate_hz(read_keywords(s))
+            finally:
+                if camera is None:
+                    s.close()
+            if rate is not None:
+                return rate, f"ImageStreamIO camera {name}, keyword {key}"
+    return fallback if fallback is not None else (float(conf.loop.rate_hz), "conf loop.rate_hz")
 
 
 def _note(conf, s: isio.IsioStream) -> None:

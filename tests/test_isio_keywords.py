@@ -10,7 +10,9 @@ import sys
 import numpy as np
 import pytest
 from isio_tools import isio_python, milk  # noqa: F401 - fixtures
+from test_isio_loop import isio_conf
 
+from rtc import edges
 from streams import isio
 from streams.isio_keywords import camera_rate_hz, read_keywords, write_keywords
 
@@ -69,3 +71,26 @@ def test_the_loops_keywords_are_read_by_the_library(isio_python, milk):
     finally:
         s.close()
         isio.remove("kdm")
+
+
+def test_the_loops_rate_is_the_one_the_camera_publishes(isio_python, milk, tmp_path):
+    _run(isio_python, "for name, kws in (('rcam', {'fps': W.Image_kw('fps', 1200, 'frame rate, Hz')}),\n"
+                      "                  ('ecam', {'tint': W.Image_kw('tint', 0.004, 'exposure, s')}),\n"
+                      "                  ('ncam', {'MODE': W.Image_kw('MODE', 'CDS', 'readout mode')})):\n"
+                      "    img = W.Image()\n"
+                      "    img.create(name, np.zeros((8, 6), np.float32, order='F'), -1, 1, 10, 8, 2, 0)\n"
+                      "    img.set_kws(kws)\n")
+
+    def conf(stream, source="isio"):
+        return isio_conf(tmp_path / stream, {"source": source, "simulate": False, "stream": stream})
+
+    assert edges.loop_rate(conf("rcam")) == (1200.0, "ImageStreamIO camera rcam, keyword fps")
+    assert edges.loop_rate(conf("ecam")) == (250.0, "ImageStreamIO camera ecam, keyword tint")
+    with isio.open("ecam") as cam:  # the open stream a process holds
+        assert edges.loop_rate(conf("ecam"), cam, (1.0, "x")) == (250.0, "ImageStreamIO camera ecam, keyword tint")
+    c = conf("ncam")  # no rate keyword: camsim's parameter if given, else the conf's
+    assert edges.loop_rate(c, fallback=(800.0, "camsim parameter rate_hz")) == (800.0, "camsim parameter rate_hz")
+    assert edges.loop_rate(c) == (c.loop.rate_hz, "conf loop.rate_hz")
+    assert edges.loop_rate(conf("nothere")) == (c.loop.rate_hz, "conf loop.rate_hz")  # no camera stream yet
+    assert edges.loop_rate(conf("rcam", "camsim")) == (c.loop.rate_hz, "conf loop.rate_hz")  # not the camera
+

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import streams
+from rtc import edges
 from rtc.config import Section
 from rtc.errors import RTCError
 from rtc.params import ParamBlock, StatusBlock
@@ -219,7 +220,9 @@ class Loop:
                                   f"start it with scripts/start.sh {getattr(conf, 'path', 'CONF')}") from None
         self.loop_ch = streams.open(dm_channel(conf, 1))
         self.dm = streams.open(dm_output(conf))
-        self.rate_hz = float(self.cam.get("rate_hz"))
+        # the loop's rate, and where from: an ImageStreamIO camera's keywords, else camsim's parameter
+        self.rate_hz, self.rate_from = edges.loop_rate(conf, fallback=(float(self.cam.get("rate_hz")),
+                                                                       "camsim parameter rate_hz"))
 
     def frames(self, n: float) -> None:
         """Sleep for ``n`` frames of the camera (wall-clock time at the camera's rate)."""

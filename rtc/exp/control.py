@@ -223,7 +223,7 @@ def run_loop(conf: Section, seconds: float = 30.0, gains=GAINS, fit_seconds: flo
     return {"mode": "loop", "how": how, "disturbance": dist, "disturbance_kind": disturbance, "ar_order": ar_order,
             "calibration": cal.meta.get("source"),
             "filled_frames": filled,
-            "rate_hz": rate, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
+            "rate_hz": rate, "rate_from": loop.rate_from, "delay_frames": D, "delay_from": d_from, "leak": leak, "gains": list(gains),
             "seconds": seconds, "fit_seconds": fit_seconds, "order": res_order(conf), "series": series,
             "_cache": cache}
 
@@ -383,7 +383,8 @@ def plot(res: dict, path) -> None:
 def summary(res: dict) -> str:
     an = res["analysis"]
     noise = float(np.sqrt(np.sum(an["model"]["r"])))
-    lines = [f"control ({res['mode']}): D = {res['delay_frames']} frames ({res['delay_from']}); "
+    lines = [f"control ({res['mode']}): rate {res['rate_hz']:g} Hz ({res.get('rate_from', 'conf loop.rate_hz')}); "
+             f"D = {res['delay_frames']} frames ({res['delay_from']}); "
              f"min-variance bound {an['bound_total_rad']:.5f} rad (all modes, modeval), "
              f"{float(np.sqrt(np.sum(an['bound_residual_rms_rad'] ** 2))):.5f} rad without the "
              f"measurement noise ({noise:.5f} rad identified)"]

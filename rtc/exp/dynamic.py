@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rtc import edges
 from rtc.config import Section
 from rtc.control.psd import psd
 from rtc.control.tf import rejection, zero_db_frequency
@@ -52,8 +53,9 @@ TC_FRAMES = 1000.0
 AMPLITUDE_RAD = 0.05
 
 
-def loop_latency(conf: Section) -> tuple[float, str]:
-    """The loop latency tau, s, and where it came from (the latency experiment, or the conf).
+def loop_latency(conf: Section, rate: tuple[float, str] | None = None) -> tuple[float, str]:
+    """The loop latency tau, s, and where it came from (the latency experiment, or the conf at ``rate``:
+    (Hz, source), by default `rtc.edges.loop_rate`).
 
     On a camera that samples one instant, the latency experiment's ``model_tau_ms`` (the loop's whole
     frames of delay as appendix B's tau) comes first; on one that integrates its exposure, the measured
@@ -65,8 +67,9 @@ def loop_latency(conf: Section) -> tuple[float, str]:
         for key in keys:
             if isinstance(data.get(key), (int, float)):
                 return float(data[key]) * 1e-3, f"{path} ({key})"
-    tau = (conf.loop.readout_latency_frames + 0.5) / conf.loop.rate_hz
-    return tau, "conf: (loop.readout_latency_frames + 0.5) / rate_hz (no latency.json)"
+    hz, src = rate if rate is not None else edges.loop_rate(conf)
+    tau = (conf.loop.readout_latency_frames + 0.5) / hz
+    return tau, f"conf: (loop.readout_latency_frames + 0.5) / {hz:g} Hz ({src}; no latency.json)"
 
 
 def log_bins(f: np.ndarray, p: np.ndarray, nbins: int = 40) -> tuple[np.ndarray, np.ndarray]:
@@ -166,8 +169,8 @@ def run_dynamic(conf: Section, gains=GAINS, seconds: float = 60.0, nperseg: int 
         loop.ctrl.set("gain", conf.control.gain)
         loop.open_loop(zero=True)
         loop.close()
-    tau, tau_from = loop_latency(conf)
-    res = {"rate_hz": rate, "Te_s": 1.0 / rate, "tau_s": tau, "tau_from": tau_from, "leak": leak,
+    tau, tau_from = loop_latency(conf, (rate, loop.rate_from))
+    res = {"rate_hz": rate, "rate_from": loop.rate_from, "Te_s": 1.0 / rate, "tau_s": tau, "tau_from": tau_from, "leak": leak,
            "camera": conf.optics.camera, "exposure_samples": exposure_samples(conf),
            "gains": list(gains), "seconds": seconds, "nperseg": nperseg, "disturbance": how,
            **calibration_fields(cal), "nmodes": int(series["open"].shape[1]),
@@ -260,7 +263,8 @@ def plot(res: dict, path) -> None:
 
 
 def summary(res: dict) -> str:
-    lines = [f"dynamic: tau {1e3 * res['tau_s']:.2f} ms ({res['tau_from']}), disturbance by {res['disturbance']}"]
+    lines = [f"dynamic: rate {res['rate_hz']:g} Hz ({res.get('rate_from', 'not recorded')}), "
+             f"tau {1e3 * res['tau_s']:.2f} ms ({res['tau_from']}), disturbance by {res['disturbance']}"]
     for g in res["gains"]:
         pg = res["per_gain"][str(g)]
         lines.append(f"  gain {g}: 0 dB {pg['zero_db_hz']:.1f} Hz (model {pg['zero_db_hz_model']:.1f}, "
@@ -284,7 +288,7 @@ def main(argv=None) -> int:
     conf = config.load(args.conf)
     if args.reanalyse:
         res = json.loads((out_dir(conf, "dynamic") / "result.json").read_text())
-        res["tau_s"], res["tau_from"] = loop_latency(conf)
+        res["tau_s"], res["tau_from"] = loop_latency(conf, (res["rate_hz"], res.get("rate_from", "result.json")))
         res.update(analyse(res))
     elif args.quick:
         res = run_dynamic(conf, gains=(0.2,), seconds=20.0, nperseg=2048, calib=args.calib)

@@ -183,19 +183,22 @@ class _Recording:
         return self.box["recs"]
 
 
-def _camera(conf) -> tuple[float, float, float]:
-    """(rate Hz, readout latency frames, camera -> DM processing s) of the running loop."""
+def _camera(conf) -> tuple[float, str, float, float]:
+    """(rate Hz, where the rate came from (`rtc.edges.loop_rate`), readout latency frames,
+    camera -> DM processing s) of the running loop."""
+    from rtc.edges import loop_rate
     from rtc.params import ParamBlock, StatusBlock
 
     with ParamBlock.open(conf.loop.name, "camsim") as cam:
-        rate, lat = float(cam.get("rate_hz")), float(cam.get("latency_frames"))
+        (rate, src), lat = loop_rate(conf, fallback=(float(cam.get("rate_hz")), "camsim parameter rate_hz")), \
+            float(cam.get("latency_frames"))
     e2e = float("nan")
     try:
         with StatusBlock.open(conf.loop.name, "dmcomb") as st:
             e2e = float(st.snapshot()["extra"].get("latency_us_median", float("nan"))) * 1e-6
     except Exception:
         pass
-    return rate, lat, e2e
+    return rate, src, lat, e2e
 
 
 def measure(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None = None,
@@ -226,7 +229,7 @@ def measure(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None
     _require_running(conf, ("camsim", "wfsproc", "dmcomb"))
     rng = np.random.default_rng(conf.loop.seed if seed is None else seed)
     poke, mode = _poke_shape(conf, amplitude_rad, noll)
-    rate, L, e2e_s = _camera(conf)
+    rate, rate_from, L, e2e_s = _camera(conf)
     T = 1.0 / rate
     T_ns = int(round(1e9 * T))
     settle = int(np.ceil(L)) + 3                  # frames for a DM change to show in every later frame
@@ -274,8 +277,10 @@ def measure(conf, pokes: int = 100, amplitude_rad: float = 0.3, noll: int | None
         clock.close()
         cam.close()
     recs = rec.result()
-    return _analyse(conf, recs[stream_name(conf, "wfssig")], recs[dm_output(conf)], poke, writes,
-                    baseline_frames, settle, rate, L, e2e_s, mode, amplitude_rad)
+    res = _analyse(conf, recs[stream_name(conf, "wfssig")], recs[dm_output(conf)], poke, writes,
+                   baseline_frames, settle, rate, L, e2e_s, mode, amplitude_rad)
+    res["rate_from"] = rate_from
+    return res
 
 
 def _analyse(conf, sig, dm, poke, writes, nbase, settle, rate, L, e2e_s, mode, amp) -> dict:

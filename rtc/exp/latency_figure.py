@@ -50,7 +50,8 @@ def report(res: dict) -> str:
     d, f = res["delay_ms"], res["delay_frames"]
     m = res["model"]
     return "\n".join([
-        f"latency on loop {res['loop']} at {res['rate_hz']:.0f} Hz, camera readout latency L = "
+        f"latency on loop {res['loop']} at {res['rate_hz']:.0f} Hz ({res.get('rate_from', 'camsim parameter rate_hz')}), "
+        f"camera readout latency L = "
         f"{res['readout_latency_frames']:g} frames, {res.get('exposure_samples', 1)} DM sample(s) per exposure; "
         f"{res['valid']} of {res['pokes']} pokes valid "
         f"({res['skipped']} skipped, {res['no_response']} without response)",
