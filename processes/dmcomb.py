@@ -25,9 +25,10 @@ import numpy as np
 
 import streams
 from rtc import edges
+from rtc.calib.products import Follower
 from rtc.fast import core
 from rtc.fast.bind import IsioIn, IsioOut, fill_slots, slots, stand_in_drv, stand_in_in, stand_in_isio, stand_in_out
-from rtc.fast.core import C_MISSED, C_STAMP, C_STAMP_END, C_T0, C_USER, R_DRY, R_FRAME, R_PARAMS, R_TORN
+from rtc.fast.core import C_MISSED, C_STAMP, C_STAMP_END, C_T0, C_USER, R_CALIB, R_DRY, R_FRAME, R_PARAMS, R_TORN
 from rtc.fast.driver import Runner
 from rtc.fast.prims import FW, now_ns, read_frame
 from rtc.frame.dm import kind_of, sum_channels
@@ -191,17 +192,20 @@ def warm(conf) -> None:
                        (ins[0].hdr,), work(2 * nch, npix, 1.0)) == R_DRY
 
 
-def mark_dm(rt, iout) -> None:
-    """Say in the ImageStreamIO dm{NN}disp's keywords which loop writes it: the loop's name and its conf's
-    hash (`rtc.config.section_hash` of optics, dm and loop); a stream another tool made without free
-    keyword slots is left as it is, and said so."""
+def mark_dm(rt, iout, generation: int | None = None) -> None:
+    """Say in the ImageStreamIO dm{NN}disp's keywords which loop writes it: the loop's name, its conf's
+    hash (`rtc.config.section_hash` of optics, dm and loop) and, if given, the calibration generation in
+    force (`rtc.calib.products`; 0: none loaded); a stream another tool made without free keyword slots
+    is left as it is, and said so."""
     from rtc.config import section_hash
     from streams.isio_keywords import write_keywords
     conf = rt.conf
+    kws = {"LOOP": (conf.loop.name, "plwfs-rtc loop writing this DM map"),
+           "CONFHASH": (section_hash(conf, "optics", "dm", "loop")[:15], "hash of the loop's conf (optics, dm, loop)")}
+    if generation is not None:
+        kws["CALGEN"] = (int(generation), "the loop's calibration generation in force")
     try:
-        write_keywords(iout, {"LOOP": (conf.loop.name, "plwfs-rtc loop writing this DM map"),
-                              "CONFHASH": (section_hash(conf, "optics", "dm", "loop")[:15],
-                                           "hash of the loop's conf (optics, dm, loop)")})
+        write_keywords(iout, kws)
     except streams.StreamError as exc:
         rt.log.warning("%s: the loop's keywords not written", exc)
 
@@ -233,10 +237,12 @@ def main(argv=None) -> int:
     if isio_on:  # CACAO's side: channels any ImageStreamIO writer offsets the DM with, and the DM driver's map
         ich = [edges.open_or_create_isio(conf, dm_channel(conf, c), shape, np.float32) for c in range(nch)]
         iout = edges.open_or_create_isio(conf, dm_output(conf), shape, np.float32)
-        mark_dm(rt, iout)
     else:
         ich, iout = None, None
     run = Runner(rt, channels, [out], timeout=ISIO_SLICE_S if isio_on else 0.2)
+    cal = Follower(conf, ()) if isio_on else None  # no products: only the generation, for dm{NN}disp's keywords
+    if cal is not None:
+        run.watch(cal.calgen)
     ctl = run.ctl
     ctl[C_ISIO] = int(isio_on)
     w = work(2 * nch, npix, conf.optics.dm.stroke_um)
@@ -272,8 +278,15 @@ def main(argv=None) -> int:
                 w.have[c] = w.acc[c] = s.cnt
                 break
 
+    def load_calib():  # a new calibration generation (or the one in force at the start): say it on dm{NN}disp
+        g = run.take_generation(cal, {})
+        if g is not None:
+            mark_dm(rt, iout, g.gen)
+
     def idle():  # no project channel written within the slice: an ImageStreamIO channel may have been
         rt.status.heartbeat()
+        if cal is not None and cal.moved():  # the DM idle: the generation is still said at once
+            load_calib()
         if isio_on and any(s.cnt != w.have[nch + c] for c, s in enumerate(ich)):
             w.acc[0] = -1  # sum at once on re-entry
 
@@ -290,6 +303,8 @@ def main(argv=None) -> int:
         return run.drv, ch, run.outs, run.cals, w
 
     load_params()
+    if cal is not None:
+        load_calib()
     take_up(channels)
     run.compile(dmcomb_loop, args())
     take_up(channels)
@@ -300,10 +315,13 @@ def main(argv=None) -> int:
         core.R_RECREATED: recreated,
         R_TORN: torn,
         R_PARAMS: load_params,
+        **({R_CALIB: load_calib} if cal is not None else {}),
     })
     ch = None
     for s in (out, *channels, *(ich or ()), *((iout,) if iout else ())):
         s.close()
+    if cal is not None:
+        cal.close()
     rt.close()
     return 0
 

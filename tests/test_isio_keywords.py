@@ -10,9 +10,13 @@ import sys
 import numpy as np
 import pytest
 from isio_tools import isio_python, milk  # noqa: F401 - fixtures
+from looptools import running_loop, wait_for
 from test_isio_loop import isio_conf
 
-from rtc import edges
+from rtc import config, edges, optics
+from rtc.calib.products import load_into_loop
+from rtc.calib.synthetic import synthetic_calibration
+from rtc.runtime.proc import dm_output
 from streams import isio
 from streams.isio_keywords import camera_rate_hz, read_keywords, write_keywords
 
@@ -94,3 +98,37 @@ def test_the_loops_rate_is_the_one_the_camera_publishes(isio_python, milk, tmp_p
     assert edges.loop_rate(conf("nothere")) == (c.loop.rate_hz, "conf loop.rate_hz")  # no camera stream yet
     assert edges.loop_rate(conf("rcam", "camsim")) == (c.loop.rate_hz, "conf loop.rate_hz")  # not the camera
 
+
+def test_dmcomb_marks_the_dm_with_the_loop_and_the_generation_in_force(isio_python, milk, tmp_path):
+    conf = isio_conf(tmp_path, {"source": "isio", "simulate": False, "stream": "nocam"})
+    dm = dm_output(conf)
+    get = ("img = W.Image(); img.open(sys.argv[2])\n"
+           "print(json.dumps({k: [v.value, str(v)] for k, v in img.get_kws().items()}))\n")
+
+    def library_kws():
+        p = subprocess.run([sys.executable, "-c", _PRELUDE + get, str(isio_python), dm], capture_output=True,
+                           text=True, timeout=120)
+        assert p.returncode == 0, p.stderr
+        return json.loads(p.stdout)
+
+    def calgen():
+        with isio.open(dm) as s:
+            return {k.name: k.value for k in read_keywords(s)}.get("CALGEN")
+
+    with running_loop(tmp_path, procs=("dmcomb",), conf=conf):
+        wait_for(lambda: calgen() is not None, 30, "dmcomb's keywords on the ImageStreamIO DM")
+        got = library_kws()
+        assert got["LOOP"][0] == conf.loop.name
+        assert got["CONFHASH"][0] == config.section_hash(conf, "optics", "dm", "loop")[:15]
+        assert got["CALGEN"][0] == 0 and got["CALGEN"][1].endswith("calibration generation in force")
+        model = optics.load_model(conf)
+        cal = synthetic_calibration(conf, model)
+        gens = []
+        for _ in range(2):  # each new generation is said (the DM idle: no channel written meanwhile)
+            load_into_loop(conf, cal)
+            gens.append(cal.meta["generation"])
+            wait_for(lambda: calgen() == gens[-1], 30, f"CALGEN {gens[-1]} on the ImageStreamIO DM")
+        got = library_kws()
+        assert gens[1] == gens[0] + 1 and got["CALGEN"][0] == gens[1]
+        assert got["LOOP"][0] == conf.loop.name  # rewritten in their slots, nothing else added
+        assert len(got) == 3, got
