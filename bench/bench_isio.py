@@ -9,11 +9,13 @@ frames as readers would, so that every write posts all 10):
   lib-ctypes    the same from Python through ctypes
   native-py     streams.isio.IsioStream.write from Python
 Wait + read (a camera in C, bench/isio_peer.c on the real library, writes 40x40 uint16 at 1 kHz;
-latency = time after the untorn copy - the frame's writetime):
+latency = time after the untorn copy - the frame's writetime; a frame whose writetime is unknown, 0 or
+before the stream's creation, is timed from the reader's clock at the take, as wfsproc does, and counted
+in the column "untimed"):
   native-njit   isio_fast.wait_new + isio_fast.read in a compiled loop
   lib-njit      ImageStreamIO_semwait + cnt0/write-flag checked memcpy in a compiled loop
   lib-ctypes    ImageStreamIO_semtimedwait through ctypes + memmove, from Python
-Prints median, p99, max (us), frames missed, and each variant's ratio to native-njit. With
+Prints median, p99, max (us), frames missed, untimed frames, and each variant's ratio to native-njit. With
 ``--loop S``, the loop itself on native edges and on ImageStreamIO edges (conf/cacao.yaml), S s each.
 """
 
@@ -48,10 +50,11 @@ _memcpy = types.ExternalFunction("memcpy", types.intp(types.intp, types.intp, ty
 _sem_trywait = types.ExternalFunction("sem_trywait", types.int32(types.intp))
 
 
-def stats(lat_ns: np.ndarray, missed: int = 0) -> dict:
+def stats(lat_ns: np.ndarray, missed: int = 0, untimed: int = 0) -> dict:
+    """untimed: frames whose latency is from the reader's clock at the take (writetime unknown)."""
     us = np.asarray(lat_ns, np.float64) / 1e3
     return {"n": int(us.size), "median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-            "max_us": float(us.max()), "missed": int(missed)}
+            "max_us": float(us.max()), "missed": int(missed), "untimed": int(untimed)}
 
 
 @numba.njit(nogil=True, cache=True)
@@ -101,31 +104,37 @@ def _native_reads(v, semindex, last, total, dst, lat, ts):
 
 @numba.njit(nogil=True)
 def _lib_reads(image, semindex, last, total, w, md, raw, dst, nbytes, lat, ts):
-    missed = 0
+    missed = untimed = 0
+    created = w[F._W_CREATED] * 1_000_000_000 + w[F._W_CREATED + 1]
     dl = np.zeros(2, np.int64)
     for k in range(lat.shape[0]):
         while True:
             clock_gettime(0, dl.ctypes.data)  # CLOCK_REALTIME, sem_timedwait's clock
             dl[0] += 2
             if _semtimedwait(image, semindex, dl.ctypes.data) != 0:
-                return k, missed
+                return k, missed, untimed
             if w[IL.W_CNT0] > last:
                 break
+        take = F.now_tai(ts)
         while True:
             c = w[IL.W_CNT0]
             if md[IL.MD_WRITE] != 0:
                 continue
             fence()
             _memcpy(dst.ctypes.data, raw, nbytes)
+            wt = w[IL.W_WRITETIME] * 1_000_000_000 + w[IL.W_WRITETIME + 1]
             fence()
             if md[IL.MD_WRITE] == 0 and w[IL.W_CNT0] == c:
                 break
-        lat[k] = F.now_tai(ts) - (w[IL.W_WRITETIME] * 1_000_000_000 + w[IL.W_WRITETIME + 1])
+        if wt <= created:  # unknown: from the take
+            wt = take
+            untimed += 1
+        lat[k] = F.now_tai(ts) - wt
         missed += c - last - 1
         last = c
         if last >= total:
-            return k + 1, missed
-    return lat.shape[0], missed
+            return k + 1, missed, untimed
+    return lat.shape[0], missed, untimed
 
 
 class Lib:
@@ -203,6 +212,7 @@ def bench_reads(lib: Lib, peer: str, frames: int) -> dict:
                 _native_reads(s.view, 0, 0, frames, dst, lat[:0], ts)  # compiled before the camera starts
                 with s.reader() as rd:
                     k, missed = _native_reads(s.view, rd.semindex, rd.last, frames, dst, lat, ts)
+                untimed = s.untimed_reads  # isio_fast.read stamps those at the take
                 s.close()
             else:
                 buf, md, raw = lib.open(name)
@@ -214,11 +224,11 @@ def bench_reads(lib: Lib, peer: str, frames: int) -> dict:
                 last = int(w[IL.W_CNT0])
                 idx = lib.c.ImageStreamIO_getsemwaitindex(buf, 0)  # the camera starts now
                 if variant == "lib-njit":
-                    k, missed = _lib_reads(img, idx, last, frames, w, mdv, raw, dst, 3200, lat, ts)
+                    k, missed, untimed = _lib_reads(img, idx, last, frames, w, mdv, raw, dst, 3200, lat, ts)
                 else:
-                    k, missed = _ctypes_reads(lib, buf, idx, last, frames, w, mdv, raw, dst, lat)
+                    k, missed, untimed = _ctypes_reads(lib, buf, idx, last, frames, w, mdv, raw, dst, lat)
                 lib.c.ImageStreamIO_closeIm(buf)
-            res[variant] = stats(lat[:k], missed)
+            res[variant] = stats(lat[:k], missed, untimed)
         finally:
             cam.kill()
             cam.wait()
@@ -231,27 +241,32 @@ def _ctypes_reads(lib, buf, idx, last, total, w, mdv, raw, dst, lat):
         _fields_ = [("s", ctypes.c_int64), ("ns", ctypes.c_int64)]
     wait, mv = lib.c.ImageStreamIO_semtimedwait, ctypes.memmove
     dp = dst.ctypes.data
-    missed = 0
+    missed = untimed = 0
+    created = int(w[F._W_CREATED] * 10**9 + w[F._W_CREATED + 1])
     for k in range(lat.shape[0]):
         while True:
             dl = time.clock_gettime_ns(time.CLOCK_REALTIME) + 2_000_000_000
             if wait(buf, idx, ctypes.byref(Timespec(dl // 10**9, dl % 10**9))) != 0:
-                return k, missed
+                return k, missed, untimed
             if w[IL.W_CNT0] > last:
                 break
+        take = time.clock_gettime_ns(IL.CLOCK_TAI)
         while True:
             c = int(w[IL.W_CNT0])
             if mdv[IL.MD_WRITE]:
                 continue
             mv(dp, raw, 3200)
+            wt = int(w[IL.W_WRITETIME] * 10**9 + w[IL.W_WRITETIME + 1])
             if not mdv[IL.MD_WRITE] and w[IL.W_CNT0] == c:
                 break
-        lat[k] = time.clock_gettime_ns(IL.CLOCK_TAI) - int(w[IL.W_WRITETIME] * 10**9 + w[IL.W_WRITETIME + 1])
+        if wt <= created:  # unknown: from the take
+            wt, untimed = take, untimed + 1
+        lat[k] = time.clock_gettime_ns(IL.CLOCK_TAI) - wt
         missed += c - last - 1
         last = c
         if last >= total:
-            return k + 1, missed
-    return lat.shape[0], missed
+            return k + 1, missed, untimed
+    return lat.shape[0], missed, untimed
 
 
 def _private_conf(src: Path, tmp: Path, name: str, port: int):
@@ -299,13 +314,15 @@ def bench_loops(seconds: float) -> dict:
     return res
 
 
-def _table(title: str, res: dict) -> None:
+def _table(title: str, res: dict, untimed: bool = False) -> None:
+    """One line a variant; with ``untimed``, the frames timed from the reader's take (writetime unknown)."""
     base = res["native-njit"]["median_us"]
     print(f"\n{title}")
-    print(f"  {'variant':12s} {'n':>6s} {'median us':>10s} {'p99 us':>9s} {'max us':>9s} {'missed':>7s} {'x native':>9s}")
+    print(f"  {'variant':12s} {'n':>6s} {'median us':>10s} {'p99 us':>9s} {'max us':>9s} {'missed':>7s} "
+          + (f"{'untimed':>8s} " if untimed else "") + f"{'x native':>9s}")
     for k, r in res.items():
         print(f"  {k:12s} {r['n']:6d} {r['median_us']:10.2f} {r['p99_us']:9.2f} {r['max_us']:9.1f} "
-              f"{r['missed']:7d} {r['median_us'] / base:9.2f}")
+              f"{r['missed']:7d} " + (f"{r['untimed']:8d} " if untimed else "") + f"{r['median_us'] / base:9.2f}")
 
 
 def main(argv=None) -> int:
@@ -331,7 +348,8 @@ def main(argv=None) -> int:
     print(f"ImageStreamIO native vs libImageStreamIO, 40x40 uint16, {os.cpu_count()} cpus, load "
           f"{os.getloadavg()[0]:.2f}")
     _table("write + post 10 semaphores (in process)", res["writes"])
-    _table("wait + read, camera in C on libImageStreamIO at 1 kHz (latency from its writetime)", res["reads"])
+    _table("wait + read, camera in C on libImageStreamIO at 1 kHz (latency from its writetime; "
+           "untimed: from the reader's take)", res["reads"], untimed=True)
     if "loop" in res:
         nat = res["loop"]["native"]["e2e_median_us"]
         print(f"\nthe loop, {args.loop:.0f} s at 1 kHz each (camera frame -> DM write, dmcomb's last 1000 loop frames)")
