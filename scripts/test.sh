@@ -3,11 +3,15 @@
 # Extra arguments go to pytest, e.g. scripts/test.sh -k streams -x (add -n 0 to run in one process)
 set -euo pipefail
 source "$(dirname "$0")/_venv.sh"
-# The dashboard's browser tests drive Debian's chromium: as root, install it when missing
-# (otherwise, or if apt fails, those tests skip and say why).
-if [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; } >&2 \
-        || echo "test.sh: could not install chromium; the browser tests will skip" >&2
+# The dashboard's browser tests drive Debian's chromium, the telemetry database's tests a private
+# server of Debian's postgresql: as root, install what is missing (otherwise, or if apt fails,
+# those tests skip and say why).
+_missing=()
+[ -x /usr/bin/chromium ] || _missing+=(chromium)
+compgen -G "/usr/lib/postgresql/*/bin/initdb" >/dev/null || _missing+=(postgresql)
+if [ ${#_missing[@]} -gt 0 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${_missing[@]}"; } >&2 \
+        || echo "test.sh: could not install ${_missing[*]}; the tests that need them will skip" >&2
 fi
 # lint first (configured in pyproject.toml): a tree that does not pass ruff does not get tested
 ruff check --quiet . || { echo "test.sh: ruff found problems (above); fix them or run: ruff check --fix ." >&2; exit 1; }
