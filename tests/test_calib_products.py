@@ -188,7 +188,7 @@ def test_a_new_set_keeps_the_products_it_does_not_replace(tmp_path):
                                      meta={"kind": "measured"}), folder)
     cal = read_products(folder, conf)
     assert cal.dark.flat[0] == 2.0 and cal.cmat.flat[0] == 1.0
-    assert cal.meta["kinds"] == {"dark": "measured", "ref": "synthetic", "cmat": "synthetic", "dmmodes": "synthetic"}
+    assert cal.meta["kinds"] == {**{k: "synthetic" for k in products.expected_shapes(conf)}, "dark": "measured"}
     assert cal.meta["kind"] == "synthetic"  # the control matrix's
 
 

@@ -31,6 +31,7 @@ import pytest
 
 from rtc import config
 from rtc.cli import build_parser
+from rtc.telemetry import fields
 
 ROOT = config.PROJECT_ROOT
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -78,12 +79,13 @@ def basenames() -> set[str]:
 
 @cache
 def process_params(proc: str) -> set[str] | None:
-    """The parameter names of processes.PROC (None if there is no such process)."""
+    """The names a page may write as ``proc.NAME``: processes.PROC's parameters and the telemetry
+    fields it publishes (`rtc.telemetry.fields`, which alarm rules name); None if there is no such process."""
     if importlib.util.find_spec(f"processes.{proc}") is None:
         return None
     mod = importlib.import_module(f"processes.{proc}")
     params = mod.PARAMS if hasattr(mod, "PARAMS") else mod.make_params(config.load())
-    return {p.name for p in params}
+    return {p.name for p in params} | set(fields.fields_of(proc))
 
 
 def path_exists(text: str) -> bool:
@@ -232,7 +234,7 @@ def problem(text: str) -> str | None:
         return f"the conf schema has no key {name}"
     params = process_params(first)
     if params is not None and name.count(".") == 1:
-        return None if name.split(".")[1] in params else f"process {first} has no parameter {name.split('.')[1]}"
+        return None if name.split(".")[1] in params else f"process {first} has no parameter {name.split('.')[1]} (nor telemetry field)"
     return None
 
 
