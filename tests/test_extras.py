@@ -4,7 +4,8 @@ One real loop (module fixture) is driven through what each extra reports: a cali
 closed loop on a static aberration (residuals, latency, flux), a dark (wfsproc's dark frames), a
 parameter set (ctrl's param marks), a non-finite and
 an over-stroke DM channel (dmcomb), dmcomb stopped for a moment (ctrl holds), a watchdog threshold
-below the command (ctrl trips). An extra counts as set when it left the 0 a fresh block holds.
+below the command (ctrl trips), an interlock fraction below the command's peak (ctrl's interlock
+trips). An extra counts as set when it left the 0 a fresh block holds.
 """
 
 import os
@@ -75,6 +76,11 @@ def seen(tmp_path_factory):
         look(0.5)
         ctrl.set("divergence_rad", 0.01)
         look(1.0)
+        ctrl.set("divergence_rad", 100.0)  # the interlock: the loop channel's peak above a tiny fraction of the stroke
+        ctrl.set("interlock_frames", 5)
+        ctrl.set("interlock_frac", 1e-6)
+        ctrl.set("loop", True)
+        look(0.5, until=("ctrl", "interlock_trips"))
         ctrl.close()
         for b in blocks.values():
             b.close()
@@ -85,13 +91,17 @@ CASES = [(p, x) for p, xs in {
     "camsim": ("flux", "late_us"),
     "wfsproc": ("flux", "dark_frames"),
     "mvm": ("residual_rms",),
-    "ctrl": ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds"),
+    "ctrl": ("watchdog_trips", "param_version", "param_frame", "param_ns", "dm_holds", "dm_peak_frac",
+             "interlock_trips"),
     "dmcomb": ("latency_us", "latency_us_median", "latency_us_p99", "bad_channels", "clipped"),
 }.items() for x in xs]
+# set only on an ImageStreamIO camera, which this native loop has not: a frame with no writetime
+# (tests/test_isio_pywriter.py counts them), a rate keyword the camera driver publishes
+ISIO_CAMERA_ONLY = [("wfsproc", "untimed_frames"), ("wfsproc", "camera_rate_hz")]
 
 
 def test_the_cases_are_every_declared_extra(seen):
-    assert sorted((p, x) for p, xs in seen.items() for x in xs) == sorted(CASES)
+    assert sorted((p, x) for p, xs in seen.items() for x in xs) == sorted(CASES + ISIO_CAMERA_ONLY)
 
 
 @pytest.mark.parametrize("proc,extra", CASES)
