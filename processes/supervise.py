@@ -164,11 +164,11 @@ def main(argv=None) -> int:
     version = rt.params.version
     next_housekeep = 0.0
     while rt.alive:
-        if rt.params.version != version:
-            version = rt.params.version
-            p = rt.params.values()
         rt.status.heartbeat()
         time.sleep(p.period_ms / 1e3)
+        if rt.params.version != version:  # after the sleep: a look never acts on parameters older than it
+            version = rt.params.version
+            p = rt.params.values()
         if not p.on:
             continue
         sup.look(p)

@@ -65,6 +65,7 @@ def test_processes_found_dead_together_are_restarted_together(tmp_path):
     with running_loop(tmp_path, procs=(*RT_PROCS, "supervise"), overrides={"loop.supervise": True}) as conf:
         sup = ParamBlock.open(conf.loop.name, "supervise")
         sup.set("on", False)  # watch only, until all three are dead
+        wait_heard(conf, ("supervise",))  # a beat after the set: no look in flight still acts on "on"
         victims = ("wfsproc", "mvm", "ctrl")
         old = {p: _snap(conf, p)["pid"] for p in victims}
         for pid in old.values():
@@ -75,8 +76,10 @@ def test_processes_found_dead_together_are_restarted_together(tmp_path):
             wait_for(lambda p=p: _replaced(conf, p, old[p]), 120, f"a new {p}")
         s = wait_for(lambda: (s := _snap(conf, "supervise")) and s["extra"]["restarts"] >= 3 and s, 10, "the count")
         assert s["extra"]["restarts"] == 3 and s["extra"]["failed_restarts"] == 0
-        log = (Path(conf.loop.run_dir) / "logs" / "supervise.log").read_text()
-        assert "restarting them together" in log
-        assert [ln for ln in log.splitlines() if "restarted" in ln and all(f"{p} (pid" in ln for p in victims)]
+        path = Path(conf.loop.run_dir) / "logs" / "supervise.log"
+        together = lambda: [ln for ln in path.read_text().splitlines()  # noqa: E731
+                            if "restarted" in ln and all(f"{p} (pid" in ln for p in victims)]
+        wait_for(together, 30, "one 'restarted' line naming all three in supervise.log")  # logged after the count
+        assert "restarting them together" in path.read_text()
         sup.close()
     assert not [e for e in os.listdir("/dev/shm") if any(e.startswith(f"sem.plwfs.r.{pid}.") for pid in old.values())]
