@@ -16,7 +16,7 @@ from test_isio_loop import isio_conf
 from rtc import config, edges, optics
 from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
-from rtc.runtime.proc import dm_output
+from rtc.runtime.proc import dm_channel, dm_output
 from streams import isio
 from streams.isio_keywords import camera_rate_hz, read_keywords, write_keywords
 
@@ -132,3 +132,29 @@ def test_dmcomb_marks_the_dm_with_the_loop_and_the_generation_in_force(isio_pyth
         assert gens[1] == gens[0] + 1 and got["CALGEN"][0] == gens[1]
         assert got["LOOP"][0] == conf.loop.name  # rewritten in their slots, nothing else added
         assert len(got) == 3, got
+
+
+def test_dmcomb_sums_every_offset_a_pymilk_writer_puts_on_an_imagestreamio_channel(isio_python, milk, tmp_path):
+    """ImageStreamIOWrap's Image.write (pyMilk's set_data) posts before it counts: each offset it
+    writes on dm{NN}disp05 still reaches the DM, whole (never a mix of two offsets)."""
+    conf = isio_conf(tmp_path, {"source": "isio", "simulate": False, "stream": "nocam"})
+    a = conf.optics.dm.actuators
+    code = ("img = W.Image(); img.open(sys.argv[2])\n"
+            "for line in sys.stdin:\n"
+            f"    img.write(np.asfortranarray(np.full(({a}, {a}), float(line), np.float32))); print('ok', flush=True)\n")
+    with running_loop(tmp_path, procs=("dmcomb",), conf=conf):
+        writer = subprocess.Popen([sys.executable, "-c", _PRELUDE + code, str(isio_python), dm_channel(conf, 5)],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            with isio.open(dm_output(conf)) as dm:
+                for k in range(1, 6):
+                    um = 0.01 * k
+                    writer.stdin.write(f"{um}\n")
+                    writer.stdin.flush()
+                    assert writer.stdout.readline().strip() == "ok", writer.stderr.read()
+                    (got,) = wait_for(lambda um=um: (d := dm.read()[0]).max() >= um - 1e-6 and (d,), 30,
+                                      f"offset {um} um of dm{conf.loop.dm_index:02d}disp05 on the DM")
+                    np.testing.assert_allclose(got, um, rtol=1e-6)  # the whole map, one offset
+        finally:
+            writer.kill()
+            writer.communicate(timeout=10)
