@@ -32,6 +32,8 @@ from rtc.calib.products import load_into_loop
 from rtc.calib.synthetic import synthetic_calibration
 from rtc.control.inject import modal_surface, write_channel
 from rtc.errors import RTCError
+from rtc.ops.smoke import save_figures
+from rtc.ops.soak import rss_kib
 from rtc.params import ParamBlock, StatusBlock
 from rtc.runtime import owner, runctl
 from rtc.runtime.proc import dm_output, stream_name
@@ -126,7 +128,6 @@ def standby_cost(conf, seconds: float = 5.0) -> dict:
     pids = {p.removesuffix(".standby"): pid for p, pid in runctl.loop_pids(conf).items() if p.endswith(".standby")}
     c0 = {p: cpu(pid) for p, pid in pids.items()}
     time.sleep(seconds)  # a measurement window, not a synchronisation
-    from rtc.ops.soak import rss_kib
     return {p: {"rss_mib": rss_kib(pid) / 1024, "cpu_s": cpu(pid) - c0[p], "over_s": seconds}
             for p, pid in pids.items()}
 
@@ -298,7 +299,6 @@ def main(argv=None) -> int:
         print(f"chaos: error: {exc}", file=sys.stderr)
         return 2
     print_report(res)
-    from rtc.ops.smoke import save_figures
     return save_figures(res, a.json, Path(conf.loop.run_dir) / "chaos.json")
 
 
